@@ -1,0 +1,175 @@
+//! The JSON batch format of `ridematch match`: solve one batch outside any simulation.
+//!
+//! Input (unknown fields are rejected; `distance`, `speed_kmh`, `min_ddr` are optional):
+//! ```json
+//! {"mode": "pooling", "distance": "road", "speed_kmh": 40, "min_ddr": 0.5,
+//!  "requests": [{"id": 1, "origin": {"lon": -73.99, "lat": 40.75}, "destination": {"lon": -73.98, "lat": 40.76}}],
+//!  "drivers":  [{"id": 7, "position": {"lon": -73.99, "lat": 40.74}}]}
+//! ```
+//! `road` snaps every point to its nearest road node and uses shortest road distances;
+//! `haversine` uses great-circle distances (Earth radius 6,371,008.8 m).
+
+use crate::city::{haversine_m, NodeId, RoadNetwork};
+use crate::data::finite_lon_lat;
+use crate::matching::{solve_batch, MatchParams, Mode, Sequence, DEFAULT_MIN_DDR, DEFAULT_SPEED_KMH};
+use anyhow::{bail, ensure, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::HashSet;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LonLat {
+    pub lon: f64,
+    pub lat: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum DistanceKind {
+    #[default]
+    Road,
+    Haversine,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchRequest {
+    pub id: u64,
+    pub origin: LonLat,
+    pub destination: LonLat,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchDriver {
+    pub id: u64,
+    pub position: LonLat,
+}
+
+fn default_speed() -> f64 {
+    DEFAULT_SPEED_KMH
+}
+fn default_min_ddr() -> f64 {
+    DEFAULT_MIN_DDR
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchInput {
+    pub mode: Mode,
+    #[serde(default)]
+    pub distance: DistanceKind,
+    #[serde(default = "default_speed")]
+    pub speed_kmh: f64,
+    #[serde(default = "default_min_ddr")]
+    pub min_ddr: f64,
+    pub requests: Vec<BatchRequest>,
+    pub drivers: Vec<BatchDriver>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BatchAssignment {
+    pub driver: u64,
+    /// Request ids in pickup order.
+    pub requests: Vec<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<Sequence>,
+    /// Per request (same order): drive from the driver's position to its pickup, seconds.
+    pub pickup_s: Vec<f64>,
+    /// Per request: detour delay, seconds.
+    pub detour_s: Vec<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BatchOutput {
+    pub f_pick_s: f64,
+    pub f_detour_s: f64,
+    pub total_ddr: f64,
+    /// Pairs chosen by the pooling step, as request ids (first picked up first).
+    pub pairs: Vec<[u64; 2]>,
+    pub assignments: Vec<BatchAssignment>,
+    pub unassigned_requests: Vec<u64>,
+    pub unassigned_drivers: Vec<u64>,
+}
+
+impl BatchInput {
+    /// Parses and validates: bad JSON, wrong types, unknown fields, NaN or out-of-range
+    /// coordinates and duplicate ids are errors that say where.
+    pub fn from_json(text: &str) -> Result<Self> {
+        let input: BatchInput = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("invalid batch JSON: {e}"))?;
+        input.validate()?;
+        Ok(input)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.speed_kmh.is_finite() && self.speed_kmh > 0.0, "speed_kmh must be a positive number");
+        ensure!((0.0..=1.0).contains(&self.min_ddr), "min_ddr must be within [0, 1]");
+        let mut ids = HashSet::new();
+        for r in &self.requests {
+            ensure!(ids.insert(r.id), "duplicate request id {}", r.id);
+            for (what, p) in [("origin", r.origin), ("destination", r.destination)] {
+                ensure!(finite_lon_lat(p.lon, p.lat), "request {}: {what} has invalid coordinates ({}, {})", r.id, p.lon, p.lat);
+            }
+        }
+        let mut ids = HashSet::new();
+        for d in &self.drivers {
+            ensure!(ids.insert(d.id), "duplicate driver id {}", d.id);
+            ensure!(
+                finite_lon_lat(d.position.lon, d.position.lat),
+                "driver {}: invalid coordinates ({}, {})",
+                d.id,
+                d.position.lon,
+                d.position.lat
+            );
+        }
+        Ok(())
+    }
+
+    fn params(&self) -> MatchParams {
+        MatchParams { mode: self.mode, speed_mps: self.speed_kmh / 3.6, min_ddr: self.min_ddr }
+    }
+
+    /// Solves the batch; `road` needs the network.
+    pub fn solve(&self, net: Option<&RoadNetwork>) -> Result<BatchOutput> {
+        let params = self.params();
+        let outcome = match self.distance {
+            DistanceKind::Haversine => {
+                let trips: Vec<(LonLat, LonLat)> = self.requests.iter().map(|r| (r.origin, r.destination)).collect();
+                let drivers: Vec<LonLat> = self.drivers.iter().map(|d| d.position).collect();
+                solve_batch(&params, &trips, &drivers, |a, b| haversine_m(a.lon, a.lat, b.lon, b.lat))?
+            }
+            DistanceKind::Road => {
+                let Some(net) = net else { bail!("road distances need the road network") };
+                let snap = |p: LonLat| net.nearest_node(p.lon, p.lat);
+                let trips: Vec<(NodeId, NodeId)> = self.requests.iter().map(|r| (snap(r.origin), snap(r.destination))).collect();
+                let drivers: Vec<NodeId> = self.drivers.iter().map(|d| snap(d.position)).collect();
+                solve_batch(&params, &trips, &drivers, |&a, &b| net.distance_m(a, b))?
+            }
+        };
+        let speed = params.speed_mps;
+        let mut driver_used = vec![false; self.drivers.len()];
+        let assignments = outcome
+            .dispatches
+            .iter()
+            .map(|d| {
+                driver_used[d.driver] = true;
+                BatchAssignment {
+                    driver: self.drivers[d.driver].id,
+                    requests: d.riders.iter().map(|r| self.requests[r.request].id).collect(),
+                    sequence: d.sequence,
+                    pickup_s: d.riders.iter().map(|r| r.to_pickup_m / speed).collect(),
+                    detour_s: d.riders.iter().map(|r| r.detour_m / speed).collect(),
+                }
+            })
+            .collect();
+        Ok(BatchOutput {
+            f_pick_s: outcome.f_pick_s,
+            f_detour_s: outcome.f_detour_s,
+            total_ddr: outcome.total_ddr,
+            pairs: outcome.pairs.iter().map(|p| [self.requests[p.first].id, self.requests[p.second].id]).collect(),
+            assignments,
+            unassigned_requests: outcome.unassigned_requests.iter().map(|&r| self.requests[r].id).collect(),
+            unassigned_drivers: (0..self.drivers.len()).filter(|&d| !driver_used[d]).map(|d| self.drivers[d].id).collect(),
+        })
+    }
+}

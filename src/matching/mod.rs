@@ -1,0 +1,205 @@
+//! Batched matching (paper §4-B): one call decides which idle driver serves which request(s).
+//!
+//! * Hailing: requests × idle drivers, minimum total pickup time over the maximum number of pairs.
+//! * Pooling: first a maximum-DDR pairing of the requests ([`pairing`]); pairs and unpaired
+//!   requests then become *units* assigned to drivers the same way, a unit's pickup time being the
+//!   drive to its first pickup.
+//!
+//! The functions are generic over the location type `P` and a distance function in metres, so the
+//! same code serves road-node ids (the world) and raw coordinates (`ridematch match --distance haversine`).
+
+pub mod assignment;
+pub mod pairing;
+
+pub use assignment::{min_cost_assignment, AssignmentError};
+pub use pairing::{PairPlan, Sequence};
+use serde::{Deserialize, Serialize};
+
+/// Service mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// One request per vehicle.
+    Hailing,
+    /// Up to two requests per vehicle.
+    Pooling,
+}
+
+impl Mode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Hailing => "hailing",
+            Mode::Pooling => "pooling",
+        }
+    }
+}
+
+/// Parameters of one batch.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MatchParams {
+    pub mode: Mode,
+    /// Vehicle speed, m/s (paper: 40 km/h).
+    pub speed_mps: f64,
+    /// Pooling feasibility: a pair needs DDR ≥ this.
+    pub min_ddr: f64,
+}
+
+/// Paper's vehicle speed, 40 km/h.
+pub const DEFAULT_SPEED_KMH: f64 = 40.0;
+/// Default pooling feasibility threshold: no rider's distance more than doubles.
+pub const DEFAULT_MIN_DDR: f64 = 0.5;
+
+impl MatchParams {
+    pub fn new(mode: Mode) -> Self {
+        MatchParams { mode, speed_mps: DEFAULT_SPEED_KMH / 3.6, min_ddr: DEFAULT_MIN_DDR }
+    }
+}
+
+/// One rider of a dispatch, in pickup order.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Rider {
+    /// Index into the batch's request slice.
+    pub request: usize,
+    /// Road distance the vehicle drives from its position to this rider's origin, metres.
+    pub to_pickup_m: f64,
+    /// Extra in-vehicle distance over riding alone, metres (0 when not pooled).
+    pub detour_m: f64,
+}
+
+/// A driver sent to one request or one pooled pair.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Dispatch {
+    /// Index into the batch's driver slice.
+    pub driver: usize,
+    pub riders: Vec<Rider>,
+    /// Pooling order of the drop-offs (None for a single rider).
+    pub sequence: Option<Sequence>,
+}
+
+impl Dispatch {
+    /// Stops in visiting order as (request index, is_pickup).
+    pub fn stops(&self) -> Vec<(usize, bool)> {
+        match (self.riders.as_slice(), self.sequence) {
+            ([a], _) => vec![(a.request, true), (a.request, false)],
+            ([a, b], Some(Sequence::FirstDroppedFirst)) => {
+                vec![(a.request, true), (b.request, true), (a.request, false), (b.request, false)]
+            }
+            ([a, b], _) => vec![(a.request, true), (b.request, true), (b.request, false), (a.request, false)],
+            _ => Vec::new(),
+        }
+    }
+}
+
+/// The result of one batch.
+#[derive(Debug, Clone, PartialEq, Serialize, Default)]
+pub struct BatchOutcome {
+    pub dispatches: Vec<Dispatch>,
+    /// The pairing's pairs (pooling), dispatched or not.
+    pub pairs: Vec<PairPlan>,
+    /// Requests left in the pool.
+    pub unassigned_requests: Vec<usize>,
+    /// f_pick: Σ over dispatches of the drive to the first pickup / speed, seconds (the optimum).
+    pub f_pick_s: f64,
+    /// f_detour: Σ over dispatched pooled riders of detour / speed, seconds.
+    pub f_detour_s: f64,
+    /// Σ DDR of the pairing.
+    pub total_ddr: f64,
+}
+
+/// A unit to dispatch: one request or a pooled pair.
+enum Unit {
+    Single(usize),
+    Pair(PairPlan),
+}
+
+impl Unit {
+    fn first_request(&self) -> usize {
+        match self {
+            Unit::Single(r) => *r,
+            Unit::Pair(p) => p.first,
+        }
+    }
+}
+
+/// Solves one batch. `requests` are `(origin, destination)`; `dist(a, b)` is metres from a to b.
+pub fn solve_batch<P>(
+    params: &MatchParams,
+    requests: &[(P, P)],
+    drivers: &[P],
+    dist: impl Fn(&P, &P) -> f64,
+) -> Result<BatchOutcome, AssignmentError> {
+    let mut outcome = BatchOutcome::default();
+    if requests.is_empty() {
+        return Ok(outcome);
+    }
+    let mut units: Vec<Unit> = Vec::with_capacity(requests.len());
+    match params.mode {
+        Mode::Hailing => units.extend((0..requests.len()).map(Unit::Single)),
+        Mode::Pooling => {
+            let candidates = pairing::feasible_pairs(requests, &dist, params.min_ddr);
+            let pairs = pairing::max_ddr_pairing(&candidates);
+            let mut paired = vec![false; requests.len()];
+            for p in &pairs {
+                paired[p.first] = true;
+                paired[p.second] = true;
+            }
+            outcome.total_ddr = pairs.iter().map(|p| p.ddr).sum();
+            // Units in order of their lowest request index, so ties resolve by arrival order.
+            let mut pair_iter = pairs.iter().peekable();
+            for r in 0..requests.len() {
+                while let Some(p) = pair_iter.peek() {
+                    if p.first.min(p.second) == r {
+                        units.push(Unit::Pair(**p));
+                        pair_iter.next();
+                    } else {
+                        break;
+                    }
+                }
+                if !paired[r] {
+                    units.push(Unit::Single(r));
+                }
+            }
+            outcome.pairs = pairs;
+        }
+    }
+    if drivers.is_empty() {
+        outcome.unassigned_requests = (0..requests.len()).collect();
+        return Ok(outcome);
+    }
+
+    let (rows, cols) = (units.len(), drivers.len());
+    let mut cost = Vec::with_capacity(rows * cols);
+    for u in &units {
+        let origin = &requests[u.first_request()].0;
+        cost.extend(drivers.iter().map(|d| dist(d, origin) / params.speed_mps));
+    }
+    let assignment = min_cost_assignment(rows, cols, &cost)?;
+    let mut assigned = vec![false; requests.len()];
+    for (unit, driver) in assignment {
+        let to_first = dist(&drivers[driver], &requests[units[unit].first_request()].0);
+        outcome.f_pick_s += to_first / params.speed_mps;
+        let dispatch = match &units[unit] {
+            Unit::Single(r) => {
+                assigned[*r] = true;
+                Dispatch { driver, riders: vec![Rider { request: *r, to_pickup_m: to_first, detour_m: 0.0 }], sequence: None }
+            }
+            Unit::Pair(p) => {
+                assigned[p.first] = true;
+                assigned[p.second] = true;
+                outcome.f_detour_s += (p.detour_m[0] + p.detour_m[1]) / params.speed_mps;
+                Dispatch {
+                    driver,
+                    riders: vec![
+                        Rider { request: p.first, to_pickup_m: to_first, detour_m: p.detour_m[0] },
+                        Rider { request: p.second, to_pickup_m: to_first + p.between_pickups_m, detour_m: p.detour_m[1] },
+                    ],
+                    sequence: Some(p.sequence),
+                }
+            }
+        };
+        outcome.dispatches.push(dispatch);
+    }
+    outcome.dispatches.sort_by_key(|d| d.riders[0].request.min(d.riders.last().map_or(usize::MAX, |r| r.request)));
+    outcome.unassigned_requests = (0..requests.len()).filter(|&r| !assigned[r]).collect();
+    Ok(outcome)
+}

@@ -1,0 +1,211 @@
+//! Metrics (DESIGN §6): per passenger within an episode, then mean ± 95 % CI over episodes.
+//!
+//! Counting rules:
+//! * A passenger counts as **served** when matched within the episode. Its pickup time and detour
+//!   are fixed at that moment (vehicles are never re-routed), so a passenger matched near the end
+//!   counts even if the pickup falls after the episode.
+//! * **Cancelled** passengers (unmatched 300 s after the request) and passengers **still waiting**
+//!   unmatched when the episode ends are counted, but excluded from the per-passenger averages —
+//!   their matching time is censored. Both counts are reported beside the averages.
+//! * Pickup time = drive from the driver's position to the passenger's origin (for the second rider
+//!   of a pair: via the first pickup) / speed. Detour delay = in-vehicle distance beyond riding
+//!   alone / speed (0 when not pooled). Total waiting = matching + pickup + detour.
+//! * Driver idle time: seconds from becoming idle to being matched or leaving; drivers idle at
+//!   the end contribute their (censored) time so far.
+
+use crate::matching::Mode;
+use serde::{Deserialize, Serialize};
+
+/// One episode's tallies.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMetrics {
+    pub mode: Mode,
+    pub ticks: u32,
+    pub requests: u64,
+    pub served: u64,
+    pub cancelled: u64,
+    pub still_waiting: u64,
+    pub dropped_off: u64,
+    pub total_matching_s: f64,
+    pub total_pickup_s: f64,
+    pub total_detour_s: f64,
+    pub drivers_arrived: u64,
+    pub driver_matches: u64,
+    pub drivers_left: u64,
+    pub driver_idle_s: f64,
+    /// Times a driver became idle (arrivals, plus returns in a persistent fleet).
+    pub idle_spells: u64,
+    /// Number of "match" decisions.
+    pub decisions: u64,
+    /// Seconds between consecutive "match" decisions (the first counted from t = −1).
+    pub intervals: Vec<u32>,
+    #[serde(skip)]
+    last_decision: Option<u32>,
+}
+
+impl EpisodeMetrics {
+    pub fn new(mode: Mode) -> Self {
+        EpisodeMetrics {
+            mode,
+            ticks: 0,
+            requests: 0,
+            served: 0,
+            cancelled: 0,
+            still_waiting: 0,
+            dropped_off: 0,
+            total_matching_s: 0.0,
+            total_pickup_s: 0.0,
+            total_detour_s: 0.0,
+            drivers_arrived: 0,
+            driver_matches: 0,
+            drivers_left: 0,
+            driver_idle_s: 0.0,
+            idle_spells: 0,
+            decisions: 0,
+            intervals: Vec::new(),
+            last_decision: None,
+        }
+    }
+
+    pub fn record_served(&mut self, matching_s: f64, pickup_s: f64, detour_s: f64) {
+        self.served += 1;
+        self.total_matching_s += matching_s;
+        self.total_pickup_s += pickup_s;
+        self.total_detour_s += detour_s;
+    }
+
+    pub fn record_decision(&mut self, t: u32) {
+        self.decisions += 1;
+        let since = self.last_decision.map_or(t as i64 + 1, |l| (t - l) as i64);
+        self.intervals.push(since as u32);
+        self.last_decision = Some(t);
+    }
+
+    pub fn total_waiting_s(&self) -> f64 {
+        self.total_matching_s + self.total_pickup_s + self.total_detour_s
+    }
+
+    fn per_served(&self, total: f64) -> f64 {
+        if self.served == 0 {
+            f64::NAN
+        } else {
+            total / self.served as f64
+        }
+    }
+
+    pub fn avg_pickup_s(&self) -> f64 {
+        self.per_served(self.total_pickup_s)
+    }
+    pub fn avg_matching_s(&self) -> f64 {
+        self.per_served(self.total_matching_s)
+    }
+    pub fn avg_detour_s(&self) -> f64 {
+        self.per_served(self.total_detour_s)
+    }
+    pub fn avg_total_waiting_s(&self) -> f64 {
+        self.per_served(self.total_waiting_s())
+    }
+    /// Mean idle time per idle spell (arrival or return to idle, ended by a match, a departure,
+    /// or censored at the episode end).
+    pub fn avg_driver_idle_s(&self) -> f64 {
+        if self.idle_spells == 0 {
+            f64::NAN
+        } else {
+            self.driver_idle_s / self.idle_spells as f64
+        }
+    }
+}
+
+/// Mean and half-width of the 95 % confidence interval (Student t) of a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MeanCi {
+    pub mean: f64,
+    pub ci95: f64,
+    pub n: usize,
+}
+
+impl MeanCi {
+    /// Ignores NaN entries (e.g. episodes that served nobody).
+    pub fn of(values: impl IntoIterator<Item = f64>) -> Self {
+        let v: Vec<f64> = values.into_iter().filter(|x| !x.is_nan()).collect();
+        let n = v.len();
+        if n == 0 {
+            return MeanCi { mean: f64::NAN, ci95: f64::NAN, n };
+        }
+        let mean = v.iter().sum::<f64>() / n as f64;
+        if n == 1 {
+            return MeanCi { mean, ci95: f64::NAN, n };
+        }
+        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+        MeanCi { mean, ci95: student_t_975(n - 1) * (var / n as f64).sqrt(), n }
+    }
+
+    /// `mean±ci` with three decimals, as in the paper's tables.
+    pub fn display(&self) -> String {
+        if self.ci95.is_nan() {
+            format!("{:.3}", self.mean)
+        } else {
+            format!("{:.3}±{:.3}", self.mean, self.ci95)
+        }
+    }
+}
+
+/// 97.5 % quantile of Student's t with `dof` degrees of freedom.
+pub fn student_t_975(dof: usize) -> f64 {
+    use statrs::distribution::{ContinuousCDF, StudentsT};
+    StudentsT::new(0.0, 1.0, dof as f64).map(|t| t.inverse_cdf(0.975)).unwrap_or(f64::NAN)
+}
+
+/// Mean ± CI over episodes of every reported metric.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    pub episodes: usize,
+    pub avg_pickup_s: MeanCi,
+    pub avg_matching_s: MeanCi,
+    pub avg_detour_s: MeanCi,
+    pub avg_total_waiting_s: MeanCi,
+    pub total_pickup_s: MeanCi,
+    pub total_matching_s: MeanCi,
+    pub total_detour_s: MeanCi,
+    pub total_waiting_s: MeanCi,
+    pub requests: MeanCi,
+    pub served: MeanCi,
+    pub cancelled: MeanCi,
+    pub still_waiting: MeanCi,
+    pub drivers_arrived: MeanCi,
+    pub avg_driver_idle_s: MeanCi,
+    pub decisions: MeanCi,
+    /// Histogram of decision intervals over all episodes: (interval s, count), ascending.
+    pub interval_histogram: Vec<(u32, u64)>,
+}
+
+impl Summary {
+    pub fn of(episodes: &[EpisodeMetrics]) -> Self {
+        let m = |f: &dyn Fn(&EpisodeMetrics) -> f64| MeanCi::of(episodes.iter().map(f));
+        let mut hist = std::collections::BTreeMap::new();
+        for e in episodes {
+            for &i in &e.intervals {
+                *hist.entry(i).or_insert(0u64) += 1;
+            }
+        }
+        Summary {
+            episodes: episodes.len(),
+            avg_pickup_s: m(&|e| e.avg_pickup_s()),
+            avg_matching_s: m(&|e| e.avg_matching_s()),
+            avg_detour_s: m(&|e| e.avg_detour_s()),
+            avg_total_waiting_s: m(&|e| e.avg_total_waiting_s()),
+            total_pickup_s: m(&|e| e.total_pickup_s),
+            total_matching_s: m(&|e| e.total_matching_s),
+            total_detour_s: m(&|e| e.total_detour_s),
+            total_waiting_s: m(&|e| e.total_waiting_s()),
+            requests: m(&|e| e.requests as f64),
+            served: m(&|e| e.served as f64),
+            cancelled: m(&|e| e.cancelled as f64),
+            still_waiting: m(&|e| e.still_waiting as f64),
+            drivers_arrived: m(&|e| e.drivers_arrived as f64),
+            avg_driver_idle_s: m(&|e| e.avg_driver_idle_s()),
+            decisions: m(&|e| e.decisions as f64),
+            interval_histogram: hist.into_iter().collect(),
+        }
+    }
+}

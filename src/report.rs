@@ -1,0 +1,51 @@
+//! Text tables in the layout of the paper's Tables II (hailing) and III (pooling).
+
+use crate::experiment::PolicyResult;
+use crate::matching::Mode;
+use std::fmt::Write;
+
+/// Strategy rows × (avg pickup, avg matching, avg detour, avg total waiting) ± 95 % CI, plus the
+/// counts the paper leaves out (served, cancelled, still waiting, decisions per episode).
+pub fn paper_table(mode: Mode, results: &[PolicyResult]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<18} {:>20} {:>20} {:>20} {:>24} {:>9} {:>10} {:>8} {:>10}",
+        "Strategy",
+        "Avg Pickup (s)",
+        "Avg Matching (s)",
+        "Avg Detour (s)",
+        "Avg Total Waiting (s)",
+        "Served",
+        "Cancelled",
+        "Waiting",
+        "Decisions"
+    );
+    let best = results
+        .iter()
+        .map(|r| r.summary.avg_total_waiting_s.mean)
+        .fold(f64::INFINITY, f64::min);
+    for r in results {
+        let m = &r.summary;
+        let detour = match mode {
+            Mode::Hailing => "-".to_string(),
+            Mode::Pooling => m.avg_detour_s.display(),
+        };
+        let mark = if m.avg_total_waiting_s.mean == best { " *" } else { "" };
+        let _ = writeln!(
+            s,
+            "{:<18} {:>20} {:>20} {:>20} {:>24} {:>9.1} {:>10.1} {:>8.1} {:>10.1}",
+            r.policy,
+            m.avg_pickup_s.display(),
+            m.avg_matching_s.display(),
+            detour,
+            format!("{}{}", m.avg_total_waiting_s.display(), mark),
+            m.served.mean,
+            m.cancelled.mean,
+            m.still_waiting.mean,
+            m.decisions.mean
+        );
+    }
+    let _ = writeln!(s, "(mean ± 95% CI over episodes; * = lowest average total waiting time; counts are per episode)");
+    s
+}

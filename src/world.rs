@@ -1,0 +1,512 @@
+//! The 1-second time-stepped world (DESIGN §2).
+//!
+//! Passenger: REQUESTED → MATCHED → PICKED_UP → DROPPED_OFF, or REQUESTED → CANCELLED when still
+//! unmatched `cancel_after_s` (300) seconds after the request. Driver: IDLE → EN_ROUTE → ON_TRIP →
+//! leaves (exogenous supply, the paper's model) or IDLE again at the last drop-off (`persistent`
+//! fleet). Idle drivers leave after `driver_patience_s` (600) seconds without a match.
+//!
+//! ## Tick order (tick t covers simulated time [t, t+1))
+//! 1. **arrivals**: requests with request tick t and drivers becoming idle at t join the pools;
+//! 2. **expiries**: requests waiting ≥ 300 s are cancelled, drivers idle ≥ 600 s leave;
+//! 3. **observe**: the policy's observation s_t ([`Observation`]);
+//! 4. **decide**: the timing policy returns match / skip;
+//! 5. **match**: on "match", one batch over the whole pool ([`crate::matching::solve_batch`]);
+//! 6. **advance**: vehicles drive their shortest paths; pickups and drop-offs at times ≤ t+1 happen;
+//! 7. **metrics**: matched passengers' times were recorded at step 5; t ← t+1.
+//!
+//! Vehicles drive at constant speed along shortest road paths and nothing re-routes a busy
+//! vehicle, so a dispatch fixes every stop time at the moment of matching: the world keeps the
+//! stop schedule and fires each stop in the tick that contains its time.
+
+use crate::city::{NodeId, RoadNetwork};
+use crate::demand::{RequestSpec, Scenario};
+use crate::matching::{solve_batch, AssignmentError, BatchOutcome, MatchParams, Sequence};
+use crate::metrics::EpisodeMetrics;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use std::sync::Arc;
+use thiserror::Error;
+
+/// What happens to drivers after their last drop-off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Fleet {
+    /// Drivers leave after the trip; supply is the exogenous idle-driver stream (paper).
+    #[default]
+    Exogenous,
+    /// Drivers become idle again at the drop-off (needed for long horizons).
+    Persistent,
+}
+
+/// World rules.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WorldConfig {
+    pub params: MatchParams,
+    pub cancel_after_s: u32,
+    pub driver_patience_s: u32,
+    pub fleet: Fleet,
+}
+
+impl WorldConfig {
+    pub fn new(params: MatchParams) -> Self {
+        WorldConfig { params, cancel_after_s: 300, driver_patience_s: 600, fleet: Fleet::Exogenous }
+    }
+}
+
+/// The match-maker's view at tick t: s_t = [T_t, ΔT_t, N_p, W̄_p, W_max, N_d] (raw units).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Observation {
+    /// T_t: seconds since the episode start.
+    pub t: u32,
+    /// ΔT_t: seconds since the last "match" decision; the episode starts as if one was taken at
+    /// t = −1, so `fixed:k` (match when ΔT ≥ k) matches at t = k−1, 2k−1, …
+    pub since_last_match_s: u32,
+    /// N_p: unmatched requests.
+    pub unmatched: u32,
+    /// W̄_p: mean wait of unmatched requests, seconds (0 when none).
+    pub mean_wait_s: f64,
+    /// W_max: longest wait among unmatched requests, seconds (0 when none).
+    pub max_wait_s: f64,
+    /// N_d: idle drivers.
+    pub idle_drivers: u32,
+}
+
+impl Observation {
+    pub fn to_array(&self) -> [f64; 6] {
+        [
+            self.t as f64,
+            self.since_last_match_s as f64,
+            self.unmatched as f64,
+            self.mean_wait_s,
+            self.max_wait_s,
+            self.idle_drivers as f64,
+        ]
+    }
+}
+
+/// A lifecycle event, in the order the world produced it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Event {
+    Requested { t: u32, request: u64 },
+    DriverIdle { t: u32, driver: u64, node: NodeId },
+    Matched { t: u32, request: u64, driver: u64 },
+    PickedUp { t: u32, request: u64, driver: u64 },
+    DroppedOff { t: u32, request: u64, driver: u64 },
+    Cancelled { t: u32, request: u64 },
+    DriverLeft { t: u32, driver: u64 },
+}
+
+/// One driver sent to one or two requests (ids, pickup order), as the matcher returns it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Assignment {
+    pub driver: u64,
+    pub requests: Vec<u64>,
+    /// Drop-off order for a pair (ignored for one request).
+    pub sequence: Option<Sequence>,
+}
+
+/// Why an assignment cannot be applied.
+#[derive(Debug, Error, PartialEq)]
+pub enum ApplyError {
+    #[error("driver {0} is not idle")]
+    DriverNotIdle(u64),
+    #[error("request {0} is not waiting to be matched")]
+    RequestNotWaiting(u64),
+    #[error("assignment for driver {0} has {1} requests (allowed: 1, or 2 when pooling)")]
+    BadSize(u64, usize),
+    #[error("request {0} appears twice in one batch")]
+    Duplicate(u64),
+    #[error("matching failed: {0}")]
+    Matching(#[from] AssignmentError),
+}
+
+/// What one step's action did.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct StepReport {
+    pub matched: bool,
+    /// f_pick of the batch (0 when skipped), seconds.
+    pub f_pick_s: f64,
+    /// f_detour of the batch (0 when skipped), seconds.
+    pub f_detour_s: f64,
+    /// Unmatched requests after the action (R_m = Δt · this).
+    pub unmatched_after: u32,
+    /// Requests dispatched by this action.
+    pub requests_matched: u32,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Waiting {
+    spec: RequestSpec,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct IdleDriver {
+    id: u64,
+    node: NodeId,
+    since: u32,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Stop {
+    /// Absolute simulated time of arrival, seconds.
+    time: f64,
+    request: u64,
+    pickup: bool,
+    node: NodeId,
+}
+
+#[derive(Debug, Clone)]
+struct Vehicle {
+    driver: u64,
+    stops: VecDeque<Stop>,
+}
+
+/// The world of one episode.
+pub struct World {
+    net: Arc<RoadNetwork>,
+    config: WorldConfig,
+    scenario: Scenario,
+    t: u32,
+    next_request: usize,
+    next_driver: usize,
+    waiting: Vec<Waiting>,
+    idle: Vec<IdleDriver>,
+    /// Drivers becoming idle again at a drop-off (persistent fleet), by tick.
+    returning: Vec<IdleDriver>,
+    vehicles: Vec<Vehicle>,
+    last_match: i64,
+    metrics: EpisodeMetrics,
+    events: Vec<Event>,
+    record_events: bool,
+    /// Bumped whenever the pools change; keys the cached hypothetical batch.
+    pool_version: u64,
+    cached: Option<(u64, BatchOutcome)>,
+}
+
+impl World {
+    pub fn new(net: Arc<RoadNetwork>, config: WorldConfig, scenario: Scenario) -> Self {
+        let metrics = EpisodeMetrics::new(config.params.mode);
+        World {
+            net,
+            config,
+            scenario,
+            t: 0,
+            next_request: 0,
+            next_driver: 0,
+            waiting: Vec::new(),
+            idle: Vec::new(),
+            returning: Vec::new(),
+            vehicles: Vec::new(),
+            last_match: -1,
+            metrics,
+            events: Vec::new(),
+            record_events: false,
+            pool_version: 0,
+            cached: None,
+        }
+    }
+
+    /// Keep lifecycle events for [`World::drain_events`] (off by default: the trainer needs none).
+    pub fn record_events(&mut self, on: bool) {
+        self.record_events = on;
+    }
+
+    pub fn drain_events(&mut self) -> Vec<Event> {
+        std::mem::take(&mut self.events)
+    }
+
+    pub fn config(&self) -> &WorldConfig {
+        &self.config
+    }
+
+    pub fn network(&self) -> &RoadNetwork {
+        &self.net
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// Current tick.
+    pub fn tick(&self) -> u32 {
+        self.t
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.t >= self.scenario.duration_s
+    }
+
+    fn emit(&mut self, e: Event) {
+        if self.record_events {
+            self.events.push(e);
+        }
+    }
+
+    /// Steps 1–3 of the tick: arrivals, expiries, then the observation.
+    pub fn begin_tick(&mut self) -> Observation {
+        let t = self.t;
+        let mut changed = false;
+        while let Some(r) = self.scenario.requests.get(self.next_request).filter(|r| r.t <= t).copied() {
+            self.next_request += 1;
+            self.waiting.push(Waiting { spec: r });
+            self.metrics.requests += 1;
+            self.emit(Event::Requested { t, request: r.id });
+            changed = true;
+        }
+        while let Some(d) = self.scenario.drivers.get(self.next_driver).filter(|d| d.t <= t).copied() {
+            self.next_driver += 1;
+            self.idle.push(IdleDriver { id: d.id, node: d.node, since: t });
+            self.metrics.drivers_arrived += 1;
+            self.metrics.idle_spells += 1;
+            self.emit(Event::DriverIdle { t, driver: d.id, node: d.node });
+            changed = true;
+        }
+        if !self.returning.is_empty() {
+            let (ready, later): (Vec<_>, Vec<_>) = self.returning.iter().partition(|d| d.since <= t);
+            self.returning = later;
+            for d in ready {
+                self.idle.push(IdleDriver { since: t, ..d });
+                self.metrics.idle_spells += 1;
+                self.emit(Event::DriverIdle { t, driver: d.id, node: d.node });
+                changed = true;
+            }
+        }
+        let cancel_after = self.config.cancel_after_s;
+        let before = self.waiting.len();
+        let mut cancelled = Vec::new();
+        self.waiting.retain(|w| {
+            let keep = t - w.spec.t < cancel_after;
+            if !keep {
+                cancelled.push(w.spec.id);
+            }
+            keep
+        });
+        self.metrics.cancelled += (before - self.waiting.len()) as u64;
+        for request in cancelled {
+            self.emit(Event::Cancelled { t, request });
+        }
+        let patience = self.config.driver_patience_s;
+        let mut left = Vec::new();
+        self.idle.retain(|d| {
+            let keep = t - d.since < patience;
+            if !keep {
+                left.push(d.id);
+            }
+            keep
+        });
+        for driver in left {
+            self.metrics.drivers_left += 1;
+            self.metrics.driver_idle_s += patience as f64;
+            self.emit(Event::DriverLeft { t, driver });
+            changed = true;
+        }
+        if changed || before != self.waiting.len() {
+            self.pool_version += 1;
+        }
+        self.observe()
+    }
+
+    /// The observation of the current pools (no side effects).
+    pub fn observe(&self) -> Observation {
+        let t = self.t;
+        let n = self.waiting.len();
+        let (mut sum, mut max) = (0u64, 0u32);
+        for w in &self.waiting {
+            let wait = t - w.spec.t;
+            sum += wait as u64;
+            max = max.max(wait);
+        }
+        Observation {
+            t,
+            since_last_match_s: (t as i64 - self.last_match) as u32,
+            unmatched: n as u32,
+            mean_wait_s: if n == 0 { 0.0 } else { sum as f64 / n as f64 },
+            max_wait_s: max as f64,
+            idle_drivers: self.idle.len() as u32,
+        }
+    }
+
+    /// The batch the matcher would compute on the current pools (for PBRS), cached until they change.
+    pub fn hypothetical_batch(&mut self) -> Result<&BatchOutcome, AssignmentError> {
+        if self.cached.as_ref().is_none_or(|(v, _)| *v != self.pool_version) {
+            let outcome = self.solve_current()?;
+            self.cached = Some((self.pool_version, outcome));
+        }
+        Ok(&self.cached.as_ref().expect("just filled").1)
+    }
+
+    fn solve_current(&self) -> Result<BatchOutcome, AssignmentError> {
+        let (requests, drivers) = self.pool_snapshot();
+        let net = &*self.net;
+        let trips: Vec<(NodeId, NodeId)> = requests.iter().map(|r| (r.origin, r.destination)).collect();
+        let positions: Vec<NodeId> = drivers.iter().map(|d| d.1).collect();
+        solve_batch(&self.config.params, &trips, &positions, |&a, &b| net.distance_m(a, b))
+    }
+
+    /// Unmatched requests (by id) and idle drivers (id, node) (by id): the canonical batch order.
+    pub fn pool_snapshot(&self) -> (Vec<RequestSpec>, Vec<(u64, NodeId)>) {
+        let mut requests: Vec<RequestSpec> = self.waiting.iter().map(|w| w.spec).collect();
+        requests.sort_by_key(|r| r.id);
+        let mut drivers: Vec<(u64, NodeId)> = self.idle.iter().map(|d| (d.id, d.node)).collect();
+        drivers.sort_by_key(|d| d.0);
+        (requests, drivers)
+    }
+
+    /// Steps 4–5 with the world's own matcher: `do_match` is the policy's decision.
+    pub fn act(&mut self, do_match: bool) -> Result<StepReport, ApplyError> {
+        if !do_match {
+            return Ok(StepReport { unmatched_after: self.waiting.len() as u32, ..Default::default() });
+        }
+        let outcome = match self.cached.take() {
+            Some((v, o)) if v == self.pool_version => o,
+            _ => self.solve_current()?,
+        };
+        let (requests, drivers) = self.pool_snapshot();
+        let assignments: Vec<Assignment> = outcome
+            .dispatches
+            .iter()
+            .map(|d| Assignment {
+                driver: drivers[d.driver].0,
+                requests: d.riders.iter().map(|r| requests[r.request].id).collect(),
+                sequence: d.sequence,
+            })
+            .collect();
+        self.apply_assignments(&assignments)
+    }
+
+    /// Step 5 with assignments computed elsewhere (e.g. by the `matcher` node): validates all of them
+    /// first (nothing is applied when one is invalid), then dispatches. Pickup and detour times are
+    /// recomputed from the world's own road distances.
+    pub fn apply_assignments(&mut self, assignments: &[Assignment]) -> Result<StepReport, ApplyError> {
+        let max_riders = match self.config.params.mode {
+            crate::matching::Mode::Hailing => 1,
+            crate::matching::Mode::Pooling => 2,
+        };
+        let mut seen_req = std::collections::HashSet::new();
+        let mut seen_drv = std::collections::HashSet::new();
+        for a in assignments {
+            if a.requests.is_empty() || a.requests.len() > max_riders {
+                return Err(ApplyError::BadSize(a.driver, a.requests.len()));
+            }
+            if !seen_drv.insert(a.driver) || !self.idle.iter().any(|d| d.id == a.driver) {
+                return Err(ApplyError::DriverNotIdle(a.driver));
+            }
+            for &r in &a.requests {
+                if !seen_req.insert(r) {
+                    return Err(ApplyError::Duplicate(r));
+                }
+                if !self.waiting.iter().any(|w| w.spec.id == r) {
+                    return Err(ApplyError::RequestNotWaiting(r));
+                }
+            }
+        }
+        let t = self.t;
+        let speed = self.config.params.speed_mps;
+        let mut report = StepReport { matched: true, ..Default::default() };
+        for a in assignments {
+            let di = self.idle.iter().position(|d| d.id == a.driver).expect("validated");
+            let driver = self.idle.swap_remove(di);
+            self.metrics.driver_idle_s += (t - driver.since) as f64;
+            self.metrics.driver_matches += 1;
+            let specs: Vec<RequestSpec> = a
+                .requests
+                .iter()
+                .map(|&r| {
+                    let wi = self.waiting.iter().position(|w| w.spec.id == r).expect("validated");
+                    self.waiting.swap_remove(wi).spec
+                })
+                .collect();
+            // Stop sequence and distances along it.
+            let order: Vec<(usize, bool)> = match (specs.len(), a.sequence) {
+                (1, _) => vec![(0, true), (0, false)],
+                (_, Some(Sequence::SecondDroppedFirst)) => vec![(0, true), (1, true), (1, false), (0, false)],
+                _ => vec![(0, true), (1, true), (0, false), (1, false)],
+            };
+            let mut at = driver.node;
+            let mut travelled = 0.0;
+            let mut stops = VecDeque::with_capacity(order.len());
+            let mut board_m = [0.0; 2];
+            let mut ride_m = [0.0; 2];
+            for &(k, pickup) in &order {
+                let node = if pickup { specs[k].origin } else { specs[k].destination };
+                travelled += self.net.distance_m(at, node);
+                at = node;
+                if pickup {
+                    board_m[k] = travelled;
+                } else {
+                    ride_m[k] = travelled - board_m[k];
+                }
+                stops.push_back(Stop { time: t as f64 + travelled / speed, request: specs[k].id, pickup, node });
+            }
+            report.f_pick_s += board_m[0] / speed;
+            for (k, s) in specs.iter().enumerate() {
+                let direct = self.net.distance_m(s.origin, s.destination);
+                let detour_s = if specs.len() == 2 { (ride_m[k] - direct).max(0.0) / speed } else { 0.0 };
+                report.f_detour_s += detour_s;
+                self.metrics.record_served((t - s.t) as f64, board_m[k] / speed, detour_s);
+                self.emit(Event::Matched { t, request: s.id, driver: a.driver });
+            }
+            report.requests_matched += specs.len() as u32;
+            self.vehicles.push(Vehicle { driver: a.driver, stops });
+        }
+        self.metrics.record_decision(t);
+        self.last_match = t as i64;
+        self.pool_version += 1;
+        self.cached = None;
+        report.unmatched_after = self.waiting.len() as u32;
+        Ok(report)
+    }
+
+    /// Steps 6–7: vehicles reach the stops due by t+1; the clock advances.
+    pub fn end_tick(&mut self) {
+        let horizon = (self.t + 1) as f64;
+        let mut finished = Vec::new();
+        let mut fired = Vec::new();
+        for (vi, v) in self.vehicles.iter_mut().enumerate() {
+            while v.stops.front().is_some_and(|s| s.time <= horizon) {
+                let s = v.stops.pop_front().expect("checked");
+                fired.push((s, v.driver));
+                if v.stops.is_empty() {
+                    finished.push((vi, s));
+                }
+            }
+        }
+        fired.sort_by(|a, b| a.0.time.total_cmp(&b.0.time).then(a.1.cmp(&b.1)));
+        for (s, driver) in fired {
+            let t = s.time.ceil() as u32;
+            if s.pickup {
+                self.emit(Event::PickedUp { t, request: s.request, driver });
+            } else {
+                self.metrics.dropped_off += 1;
+                self.emit(Event::DroppedOff { t, request: s.request, driver });
+            }
+        }
+        for &(vi, last) in finished.iter().rev() {
+            let v = self.vehicles.swap_remove(vi);
+            if self.config.fleet == Fleet::Persistent {
+                // Idle from the first whole tick at or after the drop-off.
+                self.returning.push(IdleDriver { id: v.driver, node: last.node, since: last.time.ceil() as u32 });
+            }
+        }
+        self.t += 1;
+    }
+
+    /// One whole tick with a decision function; returns the observation and what the action did.
+    pub fn step(&mut self, decide: impl FnOnce(&Observation) -> bool) -> Result<(Observation, StepReport), ApplyError> {
+        let obs = self.begin_tick();
+        let report = self.act(decide(&obs))?;
+        self.end_tick();
+        Ok((obs, report))
+    }
+
+    /// The episode's metrics so far; at the end, requests still unmatched are counted as waiting
+    /// and idle drivers' censored idle time is added.
+    pub fn metrics(&self) -> EpisodeMetrics {
+        let mut m = self.metrics.clone();
+        m.still_waiting = self.waiting.len() as u64;
+        m.driver_idle_s += self.idle.iter().map(|d| (self.t - d.since) as f64).sum::<f64>();
+        m.ticks = self.t;
+        m
+    }
+}
