@@ -162,7 +162,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             times.push(t.elapsed().as_secs_f64() * 1e3);
             objective = pairs.iter().map(|&(r, c)| cost[r * cols + c]).sum();
         }
-        solves.push(SolveMeasurement { instance: name.clone(), solver: "ridematch (lsap)".into(), median_ms: median_ms(times), objective });
+        solves.push(SolveMeasurement { instance: name.clone(), solver: "ridematch (lap)".into(), median_ms: median_ms(times), objective });
         // pathfinding's Kuhn–Munkres on integer milliseconds, for reference (maximises, so negate).
         if rows * cols <= 200 * 1000 {
             let weights = pathfinding::matrix::Matrix::from_vec(rows, cols, cost.iter().map(|c| -(c * 1000.0).round() as i64).collect())?;

@@ -1,8 +1,9 @@
 //! Passenger–driver assignment: a rectangular linear sum assignment, solved exactly.
 //!
-//! `lsap` is a port of SciPy's `linear_sum_assignment` (shortest augmenting paths, Crouse 2016):
-//! it assigns every row of the smaller side, i.e. the maximum number of pairs, at minimum total cost.
+//! Every row of the smaller side is assigned, i.e. the maximum number of pairs, at minimum total
+//! cost ([`super::lap`]). NaN and ±∞ costs are rejected up front: the solver needs a total order.
 
+use super::lap;
 use thiserror::Error;
 
 #[derive(Debug, Error, PartialEq)]
@@ -11,8 +12,6 @@ pub enum AssignmentError {
     Shape { rows: usize, cols: usize, len: usize },
     #[error("cost[{row}][{col}] = {value} is not a finite number")]
     NotFinite { row: usize, col: usize, value: f64 },
-    #[error("assignment solver failed: {0}")]
-    Solver(String),
 }
 
 /// Minimum-cost assignment of `min(rows, cols)` pairs. `cost` is row-major `rows × cols`.
@@ -27,9 +26,17 @@ pub fn min_cost_assignment(rows: usize, cols: usize, cost: &[f64]) -> Result<Vec
     if rows == 0 || cols == 0 {
         return Ok(Vec::new());
     }
-    let cost_vec = cost.to_vec();
-    let (r, c) = lsap::solve(rows, cols, &cost_vec, false).map_err(|e| AssignmentError::Solver(format!("{e:?}")))?;
-    let mut pairs: Vec<(usize, usize)> = r.into_iter().zip(c).collect();
+    let mut pairs: Vec<(usize, usize)> = if rows <= cols {
+        lap::solve_wide(rows, cols, cost).into_iter().enumerate().collect()
+    } else {
+        let mut transposed = vec![0.0; cost.len()];
+        for (i, row) in cost.chunks_exact(cols).enumerate() {
+            for (j, &c) in row.iter().enumerate() {
+                transposed[j * rows + i] = c;
+            }
+        }
+        lap::solve_wide(cols, rows, &transposed).into_iter().enumerate().map(|(j, i)| (i, j)).collect()
+    };
     pairs.sort_unstable();
     Ok(pairs)
 }

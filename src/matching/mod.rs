@@ -9,6 +9,7 @@
 //! same code serves road-node ids (the world) and raw coordinates (`ridematch match --distance haversine`).
 
 pub mod assignment;
+pub mod lap;
 pub mod pairing;
 
 pub use assignment::{min_cost_assignment, AssignmentError};

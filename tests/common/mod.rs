@@ -1,0 +1,78 @@
+//! Shared test fixtures: a small synthetic grid city and the real calibrated city (loaded once).
+#![allow(dead_code)]
+
+use ridematch::city::RoadNetwork;
+use ridematch::data::{CityData, DemandRate, DestinationCount, RoadEdge, RoadNode, SupplyRate, Zone};
+use std::sync::{Arc, OnceLock};
+
+/// Spacing of the synthetic grid, degrees (≈ 111 m north–south).
+pub const STEP_DEG: f64 = 0.001;
+
+/// A `side × side` grid of two-way streets, 100 m per block; the west half is zone 1, the east
+/// half zone 2. Demand and supply are `rate_per_hour` per zone in every bin, destinations uniform.
+pub fn grid_city(side: u32, rate_per_hour: f64) -> CityData {
+    let mut nodes = Vec::new();
+    for y in 0..side {
+        for x in 0..side {
+            let node = y * side + x;
+            let zone = if x < side / 2 { 1 } else { 2 };
+            nodes.push(RoadNode {
+                node,
+                osm_id: node as i64 + 1000,
+                lon: -74.0 + x as f64 * STEP_DEG,
+                lat: 40.7 + y as f64 * STEP_DEG,
+                zone,
+            });
+        }
+    }
+    let mut edges = Vec::new();
+    for y in 0..side {
+        for x in 0..side {
+            let a = y * side + x;
+            if x + 1 < side {
+                edges.push(RoadEdge { from: a, to: a + 1, length_m: 100.0 });
+                edges.push(RoadEdge { from: a + 1, to: a, length_m: 100.0 });
+            }
+            if y + 1 < side {
+                edges.push(RoadEdge { from: a, to: a + side, length_m: 100.0 });
+                edges.push(RoadEdge { from: a + side, to: a, length_m: 100.0 });
+            }
+        }
+    }
+    let zones = vec![
+        Zone { zone: 1, name: "West".into(), centroid_lon: -74.0, centroid_lat: 40.7, area_km2: 1.0, road_nodes: 0 },
+        Zone { zone: 2, name: "East".into(), centroid_lon: -73.99, centroid_lat: 40.7, area_km2: 1.0, road_nodes: 0 },
+    ];
+    let mut demand = Vec::new();
+    let mut supply = Vec::new();
+    let mut destinations = Vec::new();
+    for weekday in 0..5u8 {
+        for bin in 0..96u8 {
+            for zone in [1u16, 2] {
+                demand.push(DemandRate { weekday, bin, zone, requests_per_hour: rate_per_hour });
+                supply.push(SupplyRate { weekday, bin, zone, idle_drivers_per_hour: rate_per_hour });
+                for dest in [1u16, 2] {
+                    destinations.push(DestinationCount { weekday, bin, origin: zone, dest, trips_2018: 1 });
+                }
+            }
+        }
+    }
+    let data = CityData { zones, nodes, edges, demand, destinations, supply };
+    data.validate().expect("synthetic city is valid");
+    data
+}
+
+/// The committed calibrated data and its road network, built once per test binary.
+pub fn manhattan() -> &'static (CityData, Arc<RoadNetwork>) {
+    static CITY: OnceLock<(CityData, Arc<RoadNetwork>)> = OnceLock::new();
+    CITY.get_or_init(|| {
+        let data = CityData::load(&ridematch::data::default_data_dir()).expect("data/ loads");
+        let net = Arc::new(RoadNetwork::new(&data).expect("network builds"));
+        (data, net)
+    })
+}
+
+/// Path of the release or debug `ridematch` binary cargo built for this test run.
+pub fn ridematch_bin() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_BIN_EXE_ridematch"))
+}
