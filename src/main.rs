@@ -60,10 +60,10 @@ struct WorldArgs {
     #[arg(long, default_value_t = 600)]
     duration: u32,
     /// Multiplies request rates (1 = early-2022 level).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
     demand_scale: f64,
     /// Multiplies idle-driver rates (1 = drivers become idle where trips end).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
     supply_scale: f64,
     /// What drivers do after the last drop-off.
     #[arg(long, value_enum, default_value_t = Fleet::Exogenous)]

@@ -1,0 +1,130 @@
+//! The command line: determinism of `simulate --json`, `match` input handling, flag errors.
+
+mod common;
+
+use std::io::Write;
+use std::process::{Command, Output, Stdio};
+
+fn ridematch(args: &[&str]) -> Output {
+    Command::new(common::ridematch_bin()).args(args).output().unwrap()
+}
+
+fn match_stdin(input: &str) -> Output {
+    let mut child = Command::new(common::ridematch_bin())
+        .arg("match")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child.stdin.take().unwrap().write_all(input.as_bytes()).unwrap();
+    child.wait_with_output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn simulate_json_is_byte_identical_for_the_same_seed_and_any_thread_count() {
+    let args = ["simulate", "--mode", "pooling", "--policy", "first-dispatch", "--policy", "fixed:20", "--episodes", "6", "--seed", "5", "--json"];
+    let run = |threads: &str| {
+        let o = Command::new(common::ridematch_bin()).args(args).env("RAYON_NUM_THREADS", threads).output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        o.stdout
+    };
+    let a = run("2");
+    assert_eq!(a, run("2"));
+    assert_eq!(a, run("1"));
+    let other = Command::new(common::ridematch_bin())
+        .args(["simulate", "--mode", "pooling", "--policy", "first-dispatch", "--policy", "fixed:20", "--episodes", "6", "--seed", "6", "--json"])
+        .output()
+        .unwrap();
+    assert_ne!(a, other.stdout, "another seed gives other episodes");
+    let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
+    assert_eq!(v["results"].as_array().unwrap().len(), 2);
+    assert!(v["results"][1]["summary"]["avg_total_waiting_s"]["mean"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn simulate_table_has_a_row_per_policy() {
+    let o = ridematch(&["simulate", "--policy", "first-dispatch", "--policy", "fixed:15", "--policy", "rule:8,20", "--episodes", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = String::from_utf8(o.stdout).unwrap();
+    for row in ["first-dispatch", "fixed:15", "rule:8,20", "Avg Total Waiting (s)"] {
+        assert!(out.contains(row), "missing {row} in\n{out}");
+    }
+}
+
+#[test]
+fn bad_flags_fail_with_a_clear_message() {
+    for (args, message) in [
+        (vec!["simulate", "--policy", "fixed:0"], "at least 1 s"),
+        (vec!["simulate", "--policy", "sometimes"], "unknown policy"),
+        (vec!["simulate", "--policy", "rule:8"], "rule:<min_pool>,<max_wait_s>"),
+        (vec!["simulate", "--policy", "first-dispatch", "--weekday", "sat"], "not a weekday"),
+        (vec!["simulate", "--policy", "first-dispatch", "--start", "25:00"], "not a time of day"),
+        (vec!["simulate", "--policy", "first-dispatch", "--demand-scale", "-1"], "demand scale"),
+        (vec!["simulate", "--policy", "first-dispatch", "--data", "/nonexistent"], "does not exist"),
+    ] {
+        let o = ridematch(&args);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(stderr(&o).contains(message), "{args:?}: stderr lacks `{message}`:\n{}", stderr(&o));
+    }
+}
+
+#[test]
+fn match_solves_a_pooling_batch_from_a_file() {
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/batch_pooling.json");
+    let o = ridematch(&["match", fixture]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // Requests 1 and 2 travel together from Midtown; 3 is downtown with driver 8.
+    assert_eq!(v["pairs"], serde_json::json!([[1, 2]]));
+    let assignments = v["assignments"].as_array().unwrap();
+    assert_eq!(assignments.len(), 2);
+    let driver_of = |r: u64| assignments.iter().find(|a| a["requests"].as_array().unwrap().contains(&r.into())).unwrap()["driver"].as_u64();
+    assert_eq!(driver_of(1), Some(7));
+    assert_eq!(driver_of(3), Some(8));
+    assert!(v["f_pick_s"].as_f64().unwrap() > 0.0);
+    assert!(v["total_ddr"].as_f64().unwrap() > 0.5);
+    assert_eq!(v["unassigned_requests"], serde_json::json!([]));
+}
+
+#[test]
+fn match_on_road_distances_snaps_to_the_network() {
+    let input = r#"{"mode":"hailing","requests":[{"id":1,"origin":{"lon":-73.9857,"lat":40.7484},"destination":{"lon":-73.968,"lat":40.7851}}],
+                   "drivers":[{"id":2,"position":{"lon":-73.99,"lat":40.75}},{"id":3,"position":{"lon":-73.95,"lat":40.80}}]}"#;
+    let o = match_stdin(input);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["assignments"][0]["driver"], 2);
+    assert_eq!(v["unassigned_drivers"], serde_json::json!([3]));
+    let pickup = v["f_pick_s"].as_f64().unwrap();
+    assert!((20.0..300.0).contains(&pickup), "≈ 500 m of Midtown streets at 40 km/h, got {pickup} s");
+}
+
+#[test]
+fn match_rejects_bad_input_with_a_clear_error() {
+    let ok_req = r#"{"id":1,"origin":{"lon":-73.98,"lat":40.75},"destination":{"lon":-73.97,"lat":40.78}}"#;
+    let ok_drv = r#"{"id":7,"position":{"lon":-73.99,"lat":40.74}}"#;
+    let batch = |reqs: &str, drvs: &str| format!(r#"{{"mode":"hailing","distance":"haversine","requests":[{reqs}],"drivers":[{drvs}]}}"#);
+    for (input, message) in [
+        ("{not json".to_string(), "invalid batch JSON"),
+        (r#"{"mode":"hailing","requests":[],"drivers":[],"colour":"red"}"#.to_string(), "unknown field"),
+        (r#"{"mode":"teleport","requests":[],"drivers":[]}"#.to_string(), "unknown variant"),
+        (r#"{"mode":"hailing","requests":[{"id":"one"}],"drivers":[]}"#.to_string(), "invalid type"),
+        (batch(&format!("{ok_req},{ok_req}"), ok_drv), "duplicate request id 1"),
+        (batch(ok_req, &format!("{ok_drv},{ok_drv}")), "duplicate driver id 7"),
+        (batch(ok_req, r#"{"id":7,"position":{"lon":NaN,"lat":40.74}}"#), "invalid batch JSON"),
+        (batch(ok_req, r#"{"id":7,"position":{"lon":-73.99,"lat":95.0}}"#), "invalid coordinates"),
+        (batch(r#"{"id":1,"origin":{"lon":1e999,"lat":40.75},"destination":{"lon":-73.97,"lat":40.78}}"#, ok_drv), "invalid batch JSON"),
+        (r#"{"mode":"hailing","speed_kmh":0,"requests":[],"drivers":[]}"#.to_string(), "speed_kmh"),
+        (r#"{"mode":"pooling","min_ddr":1.5,"requests":[],"drivers":[]}"#.to_string(), "min_ddr"),
+    ] {
+        let o = match_stdin(&input);
+        assert!(!o.status.success(), "accepted: {input}");
+        assert!(stderr(&o).contains(message), "{input}\nstderr lacks `{message}`: {}", stderr(&o));
+        assert!(o.stdout.is_empty(), "no partial output on error");
+    }
+}
