@@ -112,22 +112,22 @@ pub fn compare(
         .collect())
 }
 
-/// The default grid of `tune-rule`: pool sizes and oldest-wait thresholds.
-pub const RULE_GRID_MIN_POOL: [u32; 10] = [1, 2, 4, 6, 8, 12, 16, 24, 32, 64];
-pub const RULE_GRID_MAX_WAIT_S: [u32; 10] = [2, 5, 10, 15, 20, 25, 30, 40, 60, 90];
+/// The default grid of `tune-rule`: matchable-pair counts and maximum intervals.
+pub const RULE_GRID_MIN_PAIRS: [u32; 10] = [4, 8, 16, 24, 32, 48, 64, 96, 128, 192];
+pub const RULE_GRID_MAX_INTERVAL_S: [u32; 10] = [5, 10, 15, 20, 25, 30, 40, 50, 60, 90];
 
 /// Grid search of the rule-based policy on training episodes, ranked by mean average total waiting.
 pub fn tune_rule(
     setup: &Setup,
-    min_pool: &[u32],
-    max_wait_s: &[u32],
+    min_pairs: &[u32],
+    max_interval_s: &[u32],
     episodes: u64,
     base_seed: u64,
     progress: Option<&ProgressBar>,
 ) -> Result<Vec<(RuleThresholds, Summary)>> {
-    let specs: Vec<PolicySpec> = min_pool
+    let specs: Vec<PolicySpec> = min_pairs
         .iter()
-        .flat_map(|&n| max_wait_s.iter().map(move |&w| PolicySpec::Rule(RuleThresholds { min_pool: n, max_wait_s: w })))
+        .flat_map(|&n| max_interval_s.iter().map(move |&k| PolicySpec::Rule(RuleThresholds { min_pairs: n, max_interval_s: k })))
         .collect();
     let results = compare(setup, &specs, episodes, SeedPurpose::Training, base_seed, progress)?;
     let mut ranked: Vec<(RuleThresholds, Summary)> = specs

@@ -148,7 +148,7 @@ fn parse_hhmm(s: &str) -> Result<u32, String> {
 struct SimulateArgs {
     #[command(flatten)]
     world: WorldArgs,
-    /// Timing policy (repeatable): first-dispatch, fixed:<k>, rule, rule:<n>,<w>.
+    /// Timing policy (repeatable): first-dispatch, fixed:<k>, rule, rule:<n>,<k>.
     #[arg(long = "policy", required = true)]
     policies: Vec<String>,
     /// Number of episodes (every policy runs on the same ones).
@@ -261,14 +261,14 @@ fn simulate(args: SimulateArgs) -> Result<()> {
 fn tune(args: TuneArgs) -> Result<()> {
     let w = &args.world;
     let setup = w.setup()?;
-    let (pools, waits) = (&experiment::RULE_GRID_MIN_POOL, &experiment::RULE_GRID_MAX_WAIT_S);
+    let (pools, waits) = (&experiment::RULE_GRID_MIN_PAIRS, &experiment::RULE_GRID_MAX_INTERVAL_S);
     let bar = progress_bar(args.episodes, &format!("tuning {} grid points", pools.len() * waits.len()));
     let ranked = experiment::tune_rule(&setup, pools, waits, args.episodes, args.seed, Some(&bar))?;
     bar.finish_and_clear();
     println!("{} · {} training episodes · seed {} — best 10 of {}:", w.describe(), args.episodes, args.seed, ranked.len());
-    println!("{:>9} {:>11} {:>24} {:>20}", "min_pool", "max_wait_s", "avg total waiting (s)", "avg matching (s)");
+    println!("{:>9} {:>15} {:>24} {:>20}", "min_pairs", "max_interval_s", "avg total waiting (s)", "avg matching (s)");
     for (t, s) in ranked.iter().take(10) {
-        println!("{:>9} {:>11} {:>24} {:>20}", t.min_pool, t.max_wait_s, s.avg_total_waiting_s.display(), s.avg_matching_s.display());
+        println!("{:>9} {:>15} {:>24} {:>20}", t.min_pairs, t.max_interval_s, s.avg_total_waiting_s.display(), s.avg_matching_s.display());
     }
     let (best, summary) = &ranked[0];
     let tuned = TunedRule {
@@ -276,7 +276,7 @@ fn tune(args: TuneArgs) -> Result<()> {
         thresholds: *best,
         avg_total_waiting_s: summary.avg_total_waiting_s.mean,
         tuned_with: format!(
-            "ridematch tune-rule --mode {} --episodes {} --seed {} (training seeds; {}; grid min_pool {:?} × max_wait_s {:?})",
+            "ridematch tune-rule --mode {} --episodes {} --seed {} (training seeds; {}; grid min_pairs {:?} × max_interval_s {:?})",
             w.mode.as_str(),
             args.episodes,
             args.seed,
@@ -290,6 +290,6 @@ fn tune(args: TuneArgs) -> Result<()> {
         std::fs::create_dir_all(dir)?;
     }
     std::fs::write(&out, serde_json::to_string_pretty(&tuned)? + "\n")?;
-    println!("wrote {} (rule:{},{})", out.display(), best.min_pool, best.max_wait_s);
+    println!("wrote {} (rule:{},{})", out.display(), best.min_pairs, best.max_interval_s);
     Ok(())
 }

@@ -10,6 +10,10 @@
 //! * Pickup time = drive from the driver's position to the passenger's origin (for the second rider
 //!   of a pair: via the first pickup) / speed. Detour delay = in-vehicle distance beyond riding
 //!   alone / speed (0 when not pooled). Total waiting = matching + pickup + detour.
+//! * The JSON output adds `avg_wait_all_requests_s`: served passengers count their total waiting,
+//!   cancelled ones the 300 s they waited, those still waiting at the end the time waited so far.
+//!   It is a lower bound (the still-waiting have no pickup time yet), so the tables keep the
+//!   paper's per-served averages and show the served / cancelled / still-waiting counts beside them.
 //! * Driver idle time: seconds from becoming idle to being matched or leaving; drivers idle at
 //!   the end contribute their (censored) time so far.
 
@@ -29,6 +33,8 @@ pub struct EpisodeMetrics {
     pub total_matching_s: f64,
     pub total_pickup_s: f64,
     pub total_detour_s: f64,
+    /// Waiting of unserved requests: cancelled (their full wait) and still waiting (so far).
+    pub unserved_wait_s: f64,
     pub drivers_arrived: u64,
     pub driver_matches: u64,
     pub drivers_left: u64,
@@ -56,6 +62,7 @@ impl EpisodeMetrics {
             total_matching_s: 0.0,
             total_pickup_s: 0.0,
             total_detour_s: 0.0,
+            unserved_wait_s: 0.0,
             drivers_arrived: 0,
             driver_matches: 0,
             drivers_left: 0,
@@ -104,6 +111,14 @@ impl EpisodeMetrics {
     }
     pub fn avg_total_waiting_s(&self) -> f64 {
         self.per_served(self.total_waiting_s())
+    }
+    /// Mean wait over every request of the episode, served or not (see the module docs).
+    pub fn avg_wait_all_requests_s(&self) -> f64 {
+        if self.requests == 0 {
+            f64::NAN
+        } else {
+            (self.total_waiting_s() + self.unserved_wait_s) / self.requests as f64
+        }
     }
     /// Mean idle time per idle spell (arrival or return to idle, ended by a match, a departure,
     /// or censored at the episode end).
@@ -164,6 +179,7 @@ pub struct Summary {
     pub avg_matching_s: MeanCi,
     pub avg_detour_s: MeanCi,
     pub avg_total_waiting_s: MeanCi,
+    pub avg_wait_all_requests_s: MeanCi,
     pub total_pickup_s: MeanCi,
     pub total_matching_s: MeanCi,
     pub total_detour_s: MeanCi,
@@ -194,6 +210,7 @@ impl Summary {
             avg_matching_s: m(&|e| e.avg_matching_s()),
             avg_detour_s: m(&|e| e.avg_detour_s()),
             avg_total_waiting_s: m(&|e| e.avg_total_waiting_s()),
+            avg_wait_all_requests_s: m(&|e| e.avg_wait_all_requests_s()),
             total_pickup_s: m(&|e| e.total_pickup_s),
             total_matching_s: m(&|e| e.total_matching_s),
             total_detour_s: m(&|e| e.total_detour_s),

@@ -4,8 +4,14 @@
 //! |---|---|
 //! | `first-dispatch` | match every tick |
 //! | `fixed:<k>` | match when ΔT_t ≥ k, i.e. every k seconds (t = k−1, 2k−1, …) |
-//! | `rule:<n>,<w>` | match when there is a driver and a request, and N_p ≥ n or W_max ≥ w |
+//! | `rule:<n>,<k>` | match when min(N_p, N_d) ≥ n (n matchable pairs have accumulated), or ΔT_t ≥ k |
 //! | `rule` | `rule:` with the thresholds tuned by `ridematch tune-rule`, read from `data/policies/rule-<mode>.json` |
+//!
+//! The rule is a fixed interval that fires early when the pools are rich: `rule:∞,k` = `fixed:k`.
+//! A rule on the oldest wait (W_max) was tried first and dropped: with supply below demand the
+//! pool keeps a backlog of requests no driver can serve yet, W_max stays near its cap, and the rule
+//! degenerates to first-dispatch (best tuned W_max rule on the training seeds: 133 s average total
+//! waiting against 117 s for `fixed:30`).
 //!
 //! Every policy sees only the [`Observation`]. The learned policy (`ppo:<checkpoint>`) implements
 //! the same trait.
@@ -51,10 +57,10 @@ impl TimingPolicy for FixedInterval {
 /// Thresholds of the rule-based dynamic policy.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct RuleThresholds {
-    /// Match once this many requests are unmatched …
-    pub min_pool: u32,
-    /// … or once the oldest unmatched request has waited this long (seconds).
-    pub max_wait_s: u32,
+    /// Match once both pools hold at least this many (requests and idle drivers) …
+    pub min_pairs: u32,
+    /// … or once this many seconds have passed since the last match.
+    pub max_interval_s: u32,
 }
 
 pub struct RuleBased {
@@ -63,12 +69,11 @@ pub struct RuleBased {
 
 impl TimingPolicy for RuleBased {
     fn name(&self) -> String {
-        format!("rule:{},{}", self.thresholds.min_pool, self.thresholds.max_wait_s)
+        format!("rule:{},{}", self.thresholds.min_pairs, self.thresholds.max_interval_s)
     }
     fn decide(&mut self, obs: &Observation) -> bool {
-        obs.idle_drivers > 0
-            && obs.unmatched > 0
-            && (obs.unmatched >= self.thresholds.min_pool || obs.max_wait_s >= self.thresholds.max_wait_s as f64)
+        obs.unmatched.min(obs.idle_drivers) >= self.thresholds.min_pairs
+            || obs.since_last_match_s >= self.thresholds.max_interval_s
     }
 }
 
@@ -119,15 +124,18 @@ impl PolicySpec {
             return Ok(PolicySpec::Rule(tuned.thresholds));
         }
         if let Some(args) = spec.strip_prefix("rule:") {
-            let (n, w) = args.split_once(',').with_context(|| format!("`{spec}`: expected rule:<min_pool>,<max_wait_s>"))?;
-            let min_pool = n.trim().parse().with_context(|| format!("`{spec}`: min_pool must be a whole number"))?;
-            let max_wait_s = w.trim().parse().with_context(|| format!("`{spec}`: max_wait_s must be whole seconds"))?;
-            return Ok(PolicySpec::Rule(RuleThresholds { min_pool, max_wait_s }));
+            let (n, k) = args.split_once(',').with_context(|| format!("`{spec}`: expected rule:<min_pairs>,<max_interval_s>"))?;
+            let min_pairs = n.trim().parse().with_context(|| format!("`{spec}`: min_pairs must be a whole number"))?;
+            let max_interval_s: u32 = k.trim().parse().with_context(|| format!("`{spec}`: max_interval_s must be whole seconds"))?;
+            if min_pairs == 0 || max_interval_s == 0 {
+                bail!("`{spec}`: thresholds must be at least 1");
+            }
+            return Ok(PolicySpec::Rule(RuleThresholds { min_pairs, max_interval_s }));
         }
         if spec.starts_with("ppo:") {
             bail!("`{spec}`: learned policies are not available in this build");
         }
-        bail!("unknown policy `{spec}` (expected first-dispatch, fixed:<k>, rule, rule:<n>,<w> or ppo:<checkpoint>)")
+        bail!("unknown policy `{spec}` (expected first-dispatch, fixed:<k>, rule, rule:<n>,<k> or ppo:<checkpoint>)")
     }
 
     pub fn build(&self) -> Box<dyn TimingPolicy> {

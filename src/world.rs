@@ -283,6 +283,7 @@ impl World {
             keep
         });
         self.metrics.cancelled += (before - self.waiting.len()) as u64;
+        self.metrics.unserved_wait_s += ((before - self.waiting.len()) as u32 * cancel_after) as f64;
         for request in cancelled {
             self.emit(Event::Cancelled { t, request });
         }
@@ -505,6 +506,7 @@ impl World {
     pub fn metrics(&self) -> EpisodeMetrics {
         let mut m = self.metrics.clone();
         m.still_waiting = self.waiting.len() as u64;
+        m.unserved_wait_s += self.waiting.iter().map(|w| (self.t - w.spec.t) as f64).sum::<f64>();
         m.driver_idle_s += self.idle.iter().map(|d| (self.t - d.since) as f64).sum::<f64>();
         m.ticks = self.t;
         m

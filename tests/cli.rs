@@ -61,7 +61,7 @@ fn bad_flags_fail_with_a_clear_message() {
     for (args, message) in [
         (vec!["simulate", "--policy", "fixed:0"], "at least 1 s"),
         (vec!["simulate", "--policy", "sometimes"], "unknown policy"),
-        (vec!["simulate", "--policy", "rule:8"], "rule:<min_pool>,<max_wait_s>"),
+        (vec!["simulate", "--policy", "rule:8"], "rule:<min_pairs>,<max_interval_s>"),
         (vec!["simulate", "--policy", "first-dispatch", "--weekday", "sat"], "not a weekday"),
         (vec!["simulate", "--policy", "first-dispatch", "--start", "25:00"], "not a time of day"),
         (vec!["simulate", "--policy", "first-dispatch", "--demand-scale", "-1"], "demand scale"),
