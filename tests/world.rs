@@ -191,3 +191,29 @@ fn observation_follows_the_pools() {
     assert_eq!((seen[5].unmatched, seen[5].idle_drivers), (2, 1), "observation is taken before the decision");
     assert_eq!((seen[6].unmatched, seen[6].idle_drivers, seen[6].since_last_match_s), (1, 0, 1));
 }
+
+#[test]
+fn cached_hypothetical_batch_always_equals_a_fresh_solve() {
+    use ridematch::experiment::{episode_seed, SeedPurpose, Setup};
+    use ridematch::matching::solve_batch;
+    let (data, _) = common::manhattan();
+    let setup = Setup::new(data, Default::default(), WorldConfig::new(MatchParams::new(Mode::Pooling))).unwrap();
+    let mut w = setup.world(setup.scenario(episode_seed(SeedPurpose::Evaluation, 3, 0)));
+    let mut policy = FixedInterval { seconds: 20 };
+    let mut compared = 0;
+    while !w.is_done() {
+        let obs = w.begin_tick();
+        if obs.t % 7 == 0 || policy.decide(&obs) {
+            let (requests, drivers) = w.pool_snapshot();
+            let trips: Vec<_> = requests.iter().map(|r| (r.origin, r.destination)).collect();
+            let positions: Vec<_> = drivers.iter().map(|d| d.1).collect();
+            let net = w.network();
+            let fresh = solve_batch(&w.config().params, &trips, &positions, |&a, &b| net.distance_m(a, b)).unwrap();
+            assert_eq!(w.hypothetical_batch().unwrap(), &fresh, "tick {}", obs.t);
+            compared += 1;
+        }
+        w.act(policy.decide(&obs)).unwrap();
+        w.end_tick();
+    }
+    assert!(compared > 100);
+}

@@ -1,0 +1,154 @@
+//! The match-timing MDP (paper §3) over the world, with potential-based reward shaping.
+//!
+//! * **State / observation** s_t = [T_t, ΔT_t, N_p, W̄_p, W_max, N_d], taken after the tick's
+//!   arrivals and expiries. The network sees it normalised ([`normalise`]).
+//! * **Action** a_t ∈ {0 skip, 1 match}.
+//! * **Reward** R^H = −(φ·R_m + R_w), R^P = −(φ·R_m + τ·R_d + R_w) with R_m = Δt·N_unmatched after
+//!   the action, R_w = f_pick and R_d = f_detour of the batch when a_t = 1 (else 0). Hailing batches
+//!   have f_detour = 0, so one formula serves both modes.
+//! * **PBRS** Φ(s) = −(f_pick(s) + f_detour(s)) of the batch a match at s *would* produce
+//!   (Φ^h = −f_pick in hailing), and R' = R + Φ(s_{t+1}) − Φ(s_t) for t ≠ T−1,
+//!   R' = R − Φ(s_{T−1}) + Φ(s_0) at t = T−1: the shaping terms telescope to zero over the
+//!   episode, so Σ R' = Σ R for every policy (checked by `tests/rl_env.rs`).
+//!
+//! A match at s_t uses exactly the batch Φ(s_t) was computed from (the world caches it), so PBRS
+//! costs one extra batch per *skipped* tick only.
+
+use crate::experiment::Setup;
+use crate::world::{Observation, World};
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Observation length.
+pub const OBS_DIM: usize = 6;
+
+/// Reward and shaping settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RewardConfig {
+    /// φ: weight of waiting to be matched relative to waiting for pickup (paper default 1).
+    pub phi: f64,
+    /// τ: weight of detour delay (pooling; paper default 1).
+    pub tau: f64,
+    /// Potential-based reward shaping on/off.
+    pub pbrs: bool,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig { phi: 1.0, tau: 1.0, pbrs: true }
+    }
+}
+
+/// Scales that bring the observation to O(1) for the network:
+/// T_t / duration, ΔT_t / 60 s, N_p and N_d / (expected requests per 60 s of the scenario),
+/// W̄_p and W_max / cancellation time (300 s). They depend on the scenario only, never on the episode.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ObsScales {
+    pub duration_s: f64,
+    pub interval_s: f64,
+    pub count: f64,
+    pub wait_s: f64,
+}
+
+impl ObsScales {
+    pub fn for_setup(setup: &Setup) -> Self {
+        let cfg = setup.demand.config();
+        let (expected_requests, _) = setup.demand.expected_counts();
+        let per_minute = (expected_requests / cfg.duration_s as f64 * 60.0).max(1.0);
+        ObsScales { duration_s: cfg.duration_s as f64, interval_s: 60.0, count: per_minute, wait_s: setup.world.cancel_after_s as f64 }
+    }
+}
+
+/// The normalised observation the policy network sees.
+pub fn normalise(obs: &Observation, s: &ObsScales) -> [f32; OBS_DIM] {
+    [
+        (obs.t as f64 / s.duration_s) as f32,
+        (obs.since_last_match_s as f64 / s.interval_s) as f32,
+        (obs.unmatched as f64 / s.count) as f32,
+        (obs.mean_wait_s / s.wait_s) as f32,
+        (obs.max_wait_s / s.wait_s) as f32,
+        (obs.idle_drivers as f64 / s.count) as f32,
+    ]
+}
+
+/// What one step returns.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Transition {
+    /// Observation after the step (of the last tick when `done`).
+    pub obs: Observation,
+    /// The reward the learner sees: shaped when PBRS is on, else equal to `reward`.
+    pub shaped_reward: f64,
+    /// The natural reward R^H / R^P.
+    pub reward: f64,
+    pub done: bool,
+}
+
+/// One environment: episodes drawn from `setup`, one per `reset(seed)`.
+pub struct MatchTimingEnv {
+    setup: Arc<Setup>,
+    reward: RewardConfig,
+    world: Option<World>,
+    obs: Observation,
+    phi_now: f64,
+    phi_start: f64,
+}
+
+impl MatchTimingEnv {
+    pub fn new(setup: Arc<Setup>, reward: RewardConfig) -> Self {
+        MatchTimingEnv { setup, reward, world: None, obs: Observation::default(), phi_now: 0.0, phi_start: 0.0 }
+    }
+
+    pub fn setup(&self) -> &Setup {
+        &self.setup
+    }
+
+    /// Starts the episode of `seed`; returns s_0.
+    pub fn reset(&mut self, seed: u64) -> Result<Observation> {
+        let mut world = self.setup.world(self.setup.scenario(seed));
+        self.obs = world.begin_tick();
+        self.phi_now = self.potential(&mut world)?;
+        self.phi_start = self.phi_now;
+        self.world = Some(world);
+        Ok(self.obs)
+    }
+
+    fn potential(&self, world: &mut World) -> Result<f64> {
+        if !self.reward.pbrs {
+            return Ok(0.0);
+        }
+        let batch = world.hypothetical_batch()?;
+        Ok(-(batch.f_pick_s + batch.f_detour_s))
+    }
+
+    /// Applies a_t at s_t and advances to s_{t+1}.
+    pub fn step(&mut self, do_match: bool) -> Result<Transition> {
+        let mut world = self.world.take().ok_or_else(|| anyhow::anyhow!("step() before reset()"))?;
+        let report = world.act(do_match)?;
+        let r = &self.reward;
+        let reward = -(r.phi * report.unmatched_after as f64 + report.f_pick_s + r.tau * report.f_detour_s);
+        world.end_tick();
+        let done = world.is_done();
+        let shaped_reward = if done {
+            // t = T−1: R − Φ(s_{T−1}) + Φ(s_0).
+            reward - self.phi_now + self.phi_start
+        } else {
+            self.obs = world.begin_tick();
+            let phi_next = self.potential(&mut world)?;
+            let shaped = reward + phi_next - self.phi_now;
+            self.phi_now = phi_next;
+            shaped
+        };
+        self.world = Some(world);
+        Ok(Transition { obs: self.obs, shaped_reward: if r.pbrs { shaped_reward } else { reward }, reward, done })
+    }
+
+    pub fn observation(&self) -> &Observation {
+        &self.obs
+    }
+
+    /// The world of the running episode (metrics, events).
+    pub fn world(&self) -> Option<&World> {
+        self.world.as_ref()
+    }
+}
