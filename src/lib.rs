@@ -13,6 +13,7 @@
 //! | [`metrics`] | per-passenger metrics and mean ± 95 % CI over episodes |
 //! | [`experiment`] | running several policies on the same episodes; grid-search tuning |
 //! | [`batch`] | the JSON batch format of `ridematch match` |
+//! | [`rl`] | the match-timing MDP with PBRS, vectorised environments |
 
 pub mod batch;
 pub mod bench;
@@ -24,4 +25,5 @@ pub mod matching;
 pub mod metrics;
 pub mod policy;
 pub mod report;
+pub mod rl;
 pub mod world;

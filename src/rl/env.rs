@@ -105,7 +105,19 @@ impl MatchTimingEnv {
 
     /// Starts the episode of `seed`; returns s_0.
     pub fn reset(&mut self, seed: u64) -> Result<Observation> {
-        let mut world = self.setup.world(self.setup.scenario(seed));
+        let scenario = self.setup.scenario(seed);
+        self.reset_to(scenario)
+    }
+
+    /// An environment positioned at s_0 of a given scenario (e.g. hand-built, or replayed from a bag).
+    pub fn with_scenario(setup: Arc<Setup>, reward: RewardConfig, scenario: crate::demand::Scenario) -> Result<Self> {
+        let mut env = Self::new(setup, reward);
+        env.reset_to(scenario)?;
+        Ok(env)
+    }
+
+    fn reset_to(&mut self, scenario: crate::demand::Scenario) -> Result<Observation> {
+        let mut world = self.setup.world(scenario);
         self.obs = world.begin_tick();
         self.phi_now = self.potential(&mut world)?;
         self.phi_start = self.phi_now;

@@ -50,7 +50,7 @@ impl VecEnv {
     pub fn new(setup: Arc<Setup>, reward: RewardConfig, num_envs: usize, base_seed: u64) -> Result<Self> {
         let scales = ObsScales::for_setup(&setup);
         let mut slots: Vec<Slot> = (0..num_envs)
-            .map(|i| Slot { env: MatchTimingEnv::new(setup.clone(), reward), episode: 0, seed: 0, ret: 0.0, shaped: 0.0 })
+            .map(|_| Slot { env: MatchTimingEnv::new(setup.clone(), reward), episode: 0, seed: 0, ret: 0.0, shaped: 0.0 })
             .collect();
         for (i, s) in slots.iter_mut().enumerate() {
             s.seed = episode_seed(SeedPurpose::Training, base_seed, i as u64);
