@@ -62,7 +62,8 @@ impl Setup {
 }
 
 /// Runs one policy over one whole scenario.
-pub fn run_episode(setup: &Setup, scenario: Scenario, policy: &mut dyn TimingPolicy) -> Result<EpisodeMetrics> {
+pub fn run_episode(setup: &Setup, scenario: Scenario, seed: u64, policy: &mut dyn TimingPolicy) -> Result<EpisodeMetrics> {
+    policy.reset(seed);
     let mut world = setup.world(scenario);
     while !world.is_done() {
         world.step(|obs| policy.decide(obs))?;
@@ -91,10 +92,11 @@ pub fn compare(
     let per_episode: Vec<Vec<EpisodeMetrics>> = (0..episodes)
         .into_par_iter()
         .map(|i| {
-            let scenario = setup.scenario(episode_seed(purpose, base_seed, i));
+            let seed = episode_seed(purpose, base_seed, i);
+            let scenario = setup.scenario(seed);
             let out = policies
                 .iter()
-                .map(|spec| run_episode(setup, scenario.clone(), spec.build().as_mut()))
+                .map(|spec| run_episode(setup, scenario.clone(), seed, spec.build().as_mut()))
                 .collect::<Result<Vec<_>>>();
             if let Some(p) = progress {
                 p.inc(1);

@@ -42,6 +42,30 @@ enum Command {
     },
     /// Benchmarks: simulator ticks/s, assignment and pairing solve times.
     Bench(ridematch::bench::BenchArgs),
+    /// Train a PPO timing policy (needs the `rl` feature: libtorch).
+    #[cfg(feature = "rl")]
+    Train(TrainArgs),
+}
+
+#[cfg(feature = "rl")]
+#[derive(Args)]
+struct TrainArgs {
+    #[command(flatten)]
+    world: WorldArgs,
+    #[command(flatten)]
+    ppo: ridematch::rl::ppo::PpoArgs,
+    /// Potential-based reward shaping.
+    #[arg(long, value_parser = ["on", "off"], default_value = "on")]
+    pbrs: String,
+    /// φ: weight of waiting to be matched (paper: 1).
+    #[arg(long, default_value_t = 1.0)]
+    phi: f64,
+    /// τ: weight of detour delay in pooling (paper: 1).
+    #[arg(long, default_value_t = 1.0)]
+    tau: f64,
+    /// Run directory (config, CSV logs, checkpoints; an existing run resumes).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 /// Scenario and world options shared by the commands that simulate.
@@ -160,6 +184,9 @@ struct SimulateArgs {
     /// Print JSON instead of the table.
     #[arg(long)]
     json: bool,
+    /// Learned policies sample their actions instead of taking the most likely one.
+    #[arg(long)]
+    sample: bool,
 }
 
 #[derive(Args)]
@@ -228,14 +255,19 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&input.solve(net.as_ref())?)?);
         }
         Command::Bench(args) => ridematch::bench::run(&args)?,
+        #[cfg(feature = "rl")]
+        Command::Train(args) => train(args)?,
     }
     Ok(())
 }
 
 fn simulate(args: SimulateArgs) -> Result<()> {
     let w = &args.world;
-    let specs: Vec<PolicySpec> =
-        args.policies.iter().map(|p| PolicySpec::parse(p, w.mode, &w.data)).collect::<Result<_>>()?;
+    let specs: Vec<PolicySpec> = args
+        .policies
+        .iter()
+        .map(|p| PolicySpec::parse(p, w.mode, &w.data).map(|s| s.sampling(args.sample)))
+        .collect::<Result<_>>()?;
     let setup = w.setup()?;
     let bar = (!args.json).then(|| progress_bar(args.episodes, "simulating"));
     let results = experiment::compare(&setup, &specs, args.episodes, SeedPurpose::Evaluation, args.seed, bar.as_ref())?;
@@ -291,5 +323,33 @@ fn tune(args: TuneArgs) -> Result<()> {
     }
     std::fs::write(&out, serde_json::to_string_pretty(&tuned)? + "\n")?;
     println!("wrote {} (rule:{},{})", out.display(), best.min_pairs, best.max_interval_s);
+    Ok(())
+}
+
+#[cfg(feature = "rl")]
+fn train(args: TrainArgs) -> Result<()> {
+    use ridematch::rl::env::RewardConfig;
+    use ridematch::rl::ppo::{self, TrainOptions, PAPER_CHECKPOINTS};
+    let setup = std::sync::Arc::new(args.world.setup()?);
+    let opts = TrainOptions {
+        out: args.out.clone(),
+        reward: RewardConfig { phi: args.phi, tau: args.tau, pbrs: args.pbrs == "on" },
+        checkpoint_episodes: PAPER_CHECKPOINTS.to_vec(),
+    };
+    let bar = ProgressBar::new(args.ppo.num_iterations());
+    bar.set_style(
+        ProgressStyle::with_template("training [{bar:40}] {pos}/{len} updates · {msg} · eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    let checkpoints = ppo::train(setup, &args.ppo, &opts, |u| {
+        bar.set_position(u.update);
+        let ret = u.recent_return.map_or("-".to_string(), |r| format!("{r:.0}"));
+        bar.set_message(format!("{} steps · {:.0} SPS · return (last 20 episodes) {ret}", u.global_step, u.sps));
+    })?;
+    bar.finish();
+    for c in checkpoints {
+        println!("checkpoint {}", c.display());
+    }
     Ok(())
 }

@@ -13,8 +13,9 @@
 //! degenerates to first-dispatch (best tuned W_max rule on the training seeds: 133 s average total
 //! waiting against 117 s for `fixed:30`).
 //!
-//! Every policy sees only the [`Observation`]. The learned policy (`ppo:<checkpoint>`) implements
-//! the same trait.
+//! | `ppo:<checkpoint>` | a learned actor ([`crate::rl::mlp`]), greedy; `simulate --sample` samples instead |
+//!
+//! Every policy sees only the [`Observation`].
 
 use crate::matching::Mode;
 use crate::world::Observation;
@@ -28,6 +29,8 @@ pub trait TimingPolicy: Send {
     fn name(&self) -> String;
     /// `true` = match now (action 1), `false` = wait (action 0).
     fn decide(&mut self, obs: &Observation) -> bool;
+    /// Called before each episode with its seed (stochastic policies seed their RNG from it).
+    fn reset(&mut self, _episode_seed: u64) {}
 }
 
 pub struct FirstDispatch;
@@ -94,11 +97,19 @@ pub fn tuned_rule_path(data_dir: &Path, mode: Mode) -> std::path::PathBuf {
 }
 
 /// A parsed policy spec; builds fresh policy instances (one per episode and thread).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub enum PolicySpec {
     FirstDispatch,
     Fixed(u32),
     Rule(RuleThresholds),
+    /// A learned actor (`ppo:<checkpoint>`), greedy unless `sample`.
+    Learned { net: std::sync::Arc<crate::rl::mlp::ActorNet>, spec: String, sample: bool },
+}
+
+impl PartialEq for PolicySpec {
+    fn eq(&self, other: &Self) -> bool {
+        self.name() == other.name()
+    }
 }
 
 impl PolicySpec {
@@ -132,17 +143,32 @@ impl PolicySpec {
             }
             return Ok(PolicySpec::Rule(RuleThresholds { min_pairs, max_interval_s }));
         }
-        if spec.starts_with("ppo:") {
-            bail!("`{spec}`: learned policies are not available in this build");
+        if let Some(path) = spec.strip_prefix("ppo:") {
+            let path = std::path::PathBuf::from(path);
+            let net = crate::rl::mlp::ActorNet::load(&path).with_context(|| format!("`{spec}`"))?;
+            crate::rl::mlp::ensure_mode(&net, mode, &path)?;
+            return Ok(PolicySpec::Learned { net: std::sync::Arc::new(net), spec: spec.to_string(), sample: false });
         }
         bail!("unknown policy `{spec}` (expected first-dispatch, fixed:<k>, rule, rule:<n>,<k> or ppo:<checkpoint>)")
     }
 
+    /// Learned policies decide by sampling instead of argmax.
+    pub fn sampling(self, on: bool) -> Self {
+        match self {
+            PolicySpec::Learned { net, spec, .. } => PolicySpec::Learned { net, spec, sample: on },
+            other => other,
+        }
+    }
+
     pub fn build(&self) -> Box<dyn TimingPolicy> {
-        match *self {
+        match self {
             PolicySpec::FirstDispatch => Box::new(FirstDispatch),
-            PolicySpec::Fixed(seconds) => Box::new(FixedInterval { seconds }),
-            PolicySpec::Rule(thresholds) => Box::new(RuleBased { thresholds }),
+            PolicySpec::Fixed(seconds) => Box::new(FixedInterval { seconds: *seconds }),
+            PolicySpec::Rule(thresholds) => Box::new(RuleBased { thresholds: *thresholds }),
+            PolicySpec::Learned { net, spec, sample } => {
+                let name = if *sample { format!("{spec} (sampled)") } else { spec.clone() };
+                Box::new(crate::rl::mlp::LearnedPolicy::new(net.clone(), name, *sample))
+            }
         }
     }
 

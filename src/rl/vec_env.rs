@@ -59,6 +59,25 @@ impl VecEnv {
         Ok(VecEnv { slots, base_seed, scales })
     }
 
+    /// Episodes finished by each environment so far (what a resume needs).
+    pub fn episode_indices(&self) -> Vec<u64> {
+        self.slots.iter().map(|s| s.episode).collect()
+    }
+
+    /// Restarts every environment at the start of its `episodes[i]`-th episode.
+    pub fn resume_at(&mut self, episodes: &[u64]) -> Result<()> {
+        anyhow::ensure!(episodes.len() == self.slots.len(), "resume state has {} environments, the run {}", episodes.len(), self.slots.len());
+        let n = self.slots.len() as u64;
+        for (i, (slot, &e)) in self.slots.iter_mut().zip(episodes).enumerate() {
+            slot.episode = e;
+            slot.seed = episode_seed(SeedPurpose::Training, self.base_seed, e * n + i as u64);
+            slot.ret = 0.0;
+            slot.shaped = 0.0;
+            slot.env.reset(slot.seed)?;
+        }
+        Ok(())
+    }
+
     pub fn num_envs(&self) -> usize {
         self.slots.len()
     }

@@ -1,0 +1,592 @@
+//! PPO on libtorch, following CleanRL's `ppo.py` line by line (discrete actions), with the
+//! paper's Appendix A defaults. Every default sits next to its flag in [`PpoArgs`].
+//!
+//! Differences from `ppo.py`, each for a reason:
+//! * 3 hidden layers of 64 (the paper) instead of 2;
+//! * Adam is written out here (same update as `torch.optim.Adam`, eps 1e-5) so that its moments
+//!   are saved with a run and an interrupted run resumes exactly;
+//! * actions and minibatch permutations are drawn from our own seeded RNG (saved on resume too);
+//! * environments are the world of this crate, stepped in parallel ([`super::vec_env`]).
+
+use super::env::{RewardConfig, OBS_DIM};
+use super::gae::gae;
+use super::mlp::CheckpointMeta;
+use super::vec_env::{FinishedEpisode, VecEnv};
+use crate::experiment::Setup;
+use anyhow::{ensure, Context, Result};
+use rand::rngs::Xoshiro256PlusPlus;
+use rand::seq::SliceRandom;
+use rand::{RngExt, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+use tch::{nn, nn::Module, Kind, Tensor};
+
+/// PPO hyperparameters (paper Appendix A; CleanRL names).
+#[derive(clap::Args, Debug, Clone, Serialize, Deserialize)]
+pub struct PpoArgs {
+    /// Seed of the network initialisation, action sampling and training episodes (paper: 10).
+    #[arg(long, default_value_t = 10)]
+    pub seed: u64,
+    /// Total environment steps (paper: 4,800 episodes × 600 = 2,880,000).
+    #[arg(long, default_value_t = 2_880_000)]
+    pub total_timesteps: u64,
+    /// Adam learning rate (paper: 2.5e-4).
+    #[arg(long, default_value_t = 2.5e-4)]
+    pub learning_rate: f64,
+    /// Parallel environments (paper: 4).
+    #[arg(long, default_value_t = 4)]
+    pub num_envs: usize,
+    /// Steps per environment per rollout (paper: 120).
+    #[arg(long, default_value_t = 120)]
+    pub num_steps: usize,
+    /// Anneal the learning rate linearly to 0 (paper: true).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub anneal_lr: bool,
+    /// Discount factor γ (paper: 1, the undiscounted finite-horizon return).
+    #[arg(long, default_value_t = 1.0)]
+    pub gamma: f64,
+    /// GAE λ (paper: 0.95).
+    #[arg(long, default_value_t = 0.95)]
+    pub gae_lambda: f64,
+    /// Minibatches per update epoch (paper: 8).
+    #[arg(long, default_value_t = 8)]
+    pub num_minibatches: usize,
+    /// Update epochs K (paper: 4).
+    #[arg(long, default_value_t = 4)]
+    pub update_epochs: usize,
+    /// Normalise advantages per minibatch (paper: true).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub norm_adv: bool,
+    /// Surrogate clipping coefficient (paper: 0.2).
+    #[arg(long, default_value_t = 0.2)]
+    pub clip_coef: f64,
+    /// Clipped value loss (paper: true).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub clip_vloss: bool,
+    /// Entropy coefficient (paper: 0.01).
+    #[arg(long, default_value_t = 0.01)]
+    pub ent_coef: f64,
+    /// Value-loss coefficient (paper: 0.5).
+    #[arg(long, default_value_t = 0.5)]
+    pub vf_coef: f64,
+    /// Maximum global gradient norm (paper: 1).
+    #[arg(long, default_value_t = 1.0)]
+    pub max_grad_norm: f64,
+    /// Stop an update's epochs early when approx KL exceeds this (paper: none).
+    #[arg(long)]
+    pub target_kl: Option<f64>,
+    /// Hidden units per layer (paper: 64).
+    #[arg(long, default_value_t = 64)]
+    pub hidden: usize,
+    /// Hidden layers of actor and critic (paper: 3).
+    #[arg(long, default_value_t = 3)]
+    pub layers: usize,
+    /// Multiply rewards by this before learning (1 = the paper's raw rewards).
+    #[arg(long, default_value_t = 1.0)]
+    pub reward_scale: f64,
+}
+
+impl PpoArgs {
+    pub fn batch_size(&self) -> usize {
+        self.num_envs * self.num_steps
+    }
+    pub fn minibatch_size(&self) -> usize {
+        self.batch_size() / self.num_minibatches
+    }
+    pub fn num_iterations(&self) -> u64 {
+        self.total_timesteps / self.batch_size() as u64
+    }
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.num_envs > 0 && self.num_steps > 0, "--num-envs and --num-steps must be positive");
+        ensure!(self.num_minibatches > 0 && self.batch_size() % self.num_minibatches == 0, "--num-minibatches must divide num_envs × num_steps");
+        ensure!(self.num_iterations() > 0, "--total-timesteps must cover at least one rollout ({} steps)", self.batch_size());
+        ensure!(self.learning_rate > 0.0 && self.learning_rate.is_finite(), "--learning-rate must be positive");
+        ensure!((0.0..=1.0).contains(&self.gamma) && (0.0..=1.0).contains(&self.gae_lambda), "--gamma and --gae-lambda must be in [0, 1]");
+        ensure!(self.layers > 0 && self.hidden > 0, "--layers and --hidden must be positive");
+        ensure!(self.reward_scale > 0.0 && self.reward_scale.is_finite(), "--reward-scale must be positive");
+        Ok(())
+    }
+}
+
+/// `nn.Sequential(Linear, Tanh, …, Linear)` with CleanRL's orthogonal initialisation:
+/// hidden layers gain √2, output layer gain `out_gain`, zero biases.
+fn mlp(p: nn::Path, hidden: i64, layers: usize, outputs: i64, out_gain: f64) -> nn::Sequential {
+    let init = |gain: f64| nn::LinearConfig { ws_init: nn::Init::Orthogonal { gain }, bs_init: Some(nn::Init::Const(0.0)), bias: true };
+    let mut seq = nn::seq();
+    let mut inputs = OBS_DIM as i64;
+    for k in 0..layers {
+        seq = seq.add(nn::linear(&p / (2 * k).to_string(), inputs, hidden, init(2f64.sqrt()))).add_fn(|x| x.tanh());
+        inputs = hidden;
+    }
+    seq.add(nn::linear(&p / (2 * layers).to_string(), inputs, outputs, init(out_gain)))
+}
+
+/// Separate actor and critic, as CleanRL's `Agent`.
+pub struct Agent {
+    pub vs: nn::VarStore,
+    actor: nn::Sequential,
+    critic: nn::Sequential,
+}
+
+impl Agent {
+    pub fn new(hidden: usize, layers: usize) -> Self {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let actor = mlp(vs.root() / "actor", hidden as i64, layers, 2, 0.01);
+        let critic = mlp(vs.root() / "critic", hidden as i64, layers, 1, 1.0);
+        Agent { vs, actor, critic }
+    }
+    pub fn logits(&self, obs: &Tensor) -> Tensor {
+        self.actor.forward(obs)
+    }
+    pub fn value(&self, obs: &Tensor) -> Tensor {
+        self.critic.forward(obs).squeeze_dim(-1)
+    }
+    /// Parameters in name order (deterministic for Adam state and saving).
+    pub fn parameters(&self) -> Vec<(String, Tensor)> {
+        let mut v: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+}
+
+/// Log-probabilities and entropy of a categorical over `logits` for the taken `actions`.
+pub fn logprob_entropy(logits: &Tensor, actions: &Tensor) -> (Tensor, Tensor) {
+    let logp = logits.log_softmax(-1, Kind::Float);
+    let taken = logp.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
+    let entropy = -(logp.exp() * &logp).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
+    (taken, entropy)
+}
+
+/// The losses of one minibatch, as in `ppo.py`.
+pub struct Losses {
+    pub loss: Tensor,
+    pub pg_loss: f64,
+    pub v_loss: f64,
+    pub entropy: f64,
+    pub old_approx_kl: f64,
+    pub approx_kl: f64,
+    pub clipfrac: f64,
+}
+
+/// Clipped surrogate + (clipped) value loss − entropy bonus.
+#[allow(clippy::too_many_arguments)]
+pub fn ppo_losses(
+    newlogprob: &Tensor,
+    oldlogprob: &Tensor,
+    advantages: &Tensor,
+    newvalue: &Tensor,
+    oldvalue: &Tensor,
+    returns: &Tensor,
+    entropy: &Tensor,
+    a: &PpoArgs,
+) -> Losses {
+    let logratio = newlogprob - oldlogprob;
+    let ratio = logratio.exp();
+    let (old_approx_kl, approx_kl, clipfrac) = tch::no_grad(|| {
+        let old_kl = (-&logratio).mean(Kind::Float).double_value(&[]);
+        let kl = ((&ratio - 1.0) - &logratio).mean(Kind::Float).double_value(&[]);
+        let cf = (&ratio - 1.0).abs().gt(a.clip_coef).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+        (old_kl, kl, cf)
+    });
+    let adv = if a.norm_adv { (advantages - advantages.mean(Kind::Float)) / (advantages.std(true) + 1e-8) } else { advantages.shallow_clone() };
+    let pg1 = -&adv * &ratio;
+    let pg2 = -&adv * ratio.clamp(1.0 - a.clip_coef, 1.0 + a.clip_coef);
+    let pg_loss = pg1.maximum(&pg2).mean(Kind::Float);
+    let v_loss = if a.clip_vloss {
+        let unclipped = (newvalue - returns).square();
+        let clipped = oldvalue + (newvalue - oldvalue).clamp(-a.clip_coef, a.clip_coef);
+        let clipped = (clipped - returns).square();
+        unclipped.maximum(&clipped).mean(Kind::Float) * 0.5
+    } else {
+        (newvalue - returns).square().mean(Kind::Float) * 0.5
+    };
+    let entropy_loss = entropy.mean(Kind::Float);
+    let loss = &pg_loss - &entropy_loss * a.ent_coef + &v_loss * a.vf_coef;
+    Losses {
+        pg_loss: pg_loss.double_value(&[]),
+        v_loss: v_loss.double_value(&[]),
+        entropy: entropy_loss.double_value(&[]),
+        loss,
+        old_approx_kl,
+        approx_kl,
+        clipfrac,
+    }
+}
+
+/// `torch.optim.Adam` (no weight decay, no amsgrad) written out so its state can be saved.
+pub struct Adam {
+    params: Vec<(String, Tensor)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    pub step: i64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+}
+
+impl Adam {
+    pub fn new(params: Vec<(String, Tensor)>, eps: f64) -> Self {
+        let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
+        let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
+        Adam { params, m, v, step: 0, beta1: 0.9, beta2: 0.999, eps }
+    }
+
+    pub fn zero_grad(&mut self) {
+        for (_, p) in &mut self.params {
+            let mut g = p.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+    }
+
+    /// `nn.utils.clip_grad_norm_` over all parameters; returns the norm before clipping.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+        tch::no_grad(|| {
+            let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
+            let total = grads.iter().map(|g| g.square().sum(Kind::Float).double_value(&[])).sum::<f64>().sqrt();
+            let coef = max_norm / (total + 1e-6);
+            if coef < 1.0 {
+                for mut g in grads {
+                    let _ = g.g_mul_scalar_(coef);
+                }
+            }
+            total
+        })
+    }
+
+    pub fn step(&mut self, lr: f64) {
+        self.step += 1;
+        let bc1 = 1.0 - self.beta1.powi(self.step as i32);
+        let bc2 = 1.0 - self.beta2.powi(self.step as i32);
+        tch::no_grad(|| {
+            for (k, (_, p)) in self.params.iter_mut().enumerate() {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let _ = self.m[k].g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
+                let _ = self.v[k].g_mul_scalar_(self.beta2).g_add_(&(g.square() * (1.0 - self.beta2)));
+                let denom = self.v[k].sqrt() / bc2.sqrt() + self.eps;
+                let update = &self.m[k] / denom * (lr / bc1);
+                let _ = p.g_sub_(&update);
+            }
+        });
+    }
+
+    fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (k, (name, _)) in self.params.iter().enumerate() {
+            out.push((format!("adam.m.{name}"), self.m[k].shallow_clone()));
+            out.push((format!("adam.v.{name}"), self.v[k].shallow_clone()));
+        }
+        out
+    }
+}
+
+/// Options of `ridematch train` besides the PPO hyperparameters.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOptions {
+    pub out: PathBuf,
+    pub reward: RewardConfig,
+    /// Save checkpoints after these many finished episodes (plus the final one).
+    pub checkpoint_episodes: Vec<u64>,
+}
+
+/// Checkpoint episodes of the paper (its Figure 9 checkpoints).
+pub const PAPER_CHECKPOINTS: [u64; 5] = [50, 500, 1000, 2000, 4800];
+
+/// Progress after an update, for the progress bar.
+pub struct UpdateInfo {
+    pub update: u64,
+    pub updates: u64,
+    pub global_step: u64,
+    pub sps: f64,
+    pub recent_return: Option<f64>,
+}
+
+/// Training state saved for resuming (JSON part; tensors go to `resume.safetensors`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ResumeState {
+    update: u64,
+    global_step: u64,
+    episodes: u64,
+    adam_step: i64,
+    rng: [u64; 4],
+    env_episodes: Vec<u64>,
+    next_checkpoint: usize,
+}
+
+fn rng_state(rng: &Xoshiro256PlusPlus) -> [u64; 4] {
+    // Xoshiro256++ state via its serde form keeps the four words; fall back to reseeding otherwise.
+    let v = serde_json::to_value(rng).expect("rng serialises");
+    serde_json::from_value::<[u64; 4]>(v["s"].clone()).expect("xoshiro state")
+}
+
+fn rng_from_state(s: [u64; 4]) -> Xoshiro256PlusPlus {
+    serde_json::from_value(serde_json::json!({ "s": s })).expect("xoshiro state")
+}
+
+/// Trains; writes `config.json`, `updates.csv`, `episodes.csv`, checkpoints and resume state under
+/// `opts.out`. Resumes when `opts.out` holds a resume state of the same configuration.
+pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_update: impl FnMut(&UpdateInfo)) -> Result<Vec<PathBuf>> {
+    args.validate()?;
+    tch::set_num_threads(1);
+    std::fs::create_dir_all(opts.out.join("checkpoints"))?;
+    let config = serde_json::json!({
+        "ppo": args, "train": opts, "scenario": setup.demand.config(), "world": setup.world,
+    });
+    let config_path = opts.out.join("config.json");
+    let resume_path = opts.out.join("resume.json");
+    let resuming = resume_path.exists();
+    if resuming {
+        let old: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path)?)?;
+        ensure!(old == config, "{} holds a run with another configuration; choose another --out", opts.out.display());
+    } else {
+        std::fs::write(&config_path, serde_json::to_string_pretty(&config)? + "\n")?;
+    }
+
+    tch::manual_seed(args.seed as i64);
+    let agent = Agent::new(args.hidden, args.layers);
+    let mut opt = Adam::new(agent.parameters(), 1e-5);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(args.seed);
+    let mut state = ResumeState {
+        update: 0,
+        global_step: 0,
+        episodes: 0,
+        adam_step: 0,
+        rng: rng_state(&rng),
+        env_episodes: vec![0; args.num_envs],
+        next_checkpoint: 0,
+    };
+    let mut envs = VecEnv::new(setup.clone(), opts.reward, args.num_envs, args.seed)?;
+    if resuming {
+        state = serde_json::from_str(&std::fs::read_to_string(&resume_path)?)?;
+        let tensors = Tensor::read_safetensors(opts.out.join("resume.safetensors"))?;
+        let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t.shallow_clone()).with_context(|| format!("resume state lacks {name}"));
+        tch::no_grad(|| -> Result<()> {
+            for (k, (name, p)) in opt.params.iter_mut().enumerate() {
+                p.copy_(&find(name)?);
+                opt.m[k] = find(&format!("adam.m.{name}"))?;
+                opt.v[k] = find(&format!("adam.v.{name}"))?;
+            }
+            Ok(())
+        })?;
+        opt.step = state.adam_step;
+        rng = rng_from_state(state.rng);
+        envs.resume_at(&state.env_episodes)?;
+    }
+    let open_csv = |name: &str, header: &str| -> Result<std::fs::File> {
+        let path = opts.out.join(name);
+        let fresh = !resuming || !path.exists();
+        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+        if fresh {
+            writeln!(f, "{header}")?;
+        }
+        Ok(f)
+    };
+    let mut updates_csv = open_csv(
+        "updates.csv",
+        "update,global_step,sps,learning_rate,policy_loss,value_loss,entropy,old_approx_kl,approx_kl,clipfrac,explained_variance",
+    )?;
+    let mut episodes_csv = open_csv(
+        "episodes.csv",
+        "episode,global_step,env,seed,return,shaped_return,avg_pickup_s,avg_matching_s,avg_detour_s,avg_total_waiting_s,served,cancelled,still_waiting,decisions",
+    )?;
+
+    let (n, steps) = (args.num_envs, args.num_steps);
+    let batch = args.batch_size();
+    let iterations = args.num_iterations();
+    let mut checkpoints = Vec::new();
+    let mut recent: std::collections::VecDeque<f64> = Default::default();
+    let start = Instant::now();
+    let start_step = state.global_step;
+    let mut next_obs = envs.observations();
+    let mut next_done = vec![false; n];
+
+    while state.update < iterations {
+        state.update += 1;
+        let lr = if args.anneal_lr { (1.0 - (state.update - 1) as f64 / iterations as f64) * args.learning_rate } else { args.learning_rate };
+        let mut obs_buf: Vec<f32> = Vec::with_capacity(batch * OBS_DIM);
+        let mut actions: Vec<i64> = Vec::with_capacity(batch);
+        let mut logprobs: Vec<f32> = Vec::with_capacity(batch);
+        let mut values: Vec<f32> = Vec::with_capacity(batch);
+        let mut rewards: Vec<f32> = Vec::with_capacity(batch);
+        let mut dones: Vec<bool> = Vec::with_capacity(batch);
+        for _ in 0..steps {
+            state.global_step += n as u64;
+            let obs_t = Tensor::from_slice(&next_obs.concat()).view([n as i64, OBS_DIM as i64]);
+            obs_buf.extend(next_obs.iter().flatten());
+            dones.extend(&next_done);
+            let (probs, value) = tch::no_grad(|| (agent.logits(&obs_t).softmax(-1, Kind::Float), agent.value(&obs_t)));
+            let probs: Vec<f32> = Vec::<f32>::try_from(probs.flatten(0, -1))?;
+            let value: Vec<f32> = Vec::<f32>::try_from(value)?;
+            let mut act = Vec::with_capacity(n);
+            for e in 0..n {
+                let p_match = probs[2 * e + 1] as f64;
+                let a = rng.random_bool(p_match.clamp(0.0, 1.0));
+                act.push(a);
+                actions.push(a as i64);
+                logprobs.push(probs[2 * e + a as usize].max(f32::MIN_POSITIVE).ln());
+            }
+            values.extend(value);
+            let out = envs.step(&act)?;
+            rewards.extend(out.rewards.iter().map(|r| (r * args.reward_scale) as f32));
+            next_obs = out.obs;
+            next_done = out.dones;
+            for fin in out.finished {
+                state.episodes += 1;
+                log_episode(&mut episodes_csv, state.episodes, state.global_step, &fin)?;
+                recent.push_back(fin.episode_return);
+                if recent.len() > 20 {
+                    recent.pop_front();
+                }
+            }
+        }
+        // Bootstrap value (zero past a finished episode, handled by next_done).
+        let next_obs_t = Tensor::from_slice(&next_obs.concat()).view([n as i64, OBS_DIM as i64]);
+        let next_value: Vec<f32> = Vec::<f32>::try_from(tch::no_grad(|| agent.value(&next_obs_t)))?;
+        let (adv, ret) = gae(&rewards, &values, &dones, &next_value, &next_done, args.gamma as f32, args.gae_lambda as f32);
+
+        let b_obs = Tensor::from_slice(&obs_buf).view([batch as i64, OBS_DIM as i64]);
+        let b_actions = Tensor::from_slice(&actions);
+        let b_logprobs = Tensor::from_slice(&logprobs);
+        let b_adv = Tensor::from_slice(&adv);
+        let b_ret = Tensor::from_slice(&ret);
+        let b_values = Tensor::from_slice(&values);
+        let mut inds: Vec<i64> = (0..batch as i64).collect();
+        let mut clipfracs = Vec::new();
+        let mut last: Option<Losses> = None;
+        'epochs: for _ in 0..args.update_epochs {
+            inds.shuffle(&mut rng);
+            for mb in inds.chunks(args.minibatch_size()) {
+                let idx = Tensor::from_slice(mb);
+                let logits = agent.logits(&b_obs.index_select(0, &idx));
+                let (newlogprob, entropy) = logprob_entropy(&logits, &b_actions.index_select(0, &idx));
+                let newvalue = agent.value(&b_obs.index_select(0, &idx));
+                let l = ppo_losses(
+                    &newlogprob,
+                    &b_logprobs.index_select(0, &idx),
+                    &b_adv.index_select(0, &idx),
+                    &newvalue,
+                    &b_values.index_select(0, &idx),
+                    &b_ret.index_select(0, &idx),
+                    &entropy,
+                    args,
+                );
+                clipfracs.push(l.clipfrac);
+                opt.zero_grad();
+                l.loss.backward();
+                opt.clip_grad_norm(args.max_grad_norm);
+                opt.step(lr);
+                let kl = l.approx_kl;
+                last = Some(l);
+                if args.target_kl.is_some_and(|t| kl > t) {
+                    break 'epochs;
+                }
+            }
+        }
+        let explained_variance = {
+            let var_y = variance(&ret);
+            if var_y == 0.0 {
+                f64::NAN
+            } else {
+                let diff: Vec<f32> = ret.iter().zip(&values).map(|(r, v)| r - v).collect();
+                1.0 - variance(&diff) / var_y
+            }
+        };
+        let l = last.expect("at least one minibatch");
+        let sps = (state.global_step - start_step) as f64 / start.elapsed().as_secs_f64();
+        writeln!(
+            updates_csv,
+            "{},{},{:.1},{:e},{},{},{},{},{},{},{}",
+            state.update,
+            state.global_step,
+            sps,
+            lr,
+            l.pg_loss,
+            l.v_loss,
+            l.entropy,
+            l.old_approx_kl,
+            l.approx_kl,
+            clipfracs.iter().sum::<f64>() / clipfracs.len() as f64,
+            explained_variance
+        )?;
+        ensure!(l.v_loss.is_finite() && l.pg_loss.is_finite(), "update {}: non-finite loss", state.update);
+
+        // Checkpoints at the paper's episode counts (and at the end).
+        while state.next_checkpoint < opts.checkpoint_episodes.len() && state.episodes >= opts.checkpoint_episodes[state.next_checkpoint] {
+            let ep = opts.checkpoint_episodes[state.next_checkpoint];
+            checkpoints.push(save_checkpoint(&agent, args, opts, &setup, &format!("episode_{ep:05}"), state.episodes, state.global_step)?);
+            state.next_checkpoint += 1;
+        }
+        // Resume points: where every environment is at an episode start.
+        if next_done.iter().all(|&d| d) || state.update == iterations {
+            state.adam_step = opt.step;
+            state.rng = rng_state(&rng);
+            state.env_episodes = envs.episode_indices();
+            let mut tensors = agent.parameters();
+            tensors.extend(opt.state_tensors());
+            Tensor::write_safetensors(&tensors, opts.out.join("resume.safetensors"))?;
+            std::fs::write(&resume_path, serde_json::to_string_pretty(&state)?)?;
+            updates_csv.flush()?;
+            episodes_csv.flush()?;
+        }
+        let recent_return = (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64);
+        on_update(&UpdateInfo { update: state.update, updates: iterations, global_step: state.global_step, sps, recent_return });
+    }
+    checkpoints.push(save_checkpoint(&agent, args, opts, &setup, "final", state.episodes, state.global_step)?);
+    Ok(checkpoints)
+}
+
+fn variance(x: &[f32]) -> f64 {
+    let n = x.len() as f64;
+    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n
+}
+
+fn log_episode(f: &mut std::fs::File, episode: u64, step: u64, e: &FinishedEpisode) -> Result<()> {
+    let m = &e.metrics;
+    writeln!(
+        f,
+        "{episode},{step},{},{},{},{},{},{},{},{},{},{},{},{}",
+        e.env,
+        e.seed,
+        e.episode_return,
+        e.shaped_return,
+        m.avg_pickup_s(),
+        m.avg_matching_s(),
+        m.avg_detour_s(),
+        m.avg_total_waiting_s(),
+        m.served,
+        m.cancelled,
+        m.still_waiting,
+        m.decisions
+    )?;
+    Ok(())
+}
+
+/// Writes `checkpoints/NAME.safetensors` and its `NAME.json`.
+fn save_checkpoint(agent: &Agent, args: &PpoArgs, opts: &TrainOptions, setup: &Setup, name: &str, episodes: u64, global_step: u64) -> Result<PathBuf> {
+    let path = opts.out.join("checkpoints").join(format!("{name}.safetensors"));
+    write_checkpoint(agent, &path, &CheckpointMeta {
+        mode: setup.world.params.mode,
+        scales: super::env::ObsScales::for_setup(setup),
+        hidden: args.hidden,
+        layers: args.layers,
+        pbrs: opts.reward.pbrs,
+        seed: args.seed,
+        episodes,
+        global_step,
+    })?;
+    Ok(path)
+}
+
+pub fn write_checkpoint(agent: &Agent, path: &Path, meta: &CheckpointMeta) -> Result<()> {
+    Tensor::write_safetensors(&agent.parameters(), path)?;
+    std::fs::write(super::mlp::meta_path(path), serde_json::to_string_pretty(meta)? + "\n")?;
+    Ok(())
+}
