@@ -36,9 +36,20 @@ ensure_venv() {
   fi
 }
 
+# libtorch for the `rl` feature comes from PyTorch 2.15.0 in the venv (tch 0.27 pairs with it).
+ensure_torch() {
+  ensure_venv "$RIDEMATCH_ROOT/tests/python/requirements-torch.txt"
+  export LIBTORCH_USE_PYTORCH=1
+  export PATH="$VENV/bin:$PATH"
+}
+
+# Every script builds the same feature set into the same target dir: no rebuild ping-pong.
+CARGO_FEATURES="rl"
+
 build_release() {
-  log "building ridematch (release)"
-  (cd "$RIDEMATCH_ROOT" && cargo build --release --locked -q)
+  ensure_torch
+  log "building ridematch (release, features: $CARGO_FEATURES)"
+  (cd "$RIDEMATCH_ROOT" && cargo build --release --locked -q --features "$CARGO_FEATURES")
 }
 
 RIDEMATCH_BIN="$CARGO_TARGET_DIR/release/ridematch"

@@ -4,4 +4,4 @@ source "$(dirname "$0")/setup.sh"
 ensure_apt build-essential pkg-config python3-venv
 build_release
 cd "$RIDEMATCH_ROOT"
-cargo test --release --locked "$@"
+cargo test --release --locked --features "$CARGO_FEATURES" "$@"

@@ -66,6 +66,9 @@ struct TrainArgs {
     /// Run directory (config, CSV logs, checkpoints; an existing run resumes).
     #[arg(long)]
     out: PathBuf,
+    /// Stop after this many updates; the same command later resumes the run.
+    #[arg(long)]
+    stop_after_updates: Option<u64>,
 }
 
 /// Scenario and world options shared by the commands that simulate.
@@ -335,6 +338,7 @@ fn train(args: TrainArgs) -> Result<()> {
         out: args.out.clone(),
         reward: RewardConfig { phi: args.phi, tau: args.tau, pbrs: args.pbrs == "on" },
         checkpoint_episodes: PAPER_CHECKPOINTS.to_vec(),
+        stop_after_updates: args.stop_after_updates,
     };
     let bar = ProgressBar::new(args.ppo.num_iterations());
     bar.set_style(

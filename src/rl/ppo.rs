@@ -294,6 +294,10 @@ pub struct TrainOptions {
     pub reward: RewardConfig,
     /// Save checkpoints after these many finished episodes (plus the final one).
     pub checkpoint_episodes: Vec<u64>,
+    /// Stop after this many updates (a time-boxed session); rerunning the same command resumes
+    /// from the last point where every environment was at an episode start.
+    #[serde(skip)]
+    pub stop_after_updates: Option<u64>,
 }
 
 /// Checkpoint episodes of the paper (its Figure 9 checkpoints).
@@ -407,7 +411,11 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
     let mut next_obs = envs.observations();
     let mut next_done = vec![false; n];
 
+    let first_update = state.update;
     while state.update < iterations {
+        if opts.stop_after_updates.is_some_and(|k| state.update - first_update >= k) {
+            return Ok(checkpoints);
+        }
         state.update += 1;
         let lr = if args.anneal_lr { (1.0 - (state.update - 1) as f64 / iterations as f64) * args.learning_rate } else { args.learning_rate };
         let mut obs_buf: Vec<f32> = Vec::with_capacity(batch * OBS_DIM);

@@ -1,0 +1,8 @@
+//! With the `rl` feature, embed libtorch's directory as an rpath so the binaries and tests run
+//! without LD_LIBRARY_PATH (torch-sys tells dependents where it linked libtorch from).
+fn main() {
+    println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
+    if let Ok(dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
+    }
+}
