@@ -13,6 +13,7 @@
 //! | [`metrics`] | per-passenger metrics and mean ± 95 % CI over episodes |
 //! | [`experiment`] | running several policies on the same episodes; grid-search tuning |
 //! | [`batch`] | the JSON batch format of `ridematch match` |
+//! | [`results`] | `docs/RESULTS.md` and training plots regenerated from runs |
 //! | [`rl`] | the match-timing MDP with PBRS, vectorised environments |
 
 pub mod batch;
@@ -25,5 +26,6 @@ pub mod matching;
 pub mod metrics;
 pub mod policy;
 pub mod report;
+pub mod results;
 pub mod rl;
 pub mod world;

@@ -42,6 +42,21 @@ enum Command {
     },
     /// Benchmarks: simulator ticks/s, assignment and pairing solve times.
     Bench(ridematch::bench::BenchArgs),
+    /// Regenerate docs/RESULTS.md and the training plots from the runs under --runs.
+    Results {
+        #[arg(long, default_value = "runs")]
+        runs: PathBuf,
+        #[arg(long, default_value = "docs")]
+        out: PathBuf,
+        /// Held-out evaluation episodes per policy.
+        #[arg(long, default_value_t = 1000)]
+        episodes: u64,
+        /// Base seed of the evaluation episodes.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_os_t = data::default_data_dir())]
+        data: PathBuf,
+    },
     /// Train a PPO timing policy (needs the `rl` feature: libtorch).
     #[cfg(feature = "rl")]
     Train(TrainArgs),
@@ -258,6 +273,11 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&input.solve(net.as_ref())?)?);
         }
         Command::Bench(args) => ridematch::bench::run(&args)?,
+        Command::Results { runs, out, episodes, seed, data } => {
+            let command = format!("ridematch results --runs {} --out {} --episodes {episodes} --seed {seed}", runs.display(), out.display());
+            ridematch::results::write_results(&runs, &data, &out, episodes, seed, &command)?;
+            println!("wrote {}", out.join("RESULTS.md").display());
+        }
         #[cfg(feature = "rl")]
         Command::Train(args) => train(args)?,
     }

@@ -1,0 +1,258 @@
+//! `ridematch results`: regenerate `docs/RESULTS.md` and its plots from training runs.
+//!
+//! Reads every run directory under `--runs` (`config.json`, `episodes.csv`, `checkpoints/`),
+//! draws the training curves (episode return, moving mean over 50 episodes, one line per run,
+//! PBRS on/off distinguished), evaluates each run's final checkpoint and the baselines on the same
+//! held-out evaluation episodes, and writes the tables. Nothing in the file is typed by hand.
+
+use crate::data::CityData;
+use crate::demand::ScenarioConfig;
+use crate::experiment::{compare, PolicyResult, SeedPurpose, Setup};
+use crate::matching::Mode;
+use crate::policy::PolicySpec;
+use crate::world::WorldConfig;
+use anyhow::{ensure, Context, Result};
+use plotters::prelude::*;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// One training run as found on disk.
+#[derive(Debug, Clone)]
+pub struct Run {
+    pub name: String,
+    pub dir: PathBuf,
+    pub mode: Mode,
+    pub pbrs: bool,
+    pub seed: u64,
+    pub total_timesteps: u64,
+    pub reward_scale: f64,
+    /// (episode, return) in order.
+    pub returns: Vec<(u64, f64)>,
+    pub final_checkpoint: Option<PathBuf>,
+    pub scenario: ScenarioConfig,
+    pub world: WorldConfig,
+    /// Mean SPS of the last logged update.
+    pub sps: Option<f64>,
+}
+
+pub fn load_runs(root: &Path) -> Result<Vec<Run>> {
+    let mut runs = Vec::new();
+    let mut entries: Vec<_> = std::fs::read_dir(root).with_context(|| format!("cannot read {}", root.display()))?.flatten().collect();
+    entries.sort_by_key(|e| e.file_name());
+    for e in entries {
+        let dir = e.path();
+        let config = dir.join("config.json");
+        if !config.exists() {
+            continue;
+        }
+        let c: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config)?).with_context(|| format!("{}", config.display()))?;
+        let world: WorldConfig = serde_json::from_value(c["world"].clone()).context("config.json: world")?;
+        let scenario: ScenarioConfig = serde_json::from_value(c["scenario"].clone()).context("config.json: scenario")?;
+        let mut returns = Vec::new();
+        let mut reader = csv::Reader::from_path(dir.join("episodes.csv"))?;
+        for rec in reader.records() {
+            let rec = rec?;
+            returns.push((rec[0].parse()?, rec[4].parse()?));
+        }
+        let sps = std::fs::read_to_string(dir.join("updates.csv"))
+            .ok()
+            .and_then(|t| t.lines().last().and_then(|l| l.split(',').nth(2)).and_then(|v| v.parse().ok()));
+        let final_checkpoint = Some(dir.join("checkpoints/final.safetensors")).filter(|p| p.exists());
+        runs.push(Run {
+            name: e.file_name().to_string_lossy().into_owned(),
+            mode: world.params.mode,
+            pbrs: c["train"]["reward"]["pbrs"].as_bool().unwrap_or(true),
+            seed: c["ppo"]["seed"].as_u64().unwrap_or(0),
+            total_timesteps: c["ppo"]["total_timesteps"].as_u64().unwrap_or(0),
+            reward_scale: c["ppo"]["reward_scale"].as_f64().unwrap_or(1.0),
+            returns,
+            final_checkpoint,
+            scenario,
+            world,
+            sps,
+            dir,
+        });
+    }
+    Ok(runs)
+}
+
+fn moving_mean(points: &[(u64, f64)], window: usize) -> Vec<(f64, f64)> {
+    let mut out = Vec::new();
+    let mut sum = 0.0;
+    for (i, &(ep, r)) in points.iter().enumerate() {
+        sum += r;
+        if i >= window {
+            sum -= points[i - window].1;
+        }
+        let n = (i + 1).min(window) as f64;
+        out.push((ep as f64, sum / n));
+    }
+    out
+}
+
+/// Draws the training curves of one mode as SVG, with the best fixed interval's return as a line.
+pub fn plot_training(runs: &[&Run], mode: Mode, baseline: Option<(String, f64)>, path: &Path) -> Result<()> {
+    let curves: Vec<(&Run, Vec<(f64, f64)>)> = runs.iter().map(|r| (*r, moving_mean(&r.returns, 50))).collect();
+    let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
+    for (_, c) in &curves {
+        for &(x, y) in c {
+            x_max = x_max.max(x);
+            y_min = y_min.min(y);
+            y_max = y_max.max(y);
+        }
+    }
+    if let Some((_, b)) = &baseline {
+        y_min = y_min.min(*b);
+        y_max = y_max.max(*b);
+    }
+    ensure!(y_min.is_finite(), "no episodes to plot for {}", mode.as_str());
+    let pad = (y_max - y_min).max(1.0) * 0.05;
+    let root = SVGBackend::new(path, (900, 520)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("Training return, ride-{} (moving mean over 50 episodes)", mode.as_str()), ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(80)
+        .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
+    chart.configure_mesh().x_desc("episode").y_desc("episode return").draw()?;
+    let palette = [&BLUE, &RED, &GREEN, &MAGENTA, &CYAN, &BLACK];
+    for (k, (run, c)) in curves.iter().enumerate() {
+        let colour = palette[k % palette.len()];
+        let style = if run.pbrs { colour.stroke_width(2) } else { colour.mix(0.5).stroke_width(2) };
+        chart
+            .draw_series(LineSeries::new(c.iter().copied(), style))?
+            .label(format!("{} (PBRS {})", run.name, if run.pbrs { "on" } else { "off" }))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+    }
+    if let Some((name, b)) = baseline {
+        chart
+            .draw_series(LineSeries::new(vec![(0.0, b), (x_max, b)], BLACK.mix(0.6).stroke_width(1)))?
+            .label(format!("{name} (mean return on the same training episodes)"))
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.6)));
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).position(SeriesLabelPosition::LowerRight).draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// Baselines compared in the tables (the paper's intervals, first-dispatch, the tuned rule).
+pub fn baselines(mode: Mode) -> Vec<String> {
+    let fixed: &[u32] = match mode {
+        Mode::Hailing => &[5, 15, 30, 60],
+        Mode::Pooling => &[10, 20, 40, 80],
+    };
+    let mut v = vec!["first-dispatch".to_string()];
+    v.extend(fixed.iter().map(|k| format!("fixed:{k}")));
+    v.push("rule".into());
+    v
+}
+
+/// Regenerates `out/RESULTS.md` and `out/training-<mode>.svg`.
+pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64, seed: u64, command: &str) -> Result<()> {
+    let runs = load_runs(runs_dir)?;
+    ensure!(!runs.is_empty(), "no training runs under {}", runs_dir.display());
+    std::fs::create_dir_all(out)?;
+    let data = CityData::load(data_dir)?;
+    let mut md = format!(
+        "# Results\n\nGenerated by `{command}` from the runs under `{}`; do not edit by hand.\n\
+         Evaluation: {episodes} held-out evaluation episodes (base seed {seed}, never used in training), every policy on the same episodes; mean ± 95 % CI.\n",
+        runs_dir.display()
+    );
+    for mode in [Mode::Hailing, Mode::Pooling] {
+        let mode_runs: Vec<&Run> = runs.iter().filter(|r| r.mode == mode).collect();
+        if mode_runs.is_empty() {
+            continue;
+        }
+        let first = mode_runs[0];
+        let setup = std::sync::Arc::new(Setup::new(&data, first.scenario, first.world)?);
+        let _ = write!(md, "\n## Ride-{}\n\n### Runs\n\n| run | PBRS | seed | steps | episodes | reward scale | final SPS |\n|---|---|---|---|---|---|---|\n", mode.as_str());
+        for r in &mode_runs {
+            let _ = writeln!(
+                md,
+                "| `{}` | {} | {} | {} | {} | {} | {} |",
+                r.name,
+                if r.pbrs { "on" } else { "off" },
+                r.seed,
+                r.total_timesteps,
+                r.returns.len(),
+                r.reward_scale,
+                r.sps.map_or("-".into(), |s| format!("{s:.0}"))
+            );
+        }
+        // Best fixed interval's return on training-like episodes, for the plot's reference line.
+        let mut specs: Vec<PolicySpec> = baselines(mode).iter().map(|s| PolicySpec::parse(s, mode, data_dir)).collect::<Result<_>>()?;
+        let mut names: Vec<String> = specs.iter().map(|s| s.name()).collect();
+        for r in &mode_runs {
+            if let Some(c) = &r.final_checkpoint {
+                specs.push(PolicySpec::parse(&format!("ppo:{}", c.display()), mode, data_dir)?);
+                names.push(format!("ppo `{}`", r.name));
+            }
+        }
+        let shipped = data_dir.join("policies").join(format!("ppo-{}.safetensors", mode.as_str()));
+        if shipped.exists() {
+            specs.push(PolicySpec::parse(&format!("ppo:{}", shipped.display()), mode, data_dir)?);
+            names.push("ppo (shipped default)".into());
+        }
+        let results = compare(&setup, &specs, episodes, SeedPurpose::Evaluation, seed, None)?;
+        let svg = out.join(format!("training-{}.svg", mode.as_str()));
+        let best_fixed = best_fixed_return(&setup, mode, 40, data_dir)?;
+        plot_training(&mode_runs, mode, Some(best_fixed), &svg)?;
+        let _ = write!(md, "\n![training curves](training-{}.svg)\n\n### Held-out evaluation\n\n", mode.as_str());
+        md += &results_table(mode, &names, &results);
+    }
+    std::fs::write(out.join("RESULTS.md"), md)?;
+    Ok(())
+}
+
+/// The mean episode return (natural reward) of the best fixed interval over `n` training episodes.
+fn best_fixed_return(setup: &std::sync::Arc<Setup>, mode: Mode, n: u64, data_dir: &Path) -> Result<(String, f64)> {
+    use crate::rl::env::{MatchTimingEnv, RewardConfig};
+    let mut best = (String::new(), f64::NEG_INFINITY);
+    for spec in baselines(mode).iter().filter(|s| s.starts_with("fixed:")) {
+        let spec = PolicySpec::parse(spec, mode, data_dir)?;
+        let mut total = 0.0;
+        for i in 0..n {
+            let mut env = MatchTimingEnv::new(setup.clone(), RewardConfig { pbrs: false, ..Default::default() });
+            let mut obs = env.reset(crate::experiment::episode_seed(SeedPurpose::Training, 10, i))?;
+            let mut policy = spec.build();
+            loop {
+                let tr = env.step(policy.decide(&obs))?;
+                total += tr.reward;
+                obs = tr.obs;
+                if tr.done {
+                    break;
+                }
+            }
+        }
+        let mean = total / n as f64;
+        if mean > best.1 {
+            best = (spec.name(), mean);
+        }
+    }
+    Ok(best)
+}
+
+fn results_table(mode: Mode, names: &[String], results: &[PolicyResult]) -> String {
+    let mut s = String::from("| strategy | avg pickup (s) | avg matching (s) | avg detour (s) | avg total waiting (s) | served | cancelled | waiting at end | decisions |\n|---|---|---|---|---|---|---|---|---|\n");
+    let best = results.iter().map(|r| r.summary.avg_total_waiting_s.mean).fold(f64::INFINITY, f64::min);
+    for (name, r) in names.iter().zip(results) {
+        let m = &r.summary;
+        let total = m.avg_total_waiting_s.display();
+        let total = if m.avg_total_waiting_s.mean == best { format!("**{total}**") } else { total };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            name,
+            m.avg_pickup_s.display(),
+            m.avg_matching_s.display(),
+            if mode == Mode::Hailing { "-".into() } else { m.avg_detour_s.display() },
+            total,
+            m.served.mean,
+            m.cancelled.mean,
+            m.still_waiting.mean,
+            m.decisions.mean
+        );
+    }
+    s
+}
