@@ -14,6 +14,7 @@
 //! waiting against 117 s for `fixed:30`).
 //!
 //! | `ppo:<checkpoint>` | a learned actor ([`crate::rl::mlp`]), greedy; `simulate --sample` samples instead |
+//! | `ppo` | the shipped learned policy of the mode, `data/policies/ppo-<mode>.safetensors` |
 //!
 //! Every policy sees only the [`Observation`].
 
@@ -91,6 +92,11 @@ pub struct TunedRule {
     pub tuned_with: String,
 }
 
+/// Path of the shipped learned policy for `mode` (what `ppo` alone means).
+pub fn shipped_ppo_path(data_dir: &Path, mode: Mode) -> std::path::PathBuf {
+    data_dir.join("policies").join(format!("ppo-{}.safetensors", mode.as_str()))
+}
+
 /// Path of the tuned thresholds for `mode` under a data directory.
 pub fn tuned_rule_path(data_dir: &Path, mode: Mode) -> std::path::PathBuf {
     data_dir.join("policies").join(format!("rule-{}.json", mode.as_str()))
@@ -143,11 +149,18 @@ impl PolicySpec {
             }
             return Ok(PolicySpec::Rule(RuleThresholds { min_pairs, max_interval_s }));
         }
-        if let Some(path) = spec.strip_prefix("ppo:") {
-            let path = std::path::PathBuf::from(path);
+        let ppo_path = if spec == "ppo" { Some(shipped_ppo_path(data_dir, mode)) } else { spec.strip_prefix("ppo:").map(std::path::PathBuf::from) };
+        if let Some(path) = ppo_path {
             let net = crate::rl::mlp::ActorNet::load(&path).with_context(|| format!("`{spec}`"))?;
             crate::rl::mlp::ensure_mode(&net, mode, &path)?;
-            return Ok(PolicySpec::Learned { net: std::sync::Arc::new(net), spec: spec.to_string(), sample: false });
+            let stem = path.file_stem().map_or_else(|| path.display().to_string(), |s| s.to_string_lossy().into_owned());
+            let parent = path.parent().and_then(|p| p.parent()).and_then(|p| p.file_name()).map(|p| p.to_string_lossy().into_owned());
+            // Short table name: the checkpoint's stem, with its run directory when it has one.
+            let name = match parent {
+                Some(run) if path.parent().is_some_and(|p| p.ends_with("checkpoints")) => format!("ppo:{run}/{stem}"),
+                _ => format!("ppo:{stem}"),
+            };
+            return Ok(PolicySpec::Learned { net: std::sync::Arc::new(net), spec: name, sample: false });
         }
         bail!("unknown policy `{spec}` (expected first-dispatch, fixed:<k>, rule, rule:<n>,<k> or ppo:<checkpoint>)")
     }

@@ -8,9 +8,10 @@ use std::fmt::Write;
 /// counts the paper leaves out (served, cancelled, still waiting, decisions per episode).
 pub fn paper_table(mode: Mode, results: &[PolicyResult]) -> String {
     let mut s = String::new();
+    let w = results.iter().map(|r| r.policy.chars().count()).max().unwrap_or(0).max(18);
     let _ = writeln!(
         s,
-        "{:<18} {:>20} {:>20} {:>20} {:>24} {:>9} {:>10} {:>8} {:>10}",
+        "{:<w$} {:>20} {:>20} {:>20} {:>24} {:>9} {:>10} {:>8} {:>10}",
         "Strategy",
         "Avg Pickup (s)",
         "Avg Matching (s)",
@@ -34,7 +35,7 @@ pub fn paper_table(mode: Mode, results: &[PolicyResult]) -> String {
         let mark = if m.avg_total_waiting_s.mean == best { " *" } else { "" };
         let _ = writeln!(
             s,
-            "{:<18} {:>20} {:>20} {:>20} {:>24} {:>9.1} {:>10.1} {:>8.1} {:>10.1}",
+            "{:<w$} {:>20} {:>20} {:>20} {:>24} {:>9.1} {:>10.1} {:>8.1} {:>10.1}",
             r.policy,
             m.avg_pickup_s.display(),
             m.avg_matching_s.display(),

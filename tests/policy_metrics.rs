@@ -68,3 +68,32 @@ fn episode_averages_are_per_served_passenger() {
     assert_eq!(s.avg_total_waiting_s.mean, 175.0);
     assert_eq!(s.interval_histogram, vec![(5, 4)]);
 }
+
+#[test]
+fn shipped_learned_policies_load_for_their_mode_only() {
+    let data = ridematch::data::default_data_dir();
+    for mode in [Mode::Hailing, Mode::Pooling] {
+        let spec = PolicySpec::parse("ppo", mode, &data).unwrap();
+        assert_eq!(spec.name(), format!("ppo:ppo-{}", mode.as_str()));
+        let other = if mode == Mode::Hailing { Mode::Pooling } else { Mode::Hailing };
+        let path = ridematch::policy::shipped_ppo_path(&data, mode);
+        let err = PolicySpec::parse(&format!("ppo:{}", path.display()), other, &data).unwrap_err();
+        assert!(format!("{err:#}").contains("trained for"), "{err:#}");
+        // Greedy decisions are a pure function of the observation.
+        let mut a = spec.build();
+        let mut b = spec.build();
+        for since in [1, 10, 30, 60, 120] {
+            let o = obs(since, 40, 30);
+            assert_eq!(a.decide(&o), b.decide(&o));
+        }
+    }
+    let err = PolicySpec::parse("ppo:/nonexistent.safetensors", Mode::Hailing, &data).unwrap_err();
+    assert!(format!("{err:#}").contains("cannot read"), "{err:#}");
+    // A corrupt weights file next to a valid description fails with a clear message.
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = ridematch::policy::shipped_ppo_path(&data, Mode::Hailing);
+    std::fs::copy(shipped.with_extension("json"), dir.path().join("bad.json")).unwrap();
+    std::fs::write(dir.path().join("bad.safetensors"), b"not really weights").unwrap();
+    let err = PolicySpec::parse(&format!("ppo:{}", dir.path().join("bad.safetensors").display()), Mode::Hailing, &data).unwrap_err();
+    assert!(format!("{err:#}").contains("not a safetensors file"), "{err:#}");
+}

@@ -173,7 +173,7 @@ fn smoke_training_produces_finite_losses_and_loadable_checkpoints_and_resumes_ex
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(String::from_utf8_lossy(&o.stdout).contains("final.safetensors"));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("ppo:straight/final"), "{}", String::from_utf8_lossy(&o.stdout));
     let o = std::process::Command::new(common::ridematch_bin()).args(["simulate", "--mode", "pooling", "--policy", &spec]).output().unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("trained for hailing"));
 }
