@@ -16,6 +16,20 @@
 //! | [`results`] | `docs/RESULTS.md` and training plots regenerated from runs |
 //! | [`rl`] | the match-timing MDP with PBRS, vectorised environments |
 
+//!
+//! The matchers are plain generic functions over any location type and distance:
+//!
+//! ```
+//! use ridematch::matching::{solve_batch, MatchParams, Mode};
+//! // Points on a line, metres; two requests (origin, destination) and two idle drivers.
+//! let requests = [(0.0, 500.0), (1000.0, 1200.0)];
+//! let drivers = [900.0, 100.0];
+//! let out = solve_batch(&MatchParams::new(Mode::Hailing), &requests, &drivers, |a: &f64, b: &f64| (a - b).abs()).unwrap();
+//! assert_eq!(out.dispatches.len(), 2);
+//! // Optimal: driver at 100 m → request at 0 m, driver at 900 m → request at 1000 m: 200 m in all.
+//! assert!((out.f_pick_s - 200.0 / (40.0 / 3.6)).abs() < 1e-9);
+//! ```
+
 pub mod batch;
 pub mod bench;
 pub mod city;

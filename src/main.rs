@@ -78,6 +78,9 @@ struct TrainArgs {
     /// τ: weight of detour delay in pooling (paper: 1).
     #[arg(long, default_value_t = 1.0)]
     tau: f64,
+    /// Charge requests left unmatched at the horizon their pickup cost (paper: off).
+    #[arg(long, value_parser = ["on", "off"], default_value = "off")]
+    terminal_cost: String,
     /// Run directory (config, CSV logs, checkpoints; an existing run resumes).
     #[arg(long)]
     out: PathBuf,
@@ -356,7 +359,7 @@ fn train(args: TrainArgs) -> Result<()> {
     let setup = std::sync::Arc::new(args.world.setup()?);
     let opts = TrainOptions {
         out: args.out.clone(),
-        reward: RewardConfig { phi: args.phi, tau: args.tau, pbrs: args.pbrs == "on" },
+        reward: RewardConfig { phi: args.phi, tau: args.tau, pbrs: args.pbrs == "on", terminal_cost: args.terminal_cost == "on" },
         checkpoint_episodes: PAPER_CHECKPOINTS.to_vec(),
         stop_after_updates: args.stop_after_updates,
     };

@@ -128,7 +128,7 @@ pub fn plot_training(runs: &[&Run], mode: Mode, baseline: Option<(String, f64)>,
     if let Some((name, b)) = baseline {
         chart
             .draw_series(LineSeries::new(vec![(0.0, b), (x_max, b)], BLACK.mix(0.6).stroke_width(1)))?
-            .label(format!("{name} (mean return on the same training episodes)"))
+            .label(format!("{name} (mean return on the first 40 training episodes)"))
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.6)));
     }
     chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).position(SeriesLabelPosition::LowerRight).draw()?;

@@ -37,7 +37,7 @@ fn shaped_return_equals_natural_return_for_any_policy() {
         for (name, mut policy) in policies {
             let duration = if name == "never" { 120 } else { 600 };
             let setup = if name == "never" { short_setup(mode, duration) } else { setup.clone() };
-            for (seed, reward) in [(1, RewardConfig::default()), (2, RewardConfig { phi: 2.0, tau: 0.5, pbrs: true })] {
+            for (seed, reward) in [(1, RewardConfig::default()), (2, RewardConfig { phi: 2.0, tau: 0.5, pbrs: true, terminal_cost: true })] {
                 let mut env = MatchTimingEnv::new(setup.clone(), reward);
                 let mut obs = env.reset(seed).unwrap();
                 let (mut natural, mut shaped, mut steps, mut differs) = (0.0, 0.0, 0, false);
@@ -92,7 +92,7 @@ fn reward_terms_on_a_hand_built_state() {
     // The env draws scenarios from the setup; wrap the hand-built one through a 1-scenario world.
     setup.world.params.mode = Mode::Hailing;
     let setup = Arc::new(setup);
-    let reward = RewardConfig { phi: 2.0, tau: 1.0, pbrs: true };
+    let reward = RewardConfig { phi: 2.0, tau: 1.0, pbrs: true, terminal_cost: false };
     let mut env = MatchTimingEnv::with_scenario(setup, reward, scenario).unwrap();
     // s_0: Φ(s_0) = −f_pick = −(driver (0,0) → request 1 at (2,0): 200 m) / v.
     let phi0 = -200.0 / speed;
@@ -111,4 +111,25 @@ fn reward_terms_on_a_hand_built_state() {
     assert!(tr.done);
     assert_eq!(tr.reward, -2.0);
     assert!((tr.shaped_reward - (-2.0 + phi0)).abs() < 1e-9);
+}
+
+#[test]
+fn terminal_cost_charges_the_leftover_pool_its_pickup_time() {
+    // One request, one driver 200 m away, never matched: the last reward carries 200 m / v extra.
+    let data = common::grid_city(10, 10.0);
+    let speed = 40.0 / 3.6;
+    let setup = Arc::new(Setup::new(&data, ScenarioConfig { duration_s: 2, ..Default::default() }, WorldConfig::new(MatchParams::new(Mode::Hailing))).unwrap());
+    let scenario = Scenario {
+        duration_s: 2,
+        requests: vec![RequestSpec { id: 1, t: 0, origin: 2, destination: 8 }],
+        drivers: vec![DriverSpec { id: 1, t: 0, node: 0 }],
+    };
+    for (on, extra) in [(false, 0.0), (true, 200.0 / speed)] {
+        let reward = RewardConfig { phi: 1.0, tau: 1.0, pbrs: false, terminal_cost: on };
+        let mut env = MatchTimingEnv::with_scenario(setup.clone(), reward, scenario.clone()).unwrap();
+        assert_eq!(env.step(false).unwrap().reward, -1.0);
+        let last = env.step(false).unwrap();
+        assert!(last.done);
+        assert!((last.reward - (-1.0 - extra)).abs() < 1e-9, "terminal cost {on}: {}", last.reward);
+    }
 }

@@ -6,6 +6,7 @@
 //! * **Reward** R^H = −(φ·R_m + R_w), R^P = −(φ·R_m + τ·R_d + R_w) with R_m = Δt·N_unmatched after
 //!   the action, R_w = f_pick and R_d = f_detour of the batch when a_t = 1 (else 0). Hailing batches
 //!   have f_detour = 0, so one formula serves both modes.
+//! * Optional **terminal cost** (not in the paper, see [`RewardConfig::terminal_cost`]).
 //! * **PBRS** Φ(s) = −(f_pick(s) + f_detour(s)) of the batch a match at s *would* produce
 //!   (Φ^h = −f_pick in hailing), and R' = R + Φ(s_{t+1}) − Φ(s_t) for t ≠ T−1,
 //!   R' = R − Φ(s_{T−1}) + Φ(s_0) at t = T−1: the shaping terms telescope to zero over the
@@ -32,11 +33,16 @@ pub struct RewardConfig {
     pub tau: f64,
     /// Potential-based reward shaping on/off.
     pub pbrs: bool,
+    /// Charge the requests still unmatched at the horizon the pickup (and detour) time a match
+    /// would cost them, in the last step's reward. Off in the paper: there, leaving requests
+    /// unmatched at the end saves their pickup cost, and a policy learns to stop matching early.
+    #[serde(default)]
+    pub terminal_cost: bool,
 }
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        RewardConfig { phi: 1.0, tau: 1.0, pbrs: true }
+        RewardConfig { phi: 1.0, tau: 1.0, pbrs: true, terminal_cost: false }
     }
 }
 
@@ -138,9 +144,13 @@ impl MatchTimingEnv {
         let mut world = self.world.take().ok_or_else(|| anyhow::anyhow!("step() before reset()"))?;
         let report = world.act(do_match)?;
         let r = &self.reward;
-        let reward = -(r.phi * report.unmatched_after as f64 + report.f_pick_s + r.tau * report.f_detour_s);
+        let mut reward = -(r.phi * report.unmatched_after as f64 + report.f_pick_s + r.tau * report.f_detour_s);
         world.end_tick();
         let done = world.is_done();
+        if done && r.terminal_cost {
+            let leftover = world.hypothetical_batch()?;
+            reward -= leftover.f_pick_s + r.tau * leftover.f_detour_s;
+        }
         let shaped_reward = if done {
             // t = T−1: R − Φ(s_{T−1}) + Φ(s_0).
             reward - self.phi_now + self.phi_start
