@@ -325,7 +325,7 @@ struct ResumeState {
 }
 
 fn rng_state(rng: &Xoshiro256PlusPlus) -> [u64; 4] {
-    // Xoshiro256++ state via its serde form keeps the four words; fall back to reseeding otherwise.
+    // rand's serde form of Xoshiro256++ is `{"s": [u64; 4]}`: the whole generator state.
     let v = serde_json::to_value(rng).expect("rng serialises");
     serde_json::from_value::<[u64; 4]>(v["s"].clone()).expect("xoshiro state")
 }
