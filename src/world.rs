@@ -419,17 +419,13 @@ impl World {
                 })
                 .collect();
             // Stop sequence and distances along it.
-            let order: Vec<(usize, bool)> = match (specs.len(), a.sequence) {
-                (1, _) => vec![(0, true), (0, false)],
-                (_, Some(Sequence::SecondDroppedFirst)) => vec![(0, true), (1, true), (1, false), (0, false)],
-                _ => vec![(0, true), (1, true), (0, false), (1, false)],
-            };
+            let order = crate::matching::stop_order(specs.len(), a.sequence);
             let mut at = driver.node;
             let mut travelled = 0.0;
             let mut stops = VecDeque::with_capacity(order.len());
             let mut board_m = [0.0; 2];
             let mut ride_m = [0.0; 2];
-            for &(k, pickup) in &order {
+            for &(k, pickup) in order {
                 let node = if pickup { specs[k].origin } else { specs[k].destination };
                 travelled += self.net.distance_m(at, node);
                 at = node;

@@ -19,18 +19,11 @@ fn request_and_driver_counts_match_the_calibrated_poisson_rates() {
     let model = DemandModel::new(data, config).unwrap();
     let (weekday, bin) = bin_0830_wed();
     let hours = config.duration_s as f64 / 3600.0;
-    let expected_req: HashMap<u16, f64> = data
-        .demand
-        .iter()
-        .filter(|r| r.weekday == weekday && r.bin == bin)
-        .map(|r| (r.zone, r.requests_per_hour * hours))
-        .collect();
-    let expected_drv: HashMap<u16, f64> = data
-        .supply
-        .iter()
-        .filter(|r| r.weekday == weekday && r.bin == bin)
-        .map(|r| (r.zone, r.idle_drivers_per_hour * hours))
-        .collect();
+    let in_bin = |w: u8, b: u8| w == weekday && b == bin;
+    let expected_req: HashMap<u16, f64> =
+        data.demand.iter().filter(|r| in_bin(r.weekday, r.bin)).map(|r| (r.zone, r.requests_per_hour * hours)).collect();
+    let expected_drv: HashMap<u16, f64> =
+        data.supply.iter().filter(|r| in_bin(r.weekday, r.bin)).map(|r| (r.zone, r.idle_drivers_per_hour * hours)).collect();
     let mut req_by_zone: HashMap<u16, f64> = HashMap::new();
     let mut drv_by_zone: HashMap<u16, f64> = HashMap::new();
     let mut totals = Vec::new();

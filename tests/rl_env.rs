@@ -80,7 +80,7 @@ fn reward_terms_on_a_hand_built_state() {
     // Grid city, 100 m blocks. Two requests and one driver present at t = 0.
     let data = common::grid_city(10, 10.0);
     let speed = 40.0 / 3.6;
-    let mut setup = Setup::new(&data, ScenarioConfig { duration_s: 3, ..Default::default() }, WorldConfig::new(MatchParams::new(Mode::Hailing))).unwrap();
+    let setup = Setup::new(&data, ScenarioConfig { duration_s: 3, ..Default::default() }, WorldConfig::new(MatchParams::new(Mode::Hailing))).unwrap();
     let scenario = Scenario {
         duration_s: 3,
         requests: vec![
@@ -89,8 +89,6 @@ fn reward_terms_on_a_hand_built_state() {
         ],
         drivers: vec![DriverSpec { id: 1, t: 0, node: 0 }],         // (0,0)
     };
-    // The env draws scenarios from the setup; wrap the hand-built one through a 1-scenario world.
-    setup.world.params.mode = Mode::Hailing;
     let setup = Arc::new(setup);
     let reward = RewardConfig { phi: 2.0, tau: 1.0, pbrs: true, terminal_cost: false };
     let mut env = MatchTimingEnv::with_scenario(setup, reward, scenario).unwrap();

@@ -77,17 +77,13 @@ pub struct Dispatch {
     pub sequence: Option<Sequence>,
 }
 
-impl Dispatch {
-    /// Stops in visiting order as (request index, is_pickup).
-    pub fn stops(&self) -> Vec<(usize, bool)> {
-        match (self.riders.as_slice(), self.sequence) {
-            ([a], _) => vec![(a.request, true), (a.request, false)],
-            ([a, b], Some(Sequence::FirstDroppedFirst)) => {
-                vec![(a.request, true), (b.request, true), (a.request, false), (b.request, false)]
-            }
-            ([a, b], _) => vec![(a.request, true), (b.request, true), (b.request, false), (a.request, false)],
-            _ => Vec::new(),
-        }
+/// Visiting order of a vehicle's stops as (rider position in pickup order, is_pickup), for one
+/// rider or a pair in `sequence`. The one definition the world and its users share.
+pub fn stop_order(riders: usize, sequence: Option<Sequence>) -> &'static [(usize, bool)] {
+    match (riders, sequence) {
+        (1, _) => &[(0, true), (0, false)],
+        (_, Some(Sequence::SecondDroppedFirst)) => &[(0, true), (1, true), (1, false), (0, false)],
+        _ => &[(0, true), (1, true), (0, false), (1, false)],
     }
 }
 
