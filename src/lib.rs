@@ -12,6 +12,7 @@
 //! | [`policy`] | timing policies: first-dispatch, fixed interval, rule-based |
 //! | [`metrics`] | per-passenger metrics and mean ± 95 % CI over episodes |
 //! | [`experiment`] | running several policies on the same episodes; grid-search tuning |
+//! | [`msgs`] | ROS 2 message types generated from the interface package `msg/` |
 //! | [`batch`] | the JSON batch format of `ridematch match` |
 //! | [`results`] | `docs/RESULTS.md` and training plots regenerated from runs |
 //! | [`rl`] | the match-timing MDP with PBRS, vectorised environments |
@@ -38,6 +39,7 @@ pub mod demand;
 pub mod experiment;
 pub mod matching;
 pub mod metrics;
+pub mod msgs;
 pub mod policy;
 pub mod report;
 pub mod results;

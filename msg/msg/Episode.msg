@@ -1,0 +1,27 @@
+# The episode a world runs, published once by demand_generator on /ride/episode (transient local,
+# so late joiners still get it). Everything a reader needs to interpret the other topics.
+string run_id
+# "hailing" (one request per vehicle) or "pooling" (up to two).
+string mode
+# The episode seed: with the scenario below it fixes every request and driver of the episode.
+uint64 seed
+# 0 = Monday ... 4 = Friday.
+uint8 weekday
+# Episode start, seconds after midnight.
+uint32 start_s
+# Number of 1-second ticks; sim time runs from 0 to duration_s.
+uint32 duration_s
+float64 demand_scale
+float64 supply_scale
+# "exogenous" (drivers leave after their trip, the paper's model) or "persistent".
+string fleet
+# A request still unmatched this many seconds after its request is cancelled.
+uint32 cancel_after_s
+# An idle driver unmatched this many seconds leaves.
+uint32 driver_patience_s
+# Vehicle speed, m/s.
+float64 speed_mps
+# Pooling: a pair needs a detour-to-distance ratio >= this.
+float64 min_ddr
+# Number of road nodes of the network the world routes on (node ids are 0 .. road_nodes-1).
+uint32 road_nodes

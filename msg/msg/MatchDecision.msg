@@ -1,0 +1,15 @@
+# The timing policy's decision for one tick, with the observation s_t it saw (raw units).
+builtin_interfaces/Time stamp
+uint32 tick
+# true: a batch is matched in this tick (its Assignments follow on /match/assignments).
+bool match
+# The policy spec, e.g. "fixed:30", "rule:96,40", "ppo:data/policies/ppo-hailing.safetensors".
+string policy
+# Seconds since the last match decision (the episode starts as if one was taken at t = -1).
+uint32 since_last_match_s
+# Unmatched requests and idle drivers in the pool.
+uint32 unmatched
+uint32 idle_drivers
+# Mean and longest wait of the unmatched requests, seconds.
+float64 mean_wait_s
+float64 max_wait_s
