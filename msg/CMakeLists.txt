@@ -17,6 +17,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Assignment.msg"
   "msg/Assignments.msg"
   "msg/NodeCounters.msg"
+  "msg/Progress.msg"
   "srv/MatchBatch.srv"
   DEPENDENCIES builtin_interfaces
 )

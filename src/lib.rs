@@ -31,6 +31,7 @@
 //! assert!((out.f_pick_s - 200.0 / (40.0 / 3.6)).abs() < 1e-9);
 //! ```
 
+pub mod bag;
 pub mod batch;
 pub mod bench;
 pub mod city;
@@ -41,7 +42,12 @@ pub mod matching;
 pub mod metrics;
 pub mod msgs;
 pub mod policy;
+pub mod replay;
 pub mod report;
 pub mod results;
+#[cfg(feature = "ros")]
+pub mod ros;
+pub mod topics;
 pub mod rl;
+pub mod wire;
 pub mod world;

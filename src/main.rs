@@ -60,6 +60,116 @@ enum Command {
     /// Train a PPO timing policy (needs the `rl` feature: libtorch).
     #[cfg(feature = "rl")]
     Train(TrainArgs),
+    /// The paper's metrics of a recorded bag, and replays of its demand through other policies.
+    Evaluate(EvaluateArgs),
+    /// Print the table of ROS 2 topics, types and QoS (as in the README).
+    Topics,
+    /// Run one ROS 2 node (needs the `ros` feature).
+    #[cfg(feature = "ros")]
+    #[command(subcommand)]
+    Node(NodeCommand),
+}
+
+#[derive(Args)]
+struct EvaluateArgs {
+    /// Bag directory (or its .mcap file).
+    #[arg(long)]
+    bag: PathBuf,
+    /// Also run the recorded demand and supply through this policy in-process (repeatable).
+    #[arg(long = "replay-policy")]
+    replay_policies: Vec<String>,
+    /// Learned replay policies sample their actions.
+    #[arg(long)]
+    sample: bool,
+    /// Print JSON instead of the table.
+    #[arg(long)]
+    json: bool,
+    #[arg(long, default_value_os_t = data::default_data_dir())]
+    data: PathBuf,
+}
+
+#[cfg(feature = "ros")]
+#[derive(Subcommand)]
+enum NodeCommand {
+    /// The world: publishes requests, driver states, events and /clock; applies assignments.
+    DemandGenerator(DemandGeneratorArgs),
+    /// Runs the timing policy every simulated second and calls the matcher.
+    MatchMaker(MatchMakerArgs),
+    /// Serves the MatchBatch service.
+    Matcher {
+        #[command(flatten)]
+        ros: ridematch::ros::RosArgs,
+        /// Exit after the episode's last tick instead of serving forever.
+        #[arg(long)]
+        once: bool,
+        #[arg(long, default_value_os_t = data::default_data_dir())]
+        data: PathBuf,
+    },
+    /// Records the episode's topics to bags/<run-id>/ (rosbag2 MCAP) and exits at its end.
+    Recorder {
+        #[command(flatten)]
+        ros: ridematch::ros::RosArgs,
+        /// Directory that receives one bag directory per run id.
+        #[arg(long, default_value = "bags")]
+        bags_dir: PathBuf,
+        /// Exact bag directory (overrides --bags-dir/<run-id>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Give up when nothing arrives for this many seconds.
+        #[arg(long, default_value_t = 60.0)]
+        idle_timeout: f64,
+    },
+}
+
+#[cfg(feature = "ros")]
+#[derive(Args)]
+struct DemandGeneratorArgs {
+    #[command(flatten)]
+    ros: ridematch::ros::RosArgs,
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Base seed: the episode is episode --episode of `simulate --seed` (same scenario, same result).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Episode index under the base seed.
+    #[arg(long, default_value_t = 0)]
+    episode: u64,
+    /// Run id (names the bag); default: <mode>-s<seed>-e<episode>-<unix time>.
+    #[arg(long)]
+    run_id: Option<String>,
+    /// Also wait for a recorder (start, and at most a few ticks ahead of it).
+    #[arg(long)]
+    with_recorder: bool,
+    /// Seconds to wait for the other nodes at start.
+    #[arg(long, default_value_t = 30.0)]
+    startup_timeout: f64,
+    /// Seconds to wait for one tick's decision.
+    #[arg(long, default_value_t = 30.0)]
+    decision_timeout: f64,
+    /// Print the outcome (metrics, counters, applied assignments) as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[cfg(feature = "ros")]
+#[derive(Args)]
+struct MatchMakerArgs {
+    #[command(flatten)]
+    ros: ridematch::ros::RosArgs,
+    /// Timing policy: first-dispatch, fixed:<k>, rule, rule:<n>,<k>, ppo, ppo:<checkpoint>.
+    #[arg(long, default_value = "ppo")]
+    policy: String,
+    /// Learned policies sample their actions instead of taking the most likely one.
+    #[arg(long)]
+    sample: bool,
+    /// Give up when nothing arrives for this many seconds.
+    #[arg(long, default_value_t = 60.0)]
+    idle_timeout: f64,
+    /// Seconds to wait for the matcher at start.
+    #[arg(long, default_value_t = 30.0)]
+    startup_timeout: f64,
+    #[arg(long, default_value_os_t = data::default_data_dir())]
+    data: PathBuf,
 }
 
 #[cfg(feature = "rl")]
@@ -283,6 +393,123 @@ fn run(cli: Cli) -> Result<()> {
         }
         #[cfg(feature = "rl")]
         Command::Train(args) => train(args)?,
+        Command::Evaluate(args) => evaluate(args)?,
+        Command::Topics => print!("{}", ridematch::topics::markdown_table()),
+        #[cfg(feature = "ros")]
+        Command::Node(cmd) => node(cmd)?,
+    }
+    Ok(())
+}
+
+fn evaluate(args: EvaluateArgs) -> Result<()> {
+    use ridematch::replay::{replay, Recording};
+    let rec = Recording::from_bag(&args.bag)?;
+    if let Some(why) = &rec.truncated {
+        eprintln!("warning: {} is cut short ({why}); evaluating what it holds", args.bag.display());
+    }
+    if rec.undecodable > 0 {
+        eprintln!("warning: {} messages did not decode (first: {})", rec.undecodable, rec.first_decode_error.as_deref().unwrap_or("?"));
+    }
+    let mode = rec.mode()?;
+    let recorded = rec.metrics()?;
+    let name = format!("{} (recorded)", rec.policy().unwrap_or("unknown policy"));
+    let mut results = vec![experiment::PolicyResult {
+        policy: name,
+        summary: ridematch::metrics::Summary::of(std::slice::from_ref(&recorded)),
+        episodes: vec![recorded.clone()],
+    }];
+    let specs: Vec<PolicySpec> = args
+        .replay_policies
+        .iter()
+        .map(|p| PolicySpec::parse(p, mode, &args.data).map(|s| s.sampling(args.sample)))
+        .collect::<Result<_>>()?;
+    if !specs.is_empty() {
+        results.extend(replay(&rec, &args.data, &specs)?);
+    }
+    let e = rec.episode()?;
+    if args.json {
+        let rows: Vec<_> = results.iter().map(|r| serde_json::json!({ "policy": r.policy, "metrics": r.episodes[0] })).collect();
+        let out = serde_json::json!({
+            "bag": args.bag,
+            "run_id": e.run_id,
+            "mode": e.mode,
+            "seed": e.seed,
+            "complete": rec.complete(),
+            "truncated": rec.truncated,
+            "undecodable": rec.undecodable,
+            "results": rows,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "{} · run {} · ride-{} · seed {} · {} ticks{}",
+            args.bag.display(),
+            e.run_id,
+            e.mode,
+            e.seed,
+            rec.end_tick()?,
+            if rec.complete() { "" } else { " (incomplete)" }
+        );
+        print!("{}", ridematch::report::paper_table(mode, &results));
+    }
+    Ok(())
+}
+
+#[cfg(feature = "ros")]
+fn node(cmd: NodeCommand) -> Result<()> {
+    use ridematch::ros;
+    use std::time::Duration;
+    match cmd {
+        NodeCommand::DemandGenerator(a) => {
+            let setup = a.world.setup()?;
+            let seed = experiment::episode_seed(SeedPurpose::Evaluation, a.seed, a.episode);
+            let run_id = a.run_id.clone().unwrap_or_else(|| {
+                let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+                format!("{}-s{}-e{}-{now}", a.world.mode.as_str(), a.seed, a.episode)
+            });
+            let opts = ros::demand_generator::Options {
+                run_id: run_id.clone(),
+                seed,
+                with_recorder: a.with_recorder,
+                startup_timeout: Duration::from_secs_f64(a.startup_timeout),
+                decision_timeout: Duration::from_secs_f64(a.decision_timeout),
+            };
+            let out = ros::demand_generator::run(&a.ros, &setup, &opts)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "run_id": run_id, "seed": seed, "outcome": out }))?);
+            } else {
+                let m = &out.metrics;
+                println!(
+                    "run {run_id}: {} ticks in {:.2} s wall · served {} · avg total waiting {:.3} s · decisions {} · rejected inputs {}",
+                    m.ticks,
+                    out.wall_s,
+                    m.served,
+                    m.avg_total_waiting_s(),
+                    m.decisions,
+                    out.counters.rejected_total()
+                );
+            }
+        }
+        NodeCommand::MatchMaker(a) => {
+            let opts = ros::match_maker::Options {
+                policy: a.policy.clone(),
+                sample: a.sample,
+                data_dir: a.data.clone(),
+                idle_timeout: Duration::from_secs_f64(a.idle_timeout),
+                startup_timeout: Duration::from_secs_f64(a.startup_timeout),
+            };
+            let out = ros::match_maker::run(&a.ros, &opts)?;
+            eprintln!("[match_maker] {} decisions, {} matches, counters {}", out.decisions, out.matches, serde_json::to_string(&out.counters)?);
+        }
+        NodeCommand::Matcher { ros: r, once, data } => {
+            let net = ridematch::city::RoadNetwork::new(&CityData::load(&data)?)?;
+            let counters = ros::matcher::run(&r, &net, once)?;
+            eprintln!("[matcher] counters {}", serde_json::to_string(&counters)?);
+        }
+        NodeCommand::Recorder { ros: r, bags_dir, out, idle_timeout } => {
+            let o = ros::recorder::run(&r, &bags_dir, out.as_deref(), Duration::from_secs_f64(idle_timeout))?;
+            eprintln!("[recorder] wrote {} ({} messages)", o.bag.display(), o.messages.iter().map(|m| m.1).sum::<u64>());
+        }
     }
     Ok(())
 }

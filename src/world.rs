@@ -72,6 +72,27 @@ pub struct Observation {
 }
 
 impl Observation {
+    /// s_t of a pool at tick `t`: `last_match` = tick of the last match decision (−1 before the
+    /// first), `request_ticks` = request tick of every unmatched request. The one definition the
+    /// world and the `match_maker` node share, so both see bit-identical observations.
+    pub fn of_pool(t: u32, last_match: i64, request_ticks: impl Iterator<Item = u32>, idle_drivers: usize) -> Self {
+        let (mut n, mut sum, mut max) = (0u64, 0u64, 0u32);
+        for rt in request_ticks {
+            let wait = t.saturating_sub(rt);
+            n += 1;
+            sum += wait as u64;
+            max = max.max(wait);
+        }
+        Observation {
+            t,
+            since_last_match_s: (t as i64 - last_match) as u32,
+            unmatched: n as u32,
+            mean_wait_s: if n == 0 { 0.0 } else { sum as f64 / n as f64 },
+            max_wait_s: max as f64,
+            idle_drivers: idle_drivers as u32,
+        }
+    }
+
     pub fn to_array(&self) -> [f64; 6] {
         [
             self.t as f64,
@@ -90,11 +111,16 @@ impl Observation {
 pub enum Event {
     Requested { t: u32, request: u64 },
     DriverIdle { t: u32, driver: u64, node: NodeId },
-    Matched { t: u32, request: u64, driver: u64 },
+    /// `pickup_s` / `detour_s`: the planned drive to this rider's pickup and its detour delay.
+    Matched { t: u32, request: u64, driver: u64, pickup_s: f64, detour_s: f64 },
     PickedUp { t: u32, request: u64, driver: u64 },
     DroppedOff { t: u32, request: u64, driver: u64 },
     Cancelled { t: u32, request: u64 },
+    /// An idle driver left unmatched (patience ran out).
     DriverLeft { t: u32, driver: u64 },
+    /// A driver completed its last stop at `node` (exogenous fleet: and leaves; persistent: becomes
+    /// idle again at the next whole tick).
+    VehicleFree { t: u32, driver: u64, node: NodeId },
 }
 
 /// One driver sent to one or two requests (ids, pickup order), as the matcher returns it.
@@ -310,22 +336,7 @@ impl World {
 
     /// The observation of the current pools (no side effects).
     pub fn observe(&self) -> Observation {
-        let t = self.t;
-        let n = self.waiting.len();
-        let (mut sum, mut max) = (0u64, 0u32);
-        for w in &self.waiting {
-            let wait = t - w.spec.t;
-            sum += wait as u64;
-            max = max.max(wait);
-        }
-        Observation {
-            t,
-            since_last_match_s: (t as i64 - self.last_match) as u32,
-            unmatched: n as u32,
-            mean_wait_s: if n == 0 { 0.0 } else { sum as f64 / n as f64 },
-            max_wait_s: max as f64,
-            idle_drivers: self.idle.len() as u32,
-        }
+        Observation::of_pool(self.t, self.last_match, self.waiting.iter().map(|w| w.spec.t), self.idle.len())
     }
 
     /// The batch the matcher would compute on the current pools (for PBRS), cached until they change.
@@ -442,7 +453,7 @@ impl World {
                 let detour_s = if specs.len() == 2 { (ride_m[k] - direct).max(0.0) / speed } else { 0.0 };
                 report.f_detour_s += detour_s;
                 self.metrics.record_served((t - s.t) as f64, board_m[k] / speed, detour_s);
-                self.emit(Event::Matched { t, request: s.id, driver: a.driver });
+                self.emit(Event::Matched { t, request: s.id, driver: a.driver, pickup_s: board_m[k] / speed, detour_s });
             }
             report.requests_matched += specs.len() as u32;
             self.vehicles.push(Vehicle { driver: a.driver, stops });
@@ -481,6 +492,7 @@ impl World {
         }
         for &(vi, last) in finished.iter().rev() {
             let v = self.vehicles.swap_remove(vi);
+            self.emit(Event::VehicleFree { t: last.time.ceil() as u32, driver: v.driver, node: last.node });
             if self.config.fleet == Fleet::Persistent {
                 // Idle from the first whole tick at or after the drop-off.
                 self.returning.push(IdleDriver { id: v.driver, node: last.node, since: last.time.ceil() as u32 });

@@ -85,9 +85,10 @@ fn single_ride_lifecycle_and_metrics() {
     let expected = [
         Event::DriverIdle { t: 0, driver: 7, node: node(0, 0) },
         Event::Requested { t: 4, request: 1 },
-        Event::Matched { t: 9, request: 1, driver: 7 },
+        Event::Matched { t: 9, request: 1, driver: 7, pickup_s: 200.0 / SPEED, detour_s: 0.0 },
         Event::PickedUp { t: 27, request: 1, driver: 7 },
         Event::DroppedOff { t: 54, request: 1, driver: 7 },
+        Event::VehicleFree { t: 54, driver: 7, node: node(2, 3) },
     ];
     assert_eq!(events, expected);
     let m = w.metrics();

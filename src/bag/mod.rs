@@ -1,0 +1,242 @@
+//! rosbag2-compatible bags (DESIGN §8): a directory with `metadata.yaml` and one `.mcap` file,
+//! profile `ros2`, schemas in `ros2msg` with their dependencies, messages in `cdr`, each topic's
+//! offered QoS as YAML in the channel metadata, zstd-compressed chunks with message indexes and a
+//! summary — what `ros2 bag info/play`, Foxglove, the PyPI `mcap`/`mcap-ros2-support` readers and
+//! `rosbags` expect.
+//!
+//! Crash safety: the writer closes a chunk at least every [`BagWriter::flush_interval`] and at
+//! every [`BagWriter::flush`]; `metadata.yaml` is written when the bag is opened and rewritten when
+//! it is finished. A recorder killed with SIGKILL therefore leaves a file whose complete chunks
+//! [`read_bag`] (and any linear MCAP reader) still reads; the summary is simply missing.
+
+use crate::msgs::RosMessage;
+use crate::topics::Topic;
+use anyhow::{bail, ensure, Context, Result};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Per-channel bookkeeping of the writer.
+struct Channel {
+    id: u16,
+    topic: String,
+    ros_type: String,
+    qos_yaml: String,
+    count: u64,
+    sequence: u32,
+}
+
+/// Writes one bag directory.
+pub struct BagWriter {
+    dir: PathBuf,
+    file_name: String,
+    mcap: Option<mcap::Writer<BufWriter<File>>>,
+    channels: Vec<Channel>,
+    first_ns: Option<u64>,
+    last_ns: u64,
+    last_flush: Instant,
+    /// A chunk is closed (made durable) at least this often.
+    pub flush_interval: Duration,
+}
+
+impl BagWriter {
+    /// Creates `dir` (which must not exist yet, or be empty) with `<name>_0.mcap` in it.
+    pub fn create(dir: &Path) -> Result<Self> {
+        if dir.exists() {
+            let empty = std::fs::read_dir(dir).map(|mut d| d.next().is_none()).unwrap_or(false);
+            ensure!(empty, "{} already exists and is not empty: choose another run id", dir.display());
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "bag".into());
+        let file_name = format!("{name}_0.mcap");
+        let path = dir.join(&file_name);
+        let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+        let mcap = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(format!("ridematch {}", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(1 << 20))
+            .create(BufWriter::new(file))
+            .context("cannot start the MCAP file")?;
+        let w = BagWriter {
+            dir: dir.to_path_buf(),
+            file_name,
+            mcap: Some(mcap),
+            channels: Vec::new(),
+            first_ns: None,
+            last_ns: 0,
+            last_flush: Instant::now(),
+            flush_interval: Duration::from_millis(200),
+        };
+        w.write_metadata()?;
+        Ok(w)
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Adds a channel for `topic` with its schema; returns the channel index for [`Self::write`].
+    pub fn add_topic<T: RosMessage>(&mut self, topic: &Topic) -> Result<usize> {
+        debug_assert_eq!((topic.ros_type)(), T::ros_type());
+        let mcap = self.mcap.as_mut().context("bag already finished")?;
+        let schema = mcap.add_schema(&T::ros_type(), "ros2msg", T::DEFINITION.as_bytes())?;
+        let qos_yaml = topic.qos.rosbag2_yaml();
+        let metadata = BTreeMap::from([("offered_qos_profiles".to_string(), qos_yaml.clone())]);
+        let id = mcap.add_channel(schema, topic.name, "cdr", &metadata)?;
+        self.channels.push(Channel { id, topic: topic.name.into(), ros_type: T::ros_type(), qos_yaml, count: 0, sequence: 0 });
+        Ok(self.channels.len() - 1)
+    }
+
+    /// Writes one serialised message (CDR with encapsulation header) received at `log_time_ns`.
+    pub fn write(&mut self, channel: usize, log_time_ns: u64, publish_time_ns: u64, cdr: &[u8]) -> Result<()> {
+        let c = self.channels.get_mut(channel).context("unknown channel index")?;
+        c.sequence = c.sequence.wrapping_add(1);
+        c.count += 1;
+        let header = mcap::records::MessageHeader { channel_id: c.id, sequence: c.sequence, log_time: log_time_ns, publish_time: publish_time_ns };
+        self.mcap.as_mut().context("bag already finished")?.write_to_known_channel(&header, cdr)?;
+        self.first_ns = Some(self.first_ns.map_or(log_time_ns, |f| f.min(log_time_ns)));
+        self.last_ns = self.last_ns.max(log_time_ns);
+        if self.last_flush.elapsed() >= self.flush_interval {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Closes the current chunk and pushes it to the file: everything written so far survives a kill.
+    pub fn flush(&mut self) -> Result<()> {
+        self.mcap.as_mut().context("bag already finished")?.flush()?;
+        self.last_flush = Instant::now();
+        Ok(())
+    }
+
+    /// Writes the summary and the final `metadata.yaml`.
+    pub fn finish(mut self) -> Result<PathBuf> {
+        let mut mcap = self.mcap.take().context("bag already finished")?;
+        mcap.finish().context("cannot finish the MCAP file")?;
+        drop(mcap);
+        self.write_metadata()?;
+        Ok(self.dir.clone())
+    }
+
+    /// Messages written per topic.
+    pub fn counts(&self) -> Vec<(String, u64)> {
+        self.channels.iter().map(|c| (c.topic.clone(), c.count)).collect()
+    }
+
+    /// rosbag2's `metadata.yaml` (version 5; QoS as an embedded YAML string).
+    fn write_metadata(&self) -> Result<()> {
+        let start = self.first_ns.unwrap_or(0);
+        let duration = self.last_ns.saturating_sub(start);
+        let total: u64 = self.channels.iter().map(|c| c.count).sum();
+        let mut y = String::new();
+        y += "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n";
+        y += &format!("  duration:\n    nanoseconds: {duration}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n");
+        y += &format!("  message_count: {total}\n  topics_with_message_count:\n");
+        for c in &self.channels {
+            y += &format!(
+                "    - topic_metadata:\n        name: {}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles: {}\n      message_count: {}\n",
+                c.topic,
+                c.ros_type,
+                yaml_quoted(&c.qos_yaml),
+                c.count
+            );
+        }
+        y += "  compression_format: \"\"\n  compression_mode: \"\"\n";
+        y += &format!("  relative_file_paths:\n    - {}\n", self.file_name);
+        y += &format!(
+            "  files:\n    - path: {}\n      starting_time:\n        nanoseconds_since_epoch: {start}\n      duration:\n        nanoseconds: {duration}\n      message_count: {total}\n",
+            self.file_name
+        );
+        let tmp = self.dir.join("metadata.yaml.tmp");
+        std::fs::write(&tmp, y)?;
+        std::fs::rename(&tmp, self.dir.join("metadata.yaml"))?;
+        Ok(())
+    }
+}
+
+/// A YAML double-quoted scalar.
+fn yaml_quoted(s: &str) -> String {
+    let mut out = String::from("\"");
+    for ch in s.chars() {
+        match ch {
+            '"' => out += "\\\"",
+            '\\' => out += "\\\\",
+            '\n' => out += "\\n",
+            c => out.push(c),
+        }
+    }
+    out + "\""
+}
+
+/// The 8 bytes that open and close every MCAP file.
+const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// One message read back from a bag.
+#[derive(Debug, Clone)]
+pub struct BagMessage {
+    pub topic: String,
+    pub ros_type: String,
+    pub log_time_ns: u64,
+    /// CDR with encapsulation header.
+    pub data: Vec<u8>,
+}
+
+/// What [`read_bag`] found.
+#[derive(Debug)]
+pub struct BagContents {
+    pub mcap_path: PathBuf,
+    /// In file order (the order the recorder received them).
+    pub messages: Vec<BagMessage>,
+    /// The file ended early (recorder killed): everything up to the last complete chunk was read.
+    pub truncated: Option<String>,
+}
+
+/// Finds the `.mcap` of a bag directory (or takes an `.mcap` path).
+pub fn mcap_file(bag: &Path) -> Result<PathBuf> {
+    if bag.is_file() {
+        return Ok(bag.to_path_buf());
+    }
+    ensure!(bag.is_dir(), "{} is neither a bag directory nor an .mcap file", bag.display());
+    let mut files: Vec<PathBuf> = std::fs::read_dir(bag)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    match files.len() {
+        0 => bail!("{} holds no .mcap file", bag.display()),
+        1 => Ok(files.remove(0)),
+        n => bail!("{} holds {n} .mcap files; pass one of them", bag.display()),
+    }
+}
+
+/// Reads every message of a bag in file order. A damaged or cut-off tail is reported in
+/// [`BagContents::truncated`], not an error, as long as the file starts as an MCAP file.
+pub fn read_bag(bag: &Path) -> Result<BagContents> {
+    let path = mcap_file(bag)?;
+    let buf = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let stream = mcap::MessageStream::new_with_options(&buf, enumset::enum_set!(mcap::read::Options::IgnoreEndMagic))
+        .with_context(|| format!("{} is not an MCAP file", path.display()))?;
+    let mut messages = Vec::new();
+    let mut truncated = None;
+    for m in stream {
+        match m {
+            Ok(m) => messages.push(BagMessage {
+                topic: m.channel.topic.clone(),
+                ros_type: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                log_time_ns: m.log_time,
+                data: m.data.into_owned(),
+            }),
+            Err(e) => {
+                truncated = Some(e.to_string());
+                break;
+            }
+        }
+    }
+    if truncated.is_none() && !buf.ends_with(MCAP_MAGIC) {
+        truncated = Some("the file has no footer (the recorder did not finish)".into());
+    }
+    Ok(BagContents { mcap_path: path, messages, truncated })
+}

@@ -1,0 +1,254 @@
+//! The evaluator: the paper's metrics from a recorded bag alone, and replays of the recorded demand
+//! and supply through other timing policies (`ridematch evaluate`).
+//!
+//! [`Recording::metrics`] recomputes [`EpisodeMetrics`] from the messages with the world's own
+//! counting rules (see [`crate::metrics`]): served passengers and their planned pickup/detour from
+//! `MATCHED` events (summed in event order, so the floating-point totals are bit-identical to the
+//! live world's), cancellations from `CANCELLED`, driver idle spells from `DriverState`
+//! transitions, decisions from `/match/decisions`. Nothing is read from the world's internals.
+//!
+//! [`Recording::scenario`] rebuilds the exogenous streams — every recorded request and every
+//! driver's first `IDLE` (its arrival) — so [`replay`] can run any policy on exactly the recorded
+//! demand; the recorded policy itself reproduces the recorded metrics (a test checks it).
+
+use crate::bag::{read_bag, BagContents};
+use crate::demand::{DriverSpec, RequestSpec, Scenario, ScenarioConfig};
+use crate::experiment::{run_episode, PolicyResult, Setup};
+use crate::matching::{MatchParams, Mode};
+use crate::metrics::{EpisodeMetrics, Summary};
+use crate::msgs::{cdr_decode, ridematch_msgs as rm, rosgraph_msgs, tick_of};
+use crate::policy::PolicySpec;
+use crate::topics;
+use crate::world::{Fleet, WorldConfig};
+use anyhow::{bail, Context, Result};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// The decoded messages of one recorded episode.
+#[derive(Debug, Default)]
+pub struct Recording {
+    pub episode: Option<rm::Episode>,
+    pub requests: Vec<rm::RideRequest>,
+    pub driver_states: Vec<rm::DriverState>,
+    pub events: Vec<rm::RideEvent>,
+    pub ticks: Vec<rm::WorldTick>,
+    pub clock: Vec<rosgraph_msgs::Clock>,
+    pub decisions: Vec<rm::MatchDecision>,
+    pub assignments: Vec<rm::Assignments>,
+    /// Messages on topics this evaluator does not know (ignored).
+    pub other_topics: u64,
+    /// Messages that did not decode as their topic's type, with the first error.
+    pub undecodable: u64,
+    pub first_decode_error: Option<String>,
+    /// Why reading stopped early, when it did.
+    pub truncated: Option<String>,
+}
+
+fn push<T: serde::de::DeserializeOwned>(out: &mut Vec<T>, data: &[u8], rec: &mut (u64, Option<String>)) {
+    match cdr_decode::<T>(data) {
+        Ok(m) => out.push(m),
+        Err(e) => {
+            rec.0 += 1;
+            rec.1.get_or_insert_with(|| e.to_string());
+        }
+    }
+}
+
+impl Recording {
+    pub fn from_bag(bag: &Path) -> Result<Self> {
+        Ok(Self::from_contents(read_bag(bag)?))
+    }
+
+    pub fn from_contents(contents: BagContents) -> Self {
+        let mut r = Recording { truncated: contents.truncated, ..Default::default() };
+        let mut bad = (0u64, None);
+        let mut episodes = Vec::new();
+        for m in &contents.messages {
+            let d = &m.data;
+            match m.topic.as_str() {
+                t if t == topics::EPISODE.name => push(&mut episodes, d, &mut bad),
+                t if t == topics::REQUESTS.name => push(&mut r.requests, d, &mut bad),
+                t if t == topics::DRIVER_STATES.name => push(&mut r.driver_states, d, &mut bad),
+                t if t == topics::EVENTS.name => push(&mut r.events, d, &mut bad),
+                t if t == topics::TICK.name => push(&mut r.ticks, d, &mut bad),
+                t if t == topics::CLOCK.name => push(&mut r.clock, d, &mut bad),
+                t if t == topics::DECISIONS.name => push(&mut r.decisions, d, &mut bad),
+                t if t == topics::ASSIGNMENTS.name => push(&mut r.assignments, d, &mut bad),
+                _ => r.other_topics += 1,
+            }
+        }
+        r.episode = episodes.into_iter().next();
+        (r.undecodable, r.first_decode_error) = bad;
+        r
+    }
+
+    pub fn episode(&self) -> Result<&rm::Episode> {
+        self.episode.as_ref().context("the bag has no /ride/episode message: not a ridematch recording (or it was cut before the start)")
+    }
+
+    pub fn mode(&self) -> Result<Mode> {
+        match self.episode()?.mode.as_str() {
+            "hailing" => Ok(Mode::Hailing),
+            "pooling" => Ok(Mode::Pooling),
+            m => bail!("unknown mode `{m}` in /ride/episode"),
+        }
+    }
+
+    pub fn world_config(&self) -> Result<WorldConfig> {
+        let e = self.episode()?;
+        let fleet = match e.fleet.as_str() {
+            "exogenous" => Fleet::Exogenous,
+            "persistent" => Fleet::Persistent,
+            f => bail!("unknown fleet `{f}` in /ride/episode"),
+        };
+        Ok(WorldConfig {
+            params: MatchParams { mode: self.mode()?, speed_mps: e.speed_mps, min_ddr: e.min_ddr },
+            cancel_after_s: e.cancel_after_s,
+            driver_patience_s: e.driver_patience_s,
+            fleet,
+        })
+    }
+
+    pub fn scenario_config(&self) -> Result<ScenarioConfig> {
+        let e = self.episode()?;
+        let c = ScenarioConfig {
+            weekday: e.weekday,
+            start_s: e.start_s,
+            duration_s: e.duration_s,
+            demand_scale: e.demand_scale,
+            supply_scale: e.supply_scale,
+        };
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The policy that made the recorded decisions (from the decisions themselves).
+    pub fn policy(&self) -> Option<&str> {
+        self.decisions.first().map(|d| d.policy.as_str())
+    }
+
+    /// Whether the world reached the end of the episode in this recording.
+    pub fn complete(&self) -> bool {
+        self.ticks.last().is_some_and(|t| t.done)
+    }
+
+    /// The tick up to which the recording is evaluated: the episode's end, or for a cut-off bag the
+    /// last tick the world announced.
+    pub fn end_tick(&self) -> Result<u32> {
+        match self.ticks.last() {
+            Some(t) => Ok(t.tick),
+            None => bail!("the bag has no /ride/tick message"),
+        }
+    }
+
+    /// The recorded requests and driver arrivals as a scenario, sorted by tick then id.
+    pub fn scenario(&self) -> Result<Scenario> {
+        let mut requests = Vec::with_capacity(self.requests.len());
+        for m in &self.requests {
+            let t = tick_of(&m.stamp).with_context(|| format!("request {} has a fractional stamp", m.id))?;
+            requests.push(RequestSpec { id: m.id, t, origin: m.origin_node, destination: m.destination_node });
+        }
+        let mut seen = std::collections::HashSet::new();
+        let mut drivers = Vec::new();
+        for m in &self.driver_states {
+            if m.status == rm::DriverState::IDLE && seen.insert(m.id) {
+                let t = tick_of(&m.stamp).with_context(|| format!("driver {} has a fractional stamp", m.id))?;
+                drivers.push(DriverSpec { id: m.id, t, node: m.node });
+            }
+        }
+        requests.sort_by_key(|r| (r.t, r.id));
+        drivers.sort_by_key(|d| (d.t, d.id));
+        Ok(Scenario { duration_s: self.episode()?.duration_s, requests, drivers })
+    }
+
+    /// The paper's metrics of the recorded episode, from the messages alone.
+    pub fn metrics(&self) -> Result<EpisodeMetrics> {
+        let cfg = self.world_config()?;
+        let end = self.end_tick()?;
+        let mut m = EpisodeMetrics::new(cfg.params.mode);
+        let mut request_tick: HashMap<u64, u32> = HashMap::new();
+        for r in &self.requests {
+            let t = tick_of(&r.stamp).context("fractional request stamp")?;
+            if t < end || (t == end && !self.complete()) {
+                request_tick.insert(r.id, t);
+            }
+        }
+        m.requests = request_tick.len() as u64;
+        let mut open: HashMap<u64, u32> = request_tick.clone();
+        for e in &self.events {
+            let t = tick_of(&e.stamp).context("fractional event stamp")?;
+            match e.kind {
+                rm::RideEvent::MATCHED => {
+                    let rt = *request_tick.get(&e.request).with_context(|| format!("MATCHED for unknown request {}", e.request))?;
+                    m.record_served((t - rt) as f64, e.pickup_s, e.detour_s);
+                    open.remove(&e.request);
+                }
+                rm::RideEvent::CANCELLED => {
+                    m.cancelled += 1;
+                    m.unserved_wait_s += cfg.cancel_after_s as f64;
+                    open.remove(&e.request);
+                }
+                rm::RideEvent::DROPPED_OFF if t <= end => m.dropped_off += 1,
+                _ => {}
+            }
+        }
+        m.still_waiting = open.len() as u64;
+        m.unserved_wait_s += open.values().map(|&t| (end - t) as f64).sum::<f64>();
+        // Driver idle spells.
+        let mut idle_since: HashMap<u64, u32> = HashMap::new();
+        let mut known = std::collections::HashSet::new();
+        for d in &self.driver_states {
+            let t = tick_of(&d.stamp).context("fractional driver-state stamp")?;
+            match d.status {
+                rm::DriverState::IDLE => {
+                    if known.insert(d.id) {
+                        m.drivers_arrived += 1;
+                    }
+                    m.idle_spells += 1;
+                    idle_since.insert(d.id, t);
+                }
+                rm::DriverState::EN_ROUTE => {
+                    if let Some(s) = idle_since.remove(&d.id) {
+                        m.driver_matches += 1;
+                        m.driver_idle_s += (t - s) as f64;
+                    }
+                }
+                rm::DriverState::OFFLINE => {
+                    if let Some(s) = idle_since.remove(&d.id) {
+                        m.drivers_left += 1;
+                        m.driver_idle_s += (t - s) as f64;
+                    }
+                }
+                _ => {}
+            }
+        }
+        m.driver_idle_s += idle_since.values().map(|&s| (end - s) as f64).sum::<f64>();
+        for d in self.decisions.iter().filter(|d| d.r#match) {
+            m.record_decision(d.tick);
+        }
+        m.ticks = end;
+        Ok(m)
+    }
+}
+
+/// Runs `policies` on the recorded scenario (in-process, with the recorded world rules).
+pub fn replay(rec: &Recording, data_dir: &Path, policies: &[PolicySpec]) -> Result<Vec<PolicyResult>> {
+    let data = crate::data::CityData::load(data_dir)?;
+    let setup = Setup::new(&data, rec.scenario_config()?, rec.world_config()?)?;
+    let e = rec.episode()?;
+    anyhow::ensure!(
+        setup.net.node_count() == e.road_nodes as usize,
+        "the bag was recorded on a road network of {} nodes, {} has {}",
+        e.road_nodes,
+        data_dir.display(),
+        setup.net.node_count()
+    );
+    let scenario = rec.scenario()?;
+    policies
+        .iter()
+        .map(|spec| {
+            let m = run_episode(&setup, scenario.clone(), e.seed, spec.build().as_mut())?;
+            Ok(PolicyResult { policy: format!("{} (replay)", spec.name()), summary: Summary::of(std::slice::from_ref(&m)), episodes: vec![m] })
+        })
+        .collect()
+}

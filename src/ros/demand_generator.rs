@@ -1,0 +1,320 @@
+//! `demand_generator`: the world as a ROS 2 node. Runs one episode in lockstep (see [`super`]),
+//! publishing what happens and applying the assignments it receives.
+
+use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
+use crate::experiment::Setup;
+use crate::metrics::EpisodeMetrics;
+use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs, stamp};
+use crate::topics;
+use crate::wire::{self, Counters, Reject};
+use crate::world::{ApplyError, Assignment, Event, Fleet};
+use anyhow::{bail, Context as _, Result};
+use futures::{FutureExt, StreamExt};
+use ros2_client::ParameterValue;
+use std::collections::{BTreeMap, HashMap};
+use std::time::{Duration, Instant};
+
+pub const NODE: &str = "demand_generator";
+
+/// How the episode is run.
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub run_id: String,
+    /// The episode seed (the scenario is `setup.scenario(seed)`).
+    pub seed: u64,
+    /// Also wait for a recorder: at start, and never more than RECORDER_MAX_LAG_TICKS ahead of it.
+    pub with_recorder: bool,
+    /// How long to wait for the other nodes to appear.
+    pub startup_timeout: Duration,
+    /// How long to wait for one tick's decision before giving up.
+    pub decision_timeout: Duration,
+}
+
+/// What the run produced.
+#[derive(Debug, serde::Serialize)]
+pub struct Outcome {
+    pub metrics: EpisodeMetrics,
+    pub counters: Counters,
+    pub wall_s: f64,
+    /// The tick-by-tick assignments the world applied (for equality tests).
+    pub applied: Vec<(u32, Vec<Assignment>)>,
+}
+
+pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
+    let ctx = ros.context()?;
+    let cfg = setup.world;
+    let sc = setup.demand.config();
+    let mut node = ros.node(
+        &ctx,
+        NODE,
+        &[
+            ("run_id", ParameterValue::String(opts.run_id.clone())),
+            ("mode", ParameterValue::String(cfg.params.mode.as_str().into())),
+            ("seed", ParameterValue::Integer(opts.seed as i64)),
+            ("duration_s", ParameterValue::Integer(sc.duration_s as i64)),
+            ("use_sim_time", ParameterValue::Boolean(false)),
+        ],
+    )?;
+    let pub_episode = publisher::<rm::Episode>(&mut node, &topics::EPISODE)?;
+    let pub_requests = publisher::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
+    let pub_drivers = publisher::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
+    let pub_events = publisher::<rm::RideEvent>(&mut node, &topics::EVENTS)?;
+    let pub_tick = publisher::<rm::WorldTick>(&mut node, &topics::TICK)?;
+    let pub_clock = publisher::<rosgraph_msgs::Clock>(&mut node, &topics::CLOCK)?;
+    let pub_counters = publisher::<rm::NodeCounters>(&mut node, &topics::COUNTERS)?;
+    let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
+    let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
+    let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    spin(&mut node)?;
+
+    // Wait until every reader of the world's streams and every writer it listens to is matched.
+    let readers = 1 + opts.with_recorder as usize;
+    let deadline = Instant::now() + opts.startup_timeout;
+    loop {
+        let subs = [
+            pub_requests.get_subscription_count(&node),
+            pub_drivers.get_subscription_count(&node),
+            pub_events.get_subscription_count(&node),
+            pub_tick.get_subscription_count(&node),
+        ];
+        let ready = subs.iter().all(|&n| n >= readers)
+            && sub_decisions.get_publisher_count(&node) >= 1
+            && sub_assignments.get_publisher_count(&node) >= 1
+            && (!opts.with_recorder || sub_progress.get_publisher_count(&node) >= 1);
+        if ready {
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!(
+                "no match_maker{} appeared within {:?} (readers per stream topic: {subs:?}, decision writers: {})",
+                if opts.with_recorder { " and recorder" } else { "" },
+                opts.startup_timeout,
+                sub_decisions.get_publisher_count(&node)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // A reader matched a moment ago may still miss a volatile sample: let the matches settle.
+    std::thread::sleep(Duration::from_millis(300));
+    let started = Instant::now();
+
+    let scenario = setup.scenario(opts.seed);
+    let requests_by_id: HashMap<u64, crate::demand::RequestSpec> = scenario.requests.iter().map(|r| (r.id, *r)).collect();
+    let net = setup.net.clone();
+    pub_episode
+        .publish(rm::Episode {
+            run_id: opts.run_id.clone(),
+            mode: cfg.params.mode.as_str().into(),
+            seed: opts.seed,
+            weekday: sc.weekday,
+            start_s: sc.start_s,
+            duration_s: sc.duration_s,
+            demand_scale: sc.demand_scale,
+            supply_scale: sc.supply_scale,
+            fleet: match cfg.fleet {
+                Fleet::Exogenous => "exogenous".into(),
+                Fleet::Persistent => "persistent".into(),
+            },
+            cancel_after_s: cfg.cancel_after_s,
+            driver_patience_s: cfg.driver_patience_s,
+            speed_mps: cfg.params.speed_mps,
+            min_ddr: cfg.params.min_ddr,
+            road_nodes: net.node_count() as u32,
+        })
+        .map_err(|e| anyhow::anyhow!("publish /ride/episode: {e:?}"))?;
+
+    let mut world = setup.world(scenario);
+    world.record_events(true);
+    let mut counters = Counters::default();
+    let mut totals = (0u64, 0u64, 0u64);
+    let mut driver_node: HashMap<u64, u32> = HashMap::new();
+    let mut driver_status: HashMap<u64, u8> = HashMap::new();
+    let mut applied = Vec::new();
+
+    // Publishes everything the world did since the last call.
+    let mut publish_events = |world: &mut crate::world::World, totals: &mut (u64, u64, u64)| -> Result<()> {
+        for e in world.drain_events() {
+            let mut state = |t: u32, id: u64, status: u8, node: u32| -> Result<()> {
+                if driver_status.insert(id, status) != Some(status) {
+                    pub_drivers.publish(wire::driver_msg(&net, t, id, status, node)).map_err(|e| anyhow::anyhow!("publish driver state: {e:?}"))?;
+                    totals.1 += 1;
+                }
+                Ok(())
+            };
+            match e {
+                Event::Requested { request, .. } => {
+                    let spec = requests_by_id.get(&request).context("world event for an unknown request")?;
+                    pub_requests.publish(wire::request_msg(&net, spec)).map_err(|e| anyhow::anyhow!("publish request: {e:?}"))?;
+                    totals.0 += 1;
+                }
+                Event::DriverIdle { t, driver, node } => {
+                    driver_node.insert(driver, node);
+                    state(t, driver, rm::DriverState::IDLE, node)?;
+                }
+                Event::DriverLeft { t, driver } => state(t, driver, rm::DriverState::OFFLINE, driver_node[&driver])?,
+                Event::VehicleFree { t, driver, node } => {
+                    driver_node.insert(driver, node);
+                    if cfg.fleet == Fleet::Exogenous {
+                        state(t, driver, rm::DriverState::OFFLINE, node)?;
+                    }
+                }
+                Event::Matched { t, driver, .. } => state(t, driver, rm::DriverState::EN_ROUTE, driver_node[&driver])?,
+                Event::PickedUp { t, request, driver } => {
+                    let origin = requests_by_id[&request].origin;
+                    driver_node.insert(driver, origin);
+                    state(t, driver, rm::DriverState::ON_TRIP, origin)?;
+                }
+                Event::DroppedOff { .. } | Event::Cancelled { .. } => {}
+            }
+            if let Some(m) = wire::event_msg(&e) {
+                pub_events.publish(m).map_err(|e| anyhow::anyhow!("publish event: {e:?}"))?;
+                totals.2 += 1;
+            }
+        }
+        Ok(())
+    };
+
+    let mut decisions = samples(&sub_decisions).fuse();
+    let mut assignment_msgs = samples(&sub_assignments).fuse();
+    let mut progress = samples(&sub_progress).fuse();
+    let mut recorder_tick: Option<u32> = None;
+    let mut match_maker_done = false;
+    let duration = sc.duration_s;
+    smol::block_on(async {
+        let mut pending_decisions: BTreeMap<u32, rm::MatchDecision> = BTreeMap::new();
+        let mut pending_batches: BTreeMap<u32, rm::Assignments> = BTreeMap::new();
+        for t in 0..=duration {
+            // Never run too far ahead of the recorder.
+            while opts.with_recorder && t > topics::RECORDER_MAX_LAG_TICKS && recorder_tick.is_none_or(|r| r + topics::RECORDER_MAX_LAG_TICKS < t) {
+                futures::select! {
+                    p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters),
+                    _ = after(opts.decision_timeout).fuse() => bail!("the recorder stopped at tick {recorder_tick:?} (world at {t})"),
+                }
+            }
+            let done = t == duration;
+            if !done {
+                world.begin_tick();
+            }
+            publish_events(&mut world, &mut totals)?;
+            pub_tick
+                .publish(rm::WorldTick { stamp: stamp(t), tick: t, requests_total: totals.0, driver_states_total: totals.1, events_total: totals.2, done })
+                .map_err(|e| anyhow::anyhow!("publish tick: {e:?}"))?;
+            pub_clock.publish(rosgraph_msgs::Clock { clock: stamp(t) }).map_err(|e| anyhow::anyhow!("publish clock: {e:?}"))?;
+            if done {
+                break;
+            }
+            // Wait for this tick's decision (and its batch when it matches).
+            let decision = loop {
+                if let Some(d) = pending_decisions.remove(&t) {
+                    if !d.r#match || pending_batches.contains_key(&t) {
+                        break d;
+                    }
+                    pending_decisions.insert(t, d);
+                }
+                futures::select! {
+                    d = decisions.next() => match d {
+                        Some(Ok(d)) => accept_for_tick(d.tick, t, &mut counters, "decision", || {
+                            if pending_decisions.contains_key(&d.tick) {
+                                Err(Reject::DuplicateId { what: "decision for tick", id: d.tick as u64 })
+                            } else {
+                                pending_decisions.insert(d.tick, d.clone());
+                                Ok(())
+                            }
+                        }),
+                        Some(Err(r)) => reject(&mut counters, NODE, "decision", r),
+                        None => bail!("decision stream closed"),
+                    },
+                    a = assignment_msgs.next() => match a {
+                        Some(Ok(a)) => accept_for_tick(a.tick, t, &mut counters, "assignments", || {
+                            if pending_batches.contains_key(&a.tick) {
+                                Err(Reject::DuplicateId { what: "assignments for tick", id: a.tick as u64 })
+                            } else {
+                                pending_batches.insert(a.tick, a.clone());
+                                Ok(())
+                            }
+                        }),
+                        Some(Err(r)) => reject(&mut counters, NODE, "assignments", r),
+                        None => bail!("assignment stream closed"),
+                    },
+                    p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters),
+                    _ = after(opts.decision_timeout).fuse() => bail!("no decision for tick {t} within {:?}: is match_maker running?", opts.decision_timeout),
+                }
+            };
+            counters.handled("decisions");
+            if decision.r#match {
+                let batch = pending_batches.remove(&t).expect("waited for it");
+                let mut list = Vec::with_capacity(batch.assignments.len());
+                for a in &batch.assignments {
+                    match wire::parse_assignment(cfg.params.mode, a) {
+                        Ok(a) => list.push(a),
+                        Err(r) => reject(&mut counters, NODE, "assignment", r),
+                    }
+                }
+                // Apply what is valid: drop each assignment the world refuses, with its reason.
+                loop {
+                    match world.apply_assignments(&list) {
+                        Ok(_) => break,
+                        Err(e) => {
+                            let (bad, r) = match &e {
+                                ApplyError::DriverNotIdle(d) => (list.iter().position(|a| a.driver == *d), Reject::DriverNotIdle(*d)),
+                                ApplyError::RequestNotWaiting(q) => (list.iter().position(|a| a.requests.contains(q)), Reject::UnknownId { what: "waiting request", id: *q }),
+                                ApplyError::Duplicate(q) => (list.iter().rposition(|a| a.requests.contains(q)), Reject::DuplicateId { what: "request", id: *q }),
+                                ApplyError::BadSize(d, _) => (list.iter().position(|a| a.driver == *d), Reject::BadField(e.to_string())),
+                                ApplyError::Matching(_) => (None, Reject::BadField(e.to_string())),
+                            };
+                            reject(&mut counters, NODE, "assignment", r);
+                            match bad {
+                                Some(i) => {
+                                    list.remove(i);
+                                }
+                                None => bail!("cannot apply assignments: {e}"),
+                            }
+                        }
+                    }
+                }
+                counters.handled("assignments");
+                applied.push((t, list));
+            }
+            world.end_tick();
+            if t % 50 == 0 || counters.rejected_total() > 0 && t % 10 == 0 {
+                let _ = pub_counters.publish(counters.to_msg(&node.fully_qualified_name(), t));
+            }
+        }
+        // Stay until the consumers confirm they hold everything (our writers must outlive the
+        // retransmissions of the last samples).
+        let deadline = Instant::now() + opts.decision_timeout;
+        while !match_maker_done || (opts.with_recorder && recorder_tick.is_none_or(|r| r < duration)) {
+            futures::select! {
+                p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters),
+                _ = after(Duration::from_millis(100)).fuse() => {
+                    if Instant::now() > deadline {
+                        eprintln!("[{NODE}] consumers did not confirm the end (match_maker: {match_maker_done}, recorder at {recorder_tick:?})");
+                        break;
+                    }
+                }
+            }
+        }
+        Ok::<(), anyhow::Error>(())
+    })?;
+    let _ = pub_counters.publish(counters.to_msg(&node.fully_qualified_name(), duration));
+    std::thread::sleep(Duration::from_millis(50));
+    Ok(Outcome { metrics: world.metrics(), counters, wall_s: started.elapsed().as_secs_f64(), applied })
+}
+
+/// Keeps a message stamped for the tick being decided; refuses older ones (time going backwards).
+fn accept_for_tick(got: u32, now: u32, counters: &mut Counters, what: &str, keep: impl FnOnce() -> Result<(), Reject>) {
+    let r = if got < now { Err(Reject::TimeBackwards { got, now }) } else { keep() };
+    if let Err(r) = r {
+        reject(counters, NODE, what, r);
+    }
+}
+
+fn handle_progress(p: Option<Result<rm::Progress, Reject>>, recorder: &mut Option<u32>, match_maker_done: &mut bool, counters: &mut Counters) {
+    match p {
+        Some(Ok(p)) if p.node.ends_with(super::recorder::NODE) => *recorder = Some(recorder.map_or(p.tick, |r| r.max(p.tick))),
+        Some(Ok(p)) if p.node.ends_with(super::match_maker::NODE) => *match_maker_done = true,
+        Some(Ok(_)) => {}
+        Some(Err(r)) => reject(counters, NODE, "progress", r),
+        None => {}
+    }
+}

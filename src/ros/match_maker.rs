@@ -1,0 +1,268 @@
+//! `match_maker`: keeps the pool of unmatched requests and idle drivers from the topics, runs the
+//! timing policy once per simulated second, calls the matcher's `MatchBatch` when it matches, and
+//! publishes every decision (with its observation) and batch.
+
+use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
+use crate::data::CityData;
+use crate::demand::RequestSpec;
+use crate::matching::Mode;
+use crate::msgs::{ridematch_msgs as rm, stamp};
+use crate::policy::{PolicySpec, TimingPolicy};
+use crate::topics;
+use crate::wire::{self, Counters, Reject};
+use crate::world::Observation;
+use anyhow::{bail, Context as _, Result};
+use futures::{FutureExt, StreamExt};
+use ros2_client::{ParameterValue, ServiceTypeName};
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::time::Duration;
+
+pub const NODE: &str = "match_maker";
+
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Timing policy spec (see [`crate::policy`]); parsed once the episode's mode is known.
+    pub policy: String,
+    pub sample: bool,
+    pub data_dir: PathBuf,
+    /// Give up when nothing arrives for this long.
+    pub idle_timeout: Duration,
+    /// How long to wait for the matcher service at start.
+    pub startup_timeout: Duration,
+}
+
+/// The match-maker's view of the world, rebuilt from messages only.
+#[derive(Default)]
+struct Pool {
+    /// Unmatched requests by id, with the message they came in.
+    waiting: BTreeMap<u64, (RequestSpec, rm::RideRequest)>,
+    /// Idle drivers by id.
+    idle: BTreeMap<u64, rm::DriverState>,
+    /// Every id seen, to refuse duplicates.
+    seen_requests: std::collections::HashSet<u64>,
+    received: (u64, u64, u64),
+}
+
+#[derive(Debug, serde::Serialize)]
+pub struct Outcome {
+    pub counters: Counters,
+    pub decisions: u64,
+    pub matches: u64,
+}
+
+pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
+    let data = CityData::load(&opts.data_dir)?;
+    let ctx = ros.context()?;
+    let mut node = ros.node(
+        &ctx,
+        NODE,
+        &[("policy", ParameterValue::String(opts.policy.clone())), ("sample", ParameterValue::Boolean(opts.sample))],
+    )?;
+    let service_qos = super::qos(topics::Qos { reliable: true, transient_local: false, depth: topics::SERVICE_DEPTH });
+    let client = node
+        .create_client::<rm::MatchBatchRequest, rm::MatchBatchResponse>(
+            ros.service_mapping.to_ros(),
+            &ros2_client::Name::parse(topics::MATCH_BATCH_SERVICE)?,
+            &ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
+            service_qos.clone(),
+            service_qos,
+        )
+        .context("cannot create the MatchBatch client")?;
+    spin(&mut node)?;
+    // Only join the episode's topics once the matcher is there: the world starts when it sees us.
+    smol::block_on(async {
+        futures::select! {
+            _ = client.wait_for_service(&node).fuse() => Ok(()),
+            _ = after(opts.startup_timeout).fuse() => Err(anyhow::anyhow!("no matcher serving {} within {:?}", topics::MATCH_BATCH_SERVICE, opts.startup_timeout)),
+        }
+    })?;
+    let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
+    let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
+    let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
+    let sub_events = subscription::<rm::RideEvent>(&mut node, &topics::EVENTS)?;
+    let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
+    let pub_decisions = publisher::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
+    let pub_assignments = publisher::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
+    let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    let pub_counters = publisher::<rm::NodeCounters>(&mut node, &topics::COUNTERS)?;
+    let me = node.fully_qualified_name();
+
+    let mut counters = Counters::default();
+    let mut pool = Pool::default();
+    let mut episode: Option<(rm::Episode, Mode, Box<dyn TimingPolicy>)> = None;
+    let mut ticks: VecDeque<rm::WorldTick> = VecDeque::new();
+    let mut last_match: i64 = -1;
+    let mut next_tick: u32 = 0;
+    let (mut decisions, mut matches) = (0u64, 0u64);
+
+    let mut s_episode = samples(&sub_episode).fuse();
+    let mut s_requests = samples(&sub_requests).fuse();
+    let mut s_drivers = samples(&sub_drivers).fuse();
+    let mut s_events = samples(&sub_events).fuse();
+    let mut s_tick = samples(&sub_tick).fuse();
+    smol::block_on(async {
+        loop {
+            futures::select! {
+                m = s_episode.next() => match m {
+                    Some(Ok(e)) => {
+                        let mode = match e.mode.as_str() {
+                            "hailing" => Mode::Hailing,
+                            "pooling" => Mode::Pooling,
+                            other => { reject(&mut counters, NODE, "episode", Reject::BadField(format!("unknown mode `{other}`"))); continue; }
+                        };
+                        if e.road_nodes as usize != data.nodes.len() {
+                            bail!("the world routes on {} road nodes, {} has {}", e.road_nodes, opts.data_dir.display(), data.nodes.len());
+                        }
+                        let spec = PolicySpec::parse(&opts.policy, mode, &opts.data_dir)?.sampling(opts.sample);
+                        let mut policy = spec.build();
+                        policy.reset(e.seed);
+                        eprintln!("[{NODE}] episode {} ({}, seed {}) with policy {}", e.run_id, e.mode, e.seed, policy.name());
+                        episode = Some((e, mode, policy));
+                    }
+                    Some(Err(r)) => reject(&mut counters, NODE, "episode", r),
+                    None => bail!("episode stream closed"),
+                },
+                m = s_requests.next() => {
+                    pool.received.0 += 1;
+                    match m.map(|m| m.and_then(|r| wire::parse_request(&data, &r).map(|s| (s, r)))) {
+                        Some(Ok((spec, msg))) => {
+                            if decisions > 0 && spec.t < next_tick {
+                                reject(&mut counters, NODE, "request", Reject::TimeBackwards { got: spec.t, now: next_tick });
+                            } else if !pool.seen_requests.insert(spec.id) {
+                                reject(&mut counters, NODE, "request", Reject::DuplicateId { what: "request", id: spec.id });
+                            } else {
+                                pool.waiting.insert(spec.id, (spec, msg));
+                                counters.handled("requests");
+                            }
+                        }
+                        Some(Err(r)) => reject(&mut counters, NODE, "request", r),
+                        None => bail!("request stream closed"),
+                    }
+                },
+                m = s_drivers.next() => {
+                    pool.received.1 += 1;
+                    match m.map(|m| m.and_then(|d| wire::parse_driver(&data, &d).map(|p| (p, d)))) {
+                        Some(Ok(((_, id, status, _), msg))) => {
+                            if status == rm::DriverState::IDLE {
+                                if pool.idle.insert(id, msg).is_some() {
+                                    reject(&mut counters, NODE, "driver state", Reject::DuplicateId { what: "idle driver", id });
+                                } else {
+                                    counters.handled("driver_states");
+                                }
+                            } else {
+                                pool.idle.remove(&id);
+                                counters.handled("driver_states");
+                            }
+                        }
+                        Some(Err(r)) => reject(&mut counters, NODE, "driver state", r),
+                        None => bail!("driver-state stream closed"),
+                    }
+                },
+                m = s_events.next() => {
+                    pool.received.2 += 1;
+                    match m {
+                        Some(Ok(e)) => {
+                            if e.kind == rm::RideEvent::MATCHED || e.kind == rm::RideEvent::CANCELLED {
+                                pool.waiting.remove(&e.request);
+                            }
+                            counters.handled("events");
+                        }
+                        Some(Err(r)) => reject(&mut counters, NODE, "event", r),
+                        None => bail!("event stream closed"),
+                    }
+                },
+                m = s_tick.next() => match m {
+                    Some(Ok(t)) => {
+                        if t.tick < next_tick || ticks.back().is_some_and(|b| t.tick <= b.tick) {
+                            reject(&mut counters, NODE, "tick", Reject::TimeBackwards { got: t.tick, now: next_tick });
+                        } else {
+                            ticks.push_back(t);
+                        }
+                    }
+                    Some(Err(r)) => reject(&mut counters, NODE, "tick", r),
+                    None => bail!("tick stream closed"),
+                },
+                _ = after(opts.idle_timeout).fuse() => bail!("nothing arrived for {:?} (waiting for tick {next_tick})", opts.idle_timeout),
+            }
+            // Decide every tick whose messages are all here.
+            while let Some(tick) = ticks.front() {
+                let complete = pool.received.0 >= tick.requests_total
+                    && pool.received.1 >= tick.driver_states_total
+                    && pool.received.2 >= tick.events_total
+                    && episode.is_some();
+                if !complete {
+                    break;
+                }
+                let tick = ticks.pop_front().expect("checked");
+                if tick.done {
+                    let _ = pub_counters.publish(counters.to_msg(&me, tick.tick));
+                    pub_progress.publish(rm::Progress { stamp: stamp(tick.tick), node: me.clone(), tick: tick.tick })
+                        .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+                    // Let the last samples be acknowledged before the writers go away.
+                    smol::Timer::after(Duration::from_millis(300)).await;
+                    return Ok(());
+                }
+                let t = tick.tick;
+                let (ep, mode, policy) = episode.as_mut().expect("checked");
+                let obs = Observation::of_pool(t, last_match, pool.waiting.values().map(|(s, _)| s.t), pool.idle.len());
+                let do_match = policy.decide(&obs);
+                decisions += 1;
+                if do_match {
+                    matches += 1;
+                    let request = rm::MatchBatchRequest {
+                        mode: mode.as_str().into(),
+                        speed_mps: ep.speed_mps,
+                        min_ddr: ep.min_ddr,
+                        requests: pool.waiting.values().map(|(_, m)| m.clone()).collect(),
+                        drivers: pool.idle.values().cloned().collect(),
+                    };
+                    let response = match client.async_call_service(request).await {
+                        Ok(r) if r.ok => r,
+                        Ok(r) => {
+                            eprintln!("[{NODE}] matcher refused the batch of tick {t}: {}", r.error);
+                            counters.handled("matcher_errors");
+                            rm::MatchBatchResponse::default()
+                        }
+                        Err(e) => bail!("MatchBatch call for tick {t} failed: {e:?}"),
+                    };
+                    for a in &response.assignments {
+                        pool.idle.remove(&a.driver);
+                        for r in &a.requests {
+                            pool.waiting.remove(r);
+                        }
+                    }
+                    pub_assignments
+                        .publish(rm::Assignments {
+                            stamp: stamp(t),
+                            tick: t,
+                            assignments: response.assignments,
+                            f_pick_s: response.f_pick_s,
+                            f_detour_s: response.f_detour_s,
+                            solve_time_s: response.solve_time_s,
+                        })
+                        .map_err(|e| anyhow::anyhow!("publish assignments: {e:?}"))?;
+                    last_match = t as i64;
+                }
+                pub_decisions
+                    .publish(rm::MatchDecision {
+                        stamp: stamp(t),
+                        tick: t,
+                        r#match: do_match,
+                        policy: policy.name(),
+                        since_last_match_s: obs.since_last_match_s,
+                        unmatched: obs.unmatched,
+                        idle_drivers: obs.idle_drivers,
+                        mean_wait_s: obs.mean_wait_s,
+                        max_wait_s: obs.max_wait_s,
+                    })
+                    .map_err(|e| anyhow::anyhow!("publish decision: {e:?}"))?;
+                next_tick = t + 1;
+                if t % 50 == 0 {
+                    let _ = pub_counters.publish(counters.to_msg(&me, t));
+                }
+            }
+        }
+    })?;
+    Ok(Outcome { counters, decisions, matches })
+}

@@ -1,0 +1,134 @@
+//! `matcher`: the `MatchBatch` service — one exact batched matching ([`crate::matching::solve_batch`])
+//! over the pool it is given, on the road network's shortest distances.
+
+use super::{reject, samples, spin, subscription, RosArgs};
+use crate::city::RoadNetwork;
+use crate::matching::{solve_batch, MatchParams, Mode};
+use crate::msgs::ridematch_msgs as rm;
+use crate::topics;
+use crate::wire::{self, Counters, Reject};
+use anyhow::{Context as _, Result};
+use futures::{FutureExt, StreamExt};
+use ros2_client::{ParameterValue, ServiceTypeName};
+use std::collections::HashSet;
+use std::time::Instant;
+
+pub const NODE: &str = "matcher";
+
+/// Solves one service request; a malformed pool is refused with the reason (never a panic).
+pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::MatchBatchResponse, Reject> {
+    let started = Instant::now();
+    let mode = match req.mode.as_str() {
+        "hailing" => Mode::Hailing,
+        "pooling" => Mode::Pooling,
+        m => return Err(Reject::BadField(format!("mode `{m}` is neither hailing nor pooling"))),
+    };
+    if !(req.speed_mps.is_finite() && req.speed_mps > 0.0) {
+        return Err(Reject::BadField(format!("speed_mps {} must be finite and positive", req.speed_mps)));
+    }
+    if !(0.0..=1.0).contains(&req.min_ddr) {
+        return Err(Reject::BadField(format!("min_ddr {} must be within [0, 1]", req.min_ddr)));
+    }
+    let mut requests = Vec::with_capacity(req.requests.len());
+    let mut ids = HashSet::new();
+    for r in &req.requests {
+        let spec = wire::parse_request(net, r)?;
+        if !ids.insert(spec.id) {
+            return Err(Reject::DuplicateId { what: "request", id: spec.id });
+        }
+        requests.push(spec);
+    }
+    let mut drivers = Vec::with_capacity(req.drivers.len());
+    let mut dids = HashSet::new();
+    for d in &req.drivers {
+        let (_, id, status, node) = wire::parse_driver(net, d)?;
+        if status != rm::DriverState::IDLE {
+            return Err(Reject::DriverNotIdle(id));
+        }
+        if !dids.insert(id) {
+            return Err(Reject::DuplicateId { what: "driver", id });
+        }
+        drivers.push((id, node));
+    }
+    // The canonical batch order (the world's `pool_snapshot`): by id.
+    requests.sort_by_key(|r| r.id);
+    drivers.sort_by_key(|d| d.0);
+    let params = MatchParams { mode, speed_mps: req.speed_mps, min_ddr: req.min_ddr };
+    let trips: Vec<_> = requests.iter().map(|r| (r.origin, r.destination)).collect();
+    let positions: Vec<_> = drivers.iter().map(|d| d.1).collect();
+    let out = solve_batch(&params, &trips, &positions, |&a, &b| net.distance_m(a, b)).map_err(|e| Reject::BadField(e.to_string()))?;
+    let assignments = out
+        .dispatches
+        .iter()
+        .map(|d| rm::Assignment {
+            driver: drivers[d.driver].0,
+            requests: d.riders.iter().map(|r| requests[r.request].id).collect(),
+            sequence: wire::sequence_code(d.sequence),
+            pickup_s: d.riders.first().map_or(0.0, |r| r.to_pickup_m / params.speed_mps),
+            detour_s: d.riders.iter().map(|r| r.detour_m / params.speed_mps).sum(),
+        })
+        .collect();
+    Ok(rm::MatchBatchResponse {
+        ok: true,
+        error: String::new(),
+        assignments,
+        f_pick_s: out.f_pick_s,
+        f_detour_s: out.f_detour_s,
+        solve_time_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Serves `MatchBatch` until an episode's final tick is seen (`once`) or forever.
+pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
+    let ctx = ros.context()?;
+    let mut node = ros.node(&ctx, NODE, &[("exit_after_episode", ParameterValue::Boolean(once))])?;
+    let service_qos = super::qos(topics::Qos { reliable: true, transient_local: false, depth: topics::SERVICE_DEPTH });
+    let server = node
+        .create_server::<rm::MatchBatchRequest, rm::MatchBatchResponse>(
+            ros.service_mapping.to_ros(),
+            &ros2_client::Name::parse(topics::MATCH_BATCH_SERVICE)?,
+            &ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
+            service_qos.clone(),
+            service_qos,
+        )
+        .context("cannot create the MatchBatch server")?;
+    let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
+    spin(&mut node)?;
+    let mut counters = Counters::default();
+    let mut requests = server.receive_request_stream().fuse();
+    let mut ticks = samples(&sub_tick).fuse();
+    smol::block_on(async {
+        loop {
+            futures::select! {
+                r = requests.next() => match r {
+                    Some(Ok((id, req))) => {
+                        let resp = match solve(net, &req) {
+                            Ok(resp) => {
+                                counters.handled("batches");
+                                resp
+                            }
+                            Err(r) => {
+                                let error = r.to_string();
+                                reject(&mut counters, NODE, "batch", r);
+                                rm::MatchBatchResponse { ok: false, error, ..Default::default() }
+                            }
+                        };
+                        if let Err(e) = server.async_send_response(id, resp).await {
+                            eprintln!("[{NODE}] cannot send a response: {e:?}");
+                        }
+                    }
+                    Some(Err(e)) => reject(&mut counters, NODE, "batch", Reject::Undecodable(e.to_string())),
+                    None => anyhow::bail!("service request stream closed"),
+                },
+                t = ticks.next().fuse() => {
+                    if let Some(Ok(t)) = t {
+                        if once && t.done {
+                            return Ok(());
+                        }
+                    }
+                }
+            }
+        }
+    })?;
+    Ok(counters)
+}

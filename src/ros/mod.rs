@@ -1,0 +1,165 @@
+//! The ROS 2 nodes (feature `ros`), thin layers over the offline core, on `ros2-client`/`rustdds`
+//! (no ROS installation needed):
+//!
+//! | node | module | job |
+//! |---|---|---|
+//! | `demand_generator` | [`demand_generator`] | the world: publishes requests, driver states, events, ticks and `/clock`; applies assignments |
+//! | `match_maker` | [`match_maker`] | keeps the pool from the topics, runs the timing policy every tick, calls the matcher |
+//! | `matcher` | [`matcher`] | the `MatchBatch` service |
+//! | `recorder` | [`recorder`] | writes every topic of [`crate::topics::RECORDED`] to a rosbag2-compatible MCAP bag |
+//!
+//! ## Lockstep protocol (DESIGN §7)
+//! For tick t the world publishes the tick's requests, driver-state changes and events, then a
+//! `WorldTick` with running totals per topic, then `/clock` = t. The match-maker decides for t
+//! only when it holds as many messages as the totals say (DDS orders samples per writer, not
+//! across topics), calls the matcher when it matches, publishes the `Assignments` and then the
+//! `MatchDecision` for t. The world applies them and only then runs tick t+1; it also never runs
+//! more than [`crate::topics::RECORDER_MAX_LAG_TICKS`] ahead of the recorder's `Progress`. Every
+//! topic is reliable with a KeepLast depth of a whole episode on both sides. So nothing is lost
+//! and a run is exactly the in-process `ridematch simulate` episode of the same seed.
+//!
+//! ## Network safety
+//! Participants bind to loopback only unless `--all-interfaces` is given; the domain id comes from
+//! `--domain-id`, else `ROS_DOMAIN_ID`, else 0.
+
+pub mod demand_generator;
+pub mod match_maker;
+pub mod matcher;
+pub mod recorder;
+
+use crate::msgs::RosMessage;
+use crate::topics::{Qos, Topic};
+use crate::wire::{Counters, Reject};
+use anyhow::{Context as _, Result};
+use futures::StreamExt;
+use ros2_client::{
+    qos::{Durability, History, Reliability, WhenFull},
+    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, QosProfile, ServiceMapping,
+};
+use std::net::{IpAddr, Ipv4Addr};
+use std::time::Duration;
+
+/// Options every node takes.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RosArgs {
+    /// DDS domain id (default: ROS_DOMAIN_ID, else 0).
+    #[arg(long)]
+    pub domain_id: Option<u16>,
+    /// Node namespace (ROS style, e.g. /fleet_a); topics stay absolute.
+    #[arg(long, default_value = "/")]
+    pub namespace: String,
+    /// Service mapping of MatchBatch: `enhanced` talks to rmw_fastrtps peers, `cyclone` to
+    /// rmw_cyclonedds peers (both sides must agree).
+    #[arg(long, value_enum, default_value_t = Mapping::Enhanced)]
+    pub service_mapping: Mapping,
+    /// Discover and talk on every network interface instead of loopback only.
+    #[arg(long)]
+    pub all_interfaces: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Mapping {
+    Enhanced,
+    Cyclone,
+}
+
+impl Mapping {
+    pub fn to_ros(self) -> ServiceMapping {
+        match self {
+            Mapping::Enhanced => ServiceMapping::Enhanced,
+            Mapping::Cyclone => ServiceMapping::Cyclone,
+        }
+    }
+}
+
+impl RosArgs {
+    pub fn domain(&self) -> Result<u16> {
+        if let Some(d) = self.domain_id {
+            return Ok(d);
+        }
+        match std::env::var("ROS_DOMAIN_ID") {
+            Ok(s) if !s.trim().is_empty() => s.trim().parse().with_context(|| format!("ROS_DOMAIN_ID=`{s}` is not a domain id")),
+            _ => Ok(0),
+        }
+    }
+
+    /// A DDS participant (loopback-only unless `--all-interfaces`) and its ROS context.
+    pub fn context(&self) -> Result<Context> {
+        let mut builder = rustdds::DomainParticipantBuilder::new(self.domain()?);
+        if !self.all_interfaces {
+            builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
+        }
+        let dp = builder.build().context("cannot create the DDS participant")?;
+        Context::from_domain_participant(dp).context("cannot create the ROS 2 context")
+    }
+
+    /// A node named `name` in the namespace, with read-only parameters describing its settings
+    /// (visible to `ros2 param list/get`).
+    pub fn node(&self, ctx: &Context, name: &str, params: &[(&str, ParameterValue)]) -> Result<Node> {
+        let mut opts = NodeOptions::new().enable_rosout(true).start_parameter_services(true);
+        for (k, v) in params {
+            opts = opts.declare_parameter(k, v.clone());
+        }
+        let node_name = NodeName::new(&self.namespace, name).with_context(|| format!("bad node name {}/{name}", self.namespace))?;
+        ctx.new_node(node_name, opts).context("cannot create the node")
+    }
+}
+
+/// The DDS QoS of a topic's table entry; writers and readers use the same.
+pub fn qos(q: Qos) -> QosProfile {
+    let p = QosProfile::publisher_default()
+        .history(History::KeepLast { depth: q.depth as usize })
+        .durability(if q.transient_local { Durability::TransientLocal } else { Durability::Volatile });
+    if q.reliable {
+        p.reliability(Reliability::Reliable { when_full: WhenFull::Block })
+    } else {
+        p.reliability(Reliability::BestEffort)
+    }
+}
+
+fn topic_of<T: RosMessage>(node: &mut Node, t: &Topic) -> Result<rustdds::Topic> {
+    let name = Name::parse(t.name).with_context(|| format!("bad topic name {}", t.name))?;
+    node.create_topic(&name, MessageTypeName::new(T::PACKAGE, T::NAME), &qos(t.qos))
+        .with_context(|| format!("cannot create topic {}", t.name))
+}
+
+pub fn publisher<T: RosMessage + ros2_client::Message>(node: &mut Node, t: &Topic) -> Result<ros2_client::Publisher<T>> {
+    let topic = topic_of::<T>(node, t)?;
+    node.create_publisher(&topic, Some(qos(t.qos))).with_context(|| format!("cannot publish {}", t.name))
+}
+
+pub fn subscription<T: RosMessage + ros2_client::Message + 'static>(node: &mut Node, t: &Topic) -> Result<ros2_client::Subscription<T>> {
+    let topic = topic_of::<T>(node, t)?;
+    node.create_subscription(&topic, Some(qos(t.qos))).with_context(|| format!("cannot subscribe to {}", t.name))
+}
+
+/// A subscription's samples as `Result<T, Reject>`: undecodable samples become
+/// [`Reject::Undecodable`] instead of ending the stream.
+pub fn samples<T: serde::de::DeserializeOwned + 'static>(sub: &ros2_client::Subscription<T>) -> futures::stream::LocalBoxStream<'_, Result<T, Reject>> {
+    sub.async_stream().map(|r| r.map(|(m, _info)| m).map_err(|e| Reject::Undecodable(e.to_string()))).boxed_local()
+}
+
+/// Starts the node's spinner (discovery, parameter services) on a background thread.
+pub fn spin(node: &mut Node) -> Result<()> {
+    let spinner = node.spinner().context("cannot start the node spinner")?;
+    std::thread::Builder::new()
+        .name("ros-spinner".into())
+        .spawn(move || {
+            let _ = smol::block_on(spinner.spin());
+        })
+        .context("cannot spawn the spinner thread")?;
+    Ok(())
+}
+
+/// Logs a rejected input and counts it.
+pub fn reject(counters: &mut Counters, node: &str, what: &str, r: Reject) {
+    eprintln!("[{node}] rejected {what}: {r}");
+    counters.reject(&r);
+}
+
+/// A timer future for `select!`.
+pub fn after(d: Duration) -> impl std::future::Future<Output = ()> {
+    async move {
+        smol::Timer::after(d).await;
+    }
+}

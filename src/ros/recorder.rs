@@ -1,0 +1,194 @@
+//! `recorder`: subscribes to every topic of [`topics::RECORDED`] and writes them to a
+//! rosbag2-compatible bag ([`crate::bag`]) as they arrive, like `ros2 bag record`. It knows the
+//! episode protocol, so it also reports its progress (the world never runs far ahead of it) and
+//! stops by itself once it holds the whole episode.
+
+use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
+use crate::bag::BagWriter;
+use crate::msgs::{cdr_encode, ridematch_msgs as rm, rosgraph_msgs, stamp, RosMessage};
+use crate::topics::{self, Topic};
+use crate::wire::Counters;
+use anyhow::{bail, Context as _, Result};
+use futures::{FutureExt, StreamExt};
+use ros2_client::ParameterValue;
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+pub const NODE: &str = "recorder";
+
+#[derive(Debug, serde::Serialize)]
+pub struct Outcome {
+    pub bag: PathBuf,
+    pub messages: Vec<(String, u64)>,
+    pub counters: Counters,
+    pub complete: bool,
+}
+
+fn now_ns() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// Messages that arrive before the episode message names the bag.
+struct Pending {
+    channel: usize,
+    time: u64,
+    data: Vec<u8>,
+}
+
+/// The bag and its channels, opened when the episode is known.
+struct Sink {
+    writer: BagWriter,
+}
+
+/// Records one episode into `<bags_dir>/<run_id>/` (or exactly `out` when given).
+pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Duration) -> Result<Outcome> {
+    let ctx = ros.context()?;
+    let mut node = ros.node(&ctx, NODE, &[("bags_dir", ParameterValue::String(bags_dir.display().to_string()))])?;
+    let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
+    let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
+    let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
+    let sub_events = subscription::<rm::RideEvent>(&mut node, &topics::EVENTS)?;
+    let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
+    let sub_clock = subscription::<rosgraph_msgs::Clock>(&mut node, &topics::CLOCK)?;
+    let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
+    let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
+    let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    spin(&mut node)?;
+    let me = node.fully_qualified_name();
+
+    let mut counters = Counters::default();
+    let mut sink: Option<Sink> = None;
+    let mut pending: Vec<Pending> = Vec::new();
+    // Per-tick completeness: (requests, driver states, events) received, world ticks, decisions, batches.
+    let mut received = (0u64, 0u64, 0u64);
+    let mut world_ticks: BTreeMap<u32, rm::WorldTick> = BTreeMap::new();
+    let mut decided: BTreeMap<u32, bool> = BTreeMap::new();
+    let mut batches: HashSet<u32> = HashSet::new();
+    let mut confirmed: Option<u32> = None;
+    let mut complete = false;
+
+    let mut s_episode = samples(&sub_episode).fuse();
+    let mut s_requests = samples(&sub_requests).fuse();
+    let mut s_drivers = samples(&sub_drivers).fuse();
+    let mut s_events = samples(&sub_events).fuse();
+    let mut s_tick = samples(&sub_tick).fuse();
+    let mut s_clock = samples(&sub_clock).fuse();
+    let mut s_decisions = samples(&sub_decisions).fuse();
+    let mut s_assignments = samples(&sub_assignments).fuse();
+
+    // Channel indexes follow topics::RECORDED.
+    fn open(dir: &Path) -> Result<Sink> {
+        let mut writer = BagWriter::create(dir)?;
+        fn add<T: RosMessage>(w: &mut BagWriter, t: &Topic) -> Result<usize> {
+            w.add_topic::<T>(t)
+        }
+        add::<rm::Episode>(&mut writer, &topics::EPISODE)?;
+        add::<rm::RideRequest>(&mut writer, &topics::REQUESTS)?;
+        add::<rm::DriverState>(&mut writer, &topics::DRIVER_STATES)?;
+        add::<rm::RideEvent>(&mut writer, &topics::EVENTS)?;
+        add::<rm::WorldTick>(&mut writer, &topics::TICK)?;
+        add::<rosgraph_msgs::Clock>(&mut writer, &topics::CLOCK)?;
+        add::<rm::MatchDecision>(&mut writer, &topics::DECISIONS)?;
+        add::<rm::Assignments>(&mut writer, &topics::ASSIGNMENTS)?;
+        Ok(Sink { writer })
+    }
+
+    let result: Result<()> = smol::block_on(async {
+        loop {
+            // (channel, bytes) of the sample that arrived.
+            let got: Option<(usize, Vec<u8>)> = futures::select! {
+                m = s_episode.next() => match m {
+                    Some(Ok(e)) => {
+                        if sink.is_none() {
+                            let dir = out.map(Path::to_path_buf).unwrap_or_else(|| bags_dir.join(&e.run_id));
+                            eprintln!("[{NODE}] recording episode {} to {}", e.run_id, dir.display());
+                            let mut s = open(&dir)?;
+                            for p in pending.drain(..) {
+                                s.writer.write(p.channel, p.time, p.time, &p.data)?;
+                            }
+                            sink = Some(s);
+                        }
+                        Some((0, cdr_encode(&e)?))
+                    }
+                    Some(Err(r)) => { reject(&mut counters, NODE, "episode", r); None }
+                    None => bail!("episode stream closed"),
+                },
+                m = s_requests.next() => { received.0 += 1; encode(1, m, &mut counters)? },
+                m = s_drivers.next() => { received.1 += 1; encode(2, m, &mut counters)? },
+                m = s_events.next() => { received.2 += 1; encode(3, m, &mut counters)? },
+                m = s_tick.next() => {
+                    if let Some(Ok(t)) = &m {
+                        world_ticks.insert(t.tick, t.clone());
+                    }
+                    encode(4, m, &mut counters)?
+                },
+                m = s_clock.next() => encode(5, m, &mut counters)?,
+                m = s_decisions.next() => {
+                    if let Some(Ok(d)) = &m {
+                        decided.insert(d.tick, d.r#match);
+                    }
+                    encode(6, m, &mut counters)?
+                },
+                m = s_assignments.next() => {
+                    if let Some(Ok(a)) = &m {
+                        batches.insert(a.tick);
+                    }
+                    encode(7, m, &mut counters)?
+                },
+                _ = after(idle_timeout).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
+            };
+            if let Some((channel, data)) = got {
+                let t = now_ns();
+                match sink.as_mut() {
+                    Some(s) => s.writer.write(channel, t, t, &data)?,
+                    None => pending.push(Pending { channel, time: t, data }),
+                }
+                counters.handled("messages");
+            }
+            // Advance the confirmed tick: world data of t complete, and t decided (with its batch).
+            loop {
+                let next = confirmed.map_or(0, |c| c + 1);
+                let Some(wt) = world_ticks.get(&next) else { break };
+                let data_complete = received.0 >= wt.requests_total && received.1 >= wt.driver_states_total && received.2 >= wt.events_total;
+                let decision_complete = wt.done || decided.get(&next).is_some_and(|&m| !m || batches.contains(&next));
+                if !(data_complete && decision_complete && sink.is_some()) {
+                    break;
+                }
+                confirmed = Some(next);
+                if wt.done {
+                    complete = true;
+                    break;
+                }
+                if next % topics::RECORDER_MAX_LAG_TICKS == 0 {
+                    pub_progress.publish(rm::Progress { stamp: stamp(next), node: me.clone(), tick: next }).map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+                }
+            }
+            if complete {
+                return Ok(());
+            }
+        }
+    });
+    let Some(sink) = sink else {
+        result?;
+        bail!("no episode was seen: nothing recorded");
+    };
+    let messages = sink.writer.counts();
+    let bag = sink.writer.finish()?;
+    result.with_context(|| format!("recording stopped early; {} holds what arrived", bag.display()))?;
+    let last = confirmed.expect("complete");
+    pub_progress.publish(rm::Progress { stamp: stamp(last), node: me, tick: last }).map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+    std::thread::sleep(Duration::from_millis(300));
+    Ok(Outcome { bag, messages, counters, complete })
+}
+
+fn encode<T: serde::Serialize>(channel: usize, m: Option<Result<T, crate::wire::Reject>>, counters: &mut Counters) -> Result<Option<(usize, Vec<u8>)>> {
+    match m {
+        Some(Ok(msg)) => Ok(Some((channel, cdr_encode(&msg)?))),
+        Some(Err(r)) => {
+            reject(counters, NODE, "sample", r);
+            Ok(None)
+        }
+        None => bail!("a subscription stream closed"),
+    }
+}

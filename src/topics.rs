@@ -1,0 +1,121 @@
+//! Every ROS 2 topic and service of ridematch: name, type, QoS, who publishes, who listens.
+//! The nodes, the recorder's bag metadata and the README table (`ridematch topics`) all read this
+//! one table.
+
+use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs, RosMessage};
+
+/// The QoS a topic is offered with (and requested with: readers use the same).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    pub reliable: bool,
+    /// Transient-local: late joiners get the last `depth` samples.
+    pub transient_local: bool,
+    /// KeepLast depth on both writer and reader (never KeepAll: RustDDS readers cap KeepAll at 64).
+    pub depth: i32,
+}
+
+/// Deep enough for a whole default episode on one topic (≈ 5,000 driver-state changes), so even a
+/// stalled reader loses nothing; the world also never runs more than [`RECORDER_MAX_LAG_TICKS`]
+/// ahead of the recorder.
+pub const STREAM_DEPTH: i32 = 16_384;
+/// How many ticks the world may run ahead of the recorder's last complete tick.
+pub const RECORDER_MAX_LAG_TICKS: u32 = 8;
+
+pub const RELIABLE_STREAM: Qos = Qos { reliable: true, transient_local: false, depth: STREAM_DEPTH };
+pub const LATCHED: Qos = Qos { reliable: true, transient_local: true, depth: 1 };
+
+/// One topic of the system.
+pub struct Topic {
+    pub name: &'static str,
+    pub ros_type: fn() -> String,
+    pub qos: Qos,
+    pub publisher: &'static str,
+    pub subscribers: &'static str,
+    pub what: &'static str,
+}
+
+macro_rules! topic {
+    ($const:ident, $name:literal, $ty:ty, $qos:expr, $pubr:literal, $subs:literal, $what:literal) => {
+        pub const $const: Topic = Topic {
+            name: $name,
+            ros_type: <$ty as RosMessage>::ros_type,
+            qos: $qos,
+            publisher: $pubr,
+            subscribers: $subs,
+            what: $what,
+        };
+    };
+}
+
+topic!(EPISODE, "/ride/episode", rm::Episode, LATCHED, "demand_generator", "match_maker, recorder",
+    "the episode's mode, seed, scenario and world rules (once, latched)");
+topic!(REQUESTS, "/ride/requests", rm::RideRequest, RELIABLE_STREAM, "demand_generator", "match_maker, recorder",
+    "new ride requests, in the tick they are made");
+topic!(DRIVER_STATES, "/ride/driver_states", rm::DriverState, RELIABLE_STREAM, "demand_generator", "match_maker, recorder",
+    "driver state changes: IDLE (joins the pool), EN_ROUTE, ON_TRIP, OFFLINE");
+topic!(EVENTS, "/ride/events", rm::RideEvent, RELIABLE_STREAM, "demand_generator", "match_maker, recorder",
+    "passenger lifecycle: MATCHED (with planned pickup and detour), PICKED_UP, DROPPED_OFF, CANCELLED");
+topic!(TICK, "/ride/tick", rm::WorldTick, RELIABLE_STREAM, "demand_generator", "match_maker, matcher, recorder",
+    "end of a tick's world messages, with running totals so readers can check completeness");
+topic!(CLOCK, "/clock", rosgraph_msgs::Clock, RELIABLE_STREAM, "demand_generator", "recorder (and any use_sim_time node)",
+    "sim time: seconds since the episode start, one per tick");
+topic!(DECISIONS, "/match/decisions", rm::MatchDecision, RELIABLE_STREAM, "match_maker", "demand_generator, recorder",
+    "the timing decision of every tick with the observation it was made on");
+topic!(ASSIGNMENTS, "/match/assignments", rm::Assignments, RELIABLE_STREAM, "match_maker", "demand_generator, recorder",
+    "the batch of a match decision: driver → request(s), pickup/detour, solve time");
+topic!(COUNTERS, "/ridematch/counters", rm::NodeCounters, Qos { reliable: true, transient_local: true, depth: 8 },
+    "every node", "(monitoring)", "per node: inputs rejected, by reason, and messages handled");
+topic!(PROGRESS, "/ridematch/progress", rm::Progress, RELIABLE_STREAM, "recorder", "demand_generator",
+    "last tick the recorder holds in full (bounds how far the world runs ahead)");
+
+/// The service of the matcher.
+pub const MATCH_BATCH_SERVICE: &str = "/match/match_batch";
+
+/// Topics the recorder writes to a bag, in channel order.
+pub const RECORDED: [&Topic; 8] = [&EPISODE, &REQUESTS, &DRIVER_STATES, &EVENTS, &TICK, &CLOCK, &DECISIONS, &ASSIGNMENTS];
+
+/// All topics.
+pub const ALL: [&Topic; 10] = [&EPISODE, &REQUESTS, &DRIVER_STATES, &EVENTS, &TICK, &CLOCK, &DECISIONS, &ASSIGNMENTS, &COUNTERS, &PROGRESS];
+
+impl Qos {
+    /// Short human form for tables.
+    pub fn describe(&self) -> String {
+        format!(
+            "{}, {}, KeepLast({})",
+            if self.reliable { "reliable" } else { "best effort" },
+            if self.transient_local { "transient local" } else { "volatile" },
+            self.depth
+        )
+    }
+
+    /// The `offered_qos_profiles` YAML rosbag2 stores per topic (enum values of rmw: history 1 =
+    /// keep last, reliability 1 = reliable / 2 = best effort, durability 1 = transient local /
+    /// 2 = volatile, liveliness 1 = automatic; infinite durations as rosbag2 writes them).
+    pub fn rosbag2_yaml(&self) -> String {
+        let inf = "\n    sec: 2147483647\n    nsec: 4294967295";
+        format!(
+            "- history: 1\n  depth: {}\n  reliability: {}\n  durability: {}\n  deadline:{inf}\n  lifespan:{inf}\n  liveliness: 1\n  liveliness_lease_duration:{inf}\n  avoid_ros_namespace_conventions: false",
+            self.depth,
+            if self.reliable { 1 } else { 2 },
+            if self.transient_local { 1 } else { 2 },
+        )
+    }
+}
+
+/// The README table of topics and the service.
+pub fn markdown_table() -> String {
+    let mut s = String::from("| topic | type | QoS | published by | read by | carries |\n|---|---|---|---|---|---|\n");
+    for t in ALL {
+        s += &format!("| `{}` | `{}` | {} | {} | {} | {} |\n", t.name, (t.ros_type)(), t.qos.describe(), t.publisher, t.subscribers, t.what);
+    }
+    s += &format!(
+        "| `{}` (service) | `{}` | reliable, volatile, KeepLast({}) | matcher (server) | match_maker (client) | one batched matching: pool in, assignments + f_pick, f_detour, solve time out |\n",
+        MATCH_BATCH_SERVICE,
+        "ridematch_msgs/srv/MatchBatch",
+        SERVICE_DEPTH
+    );
+    s
+}
+
+/// KeepLast depth of the service's request and reply topics.
+pub const SERVICE_DEPTH: i32 = 64;

@@ -1,0 +1,249 @@
+//! Between the world's types and the ROS 2 messages, both ways, with the validation every message
+//! from the network gets: a node never trusts a sample it did not produce.
+//!
+//! Each rejection has a [`Reject`] reason whose [`Reject::counter`] name is what the nodes count
+//! and publish on `/ridematch/counters`.
+
+use crate::city::{NodeId, RoadNetwork};
+use crate::demand::RequestSpec;
+use crate::matching::{Mode, Sequence};
+use crate::msgs::{ridematch_msgs as rm, stamp, tick_of};
+use crate::world;
+use std::collections::BTreeMap;
+use thiserror::Error;
+
+/// Coordinates may differ from their road node's by at most this (they are informational; the
+/// node id is what routes).
+pub const MAX_COORDINATE_OFFSET_M: f64 = 250.0;
+
+/// Why a message from the network was refused.
+#[derive(Debug, Clone, Error, PartialEq)]
+pub enum Reject {
+    #[error("undecodable sample: {0}")]
+    Undecodable(String),
+    #[error("stamp {sec}.{nanosec:09} is not a whole non-negative second")]
+    BadStamp { sec: i32, nanosec: u32 },
+    #[error("road node {0} is not in the network")]
+    UnknownNode(u32),
+    #[error("zone {given} does not contain road node {node} (its zone is {actual})")]
+    ZoneMismatch { node: u32, given: u16, actual: u16 },
+    #[error("coordinates ({lat}, {lon}) are not finite or are more than {MAX_COORDINATE_OFFSET_M} m from road node {node}")]
+    BadCoordinates { node: u32, lat: f64, lon: f64 },
+    #[error("id 0 is reserved")]
+    ZeroId,
+    #[error("{what} {id} is already known")]
+    DuplicateId { what: &'static str, id: u64 },
+    #[error("{what} {id} is not known")]
+    UnknownId { what: &'static str, id: u64 },
+    #[error("driver {0} is not idle")]
+    DriverNotIdle(u64),
+    #[error("message for tick {got} arrived while at tick {now} (time went backwards)")]
+    TimeBackwards { got: u32, now: u32 },
+    #[error("{0}")]
+    BadField(String),
+}
+
+impl Reject {
+    /// Counter name of the reason.
+    pub fn counter(&self) -> &'static str {
+        match self {
+            Reject::Undecodable(_) => "undecodable",
+            Reject::BadStamp { .. } => "bad_stamp",
+            Reject::UnknownNode(_) => "unknown_node",
+            Reject::ZoneMismatch { .. } => "zone_mismatch",
+            Reject::BadCoordinates { .. } => "bad_coordinates",
+            Reject::ZeroId => "zero_id",
+            Reject::DuplicateId { .. } => "duplicate_id",
+            Reject::UnknownId { .. } => "unknown_id",
+            Reject::DriverNotIdle(_) => "driver_not_idle",
+            Reject::TimeBackwards { .. } => "time_backwards",
+            Reject::BadField(_) => "bad_field",
+        }
+    }
+}
+
+/// Rejections by reason plus messages handled, as a node exposes them.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct Counters {
+    pub rejected: BTreeMap<&'static str, u64>,
+    pub handled: BTreeMap<&'static str, u64>,
+}
+
+impl Counters {
+    pub fn reject(&mut self, r: &Reject) {
+        *self.rejected.entry(r.counter()).or_default() += 1;
+    }
+    pub fn handled(&mut self, what: &'static str) {
+        *self.handled.entry(what).or_default() += 1;
+    }
+    pub fn rejected_total(&self) -> u64 {
+        self.rejected.values().sum()
+    }
+    /// As a `NodeCounters` message: `rejected.<reason>` and `handled.<what>` entries.
+    pub fn to_msg(&self, node: &str, tick: u32) -> rm::NodeCounters {
+        let mut names = Vec::new();
+        let mut counts = Vec::new();
+        for (k, v) in &self.rejected {
+            names.push(format!("rejected.{k}"));
+            counts.push(*v);
+        }
+        for (k, v) in &self.handled {
+            names.push(format!("handled.{k}"));
+            counts.push(*v);
+        }
+        rm::NodeCounters { stamp: stamp(tick), node: node.into(), names, counts }
+    }
+}
+
+pub fn tick_of_stamp(s: &crate::msgs::builtin_interfaces::Time) -> Result<u32, Reject> {
+    tick_of(s).ok_or(Reject::BadStamp { sec: s.sec, nanosec: s.nanosec })
+}
+
+/// What validation needs to know about road nodes (the full [`RoadNetwork`] or just the node list
+/// of [`crate::data::CityData`], which spares a node the distance table).
+pub trait NodeLookup {
+    fn node_count(&self) -> usize;
+    fn zone_of(&self, node: NodeId) -> u16;
+    /// (lon, lat)
+    fn lon_lat(&self, node: NodeId) -> (f64, f64);
+}
+
+impl NodeLookup for RoadNetwork {
+    fn node_count(&self) -> usize {
+        RoadNetwork::node_count(self)
+    }
+    fn zone_of(&self, node: NodeId) -> u16 {
+        RoadNetwork::zone_of(self, node)
+    }
+    fn lon_lat(&self, node: NodeId) -> (f64, f64) {
+        RoadNetwork::lon_lat(self, node)
+    }
+}
+
+impl NodeLookup for crate::data::CityData {
+    fn node_count(&self) -> usize {
+        self.nodes.len()
+    }
+    fn zone_of(&self, node: NodeId) -> u16 {
+        self.nodes[node as usize].zone
+    }
+    fn lon_lat(&self, node: NodeId) -> (f64, f64) {
+        let n = &self.nodes[node as usize];
+        (n.lon, n.lat)
+    }
+}
+
+fn check_node(net: &dyn NodeLookup, node: u32, zone: u16, lat: f64, lon: f64) -> Result<NodeId, Reject> {
+    if node as usize >= net.node_count() {
+        return Err(Reject::UnknownNode(node));
+    }
+    let actual = net.zone_of(node);
+    if actual != zone {
+        return Err(Reject::ZoneMismatch { node, given: zone, actual });
+    }
+    let (nlon, nlat) = net.lon_lat(node);
+    let ok = lat.is_finite()
+        && lon.is_finite()
+        && crate::city::haversine_m(lon, lat, nlon, nlat) <= MAX_COORDINATE_OFFSET_M;
+    if !ok {
+        return Err(Reject::BadCoordinates { node, lat, lon });
+    }
+    Ok(node)
+}
+
+/// The message of a generated request.
+pub fn request_msg(net: &RoadNetwork, r: &RequestSpec) -> rm::RideRequest {
+    let (olon, olat) = net.lon_lat(r.origin);
+    let (dlon, dlat) = net.lon_lat(r.destination);
+    rm::RideRequest {
+        stamp: stamp(r.t),
+        id: r.id,
+        origin_node: r.origin,
+        destination_node: r.destination,
+        origin_zone: net.zone_of(r.origin),
+        destination_zone: net.zone_of(r.destination),
+        origin_lat: olat,
+        origin_lon: olon,
+        destination_lat: dlat,
+        destination_lon: dlon,
+    }
+}
+
+/// A request from the network, validated against the road network.
+pub fn parse_request(net: &dyn NodeLookup, m: &rm::RideRequest) -> Result<RequestSpec, Reject> {
+    let t = tick_of_stamp(&m.stamp)?;
+    if m.id == 0 {
+        return Err(Reject::ZeroId);
+    }
+    let origin = check_node(net, m.origin_node, m.origin_zone, m.origin_lat, m.origin_lon)?;
+    let destination = check_node(net, m.destination_node, m.destination_zone, m.destination_lat, m.destination_lon)?;
+    Ok(RequestSpec { id: m.id, t, origin, destination })
+}
+
+/// A driver state change.
+pub fn driver_msg(net: &RoadNetwork, t: u32, id: u64, status: u8, node: NodeId) -> rm::DriverState {
+    let (lon, lat) = net.lon_lat(node);
+    rm::DriverState { stamp: stamp(t), id, status, node, zone: net.zone_of(node), lat, lon }
+}
+
+/// A driver state from the network: (tick, id, status, node).
+pub fn parse_driver(net: &dyn NodeLookup, m: &rm::DriverState) -> Result<(u32, u64, u8, NodeId), Reject> {
+    let t = tick_of_stamp(&m.stamp)?;
+    if m.id == 0 {
+        return Err(Reject::ZeroId);
+    }
+    if m.status > rm::DriverState::OFFLINE {
+        return Err(Reject::BadField(format!("driver status {} is not IDLE, EN_ROUTE, ON_TRIP or OFFLINE", m.status)));
+    }
+    let node = check_node(net, m.node, m.zone, m.lat, m.lon)?;
+    Ok((t, m.id, m.status, node))
+}
+
+pub fn sequence_code(s: Option<Sequence>) -> u8 {
+    match s {
+        None => rm::Assignment::SINGLE,
+        Some(Sequence::FirstDroppedFirst) => rm::Assignment::FIRST_DROPPED_FIRST,
+        Some(Sequence::SecondDroppedFirst) => rm::Assignment::SECOND_DROPPED_FIRST,
+    }
+}
+
+/// An assignment from the network, shape-checked for the mode (the world checks it against its
+/// pools when applying it).
+pub fn parse_assignment(mode: Mode, m: &rm::Assignment) -> Result<world::Assignment, Reject> {
+    let max = match mode {
+        Mode::Hailing => 1,
+        Mode::Pooling => 2,
+    };
+    if m.requests.is_empty() || m.requests.len() > max {
+        return Err(Reject::BadField(format!("assignment of driver {} has {} requests ({} mode allows 1..={max})", m.driver, m.requests.len(), mode.as_str())));
+    }
+    let sequence = match (m.requests.len(), m.sequence) {
+        (1, rm::Assignment::SINGLE) => None,
+        (2, rm::Assignment::FIRST_DROPPED_FIRST) => Some(Sequence::FirstDroppedFirst),
+        (2, rm::Assignment::SECOND_DROPPED_FIRST) => Some(Sequence::SecondDroppedFirst),
+        (n, s) => return Err(Reject::BadField(format!("sequence code {s} does not fit an assignment of {n} request(s)"))),
+    };
+    if m.requests.len() == 2 && m.requests[0] == m.requests[1] {
+        return Err(Reject::DuplicateId { what: "request", id: m.requests[0] });
+    }
+    Ok(world::Assignment { driver: m.driver, requests: m.requests.clone(), sequence })
+}
+
+/// The message of an event the world produced (`Requested` and `DriverIdle`/`DriverLeft` travel as
+/// `RideRequest` / `DriverState` instead and give `None`). `planned` = (pickup s, detour s) of a
+/// match.
+pub fn event_msg(e: &world::Event) -> Option<rm::RideEvent> {
+    let mut planned = (0.0, 0.0);
+    let (t, kind, request, driver) = match *e {
+        world::Event::Matched { t, request, driver, pickup_s, detour_s } => {
+            planned = (pickup_s, detour_s);
+            (t, rm::RideEvent::MATCHED, request, driver)
+        }
+        world::Event::PickedUp { t, request, driver } => (t, rm::RideEvent::PICKED_UP, request, driver),
+        world::Event::DroppedOff { t, request, driver } => (t, rm::RideEvent::DROPPED_OFF, request, driver),
+        world::Event::Cancelled { t, request } => (t, rm::RideEvent::CANCELLED, request, 0),
+        _ => return None,
+    };
+    let (pickup_s, detour_s) = planned;
+    Some(rm::RideEvent { stamp: stamp(t), kind, request, driver, pickup_s, detour_s })
+}
