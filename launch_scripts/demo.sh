@@ -1,13 +1,12 @@
 #!/usr/bin/env bash
-# The main job: the paper's strategy comparison (Tables II and III) on the committed data,
-# with the shipped learned policies (`ppo`).
-source "$(dirname "$0")/setup.sh"
-ensure_apt build-essential pkg-config
-build_release
-EPISODES="${EPISODES:-100}"
-log "ride-hailing: first-dispatch, fixed intervals, tuned rule, learned policy ($EPISODES episodes)"
-"$RIDEMATCH_BIN" simulate --mode hailing --episodes "$EPISODES" \
-  --policy first-dispatch --policy fixed:5 --policy fixed:15 --policy fixed:30 --policy fixed:60 --policy rule --policy ppo
-log "ride-pooling: first-dispatch, fixed intervals, tuned rule, learned policy ($EPISODES episodes)"
-"$RIDEMATCH_BIN" simulate --mode pooling --episodes "$EPISODES" \
-  --policy first-dispatch --policy fixed:10 --policy fixed:20 --policy fixed:40 --policy fixed:80 --policy rule --policy ppo
+# The main job: one 600-s ride-hailing and one ride-pooling episode over ROS 2 (DDS) with the
+# shipped learned policy, each recorded to bags/<run-id>/ and evaluated from the bag, with the
+# recorded demand replayed through the baselines, and checked equal to the in-process simulation.
+# The nodes run in a private network namespace (nothing leaves this machine).
+# For the paper's 100-episode tables instead: launch_scripts/tables.sh
+set -euo pipefail
+HERE="$(dirname "$0")"
+bash "$HERE/episode.sh" --isolated --check-in-process --mode hailing --policy ppo \
+  --replay-policy first-dispatch --replay-policy fixed:15 --replay-policy fixed:30 --replay-policy rule
+bash "$HERE/episode.sh" --isolated --check-in-process --mode pooling --policy ppo \
+  --replay-policy first-dispatch --replay-policy fixed:20 --replay-policy fixed:40 --replay-policy rule

@@ -44,7 +44,7 @@ ensure_torch() {
 }
 
 # Every script builds the same feature set into the same target dir: no rebuild ping-pong.
-CARGO_FEATURES="rl"
+CARGO_FEATURES="rl,ros"
 
 build_release() {
   ensure_torch

@@ -318,6 +318,9 @@ struct SimulateArgs {
     /// Learned policies sample their actions instead of taking the most likely one.
     #[arg(long)]
     sample: bool,
+    /// With --json: also every episode's metrics (`episode_metrics` per policy).
+    #[arg(long)]
+    per_episode: bool,
 }
 
 #[derive(Args)]
@@ -528,12 +531,22 @@ fn simulate(args: SimulateArgs) -> Result<()> {
         b.finish_and_clear();
     }
     if args.json {
+        let rows: Vec<serde_json::Value> = results
+            .iter()
+            .map(|r| {
+                let mut row = serde_json::json!({ "policy": r.policy, "summary": r.summary });
+                if args.per_episode {
+                    row["episode_metrics"] = serde_json::to_value(&r.episodes).expect("metrics serialise");
+                }
+                row
+            })
+            .collect();
         let out = serde_json::json!({
             "scenario": setup.demand.config(),
             "world": setup.world,
             "episodes": args.episodes,
             "seed": args.seed,
-            "results": results,
+            "results": rows,
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {

@@ -1,0 +1,80 @@
+"""Opens a ridematch bag with three independent readers and decodes every message.
+
+usage: check_bag.py BAG_DIR [--truncated]
+
+Prints JSON: per reader, messages decoded per topic. --truncated: the recorder was killed, so only
+a linear MCAP read (up to the last complete chunk) is expected to work; the others are skipped.
+"""
+import json
+import sys
+from pathlib import Path
+
+
+def with_mcap(mcap_path, truncated):
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Schema, Message
+    from mcap_ros2.decoder import DecoderFactory
+
+    counts = {}
+    if truncated:
+        # Linear read with decoding by hand: schemas/channels as they come, stop at the cut.
+        from mcap_ros2._dynamic import generate_dynamic
+
+        schemas, channels, decoders = {}, {}, {}
+        with open(mcap_path, "rb") as f:
+            try:
+                for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = rec
+                    elif isinstance(rec, Message):
+                        ch = channels[rec.channel_id]
+                        if ch.id not in decoders:
+                            s = schemas[ch.schema_id]
+                            decoders[ch.id] = generate_dynamic(s.name, s.data.decode())[s.name]
+                        decoders[ch.id](rec.data)
+                        counts[ch.topic] = counts.get(ch.topic, 0) + 1
+            except Exception as e:  # the cut-off tail
+                counts["_stopped_by"] = type(e).__name__
+        return counts
+    with open(mcap_path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        header = reader.get_header()
+        assert header.profile == "ros2", header.profile
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            assert "offered_qos_profiles" in channel.metadata
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes, "no chunk indexes"
+        assert all(ci.compression == "zstd" for ci in summary.chunk_indexes)
+        assert all(ci.message_index_length > 0 for ci in summary.chunk_indexes), "missing message indexes"
+    return counts
+
+
+def with_rosbags(bag_dir):
+    from rosbags.highlevel import AnyReader
+
+    counts = {}
+    with AnyReader([Path(bag_dir)]) as reader:
+        for conn, _t, raw in reader.messages():
+            reader.deserialize(raw, conn.msgtype)
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    return counts
+
+
+def main():
+    bag = Path(sys.argv[1])
+    truncated = "--truncated" in sys.argv
+    mcaps = sorted(bag.glob("*.mcap"))
+    assert len(mcaps) == 1, mcaps
+    out = {"mcap": with_mcap(mcaps[0], truncated)}
+    if not truncated:
+        out["rosbags"] = with_rosbags(bag)
+    print(json.dumps(out, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
