@@ -107,7 +107,7 @@ fn persistent_driver_serves_again_from_the_drop_off() {
     let drivers = vec![DriverSpec { id: 3, t: 0, node: node(0, 0) }];
     let mut w = world(Mode::Hailing, Fleet::Persistent, 200, requests.clone(), drivers.clone());
     let events = run(&mut w, &mut FixedInterval { seconds: 1 });
-    assert!(events.contains(&Event::Matched { t: 100, request: 2, driver: 3 }));
+    assert!(events.iter().any(|e| matches!(e, Event::Matched { t: 100, request: 2, driver: 3, .. })));
     // Second pickup drives from the first drop-off (5,0) to (5,2): 200 m.
     let m = w.metrics();
     assert_eq!(m.served, 2);
@@ -128,9 +128,9 @@ fn pooled_pair_follows_its_sequence_with_hand_computed_detours() {
     let drivers = vec![DriverSpec { id: 1, t: 0, node: node(0, 1) }, DriverSpec { id: 2, t: 0, node: node(1, 9) }];
     let mut w = world(Mode::Pooling, Fleet::Exogenous, 120, requests, drivers);
     let events = run(&mut w, &mut FixedInterval { seconds: 1 });
-    assert!(events.contains(&Event::Matched { t: 0, request: 1, driver: 1 }));
-    assert!(events.contains(&Event::Matched { t: 0, request: 2, driver: 1 }));
-    assert!(events.contains(&Event::Matched { t: 0, request: 3, driver: 2 }));
+    assert!(events.iter().any(|e| matches!(e, Event::Matched { t: 0, request: 1, driver: 1, .. })));
+    assert!(events.iter().any(|e| matches!(e, Event::Matched { t: 0, request: 2, driver: 1, .. })));
+    assert!(events.iter().any(|e| matches!(e, Event::Matched { t: 0, request: 3, driver: 2, .. })));
     // Driver 1: (0,1) → (0,0) 100 m → (1,0) 100 m → (5,0) drop j at 600 m → (6,0) drop i at 700 m.
     let t = |m: f64| (m / SPEED).ceil() as u32;
     assert!(events.contains(&Event::PickedUp { t: t(100.0), request: 1, driver: 1 }));
