@@ -102,6 +102,9 @@ enum NodeCommand {
         /// Exit after the episode's last tick instead of serving forever.
         #[arg(long)]
         once: bool,
+        /// Print the counters as JSON at exit.
+        #[arg(long)]
+        json: bool,
         #[arg(long, default_value_os_t = data::default_data_dir())]
         data: PathBuf,
     },
@@ -140,6 +143,10 @@ struct DemandGeneratorArgs {
     /// Also wait for a recorder (start, and at most a few ticks ahead of it).
     #[arg(long)]
     with_recorder: bool,
+    /// Also wait for this many more readers of /ride/{requests,driver_states,events,tick} before
+    /// starting (your monitoring tools), so they miss nothing.
+    #[arg(long, default_value_t = 0)]
+    extra_readers: usize,
     /// Seconds to wait for the other nodes at start.
     #[arg(long, default_value_t = 30.0)]
     startup_timeout: f64,
@@ -168,6 +175,9 @@ struct MatchMakerArgs {
     /// Seconds to wait for the matcher at start.
     #[arg(long, default_value_t = 30.0)]
     startup_timeout: f64,
+    /// Print decisions, matches and counters as JSON at exit.
+    #[arg(long)]
+    json: bool,
     #[arg(long, default_value_os_t = data::default_data_dir())]
     data: PathBuf,
 }
@@ -474,6 +484,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 run_id: run_id.clone(),
                 seed,
                 with_recorder: a.with_recorder,
+                extra_readers: a.extra_readers,
                 startup_timeout: Duration::from_secs_f64(a.startup_timeout),
                 decision_timeout: Duration::from_secs_f64(a.decision_timeout),
             };
@@ -502,11 +513,17 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 startup_timeout: Duration::from_secs_f64(a.startup_timeout),
             };
             let out = ros::match_maker::run(&a.ros, &opts)?;
+            if a.json {
+                println!("{}", serde_json::to_string(&out)?);
+            }
             eprintln!("[match_maker] {} decisions, {} matches, counters {}", out.decisions, out.matches, serde_json::to_string(&out.counters)?);
         }
-        NodeCommand::Matcher { ros: r, once, data } => {
+        NodeCommand::Matcher { ros: r, once, json, data } => {
             let net = ridematch::city::RoadNetwork::new(&CityData::load(&data)?)?;
             let counters = ros::matcher::run(&r, &net, once)?;
+            if json {
+                println!("{}", serde_json::to_string(&counters)?);
+            }
             eprintln!("[matcher] counters {}", serde_json::to_string(&counters)?);
         }
         NodeCommand::Recorder { ros: r, bags_dir, out, idle_timeout } => {

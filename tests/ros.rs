@@ -135,3 +135,92 @@ fn a_recorder_killed_with_sigkill_leaves_a_readable_bag() {
     let decoded: u64 = py["mcap"].as_object().unwrap().iter().filter(|(k, _)| !k.starts_with('_')).map(|(_, v)| v.as_u64().unwrap()).sum();
     assert!(decoded as usize >= rec.requests.len() + rec.ticks.len(), "python decoded {decoded}");
 }
+
+/// Runs the Cyclone DDS peer scenario next to `nodes` (shell lines) in one namespace; returns the
+/// peer's JSON and the files the nodes wrote their JSON to.
+fn with_cyclone_peer(scenario: &str, nodes: &str) -> (serde_json::Value, std::collections::HashMap<String, serde_json::Value>, tempfile::TempDir) {
+    let tmp = tempfile::tempdir().unwrap();
+    let script = format!(
+        "O={out}\n{nodes}\ntimeout 90 {py} tests/python/dds_peer.py {scenario} > $O/peer.json\nwait",
+        out = tmp.path().display(),
+        py = venv_python().display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "{scenario} failed:\n{err}");
+    let mut files = std::collections::HashMap::new();
+    for e in std::fs::read_dir(tmp.path()).unwrap() {
+        let p = e.unwrap().path();
+        let text = std::fs::read_to_string(&p).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}\n{text}\n{err}", p.display()));
+        files.insert(p.file_stem().unwrap().to_string_lossy().to_string(), v);
+    }
+    (files["peer"].clone(), files, tmp)
+}
+
+#[test]
+fn match_maker_and_matcher_take_crafted_input_from_cyclone_dds_and_refuse_bad_samples() {
+    let (peer, files, _tmp) = with_cyclone_peer(
+        "crafted-world",
+        "$B node matcher --once --json --service-mapping cyclone > $O/matcher.json &\n\
+         $B node match-maker --policy first-dispatch --json --service-mapping cyclone > $O/match_maker.json &",
+    );
+    // Drivers 11 and 12 wait at the origins of requests 1 and 2: the optimum sends each to its own.
+    let pairs: Vec<(u64, Vec<u64>)> = peer["assignments"].as_array().unwrap().iter().map(|a| (a["driver"].as_u64().unwrap(), serde_json::from_value(a["requests"].clone()).unwrap())).collect();
+    assert_eq!(pairs, vec![(11, vec![1]), (12, vec![2])]);
+    let d = &peer["decisions"];
+    assert_eq!((d[0]["tick"].as_u64(), d[0]["match"].as_bool(), d[0]["unmatched"].as_u64(), d[0]["idle_drivers"].as_u64()), (Some(0), Some(true), Some(2), Some(2)));
+    // Tick 1: only the valid new request 8 waits (7 came stamped in the past).
+    assert_eq!((d[1]["tick"].as_u64(), d[1]["unmatched"].as_u64(), d[1]["idle_drivers"].as_u64()), (Some(1), Some(1), Some(0)));
+    let rejected = &files["match_maker"]["counters"]["rejected"];
+    for reason in ["unknown_node", "bad_coordinates", "zone_mismatch", "duplicate_id", "bad_field", "bad_stamp", "undecodable", "time_backwards"] {
+        assert_eq!(rejected[reason].as_u64(), Some(1), "{reason}: {rejected}");
+    }
+    // The service called directly over the rmw_cyclonedds request/reply mapping.
+    let good = &peer["service_good"];
+    assert_eq!(good["ok"].as_bool(), Some(true));
+    let served: Vec<(u64, u64)> = good["assignments"].as_array().unwrap().iter().map(|a| (a["driver"].as_u64().unwrap(), a["requests"][0].as_u64().unwrap())).collect();
+    assert_eq!(served, vec![(32, 21), (31, 22)]);
+    assert_eq!(peer["service_bad"]["ok"].as_bool(), Some(false));
+    assert!(peer["service_bad"]["error"].as_str().unwrap().contains("not finite"));
+    assert!(peer["service_bad_mode"]["error"].as_str().unwrap().contains("teleport"));
+    assert_eq!(files["matcher"]["rejected"]["bad_coordinates"].as_u64(), Some(1));
+}
+
+#[test]
+fn a_cyclone_dds_reader_sees_every_message_and_can_call_match_batch() {
+    let (peer, files, _tmp) = with_cyclone_peer(
+        "observer",
+        "$B node matcher --service-mapping cyclone & MP=$!\n\
+         $B node match-maker --policy fixed:30 --service-mapping cyclone &\n\
+         ($B node demand-generator --duration 120 --json --extra-readers 1 > $O/world.json; sleep 2; kill $MP) &",
+    );
+    let world = &files["world"]["outcome"]["metrics"];
+    assert_eq!(peer["requests"].as_u64(), world["requests"].as_u64());
+    let totals: Vec<u64> = serde_json::from_value(peer["totals"].clone()).unwrap();
+    assert_eq!(vec![peer["requests"].as_u64().unwrap(), peer["driver_states"].as_u64().unwrap(), peer["events"].as_u64().unwrap()], totals, "the peer missed messages");
+    assert_eq!((peer["ticks"].as_u64(), peer["clock"].as_u64(), peer["done"].as_bool()), (Some(121), Some(121), Some(true)));
+    assert_eq!(peer["episode"]["duration_s"].as_u64(), Some(120));
+    assert!(peer["request_ids_increase"].as_bool().unwrap());
+    assert_eq!(peer["service"]["ok"].as_bool(), Some(true));
+    assert_eq!(peer["service"]["assignments"].as_u64(), Some(20));
+}
+
+#[test]
+fn demand_generator_refuses_bad_assignments_and_stale_decisions_and_finishes_the_episode() {
+    let (peer, files, _tmp) = with_cyclone_peer(
+        "crafted-match-maker",
+        "$B node demand-generator --duration 30 --json --decision-timeout 10 > $O/world.json &",
+    );
+    let out = &files["world"]["outcome"];
+    assert_eq!(out["metrics"]["ticks"].as_u64(), Some(30));
+    let r = &out["counters"]["rejected"];
+    let sent: u64 = peer["bad_assignments_sent"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum();
+    let assignment_rejects = ["bad_field", "driver_not_idle", "duplicate_id"].iter().map(|k| r[k].as_u64().unwrap_or(0)).sum::<u64>();
+    assert_eq!(assignment_rejects, sent, "every bad assignment is refused and counted: {r}");
+    assert_eq!(r["time_backwards"].as_u64(), Some(1), "{r}");
+    // The one valid assignment of each batch was applied and served.
+    let applied = out["applied"].as_array().unwrap();
+    assert_eq!(applied.len(), 2);
+    assert!(applied.iter().all(|a| a[1].as_array().unwrap().len() == 1));
+    assert_eq!(out["metrics"]["served"].as_u64(), Some(2));
+}

@@ -24,6 +24,8 @@ pub struct Options {
     pub seed: u64,
     /// Also wait for a recorder: at start, and never more than RECORDER_MAX_LAG_TICKS ahead of it.
     pub with_recorder: bool,
+    /// Also wait for this many more readers of the stream topics (e.g. monitoring tools).
+    pub extra_readers: usize,
     /// How long to wait for the other nodes to appear.
     pub startup_timeout: Duration,
     /// How long to wait for one tick's decision before giving up.
@@ -68,7 +70,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     spin(&mut node)?;
 
     // Wait until every reader of the world's streams and every writer it listens to is matched.
-    let readers = 1 + opts.with_recorder as usize;
+    let readers = 1 + opts.with_recorder as usize + opts.extra_readers;
     let deadline = Instant::now() + opts.startup_timeout;
     loop {
         let subs = [

@@ -1,0 +1,385 @@
+"""An independent DDS peer for ridematch's interop tests: Cyclone DDS (PyPI `cyclonedds`), with
+message classes built here from the `.msg`/`.srv` files of msg/ by this file's own parser (not
+from the Rust code), so a layout mistake on either side shows up as a failed decode.
+
+usage: dds_peer.py SCENARIO [--domain N]
+
+Scenarios (each prints one JSON object on stdout; the Rust test asserts on it):
+  crafted-world        plays the world towards a running match_maker + matcher: publishes an
+                       episode, valid and malformed requests/driver states, ticks; reads the
+                       decisions and assignments; calls MatchBatch directly (rmw_cyclonedds
+                       request/reply mapping: 16-byte header of client guid + sequence number).
+  observer             listens to a running episode's /ride/* topics like an rclpy tool would,
+                       decodes everything, and calls MatchBatch with a pool taken from them.
+  crafted-match-maker  plays the match_maker towards a running demand_generator, sending it bad
+                       decisions and assignments among good ones.
+
+Run inside the test's network namespace; discovery is configured for loopback unicast.
+"""
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import types
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+CONFIG = """<CycloneDDS><Domain id="any"><General><Interfaces><NetworkInterface name="lo"/></Interfaces>
+<AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex>
+<MaxAutoParticipantIndex>30</MaxAutoParticipantIndex><Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"""
+_cfg = Path(tempfile.gettempdir()) / f"ridematch-cyclone-{os.getpid()}.xml"
+_cfg.write_text(CONFIG)
+os.environ["CYCLONEDDS_URI"] = f"file://{_cfg}"
+
+import cyclonedds.idl.types as T  # noqa: E402
+from cyclonedds.core import Policy, Qos  # noqa: E402
+from cyclonedds.domain import DomainParticipant  # noqa: E402
+from cyclonedds.idl import IdlStruct  # noqa: E402
+from cyclonedds.pub import DataWriter  # noqa: E402
+from cyclonedds.sub import DataReader  # noqa: E402
+from cyclonedds.topic import Topic  # noqa: E402
+from cyclonedds.util import duration  # noqa: E402
+
+PRIMITIVES = {
+    "bool": bool, "byte": T.uint8, "char": T.uint8, "uint8": T.uint8, "int8": T.int8,
+    "int16": T.int16, "uint16": T.uint16, "int32": T.int32, "uint32": T.uint32,
+    "int64": T.int64, "uint64": T.uint64, "float32": T.float32, "float64": T.float64, "string": str,
+}
+CLASSES = {}
+
+
+def make_class(pkg, kind, name, text):
+    fields, consts = [], {}
+    for line in text.splitlines():
+        line = line.split("#")[0].strip()
+        if not line:
+            continue
+        ty, rest = line.split(None, 1)
+        if "=" in rest:
+            k, v = rest.split("=")
+            consts[k.strip()] = int(v)
+            continue
+        seq = ty.endswith("[]")
+        base = ty[:-2] if seq else ty
+        if base in PRIMITIVES:
+            py = PRIMITIVES[base]
+        else:
+            key = base if "/" in base else f"{pkg}/{base}"
+            py = CLASSES[key]
+        fields.append((rest.strip(), T.sequence[py] if seq else py))
+    return fields, consts
+
+
+def define(pkg, kind, name, fields, consts):
+    def body(ns):
+        ns["__annotations__"] = dict(fields)
+        ns.update(consts)
+    cls = types.new_class(name, (IdlStruct,), {"typename": f"{pkg}::{kind}::dds_::{name}_"}, body)
+    cls = dataclasses.dataclass(cls)
+    CLASSES[f"{pkg}/{name}"] = cls
+    return cls
+
+
+def load_types():
+    define("builtin_interfaces", "msg", "Time", [("sec", T.int32), ("nanosec", T.uint32)], {})
+    define("rosgraph_msgs", "msg", "Clock", [("clock", CLASSES["builtin_interfaces/Time"])], {})
+    pending = sorted((ROOT / "msg" / "msg").glob("*.msg"))
+    while pending:  # define in dependency order
+        rest = []
+        for p in pending:
+            try:
+                f, c = make_class("ridematch_msgs", "msg", p.stem, p.read_text())
+            except KeyError:
+                rest.append(p)
+                continue
+            define("ridematch_msgs", "msg", p.stem, f, c)
+        assert len(rest) < len(pending), f"unresolvable types: {rest}"
+        pending = rest
+    req, resp = (ROOT / "msg" / "srv" / "MatchBatch.srv").read_text().split("\n---\n")
+    header = [("client_guid", T.uint64), ("sequence_number", T.int64)]
+    for name, part in (("MatchBatch_Request", req), ("MatchBatch_Response", resp)):
+        f, c = make_class("ridematch_msgs", "srv", name, part)
+        define("ridematch_msgs", "srv", name, header + f, c)
+
+
+load_types()
+Msg = types.SimpleNamespace(**{k.split("/")[1]: v for k, v in CLASSES.items()})
+
+
+def stamp(t):
+    return Msg.Time(sec=t, nanosec=0)
+
+
+class Peer:
+    def __init__(self, domain):
+        self.dp = DomainParticipant(domain)
+        self.stream = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(16384), Policy.Durability.Volatile)
+        self.latched = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(1), Policy.Durability.TransientLocal)
+
+    def writer(self, topic, cls, latched=False):
+        return DataWriter(self.dp, Topic(self.dp, topic, cls), qos=self.latched if latched else self.stream)
+
+    def reader(self, topic, cls, latched=False):
+        return DataReader(self.dp, Topic(self.dp, topic, cls), qos=self.latched if latched else self.stream)
+
+
+def wait_matched(endpoints, timeout=20.0):
+    end = time.time() + timeout
+    while time.time() < end:
+        if all((e.get_matched_subscriptions() if isinstance(e, DataWriter) else e.get_matched_publications()) for e in endpoints):
+            time.sleep(0.3)  # let the matches settle on both sides
+            return
+        time.sleep(0.02)
+    raise SystemExit("peer: the ridematch nodes were not discovered")
+
+
+def take(reader, n=10000):
+    """Valid samples only (a writer going away delivers 'invalid' lifecycle samples)."""
+    return [s for s in reader.take(N=n) if isinstance(s, IdlStruct)]
+
+
+def take_until(reader, pred, timeout=20.0):
+    end, got = time.time() + timeout, []
+    while time.time() < end:
+        for s in take(reader, 1000):
+            got.append(s)
+            if pred(s):
+                return got
+        time.sleep(0.002)
+    raise SystemExit(f"peer: timed out on {reader.topicdescription.name} after {len(got)} samples")
+
+
+class MatchBatchClient:
+    """rmw_cyclonedds request/reply: rq/<name>Request and rr/<name>Reply with a 16-byte header."""
+
+    def __init__(self, peer, service="/match/match_batch"):
+        self.w = DataWriter(peer.dp, Topic(peer.dp, f"rq{service}Request", Msg.MatchBatch_Request), qos=peer.stream)
+        self.r = DataReader(peer.dp, Topic(peer.dp, f"rr{service}Reply", Msg.MatchBatch_Response), qos=peer.stream)
+        self.guid, self.seq = 0x0123456789ABCDEF, 0
+        wait_matched([self.w, self.r])
+
+    def call(self, **fields):
+        self.seq += 1
+        self.w.write(Msg.MatchBatch_Request(client_guid=self.guid, sequence_number=self.seq, **fields))
+        got = take_until(self.r, lambda s: s.sequence_number == self.seq and s.client_guid == self.guid)
+        return got[-1]
+
+
+def nodes():
+    with open(ROOT / "data" / "road_nodes.csv") as f:
+        return {int(r["node"]): r for r in csv.DictReader(f)}
+
+
+NOWHERE = {"zone": 0, "lat": 0.0, "lon": 0.0}
+
+
+def request(net, rid, t, o, d, **override):
+    net = {**net, o: net.get(o, NOWHERE), d: net.get(d, NOWHERE)}
+    m = Msg.RideRequest(stamp=stamp(t), id=rid, origin_node=o, destination_node=d,
+                        origin_zone=int(net[o]["zone"]), destination_zone=int(net[d]["zone"]),
+                        origin_lat=float(net[o]["lat"]), origin_lon=float(net[o]["lon"]),
+                        destination_lat=float(net[d]["lat"]), destination_lon=float(net[d]["lon"]))
+    for k, v in override.items():
+        setattr(m, k, v)
+    return m
+
+
+def driver(net, did, t, node, status=0, **override):
+    m = Msg.DriverState(stamp=stamp(t), id=did, status=status, node=node, zone=int(net[node]["zone"]),
+                        lat=float(net[node]["lat"]), lon=float(net[node]["lon"]))
+    for k, v in override.items():
+        setattr(m, k, v)
+    return m
+
+
+def asdict(x):
+    if dataclasses.is_dataclass(x):
+        return {f.name: asdict(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, list):
+        return [asdict(v) for v in x]
+    return x
+
+
+def episode(net, **kw):
+    e = dict(run_id="peer", mode="hailing", seed=1, weekday=2, start_s=30600, duration_s=3, demand_scale=1.0,
+             supply_scale=1.0, fleet="exogenous", cancel_after_s=300, driver_patience_s=600,
+             speed_mps=40 / 3.6, min_ddr=0.5, road_nodes=len(net))
+    e.update(kw)
+    return Msg.Episode(**e)
+
+
+def crafted_world(peer):
+    net = nodes()
+    w_ep = peer.writer("rt/ride/episode", Msg.Episode, latched=True)
+    w_req = peer.writer("rt/ride/requests", Msg.RideRequest)
+    w_drv = peer.writer("rt/ride/driver_states", Msg.DriverState)
+    w_ev = peer.writer("rt/ride/events", Msg.RideEvent)
+    w_tick = peer.writer("rt/ride/tick", Msg.WorldTick)
+    # A writer of a different layout under the request type's name: its samples cannot decode.
+    Bogus = define("ridematch_msgs", "msg", "RideRequest", [("stamp", Msg.Time)], {})
+    w_bogus = DataWriter(peer.dp, Topic(peer.dp, "rt/ride/requests", Bogus), qos=peer.stream)
+    r_dec = peer.reader("rt/match/decisions", Msg.MatchDecision)
+    r_asg = peer.reader("rt/match/assignments", Msg.Assignments)
+    wait_matched([w_req, w_drv, w_ev, w_tick, r_dec, r_asg, w_bogus])
+    w_ep.write(episode(net))
+    sent = [0, 0, 0]
+
+    def req(m):
+        w_req.write(m)
+        sent[0] += 1
+
+    def drv(m):
+        w_drv.write(m)
+        sent[1] += 1
+
+    # Tick 0: two good requests and drivers, then one bad sample per reason.
+    req(request(net, 1, 0, 100, 2000))
+    req(request(net, 2, 0, 3000, 500))
+    drv(driver(net, 11, 0, 100))
+    drv(driver(net, 12, 0, 3000))
+    req(request(net, 3, 0, 999_999, 500))                      # unknown_node
+    req(request(net, 4, 0, 100, 2000, origin_lat=math.nan))    # bad_coordinates
+    req(request(net, 5, 0, 100, 2000, origin_zone=9999))       # zone_mismatch
+    req(request(net, 1, 0, 100, 2000))                         # duplicate_id
+    drv(driver(net, 13, 0, 100, status=9))                     # bad_field
+    req(request(net, 6, 0, 100, 2000, stamp=Msg.Time(sec=0, nanosec=5)))  # bad_stamp
+    w_bogus.write(Bogus(stamp=stamp(0)))                       # undecodable
+    sent[0] += 1
+    w_tick.write(Msg.WorldTick(stamp=stamp(0), tick=0, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False))
+    asg = take_until(r_asg, lambda s: s.tick == 0)
+    dec = take_until(r_dec, lambda s: s.tick == 0)
+    # Tick 1: a request stamped in the past (time_backwards), a good one far from any driver.
+    req(request(net, 7, 0, 100, 2000))
+    req(request(net, 8, 1, 2500, 10))
+    w_tick.write(Msg.WorldTick(stamp=stamp(1), tick=1, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False))
+    dec += take_until(r_dec, lambda s: s.tick == 1)
+
+    # The service, called directly: a good pool, then a malformed one.
+    client = MatchBatchClient(peer)
+    good = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5,
+                       requests=[request(net, 21, 0, 100, 2000), request(net, 22, 0, 3000, 500)],
+                       drivers=[driver(net, 31, 0, 3000), driver(net, 32, 0, 100)])
+    bad = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5,
+                      requests=[request(net, 21, 0, 100, 2000, destination_lon=math.inf)], drivers=[driver(net, 31, 0, 3000)])
+    nomode = client.call(mode="teleport", speed_mps=1.0, min_ddr=0.5, requests=[], drivers=[])
+    w_tick.write(Msg.WorldTick(stamp=stamp(3), tick=3, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True))
+    print(json.dumps({
+        "assignments": [asdict(a) for a in asg[-1].assignments],
+        "decisions": [asdict(d) for d in dec],
+        "service_good": asdict(good),
+        "service_bad": {"ok": bad.ok, "error": bad.error},
+        "service_bad_mode": {"ok": nomode.ok, "error": nomode.error},
+    }))
+
+
+def observer(peer):
+    r_req = peer.reader("rt/ride/requests", Msg.RideRequest)
+    r_drv = peer.reader("rt/ride/driver_states", Msg.DriverState)
+    r_ev = peer.reader("rt/ride/events", Msg.RideEvent)
+    r_tick = peer.reader("rt/ride/tick", Msg.WorldTick)
+    r_ep = peer.reader("rt/ride/episode", Msg.Episode, latched=True)
+    r_clock = peer.reader("rt/clock", Msg.Clock)
+    wait_matched([r_req, r_drv, r_ev, r_tick])
+    reqs, drvs, evs, ticks, clock = [], [], [], [], []
+    end = time.time() + 60
+    while time.time() < end and not (ticks and ticks[-1].done):
+        reqs += take(r_req, 10000)
+        drvs += take(r_drv, 10000)
+        evs += take(r_ev, 10000)
+        ticks += take(r_tick, 10000)
+        clock += take(r_clock, 10000)
+        time.sleep(0.002)
+    time.sleep(0.2)
+    reqs += take(r_req, 10000)
+    drvs += take(r_drv, 10000)
+    evs += take(r_ev, 10000)
+    ep = take(r_ep, 1)
+    # A pool from what was seen: the first 20 requests and the first 20 idle drivers.
+    idle = [d for d in drvs if d.status == 0][:20]
+    client = MatchBatchClient(peer)
+    resp = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, requests=reqs[:20], drivers=idle)
+    last = ticks[-1]
+    print(json.dumps({
+        "episode": asdict(ep[0]) if ep else None,
+        "requests": len(reqs), "driver_states": len(drvs), "events": len(evs), "ticks": len(ticks), "clock": len(clock),
+        "totals": [last.requests_total, last.driver_states_total, last.events_total], "done": last.done,
+        "request_ids_increase": all(a.id < b.id for a, b in zip(reqs, reqs[1:])),
+        "service": {"ok": resp.ok, "error": resp.error, "assignments": len(resp.assignments), "pool": [len(reqs[:20]), len(idle)]},
+    }))
+
+
+def crafted_match_maker(peer):
+    r_tick = peer.reader("rt/ride/tick", Msg.WorldTick)
+    r_req = peer.reader("rt/ride/requests", Msg.RideRequest)
+    r_drv = peer.reader("rt/ride/driver_states", Msg.DriverState)
+    r_ev = peer.reader("rt/ride/events", Msg.RideEvent)
+    w_dec = peer.writer("rt/match/decisions", Msg.MatchDecision)
+    w_asg = peer.writer("rt/match/assignments", Msg.Assignments)
+    w_prog = peer.writer("rt/ridematch/progress", Msg.Progress)
+    wait_matched([r_tick, r_req, r_drv, r_ev, w_dec, w_asg])
+    waiting, idle, busy = {}, {}, set()
+    sent_bad, t_done = [], None
+    while t_done is None:
+        for r in take(r_req, 10000):
+            waiting[r.id] = r
+        for d in take(r_drv, 10000):
+            if d.status == 0:
+                idle[d.id] = d
+            else:
+                idle.pop(d.id, None)
+                busy.add(d.id)
+        for e in take(r_ev, 10000):
+            if e.kind in (1, 4):
+                waiting.pop(e.request, None)
+        for tk in take(r_tick, 100):
+            if tk.done:
+                t_done = tk.tick
+                break
+            t = tk.tick
+            decide = lambda m: Msg.MatchDecision(stamp=stamp(t), tick=t, match=m, policy="crafted", since_last_match_s=0,
+                                                 unmatched=len(waiting), idle_drivers=len(idle), mean_wait_s=0.0, max_wait_s=0.0)
+            if t in (10, 20) and waiting and idle:
+                rid, did = min(waiting), min(idle)
+                asg = [Msg.Assignment(driver=did, requests=[rid], sequence=0, pickup_s=0.0, detour_s=0.0)]
+                asg.append(Msg.Assignment(driver=999_999, requests=[max(waiting)], sequence=0, pickup_s=0.0, detour_s=0.0))  # unknown driver
+                asg.append(Msg.Assignment(driver=max(idle), requests=[rid], sequence=0, pickup_s=0.0, detour_s=0.0))       # request twice
+                asg.append(Msg.Assignment(driver=max(idle), requests=[1, 2, 3], sequence=0, pickup_s=0.0, detour_s=0.0))  # 3 riders
+                if busy:
+                    asg.append(Msg.Assignment(driver=min(busy), requests=[max(waiting)], sequence=0, pickup_s=0.0, detour_s=0.0))  # busy driver
+                sent_bad.append(len(asg) - 1)
+                w_asg.write(Msg.Assignments(stamp=stamp(t), tick=t, assignments=asg, f_pick_s=0.0, f_detour_s=0.0, solve_time_s=0.0))
+                w_dec.write(decide(True))
+                waiting.pop(rid, None)
+                idle.pop(did, None)
+            else:
+                w_dec.write(decide(False))
+            if t == 5:
+                old = decide(True)
+                old.tick, old.stamp = t - 1, stamp(t - 1)
+                w_dec.write(old)  # a decision for a past tick: time going backwards
+        time.sleep(0.001)
+    w_prog.write(Msg.Progress(stamp=stamp(t_done), node="/match_maker", tick=t_done))
+    time.sleep(0.5)
+    print(json.dumps({"bad_assignments_sent": sent_bad, "end": t_done}))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker"])
+    ap.add_argument("--domain", type=int, default=0)
+    a = ap.parse_args()
+    peer = Peer(a.domain)
+    {"crafted-world": crafted_world, "observer": observer, "crafted-match-maker": crafted_match_maker}[a.scenario](peer)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    finally:
+        _cfg.unlink(missing_ok=True)
