@@ -108,6 +108,16 @@ enum NodeCommand {
         #[arg(long, default_value_os_t = data::default_data_dir())]
         data: PathBuf,
     },
+    /// Benchmark: MatchBatch round trips against a running matcher, on real episode pools.
+    BenchMatcher {
+        #[command(flatten)]
+        ros: ridematch::ros::RosArgs,
+        /// Calls per pool family.
+        #[arg(long, default_value_t = 200)]
+        calls: usize,
+        #[arg(long, default_value_os_t = data::default_data_dir())]
+        data: PathBuf,
+    },
     /// Records the episode's topics to bags/<run-id>/ (rosbag2 MCAP) and exits at its end.
     Recorder {
         #[command(flatten)]
@@ -525,6 +535,12 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 println!("{}", serde_json::to_string(&counters)?);
             }
             eprintln!("[matcher] counters {}", serde_json::to_string(&counters)?);
+        }
+        NodeCommand::BenchMatcher { ros: r, calls, data } => {
+            let city = CityData::load(&data)?;
+            let hailing = Setup::new(&city, ScenarioConfig::default(), WorldConfig::new(MatchParams::new(Mode::Hailing)))?;
+            let pooling = Setup::new(&city, ScenarioConfig::default(), WorldConfig::new(MatchParams::new(Mode::Pooling)))?;
+            ros::matcher::bench_latency(&r, &hailing, &pooling, calls)?;
         }
         NodeCommand::Recorder { ros: r, bags_dir, out, idle_timeout } => {
             let o = ros::recorder::run(&r, &bags_dir, out.as_deref(), Duration::from_secs_f64(idle_timeout))?;

@@ -128,3 +128,36 @@ fn match_rejects_bad_input_with_a_clear_error() {
         assert!(o.stdout.is_empty(), "no partial output on error");
     }
 }
+
+#[test]
+fn evaluate_refuses_what_is_not_a_bag_with_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("nope");
+    let o = ridematch(&["evaluate", "--bag", missing.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("neither a bag directory nor an .mcap file"), "{}", stderr(&o));
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let o = ridematch(&["evaluate", "--bag", empty.to_str().unwrap()]);
+    assert!(stderr(&o).contains("holds no .mcap file"), "{}", stderr(&o));
+    let garbage = tmp.path().join("x.mcap");
+    std::fs::write(&garbage, b"this is not an mcap file at all").unwrap();
+    let o = ridematch(&["evaluate", "--bag", garbage.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("is not an MCAP file"), "{}", stderr(&o));
+    // A valid MCAP file that is not a ridematch recording.
+    let other = tmp.path().join("other");
+    let w = ridematch::bag::BagWriter::create(&other).unwrap();
+    w.finish().unwrap();
+    let o = ridematch(&["evaluate", "--bag", other.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not a ridematch recording"), "{}", stderr(&o));
+}
+
+#[test]
+fn topics_prints_the_table() {
+    let o = ridematch(&["topics"]);
+    assert!(o.status.success());
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("| `/ride/requests` | `ridematch_msgs/msg/RideRequest` | reliable, volatile, KeepLast(16384)"), "{s}");
+}

@@ -42,13 +42,29 @@ fn distributed_episode(bag: &Path, world_flags: &str, policy: &str) -> serde_jso
     serde_json::from_str(&out).unwrap_or_else(|e| panic!("demand_generator JSON: {e}\n{out}\n{err}"))
 }
 
-fn in_process(mode: Mode, duration_s: u32, policy: &str) -> ridematch::metrics::EpisodeMetrics {
+/// The in-process episode: its metrics and every (tick, request, driver) match, in order.
+fn in_process(mode: Mode, duration_s: u32, policy: &str) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
     let (data, _) = common::manhattan();
     let scenario = ScenarioConfig { duration_s, ..Default::default() };
     let setup = Setup::new(data, scenario, WorldConfig::new(MatchParams::new(mode))).unwrap();
     let seed = episode_seed(SeedPurpose::Evaluation, 1, 0);
     let spec = PolicySpec::parse(policy, mode, &ridematch::data::default_data_dir()).unwrap();
-    run_episode(&setup, setup.scenario(seed), seed, spec.build().as_mut()).unwrap()
+    let metrics = run_episode(&setup, setup.scenario(seed), seed, spec.build().as_mut()).unwrap();
+    let mut world = setup.world(setup.scenario(seed));
+    world.record_events(true);
+    let mut p = spec.build();
+    p.reset(seed);
+    let mut matches = Vec::new();
+    while !world.is_done() {
+        world.step(|o| p.decide(o)).unwrap();
+        for e in world.drain_events() {
+            if let ridematch::world::Event::Matched { t, request, driver, .. } = e {
+                matches.push((t, request, driver));
+            }
+        }
+    }
+    assert_eq!(world.metrics(), metrics);
+    (metrics, matches)
 }
 
 fn python_readers(bag: &Path, truncated: bool) -> serde_json::Value {
@@ -66,9 +82,20 @@ fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, policy: &str
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("bag");
     let live = distributed_episode(&bag, &format!("--mode {} --duration {duration_s}", mode.as_str()), policy);
-    let expected = in_process(mode, duration_s, policy);
+    let (expected, expected_matches) = in_process(mode, duration_s, policy);
     let expected_json = serde_json::to_value(&expected).unwrap();
     assert_eq!(live["outcome"]["metrics"], expected_json, "live distributed metrics ≠ in-process");
+    // The same assignments, tick by tick, in the same order.
+    let mut live_matches = Vec::new();
+    for batch in live["outcome"]["applied"].as_array().unwrap() {
+        let t = batch[0].as_u64().unwrap() as u32;
+        for a in batch[1].as_array().unwrap() {
+            for r in a["requests"].as_array().unwrap() {
+                live_matches.push((t, r.as_u64().unwrap(), a["driver"].as_u64().unwrap()));
+            }
+        }
+    }
+    assert_eq!(live_matches, expected_matches, "the distributed run dispatched differently");
     assert!(expected.served > 100 && expected.decisions > 0);
     let counters = &live["outcome"]["counters"]["rejected"];
     assert_eq!(counters, &serde_json::json!({}), "a clean run rejects nothing");

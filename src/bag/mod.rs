@@ -217,6 +217,7 @@ pub fn mcap_file(bag: &Path) -> Result<PathBuf> {
 pub fn read_bag(bag: &Path) -> Result<BagContents> {
     let path = mcap_file(bag)?;
     let buf = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    ensure!(buf.starts_with(MCAP_MAGIC), "{} is not an MCAP file (it does not start with the MCAP magic)", path.display());
     let stream = mcap::MessageStream::new_with_options(&buf, enumset::enum_set!(mcap::read::Options::IgnoreEndMagic))
         .with_context(|| format!("{} is not an MCAP file", path.display()))?;
     let mut messages = Vec::new();

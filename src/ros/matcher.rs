@@ -2,6 +2,7 @@
 //! over the pool it is given, on the road network's shortest distances.
 
 use super::{reject, samples, spin, subscription, RosArgs};
+
 use crate::city::RoadNetwork;
 use crate::matching::{solve_batch, MatchParams, Mode};
 use crate::msgs::ridematch_msgs as rm;
@@ -131,4 +132,82 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
         }
     })?;
     Ok(counters)
+}
+
+/// Round-trip latency of `MatchBatch` against a running matcher, for the pools a policy really
+/// builds: snapshots of the default hailing/pooling episode's pool at every decision of
+/// `first-dispatch`, `fixed:30` and `fixed:60` (small, typical and large pools).
+pub fn bench_latency(ros: &RosArgs, setup_hailing: &crate::experiment::Setup, setup_pooling: &crate::experiment::Setup, calls: usize) -> Result<()> {
+    use crate::policy::{FirstDispatch, FixedInterval, TimingPolicy};
+    let ctx = ros.context()?;
+    let mut node = ros.node(&ctx, "matcher_bench", &[])?;
+    let service_qos = super::qos(topics::Qos { reliable: true, transient_local: false, depth: topics::SERVICE_DEPTH });
+    let client = node
+        .create_client::<rm::MatchBatchRequest, rm::MatchBatchResponse>(
+            ros.service_mapping.to_ros(),
+            &ros2_client::Name::parse(topics::MATCH_BATCH_SERVICE)?,
+            &ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
+            service_qos.clone(),
+            service_qos,
+        )
+        .context("cannot create the MatchBatch client")?;
+    spin(&mut node)?;
+    smol::block_on(async {
+        futures::select! {
+            _ = client.wait_for_service(&node).fuse() => Ok(()),
+            _ = super::after(std::time::Duration::from_secs(30)).fuse() => Err(anyhow::anyhow!("no matcher running")),
+        }
+    })?;
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    println!("{:<8} {:<15} {:>9} {:>9} {:>12} {:>12} {:>12} {:>14}", "mode", "pools of", "requests", "drivers", "rtt p50 ms", "rtt p99 ms", "solve p50 ms", "overhead p50 ms");
+    for (setup, mode) in [(setup_hailing, Mode::Hailing), (setup_pooling, Mode::Pooling)] {
+        let policies: Vec<Box<dyn TimingPolicy>> = vec![Box::new(FirstDispatch), Box::new(FixedInterval { seconds: 30 }), Box::new(FixedInterval { seconds: 60 })];
+        for mut p in policies {
+            let name = p.name();
+            let seed = crate::experiment::episode_seed(crate::experiment::SeedPurpose::Evaluation, 1, 0);
+            let mut world = setup.world(setup.scenario(seed));
+            let mut pools = Vec::new();
+            while !world.is_done() {
+                let obs = world.begin_tick();
+                let m = p.decide(&obs);
+                if m {
+                    let (reqs, drvs) = world.pool_snapshot();
+                    if !reqs.is_empty() && !drvs.is_empty() {
+                        pools.push(rm::MatchBatchRequest {
+                            mode: mode.as_str().into(),
+                            speed_mps: setup.world.params.speed_mps,
+                            min_ddr: setup.world.params.min_ddr,
+                            requests: reqs.iter().map(|r| wire::request_msg(&setup.net, r)).collect(),
+                            drivers: drvs.iter().map(|&(id, n)| wire::driver_msg(&setup.net, world.tick(), id, rm::DriverState::IDLE, n)).collect(),
+                        });
+                    }
+                }
+                world.act(m)?;
+                world.end_tick();
+            }
+            if pools.is_empty() {
+                continue;
+            }
+            let mut rtt = Vec::new();
+            let mut solve = Vec::new();
+            for i in 0..calls {
+                let req = pools[i % pools.len()].clone();
+                let t0 = Instant::now();
+                let resp = smol::block_on(client.async_call_service(req)).map_err(|e| anyhow::anyhow!("call failed: {e:?}"))?;
+                rtt.push(t0.elapsed().as_secs_f64() * 1e3);
+                anyhow::ensure!(resp.ok, "matcher refused a benchmark pool: {}", resp.error);
+                solve.push(resp.solve_time_s * 1e3);
+            }
+            let q = |v: &mut Vec<f64>, p: f64| {
+                v.sort_by(f64::total_cmp);
+                v[((v.len() - 1) as f64 * p).round() as usize]
+            };
+            let nr = pools.iter().map(|p| p.requests.len()).sum::<usize>() as f64 / pools.len() as f64;
+            let nd = pools.iter().map(|p| p.drivers.len()).sum::<usize>() as f64 / pools.len() as f64;
+            let (r50, r99, s50) = (q(&mut rtt, 0.5), q(&mut rtt, 0.99), q(&mut solve, 0.5));
+            // Overhead: what DDS, CDR and validation add to the matcher's own solve time.
+            println!("{:<8} {:<15} {:>9.1} {:>9.1} {:>12.3} {:>12.3} {:>12.3} {:>14.3}", mode.as_str(), name, nr, nd, r50, r99, s50, r50 - s50);
+        }
+    }
+    Ok(())
 }
