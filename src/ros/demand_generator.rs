@@ -54,7 +54,6 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
             ("mode", ParameterValue::String(cfg.params.mode.as_str().into())),
             ("seed", ParameterValue::Integer(opts.seed as i64)),
             ("duration_s", ParameterValue::Integer(sc.duration_s as i64)),
-            ("use_sim_time", ParameterValue::Boolean(false)),
         ],
     )?;
     let pub_episode = publisher::<rm::Episode>(&mut node, &topics::EPISODE)?;

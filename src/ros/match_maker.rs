@@ -11,9 +11,9 @@ use crate::policy::{PolicySpec, TimingPolicy};
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
 use crate::world::Observation;
-use anyhow::{bail, Context as _, Result};
+use anyhow::{bail, Result};
 use futures::{FutureExt, StreamExt};
-use ros2_client::{ParameterValue, ServiceTypeName};
+use ros2_client::ParameterValue;
 use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -59,24 +59,10 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
         NODE,
         &[("policy", ParameterValue::String(opts.policy.clone())), ("sample", ParameterValue::Boolean(opts.sample))],
     )?;
-    let service_qos = super::qos(topics::Qos { reliable: true, transient_local: false, depth: topics::SERVICE_DEPTH });
-    let client = node
-        .create_client::<rm::MatchBatchRequest, rm::MatchBatchResponse>(
-            ros.service_mapping.to_ros(),
-            &ros2_client::Name::parse(topics::MATCH_BATCH_SERVICE)?,
-            &ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
-            service_qos.clone(),
-            service_qos,
-        )
-        .context("cannot create the MatchBatch client")?;
+    let client = super::match_batch_client(&mut node, ros)?;
     spin(&mut node)?;
     // Only join the episode's topics once the matcher is there: the world starts when it sees us.
-    smol::block_on(async {
-        futures::select! {
-            _ = client.wait_for_service(&node).fuse() => Ok(()),
-            _ = after(opts.startup_timeout).fuse() => Err(anyhow::anyhow!("no matcher serving {} within {:?}", topics::MATCH_BATCH_SERVICE, opts.startup_timeout)),
-        }
-    })?;
+    super::wait_for_matcher(&client, &node, opts.startup_timeout)?;
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
     let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;

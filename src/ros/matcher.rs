@@ -8,9 +8,9 @@ use crate::matching::{solve_batch, MatchParams, Mode};
 use crate::msgs::ridematch_msgs as rm;
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
-use anyhow::{Context as _, Result};
+use anyhow::Result;
 use futures::{FutureExt, StreamExt};
-use ros2_client::{ParameterValue, ServiceTypeName};
+use ros2_client::ParameterValue;
 use std::collections::HashSet;
 use std::time::Instant;
 
@@ -83,16 +83,7 @@ pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::Match
 pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
     let ctx = ros.context()?;
     let mut node = ros.node(&ctx, NODE, &[("exit_after_episode", ParameterValue::Boolean(once))])?;
-    let service_qos = super::qos(topics::Qos { reliable: true, transient_local: false, depth: topics::SERVICE_DEPTH });
-    let server = node
-        .create_server::<rm::MatchBatchRequest, rm::MatchBatchResponse>(
-            ros.service_mapping.to_ros(),
-            &ros2_client::Name::parse(topics::MATCH_BATCH_SERVICE)?,
-            &ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
-            service_qos.clone(),
-            service_qos,
-        )
-        .context("cannot create the MatchBatch server")?;
+    let server = super::match_batch_server(&mut node, ros)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
     spin(&mut node)?;
     let mut counters = Counters::default();
@@ -141,23 +132,9 @@ pub fn bench_latency(ros: &RosArgs, setup_hailing: &crate::experiment::Setup, se
     use crate::policy::{FirstDispatch, FixedInterval, TimingPolicy};
     let ctx = ros.context()?;
     let mut node = ros.node(&ctx, "matcher_bench", &[])?;
-    let service_qos = super::qos(topics::Qos { reliable: true, transient_local: false, depth: topics::SERVICE_DEPTH });
-    let client = node
-        .create_client::<rm::MatchBatchRequest, rm::MatchBatchResponse>(
-            ros.service_mapping.to_ros(),
-            &ros2_client::Name::parse(topics::MATCH_BATCH_SERVICE)?,
-            &ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
-            service_qos.clone(),
-            service_qos,
-        )
-        .context("cannot create the MatchBatch client")?;
+    let client = super::match_batch_client(&mut node, ros)?;
     spin(&mut node)?;
-    smol::block_on(async {
-        futures::select! {
-            _ = client.wait_for_service(&node).fuse() => Ok(()),
-            _ = super::after(std::time::Duration::from_secs(30)).fuse() => Err(anyhow::anyhow!("no matcher running")),
-        }
-    })?;
+    super::wait_for_matcher(&client, &node, std::time::Duration::from_secs(30))?;
     std::thread::sleep(std::time::Duration::from_millis(300));
     println!("{:<8} {:<15} {:>9} {:>9} {:>12} {:>12} {:>12} {:>14}", "mode", "pools of", "requests", "drivers", "rtt p50 ms", "rtt p99 ms", "solve p50 ms", "overhead p50 ms");
     for (setup, mode) in [(setup_hailing, Mode::Hailing), (setup_pooling, Mode::Pooling)] {

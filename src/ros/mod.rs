@@ -27,14 +27,14 @@ pub mod match_maker;
 pub mod matcher;
 pub mod recorder;
 
-use crate::msgs::RosMessage;
+use crate::msgs::{ridematch_msgs as rm, RosMessage};
 use crate::topics::{Qos, Topic};
 use crate::wire::{Counters, Reject};
 use anyhow::{Context as _, Result};
-use futures::StreamExt;
+use futures::{FutureExt, StreamExt};
 use ros2_client::{
     qos::{Durability, History, Reliability, WhenFull},
-    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, QosProfile, ServiceMapping,
+    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, QosProfile, ServiceMapping, ServiceTypeName,
 };
 use std::net::{IpAddr, Ipv4Addr};
 use std::time::Duration;
@@ -137,6 +137,40 @@ pub fn subscription<T: RosMessage + ros2_client::Message + 'static>(node: &mut N
 /// [`Reject::Undecodable`] instead of ending the stream.
 pub fn samples<T: serde::de::DeserializeOwned + 'static>(sub: &ros2_client::Subscription<T>) -> futures::stream::LocalBoxStream<'_, Result<T, Reject>> {
     sub.async_stream().map(|r| r.map(|(m, _info)| m).map_err(|e| Reject::Undecodable(e.to_string()))).boxed_local()
+}
+
+/// The request/reply QoS of `MatchBatch`.
+fn service_qos() -> QosProfile {
+    qos(Qos { reliable: true, transient_local: false, depth: crate::topics::SERVICE_DEPTH })
+}
+
+fn match_batch_name() -> Result<(Name, ServiceTypeName)> {
+    Ok((Name::parse(crate::topics::MATCH_BATCH_SERVICE)?, ServiceTypeName::new("ridematch_msgs", "MatchBatch")))
+}
+
+pub type MatchBatchClient = ros2_client::Client<rm::MatchBatchRequest, rm::MatchBatchResponse>;
+pub type MatchBatchServer = ros2_client::Server<rm::MatchBatchRequest, rm::MatchBatchResponse>;
+
+/// A `MatchBatch` client with the configured service mapping.
+pub fn match_batch_client(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchClient> {
+    let (name, ty) = match_batch_name()?;
+    node.create_client(ros.service_mapping.to_ros(), &name, &ty, service_qos(), service_qos()).context("cannot create the MatchBatch client")
+}
+
+/// The `MatchBatch` server with the configured service mapping.
+pub fn match_batch_server(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchServer> {
+    let (name, ty) = match_batch_name()?;
+    node.create_server(ros.service_mapping.to_ros(), &name, &ty, service_qos(), service_qos()).context("cannot create the MatchBatch server")
+}
+
+/// Waits until a matcher serves `MatchBatch`, or fails after `timeout`.
+pub fn wait_for_matcher(client: &MatchBatchClient, node: &Node, timeout: Duration) -> Result<()> {
+    smol::block_on(async {
+        futures::select! {
+            _ = client.wait_for_service(node).fuse() => Ok(()),
+            _ = after(timeout).fuse() => Err(anyhow::anyhow!("no matcher serving {} within {timeout:?}", crate::topics::MATCH_BATCH_SERVICE)),
+        }
+    })
 }
 
 /// Starts the node's spinner (discovery, parameter services) on a background thread.
