@@ -191,8 +191,19 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
         }
         let shipped = data_dir.join("policies").join(format!("ppo-{}.safetensors", mode.as_str()));
         if shipped.exists() {
-            specs.push(PolicySpec::parse(&format!("ppo:{}", shipped.display()), mode, data_dir)?);
-            names.push("ppo (shipped default)".into());
+            // The shipped default is usually one run's final checkpoint: name it instead of evaluating it twice.
+            let bytes = std::fs::read(&shipped)?;
+            let twin = mode_runs.iter().position(|r| r.final_checkpoint.as_ref().is_some_and(|c| std::fs::read(c).is_ok_and(|b| b == bytes)));
+            match twin {
+                Some(i) => {
+                    let k = names.iter().position(|n| n == &format!("ppo `{}`", mode_runs[i].name)).expect("listed above");
+                    names[k] += " (= shipped default)";
+                }
+                None => {
+                    specs.push(PolicySpec::parse(&format!("ppo:{}", shipped.display()), mode, data_dir)?);
+                    names.push("ppo (shipped default)".into());
+                }
+            }
         }
         let results = compare(&setup, &specs, episodes, SeedPurpose::Evaluation, seed, None)?;
         let svg = out.join(format!("training-{}.svg", mode.as_str()));
@@ -200,6 +211,7 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
         plot_training(&mode_runs, mode, Some(best_fixed), &svg)?;
         let _ = write!(md, "\n![training curves](training-{}.svg)\n\n### Held-out evaluation\n\n", mode.as_str());
         md += &results_table(mode, &names, &results);
+        md += &seed_table(&mode_runs, &names, &results);
     }
     std::fs::write(out.join("RESULTS.md"), md)?;
     Ok(())
@@ -231,6 +243,32 @@ fn best_fixed_return(setup: &std::sync::Arc<Setup>, mode: Mode, n: u64, data_dir
         }
     }
     Ok(best)
+}
+
+/// Runs that differ only in their seed (`<config>-s<seed>`), summarised across seeds: the held-out
+/// average total waiting of each seed's final policy and its final training return (mean of its
+/// last 100 episodes), as mean ± 95 % CI over seeds.
+fn seed_table(runs: &[&Run], names: &[String], results: &[PolicyResult]) -> String {
+    use crate::metrics::MeanCi;
+    let mut groups: std::collections::BTreeMap<String, Vec<(f64, f64)>> = std::collections::BTreeMap::new();
+    for r in runs {
+        let Some(k) = names.iter().position(|n| n.starts_with(&format!("ppo `{}`", r.name))) else { continue };
+        let config = match r.name.rsplit_once("-s") {
+            Some((c, s)) if s.parse::<u64>().is_ok() => c.to_string(),
+            _ => r.name.clone(),
+        };
+        let tail: Vec<f64> = r.returns.iter().rev().take(100).map(|x| x.1).collect();
+        let final_return = tail.iter().sum::<f64>() / tail.len().max(1) as f64;
+        groups.entry(config).or_default().push((results[k].summary.avg_total_waiting_s.mean, final_return));
+    }
+    let mut s = String::from("\n### Across seeds\n\n| configuration | seeds | held-out avg total waiting (s) | final training return (last 100 episodes) |\n|---|---|---|---|\n");
+    for (config, v) in groups {
+        let w = MeanCi::of(v.iter().map(|x| x.0));
+        let ret = MeanCi::of(v.iter().map(|x| x.1));
+        let _ = writeln!(s, "| `{config}` | {} | {} | {} |", v.len(), w.display(), if ret.ci95.is_nan() { format!("{:.0}", ret.mean) } else { format!("{:.0} ± {:.0}", ret.mean, ret.ci95) });
+    }
+    s += "\n(95 % CI over seeds, Student t; a single seed has none.)\n";
+    s
 }
 
 fn results_table(mode: Mode, names: &[String], results: &[PolicyResult]) -> String {
