@@ -5,8 +5,8 @@
 
 use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
 use crate::bag::BagWriter;
-use crate::msgs::{cdr_encode, ridematch_msgs as rm, rosgraph_msgs, stamp, RosMessage};
-use crate::topics::{self, Topic};
+use crate::msgs::{cdr_encode, ridematch_msgs as rm, rosgraph_msgs, stamp};
+use crate::topics;
 use crate::wire::Counters;
 use anyhow::{bail, Context as _, Result};
 use futures::{FutureExt, StreamExt};
@@ -36,11 +36,6 @@ struct Pending {
     data: Vec<u8>,
 }
 
-/// The bag and its channels, opened when the episode is known.
-struct Sink {
-    writer: BagWriter,
-}
-
 /// Records one episode into `<bags_dir>/<run_id>/` (or exactly `out` when given).
 pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Duration) -> Result<Outcome> {
     let ctx = ros.context()?;
@@ -58,7 +53,7 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
     let me = node.fully_qualified_name();
 
     let mut counters = Counters::default();
-    let mut sink: Option<Sink> = None;
+    let mut sink: Option<BagWriter> = None;
     let mut pending: Vec<Pending> = Vec::new();
     // Per-tick completeness: (requests, driver states, events) received, world ticks, decisions, batches.
     let mut received = (0u64, 0u64, 0u64);
@@ -78,20 +73,17 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
     let mut s_assignments = samples(&sub_assignments).fuse();
 
     // Channel indexes follow topics::RECORDED.
-    fn open(dir: &Path) -> Result<Sink> {
+    fn open(dir: &Path) -> Result<BagWriter> {
         let mut writer = BagWriter::create(dir)?;
-        fn add<T: RosMessage>(w: &mut BagWriter, t: &Topic) -> Result<usize> {
-            w.add_topic::<T>(t)
-        }
-        add::<rm::Episode>(&mut writer, &topics::EPISODE)?;
-        add::<rm::RideRequest>(&mut writer, &topics::REQUESTS)?;
-        add::<rm::DriverState>(&mut writer, &topics::DRIVER_STATES)?;
-        add::<rm::RideEvent>(&mut writer, &topics::EVENTS)?;
-        add::<rm::WorldTick>(&mut writer, &topics::TICK)?;
-        add::<rosgraph_msgs::Clock>(&mut writer, &topics::CLOCK)?;
-        add::<rm::MatchDecision>(&mut writer, &topics::DECISIONS)?;
-        add::<rm::Assignments>(&mut writer, &topics::ASSIGNMENTS)?;
-        Ok(Sink { writer })
+        writer.add_topic::<rm::Episode>(&topics::EPISODE)?;
+        writer.add_topic::<rm::RideRequest>(&topics::REQUESTS)?;
+        writer.add_topic::<rm::DriverState>(&topics::DRIVER_STATES)?;
+        writer.add_topic::<rm::RideEvent>(&topics::EVENTS)?;
+        writer.add_topic::<rm::WorldTick>(&topics::TICK)?;
+        writer.add_topic::<rosgraph_msgs::Clock>(&topics::CLOCK)?;
+        writer.add_topic::<rm::MatchDecision>(&topics::DECISIONS)?;
+        writer.add_topic::<rm::Assignments>(&topics::ASSIGNMENTS)?;
+        Ok(writer)
     }
 
     let result: Result<()> = smol::block_on(async {
@@ -105,7 +97,7 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
                             eprintln!("[{NODE}] recording episode {} to {}", e.run_id, dir.display());
                             let mut s = open(&dir)?;
                             for p in pending.drain(..) {
-                                s.writer.write(p.channel, p.time, p.time, &p.data)?;
+                                s.write(p.channel, p.time, p.time, &p.data)?;
                             }
                             sink = Some(s);
                         }
@@ -141,7 +133,7 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
             if let Some((channel, data)) = got {
                 let t = now_ns();
                 match sink.as_mut() {
-                    Some(s) => s.writer.write(channel, t, t, &data)?,
+                    Some(s) => s.write(channel, t, t, &data)?,
                     None => pending.push(Pending { channel, time: t, data }),
                 }
                 counters.handled("messages");
@@ -169,12 +161,12 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
             }
         }
     });
-    let Some(sink) = sink else {
+    let Some(writer) = sink else {
         result?;
         bail!("no episode was seen: nothing recorded");
     };
-    let messages = sink.writer.counts();
-    let bag = sink.writer.finish()?;
+    let messages = writer.counts();
+    let bag = writer.finish()?;
     result.with_context(|| format!("recording stopped early; {} holds what arrived", bag.display()))?;
     let last = confirmed.expect("complete");
     pub_progress.publish(rm::Progress { stamp: stamp(last), node: me, tick: last }).map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
