@@ -128,7 +128,8 @@ enum NodeCommand {
         /// Exact bag directory (overrides --bags-dir/<run-id>).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Give up when nothing arrives for this many seconds.
+        /// Give up when nothing arrives for this many seconds during an episode (before one
+        /// starts, wait as long as it takes).
         #[arg(long, default_value_t = 60.0)]
         idle_timeout: f64,
     },
@@ -179,7 +180,8 @@ struct MatchMakerArgs {
     /// Learned policies sample their actions instead of taking the most likely one.
     #[arg(long)]
     sample: bool,
-    /// Give up when nothing arrives for this many seconds.
+    /// Give up when nothing arrives for this many seconds during an episode (before one starts,
+    /// wait as long as it takes).
     #[arg(long, default_value_t = 60.0)]
     idle_timeout: f64,
     /// Seconds to wait for the matcher at start.

@@ -169,7 +169,8 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     Some(Err(r)) => reject(&mut counters, NODE, "tick", r),
                     None => bail!("tick stream closed"),
                 },
-                _ = after(opts.idle_timeout).fuse() => bail!("nothing arrived for {:?} (waiting for tick {next_tick})", opts.idle_timeout),
+                // Before an episode starts the node waits as long as it takes; during one, silence means the world died.
+                _ = after(if episode.is_some() { opts.idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {:?} (waiting for tick {next_tick})", opts.idle_timeout),
             }
             // Decide every tick whose messages are all here.
             while let Some(tick) = ticks.front() {

@@ -191,6 +191,9 @@ pub fn reject(counters: &mut Counters, node: &str, what: &str, r: Reject) {
     counters.reject(&r);
 }
 
+/// "No timeout" for [`after`].
+pub const FOREVER: Duration = Duration::from_secs(100 * 365 * 86_400);
+
 /// A timer future for `select!`.
 pub fn after(d: Duration) -> impl std::future::Future<Output = ()> {
     async move {

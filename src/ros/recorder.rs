@@ -128,7 +128,8 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
                     }
                     encode(7, m, &mut counters)?
                 },
-                _ = after(idle_timeout).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
+                // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
+                _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
             };
             if let Some((channel, data)) = got {
                 let t = now_ns();
