@@ -39,10 +39,13 @@ if [ "$ISOLATED" = 1 ] && [ "${IN_NS:-0}" != 1 ]; then
   args=(--mode "$MODE" --policy "$POLICY" --seed "$SEED" --episode "$EPISODE" --run-id "$RUN_ID" --bags-dir "$BAGS_DIR" "${REPLAY[@]}" --in-namespace)
   [ "$CHECK" = 1 ] && args+=(--check-in-process)
   if [ "$(id -u)" -eq 0 ]; then NS=(unshare -n); else NS=(unshare -rn); fi
-  exec "${NS[@]}" bash "$0" "${args[@]}"
+  if "${NS[@]}" true 2>/dev/null; then
+    exec "${NS[@]}" bash "$0" "${args[@]}"
+  fi
+  log "no private network namespace here (${NS[*]} failed): running on the host's loopback instead"
 fi
 if [ "${IN_NS:-0}" = 1 ]; then
-  ip link set lo up
+  ip link set lo up   # the parent already built everything
 else
   ensure_apt build-essential pkg-config
   build_release
