@@ -211,6 +211,9 @@ fn match_maker_and_matcher_take_crafted_input_from_cyclone_dds_and_refuse_bad_sa
     assert!(peer["service_bad"]["error"].as_str().unwrap().contains("not finite"));
     assert!(peer["service_bad_mode"]["error"].as_str().unwrap().contains("teleport"));
     assert_eq!(files["matcher"]["rejected"]["bad_coordinates"].as_u64(), Some(1));
+    // Rejections are also logged to /rosout (KeepLast(1) there: at least the last one arrives).
+    let logs = peer["rosout_warnings"].as_array().unwrap();
+    assert!(logs.iter().any(|l| l.as_str().unwrap().contains("rejected")), "{logs:?}");
 }
 
 #[test]

@@ -67,6 +67,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     spin(&mut node)?;
+    let log = super::NodeLog::new(NODE, &node);
 
     // Wait until every reader of the world's streams and every writer it listens to is matched.
     let readers = 1 + opts.with_recorder as usize + opts.extra_readers;
@@ -188,7 +189,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
             // Never run too far ahead of the recorder.
             while opts.with_recorder && t > topics::RECORDER_MAX_LAG_TICKS && recorder_tick.is_none_or(|r| r + topics::RECORDER_MAX_LAG_TICKS < t) {
                 futures::select! {
-                    p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters),
+                    p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
                     _ = after(opts.decision_timeout).fuse() => bail!("the recorder stopped at tick {recorder_tick:?} (world at {t})"),
                 }
             }
@@ -214,7 +215,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                 }
                 futures::select! {
                     d = decisions.next() => match d {
-                        Some(Ok(d)) => accept_for_tick(d.tick, t, &mut counters, "decision", || {
+                        Some(Ok(d)) => accept_for_tick(d.tick, t, &mut counters, &log, "decision", || {
                             if pending_decisions.contains_key(&d.tick) {
                                 Err(Reject::DuplicateId { what: "decision for tick", id: d.tick as u64 })
                             } else {
@@ -222,11 +223,11 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                                 Ok(())
                             }
                         }),
-                        Some(Err(r)) => reject(&mut counters, NODE, "decision", r),
+                        Some(Err(r)) => reject(&mut counters, &log, "decision", r),
                         None => bail!("decision stream closed"),
                     },
                     a = assignment_msgs.next() => match a {
-                        Some(Ok(a)) => accept_for_tick(a.tick, t, &mut counters, "assignments", || {
+                        Some(Ok(a)) => accept_for_tick(a.tick, t, &mut counters, &log, "assignments", || {
                             if pending_batches.contains_key(&a.tick) {
                                 Err(Reject::DuplicateId { what: "assignments for tick", id: a.tick as u64 })
                             } else {
@@ -234,10 +235,10 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                                 Ok(())
                             }
                         }),
-                        Some(Err(r)) => reject(&mut counters, NODE, "assignments", r),
+                        Some(Err(r)) => reject(&mut counters, &log, "assignments", r),
                         None => bail!("assignment stream closed"),
                     },
-                    p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters),
+                    p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
                     _ = after(opts.decision_timeout).fuse() => bail!("no decision for tick {t} within {:?}: is match_maker running?", opts.decision_timeout),
                 }
             };
@@ -248,7 +249,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                 for a in &batch.assignments {
                     match wire::parse_assignment(cfg.params.mode, a) {
                         Ok(a) => list.push(a),
-                        Err(r) => reject(&mut counters, NODE, "assignment", r),
+                        Err(r) => reject(&mut counters, &log, "assignment", r),
                     }
                 }
                 // Apply what is valid: drop each assignment the world refuses, with its reason.
@@ -263,7 +264,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                                 ApplyError::BadSize(d, _) => (list.iter().position(|a| a.driver == *d), Reject::BadField(e.to_string())),
                                 ApplyError::Matching(_) => (None, Reject::BadField(e.to_string())),
                             };
-                            reject(&mut counters, NODE, "assignment", r);
+                            reject(&mut counters, &log, "assignment", r);
                             match bad {
                                 Some(i) => {
                                     list.remove(i);
@@ -286,10 +287,10 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
         let deadline = Instant::now() + opts.decision_timeout;
         while !match_maker_done || (opts.with_recorder && recorder_tick.is_none_or(|r| r < duration)) {
             futures::select! {
-                p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters),
+                p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
                 _ = after(Duration::from_millis(100)).fuse() => {
                     if Instant::now() > deadline {
-                        eprintln!("[{NODE}] consumers did not confirm the end (match_maker: {match_maker_done}, recorder at {recorder_tick:?})");
+                        log.warn(&format!("consumers did not confirm the end (match_maker: {match_maker_done}, recorder at {recorder_tick:?})"));
                         break;
                     }
                 }
@@ -303,19 +304,19 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
 }
 
 /// Keeps a message stamped for the tick being decided; refuses older ones (time going backwards).
-fn accept_for_tick(got: u32, now: u32, counters: &mut Counters, what: &str, keep: impl FnOnce() -> Result<(), Reject>) {
+fn accept_for_tick(got: u32, now: u32, counters: &mut Counters, log: &super::NodeLog, what: &str, keep: impl FnOnce() -> Result<(), Reject>) {
     let r = if got < now { Err(Reject::TimeBackwards { got, now }) } else { keep() };
     if let Err(r) = r {
-        reject(counters, NODE, what, r);
+        reject(counters, log, what, r);
     }
 }
 
-fn handle_progress(p: Option<Result<rm::Progress, Reject>>, recorder: &mut Option<u32>, match_maker_done: &mut bool, counters: &mut Counters) {
+fn handle_progress(p: Option<Result<rm::Progress, Reject>>, recorder: &mut Option<u32>, match_maker_done: &mut bool, counters: &mut Counters, log: &super::NodeLog) {
     match p {
         Some(Ok(p)) if p.node.ends_with(super::recorder::NODE) => *recorder = Some(recorder.map_or(p.tick, |r| r.max(p.tick))),
         Some(Ok(p)) if p.node.ends_with(super::match_maker::NODE) => *match_maker_done = true,
         Some(Ok(_)) => {}
-        Some(Err(r)) => reject(counters, NODE, "progress", r),
+        Some(Err(r)) => reject(counters, log, "progress", r),
         None => {}
     }
 }

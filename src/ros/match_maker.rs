@@ -61,6 +61,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
     )?;
     let client = super::match_batch_client(&mut node, ros)?;
     spin(&mut node)?;
+    let log = super::NodeLog::new(NODE, &node);
     // Only join the episode's topics once the matcher is there: the world starts when it sees us.
     super::wait_for_matcher(&client, &node, opts.startup_timeout)?;
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
@@ -95,7 +96,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         let mode = match e.mode.as_str() {
                             "hailing" => Mode::Hailing,
                             "pooling" => Mode::Pooling,
-                            other => { reject(&mut counters, NODE, "episode", Reject::BadField(format!("unknown mode `{other}`"))); continue; }
+                            other => { reject(&mut counters, &log, "episode", Reject::BadField(format!("unknown mode `{other}`"))); continue; }
                         };
                         if e.road_nodes as usize != data.nodes.len() {
                             bail!("the world routes on {} road nodes, {} has {}", e.road_nodes, opts.data_dir.display(), data.nodes.len());
@@ -103,10 +104,10 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         let spec = PolicySpec::parse(&opts.policy, mode, &opts.data_dir)?.sampling(opts.sample);
                         let mut policy = spec.build();
                         policy.reset(e.seed);
-                        eprintln!("[{NODE}] episode {} ({}, seed {}) with policy {}", e.run_id, e.mode, e.seed, policy.name());
+                        log.info(&format!("episode {} ({}, seed {}) with policy {}", e.run_id, e.mode, e.seed, policy.name()));
                         episode = Some((e, mode, policy));
                     }
-                    Some(Err(r)) => reject(&mut counters, NODE, "episode", r),
+                    Some(Err(r)) => reject(&mut counters, &log, "episode", r),
                     None => bail!("episode stream closed"),
                 },
                 m = s_requests.next() => {
@@ -114,15 +115,15 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     match m.map(|m| m.and_then(|r| wire::parse_request(&data, &r).map(|s| (s, r)))) {
                         Some(Ok((spec, msg))) => {
                             if decisions > 0 && spec.t < next_tick {
-                                reject(&mut counters, NODE, "request", Reject::TimeBackwards { got: spec.t, now: next_tick });
+                                reject(&mut counters, &log, "request", Reject::TimeBackwards { got: spec.t, now: next_tick });
                             } else if !pool.seen_requests.insert(spec.id) {
-                                reject(&mut counters, NODE, "request", Reject::DuplicateId { what: "request", id: spec.id });
+                                reject(&mut counters, &log, "request", Reject::DuplicateId { what: "request", id: spec.id });
                             } else {
                                 pool.waiting.insert(spec.id, (spec, msg));
                                 counters.handled("requests");
                             }
                         }
-                        Some(Err(r)) => reject(&mut counters, NODE, "request", r),
+                        Some(Err(r)) => reject(&mut counters, &log, "request", r),
                         None => bail!("request stream closed"),
                     }
                 },
@@ -132,7 +133,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         Some(Ok(((_, id, status, _), msg))) => {
                             if status == rm::DriverState::IDLE {
                                 if pool.idle.insert(id, msg).is_some() {
-                                    reject(&mut counters, NODE, "driver state", Reject::DuplicateId { what: "idle driver", id });
+                                    reject(&mut counters, &log, "driver state", Reject::DuplicateId { what: "idle driver", id });
                                 } else {
                                     counters.handled("driver_states");
                                 }
@@ -141,7 +142,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                                 counters.handled("driver_states");
                             }
                         }
-                        Some(Err(r)) => reject(&mut counters, NODE, "driver state", r),
+                        Some(Err(r)) => reject(&mut counters, &log, "driver state", r),
                         None => bail!("driver-state stream closed"),
                     }
                 },
@@ -154,19 +155,19 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                             }
                             counters.handled("events");
                         }
-                        Some(Err(r)) => reject(&mut counters, NODE, "event", r),
+                        Some(Err(r)) => reject(&mut counters, &log, "event", r),
                         None => bail!("event stream closed"),
                     }
                 },
                 m = s_tick.next() => match m {
                     Some(Ok(t)) => {
                         if t.tick < next_tick || ticks.back().is_some_and(|b| t.tick <= b.tick) {
-                            reject(&mut counters, NODE, "tick", Reject::TimeBackwards { got: t.tick, now: next_tick });
+                            reject(&mut counters, &log, "tick", Reject::TimeBackwards { got: t.tick, now: next_tick });
                         } else {
                             ticks.push_back(t);
                         }
                     }
-                    Some(Err(r)) => reject(&mut counters, NODE, "tick", r),
+                    Some(Err(r)) => reject(&mut counters, &log, "tick", r),
                     None => bail!("tick stream closed"),
                 },
                 // Before an episode starts the node waits as long as it takes; during one, silence means the world died.
@@ -207,7 +208,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     let response = match client.async_call_service(request).await {
                         Ok(r) if r.ok => r,
                         Ok(r) => {
-                            eprintln!("[{NODE}] matcher refused the batch of tick {t}: {}", r.error);
+                            log.warn(&format!("matcher refused the batch of tick {t}: {}", r.error));
                             counters.handled("matcher_errors");
                             rm::MatchBatchResponse::default()
                         }

@@ -86,6 +86,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
     let server = super::match_batch_server(&mut node, ros)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
     spin(&mut node)?;
+    let log = super::NodeLog::new(NODE, &node);
     let mut counters = Counters::default();
     let mut requests = server.receive_request_stream().fuse();
     let mut ticks = samples(&sub_tick).fuse();
@@ -101,15 +102,15 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
                             }
                             Err(r) => {
                                 let error = r.to_string();
-                                reject(&mut counters, NODE, "batch", r);
+                                reject(&mut counters, &log, "batch", r);
                                 rm::MatchBatchResponse { ok: false, error, ..Default::default() }
                             }
                         };
                         if let Err(e) = server.async_send_response(id, resp).await {
-                            eprintln!("[{NODE}] cannot send a response: {e:?}");
+                            log.warn(&format!("cannot send a response: {e:?}"));
                         }
                     }
-                    Some(Err(e)) => reject(&mut counters, NODE, "batch", Reject::Undecodable(e.to_string())),
+                    Some(Err(e)) => reject(&mut counters, &log, "batch", Reject::Undecodable(e.to_string())),
                     None => anyhow::bail!("service request stream closed"),
                 },
                 t = ticks.next().fuse() => {

@@ -185,9 +185,36 @@ pub fn spin(node: &mut Node) -> Result<()> {
     Ok(())
 }
 
-/// Logs a rejected input and counts it.
-pub fn reject(counters: &mut Counters, node: &str, what: &str, r: Reject) {
-    eprintln!("[{node}] rejected {what}: {r}");
+/// A node's log: each line goes to stderr and to `/rosout` (where `ros2 topic echo /rosout` and
+/// rqt_console see it).
+pub struct NodeLog {
+    pub name: &'static str,
+    rosout: ros2_client::NodeLoggingHandle,
+}
+
+impl NodeLog {
+    pub fn new(name: &'static str, node: &Node) -> Self {
+        NodeLog { name, rosout: node.logging_handle() }
+    }
+
+    fn log(&self, level: ros2_client::log::LogLevel, msg: &str) {
+        use ros2_client::rosout::RosoutRaw;
+        eprintln!("[{}] {msg}", self.name);
+        self.rosout.rosout_raw(ros2_client::builtin_interfaces::Time::now(), level, self.name, msg, file!(), "", line!());
+    }
+
+    pub fn info(&self, msg: &str) {
+        self.log(ros2_client::log::LogLevel::Info, msg);
+    }
+
+    pub fn warn(&self, msg: &str) {
+        self.log(ros2_client::log::LogLevel::Warn, msg);
+    }
+}
+
+/// Logs a rejected input (stderr and `/rosout`) and counts it.
+pub fn reject(counters: &mut Counters, log: &NodeLog, what: &str, r: Reject) {
+    log.warn(&format!("rejected {what}: {r}"));
     counters.reject(&r);
 }
 

@@ -50,6 +50,7 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     spin(&mut node)?;
+    let log = super::NodeLog::new(NODE, &node);
     let me = node.fully_qualified_name();
 
     let mut counters = Counters::default();
@@ -94,7 +95,7 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
                     Some(Ok(e)) => {
                         if sink.is_none() {
                             let dir = out.map(Path::to_path_buf).unwrap_or_else(|| bags_dir.join(&e.run_id));
-                            eprintln!("[{NODE}] recording episode {} to {}", e.run_id, dir.display());
+                            log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
                             let mut s = open(&dir)?;
                             for p in pending.drain(..) {
                                 s.write(p.channel, p.time, p.time, &p.data)?;
@@ -103,30 +104,30 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
                         }
                         Some((0, cdr_encode(&e)?))
                     }
-                    Some(Err(r)) => { reject(&mut counters, NODE, "episode", r); None }
+                    Some(Err(r)) => { reject(&mut counters, &log, "episode", r); None }
                     None => bail!("episode stream closed"),
                 },
-                m = s_requests.next() => { received.0 += 1; encode(1, m, &mut counters)? },
-                m = s_drivers.next() => { received.1 += 1; encode(2, m, &mut counters)? },
-                m = s_events.next() => { received.2 += 1; encode(3, m, &mut counters)? },
+                m = s_requests.next() => { received.0 += 1; encode(1, m, &mut counters, &log)? },
+                m = s_drivers.next() => { received.1 += 1; encode(2, m, &mut counters, &log)? },
+                m = s_events.next() => { received.2 += 1; encode(3, m, &mut counters, &log)? },
                 m = s_tick.next() => {
                     if let Some(Ok(t)) = &m {
                         world_ticks.insert(t.tick, t.clone());
                     }
-                    encode(4, m, &mut counters)?
+                    encode(4, m, &mut counters, &log)?
                 },
-                m = s_clock.next() => encode(5, m, &mut counters)?,
+                m = s_clock.next() => encode(5, m, &mut counters, &log)?,
                 m = s_decisions.next() => {
                     if let Some(Ok(d)) = &m {
                         decided.insert(d.tick, d.r#match);
                     }
-                    encode(6, m, &mut counters)?
+                    encode(6, m, &mut counters, &log)?
                 },
                 m = s_assignments.next() => {
                     if let Some(Ok(a)) = &m {
                         batches.insert(a.tick);
                     }
-                    encode(7, m, &mut counters)?
+                    encode(7, m, &mut counters, &log)?
                 },
                 // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
                 _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
@@ -175,11 +176,11 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
     Ok(Outcome { bag, messages, counters, complete })
 }
 
-fn encode<T: serde::Serialize>(channel: usize, m: Option<Result<T, crate::wire::Reject>>, counters: &mut Counters) -> Result<Option<(usize, Vec<u8>)>> {
+fn encode<T: serde::Serialize>(channel: usize, m: Option<Result<T, crate::wire::Reject>>, counters: &mut Counters, log: &super::NodeLog) -> Result<Option<(usize, Vec<u8>)>> {
     match m {
         Some(Ok(msg)) => Ok(Some((channel, cdr_encode(&msg)?))),
         Some(Err(r)) => {
-            reject(counters, NODE, "sample", r);
+            reject(counters, log, "sample", r);
             Ok(None)
         }
         None => bail!("a subscription stream closed"),

@@ -89,6 +89,8 @@ def define(pkg, kind, name, fields, consts):
 def load_types():
     define("builtin_interfaces", "msg", "Time", [("sec", T.int32), ("nanosec", T.uint32)], {})
     define("rosgraph_msgs", "msg", "Clock", [("clock", CLASSES["builtin_interfaces/Time"])], {})
+    define("rcl_interfaces", "msg", "Log", [("stamp", CLASSES["builtin_interfaces/Time"]), ("level", T.uint8), ("name", str),
+                                            ("msg", str), ("file", str), ("function", str), ("line", T.uint32)], {})
     pending = sorted((ROOT / "msg" / "msg").glob("*.msg"))
     while pending:  # define in dependency order
         rest = []
@@ -226,6 +228,8 @@ def crafted_world(peer):
     w_bogus = DataWriter(peer.dp, Topic(peer.dp, "rt/ride/requests", Bogus), qos=peer.stream)
     r_dec = peer.reader("rt/match/decisions", Msg.MatchDecision)
     r_asg = peer.reader("rt/match/assignments", Msg.Assignments)
+    r_log = DataReader(peer.dp, Topic(peer.dp, "rt/rosout", Msg.Log), qos=Qos(
+        Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(1000), Policy.Durability.TransientLocal))
     wait_matched([w_req, w_drv, w_ev, w_tick, r_dec, r_asg, w_bogus])
     w_ep.write(episode(net))
     sent = [0, 0, 0]
@@ -269,7 +273,10 @@ def crafted_world(peer):
                       requests=[request(net, 21, 0, 100, 2000, destination_lon=math.inf)], drivers=[driver(net, 31, 0, 3000)])
     nomode = client.call(mode="teleport", speed_mps=1.0, min_ddr=0.5, requests=[], drivers=[])
     w_tick.write(Msg.WorldTick(stamp=stamp(3), tick=3, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True))
+    time.sleep(0.2)
+    logs = [f"{m.name}: {m.msg}" for m in take(r_log) if m.level == 30]
     print(json.dumps({
+        "rosout_warnings": logs,
         "assignments": [asdict(a) for a in asg[-1].assignments],
         "decisions": [asdict(d) for d in dec],
         "service_good": asdict(good),
