@@ -169,7 +169,8 @@ impl Recording {
         let mut request_tick: HashMap<u64, u32> = HashMap::new();
         for r in &self.requests {
             let t = tick_of(&r.stamp).context("fractional request stamp")?;
-            if t < end || (t == end && !self.complete()) {
+            // A cut-off bag may hold a few messages of the tick after the last one announced.
+            if t <= end {
                 request_tick.insert(r.id, t);
             }
         }
@@ -180,7 +181,8 @@ impl Recording {
             match e.kind {
                 rm::RideEvent::MATCHED => {
                     let rt = *request_tick.get(&e.request).with_context(|| format!("MATCHED for unknown request {}", e.request))?;
-                    m.record_served((t - rt) as f64, e.pickup_s, e.detour_s);
+                    let waited = t.checked_sub(rt).with_context(|| format!("request {} matched at {t}, before its request at {rt}", e.request))?;
+                    m.record_served(waited as f64, e.pickup_s, e.detour_s);
                     open.remove(&e.request);
                 }
                 rm::RideEvent::CANCELLED => {
@@ -193,7 +195,7 @@ impl Recording {
             }
         }
         m.still_waiting = open.len() as u64;
-        m.unserved_wait_s += open.values().map(|&t| (end - t) as f64).sum::<f64>();
+        m.unserved_wait_s += open.values().map(|&t| end.saturating_sub(t) as f64).sum::<f64>();
         // Driver idle spells.
         let mut idle_since: HashMap<u64, u32> = HashMap::new();
         let mut known = std::collections::HashSet::new();
@@ -210,19 +212,19 @@ impl Recording {
                 rm::DriverState::EN_ROUTE => {
                     if let Some(s) = idle_since.remove(&d.id) {
                         m.driver_matches += 1;
-                        m.driver_idle_s += (t - s) as f64;
+                        m.driver_idle_s += t.saturating_sub(s) as f64;
                     }
                 }
                 rm::DriverState::OFFLINE => {
                     if let Some(s) = idle_since.remove(&d.id) {
                         m.drivers_left += 1;
-                        m.driver_idle_s += (t - s) as f64;
+                        m.driver_idle_s += t.saturating_sub(s) as f64;
                     }
                 }
                 _ => {}
             }
         }
-        m.driver_idle_s += idle_since.values().map(|&s| (end - s) as f64).sum::<f64>();
+        m.driver_idle_s += idle_since.values().map(|&s| end.saturating_sub(s) as f64).sum::<f64>();
         for d in self.decisions.iter().filter(|d| d.r#match) {
             m.record_decision(d.tick);
         }

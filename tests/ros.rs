@@ -254,3 +254,33 @@ fn demand_generator_refuses_bad_assignments_and_stale_decisions_and_finishes_the
     assert!(applied.iter().all(|a| a[1].as_array().unwrap().len() == 1));
     assert_eq!(out["metrics"]["served"].as_u64(), Some(2));
 }
+
+#[test]
+fn matcher_refuses_malformed_pools_without_panicking() {
+    use ridematch::msgs::ridematch_msgs as rm;
+    use ridematch::ros::matcher::{solve, MAX_POOL};
+    use ridematch::wire::{driver_msg, request_msg, Reject};
+    let (_, net) = common::manhattan();
+    let spec = ridematch::demand::RequestSpec { id: 1, t: 0, origin: 10, destination: 20 };
+    let base = rm::MatchBatchRequest {
+        mode: "hailing".into(),
+        speed_mps: 11.1,
+        min_ddr: 0.5,
+        requests: vec![request_msg(net, &spec)],
+        drivers: vec![driver_msg(net, 0, 7, rm::DriverState::IDLE, 30)],
+    };
+    let ok = solve(net, &base).unwrap();
+    assert_eq!((ok.assignments.len(), ok.assignments[0].driver, ok.assignments[0].requests.clone()), (1, 7, vec![1]));
+    let mut busy = base.clone();
+    busy.drivers[0].status = rm::DriverState::ON_TRIP;
+    assert_eq!(solve(net, &busy).unwrap_err(), Reject::DriverNotIdle(7));
+    let mut twice = base.clone();
+    twice.drivers.push(twice.drivers[0].clone());
+    assert!(matches!(solve(net, &twice).unwrap_err(), Reject::DuplicateId { what: "driver", id: 7 }));
+    let mut nan_speed = base.clone();
+    nan_speed.speed_mps = f64::NAN;
+    assert!(matches!(solve(net, &nan_speed).unwrap_err(), Reject::BadField(_)));
+    let mut huge = base.clone();
+    huge.drivers = (0..MAX_POOL as u64 + 1).map(|i| driver_msg(net, 0, i + 1, rm::DriverState::IDLE, 30)).collect();
+    assert!(matches!(solve(net, &huge).unwrap_err(), Reject::BadField(m) if m.contains("limit")));
+}

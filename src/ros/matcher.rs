@@ -16,6 +16,10 @@ use std::time::Instant;
 
 pub const NODE: &str = "matcher";
 
+/// Largest pool side served: bounds the memory one request can make the matcher use (an
+/// assignment of n × m costs n·m·8 bytes; a pooling batch checks n² pairs).
+pub const MAX_POOL: usize = 5_000;
+
 /// Solves one service request; a malformed pool is refused with the reason (never a panic).
 pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::MatchBatchResponse, Reject> {
     let started = Instant::now();
@@ -29,6 +33,13 @@ pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::Match
     }
     if !(0.0..=1.0).contains(&req.min_ddr) {
         return Err(Reject::BadField(format!("min_ddr {} must be within [0, 1]", req.min_ddr)));
+    }
+    if req.requests.len() > MAX_POOL || req.drivers.len() > MAX_POOL {
+        return Err(Reject::BadField(format!(
+            "pool of {} requests × {} drivers exceeds the matcher's limit of {MAX_POOL} per side",
+            req.requests.len(),
+            req.drivers.len()
+        )));
     }
     let mut requests = Vec::with_capacity(req.requests.len());
     let mut ids = HashSet::new();
