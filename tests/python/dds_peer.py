@@ -302,10 +302,11 @@ def observer(peer):
         ticks += take(r_tick, 10000)
         clock += take(r_clock, 10000)
         time.sleep(0.002)
-    time.sleep(0.2)
+    time.sleep(0.2)  # the world publishes /clock right after its last tick: collect the stragglers
     reqs += take(r_req, 10000)
     drvs += take(r_drv, 10000)
     evs += take(r_ev, 10000)
+    clock += take(r_clock, 10000)
     ep = take(r_ep, 1)
     # A pool from what was seen: the first 20 requests and the first 20 idle drivers.
     idle = [d for d in drvs if d.status == 0][:20]
