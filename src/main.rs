@@ -204,6 +204,10 @@ struct TrainArgs {
     /// Potential-based reward shaping.
     #[arg(long, value_parser = ["on", "off"], default_value = "on")]
     pbrs: String,
+    /// Show the policy T_t (paper: on). `off` hides the time, so the policy cannot learn to stop
+    /// matching as the horizon nears.
+    #[arg(long, value_parser = ["on", "off"], default_value = "on")]
+    observe_time: String,
     /// φ: weight of waiting to be matched (paper: 1).
     #[arg(long, default_value_t = 1.0)]
     phi: f64,
@@ -637,6 +641,7 @@ fn train(args: TrainArgs) -> Result<()> {
         reward: RewardConfig { phi: args.phi, tau: args.tau, pbrs: args.pbrs == "on", terminal_cost: args.terminal_cost == "on" },
         checkpoint_episodes: PAPER_CHECKPOINTS.to_vec(),
         stop_after_updates: args.stop_after_updates,
+        hide_time: args.observe_time == "off",
     };
     let bar = ProgressBar::new(args.ppo.num_iterations());
     bar.set_style(

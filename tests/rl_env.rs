@@ -131,3 +131,19 @@ fn terminal_cost_charges_the_leftover_pool_its_pickup_time() {
         assert!((last.reward - (-1.0 - extra)).abs() < 1e-9, "terminal cost {on}: {}", last.reward);
     }
 }
+
+#[test]
+fn hiding_the_time_zeroes_only_t_and_old_checkpoint_metadata_still_loads() {
+    use ridematch::rl::env::{normalise, ObsScales};
+    use ridematch::world::Observation;
+    let obs = Observation { t: 300, since_last_match_s: 30, unmatched: 40, mean_wait_s: 20.0, max_wait_s: 60.0, idle_drivers: 10 };
+    let shown = ObsScales { hide_time: false, duration_s: 600.0, interval_s: 60.0, count: 160.0, wait_s: 300.0 };
+    let hidden = ObsScales { hide_time: true, ..shown };
+    let (a, b) = (normalise(&obs, &shown), normalise(&obs, &hidden));
+    assert_eq!(a[0], 0.5);
+    assert_eq!(b[0], 0.0);
+    assert_eq!(a[1..], b[1..]);
+    // Sidecars written before the option existed have no `hide_time`: they mean "shown".
+    let old: ObsScales = serde_json::from_str(r#"{"duration_s":600.0,"interval_s":60.0,"count":160.0,"wait_s":300.0}"#).unwrap();
+    assert_eq!(old, shown);
+}

@@ -51,6 +51,10 @@ impl Default for RewardConfig {
 /// W̄_p and W_max / cancellation time (300 s). They depend on the scenario only, never on the episode.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ObsScales {
+    /// Show the policy 0 instead of T_t (`train --observe-time off`, not in the paper): it then
+    /// cannot tell that the horizon is near. Absent in older checkpoints = false.
+    #[serde(default)]
+    pub hide_time: bool,
     pub duration_s: f64,
     pub interval_s: f64,
     pub count: f64,
@@ -62,14 +66,14 @@ impl ObsScales {
         let cfg = setup.demand.config();
         let (expected_requests, _) = setup.demand.expected_counts();
         let per_minute = (expected_requests / cfg.duration_s as f64 * 60.0).max(1.0);
-        ObsScales { duration_s: cfg.duration_s as f64, interval_s: 60.0, count: per_minute, wait_s: setup.world.cancel_after_s as f64 }
+        ObsScales { hide_time: false, duration_s: cfg.duration_s as f64, interval_s: 60.0, count: per_minute, wait_s: setup.world.cancel_after_s as f64 }
     }
 }
 
 /// The normalised observation the policy network sees.
 pub fn normalise(obs: &Observation, s: &ObsScales) -> [f32; OBS_DIM] {
     [
-        (obs.t as f64 / s.duration_s) as f32,
+        if s.hide_time { 0.0 } else { (obs.t as f64 / s.duration_s) as f32 },
         (obs.since_last_match_s as f64 / s.interval_s) as f32,
         (obs.unmatched as f64 / s.count) as f32,
         (obs.mean_wait_s / s.wait_s) as f32,

@@ -298,6 +298,16 @@ pub struct TrainOptions {
     /// from the last point where every environment was at an episode start.
     #[serde(skip)]
     pub stop_after_updates: Option<u64>,
+    /// Hide T_t from the policy (see [`super::env::ObsScales::hide_time`]).
+    #[serde(default)]
+    pub hide_time: bool,
+}
+
+impl TrainOptions {
+    /// The observation scales the run's policy sees.
+    pub fn obs_scales(&self, setup: &Setup) -> super::env::ObsScales {
+        super::env::ObsScales { hide_time: self.hide_time, ..super::env::ObsScales::for_setup(setup) }
+    }
 }
 
 /// Checkpoint episodes of the paper (its Figure 9 checkpoints).
@@ -366,7 +376,7 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
         env_episodes: vec![0; args.num_envs],
         next_checkpoint: 0,
     };
-    let mut envs = VecEnv::new(setup.clone(), opts.reward, args.num_envs, args.seed)?;
+    let mut envs = VecEnv::new(setup.clone(), opts.reward, args.num_envs, args.seed)?.with_scales(opts.obs_scales(&setup));
     if resuming {
         state = serde_json::from_str(&std::fs::read_to_string(&resume_path)?)?;
         let tensors = Tensor::read_safetensors(opts.out.join("resume.safetensors"))?;
@@ -582,7 +592,7 @@ fn save_checkpoint(agent: &Agent, args: &PpoArgs, opts: &TrainOptions, setup: &S
     let path = opts.out.join("checkpoints").join(format!("{name}.safetensors"));
     write_checkpoint(agent, &path, &CheckpointMeta {
         mode: setup.world.params.mode,
-        scales: super::env::ObsScales::for_setup(setup),
+        scales: opts.obs_scales(setup),
         hidden: args.hidden,
         layers: args.layers,
         pbrs: opts.reward.pbrs,

@@ -82,6 +82,12 @@ impl VecEnv {
         self.slots.len()
     }
 
+    /// Replaces the observation scales (e.g. to hide T_t).
+    pub fn with_scales(mut self, scales: ObsScales) -> Self {
+        self.scales = scales;
+        self
+    }
+
     pub fn scales(&self) -> &ObsScales {
         &self.scales
     }
