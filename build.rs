@@ -1,7 +1,7 @@
-//! 1. Generates the Rust message types from the ROS 2 interface files (see build/msggen.rs).
+//! 1. Generates the Rust message types from the ROS 2 interface files (see src/msgs/codegen.rs).
 //! 2. With the `rl` feature, embeds libtorch's directory as an rpath so the binaries and tests run
 //!    without LD_LIBRARY_PATH (torch-sys tells dependents where it linked libtorch from).
-#[path = "build/msggen.rs"]
+#[path = "src/msgs/codegen.rs"]
 mod msggen;
 
 use std::path::Path;
@@ -10,7 +10,7 @@ fn main() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     println!("cargo:rerun-if-changed=msg");
     println!("cargo:rerun-if-changed=src/msgs/std");
-    println!("cargo:rerun-if-changed=build/msggen.rs");
+    println!("cargo:rerun-if-changed=src/msgs/codegen.rs");
     let mut interfaces = msggen::read_package("ridematch_msgs", &root.join("msg")).unwrap_or_else(|e| panic!("{e}"));
     let std_dir = root.join("src/msgs/std");
     let mut packages: Vec<_> = std::fs::read_dir(&std_dir).expect("src/msgs/std").filter_map(|e| e.ok()).collect();

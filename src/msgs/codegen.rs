@@ -1,3 +1,4 @@
+// Compiled into build.rs (`#[path]`), not into the crate.
 //! Generates the Rust message types from the ROS 2 interface files (`.msg`, `.srv`) so the two can
 //! never drift: `msg/` (package `ridematch_msgs`) and the few standard ROS definitions the project
 //! uses, vendored under `src/msgs/std/<package>/msg/`.
