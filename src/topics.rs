@@ -28,6 +28,8 @@ pub const LATCHED: Qos = Qos { reliable: true, transient_local: true, depth: 1 }
 pub struct Topic {
     pub name: &'static str,
     pub ros_type: fn() -> String,
+    /// The ros2msg definition with dependencies (the MCAP schema).
+    pub definition: &'static str,
     pub qos: Qos,
     pub publisher: &'static str,
     pub subscribers: &'static str,
@@ -39,6 +41,7 @@ macro_rules! topic {
         pub const $const: Topic = Topic {
             name: $name,
             ros_type: <$ty as RosMessage>::ros_type,
+            definition: <$ty as RosMessage>::DEFINITION,
             qos: $qos,
             publisher: $pubr,
             subscribers: $subs,
@@ -71,8 +74,13 @@ topic!(PROGRESS, "/ridematch/progress", rm::Progress, RELIABLE_STREAM, "recorder
 /// The service of the matcher.
 pub const MATCH_BATCH_SERVICE: &str = "/match/match_batch";
 
-/// Topics the recorder writes to a bag, in channel order.
+/// Topics the recorder writes to a bag; a topic's position here is its channel index.
 pub const RECORDED: [&Topic; 8] = [&EPISODE, &REQUESTS, &DRIVER_STATES, &EVENTS, &TICK, &CLOCK, &DECISIONS, &ASSIGNMENTS];
+
+/// Channel index of a recorded topic (its position in [`RECORDED`]).
+pub fn recorded_channel(topic: &Topic) -> Option<usize> {
+    RECORDED.iter().position(|t| t.name == topic.name)
+}
 
 /// All topics.
 pub const ALL: [&Topic; 10] = [&EPISODE, &REQUESTS, &DRIVER_STATES, &EVENTS, &TICK, &CLOCK, &DECISIONS, &ASSIGNMENTS, &COUNTERS, &PROGRESS];

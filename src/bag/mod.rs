@@ -9,7 +9,6 @@
 //! it is finished. A recorder killed with SIGKILL therefore leaves a file whose complete chunks
 //! [`read_bag`] (and any linear MCAP reader) still reads; the summary is simply missing.
 
-use crate::msgs::RosMessage;
 use crate::topics::Topic;
 use anyhow::{bail, ensure, Context, Result};
 use std::collections::BTreeMap;
@@ -79,14 +78,14 @@ impl BagWriter {
     }
 
     /// Adds a channel for `topic` with its schema; returns the channel index for [`Self::write`].
-    pub fn add_topic<T: RosMessage>(&mut self, topic: &Topic) -> Result<usize> {
-        debug_assert_eq!((topic.ros_type)(), T::ros_type());
+    pub fn add_topic(&mut self, topic: &Topic) -> Result<usize> {
+        let ros_type = (topic.ros_type)();
         let mcap = self.mcap.as_mut().context("bag already finished")?;
-        let schema = mcap.add_schema(&T::ros_type(), "ros2msg", T::DEFINITION.as_bytes())?;
+        let schema = mcap.add_schema(&ros_type, "ros2msg", topic.definition.as_bytes())?;
         let qos_yaml = topic.qos.rosbag2_yaml();
         let metadata = BTreeMap::from([("offered_qos_profiles".to_string(), qos_yaml.clone())]);
         let id = mcap.add_channel(schema, topic.name, "cdr", &metadata)?;
-        self.channels.push(Channel { id, topic: topic.name.into(), ros_type: T::ros_type(), qos_yaml, count: 0, sequence: 0 });
+        self.channels.push(Channel { id, topic: topic.name.into(), ros_type, qos_yaml, count: 0, sequence: 0 });
         Ok(self.channels.len() - 1)
     }
 

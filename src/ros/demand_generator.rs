@@ -215,26 +215,12 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                 }
                 futures::select! {
                     d = decisions.next() => match d {
-                        Some(Ok(d)) => accept_for_tick(d.tick, t, &mut counters, &log, "decision", || {
-                            if pending_decisions.contains_key(&d.tick) {
-                                Err(Reject::DuplicateId { what: "decision for tick", id: d.tick as u64 })
-                            } else {
-                                pending_decisions.insert(d.tick, d.clone());
-                                Ok(())
-                            }
-                        }),
+                        Some(Ok(d)) => buffer_for_tick(&mut pending_decisions, d.tick, t, d, "decision", &mut counters, &log),
                         Some(Err(r)) => reject(&mut counters, &log, "decision", r),
                         None => bail!("decision stream closed"),
                     },
                     a = assignment_msgs.next() => match a {
-                        Some(Ok(a)) => accept_for_tick(a.tick, t, &mut counters, &log, "assignments", || {
-                            if pending_batches.contains_key(&a.tick) {
-                                Err(Reject::DuplicateId { what: "assignments for tick", id: a.tick as u64 })
-                            } else {
-                                pending_batches.insert(a.tick, a.clone());
-                                Ok(())
-                            }
-                        }),
+                        Some(Ok(a)) => buffer_for_tick(&mut pending_batches, a.tick, t, a, "assignments", &mut counters, &log),
                         Some(Err(r)) => reject(&mut counters, &log, "assignments", r),
                         None => bail!("assignment stream closed"),
                     },
@@ -303,10 +289,18 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     Ok(Outcome { metrics: world.metrics(), counters, wall_s: started.elapsed().as_secs_f64(), applied })
 }
 
-/// Keeps a message stamped for the tick being decided; refuses older ones (time going backwards).
-fn accept_for_tick(got: u32, now: u32, counters: &mut Counters, log: &super::NodeLog, what: &str, keep: impl FnOnce() -> Result<(), Reject>) {
-    let r = if got < now { Err(Reject::TimeBackwards { got, now }) } else { keep() };
-    if let Err(r) = r {
+/// Keeps a message stamped for the tick being decided (or a later one) until its tick comes;
+/// refuses older ones (time going backwards) and a second one for the same tick.
+fn buffer_for_tick<T>(pending: &mut BTreeMap<u32, T>, tick: u32, now: u32, msg: T, what: &str, counters: &mut Counters, log: &super::NodeLog) {
+    let refused = if tick < now {
+        Some(Reject::TimeBackwards { got: tick, now })
+    } else if pending.contains_key(&tick) {
+        Some(Reject::DuplicateId { what: "message for tick", id: tick as u64 })
+    } else {
+        pending.insert(tick, msg);
+        None
+    };
+    if let Some(r) = refused {
         reject(counters, log, what, r);
     }
 }

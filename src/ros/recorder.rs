@@ -73,19 +73,14 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
     let mut s_decisions = samples(&sub_decisions).fuse();
     let mut s_assignments = samples(&sub_assignments).fuse();
 
-    // Channel indexes follow topics::RECORDED.
     fn open(dir: &Path) -> Result<BagWriter> {
         let mut writer = BagWriter::create(dir)?;
-        writer.add_topic::<rm::Episode>(&topics::EPISODE)?;
-        writer.add_topic::<rm::RideRequest>(&topics::REQUESTS)?;
-        writer.add_topic::<rm::DriverState>(&topics::DRIVER_STATES)?;
-        writer.add_topic::<rm::RideEvent>(&topics::EVENTS)?;
-        writer.add_topic::<rm::WorldTick>(&topics::TICK)?;
-        writer.add_topic::<rosgraph_msgs::Clock>(&topics::CLOCK)?;
-        writer.add_topic::<rm::MatchDecision>(&topics::DECISIONS)?;
-        writer.add_topic::<rm::Assignments>(&topics::ASSIGNMENTS)?;
+        for t in topics::RECORDED {
+            writer.add_topic(t)?;
+        }
         Ok(writer)
     }
+    let ch = |t: &topics::Topic| topics::recorded_channel(t).expect("the recorder records this topic");
 
     let result: Result<()> = smol::block_on(async {
         loop {
@@ -102,32 +97,32 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
                             }
                             sink = Some(s);
                         }
-                        Some((0, cdr_encode(&e)?))
+                        Some((ch(&topics::EPISODE), cdr_encode(&e)?))
                     }
                     Some(Err(r)) => { reject(&mut counters, &log, "episode", r); None }
                     None => bail!("episode stream closed"),
                 },
-                m = s_requests.next() => { received.0 += 1; encode(1, m, &mut counters, &log)? },
-                m = s_drivers.next() => { received.1 += 1; encode(2, m, &mut counters, &log)? },
-                m = s_events.next() => { received.2 += 1; encode(3, m, &mut counters, &log)? },
+                m = s_requests.next() => { received.0 += 1; encode(ch(&topics::REQUESTS), m, &mut counters, &log)? },
+                m = s_drivers.next() => { received.1 += 1; encode(ch(&topics::DRIVER_STATES), m, &mut counters, &log)? },
+                m = s_events.next() => { received.2 += 1; encode(ch(&topics::EVENTS), m, &mut counters, &log)? },
                 m = s_tick.next() => {
                     if let Some(Ok(t)) = &m {
                         world_ticks.insert(t.tick, t.clone());
                     }
-                    encode(4, m, &mut counters, &log)?
+                    encode(ch(&topics::TICK), m, &mut counters, &log)?
                 },
-                m = s_clock.next() => encode(5, m, &mut counters, &log)?,
+                m = s_clock.next() => encode(ch(&topics::CLOCK), m, &mut counters, &log)?,
                 m = s_decisions.next() => {
                     if let Some(Ok(d)) = &m {
                         decided.insert(d.tick, d.r#match);
                     }
-                    encode(6, m, &mut counters, &log)?
+                    encode(ch(&topics::DECISIONS), m, &mut counters, &log)?
                 },
                 m = s_assignments.next() => {
                     if let Some(Ok(a)) = &m {
                         batches.insert(a.tick);
                     }
-                    encode(7, m, &mut counters, &log)?
+                    encode(ch(&topics::ASSIGNMENTS), m, &mut counters, &log)?
                 },
                 // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
                 _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
