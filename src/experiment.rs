@@ -16,11 +16,14 @@ use rayon::prelude::*;
 use serde::Serialize;
 use std::sync::Arc;
 
-/// Which family of seeds: tuning/training episodes never coincide with evaluation episodes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// Which family of seeds: training, validation (choosing between trained configurations) and
+/// evaluation (the reported tables) episodes never coincide.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
 pub enum SeedPurpose {
     Evaluation,
     Training,
+    Validation,
 }
 
 /// SplitMix64 finaliser: a well-mixed 64-bit hash.
@@ -36,6 +39,7 @@ pub fn episode_seed(purpose: SeedPurpose, base: u64, index: u64) -> u64 {
     let salt = match purpose {
         SeedPurpose::Evaluation => 0x6576_616c,
         SeedPurpose::Training => 0x7472_6169,
+        SeedPurpose::Validation => 0x7661_6c69,
     };
     splitmix64(splitmix64(base ^ salt).wrapping_add(index))
 }

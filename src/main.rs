@@ -338,6 +338,10 @@ struct SimulateArgs {
     /// Base seed of the evaluation episodes.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Which seed family the episodes come from: evaluation (the reported tables) or validation
+    /// (for choosing between trained configurations without touching evaluation episodes).
+    #[arg(long, value_enum, default_value_t = SeedPurpose::Evaluation)]
+    split: SeedPurpose,
     /// Print JSON instead of the table.
     #[arg(long)]
     json: bool,
@@ -565,7 +569,7 @@ fn simulate(args: SimulateArgs) -> Result<()> {
         .collect::<Result<_>>()?;
     let setup = w.setup()?;
     let bar = (!args.json).then(|| progress_bar(args.episodes, "simulating"));
-    let results = experiment::compare(&setup, &specs, args.episodes, SeedPurpose::Evaluation, args.seed, bar.as_ref())?;
+    let results = experiment::compare(&setup, &specs, args.episodes, args.split, args.seed, bar.as_ref())?;
     if let Some(b) = bar {
         b.finish_and_clear();
     }
@@ -585,11 +589,12 @@ fn simulate(args: SimulateArgs) -> Result<()> {
             "world": setup.world,
             "episodes": args.episodes,
             "seed": args.seed,
+            "split": args.split,
             "results": rows,
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("{} · {} episodes · seed {}", w.describe(), args.episodes, args.seed);
+        println!("{} · {} {} episodes · seed {}", w.describe(), args.episodes, format!("{:?}", args.split).to_lowercase(), args.seed);
         print!("{}", ridematch::report::paper_table(w.mode, &results));
     }
     Ok(())
@@ -649,8 +654,17 @@ fn train(args: TrainArgs) -> Result<()> {
             .expect("valid template")
             .progress_chars("=> "),
     );
+    let mut warned = false;
     let checkpoints = ppo::train(setup, &args.ppo, &opts, |u| {
         bar.set_position(u.update);
+        if let Some(r) = u.recent_return.filter(|r| !warned && (r * args.ppo.reward_scale).abs() > 100.0) {
+            warned = true;
+            bar.println(format!(
+                "warning: scaled episode returns are ≈ {:.0}; a tanh critic cannot fit targets that large (explained variance stays ≈ 0 and the policy learns from noise). Try --reward-scale {:.0e}.",
+                r * args.ppo.reward_scale,
+                1.0 / r.abs()
+            ));
+        }
         let ret = u.recent_return.map_or("-".to_string(), |r| format!("{r:.0}"));
         bar.set_message(format!("{} steps · {:.0} SPS · return (last 20 episodes) {ret}", u.global_step, u.sps));
     })?;

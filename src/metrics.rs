@@ -155,6 +155,14 @@ impl MeanCi {
         MeanCi { mean, ci95: student_t_975(n - 1) * (var / n as f64).sqrt(), n }
     }
 
+    /// Mean ± CI of the per-episode differences `a[i] − b[i]` of two policies run on the same
+    /// episodes (common random numbers): far tighter than comparing two separate CIs, because the
+    /// episode-to-episode variation both policies share cancels. Pairs with a NaN are skipped.
+    pub fn paired_difference(a: &[f64], b: &[f64]) -> Self {
+        assert_eq!(a.len(), b.len(), "paired samples must have the same length");
+        MeanCi::of(a.iter().zip(b).map(|(x, y)| x - y))
+    }
+
     /// `mean±ci` with three decimals, as in the paper's tables.
     pub fn display(&self) -> String {
         if self.ci95.is_nan() {

@@ -211,6 +211,7 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
         plot_training(&mode_runs, mode, Some(best_fixed), &svg)?;
         let _ = write!(md, "\n![training curves](training-{}.svg)\n\n### Held-out evaluation\n\n", mode.as_str());
         md += &results_table(mode, &names, &results);
+        md += &paired_table(&names, &results);
         md += &seed_table(&mode_runs, &names, &results);
     }
     std::fs::write(out.join("RESULTS.md"), md)?;
@@ -268,6 +269,54 @@ fn seed_table(runs: &[&Run], names: &[String], results: &[PolicyResult]) -> Stri
         let _ = writeln!(s, "| `{config}` | {} | {} | {} |", v.len(), w.display(), if ret.ci95.is_nan() { format!("{:.0}", ret.mean) } else { format!("{:.0} ± {:.0}", ret.mean, ret.ci95) });
     }
     s += "\n(95 % CI over seeds, Student t; a single seed has none.)\n";
+    s
+}
+
+/// Each learned policy against the best fixed interval (best on these episodes, which favours the
+/// baseline) and the tuned rule, as paired per-episode differences of the average total waiting.
+fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
+    use crate::metrics::MeanCi;
+    let per_episode = |r: &PolicyResult| -> Vec<f64> { r.episodes.iter().map(|e| e.avg_total_waiting_s()).collect() };
+    let best_fixed = results
+        .iter()
+        .filter(|r| r.policy.starts_with("fixed:"))
+        .min_by(|a, b| a.summary.avg_total_waiting_s.mean.total_cmp(&b.summary.avg_total_waiting_s.mean));
+    let rule = results.iter().find(|r| r.policy.starts_with("rule"));
+    let baselines: Vec<&PolicyResult> = best_fixed.into_iter().chain(rule).collect();
+    if baselines.is_empty() {
+        return String::new();
+    }
+    let mut s = String::from("
+### Paired differences (learned − baseline, same episodes)
+
+| strategy |");
+    for b in &baselines {
+        let _ = write!(s, " Δ vs {} (s) |", b.policy);
+    }
+    s += "
+|---|";
+    s += &"---|".repeat(baselines.len());
+    s += "
+";
+    for (name, r) in names.iter().zip(results).filter(|(_, r)| r.policy.starts_with("ppo:")) {
+        let _ = write!(s, "| {name} |");
+        for b in &baselines {
+            let d = MeanCi::paired_difference(&per_episode(r), &per_episode(b));
+            let verdict = if d.mean + d.ci95 < 0.0 {
+                " (better)"
+            } else if d.mean - d.ci95 > 0.0 {
+                " (worse)"
+            } else {
+                " (no significant difference)"
+            };
+            let _ = write!(s, " {}{} |", d.display(), if d.ci95.is_nan() { "" } else { verdict });
+        }
+        s += "
+";
+    }
+    s += "
+(Mean ± 95 % CI over episodes of the per-episode difference in average total waiting; negative = the learned policy waits less. Episodes where either policy served nobody are skipped.)
+";
     s
 }
 

@@ -41,6 +41,10 @@ fn simulate_json_is_byte_identical_for_the_same_seed_and_any_thread_count() {
         .output()
         .unwrap();
     assert_ne!(a, other.stdout, "another seed gives other episodes");
+    let validation = Command::new(common::ridematch_bin()).args(args).args(["--split", "validation"]).output().unwrap();
+    let (e, v): (serde_json::Value, serde_json::Value) = (serde_json::from_slice(&a).unwrap(), serde_json::from_slice(&validation.stdout).unwrap());
+    assert_eq!((e["split"].as_str(), v["split"].as_str()), (Some("evaluation"), Some("validation")));
+    assert_ne!(e["results"], v["results"], "validation episodes are not the evaluation episodes");
     let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
     assert_eq!(v["results"].as_array().unwrap().len(), 2);
     assert!(v["results"][1]["summary"]["avg_total_waiting_s"]["mean"].as_f64().unwrap() > 0.0);
@@ -51,9 +55,14 @@ fn simulate_table_has_a_row_per_policy() {
     let o = ridematch(&["simulate", "--policy", "first-dispatch", "--policy", "fixed:15", "--policy", "rule:8,20", "--episodes", "3"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = String::from_utf8(o.stdout).unwrap();
-    for row in ["first-dispatch", "fixed:15", "rule:8,20", "Avg Total Waiting (s)"] {
+    for row in ["first-dispatch", "fixed:15", "rule:8,20", "Avg Total Waiting (s)", "Δ vs * (paired)"] {
         assert!(out.contains(row), "missing {row} in\n{out}");
     }
+    // The best row has no difference to itself; every other row has a paired mean ± CI.
+    let rows: Vec<&str> = out.lines().filter(|l| ["first-dispatch", "fixed:15", "rule:8,20"].iter().any(|p| l.starts_with(p))).collect();
+    assert_eq!(rows.len(), 3);
+    assert_eq!(rows.iter().filter(|l| l.trim_end().ends_with(" -")).count(), 1, "{out}");
+    assert!(rows.iter().filter(|l| l.contains(" *")).all(|l| l.trim_end().ends_with(" -")), "{out}");
 }
 
 #[test]

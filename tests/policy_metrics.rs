@@ -52,6 +52,24 @@ fn student_t_quantiles_and_confidence_intervals() {
 }
 
 #[test]
+fn paired_differences_cancel_the_shared_episode_variation() {
+    // Two policies on four episodes: b is always a bit worse than a, by 1, 2, 1, 2 s, while the
+    // episodes themselves differ by ±50 s. Separate CIs overlap; the paired CI does not cross 0.
+    let a = [100.0, 150.0, 200.0, 120.0];
+    let b = [101.0, 152.0, 201.0, 122.0];
+    let (ca, cb) = (MeanCi::of(a), MeanCi::of(b));
+    assert!(ca.mean + ca.ci95 > cb.mean - cb.ci95, "separate CIs overlap");
+    let d = MeanCi::paired_difference(&a, &b);
+    // Differences −1, −2, −1, −2: mean −1.5, sd 0.57735, CI = 3.182 · 0.57735 / 2 = 0.9187.
+    assert!((d.mean + 1.5).abs() < 1e-12);
+    assert!((d.ci95 - 0.9187).abs() < 1e-3);
+    assert!(d.mean + d.ci95 < 0.0);
+    // A NaN in either sample drops that pair only.
+    let d = MeanCi::paired_difference(&[1.0, f64::NAN, 5.0], &[0.0, 1.0, 2.0]);
+    assert_eq!((d.mean, d.n), (2.0, 2));
+}
+
+#[test]
 fn episode_averages_are_per_served_passenger() {
     let mut m = EpisodeMetrics::new(Mode::Pooling);
     m.requests = 3;

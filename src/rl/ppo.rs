@@ -84,7 +84,10 @@ pub struct PpoArgs {
     /// Hidden layers of actor and critic (paper: 3).
     #[arg(long, default_value_t = 3)]
     pub layers: usize,
-    /// Multiply rewards by this before learning (1 = the paper's raw rewards).
+    /// Multiply rewards by this before learning (1 = the paper's raw rewards). Choose it so that
+    /// episode returns are O(1), e.g. 1e-5 for the default scenarios (returns ≈ −2·10⁵): with
+    /// returns of −20 or more the tanh critic saturates, predicts one constant for every state
+    /// (explained variance ≈ 0 in `updates.csv`) and the advantages are noise.
     #[arg(long, default_value_t = 1.0)]
     pub reward_scale: f64,
 }
