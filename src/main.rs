@@ -659,7 +659,8 @@ fn train(args: TrainArgs) -> Result<()> {
         bar.set_position(u.update);
         if let Some(r) = u.recent_return.filter(|r| !warned && (r * args.ppo.reward_scale).abs() > 100.0) {
             warned = true;
-            bar.println(format!(
+            // `suspend`, not `println`: the warning must also reach a non-terminal stderr.
+            bar.suspend(|| eprintln!(
                 "warning: scaled episode returns are ≈ {:.0}; a tanh critic cannot fit targets that large (explained variance stays ≈ 0 and the policy learns from noise). Try --reward-scale {:.0e}.",
                 r * args.ppo.reward_scale,
                 1.0 / r.abs()

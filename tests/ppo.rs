@@ -97,13 +97,29 @@ fn adam_and_gradient_clipping_follow_their_formulas() {
     assert!((q.double_value(&[1]) + 0.1).abs() < 1e-5);
 }
 
-fn train(out: &std::path::Path, extra: &[&str]) {
-    let mut args = vec!["train", "--mode", "hailing", "--total-timesteps", "9600", "--reward-scale", "1e-4", "--out"];
-    let out_s = out.to_str().unwrap();
-    args.push(out_s);
+fn train(out: &std::path::Path, extra: &[&str]) -> String {
+    let mut args = vec!["train", "--mode", "hailing", "--out", out.to_str().unwrap()];
     args.extend_from_slice(extra);
+    for (flag, default) in [("--total-timesteps", "9600"), ("--reward-scale", "1e-5")] {
+        if !extra.contains(&flag) {
+            args.extend_from_slice(&[flag, default]);
+        }
+    }
     let o = std::process::Command::new(common::ridematch_bin()).args(&args).output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "{stderr}");
+    stderr
+}
+
+#[test]
+fn training_warns_when_returns_are_too_large_for_the_critic() {
+    let dir = tempfile::tempdir().unwrap();
+    // Raw rewards (the paper's scale): episode returns ≈ −2·10⁵ saturate the tanh critic.
+    let raw = train(&dir.path().join("raw"), &["--total-timesteps", "2880", "--reward-scale", "1"]);
+    assert!(raw.contains("warning: scaled episode returns are ≈ -"), "{raw}");
+    assert!(raw.contains("Try --reward-scale"), "{raw}");
+    let scaled = train(&dir.path().join("scaled"), &["--total-timesteps", "2880"]);
+    assert!(!scaled.contains("warning"), "{scaled}");
 }
 
 #[test]
