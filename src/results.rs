@@ -10,6 +10,7 @@ use crate::demand::ScenarioConfig;
 use crate::experiment::{compare, PolicyResult, SeedPurpose, Setup};
 use crate::matching::Mode;
 use crate::policy::PolicySpec;
+use crate::rl::env::{MatchTimingEnv, RewardConfig};
 use crate::world::WorldConfig;
 use anyhow::{ensure, Context, Result};
 use plotters::prelude::*;
@@ -28,6 +29,10 @@ pub struct Run {
     pub reward_scale: f64,
     /// (episode, return) in order.
     pub returns: Vec<(u64, f64)>,
+    /// Scenario seed of each logged episode, in the same order.
+    pub episode_seeds: Vec<u64>,
+    /// The reward the run was trained on (its logged returns are of this reward).
+    pub reward: RewardConfig,
     pub final_checkpoint: Option<PathBuf>,
     pub scenario: ScenarioConfig,
     pub world: WorldConfig,
@@ -48,11 +53,13 @@ pub fn load_runs(root: &Path) -> Result<Vec<Run>> {
         let c: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config)?).with_context(|| format!("{}", config.display()))?;
         let world: WorldConfig = serde_json::from_value(c["world"].clone()).context("config.json: world")?;
         let scenario: ScenarioConfig = serde_json::from_value(c["scenario"].clone()).context("config.json: scenario")?;
-        let mut returns = Vec::new();
+        let reward: RewardConfig = serde_json::from_value(c["train"]["reward"].clone()).context("config.json: train.reward")?;
+        let (mut returns, mut episode_seeds) = (Vec::new(), Vec::new());
         let mut reader = csv::Reader::from_path(dir.join("episodes.csv"))?;
         for rec in reader.records() {
             let rec = rec?;
             returns.push((rec[0].parse()?, rec[4].parse()?));
+            episode_seeds.push(rec[3].parse()?);
         }
         let sps = std::fs::read_to_string(dir.join("updates.csv"))
             .ok()
@@ -61,7 +68,9 @@ pub fn load_runs(root: &Path) -> Result<Vec<Run>> {
         runs.push(Run {
             name: e.file_name().to_string_lossy().into_owned(),
             mode: world.params.mode,
-            pbrs: c["train"]["reward"]["pbrs"].as_bool().unwrap_or(true),
+            pbrs: reward.pbrs,
+            reward,
+            episode_seeds,
             seed: c["ppo"]["seed"].as_u64().unwrap_or(0),
             total_timesteps: c["ppo"]["total_timesteps"].as_u64().unwrap_or(0),
             reward_scale: c["ppo"]["reward_scale"].as_f64().unwrap_or(1.0),
@@ -212,38 +221,87 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
         let _ = write!(md, "\n![training curves](training-{}.svg)\n\n### Held-out evaluation\n\n", mode.as_str());
         md += &results_table(mode, &names, &results);
         md += &paired_table(&names, &results);
+        md += &training_return_table(&setup, &mode_runs, mode, data_dir)?;
         md += &seed_table(&mode_runs, &names, &results);
     }
     std::fs::write(out.join("RESULTS.md"), md)?;
     Ok(())
 }
 
-/// The mean episode return (natural reward) of the best fixed interval over `n` training episodes.
-fn best_fixed_return(setup: &std::sync::Arc<Setup>, mode: Mode, n: u64, data_dir: &Path) -> Result<(String, f64)> {
-    use crate::rl::env::{MatchTimingEnv, RewardConfig};
-    let mut best = (String::new(), f64::NEG_INFINITY);
-    for spec in baselines(mode).iter().filter(|s| s.starts_with("fixed:")) {
-        let spec = PolicySpec::parse(spec, mode, data_dir)?;
-        let mut total = 0.0;
-        for i in 0..n {
-            let mut env = MatchTimingEnv::new(setup.clone(), RewardConfig { pbrs: false, ..Default::default() });
-            let mut obs = env.reset(crate::experiment::episode_seed(SeedPurpose::Training, 10, i))?;
+/// The mean natural return of `spec` on the episodes of `seeds` under `reward`.
+fn mean_return(setup: &std::sync::Arc<Setup>, reward: RewardConfig, spec: &PolicySpec, seeds: &[u64]) -> Result<f64> {
+    use rayon::prelude::*;
+    let reward = RewardConfig { pbrs: false, ..reward };
+    let returns: Vec<f64> = seeds
+        .par_iter()
+        .map(|&seed| {
+            let mut env = MatchTimingEnv::new(setup.clone(), reward);
+            let mut obs = env.reset(seed)?;
             let mut policy = spec.build();
+            let mut total = 0.0;
             loop {
                 let tr = env.step(policy.decide(&obs))?;
                 total += tr.reward;
                 obs = tr.obs;
                 if tr.done {
-                    break;
+                    return Ok(total);
                 }
             }
-        }
-        let mean = total / n as f64;
-        if mean > best.1 {
-            best = (spec.name(), mean);
+        })
+        .collect::<Result<_>>()?;
+    Ok(returns.iter().sum::<f64>() / returns.len().max(1) as f64)
+}
+
+/// The fixed interval with the best mean return on `seeds`: (its name, that return).
+fn best_fixed_on(setup: &std::sync::Arc<Setup>, reward: RewardConfig, mode: Mode, seeds: &[u64], data_dir: &Path) -> Result<(String, f64)> {
+    let mut best = (String::new(), f64::NEG_INFINITY);
+    for spec in baselines(mode).iter().filter(|s| s.starts_with("fixed:")) {
+        let spec = PolicySpec::parse(spec, mode, data_dir)?;
+        let r = mean_return(setup, reward, &spec, seeds)?;
+        if r > best.1 {
+            best = (spec.name(), r);
         }
     }
     Ok(best)
+}
+
+/// The mean episode return (natural reward) of the best fixed interval over `n` training episodes.
+fn best_fixed_return(setup: &std::sync::Arc<Setup>, mode: Mode, n: u64, data_dir: &Path) -> Result<(String, f64)> {
+    let seeds: Vec<u64> = (0..n).map(|i| crate::experiment::episode_seed(SeedPurpose::Training, 10, i)).collect();
+    best_fixed_on(setup, RewardConfig { pbrs: false, ..Default::default() }, mode, &seeds, data_dir)
+}
+
+/// The paper's "learns" criterion, on exactly the episodes each run last trained on: its logged
+/// (sampled) returns of the last 100 training episodes, its final greedy policy, the best fixed
+/// interval and the tuned rule, all on those episodes and under the run's reward.
+fn training_return_table(setup: &std::sync::Arc<Setup>, runs: &[&Run], mode: Mode, data_dir: &Path) -> Result<String> {
+    let mut s = String::from(
+        "\n### Return on the last 100 training episodes\n\n| run | PPO while training (sampled) | PPO final (greedy) | best fixed interval | rule | final − best fixed |\n|---|---|---|---|---|---|\n",
+    );
+    let rule = PolicySpec::parse("rule", mode, data_dir)?;
+    for r in runs {
+        let k = r.returns.len().saturating_sub(100);
+        let seeds = &r.episode_seeds[k..];
+        if seeds.is_empty() {
+            continue;
+        }
+        let logged = r.returns[k..].iter().map(|x| x.1).sum::<f64>() / seeds.len() as f64;
+        let greedy = match &r.final_checkpoint {
+            Some(c) => Some(mean_return(setup, r.reward, &PolicySpec::parse(&format!("ppo:{}", c.display()), mode, data_dir)?, seeds)?),
+            None => None,
+        };
+        let (fixed_name, fixed) = best_fixed_on(setup, r.reward, mode, seeds, data_dir)?;
+        let rule_return = mean_return(setup, r.reward, &rule, seeds)?;
+        let _ = writeln!(
+            s,
+            "| `{}` | {logged:.0} | {} | {fixed:.0} ({fixed_name}) | {rule_return:.0} | {} |",
+            r.name,
+            greedy.map_or("-".into(), |g| format!("{g:.0}")),
+            greedy.map_or("-".into(), |g| format!("{:+.0}", g - fixed))
+        );
+    }
+    s += "\n(Mean natural return over the run's last 100 training episodes, every policy on those same episodes; higher is better.)\n";
+    Ok(s)
 }
 
 /// Runs that differ only in their seed (`<config>-s<seed>`), summarised across seeds: the held-out
