@@ -175,13 +175,14 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
         }
         let first = mode_runs[0];
         let setup = std::sync::Arc::new(Setup::new(&data, first.scenario, first.world)?);
-        let _ = write!(md, "\n## Ride-{}\n\n### Runs\n\n| run | PBRS | seed | steps | episodes | reward scale | final SPS |\n|---|---|---|---|---|---|---|\n", mode.as_str());
+        let _ = write!(md, "\n## Ride-{}\n\n### Runs\n\n| run | PBRS | terminal cost | seed | steps | episodes | reward scale | final SPS |\n|---|---|---|---|---|---|---|---|\n", mode.as_str());
         for r in &mode_runs {
             let _ = writeln!(
                 md,
-                "| `{}` | {} | {} | {} | {} | {} | {} |",
+                "| `{}` | {} | {} | {} | {} | {} | {} | {} |",
                 r.name,
                 if r.pbrs { "on" } else { "off" },
+                if r.reward.terminal_cost { "on" } else { "off" },
                 r.seed,
                 r.total_timesteps,
                 r.returns.len(),
