@@ -170,3 +170,16 @@ fn topics_prints_the_table() {
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(s.contains("| `/ride/requests` | `ridematch_msgs/msg/RideRequest` | reliable, volatile, KeepLast(16384)"), "{s}");
 }
+
+#[test]
+fn reproduce_writes_both_paper_tables_with_the_learned_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("tables.md");
+    let o = ridematch(&["reproduce", "--episodes", "2", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(&out).unwrap();
+    let stdout = String::from_utf8(o.stdout).unwrap();
+    for needle in ["Table II: ride-hailing", "Table III: ride-pooling", "fixed:60", "fixed:80", "rule:", "ppo:ppo-hailing", "ppo:ppo-pooling"] {
+        assert!(md.contains(needle) && stdout.contains(needle), "missing {needle} in\n{md}");
+    }
+}
