@@ -174,6 +174,14 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
             continue;
         }
         let first = mode_runs[0];
+        // Every run of a mode is evaluated on one setup: runs of another scenario belong elsewhere.
+        if let Some(other) = mode_runs.iter().find(|r| r.scenario != first.scenario || r.world != first.world) {
+            anyhow::bail!(
+                "runs `{}` and `{}` were trained on different scenarios or world rules; put them under separate --runs directories",
+                first.name,
+                other.name
+            );
+        }
         let setup = std::sync::Arc::new(Setup::new(&data, first.scenario, first.world)?);
         let _ = write!(md, "\n## Ride-{}\n\n### Runs\n\n| run | PBRS | terminal cost | seed | steps | episodes | reward scale | final SPS |\n|---|---|---|---|---|---|---|---|\n", mode.as_str());
         for r in &mode_runs {

@@ -183,3 +183,19 @@ fn reproduce_writes_both_paper_tables_with_the_learned_policy() {
         assert!(md.contains(needle) && stdout.contains(needle), "missing {needle} in\n{md}");
     }
 }
+
+#[test]
+fn results_refuses_to_evaluate_runs_of_different_scenarios_together() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("runs");
+    let dir = tempfile::tempdir().unwrap();
+    for (src, name) in [("reward-scale-1e-4/hailing-pbrs-s10", "a"), ("supply-1.25-reward-scale-1e-4/hailing-pbrs-supply125-s10", "b")] {
+        let to = dir.path().join(name);
+        std::fs::create_dir(&to).unwrap();
+        for f in ["config.json", "episodes.csv", "updates.csv"] {
+            std::fs::copy(root.join(src).join(f), to.join(f)).unwrap();
+        }
+    }
+    let o = ridematch(&["results", "--runs", dir.path().to_str().unwrap(), "--out", dir.path().join("docs").to_str().unwrap(), "--episodes", "1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("runs `a` and `b` were trained on different scenarios"), "{}", stderr(&o));
+}
