@@ -26,6 +26,16 @@ pub enum SeedPurpose {
     Validation,
 }
 
+impl SeedPurpose {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            SeedPurpose::Evaluation => "evaluation",
+            SeedPurpose::Training => "training",
+            SeedPurpose::Validation => "validation",
+        }
+    }
+}
+
 /// SplitMix64 finaliser: a well-mixed 64-bit hash.
 pub fn splitmix64(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -82,6 +92,13 @@ pub struct PolicyResult {
     pub summary: Summary,
     #[serde(skip)]
     pub episodes: Vec<EpisodeMetrics>,
+}
+
+impl PolicyResult {
+    /// One metric of every episode, in episode order (the input of paired comparisons).
+    pub fn per_episode(&self, metric: impl Fn(&EpisodeMetrics) -> f64) -> Vec<f64> {
+        self.episodes.iter().map(metric).collect()
+    }
 }
 
 /// Runs every policy on the same `episodes` scenarios.

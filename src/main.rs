@@ -610,7 +610,7 @@ fn simulate(args: SimulateArgs) -> Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("{} · {} {} episodes · seed {}", w.describe(), args.episodes, format!("{:?}", args.split).to_lowercase(), args.seed);
+        println!("{} · {} {} episodes · seed {}", w.describe(), args.episodes, args.split.as_str(), args.seed);
         print!("{}", ridematch::report::paper_table(w.mode, &results));
     }
     Ok(())

@@ -28,8 +28,8 @@ pub fn paper_table(mode: Mode, results: &[PolicyResult]) -> String {
         .iter()
         .map(|r| r.summary.avg_total_waiting_s.mean)
         .fold(f64::INFINITY, f64::min);
-    let per_episode = |r: &PolicyResult| -> Vec<f64> { r.episodes.iter().map(|e| e.avg_total_waiting_s()).collect() };
-    let best_episodes = results.iter().find(|r| r.summary.avg_total_waiting_s.mean == best).map(per_episode);
+    let waiting = |r: &PolicyResult| r.per_episode(|e| e.avg_total_waiting_s());
+    let best_episodes = results.iter().find(|r| r.summary.avg_total_waiting_s.mean == best).map(waiting);
     for r in results {
         let m = &r.summary;
         let detour = match mode {
@@ -39,7 +39,7 @@ pub fn paper_table(mode: Mode, results: &[PolicyResult]) -> String {
         let is_best = m.avg_total_waiting_s.mean == best;
         let mark = if is_best { " *" } else { "" };
         let delta = match &best_episodes {
-            Some(b) if !is_best && b.len() == r.episodes.len() => crate::metrics::MeanCi::paired_difference(&per_episode(r), b).display(),
+            Some(b) if !is_best && b.len() == r.episodes.len() => crate::metrics::MeanCi::paired_difference(&waiting(r), b).display(),
             _ => "-".to_string(),
         };
         let _ = writeln!(

@@ -343,7 +343,7 @@ fn seed_table(runs: &[&Run], names: &[String], results: &[PolicyResult]) -> Stri
 /// baseline) and the tuned rule, as paired per-episode differences of the average total waiting.
 fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
     use crate::metrics::MeanCi;
-    let per_episode = |r: &PolicyResult| -> Vec<f64> { r.episodes.iter().map(|e| e.avg_total_waiting_s()).collect() };
+    let waiting = |r: &PolicyResult| r.per_episode(|e| e.avg_total_waiting_s());
     let best_fixed = results
         .iter()
         .filter(|r| r.policy.starts_with("fixed:"))
@@ -368,7 +368,7 @@ fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
     for (name, r) in names.iter().zip(results).filter(|(_, r)| r.policy.starts_with("ppo:")) {
         let _ = write!(s, "| {name} |");
         for b in &baselines {
-            let d = MeanCi::paired_difference(&per_episode(r), &per_episode(b));
+            let d = MeanCi::paired_difference(&waiting(r), &waiting(b));
             let verdict = if d.mean + d.ci95 < 0.0 {
                 " (better)"
             } else if d.mean - d.ci95 > 0.0 {
