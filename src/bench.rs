@@ -4,11 +4,9 @@
 
 use crate::city::{NodeId, RoadNetwork};
 use crate::data::{self, CityData};
-use crate::demand::ScenarioConfig;
 use crate::experiment::{episode_seed, SeedPurpose, Setup};
 use crate::matching::{min_cost_assignment, pairing, MatchParams, Mode};
 use crate::policy::{PolicySpec, TimingPolicy};
-use crate::world::WorldConfig;
 use anyhow::{ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -121,7 +119,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let mut sims = Vec::new();
     if !args.solvers_only {
         for mode in [Mode::Hailing, Mode::Pooling] {
-            let setup = Setup::new(&data, ScenarioConfig::default(), WorldConfig::new(MatchParams::new(mode)))?;
+            let setup = Setup::default_for(&data, mode)?;
             let fixed = if mode == Mode::Hailing { 15 } else { 20 };
             for (spec, hyp) in [
                 (PolicySpec::FirstDispatch, false),

@@ -66,6 +66,11 @@ impl Setup {
         Ok(Setup { net: Arc::new(RoadNetwork::new(data)?), demand: DemandModel::new(data, scenario)?, world })
     }
 
+    /// The default scenario (Wednesday 08:30, 600 s) and world rules of `mode`: the paper's setting.
+    pub fn default_for(data: &CityData, mode: crate::matching::Mode) -> Result<Self> {
+        Self::new(data, ScenarioConfig::default(), WorldConfig::new(crate::matching::MatchParams::new(mode)))
+    }
+
     pub fn scenario(&self, seed: u64) -> Scenario {
         self.demand.sample(&self.net, seed)
     }

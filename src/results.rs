@@ -288,6 +288,9 @@ fn training_return_table(setup: &std::sync::Arc<Setup>, runs: &[&Run], mode: Mod
         "\n### Return on the last 100 training episodes\n\n| run | PPO while training (sampled) | PPO final (greedy) | best fixed interval | rule | final − best fixed |\n|---|---|---|---|---|---|\n",
     );
     let rule = PolicySpec::parse("rule", mode, data_dir)?;
+    // Runs of the same seed and budget trained on the same episodes: their baselines are computed once.
+    type BaselineKey = (Vec<u64>, [u64; 2], bool);
+    let mut baselines: std::collections::HashMap<BaselineKey, ((String, f64), f64)> = std::collections::HashMap::new();
     for r in runs {
         let k = r.returns.len().saturating_sub(100);
         let seeds = &r.episode_seeds[k..];
@@ -299,8 +302,15 @@ fn training_return_table(setup: &std::sync::Arc<Setup>, runs: &[&Run], mode: Mod
             Some(c) => Some(mean_return(setup, r.reward, &PolicySpec::parse(&format!("ppo:{}", c.display()), mode, data_dir)?, seeds)?),
             None => None,
         };
-        let (fixed_name, fixed) = best_fixed_on(setup, r.reward, mode, seeds, data_dir)?;
-        let rule_return = mean_return(setup, r.reward, &rule, seeds)?;
+        // The natural return (PBRS never changes it) depends on φ, τ and the terminal cost only.
+        let key = (seeds.to_vec(), [r.reward.phi.to_bits(), r.reward.tau.to_bits()], r.reward.terminal_cost);
+        let ((fixed_name, fixed), rule_return) = match baselines.get(&key) {
+            Some(b) => b.clone(),
+            None => {
+                let b = (best_fixed_on(setup, r.reward, mode, seeds, data_dir)?, mean_return(setup, r.reward, &rule, seeds)?);
+                baselines.entry(key).or_insert(b).clone()
+            }
+        };
         let _ = writeln!(
             s,
             "| `{}` | {logged:.0} | {} | {fixed:.0} ({fixed_name}) | {rule_return:.0} | {} |",
@@ -353,18 +363,11 @@ fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
     if baselines.is_empty() {
         return String::new();
     }
-    let mut s = String::from("
-### Paired differences (learned − baseline, same episodes)
-
-| strategy |");
+    let mut s = String::from("\n### Paired differences (learned − baseline, same episodes)\n\n| strategy |");
     for b in &baselines {
         let _ = write!(s, " Δ vs {} (s) |", b.policy);
     }
-    s += "
-|---|";
-    s += &"---|".repeat(baselines.len());
-    s += "
-";
+    let _ = writeln!(s, "\n|---|{}", "---|".repeat(baselines.len()));
     for (name, r) in names.iter().zip(results).filter(|(_, r)| r.policy.starts_with("ppo:")) {
         let _ = write!(s, "| {name} |");
         for b in &baselines {
@@ -378,12 +381,9 @@ fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
             };
             let _ = write!(s, " {}{} |", d.display(), if d.ci95.is_nan() { "" } else { verdict });
         }
-        s += "
-";
+        s += "\n";
     }
-    s += "
-(Mean ± 95 % CI over episodes of the per-episode difference in average total waiting; negative = the learned policy waits less. Episodes where either policy served nobody are skipped.)
-";
+    s += "\n(Mean ± 95 % CI over episodes of the per-episode difference in average total waiting; negative = the learned policy waits less. Episodes where either policy served nobody are skipped.)\n";
     s
 }
 
