@@ -11,9 +11,13 @@ fn main() {
     println!("cargo:rerun-if-changed=msg");
     println!("cargo:rerun-if-changed=src/msgs/std");
     println!("cargo:rerun-if-changed=src/msgs/codegen.rs");
-    let mut interfaces = msggen::read_package("ridematch_msgs", &root.join("msg")).unwrap_or_else(|e| panic!("{e}"));
+    let mut interfaces =
+        msggen::read_package("ridematch_msgs", &root.join("msg")).unwrap_or_else(|e| panic!("{e}"));
     let std_dir = root.join("src/msgs/std");
-    let mut packages: Vec<_> = std::fs::read_dir(&std_dir).expect("src/msgs/std").filter_map(|e| e.ok()).collect();
+    let mut packages: Vec<_> = std::fs::read_dir(&std_dir)
+        .expect("src/msgs/std")
+        .filter_map(|e| e.ok())
+        .collect();
     packages.sort_by_key(|e| e.file_name());
     for p in packages {
         let name = p.file_name().to_string_lossy().to_string();

@@ -9,6 +9,7 @@ find_package(rosidl_default_generators REQUIRED)
 # keep this list and the files in msg/ and srv/ in step (a test checks it).
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Episode.msg"
+  "msg/DemandShock.msg"
   "msg/RideRequest.msg"
   "msg/DriverState.msg"
   "msg/RideEvent.msg"

@@ -1,6 +1,6 @@
 //! The JSON batch format of `ridematch match`: solve one batch outside any simulation.
 //!
-//! Input (unknown fields are rejected; `distance`, `speed_kmh`, `min_ddr` are optional):
+//! Input (unknown fields are rejected; `distance`, `speed_kmh`, `min_ddr`, `pickup_cost` are optional):
 //! ```json
 //! {"mode": "pooling", "distance": "road", "speed_kmh": 40, "min_ddr": 0.5,
 //!  "requests": [{"id": 1, "origin": {"lon": -73.99, "lat": 40.75}, "destination": {"lon": -73.98, "lat": 40.76}}],
@@ -11,7 +11,9 @@
 
 use crate::city::{haversine_m, NodeId, RoadNetwork};
 use crate::data::finite_lon_lat;
-use crate::matching::{solve_batch, MatchParams, Mode, Sequence, DEFAULT_MIN_DDR, DEFAULT_SPEED_KMH};
+use crate::matching::{
+    solve_batch, MatchParams, Mode, PickupCost, Sequence, DEFAULT_MIN_DDR, DEFAULT_SPEED_KMH,
+};
 use anyhow::{bail, ensure, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
@@ -63,6 +65,9 @@ pub struct BatchInput {
     pub speed_kmh: f64,
     #[serde(default = "default_min_ddr")]
     pub min_ddr: f64,
+    /// Pooling: `per-rider` (the paper's f_pick, default) or `per-vehicle`.
+    #[serde(default)]
+    pub pickup_cost: PickupCost,
     pub requests: Vec<BatchRequest>,
     pub drivers: Vec<BatchDriver>,
 }
@@ -96,19 +101,32 @@ impl BatchInput {
     /// Parses and validates: bad JSON, wrong types, unknown fields, NaN or out-of-range
     /// coordinates and duplicate ids are errors that say where.
     pub fn from_json(text: &str) -> Result<Self> {
-        let input: BatchInput = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("invalid batch JSON: {e}"))?;
+        let input: BatchInput =
+            serde_json::from_str(text).map_err(|e| anyhow::anyhow!("invalid batch JSON: {e}"))?;
         input.validate()?;
         Ok(input)
     }
 
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.speed_kmh.is_finite() && self.speed_kmh > 0.0, "speed_kmh must be a positive number");
-        ensure!((0.0..=1.0).contains(&self.min_ddr), "min_ddr must be within [0, 1]");
+        ensure!(
+            self.speed_kmh.is_finite() && self.speed_kmh > 0.0,
+            "speed_kmh must be a positive number"
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.min_ddr),
+            "min_ddr must be within [0, 1]"
+        );
         let mut ids = HashSet::new();
         for r in &self.requests {
             ensure!(ids.insert(r.id), "duplicate request id {}", r.id);
             for (what, p) in [("origin", r.origin), ("destination", r.destination)] {
-                ensure!(finite_lon_lat(p.lon, p.lat), "request {}: {what} has invalid coordinates ({}, {})", r.id, p.lon, p.lat);
+                ensure!(
+                    finite_lon_lat(p.lon, p.lat),
+                    "request {}: {what} has invalid coordinates ({}, {})",
+                    r.id,
+                    p.lon,
+                    p.lat
+                );
             }
         }
         let mut ids = HashSet::new();
@@ -126,7 +144,12 @@ impl BatchInput {
     }
 
     fn params(&self) -> MatchParams {
-        MatchParams { mode: self.mode, speed_mps: self.speed_kmh / 3.6, min_ddr: self.min_ddr }
+        MatchParams {
+            mode: self.mode,
+            speed_mps: self.speed_kmh / 3.6,
+            min_ddr: self.min_ddr,
+            pickup_cost: self.pickup_cost,
+        }
     }
 
     /// Solves the batch; `road` needs the network.
@@ -134,14 +157,26 @@ impl BatchInput {
         let params = self.params();
         let outcome = match self.distance {
             DistanceKind::Haversine => {
-                let trips: Vec<(LonLat, LonLat)> = self.requests.iter().map(|r| (r.origin, r.destination)).collect();
+                let trips: Vec<(LonLat, LonLat)> = self
+                    .requests
+                    .iter()
+                    .map(|r| (r.origin, r.destination))
+                    .collect();
                 let drivers: Vec<LonLat> = self.drivers.iter().map(|d| d.position).collect();
-                solve_batch(&params, &trips, &drivers, |a, b| haversine_m(a.lon, a.lat, b.lon, b.lat))?
+                solve_batch(&params, &trips, &drivers, |a, b| {
+                    haversine_m(a.lon, a.lat, b.lon, b.lat)
+                })?
             }
             DistanceKind::Road => {
-                let Some(net) = net else { bail!("road distances need the road network") };
+                let Some(net) = net else {
+                    bail!("road distances need the road network")
+                };
                 let snap = |p: LonLat| net.nearest_node(p.lon, p.lat);
-                let trips: Vec<(NodeId, NodeId)> = self.requests.iter().map(|r| (snap(r.origin), snap(r.destination))).collect();
+                let trips: Vec<(NodeId, NodeId)> = self
+                    .requests
+                    .iter()
+                    .map(|r| (snap(r.origin), snap(r.destination)))
+                    .collect();
                 let drivers: Vec<NodeId> = self.drivers.iter().map(|d| snap(d.position)).collect();
                 solve_batch(&params, &trips, &drivers, |&a, &b| net.distance_m(a, b))?
             }
@@ -155,7 +190,11 @@ impl BatchInput {
                 driver_used[d.driver] = true;
                 BatchAssignment {
                     driver: self.drivers[d.driver].id,
-                    requests: d.riders.iter().map(|r| self.requests[r.request].id).collect(),
+                    requests: d
+                        .riders
+                        .iter()
+                        .map(|r| self.requests[r.request].id)
+                        .collect(),
                     sequence: d.sequence,
                     pickup_s: d.riders.iter().map(|r| r.to_pickup_m / speed).collect(),
                     detour_s: d.riders.iter().map(|r| r.detour_m / speed).collect(),
@@ -166,10 +205,21 @@ impl BatchInput {
             f_pick_s: outcome.f_pick_s,
             f_detour_s: outcome.f_detour_s,
             total_ddr: outcome.total_ddr,
-            pairs: outcome.pairs.iter().map(|p| [self.requests[p.first].id, self.requests[p.second].id]).collect(),
+            pairs: outcome
+                .pairs
+                .iter()
+                .map(|p| [self.requests[p.first].id, self.requests[p.second].id])
+                .collect(),
             assignments,
-            unassigned_requests: outcome.unassigned_requests.iter().map(|&r| self.requests[r].id).collect(),
-            unassigned_drivers: (0..self.drivers.len()).filter(|&d| !driver_used[d]).map(|d| self.drivers[d].id).collect(),
+            unassigned_requests: outcome
+                .unassigned_requests
+                .iter()
+                .map(|&r| self.requests[r].id)
+                .collect(),
+            unassigned_drivers: (0..self.drivers.len())
+                .filter(|&d| !driver_used[d])
+                .map(|d| self.drivers[d].id)
+                .collect(),
         })
     }
 }

@@ -4,9 +4,9 @@
 
 use crate::city::{NodeId, RoadNetwork};
 use crate::data::{self, CityData};
-use crate::experiment::{episode_seed, SeedPurpose, Setup};
 use crate::matching::{min_cost_assignment, pairing, MatchParams, Mode};
 use crate::policy::{PolicySpec, TimingPolicy};
+use crate::scenario::{episode_seed, SeedPurpose, Setup};
 use anyhow::{ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -63,9 +63,15 @@ fn median_ms(mut samples: Vec<f64>) -> f64 {
 
 /// Single-threaded ticks/s of whole episodes; with `hypothetical`, a batch on the current pools is
 /// also solved every tick (what PBRS's potential costs).
-pub fn sim_ticks_per_s(setup: &Setup, spec: &PolicySpec, episodes: u64, hypothetical: bool) -> Result<SimMeasurement> {
-    let scenarios: Vec<_> =
-        (0..episodes).map(|i| setup.scenario(episode_seed(SeedPurpose::Training, 7, i))).collect();
+pub fn sim_ticks_per_s(
+    setup: &Setup,
+    spec: &PolicySpec,
+    episodes: u64,
+    hypothetical: bool,
+) -> Result<SimMeasurement> {
+    let scenarios: Vec<_> = (0..episodes)
+        .map(|i| setup.scenario(episode_seed(SeedPurpose::Training, 7, i)))
+        .collect();
     let mut ticks = 0u64;
     let start = Instant::now();
     for scenario in scenarios {
@@ -93,7 +99,9 @@ pub fn sim_ticks_per_s(setup: &Setup, spec: &PolicySpec, episodes: u64, hypothet
 
 /// Random road nodes (deterministic).
 fn random_nodes(rng: &mut Xoshiro256PlusPlus, net: &RoadNetwork, n: usize) -> Vec<NodeId> {
-    (0..n).map(|_| rng.random_range(0..net.node_count() as u32)).collect()
+    (0..n)
+        .map(|_| rng.random_range(0..net.node_count() as u32))
+        .collect()
 }
 
 /// Writes a row-major f64 matrix as little-endian bytes.
@@ -103,7 +111,10 @@ fn write_f64(path: &Path, values: &[f64]) -> Result<()> {
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
-    ensure!(args.repeats > 0 && args.episodes > 0, "--repeats and --episodes must be positive");
+    ensure!(
+        args.repeats > 0 && args.episodes > 0,
+        "--repeats and --episodes must be positive"
+    );
     let data = CityData::load(&args.data)?;
     let t0 = Instant::now();
     let net = RoadNetwork::new(&data)?;
@@ -147,11 +158,16 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     for (rows, cols) in [(50usize, 300usize), (200, 1000), (2000, 2000)] {
         let req = random_nodes(&mut rng, &net, rows);
         let drv = random_nodes(&mut rng, &net, cols);
-        let cost: Vec<f64> =
-            req.iter().flat_map(|&r| drv.iter().map(move |&d| (d, r))).map(|(d, r)| net.distance_m(d, r) / speed).collect();
+        let cost: Vec<f64> = req
+            .iter()
+            .flat_map(|&r| drv.iter().map(move |&d| (d, r)))
+            .map(|(d, r)| net.distance_m(d, r) / speed)
+            .collect();
         let name = format!("assign_{rows}x{cols}");
         write_f64(&args.instances.join(format!("{name}.f64")), &cost)?;
-        index.push(serde_json::json!({"kind": "assignment", "name": name, "rows": rows, "cols": cols}));
+        index.push(
+            serde_json::json!({"kind": "assignment", "name": name, "rows": rows, "cols": cols}),
+        );
         let mut times = Vec::new();
         let mut objective = 0.0;
         for _ in 0..args.repeats {
@@ -160,10 +176,19 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             times.push(t.elapsed().as_secs_f64() * 1e3);
             objective = pairs.iter().map(|&(r, c)| cost[r * cols + c]).sum();
         }
-        solves.push(SolveMeasurement { instance: name.clone(), solver: "ridematch (lap)".into(), median_ms: median_ms(times), objective });
+        solves.push(SolveMeasurement {
+            instance: name.clone(),
+            solver: "ridematch (lap)".into(),
+            median_ms: median_ms(times),
+            objective,
+        });
         // pathfinding's Kuhn–Munkres on integer milliseconds, for reference (maximises, so negate).
         if rows * cols <= 200 * 1000 {
-            let weights = pathfinding::matrix::Matrix::from_vec(rows, cols, cost.iter().map(|c| -(c * 1000.0).round() as i64).collect())?;
+            let weights = pathfinding::matrix::Matrix::from_vec(
+                rows,
+                cols,
+                cost.iter().map(|c| -(c * 1000.0).round() as i64).collect(),
+            )?;
             let mut times = Vec::new();
             let mut objective = 0.0;
             for _ in 0..args.repeats {
@@ -172,7 +197,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 times.push(t.elapsed().as_secs_f64() * 1e3);
                 objective = -total as f64 / 1000.0;
             }
-            solves.push(SolveMeasurement { instance: name, solver: "pathfinding kuhn_munkres".into(), median_ms: median_ms(times), objective });
+            solves.push(SolveMeasurement {
+                instance: name,
+                solver: "pathfinding kuhn_munkres".into(),
+                median_ms: median_ms(times),
+                objective,
+            });
         }
     }
     for n in [100usize, 1000] {
@@ -186,7 +216,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let enum_ms = t.elapsed().as_secs_f64() * 1e3;
         let edges: Vec<f64> = candidates
             .iter()
-            .flat_map(|p| [p.first as f64, p.second as f64, (p.ddr * pairing::DDR_WEIGHT_SCALE).round()])
+            .flat_map(|p| {
+                [
+                    p.first as f64,
+                    p.second as f64,
+                    (p.ddr * pairing::DDR_WEIGHT_SCALE).round(),
+                ]
+            })
             .collect();
         write_f64(&args.instances.join(format!("{name}.f64")), &edges)?;
         index.push(serde_json::json!({"kind": "pairing", "name": name, "vertices": n, "edges": candidates.len()}));
@@ -196,41 +232,74 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             let t = Instant::now();
             let chosen = pairing::max_ddr_pairing(&candidates);
             times.push(t.elapsed().as_secs_f64() * 1e3);
-            objective = chosen.iter().map(|p| (p.ddr * pairing::DDR_WEIGHT_SCALE).round()).sum();
+            objective = chosen
+                .iter()
+                .map(|p| (p.ddr * pairing::DDR_WEIGHT_SCALE).round())
+                .sum();
         }
-        println!("pairing {n} requests: {} feasible pairs enumerated in {enum_ms:.1} ms", candidates.len());
-        solves.push(SolveMeasurement { instance: name, solver: "ridematch (mwmatching)".into(), median_ms: median_ms(times), objective });
+        println!(
+            "pairing {n} requests: {} feasible pairs enumerated in {enum_ms:.1} ms",
+            candidates.len()
+        );
+        solves.push(SolveMeasurement {
+            instance: name,
+            solver: "ridematch (mwmatching)".into(),
+            median_ms: median_ms(times),
+            objective,
+        });
     }
-    std::fs::write(args.instances.join("index.json"), serde_json::to_string_pretty(&index)?)?;
+    std::fs::write(
+        args.instances.join("index.json"),
+        serde_json::to_string_pretty(&index)?,
+    )?;
 
     if let Some(python) = &args.reference {
-        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python/bench_reference.py");
+        let script =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python/bench_reference.py");
         let out = std::process::Command::new(python)
             .arg(&script)
             .arg(&args.instances)
             .arg(args.repeats.to_string())
             .output()
             .with_context(|| format!("cannot run {}", python.display()))?;
-        ensure!(out.status.success(), "reference benchmark failed: {}", String::from_utf8_lossy(&out.stderr));
-        let reference: Vec<SolveMeasurement> = serde_json::from_slice::<Vec<serde_json::Value>>(&out.stdout)?
-            .into_iter()
-            .map(|v| SolveMeasurement {
-                instance: v["instance"].as_str().unwrap_or_default().into(),
-                solver: v["solver"].as_str().unwrap_or_default().into(),
-                median_ms: v["median_ms"].as_f64().unwrap_or(f64::NAN),
-                objective: v["objective"].as_f64().unwrap_or(f64::NAN),
-            })
-            .collect();
+        ensure!(
+            out.status.success(),
+            "reference benchmark failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let reference: Vec<SolveMeasurement> =
+            serde_json::from_slice::<Vec<serde_json::Value>>(&out.stdout)?
+                .into_iter()
+                .map(|v| SolveMeasurement {
+                    instance: v["instance"].as_str().unwrap_or_default().into(),
+                    solver: v["solver"].as_str().unwrap_or_default().into(),
+                    median_ms: v["median_ms"].as_f64().unwrap_or(f64::NAN),
+                    objective: v["objective"].as_f64().unwrap_or(f64::NAN),
+                })
+                .collect();
         solves.extend(reference);
     }
-    println!("\n{:<16} {:<28} {:>12} {:>18} {:>12}", "instance", "solver", "median ms", "objective", "vs ridematch");
+    println!(
+        "\n{:<16} {:<28} {:>12} {:>18} {:>12}",
+        "instance", "solver", "median ms", "objective", "vs ridematch"
+    );
     for s in &solves {
-        let ours = solves.iter().find(|o| o.instance == s.instance && o.solver.starts_with("ridematch"));
+        let ours = solves
+            .iter()
+            .find(|o| o.instance == s.instance && o.solver.starts_with("ridematch"));
         let ratio = ours.map_or(f64::NAN, |o| s.median_ms / o.median_ms);
-        println!("{:<16} {:<28} {:>12.3} {:>18.3} {:>11.2}×", s.instance, s.solver, s.median_ms, s.objective, ratio);
+        println!(
+            "{:<16} {:<28} {:>12.3} {:>18.3} {:>11.2}×",
+            s.instance, s.solver, s.median_ms, s.objective, ratio
+        );
     }
     if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&serde_json::json!({"table_build_s": table_s, "sim": sims, "solve": solves}))?)?;
+        std::fs::write(
+            path,
+            serde_json::to_string_pretty(
+                &serde_json::json!({"table_build_s": table_s, "sim": sims, "solve": solves}),
+            )?,
+        )?;
     }
     Ok(())
 }

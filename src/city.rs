@@ -46,17 +46,24 @@ impl RoadNetwork {
             adjacency[e.from as usize].push((e.to, (e.length_m * 1000.0).round() as u32));
         }
         let mut dist_mm = vec![u32::MAX; n * n];
-        dist_mm.par_chunks_mut(n).enumerate().for_each(|(source, row)| {
-            let reached = pathfinding::directed::dijkstra::dijkstra_all(&(source as NodeId), |&u| {
-                adjacency[u as usize].iter().copied()
+        dist_mm
+            .par_chunks_mut(n)
+            .enumerate()
+            .for_each(|(source, row)| {
+                let reached =
+                    pathfinding::directed::dijkstra::dijkstra_all(&(source as NodeId), |&u| {
+                        adjacency[u as usize].iter().copied()
+                    });
+                row[source] = 0;
+                for (node, (_, cost)) in reached {
+                    row[node as usize] = cost;
+                }
             });
-            row[source] = 0;
-            for (node, (_, cost)) in reached {
-                row[node as usize] = cost;
-            }
-        });
         let unreachable = dist_mm.iter().filter(|&&d| d == u32::MAX).count();
-        ensure!(unreachable == 0, "road graph is not strongly connected: {unreachable} node pairs unreachable");
+        ensure!(
+            unreachable == 0,
+            "road graph is not strongly connected: {unreachable} node pairs unreachable"
+        );
 
         let mut zone_nodes: HashMap<ZoneId, Vec<NodeId>> = HashMap::new();
         for node in &data.nodes {
@@ -65,7 +72,13 @@ impl RoadNetwork {
             }
         }
         let lon_lat: Vec<(f64, f64)> = data.nodes.iter().map(|nd| (nd.lon, nd.lat)).collect();
-        let mut net = RoadNetwork { node_zone: data.nodes.iter().map(|nd| nd.zone).collect(), lon_lat, dist_mm, n, zone_nodes };
+        let mut net = RoadNetwork {
+            node_zone: data.nodes.iter().map(|nd| nd.zone).collect(),
+            lon_lat,
+            dist_mm,
+            n,
+            zone_nodes,
+        };
         // A zone whose polygon holds no road node uses the node nearest its centroid.
         for z in &data.zones {
             if !net.zone_nodes.contains_key(&z.zone) {

@@ -11,6 +11,7 @@
 //! | [`world`] | the 1-second time-stepped ride-hailing / ride-pooling world |
 //! | [`policy`] | timing policies: first-dispatch, fixed interval, rule-based |
 //! | [`metrics`] | per-passenger metrics and mean ± 95 % CI over episodes |
+//! | [`scenario`] | scenario files (distributions of episodes), the setup, seeds of episodes |
 //! | [`experiment`] | running several policies on the same episodes; grid-search tuning |
 //! | [`msgs`] | ROS 2 message types generated from the interface package `msg/` |
 //! | [`batch`] | the JSON batch format of `ridematch match` |
@@ -45,9 +46,10 @@ pub mod policy;
 pub mod replay;
 pub mod report;
 pub mod results;
+pub mod rl;
 #[cfg(feature = "ros")]
 pub mod ros;
+pub mod scenario;
 pub mod topics;
-pub mod rl;
 pub mod wire;
 pub mod world;

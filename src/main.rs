@@ -4,16 +4,22 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use ridematch::data::{self, CityData};
-use ridematch::demand::ScenarioConfig;
-use ridematch::experiment::{self, SeedPurpose, Setup};
-use ridematch::matching::{MatchParams, Mode, DEFAULT_MIN_DDR, DEFAULT_SPEED_KMH};
+use ridematch::demand::RateShape;
+use ridematch::experiment;
+use ridematch::matching::{Mode, PickupCost};
 use ridematch::policy::{self, PolicySpec, TunedRule};
-use ridematch::world::{Fleet, WorldConfig};
+use ridematch::report::Yardstick;
+use ridematch::scenario::{self, ScenarioSpec, SeedPurpose, Setup};
+use ridematch::world::Fleet;
 use std::io::Read;
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "ridematch", version, about = "Learning when to run batched matching for ride-hailing and ride-pooling")]
+#[command(
+    name = "ridematch",
+    version,
+    about = "Learning when to run batched matching for ride-hailing and ride-pooling"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -45,6 +51,11 @@ enum Command {
     /// The paper's Tables II and III on the default scenario: its strategies, the tuned rule and the
     /// shipped learned policy (`ppo`), on held-out evaluation episodes.
     Reproduce {
+        /// Scenarios (repeatable): names under data/scenarios/ or paths. `paper` gives the paper's
+        /// tables; any other gives the same strategies on its episodes, ranked by the drained
+        /// metric when it drains, with the rule tuned on it (`rule@<name>`) when that file exists.
+        #[arg(long = "scenario", default_value = "paper")]
+        scenarios: Vec<String>,
         /// Evaluation episodes per strategy (the paper's tables: 1,000).
         #[arg(long, default_value_t = 1000)]
         episodes: u64,
@@ -240,104 +251,105 @@ struct TrainArgs {
     stop_after_updates: Option<u64>,
 }
 
-/// Scenario and world options shared by the commands that simulate.
+/// Scenario and world options shared by the commands that simulate. The scenario file gives every
+/// field; an explicit flag overrides it.
 #[derive(Args, Clone)]
 struct WorldArgs {
-    /// Service mode.
-    #[arg(long, value_enum, default_value_t = Mode::Hailing)]
-    mode: Mode,
-    /// Weekday: mon, tue, wed, thu or fri.
-    #[arg(long, default_value = "wed", value_parser = parse_weekday)]
-    weekday: u8,
-    /// Episode start time of day, HH:MM.
-    #[arg(long, default_value = "08:30", value_parser = parse_hhmm)]
-    start: u32,
-    /// Episode length, seconds (one tick = 1 s).
-    #[arg(long, default_value_t = 600)]
-    duration: u32,
+    /// Scenario: a name under data/scenarios/ (paper, day, shock) or a path to a .toml file.
+    #[arg(long, default_value = "paper")]
+    scenario: String,
+    /// Service mode [default: the scenario's, else hailing].
+    #[arg(long, value_enum)]
+    mode: Option<Mode>,
+    /// Weekday: mon, tue, wed, thu or fri [overrides the scenario's weekdays].
+    #[arg(long, value_parser = scenario::parse_weekday)]
+    weekday: Option<u8>,
+    /// Start of the scored window, HH:MM [overrides the scenario's].
+    #[arg(long, value_parser = scenario::parse_hhmm)]
+    start: Option<u32>,
+    /// Length of the scored window, seconds (one tick = 1 s).
+    #[arg(long)]
+    duration: Option<u32>,
+    /// Seconds of warm-up before the scored window (unscored, under the scenario's warm-up policy).
+    #[arg(long)]
+    warmup: Option<u32>,
+    /// Follow the window's requests until each is served or cancelled: on or off.
+    #[arg(long, value_parser = clap::builder::BoolishValueParser::new())]
+    drain: Option<bool>,
+    /// Seconds added to each cancelled request in the drained metric.
+    #[arg(long)]
+    cancel_penalty: Option<f64>,
+    /// Rates: step (constant within each 15-minute bin) or interpolated.
+    #[arg(long, value_enum)]
+    rates: Option<RateShape>,
     /// Multiplies request rates (1 = early-2022 level).
-    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
-    demand_scale: f64,
+    #[arg(long, allow_hyphen_values = true)]
+    demand_scale: Option<f64>,
     /// Multiplies idle-driver rates (1 = drivers become idle where trips end).
-    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
-    supply_scale: f64,
+    #[arg(long, allow_hyphen_values = true)]
+    supply_scale: Option<f64>,
     /// What drivers do after the last drop-off.
-    #[arg(long, value_enum, default_value_t = Fleet::Exogenous)]
-    fleet: Fleet,
+    #[arg(long, value_enum)]
+    fleet: Option<Fleet>,
     /// Vehicle speed, km/h.
-    #[arg(long, default_value_t = DEFAULT_SPEED_KMH)]
-    speed_kmh: f64,
+    #[arg(long)]
+    speed_kmh: Option<f64>,
     /// Pooling: minimum DDR for two requests to share a vehicle.
-    #[arg(long, default_value_t = DEFAULT_MIN_DDR)]
-    min_ddr: f64,
+    #[arg(long)]
+    min_ddr: Option<f64>,
+    /// Pooling: per-rider (the paper's f_pick) or per-vehicle (one pickup per vehicle, as before).
+    #[arg(long, value_enum)]
+    pickup_cost: Option<PickupCost>,
     /// Unmatched requests cancel after this many seconds.
-    #[arg(long, default_value_t = 300)]
-    cancel_after: u32,
+    #[arg(long)]
+    cancel_after: Option<u32>,
     /// Idle drivers leave after this many seconds without a match.
-    #[arg(long, default_value_t = 600)]
-    driver_patience: u32,
+    #[arg(long)]
+    driver_patience: Option<u32>,
     /// Data directory.
     #[arg(long, default_value_os_t = data::default_data_dir())]
     data: PathBuf,
 }
 
 impl WorldArgs {
-    fn scenario(&self) -> ScenarioConfig {
-        ScenarioConfig {
-            weekday: self.weekday,
-            start_s: self.start,
-            duration_s: self.duration,
-            demand_scale: self.demand_scale,
-            supply_scale: self.supply_scale,
+    /// The scenario file with the explicit flags applied, checked.
+    fn spec(&self) -> Result<ScenarioSpec> {
+        use ridematch::scenario::Sampled;
+        let mut s = ScenarioSpec::load(&self.scenario, &self.data)?;
+        if let Some(w) = self.weekday {
+            s.weekdays = vec![w];
         }
-    }
-
-    fn world(&self) -> Result<WorldConfig> {
-        anyhow::ensure!(self.speed_kmh.is_finite() && self.speed_kmh > 0.0, "--speed-kmh must be positive");
-        anyhow::ensure!((0.0..=1.0).contains(&self.min_ddr), "--min-ddr must be within [0, 1]");
-        let params = MatchParams { mode: self.mode, speed_mps: self.speed_kmh / 3.6, min_ddr: self.min_ddr };
-        Ok(WorldConfig { params, cancel_after_s: self.cancel_after, driver_patience_s: self.driver_patience, fleet: self.fleet })
+        if let Some(v) = self.start {
+            s.start_s = Sampled::Fixed(v);
+        }
+        if let Some(v) = self.demand_scale {
+            s.demand_scale = Sampled::Fixed(v);
+        }
+        if let Some(v) = self.supply_scale {
+            s.supply_scale = Sampled::Fixed(v);
+        }
+        s.duration_s = self.duration.unwrap_or(s.duration_s);
+        s.warmup_s = self.warmup.unwrap_or(s.warmup_s);
+        s.drain = self.drain.unwrap_or(s.drain);
+        s.cancel_penalty_s = self.cancel_penalty.unwrap_or(s.cancel_penalty_s);
+        s.rates = self.rates.unwrap_or(s.rates);
+        s.fleet = self.fleet.unwrap_or(s.fleet);
+        s.speed_kmh = self.speed_kmh.unwrap_or(s.speed_kmh);
+        s.min_ddr = self.min_ddr.unwrap_or(s.min_ddr);
+        s.pickup_cost = self.pickup_cost.unwrap_or(s.pickup_cost);
+        s.cancel_after_s = self.cancel_after.unwrap_or(s.cancel_after_s);
+        s.driver_patience_s = self.driver_patience.unwrap_or(s.driver_patience_s);
+        s.mode = self.mode.or(s.mode);
+        s.check().context("after the command-line overrides")?;
+        Ok(s)
     }
 
     fn setup(&self) -> Result<Setup> {
         let data = CityData::load(&self.data)?;
-        Setup::new(&data, self.scenario(), self.world()?)
+        let spec = self.spec()?;
+        let world = spec.world(None);
+        Setup::from_spec(&data, spec, world)
     }
-
-    fn describe(&self) -> String {
-        const DAYS: [&str; 5] = ["Mon", "Tue", "Wed", "Thu", "Fri"];
-        format!(
-            "ride-{} · {} {:02}:{:02} · {} s · demand ×{} · supply ×{} · {:?} fleet",
-            self.mode.as_str(),
-            DAYS[self.weekday as usize],
-            self.start / 3600,
-            self.start / 60 % 60,
-            self.duration,
-            self.demand_scale,
-            self.supply_scale,
-            self.fleet
-        )
-    }
-}
-
-fn parse_weekday(s: &str) -> Result<u8, String> {
-    match s.to_ascii_lowercase().as_str() {
-        "mon" | "0" => Ok(0),
-        "tue" | "1" => Ok(1),
-        "wed" | "2" => Ok(2),
-        "thu" | "3" => Ok(3),
-        "fri" | "4" => Ok(4),
-        _ => Err(format!("`{s}` is not a weekday the data cover (mon, tue, wed, thu, fri)")),
-    }
-}
-
-fn parse_hhmm(s: &str) -> Result<u32, String> {
-    let (h, m) = s.split_once(':').ok_or_else(|| format!("`{s}`: expected HH:MM"))?;
-    let (h, m): (u32, u32) = (h.parse().map_err(|_| format!("`{s}`: bad hour"))?, m.parse().map_err(|_| format!("`{s}`: bad minute"))?);
-    if h > 23 || m > 59 {
-        return Err(format!("`{s}` is not a time of day"));
-    }
-    Ok(h * 3600 + m * 60)
 }
 
 #[derive(Args)]
@@ -386,9 +398,11 @@ struct TuneArgs {
 fn progress_bar(len: u64, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);
     bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} episodes · {per_sec} · eta {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{msg} [{bar:40}] {pos}/{len} episodes · {per_sec} · eta {eta}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.set_message(what.to_string());
     bar
@@ -416,27 +430,51 @@ fn run(cli: Cli) -> Result<()> {
             );
         }
         Command::Simulate(args) => simulate(args)?,
-        Command::Reproduce { episodes, seed, out, data } => reproduce(episodes, seed, out.as_deref(), &data)?,
+        Command::Reproduce {
+            scenarios,
+            episodes,
+            seed,
+            out,
+            data,
+        } => reproduce(&scenarios, episodes, seed, out.as_deref(), &data)?,
         Command::TuneRule(args) => tune(args)?,
         Command::Match { file, data } => {
             let text = match &file {
-                Some(f) => std::fs::read_to_string(f).with_context(|| format!("cannot read {}", f.display()))?,
+                Some(f) => std::fs::read_to_string(f)
+                    .with_context(|| format!("cannot read {}", f.display()))?,
                 None => {
                     let mut s = String::new();
-                    std::io::stdin().read_to_string(&mut s).context("cannot read stdin")?;
+                    std::io::stdin()
+                        .read_to_string(&mut s)
+                        .context("cannot read stdin")?;
                     s
                 }
             };
             let input = ridematch::batch::BatchInput::from_json(&text)?;
             let net = match input.distance {
-                ridematch::batch::DistanceKind::Road => Some(ridematch::city::RoadNetwork::new(&CityData::load(&data)?)?),
+                ridematch::batch::DistanceKind::Road => {
+                    Some(ridematch::city::RoadNetwork::new(&CityData::load(&data)?)?)
+                }
                 ridematch::batch::DistanceKind::Haversine => None,
             };
-            println!("{}", serde_json::to_string_pretty(&input.solve(net.as_ref())?)?);
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&input.solve(net.as_ref())?)?
+            );
         }
         Command::Bench(args) => ridematch::bench::run(&args)?,
-        Command::Results { runs, out, episodes, seed, data } => {
-            let command = format!("ridematch results --runs {} --out {} --episodes {episodes} --seed {seed}", runs.display(), out.display());
+        Command::Results {
+            runs,
+            out,
+            episodes,
+            seed,
+            data,
+        } => {
+            let command = format!(
+                "ridematch results --runs {} --out {} --episodes {episodes} --seed {seed}",
+                runs.display(),
+                out.display()
+            );
             ridematch::results::write_results(&runs, &data, &out, episodes, seed, &command)?;
             println!("wrote {}", out.join("RESULTS.md").display());
         }
@@ -454,10 +492,17 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
     use ridematch::replay::{replay, Recording};
     let rec = Recording::from_bag(&args.bag)?;
     if let Some(why) = &rec.truncated {
-        eprintln!("warning: {} is cut short ({why}); evaluating what it holds", args.bag.display());
+        eprintln!(
+            "warning: {} is cut short ({why}); evaluating what it holds",
+            args.bag.display()
+        );
     }
     if rec.undecodable > 0 {
-        eprintln!("warning: {} messages did not decode (first: {})", rec.undecodable, rec.first_decode_error.as_deref().unwrap_or("?"));
+        eprintln!(
+            "warning: {} messages did not decode (first: {})",
+            rec.undecodable,
+            rec.first_decode_error.as_deref().unwrap_or("?")
+        );
     }
     let mode = rec.mode()?;
     let recorded = rec.metrics()?;
@@ -477,7 +522,10 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
     }
     let e = rec.episode()?;
     if args.json {
-        let rows: Vec<_> = results.iter().map(|r| serde_json::json!({ "policy": r.policy, "metrics": r.episodes[0] })).collect();
+        let rows: Vec<_> = results
+            .iter()
+            .map(|r| serde_json::json!({ "policy": r.policy, "metrics": r.episodes[0] }))
+            .collect();
         let out = serde_json::json!({
             "bag": args.bag,
             "run_id": e.run_id,
@@ -499,7 +547,14 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
             rec.end_tick()?,
             if rec.complete() { "" } else { " (incomplete)" }
         );
-        print!("{}", ridematch::report::paper_table(mode, &results));
+        print!(
+            "{}",
+            ridematch::report::paper_table(
+                mode,
+                &results,
+                Yardstick::for_drain(rec.episode()?.drain)
+            )
+        );
     }
     Ok(())
 }
@@ -511,10 +566,21 @@ fn node(cmd: NodeCommand) -> Result<()> {
     match cmd {
         NodeCommand::DemandGenerator(a) => {
             let setup = a.world.setup()?;
-            let seed = experiment::episode_seed(SeedPurpose::Evaluation, a.seed, a.episode);
+            anyhow::ensure!(
+                setup.spec.warmup_s == 0 && !setup.spec.drain,
+                "the ROS nodes do not run warm-up or drain yet: use a scenario without them (e.g. --scenario paper, or --warmup 0 --drain off)"
+            );
+            let seed = scenario::episode_seed(SeedPurpose::Evaluation, a.seed, a.episode);
             let run_id = a.run_id.clone().unwrap_or_else(|| {
-                let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-                format!("{}-s{}-e{}-{now}", a.world.mode.as_str(), a.seed, a.episode)
+                let now = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_secs());
+                format!(
+                    "{}-s{}-e{}-{now}",
+                    setup.world.params.mode.as_str(),
+                    a.seed,
+                    a.episode
+                )
             });
             let opts = ros::demand_generator::Options {
                 run_id: run_id.clone(),
@@ -526,7 +592,12 @@ fn node(cmd: NodeCommand) -> Result<()> {
             };
             let out = ros::demand_generator::run(&a.ros, &setup, &opts)?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "run_id": run_id, "seed": seed, "outcome": out }))?);
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({ "run_id": run_id, "seed": seed, "outcome": out })
+                    )?
+                );
             } else {
                 let m = &out.metrics;
                 println!(
@@ -552,9 +623,19 @@ fn node(cmd: NodeCommand) -> Result<()> {
             if a.json {
                 println!("{}", serde_json::to_string(&out)?);
             }
-            eprintln!("[match_maker] {} decisions, {} matches, counters {}", out.decisions, out.matches, serde_json::to_string(&out.counters)?);
+            eprintln!(
+                "[match_maker] {} decisions, {} matches, counters {}",
+                out.decisions,
+                out.matches,
+                serde_json::to_string(&out.counters)?
+            );
         }
-        NodeCommand::Matcher { ros: r, once, json, data } => {
+        NodeCommand::Matcher {
+            ros: r,
+            once,
+            json,
+            data,
+        } => {
             let net = ridematch::city::RoadNetwork::new(&CityData::load(&data)?)?;
             let counters = ros::matcher::run(&r, &net, once)?;
             if json {
@@ -562,14 +643,35 @@ fn node(cmd: NodeCommand) -> Result<()> {
             }
             eprintln!("[matcher] counters {}", serde_json::to_string(&counters)?);
         }
-        NodeCommand::BenchMatcher { ros: r, calls, data } => {
+        NodeCommand::BenchMatcher {
+            ros: r,
+            calls,
+            data,
+        } => {
             let city = CityData::load(&data)?;
-            let (hailing, pooling) = (Setup::default_for(&city, Mode::Hailing)?, Setup::default_for(&city, Mode::Pooling)?);
+            let (hailing, pooling) = (
+                Setup::default_for(&city, Mode::Hailing)?,
+                Setup::default_for(&city, Mode::Pooling)?,
+            );
             ros::matcher::bench_latency(&r, &hailing, &pooling, calls)?;
         }
-        NodeCommand::Recorder { ros: r, bags_dir, out, idle_timeout } => {
-            let o = ros::recorder::run(&r, &bags_dir, out.as_deref(), Duration::from_secs_f64(idle_timeout))?;
-            eprintln!("[recorder] wrote {} ({} messages)", o.bag.display(), o.messages.iter().map(|m| m.1).sum::<u64>());
+        NodeCommand::Recorder {
+            ros: r,
+            bags_dir,
+            out,
+            idle_timeout,
+        } => {
+            let o = ros::recorder::run(
+                &r,
+                &bags_dir,
+                out.as_deref(),
+                Duration::from_secs_f64(idle_timeout),
+            )?;
+            eprintln!(
+                "[recorder] wrote {} ({} messages)",
+                o.bag.display(),
+                o.messages.iter().map(|m| m.1).sum::<u64>()
+            );
         }
     }
     Ok(())
@@ -577,14 +679,22 @@ fn node(cmd: NodeCommand) -> Result<()> {
 
 fn simulate(args: SimulateArgs) -> Result<()> {
     let w = &args.world;
+    let setup = w.setup()?;
+    let mode = setup.world.params.mode;
     let specs: Vec<PolicySpec> = args
         .policies
         .iter()
-        .map(|p| PolicySpec::parse(p, w.mode, &w.data).map(|s| s.sampling(args.sample)))
+        .map(|p| PolicySpec::parse(p, mode, &w.data).map(|s| s.sampling(args.sample)))
         .collect::<Result<_>>()?;
-    let setup = w.setup()?;
     let bar = (!args.json).then(|| progress_bar(args.episodes, "simulating"));
-    let results = experiment::compare(&setup, &specs, args.episodes, args.split, args.seed, bar.as_ref())?;
+    let results = experiment::compare(
+        &setup,
+        &specs,
+        args.episodes,
+        args.split,
+        args.seed,
+        bar.as_ref(),
+    )?;
     if let Some(b) = bar {
         b.finish_and_clear();
     }
@@ -594,13 +704,14 @@ fn simulate(args: SimulateArgs) -> Result<()> {
             .map(|r| {
                 let mut row = serde_json::json!({ "policy": r.policy, "summary": r.summary });
                 if args.per_episode {
-                    row["episode_metrics"] = serde_json::to_value(&r.episodes).expect("metrics serialise");
+                    row["episode_metrics"] =
+                        serde_json::to_value(&r.episodes).expect("metrics serialise");
                 }
                 row
             })
             .collect();
         let out = serde_json::json!({
-            "scenario": setup.demand.config(),
+            "scenario": setup.spec,
             "world": setup.world,
             "episodes": args.episodes,
             "seed": args.seed,
@@ -609,27 +720,73 @@ fn simulate(args: SimulateArgs) -> Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("{} · {} {} episodes · seed {}", w.describe(), args.episodes, args.split.as_str(), args.seed);
-        print!("{}", ridematch::report::paper_table(w.mode, &results));
+        println!(
+            "{} · {} {} episodes · seed {}",
+            setup.describe(),
+            args.episodes,
+            args.split.as_str(),
+            args.seed
+        );
+        print!(
+            "{}",
+            ridematch::report::paper_table(mode, &results, Yardstick::for_drain(setup.spec.drain))
+        );
     }
     Ok(())
 }
 
-fn reproduce(episodes: u64, seed: u64, out: Option<&std::path::Path>, data_dir: &std::path::Path) -> Result<()> {
+fn reproduce(
+    scenarios: &[String],
+    episodes: u64,
+    seed: u64,
+    out: Option<&std::path::Path>,
+    data_dir: &std::path::Path,
+) -> Result<()> {
     let city = CityData::load(data_dir)?;
-    let mut md = format!("# The paper's tables on the default scenario\n\nGenerated by `ridematch reproduce --episodes {episodes} --seed {seed}`; do not edit by hand.\n");
-    for (mode, table) in [(Mode::Hailing, "II"), (Mode::Pooling, "III")] {
-        let setup = Setup::default_for(&city, mode)?;
-        let mut names = ridematch::results::baselines(mode);
-        names.push("ppo".into());
-        let specs: Vec<PolicySpec> = names.iter().map(|n| PolicySpec::parse(n, mode, data_dir)).collect::<Result<_>>()?;
-        let bar = progress_bar(episodes, &format!("Table {table} (ride-{})", mode.as_str()));
-        let results = experiment::compare(&setup, &specs, episodes, SeedPurpose::Evaluation, seed, Some(&bar))?;
-        bar.finish_and_clear();
-        let heading = format!("Table {table}: ride-{} · {} evaluation episodes · seed {seed}", mode.as_str(), episodes);
-        let table = ridematch::report::paper_table(mode, &results);
-        println!("{heading}\n{table}");
-        md += &format!("\n## {heading}\n\n```\n{table}```\n");
+    let flags: String = scenarios
+        .iter()
+        .map(|s| format!(" --scenario {s}"))
+        .collect();
+    let mut md = format!("# The paper's tables\n\nGenerated by `ridematch reproduce{flags} --episodes {episodes} --seed {seed}`; do not edit by hand.\n");
+    for name in scenarios {
+        let spec = ScenarioSpec::load(name, data_dir)?;
+        for (mode, table) in [(Mode::Hailing, "II"), (Mode::Pooling, "III")] {
+            let setup = Setup::from_spec(&city, spec.clone(), spec.world(Some(mode)))?;
+            let mut names = ridematch::results::baselines(mode);
+            if spec.name != "paper"
+                && policy::tuned_rule_path(data_dir, mode, Some(&spec.name)).exists()
+            {
+                names.push(format!("rule@{}", spec.name));
+            }
+            names.push("ppo".into());
+            let specs: Vec<PolicySpec> = names
+                .iter()
+                .map(|n| PolicySpec::parse(n, mode, data_dir))
+                .collect::<Result<_>>()?;
+            let bar = progress_bar(
+                episodes,
+                &format!("{}: Table {table} (ride-{})", spec.name, mode.as_str()),
+            );
+            let results = experiment::compare(
+                &setup,
+                &specs,
+                episodes,
+                SeedPurpose::Evaluation,
+                seed,
+                Some(&bar),
+            )?;
+            bar.finish_and_clear();
+            let heading = format!(
+                "Table {table} on `{}`: {} · {} evaluation episodes · seed {seed}",
+                spec.name,
+                setup.describe(),
+                episodes
+            );
+            let table =
+                ridematch::report::paper_table(mode, &results, Yardstick::for_drain(spec.drain));
+            println!("{heading}\n{table}");
+            md += &format!("\n## {heading}\n\n```\n{table}```\n");
+        }
     }
     if let Some(path) = out {
         std::fs::write(path, md).with_context(|| format!("cannot write {}", path.display()))?;
@@ -641,36 +798,83 @@ fn reproduce(episodes: u64, seed: u64, out: Option<&std::path::Path>, data_dir: 
 fn tune(args: TuneArgs) -> Result<()> {
     let w = &args.world;
     let setup = w.setup()?;
-    let (pools, waits) = (&experiment::RULE_GRID_MIN_PAIRS, &experiment::RULE_GRID_MAX_INTERVAL_S);
-    let bar = progress_bar(args.episodes, &format!("tuning {} grid points", pools.len() * waits.len()));
-    let ranked = experiment::tune_rule(&setup, pools, waits, args.episodes, args.seed, Some(&bar))?;
+    let (pools, waits) = (
+        &experiment::RULE_GRID_MIN_PAIRS,
+        &experiment::RULE_GRID_MAX_INTERVAL_S,
+    );
+    let bar = progress_bar(
+        args.episodes,
+        &format!("tuning {} grid points", pools.len() * waits.len()),
+    );
+    let yardstick = Yardstick::for_drain(setup.spec.drain);
+    let mode = setup.world.params.mode;
+    let ranked = experiment::tune_rule(
+        &setup,
+        pools,
+        waits,
+        args.episodes,
+        args.seed,
+        yardstick,
+        Some(&bar),
+    )?;
     bar.finish_and_clear();
-    println!("{} · {} training episodes · seed {} — best 10 of {}:", w.describe(), args.episodes, args.seed, ranked.len());
-    println!("{:>9} {:>15} {:>24} {:>20}", "min_pairs", "max_interval_s", "avg total waiting (s)", "avg matching (s)");
+    println!(
+        "{} · {} training episodes · seed {} — best 10 of {} by {}:",
+        setup.describe(),
+        args.episodes,
+        args.seed,
+        ranked.len(),
+        yardstick.label()
+    );
+    println!(
+        "{:>9} {:>15} {:>24} {:>24} {:>20}",
+        "min_pairs",
+        "max_interval_s",
+        "avg total waiting (s)",
+        "all requests (s)",
+        "avg matching (s)"
+    );
     for (t, s) in ranked.iter().take(10) {
-        println!("{:>9} {:>15} {:>24} {:>20}", t.min_pairs, t.max_interval_s, s.avg_total_waiting_s.display(), s.avg_matching_s.display());
+        println!(
+            "{:>9} {:>15} {:>24} {:>24} {:>20}",
+            t.min_pairs,
+            t.max_interval_s,
+            s.avg_total_waiting_s.display(),
+            s.avg_wait_drained_s.display(),
+            s.avg_matching_s.display()
+        );
     }
     let (best, summary) = &ranked[0];
     let tuned = TunedRule {
-        mode: w.mode,
+        mode,
         thresholds: *best,
         avg_total_waiting_s: summary.avg_total_waiting_s.mean,
         tuned_with: format!(
-            "ridematch tune-rule --mode {} --episodes {} --seed {} (training seeds; {}; grid min_pairs {:?} × max_interval_s {:?})",
-            w.mode.as_str(),
+            "ridematch tune-rule --scenario {} --mode {} --episodes {} --seed {} (training seeds; {}; grid min_pairs {:?} × max_interval_s {:?})",
+            w.scenario,
+            mode.as_str(),
             args.episodes,
             args.seed,
-            w.describe(),
+            setup.describe(),
             pools,
             waits
         ),
     };
-    let out = args.out.clone().unwrap_or_else(|| policy::tuned_rule_path(&w.data, w.mode));
+    let scenario_name = (setup.spec.name != "paper").then_some(setup.spec.name.as_str());
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| policy::tuned_rule_path(&w.data, mode, scenario_name));
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir)?;
     }
     std::fs::write(&out, serde_json::to_string_pretty(&tuned)? + "\n")?;
-    println!("wrote {} (rule:{},{})", out.display(), best.min_pairs, best.max_interval_s);
+    println!(
+        "wrote {} (rule:{},{})",
+        out.display(),
+        best.min_pairs,
+        best.max_interval_s
+    );
     Ok(())
 }
 
@@ -681,7 +885,12 @@ fn train(args: TrainArgs) -> Result<()> {
     let setup = std::sync::Arc::new(args.world.setup()?);
     let opts = TrainOptions {
         out: args.out.clone(),
-        reward: RewardConfig { phi: args.phi, tau: args.tau, pbrs: args.pbrs == "on", terminal_cost: args.terminal_cost == "on" },
+        reward: RewardConfig {
+            phi: args.phi,
+            tau: args.tau,
+            pbrs: args.pbrs == "on",
+            terminal_cost: args.terminal_cost == "on",
+        },
         checkpoint_episodes: PAPER_CHECKPOINTS.to_vec(),
         stop_after_updates: args.stop_after_updates,
         hide_time: args.observe_time == "off",
@@ -695,7 +904,10 @@ fn train(args: TrainArgs) -> Result<()> {
     let mut warned = false;
     let checkpoints = ppo::train(setup, &args.ppo, &opts, |u| {
         bar.set_position(u.update);
-        if let Some(r) = u.recent_return.filter(|r| !warned && (r * args.ppo.reward_scale).abs() > 100.0) {
+        if let Some(r) = u
+            .recent_return
+            .filter(|r| !warned && (r * args.ppo.reward_scale).abs() > 100.0)
+        {
             warned = true;
             // `suspend`, not `println`: the warning must also reach a non-terminal stderr.
             bar.suspend(|| eprintln!(
@@ -704,8 +916,13 @@ fn train(args: TrainArgs) -> Result<()> {
                 1.0 / r.abs()
             ));
         }
-        let ret = u.recent_return.map_or("-".to_string(), |r| format!("{r:.0}"));
-        bar.set_message(format!("{} steps · {:.0} SPS · return (last 20 episodes) {ret}", u.global_step, u.sps));
+        let ret = u
+            .recent_return
+            .map_or("-".to_string(), |r| format!("{r:.0}"));
+        bar.set_message(format!(
+            "{} steps · {:.0} SPS · return (last 20 episodes) {ret}",
+            u.global_step, u.sps
+        ));
     })?;
     bar.finish();
     for c in checkpoints {

@@ -1,6 +1,13 @@
 //! Metrics (DESIGN §6): per passenger within an episode, then mean ± 95 % CI over episodes.
 //!
-//! Counting rules:
+//! Counting rules (only *scored* requests count: those arriving in the scenario's scored window,
+//! see [`crate::world`]; warm-up and post-window arrivals are served but never counted):
+//! * **Headline — drained average total waiting** ([`EpisodeMetrics::avg_wait_drained_s`]): over
+//!   *every* scored request, served ones count matching + pickup + detour, a cancelled one its
+//!   `cancel_after_s` of waiting plus the scenario's `cancel_penalty_s`, one still unresolved at the
+//!   end (only possible without drain) the time it waited so far (then the number is a lower
+//!   bound). With drain nothing is unresolved, so a policy cannot look better by leaving work at
+//!   the horizon.
 //! * A passenger counts as **served** when matched within the episode. Its pickup time and detour
 //!   are fixed at that moment (vehicles are never re-routed), so a passenger matched near the end
 //!   counts even if the pickup falls after the episode.
@@ -41,6 +48,9 @@ pub struct EpisodeMetrics {
     pub driver_idle_s: f64,
     /// Times a driver became idle (arrivals, plus returns in a persistent fleet).
     pub idle_spells: u64,
+    /// Seconds added to each cancellation in the drained metric (the scenario's `cancel_penalty_s`).
+    #[serde(default)]
+    pub cancel_penalty_s: f64,
     /// Number of "match" decisions.
     pub decisions: u64,
     /// Seconds between consecutive "match" decisions (the first counted from t = −1).
@@ -68,6 +78,7 @@ impl EpisodeMetrics {
             drivers_left: 0,
             driver_idle_s: 0.0,
             idle_spells: 0,
+            cancel_penalty_s: 0.0,
             decisions: 0,
             intervals: Vec::new(),
             last_decision: None,
@@ -81,10 +92,18 @@ impl EpisodeMetrics {
         self.total_detour_s += detour_s;
     }
 
+    /// A "match" decision at tick `t`, its interval counted from the previous recorded one (the
+    /// first from t = −1).
     pub fn record_decision(&mut self, t: u32) {
-        self.decisions += 1;
         let since = self.last_decision.map_or(t as i64 + 1, |l| (t - l) as i64);
-        self.intervals.push(since as u32);
+        self.record_decision_after(t, since as u32);
+    }
+
+    /// A "match" decision at tick `t`, `since_last_match_s` after the previous match (which may
+    /// have been an unrecorded warm-up decision).
+    pub fn record_decision_after(&mut self, t: u32, since_last_match_s: u32) {
+        self.decisions += 1;
+        self.intervals.push(since_last_match_s);
         self.last_decision = Some(t);
     }
 
@@ -120,6 +139,19 @@ impl EpisodeMetrics {
             (self.total_waiting_s() + self.unserved_wait_s) / self.requests as f64
         }
     }
+    /// The headline: mean total waiting over every scored request, cancellations charged their
+    /// wait plus the penalty (see the module docs).
+    pub fn avg_wait_drained_s(&self) -> f64 {
+        if self.requests == 0 {
+            f64::NAN
+        } else {
+            (self.total_waiting_s()
+                + self.unserved_wait_s
+                + self.cancelled as f64 * self.cancel_penalty_s)
+                / self.requests as f64
+        }
+    }
+
     /// Mean idle time per idle spell (arrival or return to idle, ended by a match, a departure,
     /// or censored at the episode end).
     pub fn avg_driver_idle_s(&self) -> f64 {
@@ -145,14 +177,26 @@ impl MeanCi {
         let v: Vec<f64> = values.into_iter().filter(|x| !x.is_nan()).collect();
         let n = v.len();
         if n == 0 {
-            return MeanCi { mean: f64::NAN, ci95: f64::NAN, n };
+            return MeanCi {
+                mean: f64::NAN,
+                ci95: f64::NAN,
+                n,
+            };
         }
         let mean = v.iter().sum::<f64>() / n as f64;
         if n == 1 {
-            return MeanCi { mean, ci95: f64::NAN, n };
+            return MeanCi {
+                mean,
+                ci95: f64::NAN,
+                n,
+            };
         }
         let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-        MeanCi { mean, ci95: student_t_975(n - 1) * (var / n as f64).sqrt(), n }
+        MeanCi {
+            mean,
+            ci95: student_t_975(n - 1) * (var / n as f64).sqrt(),
+            n,
+        }
     }
 
     /// Mean ± CI of the per-episode differences `a[i] − b[i]` of two policies run on the same
@@ -176,7 +220,9 @@ impl MeanCi {
 /// 97.5 % quantile of Student's t with `dof` degrees of freedom.
 pub fn student_t_975(dof: usize) -> f64 {
     use statrs::distribution::{ContinuousCDF, StudentsT};
-    StudentsT::new(0.0, 1.0, dof as f64).map(|t| t.inverse_cdf(0.975)).unwrap_or(f64::NAN)
+    StudentsT::new(0.0, 1.0, dof as f64)
+        .map(|t| t.inverse_cdf(0.975))
+        .unwrap_or(f64::NAN)
 }
 
 /// Mean ± CI over episodes of every reported metric.
@@ -188,6 +234,8 @@ pub struct Summary {
     pub avg_detour_s: MeanCi,
     pub avg_total_waiting_s: MeanCi,
     pub avg_wait_all_requests_s: MeanCi,
+    /// The headline metric ([`EpisodeMetrics::avg_wait_drained_s`]).
+    pub avg_wait_drained_s: MeanCi,
     pub total_pickup_s: MeanCi,
     pub total_matching_s: MeanCi,
     pub total_detour_s: MeanCi,
@@ -219,6 +267,7 @@ impl Summary {
             avg_detour_s: m(&|e| e.avg_detour_s()),
             avg_total_waiting_s: m(&|e| e.avg_total_waiting_s()),
             avg_wait_all_requests_s: m(&|e| e.avg_wait_all_requests_s()),
+            avg_wait_drained_s: m(&|e| e.avg_wait_drained_s()),
             total_pickup_s: m(&|e| e.total_pickup_s),
             total_matching_s: m(&|e| e.total_matching_s),
             total_detour_s: m(&|e| e.total_detour_s),

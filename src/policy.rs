@@ -5,7 +5,8 @@
 //! | `first-dispatch` | match every tick |
 //! | `fixed:<k>` | match when ΔT_t ≥ k, i.e. every k seconds (t = k−1, 2k−1, …) |
 //! | `rule:<n>,<k>` | match when min(N_p, N_d) ≥ n (n matchable pairs have accumulated), or ΔT_t ≥ k |
-//! | `rule` | `rule:` with the thresholds tuned by `ridematch tune-rule`, read from `data/policies/rule-<mode>.json` |
+//! | `rule` | `rule:` with the thresholds tuned by `ridematch tune-rule` on `paper`, read from `data/policies/rule-<mode>.json` |
+//! | `rule@<scenario>` | the thresholds tuned on another scenario, `data/policies/rule-<mode>-<scenario>.json` |
 //!
 //! The rule is a fixed interval that fires early when the pools are rich: `rule:∞,k` = `fixed:k`.
 //! A rule on the oldest wait (W_max) was tried first and dropped: with supply below demand the
@@ -73,7 +74,10 @@ pub struct RuleBased {
 
 impl TimingPolicy for RuleBased {
     fn name(&self) -> String {
-        format!("rule:{},{}", self.thresholds.min_pairs, self.thresholds.max_interval_s)
+        format!(
+            "rule:{},{}",
+            self.thresholds.min_pairs, self.thresholds.max_interval_s
+        )
     }
     fn decide(&mut self, obs: &Observation) -> bool {
         obs.unmatched.min(obs.idle_drivers) >= self.thresholds.min_pairs
@@ -94,12 +98,19 @@ pub struct TunedRule {
 
 /// Path of the shipped learned policy for `mode` (what `ppo` alone means).
 pub fn shipped_ppo_path(data_dir: &Path, mode: Mode) -> std::path::PathBuf {
-    data_dir.join("policies").join(format!("ppo-{}.safetensors", mode.as_str()))
+    data_dir
+        .join("policies")
+        .join(format!("ppo-{}.safetensors", mode.as_str()))
 }
 
-/// Path of the tuned thresholds for `mode` under a data directory.
-pub fn tuned_rule_path(data_dir: &Path, mode: Mode) -> std::path::PathBuf {
-    data_dir.join("policies").join(format!("rule-{}.json", mode.as_str()))
+/// Path of the tuned thresholds for `mode` under a data directory: tuned on the `paper` scenario
+/// (`scenario` = None, what `rule` reads), or on another scenario (what `rule@<scenario>` reads).
+pub fn tuned_rule_path(data_dir: &Path, mode: Mode, scenario: Option<&str>) -> std::path::PathBuf {
+    let file = match scenario {
+        None => format!("rule-{}.json", mode.as_str()),
+        Some(s) => format!("rule-{}-{s}.json", mode.as_str()),
+    };
+    data_dir.join("policies").join(file)
 }
 
 /// A parsed policy spec; builds fresh policy instances (one per episode and thread).
@@ -109,7 +120,11 @@ pub enum PolicySpec {
     Fixed(u32),
     Rule(RuleThresholds),
     /// A learned actor (`ppo:<checkpoint>`), greedy unless `sample`.
-    Learned { net: std::sync::Arc<crate::rl::mlp::ActorNet>, spec: String, sample: bool },
+    Learned {
+        net: std::sync::Arc<crate::rl::mlp::ActorNet>,
+        spec: String,
+        sample: bool,
+    },
 }
 
 impl PartialEq for PolicySpec {
@@ -126,49 +141,94 @@ impl PolicySpec {
             return Ok(PolicySpec::FirstDispatch);
         }
         if let Some(k) = spec.strip_prefix("fixed:") {
-            let k: u32 = k.parse().with_context(|| format!("`{spec}`: interval must be a whole number of seconds"))?;
+            let k: u32 = k
+                .parse()
+                .with_context(|| format!("`{spec}`: interval must be a whole number of seconds"))?;
             if k == 0 {
                 bail!("`{spec}`: interval must be at least 1 s (fixed:1 = first-dispatch)");
             }
             return Ok(PolicySpec::Fixed(k));
         }
-        if spec == "rule" {
-            let path = tuned_rule_path(data_dir, mode);
+        let tuned_on = if spec == "rule" {
+            Some(None)
+        } else {
+            spec.strip_prefix("rule@").map(Some)
+        };
+        if let Some(scenario) = tuned_on {
+            let path = tuned_rule_path(data_dir, mode, scenario);
             let text = std::fs::read_to_string(&path).with_context(|| {
-                format!("`rule` needs tuned thresholds in {} (run `ridematch tune-rule --mode {}`)", path.display(), mode.as_str())
+                format!(
+                    "`{spec}` needs tuned thresholds in {} (run `ridematch tune-rule --scenario {} --mode {}`)",
+                    path.display(),
+                    scenario.unwrap_or("paper"),
+                    mode.as_str()
+                )
             })?;
-            let tuned: TunedRule = serde_json::from_str(&text).with_context(|| format!("{} is malformed", path.display()))?;
+            let tuned: TunedRule = serde_json::from_str(&text)
+                .with_context(|| format!("{} is malformed", path.display()))?;
             return Ok(PolicySpec::Rule(tuned.thresholds));
         }
         if let Some(args) = spec.strip_prefix("rule:") {
-            let (n, k) = args.split_once(',').with_context(|| format!("`{spec}`: expected rule:<min_pairs>,<max_interval_s>"))?;
-            let min_pairs = n.trim().parse().with_context(|| format!("`{spec}`: min_pairs must be a whole number"))?;
-            let max_interval_s: u32 = k.trim().parse().with_context(|| format!("`{spec}`: max_interval_s must be whole seconds"))?;
+            let (n, k) = args
+                .split_once(',')
+                .with_context(|| format!("`{spec}`: expected rule:<min_pairs>,<max_interval_s>"))?;
+            let min_pairs = n
+                .trim()
+                .parse()
+                .with_context(|| format!("`{spec}`: min_pairs must be a whole number"))?;
+            let max_interval_s: u32 = k
+                .trim()
+                .parse()
+                .with_context(|| format!("`{spec}`: max_interval_s must be whole seconds"))?;
             if min_pairs == 0 || max_interval_s == 0 {
                 bail!("`{spec}`: thresholds must be at least 1");
             }
-            return Ok(PolicySpec::Rule(RuleThresholds { min_pairs, max_interval_s }));
+            return Ok(PolicySpec::Rule(RuleThresholds {
+                min_pairs,
+                max_interval_s,
+            }));
         }
-        let ppo_path = if spec == "ppo" { Some(shipped_ppo_path(data_dir, mode)) } else { spec.strip_prefix("ppo:").map(std::path::PathBuf::from) };
+        let ppo_path = if spec == "ppo" {
+            Some(shipped_ppo_path(data_dir, mode))
+        } else {
+            spec.strip_prefix("ppo:").map(std::path::PathBuf::from)
+        };
         if let Some(path) = ppo_path {
             let net = crate::rl::mlp::ActorNet::load(&path).with_context(|| format!("`{spec}`"))?;
             crate::rl::mlp::ensure_mode(&net, mode, &path)?;
-            let stem = path.file_stem().map_or_else(|| path.display().to_string(), |s| s.to_string_lossy().into_owned());
-            let parent = path.parent().and_then(|p| p.parent()).and_then(|p| p.file_name()).map(|p| p.to_string_lossy().into_owned());
+            let stem = path.file_stem().map_or_else(
+                || path.display().to_string(),
+                |s| s.to_string_lossy().into_owned(),
+            );
+            let parent = path
+                .parent()
+                .and_then(|p| p.parent())
+                .and_then(|p| p.file_name())
+                .map(|p| p.to_string_lossy().into_owned());
             // Short table name: the checkpoint's stem, with its run directory when it has one.
             let name = match parent {
-                Some(run) if path.parent().is_some_and(|p| p.ends_with("checkpoints")) => format!("ppo:{run}/{stem}"),
+                Some(run) if path.parent().is_some_and(|p| p.ends_with("checkpoints")) => {
+                    format!("ppo:{run}/{stem}")
+                }
                 _ => format!("ppo:{stem}"),
             };
-            return Ok(PolicySpec::Learned { net: std::sync::Arc::new(net), spec: name, sample: false });
+            return Ok(PolicySpec::Learned {
+                net: std::sync::Arc::new(net),
+                spec: name,
+                sample: false,
+            });
         }
-        bail!("unknown policy `{spec}` (expected first-dispatch, fixed:<k>, rule, rule:<n>,<k> or ppo:<checkpoint>)")
+        bail!("unknown policy `{spec}` (expected first-dispatch, fixed:<k>, rule, rule@<scenario>, rule:<n>,<k>, ppo or ppo:<checkpoint>)")
     }
 
     /// Learned policies decide by sampling instead of argmax.
     pub fn sampling(self, on: bool) -> Self {
         match self {
-            PolicySpec::Learned { net, spec, .. } => PolicySpec::Learned { net, spec, sample: on },
+            PolicySpec::Learned { net, spec, .. } => PolicySpec::Learned {
+                net,
+                spec,
+                sample: on,
+            },
             other => other,
         }
     }
@@ -177,10 +237,20 @@ impl PolicySpec {
         match self {
             PolicySpec::FirstDispatch => Box::new(FirstDispatch),
             PolicySpec::Fixed(seconds) => Box::new(FixedInterval { seconds: *seconds }),
-            PolicySpec::Rule(thresholds) => Box::new(RuleBased { thresholds: *thresholds }),
+            PolicySpec::Rule(thresholds) => Box::new(RuleBased {
+                thresholds: *thresholds,
+            }),
             PolicySpec::Learned { net, spec, sample } => {
-                let name = if *sample { format!("{spec} (sampled)") } else { spec.clone() };
-                Box::new(crate::rl::mlp::LearnedPolicy::new(net.clone(), name, *sample))
+                let name = if *sample {
+                    format!("{spec} (sampled)")
+                } else {
+                    spec.clone()
+                };
+                Box::new(crate::rl::mlp::LearnedPolicy::new(
+                    net.clone(),
+                    name,
+                    *sample,
+                ))
             }
         }
     }

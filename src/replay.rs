@@ -12,12 +12,13 @@
 //! demand; the recorded policy itself reproduces the recorded metrics (a test checks it).
 
 use crate::bag::{read_bag, BagContents};
-use crate::demand::{DriverSpec, RequestSpec, Scenario, ScenarioConfig};
-use crate::experiment::{run_episode, PolicyResult, Setup};
-use crate::matching::{MatchParams, Mode};
+use crate::demand::{DriverSpec, RateShape, RequestSpec, Scenario, ScenarioConfig, Shock};
+use crate::experiment::{run_episode, PolicyResult};
+use crate::matching::{MatchParams, Mode, PickupCost};
 use crate::metrics::{EpisodeMetrics, Summary};
 use crate::msgs::{cdr_decode, ridematch_msgs as rm, rosgraph_msgs, tick_of};
 use crate::policy::PolicySpec;
+use crate::scenario::Setup;
 use crate::topics;
 use crate::world::{Fleet, WorldConfig};
 use anyhow::{bail, Context, Result};
@@ -44,7 +45,11 @@ pub struct Recording {
     pub truncated: Option<String>,
 }
 
-fn push<T: serde::de::DeserializeOwned>(out: &mut Vec<T>, data: &[u8], rec: &mut (u64, Option<String>)) {
+fn push<T: serde::de::DeserializeOwned>(
+    out: &mut Vec<T>,
+    data: &[u8],
+    rec: &mut (u64, Option<String>),
+) {
     match cdr_decode::<T>(data) {
         Ok(m) => out.push(m),
         Err(e) => {
@@ -60,7 +65,10 @@ impl Recording {
     }
 
     pub fn from_contents(contents: BagContents) -> Self {
-        let mut r = Recording { truncated: contents.truncated, ..Default::default() };
+        let mut r = Recording {
+            truncated: contents.truncated,
+            ..Default::default()
+        };
         let mut bad = (0u64, None);
         let mut episodes = Vec::new();
         for m in &contents.messages {
@@ -101,8 +109,15 @@ impl Recording {
             "persistent" => Fleet::Persistent,
             f => bail!("unknown fleet `{f}` in /ride/episode"),
         };
+        let pickup_cost = PickupCost::parse(&e.pickup_cost)
+            .with_context(|| format!("unknown pickup_cost `{}` in /ride/episode", e.pickup_cost))?;
         Ok(WorldConfig {
-            params: MatchParams { mode: self.mode()?, speed_mps: e.speed_mps, min_ddr: e.min_ddr },
+            params: MatchParams {
+                mode: self.mode()?,
+                speed_mps: e.speed_mps,
+                min_ddr: e.min_ddr,
+                pickup_cost,
+            },
             cancel_after_s: e.cancel_after_s,
             driver_patience_s: e.driver_patience_s,
             fleet,
@@ -117,6 +132,21 @@ impl Recording {
             duration_s: e.duration_s,
             demand_scale: e.demand_scale,
             supply_scale: e.supply_scale,
+            warmup_s: e.warmup_s,
+            drain: e.drain,
+            rates: RateShape::parse(&e.rates)
+                .with_context(|| format!("unknown rates `{}` in /ride/episode", e.rates))?,
+            shocks: e
+                .shocks
+                .iter()
+                .map(|s| Shock {
+                    zones: s.zones.clone(),
+                    start_s: s.start_s,
+                    length_s: s.length_s,
+                    multiplier: s.multiplier,
+                })
+                .collect(),
+            cancel_penalty_s: e.cancel_penalty_s,
         };
         c.validate()?;
         Ok(c)
@@ -145,20 +175,39 @@ impl Recording {
     pub fn scenario(&self) -> Result<Scenario> {
         let mut requests = Vec::with_capacity(self.requests.len());
         for m in &self.requests {
-            let t = tick_of(&m.stamp).with_context(|| format!("request {} has a fractional stamp", m.id))?;
-            requests.push(RequestSpec { id: m.id, t, origin: m.origin_node, destination: m.destination_node });
+            let t = tick_of(&m.stamp)
+                .with_context(|| format!("request {} has a fractional stamp", m.id))?;
+            requests.push(RequestSpec {
+                id: m.id,
+                t,
+                origin: m.origin_node,
+                destination: m.destination_node,
+            });
         }
         let mut seen = std::collections::HashSet::new();
         let mut drivers = Vec::new();
         for m in &self.driver_states {
             if m.status == rm::DriverState::IDLE && seen.insert(m.id) {
-                let t = tick_of(&m.stamp).with_context(|| format!("driver {} has a fractional stamp", m.id))?;
-                drivers.push(DriverSpec { id: m.id, t, node: m.node });
+                let t = tick_of(&m.stamp)
+                    .with_context(|| format!("driver {} has a fractional stamp", m.id))?;
+                drivers.push(DriverSpec {
+                    id: m.id,
+                    t,
+                    node: m.node,
+                });
             }
         }
         requests.sort_by_key(|r| (r.t, r.id));
         drivers.sort_by_key(|d| (d.t, d.id));
-        Ok(Scenario { duration_s: self.episode()?.duration_s, requests, drivers })
+        let e = self.episode()?;
+        Ok(Scenario {
+            duration_s: e.duration_s,
+            warmup_s: e.warmup_s,
+            drain: e.drain,
+            cancel_penalty_s: e.cancel_penalty_s,
+            requests,
+            drivers,
+        })
     }
 
     /// The paper's metrics of the recorded episode, from the messages alone.
@@ -180,8 +229,15 @@ impl Recording {
             let t = tick_of(&e.stamp).context("fractional event stamp")?;
             match e.kind {
                 rm::RideEvent::MATCHED => {
-                    let rt = *request_tick.get(&e.request).with_context(|| format!("MATCHED for unknown request {}", e.request))?;
-                    let waited = t.checked_sub(rt).with_context(|| format!("request {} matched at {t}, before its request at {rt}", e.request))?;
+                    let rt = *request_tick
+                        .get(&e.request)
+                        .with_context(|| format!("MATCHED for unknown request {}", e.request))?;
+                    let waited = t.checked_sub(rt).with_context(|| {
+                        format!(
+                            "request {} matched at {t}, before its request at {rt}",
+                            e.request
+                        )
+                    })?;
                     m.record_served(waited as f64, e.pickup_s, e.detour_s);
                     open.remove(&e.request);
                 }
@@ -195,7 +251,10 @@ impl Recording {
             }
         }
         m.still_waiting = open.len() as u64;
-        m.unserved_wait_s += open.values().map(|&t| end.saturating_sub(t) as f64).sum::<f64>();
+        m.unserved_wait_s += open
+            .values()
+            .map(|&t| end.saturating_sub(t) as f64)
+            .sum::<f64>();
         // Driver idle spells.
         let mut idle_since: HashMap<u64, u32> = HashMap::new();
         let mut known = std::collections::HashSet::new();
@@ -224,7 +283,11 @@ impl Recording {
                 _ => {}
             }
         }
-        m.driver_idle_s += idle_since.values().map(|&s| end.saturating_sub(s) as f64).sum::<f64>();
+        m.driver_idle_s += idle_since
+            .values()
+            .map(|&s| end.saturating_sub(s) as f64)
+            .sum::<f64>();
+        m.cancel_penalty_s = self.episode()?.cancel_penalty_s;
         for d in self.decisions.iter().filter(|d| d.r#match) {
             m.record_decision(d.tick);
         }
@@ -234,7 +297,11 @@ impl Recording {
 }
 
 /// Runs `policies` on the recorded scenario (in-process, with the recorded world rules).
-pub fn replay(rec: &Recording, data_dir: &Path, policies: &[PolicySpec]) -> Result<Vec<PolicyResult>> {
+pub fn replay(
+    rec: &Recording,
+    data_dir: &Path,
+    policies: &[PolicySpec],
+) -> Result<Vec<PolicyResult>> {
     let data = crate::data::CityData::load(data_dir)?;
     let setup = Setup::new(&data, rec.scenario_config()?, rec.world_config()?)?;
     let e = rec.episode()?;
@@ -250,7 +317,11 @@ pub fn replay(rec: &Recording, data_dir: &Path, policies: &[PolicySpec]) -> Resu
         .iter()
         .map(|spec| {
             let m = run_episode(&setup, scenario.clone(), e.seed, spec.build().as_mut())?;
-            Ok(PolicyResult { policy: format!("{} (replay)", spec.name()), summary: Summary::of(std::slice::from_ref(&m)), episodes: vec![m] })
+            Ok(PolicyResult {
+                policy: format!("{} (replay)", spec.name()),
+                summary: Summary::of(std::slice::from_ref(&m)),
+                episodes: vec![m],
+            })
         })
         .collect()
 }

@@ -1,55 +1,113 @@
-//! Text tables in the layout of the paper's Tables II (hailing) and III (pooling).
+//! Text tables in the layout of the paper's Tables II (hailing) and III (pooling), with the drained
+//! headline beside the paper's per-served columns.
 
 use crate::experiment::PolicyResult;
 use crate::matching::Mode;
+use crate::metrics::EpisodeMetrics;
 use std::fmt::Write;
 
-/// Strategy rows × (avg pickup, avg matching, avg detour, avg total waiting) ± 95 % CI, plus the
-/// counts the paper leaves out (served, cancelled, still waiting, decisions per episode), and each
-/// policy's paired difference to the best one (same episodes, so far tighter than the two CIs).
-pub fn paper_table(mode: Mode, results: &[PolicyResult]) -> String {
+/// Which number ranks the policies (the `*` and the paired Δ column).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Yardstick {
+    /// Average total waiting over every scored request, cancellations charged (drained scenarios).
+    Drained,
+    /// The paper's average total waiting per served passenger (scenarios without drain, e.g. `paper`).
+    PerServed,
+}
+
+impl Yardstick {
+    /// The headline of a scenario: drained when it drains, the paper's per-served metric otherwise.
+    pub fn for_drain(drain: bool) -> Self {
+        if drain {
+            Yardstick::Drained
+        } else {
+            Yardstick::PerServed
+        }
+    }
+
+    pub fn of(self, e: &EpisodeMetrics) -> f64 {
+        match self {
+            Yardstick::Drained => e.avg_wait_drained_s(),
+            Yardstick::PerServed => e.avg_total_waiting_s(),
+        }
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Yardstick::Drained => "average total waiting over all scored requests (drained)",
+            Yardstick::PerServed => "average total waiting per served passenger (the paper's)",
+        }
+    }
+}
+
+/// Strategy rows × (avg pickup, avg matching, avg detour, avg total waiting per served, avg waiting
+/// over all scored requests) ± 95 % CI, the counts the paper leaves out (served, cancelled,
+/// unresolved at the end, decisions per episode), and each policy's paired difference to the best
+/// one on `yardstick` (same episodes, so far tighter than the two CIs).
+pub fn paper_table(mode: Mode, results: &[PolicyResult], yardstick: Yardstick) -> String {
     let mut s = String::new();
-    let w = results.iter().map(|r| r.policy.chars().count()).max().unwrap_or(0).max(18);
+    let w = results
+        .iter()
+        .map(|r| r.policy.chars().count())
+        .max()
+        .unwrap_or(0)
+        .max(18);
     let _ = writeln!(
         s,
-        "{:<w$} {:>20} {:>20} {:>20} {:>24} {:>9} {:>10} {:>8} {:>10} {:>18}",
+        "{:<w$} {:>20} {:>20} {:>20} {:>24} {:>24} {:>9} {:>10} {:>10} {:>10} {:>18}",
         "Strategy",
         "Avg Pickup (s)",
         "Avg Matching (s)",
         "Avg Detour (s)",
         "Avg Total Waiting (s)",
+        "All Requests (s)",
         "Served",
         "Cancelled",
-        "Waiting",
+        "Unresolved",
         "Decisions",
         "Δ vs * (paired)"
     );
-    let best = results
+    let headline = |r: &PolicyResult| match yardstick {
+        Yardstick::Drained => r.summary.avg_wait_drained_s.mean,
+        Yardstick::PerServed => r.summary.avg_total_waiting_s.mean,
+    };
+    let best = results.iter().map(headline).fold(f64::INFINITY, f64::min);
+    let per_episode = |r: &PolicyResult| r.per_episode(|e| yardstick.of(e));
+    let best_episodes = results
         .iter()
-        .map(|r| r.summary.avg_total_waiting_s.mean)
-        .fold(f64::INFINITY, f64::min);
-    let waiting = |r: &PolicyResult| r.per_episode(|e| e.avg_total_waiting_s());
-    let best_episodes = results.iter().find(|r| r.summary.avg_total_waiting_s.mean == best).map(waiting);
+        .find(|r| headline(r) == best)
+        .map(per_episode);
     for r in results {
         let m = &r.summary;
         let detour = match mode {
             Mode::Hailing => "-".to_string(),
             Mode::Pooling => m.avg_detour_s.display(),
         };
-        let is_best = m.avg_total_waiting_s.mean == best;
-        let mark = if is_best { " *" } else { "" };
+        let is_best = headline(r) == best;
+        let mark = |on: bool| if is_best && on { " *" } else { "" };
         let delta = match &best_episodes {
-            Some(b) if !is_best && b.len() == r.episodes.len() => crate::metrics::MeanCi::paired_difference(&waiting(r), b).display(),
+            Some(b) if !is_best && b.len() == r.episodes.len() => {
+                crate::metrics::MeanCi::paired_difference(&per_episode(r), b).display()
+            }
             _ => "-".to_string(),
         };
         let _ = writeln!(
             s,
-            "{:<w$} {:>20} {:>20} {:>20} {:>24} {:>9.1} {:>10.1} {:>8.1} {:>10.1} {:>18}",
+            "{:<w$} {:>20} {:>20} {:>20} {:>24} {:>24} {:>9.1} {:>10.1} {:>10.1} {:>10.1} {:>18}",
             r.policy,
             m.avg_pickup_s.display(),
             m.avg_matching_s.display(),
             detour,
-            format!("{}{}", m.avg_total_waiting_s.display(), mark),
+            format!(
+                "{}{}",
+                m.avg_total_waiting_s.display(),
+                mark(yardstick == Yardstick::PerServed)
+            ),
+            format!(
+                "{}{}",
+                m.avg_wait_drained_s.display(),
+                mark(yardstick == Yardstick::Drained)
+            ),
             m.served.mean,
             m.cancelled.mean,
             m.still_waiting.mean,
@@ -59,7 +117,8 @@ pub fn paper_table(mode: Mode, results: &[PolicyResult]) -> String {
     }
     let _ = writeln!(
         s,
-        "(mean ± 95% CI over episodes; * = lowest average total waiting time; counts are per episode;\n Δ = per-episode difference in average total waiting to the * policy on the same episodes, mean ± 95% CI)"
+        "(mean ± 95% CI over episodes; * = best {}; Avg columns per served passenger; All Requests = over every scored\n request, a cancellation charged its wait plus the scenario's penalty, an unresolved one its wait so far; counts per episode;\n Δ = per-episode difference to the * policy on the same episodes, mean ± 95% CI)",
+        yardstick.label()
     );
     s
 }

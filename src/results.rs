@@ -7,10 +7,11 @@
 
 use crate::data::CityData;
 use crate::demand::ScenarioConfig;
-use crate::experiment::{compare, PolicyResult, SeedPurpose, Setup};
+use crate::experiment::{compare, PolicyResult};
 use crate::matching::Mode;
 use crate::policy::PolicySpec;
 use crate::rl::env::{MatchTimingEnv, RewardConfig};
+use crate::scenario::{ScenarioSpec, SeedPurpose, Setup};
 use crate::world::WorldConfig;
 use anyhow::{ensure, Context, Result};
 use plotters::prelude::*;
@@ -34,7 +35,8 @@ pub struct Run {
     /// The reward the run was trained on (its logged returns are of this reward).
     pub reward: RewardConfig,
     pub final_checkpoint: Option<PathBuf>,
-    pub scenario: ScenarioConfig,
+    /// The scenario the run trained on (runs written before scenario files: their one fixed episode configuration).
+    pub scenario: ScenarioSpec,
     pub world: WorldConfig,
     /// Mean SPS of the last logged update.
     pub sps: Option<f64>,
@@ -42,7 +44,10 @@ pub struct Run {
 
 pub fn load_runs(root: &Path) -> Result<Vec<Run>> {
     let mut runs = Vec::new();
-    let mut entries: Vec<_> = std::fs::read_dir(root).with_context(|| format!("cannot read {}", root.display()))?.flatten().collect();
+    let mut entries: Vec<_> = std::fs::read_dir(root)
+        .with_context(|| format!("cannot read {}", root.display()))?
+        .flatten()
+        .collect();
     entries.sort_by_key(|e| e.file_name());
     for e in entries {
         let dir = e.path();
@@ -50,10 +55,22 @@ pub fn load_runs(root: &Path) -> Result<Vec<Run>> {
         if !config.exists() {
             continue;
         }
-        let c: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config)?).with_context(|| format!("{}", config.display()))?;
-        let world: WorldConfig = serde_json::from_value(c["world"].clone()).context("config.json: world")?;
-        let scenario: ScenarioConfig = serde_json::from_value(c["scenario"].clone()).context("config.json: scenario")?;
-        let reward: RewardConfig = serde_json::from_value(c["train"]["reward"].clone()).context("config.json: train.reward")?;
+        let c: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config)?)
+            .with_context(|| format!("{}", config.display()))?;
+        let world: WorldConfig =
+            serde_json::from_value(c["world"].clone()).context("config.json: world")?;
+        let scenario: ScenarioSpec = match c.get("scenario_spec") {
+            Some(spec) => {
+                serde_json::from_value(spec.clone()).context("config.json: scenario_spec")?
+            }
+            None => ScenarioSpec::fixed(
+                &serde_json::from_value::<ScenarioConfig>(c["scenario"].clone())
+                    .context("config.json: scenario")?,
+                &world,
+            ),
+        };
+        let reward: RewardConfig = serde_json::from_value(c["train"]["reward"].clone())
+            .context("config.json: train.reward")?;
         let (mut returns, mut episode_seeds) = (Vec::new(), Vec::new());
         let mut reader = csv::Reader::from_path(dir.join("episodes.csv"))?;
         for rec in reader.records() {
@@ -63,8 +80,14 @@ pub fn load_runs(root: &Path) -> Result<Vec<Run>> {
         }
         let sps = std::fs::read_to_string(dir.join("updates.csv"))
             .ok()
-            .and_then(|t| t.lines().last().and_then(|l| l.split(',').nth(2)).and_then(|v| v.parse().ok()));
-        let final_checkpoint = Some(dir.join("checkpoints/final.safetensors")).filter(|p| p.exists());
+            .and_then(|t| {
+                t.lines()
+                    .last()
+                    .and_then(|l| l.split(',').nth(2))
+                    .and_then(|v| v.parse().ok())
+            });
+        let final_checkpoint =
+            Some(dir.join("checkpoints/final.safetensors")).filter(|p| p.exists());
         runs.push(Run {
             name: e.file_name().to_string_lossy().into_owned(),
             mode: world.params.mode,
@@ -100,8 +123,16 @@ fn moving_mean(points: &[(u64, f64)], window: usize) -> Vec<(f64, f64)> {
 }
 
 /// Draws the training curves of one mode as SVG, with the best fixed interval's return as a line.
-pub fn plot_training(runs: &[&Run], mode: Mode, baseline: Option<(String, f64)>, path: &Path) -> Result<()> {
-    let curves: Vec<(&Run, Vec<(f64, f64)>)> = runs.iter().map(|r| (*r, moving_mean(&r.returns, 50))).collect();
+pub fn plot_training(
+    runs: &[&Run],
+    mode: Mode,
+    baseline: Option<(String, f64)>,
+    path: &Path,
+) -> Result<()> {
+    let curves: Vec<(&Run, Vec<(f64, f64)>)> = runs
+        .iter()
+        .map(|r| (*r, moving_mean(&r.returns, 50)))
+        .collect();
     let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
     for (_, c) in &curves {
         for &(x, y) in c {
@@ -114,33 +145,67 @@ pub fn plot_training(runs: &[&Run], mode: Mode, baseline: Option<(String, f64)>,
         y_min = y_min.min(*b);
         y_max = y_max.max(*b);
     }
-    ensure!(y_min.is_finite(), "no episodes to plot for {}", mode.as_str());
+    ensure!(
+        y_min.is_finite(),
+        "no episodes to plot for {}",
+        mode.as_str()
+    );
     let pad = (y_max - y_min).max(1.0) * 0.05;
     let root = SVGBackend::new(path, (900, 520)).into_drawing_area();
     root.fill(&WHITE)?;
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("Training return, ride-{} (moving mean over 50 episodes)", mode.as_str()), ("sans-serif", 20))
+        .caption(
+            format!(
+                "Training return, ride-{} (moving mean over 50 episodes)",
+                mode.as_str()
+            ),
+            ("sans-serif", 20),
+        )
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(80)
         .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
-    chart.configure_mesh().x_desc("episode").y_desc("episode return").draw()?;
+    chart
+        .configure_mesh()
+        .x_desc("episode")
+        .y_desc("episode return")
+        .draw()?;
     let palette = [&BLUE, &RED, &GREEN, &MAGENTA, &CYAN, &BLACK];
     for (k, (run, c)) in curves.iter().enumerate() {
         let colour = palette[k % palette.len()];
-        let style = if run.pbrs { colour.stroke_width(2) } else { colour.mix(0.5).stroke_width(2) };
+        let style = if run.pbrs {
+            colour.stroke_width(2)
+        } else {
+            colour.mix(0.5).stroke_width(2)
+        };
         chart
             .draw_series(LineSeries::new(c.iter().copied(), style))?
-            .label(format!("{} (PBRS {})", run.name, if run.pbrs { "on" } else { "off" }))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            .label(format!(
+                "{} (PBRS {})",
+                run.name,
+                if run.pbrs { "on" } else { "off" }
+            ))
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
     }
     if let Some((name, b)) = baseline {
         chart
-            .draw_series(LineSeries::new(vec![(0.0, b), (x_max, b)], BLACK.mix(0.6).stroke_width(1)))?
-            .label(format!("{name} (mean return on the first 40 training episodes)"))
+            .draw_series(LineSeries::new(
+                vec![(0.0, b), (x_max, b)],
+                BLACK.mix(0.6).stroke_width(1),
+            ))?
+            .label(format!(
+                "{name} (mean return on the first 40 training episodes)"
+            ))
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.6)));
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).position(SeriesLabelPosition::LowerRight).draw()?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()?;
     root.present()?;
     Ok(())
 }
@@ -158,9 +223,20 @@ pub fn baselines(mode: Mode) -> Vec<String> {
 }
 
 /// Regenerates `out/RESULTS.md` and `out/training-<mode>.svg`.
-pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64, seed: u64, command: &str) -> Result<()> {
+pub fn write_results(
+    runs_dir: &Path,
+    data_dir: &Path,
+    out: &Path,
+    episodes: u64,
+    seed: u64,
+    command: &str,
+) -> Result<()> {
     let runs = load_runs(runs_dir)?;
-    ensure!(!runs.is_empty(), "no training runs under {}", runs_dir.display());
+    ensure!(
+        !runs.is_empty(),
+        "no training runs under {}",
+        runs_dir.display()
+    );
     std::fs::create_dir_all(out)?;
     let data = CityData::load(data_dir)?;
     let mut md = format!(
@@ -175,14 +251,21 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
         }
         let first = mode_runs[0];
         // Every run of a mode is evaluated on one setup: runs of another scenario belong elsewhere.
-        if let Some(other) = mode_runs.iter().find(|r| r.scenario != first.scenario || r.world != first.world) {
+        if let Some(other) = mode_runs
+            .iter()
+            .find(|r| r.scenario != first.scenario || r.world != first.world)
+        {
             anyhow::bail!(
                 "runs `{}` and `{}` were trained on different scenarios or world rules; put them under separate --runs directories",
                 first.name,
                 other.name
             );
         }
-        let setup = std::sync::Arc::new(Setup::new(&data, first.scenario, first.world)?);
+        let setup = std::sync::Arc::new(Setup::from_spec(
+            &data,
+            first.scenario.clone(),
+            first.world,
+        )?);
         let _ = write!(md, "\n## Ride-{}\n\n### Runs\n\n| run | PBRS | terminal cost | seed | steps | episodes | reward scale | final SPS |\n|---|---|---|---|---|---|---|---|\n", mode.as_str());
         for r in &mode_runs {
             let _ = writeln!(
@@ -199,35 +282,66 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
             );
         }
         // Best fixed interval's return on training-like episodes, for the plot's reference line.
-        let mut specs: Vec<PolicySpec> = baselines(mode).iter().map(|s| PolicySpec::parse(s, mode, data_dir)).collect::<Result<_>>()?;
+        let mut specs: Vec<PolicySpec> = baselines(mode)
+            .iter()
+            .map(|s| PolicySpec::parse(s, mode, data_dir))
+            .collect::<Result<_>>()?;
         let mut names: Vec<String> = specs.iter().map(|s| s.name()).collect();
         for r in &mode_runs {
             if let Some(c) = &r.final_checkpoint {
-                specs.push(PolicySpec::parse(&format!("ppo:{}", c.display()), mode, data_dir)?);
+                specs.push(PolicySpec::parse(
+                    &format!("ppo:{}", c.display()),
+                    mode,
+                    data_dir,
+                )?);
                 names.push(format!("ppo `{}`", r.name));
             }
         }
-        let shipped = data_dir.join("policies").join(format!("ppo-{}.safetensors", mode.as_str()));
+        let shipped = data_dir
+            .join("policies")
+            .join(format!("ppo-{}.safetensors", mode.as_str()));
         if shipped.exists() {
             // The shipped default is usually one run's final checkpoint: name it instead of evaluating it twice.
             let bytes = std::fs::read(&shipped)?;
-            let twin = mode_runs.iter().position(|r| r.final_checkpoint.as_ref().is_some_and(|c| std::fs::read(c).is_ok_and(|b| b == bytes)));
+            let twin = mode_runs.iter().position(|r| {
+                r.final_checkpoint
+                    .as_ref()
+                    .is_some_and(|c| std::fs::read(c).is_ok_and(|b| b == bytes))
+            });
             match twin {
                 Some(i) => {
-                    let k = names.iter().position(|n| n == &format!("ppo `{}`", mode_runs[i].name)).expect("listed above");
+                    let k = names
+                        .iter()
+                        .position(|n| n == &format!("ppo `{}`", mode_runs[i].name))
+                        .expect("listed above");
                     names[k] += " (= shipped default)";
                 }
                 None => {
-                    specs.push(PolicySpec::parse(&format!("ppo:{}", shipped.display()), mode, data_dir)?);
+                    specs.push(PolicySpec::parse(
+                        &format!("ppo:{}", shipped.display()),
+                        mode,
+                        data_dir,
+                    )?);
                     names.push("ppo (shipped default)".into());
                 }
             }
         }
-        let results = compare(&setup, &specs, episodes, SeedPurpose::Evaluation, seed, None)?;
+        let results = compare(
+            &setup,
+            &specs,
+            episodes,
+            SeedPurpose::Evaluation,
+            seed,
+            None,
+        )?;
         let svg = out.join(format!("training-{}.svg", mode.as_str()));
         let best_fixed = best_fixed_return(&setup, mode, 40, data_dir)?;
         plot_training(&mode_runs, mode, Some(best_fixed), &svg)?;
-        let _ = write!(md, "\n![training curves](training-{}.svg)\n\n### Held-out evaluation\n\n", mode.as_str());
+        let _ = write!(
+            md,
+            "\n![training curves](training-{}.svg)\n\n### Held-out evaluation\n\n",
+            mode.as_str()
+        );
         md += &results_table(mode, &names, &results);
         md += &paired_table(&names, &results);
         md += &training_return_table(&setup, &mode_runs, mode, data_dir)?;
@@ -238,9 +352,17 @@ pub fn write_results(runs_dir: &Path, data_dir: &Path, out: &Path, episodes: u64
 }
 
 /// The mean natural return of `spec` on the episodes of `seeds` under `reward`.
-fn mean_return(setup: &std::sync::Arc<Setup>, reward: RewardConfig, spec: &PolicySpec, seeds: &[u64]) -> Result<f64> {
+fn mean_return(
+    setup: &std::sync::Arc<Setup>,
+    reward: RewardConfig,
+    spec: &PolicySpec,
+    seeds: &[u64],
+) -> Result<f64> {
     use rayon::prelude::*;
-    let reward = RewardConfig { pbrs: false, ..reward };
+    let reward = RewardConfig {
+        pbrs: false,
+        ..reward
+    };
     let returns: Vec<f64> = seeds
         .par_iter()
         .map(|&seed| {
@@ -262,7 +384,13 @@ fn mean_return(setup: &std::sync::Arc<Setup>, reward: RewardConfig, spec: &Polic
 }
 
 /// The fixed interval with the best mean return on `seeds`: (its name, that return).
-fn best_fixed_on(setup: &std::sync::Arc<Setup>, reward: RewardConfig, mode: Mode, seeds: &[u64], data_dir: &Path) -> Result<(String, f64)> {
+fn best_fixed_on(
+    setup: &std::sync::Arc<Setup>,
+    reward: RewardConfig,
+    mode: Mode,
+    seeds: &[u64],
+    data_dir: &Path,
+) -> Result<(String, f64)> {
     let mut best = (String::new(), f64::NEG_INFINITY);
     for spec in baselines(mode).iter().filter(|s| s.starts_with("fixed:")) {
         let spec = PolicySpec::parse(spec, mode, data_dir)?;
@@ -275,22 +403,44 @@ fn best_fixed_on(setup: &std::sync::Arc<Setup>, reward: RewardConfig, mode: Mode
 }
 
 /// The mean episode return (natural reward) of the best fixed interval over `n` training episodes.
-fn best_fixed_return(setup: &std::sync::Arc<Setup>, mode: Mode, n: u64, data_dir: &Path) -> Result<(String, f64)> {
-    let seeds: Vec<u64> = (0..n).map(|i| crate::experiment::episode_seed(SeedPurpose::Training, 10, i)).collect();
-    best_fixed_on(setup, RewardConfig { pbrs: false, ..Default::default() }, mode, &seeds, data_dir)
+fn best_fixed_return(
+    setup: &std::sync::Arc<Setup>,
+    mode: Mode,
+    n: u64,
+    data_dir: &Path,
+) -> Result<(String, f64)> {
+    let seeds: Vec<u64> = (0..n)
+        .map(|i| crate::scenario::episode_seed(SeedPurpose::Training, 10, i))
+        .collect();
+    best_fixed_on(
+        setup,
+        RewardConfig {
+            pbrs: false,
+            ..Default::default()
+        },
+        mode,
+        &seeds,
+        data_dir,
+    )
 }
 
 /// The paper's "learns" criterion, on exactly the episodes each run last trained on: its logged
 /// (sampled) returns of the last 100 training episodes, its final greedy policy, the best fixed
 /// interval and the tuned rule, all on those episodes and under the run's reward.
-fn training_return_table(setup: &std::sync::Arc<Setup>, runs: &[&Run], mode: Mode, data_dir: &Path) -> Result<String> {
+fn training_return_table(
+    setup: &std::sync::Arc<Setup>,
+    runs: &[&Run],
+    mode: Mode,
+    data_dir: &Path,
+) -> Result<String> {
     let mut s = String::from(
         "\n### Return on the last 100 training episodes\n\n| run | PPO while training (sampled) | PPO final (greedy) | best fixed interval | rule | final − best fixed |\n|---|---|---|---|---|---|\n",
     );
     let rule = PolicySpec::parse("rule", mode, data_dir)?;
     // Runs of the same seed and budget trained on the same episodes: their baselines are computed once.
     type BaselineKey = (Vec<u64>, [u64; 2], bool);
-    let mut baselines: std::collections::HashMap<BaselineKey, ((String, f64), f64)> = std::collections::HashMap::new();
+    let mut baselines: std::collections::HashMap<BaselineKey, ((String, f64), f64)> =
+        std::collections::HashMap::new();
     for r in runs {
         let k = r.returns.len().saturating_sub(100);
         let seeds = &r.episode_seeds[k..];
@@ -299,15 +449,27 @@ fn training_return_table(setup: &std::sync::Arc<Setup>, runs: &[&Run], mode: Mod
         }
         let logged = r.returns[k..].iter().map(|x| x.1).sum::<f64>() / seeds.len() as f64;
         let greedy = match &r.final_checkpoint {
-            Some(c) => Some(mean_return(setup, r.reward, &PolicySpec::parse(&format!("ppo:{}", c.display()), mode, data_dir)?, seeds)?),
+            Some(c) => Some(mean_return(
+                setup,
+                r.reward,
+                &PolicySpec::parse(&format!("ppo:{}", c.display()), mode, data_dir)?,
+                seeds,
+            )?),
             None => None,
         };
         // The natural return (PBRS never changes it) depends on φ, τ and the terminal cost only.
-        let key = (seeds.to_vec(), [r.reward.phi.to_bits(), r.reward.tau.to_bits()], r.reward.terminal_cost);
+        let key = (
+            seeds.to_vec(),
+            [r.reward.phi.to_bits(), r.reward.tau.to_bits()],
+            r.reward.terminal_cost,
+        );
         let ((fixed_name, fixed), rule_return) = match baselines.get(&key) {
             Some(b) => b.clone(),
             None => {
-                let b = (best_fixed_on(setup, r.reward, mode, seeds, data_dir)?, mean_return(setup, r.reward, &rule, seeds)?);
+                let b = (
+                    best_fixed_on(setup, r.reward, mode, seeds, data_dir)?,
+                    mean_return(setup, r.reward, &rule, seeds)?,
+                );
                 baselines.entry(key).or_insert(b).clone()
             }
         };
@@ -328,22 +490,41 @@ fn training_return_table(setup: &std::sync::Arc<Setup>, runs: &[&Run], mode: Mod
 /// last 100 episodes), as mean ± 95 % CI over seeds.
 fn seed_table(runs: &[&Run], names: &[String], results: &[PolicyResult]) -> String {
     use crate::metrics::MeanCi;
-    let mut groups: std::collections::BTreeMap<String, Vec<(f64, f64)>> = std::collections::BTreeMap::new();
+    let mut groups: std::collections::BTreeMap<String, Vec<(f64, f64)>> =
+        std::collections::BTreeMap::new();
     for r in runs {
-        let Some(k) = names.iter().position(|n| n.starts_with(&format!("ppo `{}`", r.name))) else { continue };
+        let Some(k) = names
+            .iter()
+            .position(|n| n.starts_with(&format!("ppo `{}`", r.name)))
+        else {
+            continue;
+        };
         let config = match r.name.rsplit_once("-s") {
             Some((c, s)) if s.parse::<u64>().is_ok() => c.to_string(),
             _ => r.name.clone(),
         };
         let tail: Vec<f64> = r.returns.iter().rev().take(100).map(|x| x.1).collect();
         let final_return = tail.iter().sum::<f64>() / tail.len().max(1) as f64;
-        groups.entry(config).or_default().push((results[k].summary.avg_total_waiting_s.mean, final_return));
+        groups
+            .entry(config)
+            .or_default()
+            .push((results[k].summary.avg_total_waiting_s.mean, final_return));
     }
     let mut s = String::from("\n### Across seeds\n\n| configuration | seeds | held-out avg total waiting (s) | final training return (last 100 episodes) |\n|---|---|---|---|\n");
     for (config, v) in groups {
         let w = MeanCi::of(v.iter().map(|x| x.0));
         let ret = MeanCi::of(v.iter().map(|x| x.1));
-        let _ = writeln!(s, "| `{config}` | {} | {} | {} |", v.len(), w.display(), if ret.ci95.is_nan() { format!("{:.0}", ret.mean) } else { format!("{:.0} ± {:.0}", ret.mean, ret.ci95) });
+        let _ = writeln!(
+            s,
+            "| `{config}` | {} | {} | {} |",
+            v.len(),
+            w.display(),
+            if ret.ci95.is_nan() {
+                format!("{:.0}", ret.mean)
+            } else {
+                format!("{:.0} ± {:.0}", ret.mean, ret.ci95)
+            }
+        );
     }
     s += "\n(95 % CI over seeds, Student t; a single seed has none.)\n";
     s
@@ -357,18 +538,29 @@ fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
     let best_fixed = results
         .iter()
         .filter(|r| r.policy.starts_with("fixed:"))
-        .min_by(|a, b| a.summary.avg_total_waiting_s.mean.total_cmp(&b.summary.avg_total_waiting_s.mean));
+        .min_by(|a, b| {
+            a.summary
+                .avg_total_waiting_s
+                .mean
+                .total_cmp(&b.summary.avg_total_waiting_s.mean)
+        });
     let rule = results.iter().find(|r| r.policy.starts_with("rule"));
     let baselines: Vec<&PolicyResult> = best_fixed.into_iter().chain(rule).collect();
     if baselines.is_empty() {
         return String::new();
     }
-    let mut s = String::from("\n### Paired differences (learned − baseline, same episodes)\n\n| strategy |");
+    let mut s = String::from(
+        "\n### Paired differences (learned − baseline, same episodes)\n\n| strategy |",
+    );
     for b in &baselines {
         let _ = write!(s, " Δ vs {} (s) |", b.policy);
     }
     let _ = writeln!(s, "\n|---|{}", "---|".repeat(baselines.len()));
-    for (name, r) in names.iter().zip(results).filter(|(_, r)| r.policy.starts_with("ppo:")) {
+    for (name, r) in names
+        .iter()
+        .zip(results)
+        .filter(|(_, r)| r.policy.starts_with("ppo:"))
+    {
         let _ = write!(s, "| {name} |");
         for b in &baselines {
             let d = MeanCi::paired_difference(&waiting(r), &waiting(b));
@@ -379,7 +571,12 @@ fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
             } else {
                 " (no significant difference)"
             };
-            let _ = write!(s, " {}{} |", d.display(), if d.ci95.is_nan() { "" } else { verdict });
+            let _ = write!(
+                s,
+                " {}{} |",
+                d.display(),
+                if d.ci95.is_nan() { "" } else { verdict }
+            );
         }
         s += "\n";
     }
@@ -389,18 +586,29 @@ fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
 
 fn results_table(mode: Mode, names: &[String], results: &[PolicyResult]) -> String {
     let mut s = String::from("| strategy | avg pickup (s) | avg matching (s) | avg detour (s) | avg total waiting (s) | served | cancelled | waiting at end | decisions |\n|---|---|---|---|---|---|---|---|---|\n");
-    let best = results.iter().map(|r| r.summary.avg_total_waiting_s.mean).fold(f64::INFINITY, f64::min);
+    let best = results
+        .iter()
+        .map(|r| r.summary.avg_total_waiting_s.mean)
+        .fold(f64::INFINITY, f64::min);
     for (name, r) in names.iter().zip(results) {
         let m = &r.summary;
         let total = m.avg_total_waiting_s.display();
-        let total = if m.avg_total_waiting_s.mean == best { format!("**{total}**") } else { total };
+        let total = if m.avg_total_waiting_s.mean == best {
+            format!("**{total}**")
+        } else {
+            total
+        };
         let _ = writeln!(
             s,
             "| {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} |",
             name,
             m.avg_pickup_s.display(),
             m.avg_matching_s.display(),
-            if mode == Mode::Hailing { "-".into() } else { m.avg_detour_s.display() },
+            if mode == Mode::Hailing {
+                "-".into()
+            } else {
+                m.avg_detour_s.display()
+            },
             total,
             m.served.mean,
             m.cancelled.mean,

@@ -21,8 +21,16 @@ pub const STREAM_DEPTH: i32 = 16_384;
 /// How many ticks the world may run ahead of the recorder's last complete tick.
 pub const RECORDER_MAX_LAG_TICKS: u32 = 8;
 
-pub const RELIABLE_STREAM: Qos = Qos { reliable: true, transient_local: false, depth: STREAM_DEPTH };
-pub const LATCHED: Qos = Qos { reliable: true, transient_local: true, depth: 1 };
+pub const RELIABLE_STREAM: Qos = Qos {
+    reliable: true,
+    transient_local: false,
+    depth: STREAM_DEPTH,
+};
+pub const LATCHED: Qos = Qos {
+    reliable: true,
+    transient_local: true,
+    depth: 1,
+};
 
 /// One topic of the system.
 pub struct Topic {
@@ -50,32 +58,108 @@ macro_rules! topic {
     };
 }
 
-topic!(EPISODE, "/ride/episode", rm::Episode, LATCHED, "demand_generator", "match_maker, recorder",
-    "the episode's mode, seed, scenario and world rules (once, latched)");
-topic!(REQUESTS, "/ride/requests", rm::RideRequest, RELIABLE_STREAM, "demand_generator", "match_maker, recorder",
-    "new ride requests, in the tick they are made");
-topic!(DRIVER_STATES, "/ride/driver_states", rm::DriverState, RELIABLE_STREAM, "demand_generator", "match_maker, recorder",
-    "driver state changes: IDLE (joins the pool), EN_ROUTE, ON_TRIP, OFFLINE");
+topic!(
+    EPISODE,
+    "/ride/episode",
+    rm::Episode,
+    LATCHED,
+    "demand_generator",
+    "match_maker, recorder",
+    "the episode's mode, seed, scenario and world rules (once, latched)"
+);
+topic!(
+    REQUESTS,
+    "/ride/requests",
+    rm::RideRequest,
+    RELIABLE_STREAM,
+    "demand_generator",
+    "match_maker, recorder",
+    "new ride requests, in the tick they are made"
+);
+topic!(
+    DRIVER_STATES,
+    "/ride/driver_states",
+    rm::DriverState,
+    RELIABLE_STREAM,
+    "demand_generator",
+    "match_maker, recorder",
+    "driver state changes: IDLE (joins the pool), EN_ROUTE, ON_TRIP, OFFLINE"
+);
 topic!(EVENTS, "/ride/events", rm::RideEvent, RELIABLE_STREAM, "demand_generator", "match_maker, recorder",
     "passenger lifecycle: MATCHED (with planned pickup and detour), PICKED_UP, DROPPED_OFF, CANCELLED");
-topic!(TICK, "/ride/tick", rm::WorldTick, RELIABLE_STREAM, "demand_generator", "match_maker, matcher, recorder",
-    "end of a tick's world messages, with running totals so readers can check completeness");
-topic!(CLOCK, "/clock", rosgraph_msgs::Clock, RELIABLE_STREAM, "demand_generator", "recorder (and any use_sim_time node)",
-    "sim time: seconds since the episode start, one per tick");
-topic!(DECISIONS, "/match/decisions", rm::MatchDecision, RELIABLE_STREAM, "match_maker", "demand_generator, recorder",
-    "the timing decision of every tick with the observation it was made on");
-topic!(ASSIGNMENTS, "/match/assignments", rm::Assignments, RELIABLE_STREAM, "match_maker", "demand_generator, recorder",
-    "the batch of a match decision: driver → request(s), pickup/detour, solve time");
-topic!(COUNTERS, "/ridematch/counters", rm::NodeCounters, Qos { reliable: true, transient_local: true, depth: 8 },
-    "every node", "(monitoring)", "per node: inputs rejected, by reason, and messages handled");
-topic!(PROGRESS, "/ridematch/progress", rm::Progress, RELIABLE_STREAM, "recorder", "demand_generator",
-    "last tick the recorder holds in full (bounds how far the world runs ahead)");
+topic!(
+    TICK,
+    "/ride/tick",
+    rm::WorldTick,
+    RELIABLE_STREAM,
+    "demand_generator",
+    "match_maker, matcher, recorder",
+    "end of a tick's world messages, with running totals so readers can check completeness"
+);
+topic!(
+    CLOCK,
+    "/clock",
+    rosgraph_msgs::Clock,
+    RELIABLE_STREAM,
+    "demand_generator",
+    "recorder (and any use_sim_time node)",
+    "sim time: seconds since the episode start, one per tick"
+);
+topic!(
+    DECISIONS,
+    "/match/decisions",
+    rm::MatchDecision,
+    RELIABLE_STREAM,
+    "match_maker",
+    "demand_generator, recorder",
+    "the timing decision of every tick with the observation it was made on"
+);
+topic!(
+    ASSIGNMENTS,
+    "/match/assignments",
+    rm::Assignments,
+    RELIABLE_STREAM,
+    "match_maker",
+    "demand_generator, recorder",
+    "the batch of a match decision: driver → request(s), pickup/detour, solve time"
+);
+topic!(
+    COUNTERS,
+    "/ridematch/counters",
+    rm::NodeCounters,
+    Qos {
+        reliable: true,
+        transient_local: true,
+        depth: 8
+    },
+    "every node",
+    "(monitoring)",
+    "per node: inputs rejected, by reason, and messages handled"
+);
+topic!(
+    PROGRESS,
+    "/ridematch/progress",
+    rm::Progress,
+    RELIABLE_STREAM,
+    "recorder",
+    "demand_generator",
+    "last tick the recorder holds in full (bounds how far the world runs ahead)"
+);
 
 /// The service of the matcher.
 pub const MATCH_BATCH_SERVICE: &str = "/match/match_batch";
 
 /// Topics the recorder writes to a bag; a topic's position here is its channel index.
-pub const RECORDED: [&Topic; 8] = [&EPISODE, &REQUESTS, &DRIVER_STATES, &EVENTS, &TICK, &CLOCK, &DECISIONS, &ASSIGNMENTS];
+pub const RECORDED: [&Topic; 8] = [
+    &EPISODE,
+    &REQUESTS,
+    &DRIVER_STATES,
+    &EVENTS,
+    &TICK,
+    &CLOCK,
+    &DECISIONS,
+    &ASSIGNMENTS,
+];
 
 /// Channel index of a recorded topic (its position in [`RECORDED`]).
 pub fn recorded_channel(topic: &Topic) -> Option<usize> {
@@ -83,15 +167,34 @@ pub fn recorded_channel(topic: &Topic) -> Option<usize> {
 }
 
 /// All topics.
-pub const ALL: [&Topic; 10] = [&EPISODE, &REQUESTS, &DRIVER_STATES, &EVENTS, &TICK, &CLOCK, &DECISIONS, &ASSIGNMENTS, &COUNTERS, &PROGRESS];
+pub const ALL: [&Topic; 10] = [
+    &EPISODE,
+    &REQUESTS,
+    &DRIVER_STATES,
+    &EVENTS,
+    &TICK,
+    &CLOCK,
+    &DECISIONS,
+    &ASSIGNMENTS,
+    &COUNTERS,
+    &PROGRESS,
+];
 
 impl Qos {
     /// Short human form for tables.
     pub fn describe(&self) -> String {
         format!(
             "{}, {}, KeepLast({})",
-            if self.reliable { "reliable" } else { "best effort" },
-            if self.transient_local { "transient local" } else { "volatile" },
+            if self.reliable {
+                "reliable"
+            } else {
+                "best effort"
+            },
+            if self.transient_local {
+                "transient local"
+            } else {
+                "volatile"
+            },
             self.depth
         )
     }
@@ -112,9 +215,19 @@ impl Qos {
 
 /// The README table of topics and the service.
 pub fn markdown_table() -> String {
-    let mut s = String::from("| topic | type | QoS | published by | read by | carries |\n|---|---|---|---|---|---|\n");
+    let mut s = String::from(
+        "| topic | type | QoS | published by | read by | carries |\n|---|---|---|---|---|---|\n",
+    );
     for t in ALL {
-        s += &format!("| `{}` | `{}` | {} | {} | {} | {} |\n", t.name, (t.ros_type)(), t.qos.describe(), t.publisher, t.subscribers, t.what);
+        s += &format!(
+            "| `{}` | `{}` | {} | {} | {} | {} |\n",
+            t.name,
+            (t.ros_type)(),
+            t.qos.describe(),
+            t.publisher,
+            t.subscribers,
+            t.what
+        );
     }
     s += &format!(
         "| `{}` (service) | `{}` | reliable, volatile, KeepLast({}) | matcher (server) | match_maker (client) | one batched matching: pool in, assignments + f_pick, f_detour, solve time out |\n",

@@ -91,12 +91,20 @@ impl Counters {
             names.push(format!("handled.{k}"));
             counts.push(*v);
         }
-        rm::NodeCounters { stamp: stamp(tick), node: node.into(), names, counts }
+        rm::NodeCounters {
+            stamp: stamp(tick),
+            node: node.into(),
+            names,
+            counts,
+        }
     }
 }
 
 pub fn tick_of_stamp(s: &crate::msgs::builtin_interfaces::Time) -> Result<u32, Reject> {
-    tick_of(s).ok_or(Reject::BadStamp { sec: s.sec, nanosec: s.nanosec })
+    tick_of(s).ok_or(Reject::BadStamp {
+        sec: s.sec,
+        nanosec: s.nanosec,
+    })
 }
 
 /// What validation needs to know about road nodes (the full [`RoadNetwork`] or just the node list
@@ -133,13 +141,23 @@ impl NodeLookup for crate::data::CityData {
     }
 }
 
-fn check_node(net: &dyn NodeLookup, node: u32, zone: u16, lat: f64, lon: f64) -> Result<NodeId, Reject> {
+fn check_node(
+    net: &dyn NodeLookup,
+    node: u32,
+    zone: u16,
+    lat: f64,
+    lon: f64,
+) -> Result<NodeId, Reject> {
     if node as usize >= net.node_count() {
         return Err(Reject::UnknownNode(node));
     }
     let actual = net.zone_of(node);
     if actual != zone {
-        return Err(Reject::ZoneMismatch { node, given: zone, actual });
+        return Err(Reject::ZoneMismatch {
+            node,
+            given: zone,
+            actual,
+        });
     }
     let (nlon, nlat) = net.lon_lat(node);
     let ok = lat.is_finite()
@@ -175,25 +193,56 @@ pub fn parse_request(net: &dyn NodeLookup, m: &rm::RideRequest) -> Result<Reques
     if m.id == 0 {
         return Err(Reject::ZeroId);
     }
-    let origin = check_node(net, m.origin_node, m.origin_zone, m.origin_lat, m.origin_lon)?;
-    let destination = check_node(net, m.destination_node, m.destination_zone, m.destination_lat, m.destination_lon)?;
-    Ok(RequestSpec { id: m.id, t, origin, destination })
+    let origin = check_node(
+        net,
+        m.origin_node,
+        m.origin_zone,
+        m.origin_lat,
+        m.origin_lon,
+    )?;
+    let destination = check_node(
+        net,
+        m.destination_node,
+        m.destination_zone,
+        m.destination_lat,
+        m.destination_lon,
+    )?;
+    Ok(RequestSpec {
+        id: m.id,
+        t,
+        origin,
+        destination,
+    })
 }
 
 /// A driver state change.
 pub fn driver_msg(net: &RoadNetwork, t: u32, id: u64, status: u8, node: NodeId) -> rm::DriverState {
     let (lon, lat) = net.lon_lat(node);
-    rm::DriverState { stamp: stamp(t), id, status, node, zone: net.zone_of(node), lat, lon }
+    rm::DriverState {
+        stamp: stamp(t),
+        id,
+        status,
+        node,
+        zone: net.zone_of(node),
+        lat,
+        lon,
+    }
 }
 
 /// A driver state from the network: (tick, id, status, node).
-pub fn parse_driver(net: &dyn NodeLookup, m: &rm::DriverState) -> Result<(u32, u64, u8, NodeId), Reject> {
+pub fn parse_driver(
+    net: &dyn NodeLookup,
+    m: &rm::DriverState,
+) -> Result<(u32, u64, u8, NodeId), Reject> {
     let t = tick_of_stamp(&m.stamp)?;
     if m.id == 0 {
         return Err(Reject::ZeroId);
     }
     if m.status > rm::DriverState::OFFLINE {
-        return Err(Reject::BadField(format!("driver status {} is not IDLE, EN_ROUTE, ON_TRIP or OFFLINE", m.status)));
+        return Err(Reject::BadField(format!(
+            "driver status {} is not IDLE, EN_ROUTE, ON_TRIP or OFFLINE",
+            m.status
+        )));
     }
     let node = check_node(net, m.node, m.zone, m.lat, m.lon)?;
     Ok((t, m.id, m.status, node))
@@ -215,18 +264,34 @@ pub fn parse_assignment(mode: Mode, m: &rm::Assignment) -> Result<world::Assignm
         Mode::Pooling => 2,
     };
     if m.requests.is_empty() || m.requests.len() > max {
-        return Err(Reject::BadField(format!("assignment of driver {} has {} requests ({} mode allows 1..={max})", m.driver, m.requests.len(), mode.as_str())));
+        return Err(Reject::BadField(format!(
+            "assignment of driver {} has {} requests ({} mode allows 1..={max})",
+            m.driver,
+            m.requests.len(),
+            mode.as_str()
+        )));
     }
     let sequence = match (m.requests.len(), m.sequence) {
         (1, rm::Assignment::SINGLE) => None,
         (2, rm::Assignment::FIRST_DROPPED_FIRST) => Some(Sequence::FirstDroppedFirst),
         (2, rm::Assignment::SECOND_DROPPED_FIRST) => Some(Sequence::SecondDroppedFirst),
-        (n, s) => return Err(Reject::BadField(format!("sequence code {s} does not fit an assignment of {n} request(s)"))),
+        (n, s) => {
+            return Err(Reject::BadField(format!(
+                "sequence code {s} does not fit an assignment of {n} request(s)"
+            )))
+        }
     };
     if m.requests.len() == 2 && m.requests[0] == m.requests[1] {
-        return Err(Reject::DuplicateId { what: "request", id: m.requests[0] });
+        return Err(Reject::DuplicateId {
+            what: "request",
+            id: m.requests[0],
+        });
     }
-    Ok(world::Assignment { driver: m.driver, requests: m.requests.clone(), sequence })
+    Ok(world::Assignment {
+        driver: m.driver,
+        requests: m.requests.clone(),
+        sequence,
+    })
 }
 
 /// The message of an event the world produced (`Requested` and `DriverIdle`/`DriverLeft` travel as
@@ -235,15 +300,32 @@ pub fn parse_assignment(mode: Mode, m: &rm::Assignment) -> Result<world::Assignm
 pub fn event_msg(e: &world::Event) -> Option<rm::RideEvent> {
     let mut planned = (0.0, 0.0);
     let (t, kind, request, driver) = match *e {
-        world::Event::Matched { t, request, driver, pickup_s, detour_s } => {
+        world::Event::Matched {
+            t,
+            request,
+            driver,
+            pickup_s,
+            detour_s,
+        } => {
             planned = (pickup_s, detour_s);
             (t, rm::RideEvent::MATCHED, request, driver)
         }
-        world::Event::PickedUp { t, request, driver } => (t, rm::RideEvent::PICKED_UP, request, driver),
-        world::Event::DroppedOff { t, request, driver } => (t, rm::RideEvent::DROPPED_OFF, request, driver),
+        world::Event::PickedUp { t, request, driver } => {
+            (t, rm::RideEvent::PICKED_UP, request, driver)
+        }
+        world::Event::DroppedOff { t, request, driver } => {
+            (t, rm::RideEvent::DROPPED_OFF, request, driver)
+        }
         world::Event::Cancelled { t, request } => (t, rm::RideEvent::CANCELLED, request, 0),
         _ => return None,
     };
     let (pickup_s, detour_s) = planned;
-    Some(rm::RideEvent { stamp: stamp(t), kind, request, driver, pickup_s, detour_s })
+    Some(rm::RideEvent {
+        stamp: stamp(t),
+        kind,
+        request,
+        driver,
+        pickup_s,
+        detour_s,
+    })
 }

@@ -14,6 +14,15 @@
 //! 6. **advance**: vehicles drive their shortest paths; pickups and drop-offs at times ≤ t+1 happen;
 //! 7. **metrics**: matched passengers' times were recorded at step 5; t ← t+1.
 //!
+//! ## Timeline and scoring
+//! Ticks count from the world's start. The scenario's first `warmup_s` ticks are a warm-up: the
+//! world runs (under the caller's warm-up policy) but nothing is scored and no decision counts. The
+//! scored window is the next `duration_s` ticks: its requests are the *scored* ones. Without drain
+//! the episode ends with the window; with drain it goes on — arrivals continue, the same policy
+//! decides — until every scored request is matched or cancelled. Requests arriving after the
+//! window are served like any other but never scored. Driver tallies cover the ticks from the
+//! window's start on. The observation's T_t is counted from the window's start.
+//!
 //! Vehicles drive at constant speed along shortest road paths and nothing re-routes a busy
 //! vehicle, so a dispatch fixes every stop time at the moment of matching: the world keeps the
 //! stop schedule and fires each stop in the tick that contains its time.
@@ -49,7 +58,12 @@ pub struct WorldConfig {
 
 impl WorldConfig {
     pub fn new(params: MatchParams) -> Self {
-        WorldConfig { params, cancel_after_s: 300, driver_patience_s: 600, fleet: Fleet::Exogenous }
+        WorldConfig {
+            params,
+            cancel_after_s: 300,
+            driver_patience_s: 600,
+            fleet: Fleet::Exogenous,
+        }
     }
 }
 
@@ -75,7 +89,12 @@ impl Observation {
     /// s_t of a pool at tick `t`: `last_match` = tick of the last match decision (−1 before the
     /// first), `request_ticks` = request tick of every unmatched request. The one definition the
     /// world and the `match_maker` node share, so both see bit-identical observations.
-    pub fn of_pool(t: u32, last_match: i64, request_ticks: impl Iterator<Item = u32>, idle_drivers: usize) -> Self {
+    pub fn of_pool(
+        t: u32,
+        last_match: i64,
+        request_ticks: impl Iterator<Item = u32>,
+        idle_drivers: usize,
+    ) -> Self {
         let (mut n, mut sum, mut max) = (0u64, 0u64, 0u32);
         for rt in request_ticks {
             let wait = t.saturating_sub(rt);
@@ -109,18 +128,49 @@ impl Observation {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Event {
-    Requested { t: u32, request: u64 },
-    DriverIdle { t: u32, driver: u64, node: NodeId },
+    Requested {
+        t: u32,
+        request: u64,
+    },
+    DriverIdle {
+        t: u32,
+        driver: u64,
+        node: NodeId,
+    },
     /// `pickup_s` / `detour_s`: the planned drive to this rider's pickup and its detour delay.
-    Matched { t: u32, request: u64, driver: u64, pickup_s: f64, detour_s: f64 },
-    PickedUp { t: u32, request: u64, driver: u64 },
-    DroppedOff { t: u32, request: u64, driver: u64 },
-    Cancelled { t: u32, request: u64 },
+    Matched {
+        t: u32,
+        request: u64,
+        driver: u64,
+        pickup_s: f64,
+        detour_s: f64,
+    },
+    PickedUp {
+        t: u32,
+        request: u64,
+        driver: u64,
+    },
+    DroppedOff {
+        t: u32,
+        request: u64,
+        driver: u64,
+    },
+    Cancelled {
+        t: u32,
+        request: u64,
+    },
     /// An idle driver left unmatched (patience ran out).
-    DriverLeft { t: u32, driver: u64 },
+    DriverLeft {
+        t: u32,
+        driver: u64,
+    },
     /// A driver completed its last stop at `node` (exogenous fleet: and leaves; persistent: becomes
     /// idle again at the next whole tick).
-    VehicleFree { t: u32, driver: u64, node: NodeId },
+    VehicleFree {
+        t: u32,
+        driver: u64,
+        node: NodeId,
+    },
 }
 
 /// One driver sent to one or two requests (ids, pickup order), as the matcher returns it.
@@ -164,6 +214,8 @@ pub struct StepReport {
 #[derive(Debug, Clone, Copy)]
 struct Waiting {
     spec: RequestSpec,
+    /// Arrived in the scored window.
+    scored: bool,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -180,6 +232,7 @@ struct Stop {
     request: u64,
     pickup: bool,
     node: NodeId,
+    scored: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -188,7 +241,9 @@ struct Vehicle {
     stops: VecDeque<Stop>,
 }
 
-/// The world of one episode.
+/// The world of one episode. A clone runs on exactly as the original would (same future demand,
+/// same pools and vehicles): the lookahead reference uses this.
+#[derive(Clone)]
 pub struct World {
     net: Arc<RoadNetwork>,
     config: WorldConfig,
@@ -259,8 +314,29 @@ impl World {
         self.t
     }
 
+    /// Whether the episode is over: the window has passed and, with drain, no scored request
+    /// is still waiting.
     pub fn is_done(&self) -> bool {
-        self.t >= self.scenario.duration_s
+        let end = self.scenario.window_end();
+        self.t >= end
+            && (!self.scenario.drain
+                || !self.waiting.iter().any(|w| w.scored)
+                || self.t >= end + self.config.cancel_after_s + 1)
+    }
+
+    /// Whether the current tick belongs to the warm-up (decided by the warm-up policy, unscored).
+    pub fn in_warmup(&self) -> bool {
+        self.t < self.scenario.warmup_s
+    }
+
+    /// Scored requests still waiting to be matched.
+    pub fn scored_waiting(&self) -> usize {
+        self.waiting.iter().filter(|w| w.scored).count()
+    }
+
+    /// First tick at which driver tallies count.
+    fn scored_from(&self) -> u32 {
+        self.scenario.warmup_s
     }
 
     fn emit(&mut self, e: Event) {
@@ -273,43 +349,77 @@ impl World {
     pub fn begin_tick(&mut self) -> Observation {
         let t = self.t;
         let mut changed = false;
-        while let Some(r) = self.scenario.requests.get(self.next_request).filter(|r| r.t <= t).copied() {
+        while let Some(r) = self
+            .scenario
+            .requests
+            .get(self.next_request)
+            .filter(|r| r.t <= t)
+            .copied()
+        {
             self.next_request += 1;
-            self.waiting.push(Waiting { spec: r });
-            self.metrics.requests += 1;
+            let scored = self.scenario.in_window(r.t);
+            self.waiting.push(Waiting { spec: r, scored });
+            if scored {
+                self.metrics.requests += 1;
+            }
             self.emit(Event::Requested { t, request: r.id });
             changed = true;
         }
-        while let Some(d) = self.scenario.drivers.get(self.next_driver).filter(|d| d.t <= t).copied() {
+        while let Some(d) = self
+            .scenario
+            .drivers
+            .get(self.next_driver)
+            .filter(|d| d.t <= t)
+            .copied()
+        {
             self.next_driver += 1;
-            self.idle.push(IdleDriver { id: d.id, node: d.node, since: t });
-            self.metrics.drivers_arrived += 1;
-            self.metrics.idle_spells += 1;
-            self.emit(Event::DriverIdle { t, driver: d.id, node: d.node });
+            self.idle.push(IdleDriver {
+                id: d.id,
+                node: d.node,
+                since: t,
+            });
+            if t >= self.scored_from() {
+                self.metrics.drivers_arrived += 1;
+                self.metrics.idle_spells += 1;
+            }
+            self.emit(Event::DriverIdle {
+                t,
+                driver: d.id,
+                node: d.node,
+            });
             changed = true;
         }
         if !self.returning.is_empty() {
-            let (ready, later): (Vec<_>, Vec<_>) = self.returning.iter().partition(|d| d.since <= t);
+            let (ready, later): (Vec<_>, Vec<_>) =
+                self.returning.iter().partition(|d| d.since <= t);
             self.returning = later;
             for d in ready {
                 self.idle.push(IdleDriver { since: t, ..d });
-                self.metrics.idle_spells += 1;
-                self.emit(Event::DriverIdle { t, driver: d.id, node: d.node });
+                if t >= self.scored_from() {
+                    self.metrics.idle_spells += 1;
+                }
+                self.emit(Event::DriverIdle {
+                    t,
+                    driver: d.id,
+                    node: d.node,
+                });
                 changed = true;
             }
         }
         let cancel_after = self.config.cancel_after_s;
         let before = self.waiting.len();
         let mut cancelled = Vec::new();
+        let mut scored_cancelled = 0u32;
         self.waiting.retain(|w| {
             let keep = t - w.spec.t < cancel_after;
             if !keep {
                 cancelled.push(w.spec.id);
+                scored_cancelled += w.scored as u32;
             }
             keep
         });
-        self.metrics.cancelled += (before - self.waiting.len()) as u64;
-        self.metrics.unserved_wait_s += ((before - self.waiting.len()) as u32 * cancel_after) as f64;
+        self.metrics.cancelled += scored_cancelled as u64;
+        self.metrics.unserved_wait_s += (scored_cancelled * cancel_after) as f64;
         for request in cancelled {
             self.emit(Event::Cancelled { t, request });
         }
@@ -318,13 +428,16 @@ impl World {
         self.idle.retain(|d| {
             let keep = t - d.since < patience;
             if !keep {
-                left.push(d.id);
+                left.push((d.id, d.since));
             }
             keep
         });
-        for driver in left {
-            self.metrics.drivers_left += 1;
-            self.metrics.driver_idle_s += patience as f64;
+        let from = self.scored_from();
+        for (driver, since) in left {
+            if t >= from {
+                self.metrics.drivers_left += 1;
+                self.metrics.driver_idle_s += (t - since.max(from)) as f64;
+            }
             self.emit(Event::DriverLeft { t, driver });
             changed = true;
         }
@@ -336,12 +449,23 @@ impl World {
 
     /// The observation of the current pools (no side effects).
     pub fn observe(&self) -> Observation {
-        Observation::of_pool(self.t, self.last_match, self.waiting.iter().map(|w| w.spec.t), self.idle.len())
+        let mut obs = Observation::of_pool(
+            self.t,
+            self.last_match,
+            self.waiting.iter().map(|w| w.spec.t),
+            self.idle.len(),
+        );
+        obs.t = self.t.saturating_sub(self.scenario.warmup_s);
+        obs
     }
 
     /// The batch the matcher would compute on the current pools (for PBRS), cached until they change.
     pub fn hypothetical_batch(&mut self) -> Result<&BatchOutcome, AssignmentError> {
-        if self.cached.as_ref().is_none_or(|(v, _)| *v != self.pool_version) {
+        if self
+            .cached
+            .as_ref()
+            .is_none_or(|(v, _)| *v != self.pool_version)
+        {
             let outcome = self.solve_current()?;
             self.cached = Some((self.pool_version, outcome));
         }
@@ -351,9 +475,12 @@ impl World {
     fn solve_current(&self) -> Result<BatchOutcome, AssignmentError> {
         let (requests, drivers) = self.pool_snapshot();
         let net = &*self.net;
-        let trips: Vec<(NodeId, NodeId)> = requests.iter().map(|r| (r.origin, r.destination)).collect();
+        let trips: Vec<(NodeId, NodeId)> =
+            requests.iter().map(|r| (r.origin, r.destination)).collect();
         let positions: Vec<NodeId> = drivers.iter().map(|d| d.1).collect();
-        solve_batch(&self.config.params, &trips, &positions, |&a, &b| net.distance_m(a, b))
+        solve_batch(&self.config.params, &trips, &positions, |&a, &b| {
+            net.distance_m(a, b)
+        })
     }
 
     /// Unmatched requests (by id) and idle drivers (id, node) (by id): the canonical batch order.
@@ -368,7 +495,10 @@ impl World {
     /// Steps 4–5 with the world's own matcher: `do_match` is the policy's decision.
     pub fn act(&mut self, do_match: bool) -> Result<StepReport, ApplyError> {
         if !do_match {
-            return Ok(StepReport { unmatched_after: self.waiting.len() as u32, ..Default::default() });
+            return Ok(StepReport {
+                unmatched_after: self.waiting.len() as u32,
+                ..Default::default()
+            });
         }
         let outcome = match self.cached.take() {
             Some((v, o)) if v == self.pool_version => o,
@@ -390,7 +520,10 @@ impl World {
     /// Step 5 with assignments computed elsewhere (e.g. by the `matcher` node): validates all of them
     /// first (nothing is applied when one is invalid), then dispatches. Pickup and detour times are
     /// recomputed from the world's own road distances.
-    pub fn apply_assignments(&mut self, assignments: &[Assignment]) -> Result<StepReport, ApplyError> {
+    pub fn apply_assignments(
+        &mut self,
+        assignments: &[Assignment],
+    ) -> Result<StepReport, ApplyError> {
         let max_riders = match self.config.params.mode {
             crate::matching::Mode::Hailing => 1,
             crate::matching::Mode::Pooling => 2,
@@ -415,20 +548,34 @@ impl World {
         }
         let t = self.t;
         let speed = self.config.params.speed_mps;
-        let mut report = StepReport { matched: true, ..Default::default() };
+        let mut report = StepReport {
+            matched: true,
+            ..Default::default()
+        };
         for a in assignments {
-            let di = self.idle.iter().position(|d| d.id == a.driver).expect("validated");
+            let di = self
+                .idle
+                .iter()
+                .position(|d| d.id == a.driver)
+                .expect("validated");
             let driver = self.idle.swap_remove(di);
-            self.metrics.driver_idle_s += (t - driver.since) as f64;
-            self.metrics.driver_matches += 1;
-            let specs: Vec<RequestSpec> = a
+            if t >= self.scored_from() {
+                self.metrics.driver_idle_s += (t - driver.since.max(self.scored_from())) as f64;
+                self.metrics.driver_matches += 1;
+            }
+            let riders: Vec<Waiting> = a
                 .requests
                 .iter()
                 .map(|&r| {
-                    let wi = self.waiting.iter().position(|w| w.spec.id == r).expect("validated");
-                    self.waiting.swap_remove(wi).spec
+                    let wi = self
+                        .waiting
+                        .iter()
+                        .position(|w| w.spec.id == r)
+                        .expect("validated");
+                    self.waiting.swap_remove(wi)
                 })
                 .collect();
+            let specs: Vec<RequestSpec> = riders.iter().map(|w| w.spec).collect();
             // Stop sequence and distances along it.
             let order = crate::matching::stop_order(specs.len(), a.sequence);
             let mut at = driver.node;
@@ -437,7 +584,11 @@ impl World {
             let mut board_m = [0.0; 2];
             let mut ride_m = [0.0; 2];
             for &(k, pickup) in order {
-                let node = if pickup { specs[k].origin } else { specs[k].destination };
+                let node = if pickup {
+                    specs[k].origin
+                } else {
+                    specs[k].destination
+                };
                 travelled += self.net.distance_m(at, node);
                 at = node;
                 if pickup {
@@ -445,20 +596,48 @@ impl World {
                 } else {
                     ride_m[k] = travelled - board_m[k];
                 }
-                stops.push_back(Stop { time: t as f64 + travelled / speed, request: specs[k].id, pickup, node });
+                stops.push_back(Stop {
+                    time: t as f64 + travelled / speed,
+                    request: specs[k].id,
+                    pickup,
+                    node,
+                    scored: riders[k].scored,
+                });
             }
-            report.f_pick_s += board_m[0] / speed;
+            report.f_pick_s += match self.config.params.pickup_cost {
+                crate::matching::PickupCost::PerRider => (board_m[0] + board_m[1]) / speed,
+                crate::matching::PickupCost::PerVehicle => board_m[0] / speed,
+            };
             for (k, s) in specs.iter().enumerate() {
                 let direct = self.net.distance_m(s.origin, s.destination);
-                let detour_s = if specs.len() == 2 { (ride_m[k] - direct).max(0.0) / speed } else { 0.0 };
+                let detour_s = if specs.len() == 2 {
+                    (ride_m[k] - direct).max(0.0) / speed
+                } else {
+                    0.0
+                };
                 report.f_detour_s += detour_s;
-                self.metrics.record_served((t - s.t) as f64, board_m[k] / speed, detour_s);
-                self.emit(Event::Matched { t, request: s.id, driver: a.driver, pickup_s: board_m[k] / speed, detour_s });
+                if riders[k].scored {
+                    self.metrics
+                        .record_served((t - s.t) as f64, board_m[k] / speed, detour_s);
+                }
+                self.emit(Event::Matched {
+                    t,
+                    request: s.id,
+                    driver: a.driver,
+                    pickup_s: board_m[k] / speed,
+                    detour_s,
+                });
             }
             report.requests_matched += specs.len() as u32;
-            self.vehicles.push(Vehicle { driver: a.driver, stops });
+            self.vehicles.push(Vehicle {
+                driver: a.driver,
+                stops,
+            });
         }
-        self.metrics.record_decision(t);
+        if !self.in_warmup() {
+            self.metrics
+                .record_decision_after(t, (t as i64 - self.last_match) as u32);
+        }
         self.last_match = t as i64;
         self.pool_version += 1;
         self.cached = None;
@@ -484,39 +663,65 @@ impl World {
         for (s, driver) in fired {
             let t = s.time.ceil() as u32;
             if s.pickup {
-                self.emit(Event::PickedUp { t, request: s.request, driver });
+                self.emit(Event::PickedUp {
+                    t,
+                    request: s.request,
+                    driver,
+                });
             } else {
-                self.metrics.dropped_off += 1;
-                self.emit(Event::DroppedOff { t, request: s.request, driver });
+                self.metrics.dropped_off += s.scored as u64;
+                self.emit(Event::DroppedOff {
+                    t,
+                    request: s.request,
+                    driver,
+                });
             }
         }
         for &(vi, last) in finished.iter().rev() {
             let v = self.vehicles.swap_remove(vi);
-            self.emit(Event::VehicleFree { t: last.time.ceil() as u32, driver: v.driver, node: last.node });
+            self.emit(Event::VehicleFree {
+                t: last.time.ceil() as u32,
+                driver: v.driver,
+                node: last.node,
+            });
             if self.config.fleet == Fleet::Persistent {
                 // Idle from the first whole tick at or after the drop-off.
-                self.returning.push(IdleDriver { id: v.driver, node: last.node, since: last.time.ceil() as u32 });
+                self.returning.push(IdleDriver {
+                    id: v.driver,
+                    node: last.node,
+                    since: last.time.ceil() as u32,
+                });
             }
         }
         self.t += 1;
     }
 
     /// One whole tick with a decision function; returns the observation and what the action did.
-    pub fn step(&mut self, decide: impl FnOnce(&Observation) -> bool) -> Result<(Observation, StepReport), ApplyError> {
+    pub fn step(
+        &mut self,
+        decide: impl FnOnce(&Observation) -> bool,
+    ) -> Result<(Observation, StepReport), ApplyError> {
         let obs = self.begin_tick();
         let report = self.act(decide(&obs))?;
         self.end_tick();
         Ok((obs, report))
     }
 
-    /// The episode's metrics so far; at the end, requests still unmatched are counted as waiting
-    /// and idle drivers' censored idle time is added.
+    /// The episode's metrics so far; at the end, scored requests still unmatched are counted as
+    /// waiting (unresolved) and idle drivers' censored idle time is added.
     pub fn metrics(&self) -> EpisodeMetrics {
         let mut m = self.metrics.clone();
-        m.still_waiting = self.waiting.len() as u64;
-        m.unserved_wait_s += self.waiting.iter().map(|w| (self.t - w.spec.t) as f64).sum::<f64>();
-        m.driver_idle_s += self.idle.iter().map(|d| (self.t - d.since) as f64).sum::<f64>();
-        m.ticks = self.t;
+        let scored = || self.waiting.iter().filter(|w| w.scored);
+        m.still_waiting = scored().count() as u64;
+        m.unserved_wait_s += scored().map(|w| (self.t - w.spec.t) as f64).sum::<f64>();
+        let from = self.scored_from();
+        m.driver_idle_s += self
+            .idle
+            .iter()
+            .map(|d| self.t.saturating_sub(d.since.max(from)) as f64)
+            .sum::<f64>();
+        m.ticks = self.t.saturating_sub(from);
+        m.cancel_penalty_s = self.scenario.cancel_penalty_s;
         m
     }
 }

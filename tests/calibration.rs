@@ -22,10 +22,22 @@ fn calibrate_reproduces_committed_data_byte_for_byte() {
         .unwrap();
     assert!(status.success());
     let committed = repo().join("data");
-    for name in ["zones.csv", "road_nodes.csv", "road_edges.csv", "demand_rates.csv", "destinations.csv.gz", "supply_rates.csv", "provenance.json", "PROVENANCE.md"] {
+    for name in [
+        "zones.csv",
+        "road_nodes.csv",
+        "road_edges.csv",
+        "demand_rates.csv",
+        "destinations.csv.gz",
+        "supply_rates.csv",
+        "provenance.json",
+        "PROVENANCE.md",
+    ] {
         let a = std::fs::read(committed.join(name)).unwrap();
         let b = std::fs::read(out.path().join(name)).unwrap();
-        assert!(a == b, "{name} differs from the committed copy: re-run `ridematch calibrate` and commit");
+        assert!(
+            a == b,
+            "{name} differs from the committed copy: re-run `ridematch calibrate` and commit"
+        );
     }
 }
 
@@ -39,21 +51,34 @@ fn number(s: &str) -> f64 {
 }
 
 fn read_rows(path: &Path) -> Vec<csv::StringRecord> {
-    csv::Reader::from_path(path).unwrap().records().map(|r| r.unwrap()).collect()
+    csv::Reader::from_path(path)
+        .unwrap()
+        .records()
+        .map(|r| r.unwrap())
+        .collect()
 }
 
 #[test]
 fn level_constants_match_the_reference_tables() {
     let Some(raw) = raw_dir() else {
-        eprintln!("../shared/data-raw/nyc not present: nothing to compare the transcribed constants with");
+        eprintln!(
+            "../shared/data-raw/nyc not present: nothing to compare the transcribed constants with"
+        );
         return;
     };
     // TLC monthly indicators: trips per day and minutes per trip of "FHV - High Volume".
     let rows = read_rows(&raw.join("tlc_data_reports_monthly.csv"));
     for (k, (month, _, trips)) in LEVEL_2022.hvfhv_trips_per_day.iter().enumerate() {
-        let row = rows.iter().find(|r| &r[0] == *month && &r[1] == "FHV - High Volume").expect("month present");
+        let row = rows
+            .iter()
+            .find(|r| &r[0] == *month && &r[1] == "FHV - High Volume")
+            .expect("month present");
         assert_eq!(number(&row[2]), *trips, "{month} trips per day");
-        assert_eq!(number(&row[11]), LEVEL_2022.avg_minutes_per_trip[k], "{month} minutes per trip");
+        assert_eq!(
+            number(&row[11]),
+            LEVEL_2022.avg_minutes_per_trip[k],
+            "{month} minutes per trip"
+        );
     }
     // Borough OD share: Manhattan → Manhattan.
     let rows = read_rows(&raw.join("hvfhv_2022_borough_od_share_pct.csv"));
@@ -63,7 +88,10 @@ fn level_constants_match_the_reference_tables() {
     let rows = read_rows(&raw.join("hvfhv_2022_trips_by_request_hour_weekday.csv"));
     for day in 0..7 {
         let sum: f64 = rows.iter().map(|r| number(&r[day + 1])).sum();
-        assert!((sum - LEVEL_2022.trips_by_weekday_millions[day]).abs() < 1e-9, "weekday {day}: {sum}");
+        assert!(
+            (sum - LEVEL_2022.trips_by_weekday_millions[day]).abs() < 1e-9,
+            "weekday {day}: {sum}"
+        );
     }
     assert!((LEVEL_2022.q1_trips_per_day() - 546_933.7).abs() < 1.0);
 }

@@ -6,7 +6,10 @@ use std::io::Write;
 use std::process::{Command, Output, Stdio};
 
 fn ridematch(args: &[&str]) -> Output {
-    Command::new(common::ridematch_bin()).args(args).output().unwrap()
+    Command::new(common::ridematch_bin())
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 fn match_stdin(input: &str) -> Output {
@@ -17,7 +20,12 @@ fn match_stdin(input: &str) -> Output {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    child.stdin.take().unwrap().write_all(input.as_bytes()).unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(input.as_bytes())
+        .unwrap();
     child.wait_with_output().unwrap()
 }
 
@@ -27,9 +35,26 @@ fn stderr(o: &Output) -> String {
 
 #[test]
 fn simulate_json_is_byte_identical_for_the_same_seed_and_any_thread_count() {
-    let args = ["simulate", "--mode", "pooling", "--policy", "first-dispatch", "--policy", "fixed:20", "--episodes", "6", "--seed", "5", "--json"];
+    let args = [
+        "simulate",
+        "--mode",
+        "pooling",
+        "--policy",
+        "first-dispatch",
+        "--policy",
+        "fixed:20",
+        "--episodes",
+        "6",
+        "--seed",
+        "5",
+        "--json",
+    ];
     let run = |threads: &str| {
-        let o = Command::new(common::ridematch_bin()).args(args).env("RAYON_NUM_THREADS", threads).output().unwrap();
+        let o = Command::new(common::ridematch_bin())
+            .args(args)
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
         assert!(o.status.success(), "{}", stderr(&o));
         o.stdout
     };
@@ -37,32 +62,95 @@ fn simulate_json_is_byte_identical_for_the_same_seed_and_any_thread_count() {
     assert_eq!(a, run("2"));
     assert_eq!(a, run("1"));
     let other = Command::new(common::ridematch_bin())
-        .args(["simulate", "--mode", "pooling", "--policy", "first-dispatch", "--policy", "fixed:20", "--episodes", "6", "--seed", "6", "--json"])
+        .args([
+            "simulate",
+            "--mode",
+            "pooling",
+            "--policy",
+            "first-dispatch",
+            "--policy",
+            "fixed:20",
+            "--episodes",
+            "6",
+            "--seed",
+            "6",
+            "--json",
+        ])
         .output()
         .unwrap();
     assert_ne!(a, other.stdout, "another seed gives other episodes");
-    let validation = Command::new(common::ridematch_bin()).args(args).args(["--split", "validation"]).output().unwrap();
-    let (e, v): (serde_json::Value, serde_json::Value) = (serde_json::from_slice(&a).unwrap(), serde_json::from_slice(&validation.stdout).unwrap());
-    assert_eq!((e["split"].as_str(), v["split"].as_str()), (Some("evaluation"), Some("validation")));
-    assert_ne!(e["results"], v["results"], "validation episodes are not the evaluation episodes");
+    let validation = Command::new(common::ridematch_bin())
+        .args(args)
+        .args(["--split", "validation"])
+        .output()
+        .unwrap();
+    let (e, v): (serde_json::Value, serde_json::Value) = (
+        serde_json::from_slice(&a).unwrap(),
+        serde_json::from_slice(&validation.stdout).unwrap(),
+    );
+    assert_eq!(
+        (e["split"].as_str(), v["split"].as_str()),
+        (Some("evaluation"), Some("validation"))
+    );
+    assert_ne!(
+        e["results"], v["results"],
+        "validation episodes are not the evaluation episodes"
+    );
     let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
     assert_eq!(v["results"].as_array().unwrap().len(), 2);
-    assert!(v["results"][1]["summary"]["avg_total_waiting_s"]["mean"].as_f64().unwrap() > 0.0);
+    assert!(
+        v["results"][1]["summary"]["avg_total_waiting_s"]["mean"]
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
 }
 
 #[test]
 fn simulate_table_has_a_row_per_policy() {
-    let o = ridematch(&["simulate", "--policy", "first-dispatch", "--policy", "fixed:15", "--policy", "rule:8,20", "--episodes", "3"]);
+    let o = ridematch(&[
+        "simulate",
+        "--policy",
+        "first-dispatch",
+        "--policy",
+        "fixed:15",
+        "--policy",
+        "rule:8,20",
+        "--episodes",
+        "3",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = String::from_utf8(o.stdout).unwrap();
-    for row in ["first-dispatch", "fixed:15", "rule:8,20", "Avg Total Waiting (s)", "Δ vs * (paired)"] {
+    for row in [
+        "first-dispatch",
+        "fixed:15",
+        "rule:8,20",
+        "Avg Total Waiting (s)",
+        "Δ vs * (paired)",
+    ] {
         assert!(out.contains(row), "missing {row} in\n{out}");
     }
     // The best row has no difference to itself; every other row has a paired mean ± CI.
-    let rows: Vec<&str> = out.lines().filter(|l| ["first-dispatch", "fixed:15", "rule:8,20"].iter().any(|p| l.starts_with(p))).collect();
+    let rows: Vec<&str> = out
+        .lines()
+        .filter(|l| {
+            ["first-dispatch", "fixed:15", "rule:8,20"]
+                .iter()
+                .any(|p| l.starts_with(p))
+        })
+        .collect();
     assert_eq!(rows.len(), 3);
-    assert_eq!(rows.iter().filter(|l| l.trim_end().ends_with(" -")).count(), 1, "{out}");
-    assert!(rows.iter().filter(|l| l.contains(" *")).all(|l| l.trim_end().ends_with(" -")), "{out}");
+    assert_eq!(
+        rows.iter().filter(|l| l.trim_end().ends_with(" -")).count(),
+        1,
+        "{out}"
+    );
+    assert!(
+        rows.iter()
+            .filter(|l| l.contains(" *"))
+            .all(|l| l.trim_end().ends_with(" -")),
+        "{out}"
+    );
 }
 
 #[test]
@@ -70,21 +158,55 @@ fn bad_flags_fail_with_a_clear_message() {
     for (args, message) in [
         (vec!["simulate", "--policy", "fixed:0"], "at least 1 s"),
         (vec!["simulate", "--policy", "sometimes"], "unknown policy"),
-        (vec!["simulate", "--policy", "rule:8"], "rule:<min_pairs>,<max_interval_s>"),
-        (vec!["simulate", "--policy", "first-dispatch", "--weekday", "sat"], "not a weekday"),
-        (vec!["simulate", "--policy", "first-dispatch", "--start", "25:00"], "not a time of day"),
-        (vec!["simulate", "--policy", "first-dispatch", "--demand-scale", "-1"], "demand scale"),
-        (vec!["simulate", "--policy", "first-dispatch", "--data", "/nonexistent"], "does not exist"),
+        (
+            vec!["simulate", "--policy", "rule:8"],
+            "rule:<min_pairs>,<max_interval_s>",
+        ),
+        (
+            vec!["simulate", "--policy", "first-dispatch", "--weekday", "sat"],
+            "not a weekday",
+        ),
+        (
+            vec!["simulate", "--policy", "first-dispatch", "--start", "25:00"],
+            "not a time of day",
+        ),
+        (
+            vec![
+                "simulate",
+                "--policy",
+                "first-dispatch",
+                "--demand-scale",
+                "-1",
+            ],
+            "demand scale",
+        ),
+        (
+            vec![
+                "simulate",
+                "--policy",
+                "first-dispatch",
+                "--data",
+                "/nonexistent",
+            ],
+            "does not exist",
+        ),
     ] {
         let o = ridematch(&args);
         assert!(!o.status.success(), "{args:?} succeeded");
-        assert!(stderr(&o).contains(message), "{args:?}: stderr lacks `{message}`:\n{}", stderr(&o));
+        assert!(
+            stderr(&o).contains(message),
+            "{args:?}: stderr lacks `{message}`:\n{}",
+            stderr(&o)
+        );
     }
 }
 
 #[test]
 fn match_solves_a_pooling_batch_from_a_file() {
-    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/batch_pooling.json");
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/batch_pooling.json"
+    );
     let o = ridematch(&["match", fixture]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -92,7 +214,13 @@ fn match_solves_a_pooling_batch_from_a_file() {
     assert_eq!(v["pairs"], serde_json::json!([[1, 2]]));
     let assignments = v["assignments"].as_array().unwrap();
     assert_eq!(assignments.len(), 2);
-    let driver_of = |r: u64| assignments.iter().find(|a| a["requests"].as_array().unwrap().contains(&r.into())).unwrap()["driver"].as_u64();
+    let driver_of = |r: u64| {
+        assignments
+            .iter()
+            .find(|a| a["requests"].as_array().unwrap().contains(&r.into()))
+            .unwrap()["driver"]
+            .as_u64()
+    };
     assert_eq!(driver_of(1), Some(7));
     assert_eq!(driver_of(3), Some(8));
     assert!(v["f_pick_s"].as_f64().unwrap() > 0.0);
@@ -110,30 +238,75 @@ fn match_on_road_distances_snaps_to_the_network() {
     assert_eq!(v["assignments"][0]["driver"], 2);
     assert_eq!(v["unassigned_drivers"], serde_json::json!([3]));
     let pickup = v["f_pick_s"].as_f64().unwrap();
-    assert!((20.0..300.0).contains(&pickup), "≈ 500 m of Midtown streets at 40 km/h, got {pickup} s");
+    assert!(
+        (20.0..300.0).contains(&pickup),
+        "≈ 500 m of Midtown streets at 40 km/h, got {pickup} s"
+    );
 }
 
 #[test]
 fn match_rejects_bad_input_with_a_clear_error() {
-    let ok_req = r#"{"id":1,"origin":{"lon":-73.98,"lat":40.75},"destination":{"lon":-73.97,"lat":40.78}}"#;
+    let ok_req =
+        r#"{"id":1,"origin":{"lon":-73.98,"lat":40.75},"destination":{"lon":-73.97,"lat":40.78}}"#;
     let ok_drv = r#"{"id":7,"position":{"lon":-73.99,"lat":40.74}}"#;
-    let batch = |reqs: &str, drvs: &str| format!(r#"{{"mode":"hailing","distance":"haversine","requests":[{reqs}],"drivers":[{drvs}]}}"#);
+    let batch = |reqs: &str, drvs: &str| {
+        format!(
+            r#"{{"mode":"hailing","distance":"haversine","requests":[{reqs}],"drivers":[{drvs}]}}"#
+        )
+    };
     for (input, message) in [
         ("{not json".to_string(), "invalid batch JSON"),
-        (r#"{"mode":"hailing","requests":[],"drivers":[],"colour":"red"}"#.to_string(), "unknown field"),
-        (r#"{"mode":"teleport","requests":[],"drivers":[]}"#.to_string(), "unknown variant"),
-        (r#"{"mode":"hailing","requests":[{"id":"one"}],"drivers":[]}"#.to_string(), "invalid type"),
-        (batch(&format!("{ok_req},{ok_req}"), ok_drv), "duplicate request id 1"),
-        (batch(ok_req, &format!("{ok_drv},{ok_drv}")), "duplicate driver id 7"),
-        (batch(ok_req, r#"{"id":7,"position":{"lon":NaN,"lat":40.74}}"#), "invalid batch JSON"),
-        (batch(ok_req, r#"{"id":7,"position":{"lon":-73.99,"lat":95.0}}"#), "invalid coordinates"),
-        (batch(r#"{"id":1,"origin":{"lon":1e999,"lat":40.75},"destination":{"lon":-73.97,"lat":40.78}}"#, ok_drv), "invalid batch JSON"),
-        (r#"{"mode":"hailing","speed_kmh":0,"requests":[],"drivers":[]}"#.to_string(), "speed_kmh"),
-        (r#"{"mode":"pooling","min_ddr":1.5,"requests":[],"drivers":[]}"#.to_string(), "min_ddr"),
+        (
+            r#"{"mode":"hailing","requests":[],"drivers":[],"colour":"red"}"#.to_string(),
+            "unknown field",
+        ),
+        (
+            r#"{"mode":"teleport","requests":[],"drivers":[]}"#.to_string(),
+            "unknown variant",
+        ),
+        (
+            r#"{"mode":"hailing","requests":[{"id":"one"}],"drivers":[]}"#.to_string(),
+            "invalid type",
+        ),
+        (
+            batch(&format!("{ok_req},{ok_req}"), ok_drv),
+            "duplicate request id 1",
+        ),
+        (
+            batch(ok_req, &format!("{ok_drv},{ok_drv}")),
+            "duplicate driver id 7",
+        ),
+        (
+            batch(ok_req, r#"{"id":7,"position":{"lon":NaN,"lat":40.74}}"#),
+            "invalid batch JSON",
+        ),
+        (
+            batch(ok_req, r#"{"id":7,"position":{"lon":-73.99,"lat":95.0}}"#),
+            "invalid coordinates",
+        ),
+        (
+            batch(
+                r#"{"id":1,"origin":{"lon":1e999,"lat":40.75},"destination":{"lon":-73.97,"lat":40.78}}"#,
+                ok_drv,
+            ),
+            "invalid batch JSON",
+        ),
+        (
+            r#"{"mode":"hailing","speed_kmh":0,"requests":[],"drivers":[]}"#.to_string(),
+            "speed_kmh",
+        ),
+        (
+            r#"{"mode":"pooling","min_ddr":1.5,"requests":[],"drivers":[]}"#.to_string(),
+            "min_ddr",
+        ),
     ] {
         let o = match_stdin(&input);
         assert!(!o.status.success(), "accepted: {input}");
-        assert!(stderr(&o).contains(message), "{input}\nstderr lacks `{message}`: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains(message),
+            "{input}\nstderr lacks `{message}`: {}",
+            stderr(&o)
+        );
         assert!(o.stdout.is_empty(), "no partial output on error");
     }
 }
@@ -144,7 +317,11 @@ fn evaluate_refuses_what_is_not_a_bag_with_a_clear_error() {
     let missing = tmp.path().join("nope");
     let o = ridematch(&["evaluate", "--bag", missing.to_str().unwrap()]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("neither a bag directory nor an .mcap file"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("neither a bag directory nor an .mcap file"),
+        "{}",
+        stderr(&o)
+    );
     let empty = tmp.path().join("empty");
     std::fs::create_dir(&empty).unwrap();
     let o = ridematch(&["evaluate", "--bag", empty.to_str().unwrap()]);
@@ -160,7 +337,11 @@ fn evaluate_refuses_what_is_not_a_bag_with_a_clear_error() {
     w.finish().unwrap();
     let o = ridematch(&["evaluate", "--bag", other.to_str().unwrap()]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("not a ridematch recording"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("not a ridematch recording"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -175,12 +356,29 @@ fn topics_prints_the_table() {
 fn reproduce_writes_both_paper_tables_with_the_learned_policy() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("tables.md");
-    let o = ridematch(&["reproduce", "--episodes", "2", "--out", out.to_str().unwrap()]);
+    let o = ridematch(&[
+        "reproduce",
+        "--episodes",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let md = std::fs::read_to_string(&out).unwrap();
     let stdout = String::from_utf8(o.stdout).unwrap();
-    for needle in ["Table II: ride-hailing", "Table III: ride-pooling", "fixed:60", "fixed:80", "rule:", "ppo:ppo-hailing", "ppo:ppo-pooling"] {
-        assert!(md.contains(needle) && stdout.contains(needle), "missing {needle} in\n{md}");
+    for needle in [
+        "Table II: ride-hailing",
+        "Table III: ride-pooling",
+        "fixed:60",
+        "fixed:80",
+        "rule:",
+        "ppo:ppo-hailing",
+        "ppo:ppo-pooling",
+    ] {
+        assert!(
+            md.contains(needle) && stdout.contains(needle),
+            "missing {needle} in\n{md}"
+        );
     }
 }
 
@@ -188,14 +386,32 @@ fn reproduce_writes_both_paper_tables_with_the_learned_policy() {
 fn results_refuses_to_evaluate_runs_of_different_scenarios_together() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("runs");
     let dir = tempfile::tempdir().unwrap();
-    for (src, name) in [("reward-scale-1e-4/hailing-pbrs-s10", "a"), ("supply-1.25-reward-scale-1e-4/hailing-pbrs-supply125-s10", "b")] {
+    for (src, name) in [
+        ("reward-scale-1e-4/hailing-pbrs-s10", "a"),
+        (
+            "supply-1.25-reward-scale-1e-4/hailing-pbrs-supply125-s10",
+            "b",
+        ),
+    ] {
         let to = dir.path().join(name);
         std::fs::create_dir(&to).unwrap();
         for f in ["config.json", "episodes.csv", "updates.csv"] {
             std::fs::copy(root.join(src).join(f), to.join(f)).unwrap();
         }
     }
-    let o = ridematch(&["results", "--runs", dir.path().to_str().unwrap(), "--out", dir.path().join("docs").to_str().unwrap(), "--episodes", "1"]);
+    let o = ridematch(&[
+        "results",
+        "--runs",
+        dir.path().to_str().unwrap(),
+        "--out",
+        dir.path().join("docs").to_str().unwrap(),
+        "--episodes",
+        "1",
+    ]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("runs `a` and `b` were trained on different scenarios"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("runs `a` and `b` were trained on different scenarios"),
+        "{}",
+        stderr(&o)
+    );
 }

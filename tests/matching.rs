@@ -3,7 +3,9 @@
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use ridematch::matching::pairing::{feasible_pairs, max_ddr_pairing, plan_pair, DDR_WEIGHT_SCALE};
-use ridematch::matching::{min_cost_assignment, solve_batch, AssignmentError, MatchParams, Mode, Sequence};
+use ridematch::matching::{
+    min_cost_assignment, solve_batch, AssignmentError, MatchParams, Mode, Sequence,
+};
 
 /// Points on a line; distance = |a − b| (a metric, symmetric).
 fn line(a: &f64, b: &f64) -> f64 {
@@ -16,7 +18,10 @@ fn ddr_case_a_hand_computed() {
     //   DDR_i = 10 / (2 + 8) = 1, DDR_j = 10 / (8 + 2) = 1 → DDR = 1, no detour.
     let trips = [(0.0, 10.0), (2.0, 12.0)];
     let p = plan_pair(0, 1, &trips, &line);
-    assert_eq!((p.first, p.second, p.sequence), (0, 1, Sequence::FirstDroppedFirst));
+    assert_eq!(
+        (p.first, p.second, p.sequence),
+        (0, 1, Sequence::FirstDroppedFirst)
+    );
     assert_eq!(p.ddr, 1.0);
     assert_eq!(p.detour_m, [0.0, 0.0]);
     assert_eq!(p.between_pickups_m, 2.0);
@@ -28,7 +33,10 @@ fn ddr_case_b_hand_computed() {
     // DDR = 10/10 = 1 with j riding direct. Case (a) would give min(10/(3+2), 2/(2+5)) < 1.
     let trips = [(0.0, 10.0), (3.0, 5.0)];
     let p = plan_pair(0, 1, &trips, &line);
-    assert_eq!((p.first, p.second, p.sequence), (0, 1, Sequence::SecondDroppedFirst));
+    assert_eq!(
+        (p.first, p.second, p.sequence),
+        (0, 1, Sequence::SecondDroppedFirst)
+    );
     assert_eq!(p.ddr, 1.0);
     assert_eq!(p.detour_m, [0.0, 0.0]);
 }
@@ -54,13 +62,22 @@ fn ddr_prefers_the_better_pickup_order() {
     // j: 0 → 10 lies "before" i: 3 → 5; only j-first case (b) avoids detours.
     let trips = [(3.0, 5.0), (0.0, 10.0)];
     let p = plan_pair(0, 1, &trips, &line);
-    assert_eq!((p.first, p.second, p.sequence), (1, 0, Sequence::SecondDroppedFirst));
+    assert_eq!(
+        (p.first, p.second, p.sequence),
+        (1, 0, Sequence::SecondDroppedFirst)
+    );
     assert_eq!(p.ddr, 1.0);
 }
 
 fn brute_force_assignment(rows: usize, cols: usize, cost: &[f64]) -> f64 {
     // Minimum over all injective maps of the smaller side into the larger.
-    fn rec(k: usize, small: usize, large: usize, used: &mut Vec<bool>, c: &dyn Fn(usize, usize) -> f64) -> f64 {
+    fn rec(
+        k: usize,
+        small: usize,
+        large: usize,
+        used: &mut Vec<bool>,
+        c: &dyn Fn(usize, usize) -> f64,
+    ) -> f64 {
         if k == small {
             return 0.0;
         }
@@ -75,9 +92,13 @@ fn brute_force_assignment(rows: usize, cols: usize, cost: &[f64]) -> f64 {
         best
     }
     if rows <= cols {
-        rec(0, rows, cols, &mut vec![false; cols], &|i, j| cost[i * cols + j])
+        rec(0, rows, cols, &mut vec![false; cols], &|i, j| {
+            cost[i * cols + j]
+        })
     } else {
-        rec(0, cols, rows, &mut vec![false; rows], &|j, i| cost[i * cols + j])
+        rec(0, cols, rows, &mut vec![false; rows], &|j, i| {
+            cost[i * cols + j]
+        })
     }
 }
 
@@ -89,18 +110,30 @@ fn assignment_is_optimal_against_brute_force() {
         let cols = rng.random_range(1..=6);
         // Small integer costs force many ties, the hard case for tie handling.
         let cost: Vec<f64> = (0..rows * cols)
-            .map(|_| if trial % 2 == 0 { rng.random_range(0..5) as f64 } else { rng.random_range(0.0..1000.0) })
+            .map(|_| {
+                if trial % 2 == 0 {
+                    rng.random_range(0..5) as f64
+                } else {
+                    rng.random_range(0.0..1000.0)
+                }
+            })
             .collect();
         let pairs = min_cost_assignment(rows, cols, &cost).unwrap();
         assert_eq!(pairs.len(), rows.min(cols), "maximum cardinality");
         let mut seen_r = std::collections::HashSet::new();
         let mut seen_c = std::collections::HashSet::new();
         for &(r, c) in &pairs {
-            assert!(seen_r.insert(r) && seen_c.insert(c), "each side used at most once");
+            assert!(
+                seen_r.insert(r) && seen_c.insert(c),
+                "each side used at most once"
+            );
         }
         let total: f64 = pairs.iter().map(|&(r, c)| cost[r * cols + c]).sum();
         let best = brute_force_assignment(rows, cols, &cost);
-        assert!((total - best).abs() < 1e-9, "trial {trial}: {rows}×{cols} got {total}, optimum {best}");
+        assert!(
+            (total - best).abs() < 1e-9,
+            "trial {trial}: {rows}×{cols} got {total}, optimum {best}"
+        );
     }
 }
 
@@ -110,10 +143,18 @@ fn assignment_agrees_with_pathfinding_kuhn_munkres_on_larger_instances() {
     for _ in 0..30 {
         let rows = rng.random_range(1..=40);
         let cols = rng.random_range(rows..=60);
-        let cost: Vec<i64> = (0..rows * cols).map(|_| rng.random_range(0..10_000)).collect();
+        let cost: Vec<i64> = (0..rows * cols)
+            .map(|_| rng.random_range(0..10_000))
+            .collect();
         let as_f64: Vec<f64> = cost.iter().map(|&c| c as f64).collect();
-        let ours: f64 = min_cost_assignment(rows, cols, &as_f64).unwrap().iter().map(|&(r, c)| as_f64[r * cols + c]).sum();
-        let neg = pathfinding::matrix::Matrix::from_vec(rows, cols, cost.iter().map(|c| -c).collect()).unwrap();
+        let ours: f64 = min_cost_assignment(rows, cols, &as_f64)
+            .unwrap()
+            .iter()
+            .map(|&(r, c)| as_f64[r * cols + c])
+            .sum();
+        let neg =
+            pathfinding::matrix::Matrix::from_vec(rows, cols, cost.iter().map(|c| -c).collect())
+                .unwrap();
         let (theirs, _) = pathfinding::kuhn_munkres::kuhn_munkres(&neg);
         assert_eq!(ours, -theirs as f64);
     }
@@ -121,16 +162,27 @@ fn assignment_agrees_with_pathfinding_kuhn_munkres_on_larger_instances() {
 
 #[test]
 fn assignment_rejects_non_finite_costs_and_bad_shapes() {
-    assert!(matches!(min_cost_assignment(1, 2, &[1.0, f64::NAN]), Err(AssignmentError::NotFinite { row: 0, col: 1, .. })));
-    assert!(matches!(min_cost_assignment(1, 1, &[f64::INFINITY]), Err(AssignmentError::NotFinite { .. })));
-    assert!(matches!(min_cost_assignment(2, 2, &[1.0]), Err(AssignmentError::Shape { .. })));
+    assert!(matches!(
+        min_cost_assignment(1, 2, &[1.0, f64::NAN]),
+        Err(AssignmentError::NotFinite { row: 0, col: 1, .. })
+    ));
+    assert!(matches!(
+        min_cost_assignment(1, 1, &[f64::INFINITY]),
+        Err(AssignmentError::NotFinite { .. })
+    ));
+    assert!(matches!(
+        min_cost_assignment(2, 2, &[1.0]),
+        Err(AssignmentError::Shape { .. })
+    ));
     assert_eq!(min_cost_assignment(0, 3, &[]).unwrap(), vec![]);
 }
 
 /// All matchings of a general graph on `n` vertices, maximum total integer weight.
 fn brute_force_pairing(n: usize, w: &dyn Fn(usize, usize) -> Option<i64>) -> i64 {
     fn rec(free: &mut Vec<bool>, w: &dyn Fn(usize, usize) -> Option<i64>) -> i64 {
-        let Some(i) = free.iter().position(|&f| f) else { return 0 };
+        let Some(i) = free.iter().position(|&f| f) else {
+            return 0;
+        };
         free[i] = false;
         let mut best = rec(free, w); // i stays single
         for j in i + 1..free.len() {
@@ -167,13 +219,19 @@ fn pairing_is_optimal_against_brute_force() {
         let weight = |p: &ridematch::matching::PairPlan| (p.ddr * DDR_WEIGHT_SCALE).round() as i64;
         let got: i64 = chosen.iter().map(weight).sum();
         let best = brute_force_pairing(n, &|i, j| {
-            candidates.iter().find(|p| p.first.min(p.second) == i && p.first.max(p.second) == j).map(weight)
+            candidates
+                .iter()
+                .find(|p| p.first.min(p.second) == i && p.first.max(p.second) == j)
+                .map(weight)
         });
         assert_eq!(got, best, "trial {trial}: n = {n}");
         let mut used = std::collections::HashSet::new();
         for p in &chosen {
             assert!(p.ddr >= min_ddr);
-            assert!(used.insert(p.first) && used.insert(p.second), "a request in two pairs");
+            assert!(
+                used.insert(p.first) && used.insert(p.second),
+                "a request in two pairs"
+            );
         }
     }
 }
@@ -185,7 +243,9 @@ fn pooling_batch_dispatches_pairs_and_singles_with_consistent_totals() {
     for _ in 0..200 {
         let n = rng.random_range(1..=8);
         let m = rng.random_range(0..=6);
-        let pt = |rng: &mut Xoshiro256PlusPlus| (rng.random_range(0.0..5000.0), rng.random_range(0.0..5000.0));
+        let pt = |rng: &mut Xoshiro256PlusPlus| {
+            (rng.random_range(0.0..5000.0), rng.random_range(0.0..5000.0))
+        };
         let trips: Vec<_> = (0..n).map(|_| (pt(&mut rng), pt(&mut rng))).collect();
         let drivers: Vec<_> = (0..m).map(|_| pt(&mut rng)).collect();
         let params = MatchParams::new(Mode::Pooling);
@@ -196,10 +256,16 @@ fn pooling_batch_dispatches_pairs_and_singles_with_consistent_totals() {
         let dispatched: usize = out.dispatches.iter().map(|d| d.riders.len()).sum();
         assert_eq!(dispatched + out.unassigned_requests.len(), n);
         // f_pick = Σ drive to first pickup; the optimum over units × drivers (brute force).
-        let f_pick: f64 = out.dispatches.iter().map(|d| d.riders[0].to_pickup_m).sum::<f64>() / params.speed_mps;
+        let f_pick: f64 = out
+            .dispatches
+            .iter()
+            .map(|d| d.riders[0].to_pickup_m)
+            .sum::<f64>()
+            / params.speed_mps;
         assert!((f_pick - out.f_pick_s).abs() < 1e-9);
         let mut unit_first: Vec<usize> = out.pairs.iter().map(|p| p.first).collect();
-        let paired: std::collections::HashSet<usize> = out.pairs.iter().flat_map(|p| [p.first, p.second]).collect();
+        let paired: std::collections::HashSet<usize> =
+            out.pairs.iter().flat_map(|p| [p.first, p.second]).collect();
         unit_first.extend((0..n).filter(|r| !paired.contains(r)));
         if m > 0 {
             let cost: Vec<f64> = unit_first
@@ -208,9 +274,19 @@ fn pooling_batch_dispatches_pairs_and_singles_with_consistent_totals() {
                 .map(|(u, dr)| d(dr, &trips[u].0) / params.speed_mps)
                 .collect();
             let best = brute_force_assignment(unit_first.len(), m, &cost);
-            assert!((best - out.f_pick_s).abs() < 1e-6, "f_pick {} vs optimum {best}", out.f_pick_s);
+            assert!(
+                (best - out.f_pick_s).abs() < 1e-6,
+                "f_pick {} vs optimum {best}",
+                out.f_pick_s
+            );
         }
-        let f_detour: f64 = out.dispatches.iter().flat_map(|d| &d.riders).map(|r| r.detour_m).sum::<f64>() / params.speed_mps;
+        let f_detour: f64 = out
+            .dispatches
+            .iter()
+            .flat_map(|d| &d.riders)
+            .map(|r| r.detour_m)
+            .sum::<f64>()
+            / params.speed_mps;
         assert!((f_detour - out.f_detour_s).abs() < 1e-9);
     }
 }

@@ -1,6 +1,8 @@
 //! The message layer: generated types ↔ interface files, CDR bytes, the topic table in the README.
 
-use ridematch::msgs::{builtin_interfaces::Time, cdr_decode, cdr_encode, ridematch_msgs as rm, RosMessage};
+use ridematch::msgs::{
+    builtin_interfaces::Time, cdr_decode, cdr_encode, ridematch_msgs as rm, RosMessage,
+};
 use std::path::Path;
 
 fn root() -> &'static Path {
@@ -10,11 +12,19 @@ fn root() -> &'static Path {
 #[test]
 fn cmakelists_lists_exactly_the_interface_files() {
     let cmake = std::fs::read_to_string(root().join("msg/CMakeLists.txt")).unwrap();
-    let mut listed: Vec<String> = cmake.lines().map(str::trim).filter(|l| l.starts_with("\"msg/") || l.starts_with("\"srv/")).map(|l| l.trim_matches('"').to_string()).collect();
+    let mut listed: Vec<String> = cmake
+        .lines()
+        .map(str::trim)
+        .filter(|l| l.starts_with("\"msg/") || l.starts_with("\"srv/"))
+        .map(|l| l.trim_matches('"').to_string())
+        .collect();
     let mut files = Vec::new();
     for dir in ["msg", "srv"] {
         for e in std::fs::read_dir(root().join("msg").join(dir)).unwrap() {
-            files.push(format!("{dir}/{}", e.unwrap().file_name().to_string_lossy()));
+            files.push(format!(
+                "{dir}/{}",
+                e.unwrap().file_name().to_string_lossy()
+            ));
         }
     }
     listed.sort();
@@ -32,16 +42,29 @@ fn generated_fields_follow_the_msg_file_order() {
         .map(|l| l.split_whitespace().nth(1).unwrap())
         .collect();
     assert_eq!(fields, rm::RideRequest::FIELDS);
-    assert_eq!(rm::RideRequest::ros_type(), "ridematch_msgs/msg/RideRequest");
-    assert_eq!(rm::RideRequest::dds_type(), "ridematch_msgs::msg::dds_::RideRequest_");
-    assert_eq!(rm::MatchBatchRequest::ros_type(), "ridematch_msgs/srv/MatchBatch_Request");
+    assert_eq!(
+        rm::RideRequest::ros_type(),
+        "ridematch_msgs/msg/RideRequest"
+    );
+    assert_eq!(
+        rm::RideRequest::dds_type(),
+        "ridematch_msgs::msg::dds_::RideRequest_"
+    );
+    assert_eq!(
+        rm::MatchBatchRequest::ros_type(),
+        "ridematch_msgs/srv/MatchBatch_Request"
+    );
     assert_eq!(rm::DriverState::OFFLINE, 3);
 }
 
 #[test]
 fn schemas_embed_their_dependencies_once() {
     let def = rm::MatchBatchRequest::DEFINITION;
-    for dep in ["MSG: ridematch_msgs/RideRequest", "MSG: ridematch_msgs/DriverState", "MSG: builtin_interfaces/Time"] {
+    for dep in [
+        "MSG: ridematch_msgs/RideRequest",
+        "MSG: ridematch_msgs/DriverState",
+        "MSG: builtin_interfaces/Time",
+    ] {
         assert_eq!(def.matches(dep).count(), 1, "{dep} in\n{def}");
     }
     assert!(def.contains(&"=".repeat(80)));
@@ -49,18 +72,37 @@ fn schemas_embed_their_dependencies_once() {
 
 #[test]
 fn cdr_bytes_are_the_ros2_wire_format() {
-    let m = rm::Progress { stamp: Time { sec: 7, nanosec: 0 }, node: "/r".into(), tick: 7 };
+    let m = rm::Progress {
+        stamp: Time { sec: 7, nanosec: 0 },
+        node: "/r".into(),
+        tick: 7,
+    };
     let bytes = cdr_encode(&m).unwrap();
     // header, sec i32, nanosec u32, string (u32 length incl. NUL, bytes, NUL), pad to 4, tick u32
-    let expected: Vec<u8> = [vec![0, 1, 0, 0], 7i32.to_le_bytes().to_vec(), 0u32.to_le_bytes().to_vec(), 3u32.to_le_bytes().to_vec(), b"/r\0".to_vec(), vec![0], 7u32.to_le_bytes().to_vec()].concat();
+    let expected: Vec<u8> = [
+        vec![0, 1, 0, 0],
+        7i32.to_le_bytes().to_vec(),
+        0u32.to_le_bytes().to_vec(),
+        3u32.to_le_bytes().to_vec(),
+        b"/r\0".to_vec(),
+        vec![0],
+        7u32.to_le_bytes().to_vec(),
+    ]
+    .concat();
     assert_eq!(bytes, expected);
     assert_eq!(cdr_decode::<rm::Progress>(&bytes).unwrap(), m);
-    assert!(cdr_decode::<rm::Progress>(&bytes[..9]).is_err(), "a truncated sample is an error, not a panic");
+    assert!(
+        cdr_decode::<rm::Progress>(&bytes[..9]).is_err(),
+        "a truncated sample is an error, not a panic"
+    );
     assert!(cdr_decode::<rm::Progress>(&[1, 2]).is_err());
 }
 
 #[test]
 fn readme_shows_the_topic_table_of_the_code() {
     let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
-    assert!(readme.contains(&ridematch::topics::markdown_table()), "README topic table is stale: paste `ridematch topics`");
+    assert!(
+        readme.contains(&ridematch::topics::markdown_table()),
+        "README topic table is stale: paste `ridematch topics`"
+    );
 }

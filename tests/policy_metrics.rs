@@ -7,7 +7,14 @@ use ridematch::world::Observation;
 use std::path::Path;
 
 fn obs(since: u32, unmatched: u32, idle: u32) -> Observation {
-    Observation { t: 100, since_last_match_s: since, unmatched, mean_wait_s: 3.0, max_wait_s: 9.0, idle_drivers: idle }
+    Observation {
+        t: 100,
+        since_last_match_s: since,
+        unmatched,
+        mean_wait_s: 3.0,
+        max_wait_s: 9.0,
+        idle_drivers: idle,
+    }
 }
 
 #[test]
@@ -31,7 +38,13 @@ fn rule_without_thresholds_reads_the_tuned_file() {
     let data = ridematch::data::default_data_dir();
     for mode in [Mode::Hailing, Mode::Pooling] {
         let spec = PolicySpec::parse("rule", mode, &data).unwrap();
-        assert!(matches!(spec, PolicySpec::Rule(RuleThresholds { min_pairs: 1.., max_interval_s: 1.. })));
+        assert!(matches!(
+            spec,
+            PolicySpec::Rule(RuleThresholds {
+                min_pairs: 1..,
+                max_interval_s: 1..
+            })
+        ));
     }
     let err = PolicySpec::parse("rule", Mode::Hailing, Path::new("/nonexistent")).unwrap_err();
     assert!(format!("{err:#}").contains("tune-rule"));
@@ -58,7 +71,10 @@ fn paired_differences_cancel_the_shared_episode_variation() {
     let a = [100.0, 150.0, 200.0, 120.0];
     let b = [101.0, 152.0, 201.0, 122.0];
     let (ca, cb) = (MeanCi::of(a), MeanCi::of(b));
-    assert!(ca.mean + ca.ci95 > cb.mean - cb.ci95, "separate CIs overlap");
+    assert!(
+        ca.mean + ca.ci95 > cb.mean - cb.ci95,
+        "separate CIs overlap"
+    );
     let d = MeanCi::paired_difference(&a, &b);
     // Differences −1, −2, −1, −2: mean −1.5, sd 0.57735, CI = 3.182 · 0.57735 / 2 = 0.9187.
     assert!((d.mean + 1.5).abs() < 1e-12);
@@ -77,7 +93,15 @@ fn episode_averages_are_per_served_passenger() {
     m.record_served(20.0, 200.0, 0.0);
     m.cancelled = 1;
     m.unserved_wait_s = 300.0;
-    assert_eq!((m.avg_matching_s(), m.avg_pickup_s(), m.avg_detour_s(), m.avg_total_waiting_s()), (15.0, 150.0, 10.0, 175.0));
+    assert_eq!(
+        (
+            m.avg_matching_s(),
+            m.avg_pickup_s(),
+            m.avg_detour_s(),
+            m.avg_total_waiting_s()
+        ),
+        (15.0, 150.0, 10.0, 175.0)
+    );
     assert_eq!(m.avg_wait_all_requests_s(), (350.0 + 300.0) / 3.0);
     m.record_decision(4);
     m.record_decision(9);
@@ -93,7 +117,11 @@ fn shipped_learned_policies_load_for_their_mode_only() {
     for mode in [Mode::Hailing, Mode::Pooling] {
         let spec = PolicySpec::parse("ppo", mode, &data).unwrap();
         assert_eq!(spec.name(), format!("ppo:ppo-{}", mode.as_str()));
-        let other = if mode == Mode::Hailing { Mode::Pooling } else { Mode::Hailing };
+        let other = if mode == Mode::Hailing {
+            Mode::Pooling
+        } else {
+            Mode::Hailing
+        };
         let path = ridematch::policy::shipped_ppo_path(&data, mode);
         let err = PolicySpec::parse(&format!("ppo:{}", path.display()), other, &data).unwrap_err();
         assert!(format!("{err:#}").contains("trained for"), "{err:#}");
@@ -112,6 +140,14 @@ fn shipped_learned_policies_load_for_their_mode_only() {
     let shipped = ridematch::policy::shipped_ppo_path(&data, Mode::Hailing);
     std::fs::copy(shipped.with_extension("json"), dir.path().join("bad.json")).unwrap();
     std::fs::write(dir.path().join("bad.safetensors"), b"not really weights").unwrap();
-    let err = PolicySpec::parse(&format!("ppo:{}", dir.path().join("bad.safetensors").display()), Mode::Hailing, &data).unwrap_err();
-    assert!(format!("{err:#}").contains("not a safetensors file"), "{err:#}");
+    let err = PolicySpec::parse(
+        &format!("ppo:{}", dir.path().join("bad.safetensors").display()),
+        Mode::Hailing,
+        &data,
+    )
+    .unwrap_err();
+    assert!(
+        format!("{err:#}").contains("not a safetensors file"),
+        "{err:#}"
+    );
 }

@@ -5,9 +5,9 @@ mod common;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use ridematch::demand::{DriverSpec, RequestSpec, Scenario, ScenarioConfig};
-use ridematch::experiment::Setup;
 use ridematch::matching::{MatchParams, Mode};
 use ridematch::rl::env::{MatchTimingEnv, RewardConfig};
+use ridematch::scenario::Setup;
 use ridematch::world::WorldConfig;
 use std::sync::Arc;
 
@@ -17,7 +17,10 @@ fn manhattan_setup(mode: Mode) -> Arc<Setup> {
 
 fn short_setup(mode: Mode, duration_s: u32) -> Arc<Setup> {
     let (data, _) = common::manhattan();
-    let scenario = ScenarioConfig { duration_s, ..Default::default() };
+    let scenario = ScenarioConfig {
+        duration_s,
+        ..Default::default()
+    };
     Arc::new(Setup::new(data, scenario, WorldConfig::new(MatchParams::new(mode))).unwrap())
 }
 
@@ -36,8 +39,23 @@ fn shaped_return_equals_natural_return_for_any_policy() {
         ];
         for (name, mut policy) in policies {
             let duration = if name == "never" { 120 } else { 600 };
-            let setup = if name == "never" { short_setup(mode, duration) } else { setup.clone() };
-            for (seed, reward) in [(1, RewardConfig::default()), (2, RewardConfig { phi: 2.0, tau: 0.5, pbrs: true, terminal_cost: true })] {
+            let setup = if name == "never" {
+                short_setup(mode, duration)
+            } else {
+                setup.clone()
+            };
+            for (seed, reward) in [
+                (1, RewardConfig::default()),
+                (
+                    2,
+                    RewardConfig {
+                        phi: 2.0,
+                        tau: 0.5,
+                        pbrs: true,
+                        terminal_cost: true,
+                    },
+                ),
+            ] {
                 let mut env = MatchTimingEnv::new(setup.clone(), reward);
                 let mut obs = env.reset(seed).unwrap();
                 let (mut natural, mut shaped, mut steps, mut differs) = (0.0, 0.0, 0, false);
@@ -54,7 +72,10 @@ fn shaped_return_equals_natural_return_for_any_policy() {
                 }
                 assert_eq!(steps, duration);
                 let tol = 1e-9 * natural.abs().max(1.0);
-                assert!((natural - shaped).abs() < tol, "{mode:?} {name}: Σ R = {natural}, Σ R' = {shaped}");
+                assert!(
+                    (natural - shaped).abs() < tol,
+                    "{mode:?} {name}: Σ R = {natural}, Σ R' = {shaped}"
+                );
                 if name != "never" {
                     assert!(differs, "{mode:?} {name}: shaping never changed a reward");
                 }
@@ -67,7 +88,13 @@ fn shaped_return_equals_natural_return_for_any_policy() {
 #[test]
 fn without_pbrs_the_learner_sees_the_natural_reward() {
     let setup = manhattan_setup(Mode::Hailing);
-    let mut env = MatchTimingEnv::new(setup, RewardConfig { pbrs: false, ..Default::default() });
+    let mut env = MatchTimingEnv::new(
+        setup,
+        RewardConfig {
+            pbrs: false,
+            ..Default::default()
+        },
+    );
     env.reset(5).unwrap();
     for t in 0..600 {
         let tr = env.step(t % 10 == 9).unwrap();
@@ -80,17 +107,44 @@ fn reward_terms_on_a_hand_built_state() {
     // Grid city, 100 m blocks. Two requests and one driver present at t = 0.
     let data = common::grid_city(10, 10.0);
     let speed = 40.0 / 3.6;
-    let setup = Setup::new(&data, ScenarioConfig { duration_s: 3, ..Default::default() }, WorldConfig::new(MatchParams::new(Mode::Hailing))).unwrap();
+    let setup = Setup::new(
+        &data,
+        ScenarioConfig {
+            duration_s: 3,
+            ..Default::default()
+        },
+        WorldConfig::new(MatchParams::new(Mode::Hailing)),
+    )
+    .unwrap();
     let scenario = Scenario {
         duration_s: 3,
         requests: vec![
-            RequestSpec { id: 1, t: 0, origin: 2, destination: 8 },  // (2,0) → (8,0)
-            RequestSpec { id: 2, t: 0, origin: 55, destination: 5 }, // (5,5) → (5,0)
+            RequestSpec {
+                id: 1,
+                t: 0,
+                origin: 2,
+                destination: 8,
+            }, // (2,0) → (8,0)
+            RequestSpec {
+                id: 2,
+                t: 0,
+                origin: 55,
+                destination: 5,
+            }, // (5,5) → (5,0)
         ],
-        drivers: vec![DriverSpec { id: 1, t: 0, node: 0 }],         // (0,0)
+        drivers: vec![DriverSpec {
+            id: 1,
+            t: 0,
+            node: 0,
+        }], // (0,0)
     };
     let setup = Arc::new(setup);
-    let reward = RewardConfig { phi: 2.0, tau: 1.0, pbrs: true, terminal_cost: false };
+    let reward = RewardConfig {
+        phi: 2.0,
+        tau: 1.0,
+        pbrs: true,
+        terminal_cost: false,
+    };
     let mut env = MatchTimingEnv::with_scenario(setup, reward, scenario).unwrap();
     // s_0: Φ(s_0) = −f_pick = −(driver (0,0) → request 1 at (2,0): 200 m) / v.
     let phi0 = -200.0 / speed;
@@ -116,19 +170,48 @@ fn terminal_cost_charges_the_leftover_pool_its_pickup_time() {
     // One request, one driver 200 m away, never matched: the last reward carries 200 m / v extra.
     let data = common::grid_city(10, 10.0);
     let speed = 40.0 / 3.6;
-    let setup = Arc::new(Setup::new(&data, ScenarioConfig { duration_s: 2, ..Default::default() }, WorldConfig::new(MatchParams::new(Mode::Hailing))).unwrap());
+    let setup = Arc::new(
+        Setup::new(
+            &data,
+            ScenarioConfig {
+                duration_s: 2,
+                ..Default::default()
+            },
+            WorldConfig::new(MatchParams::new(Mode::Hailing)),
+        )
+        .unwrap(),
+    );
     let scenario = Scenario {
         duration_s: 2,
-        requests: vec![RequestSpec { id: 1, t: 0, origin: 2, destination: 8 }],
-        drivers: vec![DriverSpec { id: 1, t: 0, node: 0 }],
+        requests: vec![RequestSpec {
+            id: 1,
+            t: 0,
+            origin: 2,
+            destination: 8,
+        }],
+        drivers: vec![DriverSpec {
+            id: 1,
+            t: 0,
+            node: 0,
+        }],
     };
     for (on, extra) in [(false, 0.0), (true, 200.0 / speed)] {
-        let reward = RewardConfig { phi: 1.0, tau: 1.0, pbrs: false, terminal_cost: on };
-        let mut env = MatchTimingEnv::with_scenario(setup.clone(), reward, scenario.clone()).unwrap();
+        let reward = RewardConfig {
+            phi: 1.0,
+            tau: 1.0,
+            pbrs: false,
+            terminal_cost: on,
+        };
+        let mut env =
+            MatchTimingEnv::with_scenario(setup.clone(), reward, scenario.clone()).unwrap();
         assert_eq!(env.step(false).unwrap().reward, -1.0);
         let last = env.step(false).unwrap();
         assert!(last.done);
-        assert!((last.reward - (-1.0 - extra)).abs() < 1e-9, "terminal cost {on}: {}", last.reward);
+        assert!(
+            (last.reward - (-1.0 - extra)).abs() < 1e-9,
+            "terminal cost {on}: {}",
+            last.reward
+        );
     }
 }
 
@@ -136,14 +219,33 @@ fn terminal_cost_charges_the_leftover_pool_its_pickup_time() {
 fn hiding_the_time_zeroes_only_t_and_old_checkpoint_metadata_still_loads() {
     use ridematch::rl::env::{normalise, ObsScales};
     use ridematch::world::Observation;
-    let obs = Observation { t: 300, since_last_match_s: 30, unmatched: 40, mean_wait_s: 20.0, max_wait_s: 60.0, idle_drivers: 10 };
-    let shown = ObsScales { hide_time: false, duration_s: 600.0, interval_s: 60.0, count: 160.0, wait_s: 300.0 };
-    let hidden = ObsScales { hide_time: true, ..shown };
+    let obs = Observation {
+        t: 300,
+        since_last_match_s: 30,
+        unmatched: 40,
+        mean_wait_s: 20.0,
+        max_wait_s: 60.0,
+        idle_drivers: 10,
+    };
+    let shown = ObsScales {
+        hide_time: false,
+        duration_s: 600.0,
+        interval_s: 60.0,
+        count: 160.0,
+        wait_s: 300.0,
+    };
+    let hidden = ObsScales {
+        hide_time: true,
+        ..shown
+    };
     let (a, b) = (normalise(&obs, &shown), normalise(&obs, &hidden));
     assert_eq!(a[0], 0.5);
     assert_eq!(b[0], 0.0);
     assert_eq!(a[1..], b[1..]);
     // Sidecars written before the option existed have no `hide_time`: they mean "shown".
-    let old: ObsScales = serde_json::from_str(r#"{"duration_s":600.0,"interval_s":60.0,"count":160.0,"wait_s":300.0}"#).unwrap();
+    let old: ObsScales = serde_json::from_str(
+        r#"{"duration_s":600.0,"interval_s":60.0,"count":160.0,"wait_s":300.0}"#,
+    )
+    .unwrap();
     assert_eq!(old, shown);
 }

@@ -7,10 +7,11 @@ mod common;
 
 use ridematch::bag::read_bag;
 use ridematch::demand::ScenarioConfig;
-use ridematch::experiment::{episode_seed, run_episode, SeedPurpose, Setup};
+use ridematch::experiment::run_episode;
 use ridematch::matching::{MatchParams, Mode};
 use ridematch::policy::PolicySpec;
 use ridematch::replay::{replay, Recording};
+use ridematch::scenario::{episode_seed, SeedPurpose, Setup};
 use ridematch::world::WorldConfig;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -25,9 +26,20 @@ fn venv_python() -> PathBuf {
 
 /// Runs `script` with bash in a new network namespace with loopback up; returns (status ok, stdout, stderr).
 fn in_netns(script: &str) -> (bool, String, String) {
-    let full = format!("set -e\nip link set lo up\nB={}\ncd {}\n{script}", common::ridematch_bin().display(), root().display());
-    let out = Command::new("unshare").args(["-n", "bash", "-c", &full]).output().expect("unshare runs (util-linux; needs root)");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    let full = format!(
+        "set -e\nip link set lo up\nB={}\ncd {}\n{script}",
+        common::ridematch_bin().display(),
+        root().display()
+    );
+    let out = Command::new("unshare")
+        .args(["-n", "bash", "-c", &full])
+        .output()
+        .expect("unshare runs (util-linux; needs root)");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 /// One distributed episode: matcher, match_maker, recorder, demand_generator.
@@ -39,13 +51,21 @@ fn distributed_episode(bag: &Path, world_flags: &str, policy: &str) -> serde_jso
     );
     let (ok, out, err) = in_netns(&script);
     assert!(ok, "distributed episode failed:\n{err}");
-    serde_json::from_str(&out).unwrap_or_else(|e| panic!("demand_generator JSON: {e}\n{out}\n{err}"))
+    serde_json::from_str(&out)
+        .unwrap_or_else(|e| panic!("demand_generator JSON: {e}\n{out}\n{err}"))
 }
 
 /// The in-process episode: its metrics and every (tick, request, driver) match, in order.
-fn in_process(mode: Mode, duration_s: u32, policy: &str) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
+fn in_process(
+    mode: Mode,
+    duration_s: u32,
+    policy: &str,
+) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
     let (data, _) = common::manhattan();
-    let scenario = ScenarioConfig { duration_s, ..Default::default() };
+    let scenario = ScenarioConfig {
+        duration_s,
+        ..Default::default()
+    };
     let setup = Setup::new(data, scenario, WorldConfig::new(MatchParams::new(mode))).unwrap();
     let seed = episode_seed(SeedPurpose::Evaluation, 1, 0);
     let spec = PolicySpec::parse(policy, mode, &ridematch::data::default_data_dir()).unwrap();
@@ -58,7 +78,10 @@ fn in_process(mode: Mode, duration_s: u32, policy: &str) -> (ridematch::metrics:
     while !world.is_done() {
         world.step(|o| p.decide(o)).unwrap();
         for e in world.drain_events() {
-            if let ridematch::world::Event::Matched { t, request, driver, .. } = e {
+            if let ridematch::world::Event::Matched {
+                t, request, driver, ..
+            } = e
+            {
                 matches.push((t, request, driver));
             }
         }
@@ -73,18 +96,31 @@ fn python_readers(bag: &Path, truncated: bool) -> serde_json::Value {
     if truncated {
         cmd.arg("--truncated");
     }
-    let out = cmd.output().expect("venv python (launch_scripts/test.sh installs it)");
-    assert!(out.status.success(), "check_bag.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let out = cmd
+        .output()
+        .expect("venv python (launch_scripts/test.sh installs it)");
+    assert!(
+        out.status.success(),
+        "check_bag.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
 fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, policy: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("bag");
-    let live = distributed_episode(&bag, &format!("--mode {} --duration {duration_s}", mode.as_str()), policy);
+    let live = distributed_episode(
+        &bag,
+        &format!("--mode {} --duration {duration_s}", mode.as_str()),
+        policy,
+    );
     let (expected, expected_matches) = in_process(mode, duration_s, policy);
     let expected_json = serde_json::to_value(&expected).unwrap();
-    assert_eq!(live["outcome"]["metrics"], expected_json, "live distributed metrics ≠ in-process");
+    assert_eq!(
+        live["outcome"]["metrics"], expected_json,
+        "live distributed metrics ≠ in-process"
+    );
     // The same assignments, tick by tick, in the same order.
     let mut live_matches = Vec::new();
     for batch in live["outcome"]["applied"].as_array().unwrap() {
@@ -95,10 +131,17 @@ fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, policy: &str
             }
         }
     }
-    assert_eq!(live_matches, expected_matches, "the distributed run dispatched differently");
+    assert_eq!(
+        live_matches, expected_matches,
+        "the distributed run dispatched differently"
+    );
     assert!(expected.served > 100 && expected.decisions > 0);
     let counters = &live["outcome"]["counters"]["rejected"];
-    assert_eq!(counters, &serde_json::json!({}), "a clean run rejects nothing");
+    assert_eq!(
+        counters,
+        &serde_json::json!({}),
+        "a clean run rejects nothing"
+    );
 
     // The evaluator, from the bag alone, gets the same metrics; replaying the recorded demand
     // through the recorded policy reproduces them too.
@@ -119,8 +162,12 @@ fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, policy: &str
     }
     let py = python_readers(&bag, false);
     for reader in ["mcap", "rosbags"] {
-        let theirs: std::collections::BTreeMap<String, u64> = serde_json::from_value(py[reader].clone()).unwrap();
-        assert_eq!(theirs, per_topic, "{reader} decoded a different set of messages");
+        let theirs: std::collections::BTreeMap<String, u64> =
+            serde_json::from_value(py[reader].clone()).unwrap();
+        assert_eq!(
+            theirs, per_topic,
+            "{reader} decoded a different set of messages"
+        );
     }
     let meta = std::fs::read_to_string(bag.join("metadata.yaml")).unwrap();
     assert!(meta.contains(&format!("message_count: {}", ours.messages.len())));
@@ -153,19 +200,42 @@ fn a_recorder_killed_with_sigkill_leaves_a_readable_bag() {
     assert!(ok, "{err}");
     assert!(out.contains("killed-at"), "{out}");
     let contents = read_bag(&bag).unwrap();
-    assert!(contents.truncated.is_some(), "a killed recorder leaves no footer");
-    assert!(contents.messages.len() > 1000, "only {} messages survived", contents.messages.len());
+    assert!(
+        contents.truncated.is_some(),
+        "a killed recorder leaves no footer"
+    );
+    assert!(
+        contents.messages.len() > 1000,
+        "only {} messages survived",
+        contents.messages.len()
+    );
     let rec = Recording::from_contents(contents);
     assert_eq!(rec.undecodable, 0, "every surviving message decodes");
     assert!(rec.episode.is_some() && !rec.complete());
     let py = python_readers(&bag, true);
-    let decoded: u64 = py["mcap"].as_object().unwrap().iter().filter(|(k, _)| !k.starts_with('_')).map(|(_, v)| v.as_u64().unwrap()).sum();
-    assert!(decoded as usize >= rec.requests.len() + rec.ticks.len(), "python decoded {decoded}");
+    let decoded: u64 = py["mcap"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(k, _)| !k.starts_with('_'))
+        .map(|(_, v)| v.as_u64().unwrap())
+        .sum();
+    assert!(
+        decoded as usize >= rec.requests.len() + rec.ticks.len(),
+        "python decoded {decoded}"
+    );
 }
 
 /// Runs the Cyclone DDS peer scenario next to `nodes` (shell lines) in one namespace; returns the
 /// peer's JSON and the files the nodes wrote their JSON to.
-fn with_cyclone_peer(scenario: &str, nodes: &str) -> (serde_json::Value, std::collections::HashMap<String, serde_json::Value>, tempfile::TempDir) {
+fn with_cyclone_peer(
+    scenario: &str,
+    nodes: &str,
+) -> (
+    serde_json::Value,
+    std::collections::HashMap<String, serde_json::Value>,
+    tempfile::TempDir,
+) {
     let tmp = tempfile::tempdir().unwrap();
     let script = format!(
         "O={out}\n{nodes}\ntimeout 90 {py} tests/python/dds_peer.py {scenario} > $O/peer.json\nwait",
@@ -178,7 +248,8 @@ fn with_cyclone_peer(scenario: &str, nodes: &str) -> (serde_json::Value, std::co
     for e in std::fs::read_dir(tmp.path()).unwrap() {
         let p = e.unwrap().path();
         let text = std::fs::read_to_string(&p).unwrap();
-        let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}\n{text}\n{err}", p.display()));
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .unwrap_or_else(|e| panic!("{}: {e}\n{text}\n{err}", p.display()));
         files.insert(p.file_stem().unwrap().to_string_lossy().to_string(), v);
     }
     (files["peer"].clone(), files, tmp)
@@ -192,28 +263,85 @@ fn match_maker_and_matcher_take_crafted_input_from_cyclone_dds_and_refuse_bad_sa
          $B node match-maker --policy first-dispatch --json --service-mapping cyclone > $O/match_maker.json &",
     );
     // Drivers 11 and 12 wait at the origins of requests 1 and 2: the optimum sends each to its own.
-    let pairs: Vec<(u64, Vec<u64>)> = peer["assignments"].as_array().unwrap().iter().map(|a| (a["driver"].as_u64().unwrap(), serde_json::from_value(a["requests"].clone()).unwrap())).collect();
+    let pairs: Vec<(u64, Vec<u64>)> = peer["assignments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| {
+            (
+                a["driver"].as_u64().unwrap(),
+                serde_json::from_value(a["requests"].clone()).unwrap(),
+            )
+        })
+        .collect();
     assert_eq!(pairs, vec![(11, vec![1]), (12, vec![2])]);
     let d = &peer["decisions"];
-    assert_eq!((d[0]["tick"].as_u64(), d[0]["match"].as_bool(), d[0]["unmatched"].as_u64(), d[0]["idle_drivers"].as_u64()), (Some(0), Some(true), Some(2), Some(2)));
+    assert_eq!(
+        (
+            d[0]["tick"].as_u64(),
+            d[0]["match"].as_bool(),
+            d[0]["unmatched"].as_u64(),
+            d[0]["idle_drivers"].as_u64()
+        ),
+        (Some(0), Some(true), Some(2), Some(2))
+    );
     // Tick 1: only the valid new request 8 waits (7 came stamped in the past).
-    assert_eq!((d[1]["tick"].as_u64(), d[1]["unmatched"].as_u64(), d[1]["idle_drivers"].as_u64()), (Some(1), Some(1), Some(0)));
+    assert_eq!(
+        (
+            d[1]["tick"].as_u64(),
+            d[1]["unmatched"].as_u64(),
+            d[1]["idle_drivers"].as_u64()
+        ),
+        (Some(1), Some(1), Some(0))
+    );
     let rejected = &files["match_maker"]["counters"]["rejected"];
-    for reason in ["unknown_node", "bad_coordinates", "zone_mismatch", "duplicate_id", "bad_field", "bad_stamp", "undecodable", "time_backwards"] {
+    for reason in [
+        "unknown_node",
+        "bad_coordinates",
+        "zone_mismatch",
+        "duplicate_id",
+        "bad_field",
+        "bad_stamp",
+        "undecodable",
+        "time_backwards",
+    ] {
         assert_eq!(rejected[reason].as_u64(), Some(1), "{reason}: {rejected}");
     }
     // The service called directly over the rmw_cyclonedds request/reply mapping.
     let good = &peer["service_good"];
     assert_eq!(good["ok"].as_bool(), Some(true));
-    let served: Vec<(u64, u64)> = good["assignments"].as_array().unwrap().iter().map(|a| (a["driver"].as_u64().unwrap(), a["requests"][0].as_u64().unwrap())).collect();
+    let served: Vec<(u64, u64)> = good["assignments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| {
+            (
+                a["driver"].as_u64().unwrap(),
+                a["requests"][0].as_u64().unwrap(),
+            )
+        })
+        .collect();
     assert_eq!(served, vec![(32, 21), (31, 22)]);
     assert_eq!(peer["service_bad"]["ok"].as_bool(), Some(false));
-    assert!(peer["service_bad"]["error"].as_str().unwrap().contains("not finite"));
-    assert!(peer["service_bad_mode"]["error"].as_str().unwrap().contains("teleport"));
-    assert_eq!(files["matcher"]["rejected"]["bad_coordinates"].as_u64(), Some(1));
+    assert!(peer["service_bad"]["error"]
+        .as_str()
+        .unwrap()
+        .contains("not finite"));
+    assert!(peer["service_bad_mode"]["error"]
+        .as_str()
+        .unwrap()
+        .contains("teleport"));
+    assert_eq!(
+        files["matcher"]["rejected"]["bad_coordinates"].as_u64(),
+        Some(1)
+    );
     // Rejections are also logged to /rosout (KeepLast(1) there: at least the last one arrives).
     let logs = peer["rosout_warnings"].as_array().unwrap();
-    assert!(logs.iter().any(|l| l.as_str().unwrap().contains("rejected")), "{logs:?}");
+    assert!(
+        logs.iter()
+            .any(|l| l.as_str().unwrap().contains("rejected")),
+        "{logs:?}"
+    );
 }
 
 #[test]
@@ -227,8 +355,23 @@ fn a_cyclone_dds_reader_sees_every_message_and_can_call_match_batch() {
     let world = &files["world"]["outcome"]["metrics"];
     assert_eq!(peer["requests"].as_u64(), world["requests"].as_u64());
     let totals: Vec<u64> = serde_json::from_value(peer["totals"].clone()).unwrap();
-    assert_eq!(vec![peer["requests"].as_u64().unwrap(), peer["driver_states"].as_u64().unwrap(), peer["events"].as_u64().unwrap()], totals, "the peer missed messages");
-    assert_eq!((peer["ticks"].as_u64(), peer["clock"].as_u64(), peer["done"].as_bool()), (Some(121), Some(121), Some(true)));
+    assert_eq!(
+        vec![
+            peer["requests"].as_u64().unwrap(),
+            peer["driver_states"].as_u64().unwrap(),
+            peer["events"].as_u64().unwrap()
+        ],
+        totals,
+        "the peer missed messages"
+    );
+    assert_eq!(
+        (
+            peer["ticks"].as_u64(),
+            peer["clock"].as_u64(),
+            peer["done"].as_bool()
+        ),
+        (Some(121), Some(121), Some(true))
+    );
     assert_eq!(peer["episode"]["duration_s"].as_u64(), Some(120));
     assert!(peer["request_ids_increase"].as_bool().unwrap());
     assert_eq!(peer["service"]["ok"].as_bool(), Some(true));
@@ -244,9 +387,20 @@ fn demand_generator_refuses_bad_assignments_and_stale_decisions_and_finishes_the
     let out = &files["world"]["outcome"];
     assert_eq!(out["metrics"]["ticks"].as_u64(), Some(30));
     let r = &out["counters"]["rejected"];
-    let sent: u64 = peer["bad_assignments_sent"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum();
-    let assignment_rejects = ["bad_field", "driver_not_idle", "duplicate_id"].iter().map(|k| r[k].as_u64().unwrap_or(0)).sum::<u64>();
-    assert_eq!(assignment_rejects, sent, "every bad assignment is refused and counted: {r}");
+    let sent: u64 = peer["bad_assignments_sent"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    let assignment_rejects = ["bad_field", "driver_not_idle", "duplicate_id"]
+        .iter()
+        .map(|k| r[k].as_u64().unwrap_or(0))
+        .sum::<u64>();
+    assert_eq!(
+        assignment_rejects, sent,
+        "every bad assignment is refused and counted: {r}"
+    );
     assert_eq!(r["time_backwards"].as_u64(), Some(1), "{r}");
     // The one valid assignment of each batch was applied and served.
     let applied = out["applied"].as_array().unwrap();
@@ -261,7 +415,12 @@ fn matcher_refuses_malformed_pools_without_panicking() {
     use ridematch::ros::matcher::{solve, MAX_POOL};
     use ridematch::wire::{driver_msg, request_msg, Reject};
     let (_, net) = common::manhattan();
-    let spec = ridematch::demand::RequestSpec { id: 1, t: 0, origin: 10, destination: 20 };
+    let spec = ridematch::demand::RequestSpec {
+        id: 1,
+        t: 0,
+        origin: 10,
+        destination: 20,
+    };
     let base = rm::MatchBatchRequest {
         mode: "hailing".into(),
         speed_mps: 11.1,
@@ -270,17 +429,35 @@ fn matcher_refuses_malformed_pools_without_panicking() {
         drivers: vec![driver_msg(net, 0, 7, rm::DriverState::IDLE, 30)],
     };
     let ok = solve(net, &base).unwrap();
-    assert_eq!((ok.assignments.len(), ok.assignments[0].driver, ok.assignments[0].requests.clone()), (1, 7, vec![1]));
+    assert_eq!(
+        (
+            ok.assignments.len(),
+            ok.assignments[0].driver,
+            ok.assignments[0].requests.clone()
+        ),
+        (1, 7, vec![1])
+    );
     let mut busy = base.clone();
     busy.drivers[0].status = rm::DriverState::ON_TRIP;
     assert_eq!(solve(net, &busy).unwrap_err(), Reject::DriverNotIdle(7));
     let mut twice = base.clone();
     twice.drivers.push(twice.drivers[0].clone());
-    assert!(matches!(solve(net, &twice).unwrap_err(), Reject::DuplicateId { what: "driver", id: 7 }));
+    assert!(matches!(
+        solve(net, &twice).unwrap_err(),
+        Reject::DuplicateId {
+            what: "driver",
+            id: 7
+        }
+    ));
     let mut nan_speed = base.clone();
     nan_speed.speed_mps = f64::NAN;
-    assert!(matches!(solve(net, &nan_speed).unwrap_err(), Reject::BadField(_)));
+    assert!(matches!(
+        solve(net, &nan_speed).unwrap_err(),
+        Reject::BadField(_)
+    ));
     let mut huge = base.clone();
-    huge.drivers = (0..MAX_POOL as u64 + 1).map(|i| driver_msg(net, 0, i + 1, rm::DriverState::IDLE, 30)).collect();
+    huge.drivers = (0..MAX_POOL as u64 + 1)
+        .map(|i| driver_msg(net, 0, i + 1, rm::DriverState::IDLE, 30))
+        .collect();
     assert!(matches!(solve(net, &huge).unwrap_err(), Reject::BadField(m) if m.contains("limit")));
 }

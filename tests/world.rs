@@ -20,10 +20,24 @@ fn node(x: u32, y: u32) -> u32 {
     y * SIDE + x
 }
 
-fn world(mode: Mode, fleet: Fleet, duration_s: u32, requests: Vec<RequestSpec>, drivers: Vec<DriverSpec>) -> World {
+fn world(
+    mode: Mode,
+    fleet: Fleet,
+    duration_s: u32,
+    requests: Vec<RequestSpec>,
+    drivers: Vec<DriverSpec>,
+) -> World {
     let mut config = WorldConfig::new(MatchParams::new(mode));
     config.fleet = fleet;
-    let mut w = World::new(net(), config, Scenario { duration_s, requests, drivers });
+    let mut w = World::new(
+        net(),
+        config,
+        Scenario {
+            duration_s,
+            requests,
+            drivers,
+        },
+    );
     w.record_events(true);
     w
 }
@@ -38,12 +52,23 @@ fn run(w: &mut World, policy: &mut dyn TimingPolicy) -> Vec<Event> {
 }
 
 fn req(id: u64, t: u32, origin: u32, destination: u32) -> RequestSpec {
-    RequestSpec { id, t, origin, destination }
+    RequestSpec {
+        id,
+        t,
+        origin,
+        destination,
+    }
 }
 
 #[test]
 fn unmatched_request_cancels_exactly_300_s_after_request() {
-    let mut w = world(Mode::Hailing, Fleet::Exogenous, 400, vec![req(1, 3, node(0, 0), node(5, 5))], vec![]);
+    let mut w = world(
+        Mode::Hailing,
+        Fleet::Exogenous,
+        400,
+        vec![req(1, 3, node(0, 0), node(5, 5))],
+        vec![],
+    );
     let mut max_wait_seen = 0.0f64;
     let mut cancel_tick = None;
     while !w.is_done() {
@@ -56,18 +81,37 @@ fn unmatched_request_cancels_exactly_300_s_after_request() {
         }
     }
     assert_eq!(cancel_tick, Some(303));
-    assert_eq!(max_wait_seen, 299.0, "observed waiting tops out one tick before cancellation");
+    assert_eq!(
+        max_wait_seen, 299.0,
+        "observed waiting tops out one tick before cancellation"
+    );
     let m = w.metrics();
-    assert_eq!((m.requests, m.cancelled, m.served, m.still_waiting), (1, 1, 0, 0));
+    assert_eq!(
+        (m.requests, m.cancelled, m.served, m.still_waiting),
+        (1, 1, 0, 0)
+    );
 }
 
 #[test]
 fn idle_driver_leaves_after_600_s() {
-    let mut w = world(Mode::Hailing, Fleet::Exogenous, 700, vec![], vec![DriverSpec { id: 9, t: 5, node: node(1, 1) }]);
+    let mut w = world(
+        Mode::Hailing,
+        Fleet::Exogenous,
+        700,
+        vec![],
+        vec![DriverSpec {
+            id: 9,
+            t: 5,
+            node: node(1, 1),
+        }],
+    );
     let events = run(&mut w, &mut FixedInterval { seconds: 1 });
     assert!(events.contains(&Event::DriverLeft { t: 605, driver: 9 }));
     let m = w.metrics();
-    assert_eq!((m.drivers_arrived, m.drivers_left, m.driver_idle_s), (1, 1, 600.0));
+    assert_eq!(
+        (m.drivers_arrived, m.drivers_left, m.driver_idle_s),
+        (1, 1, 600.0)
+    );
 }
 
 #[test]
@@ -78,17 +122,43 @@ fn single_ride_lifecycle_and_metrics() {
         Fleet::Exogenous,
         60,
         vec![req(1, 4, node(2, 0), node(2, 3))],
-        vec![DriverSpec { id: 7, t: 0, node: node(0, 0) }],
+        vec![DriverSpec {
+            id: 7,
+            t: 0,
+            node: node(0, 0),
+        }],
     );
     let events = run(&mut w, &mut FixedInterval { seconds: 10 });
     // fixed:10 decides at t = 9: matching time 5 s; pickup at 9 + 18 = 27; drop-off at 9 + 45 = 54.
     let expected = [
-        Event::DriverIdle { t: 0, driver: 7, node: node(0, 0) },
+        Event::DriverIdle {
+            t: 0,
+            driver: 7,
+            node: node(0, 0),
+        },
         Event::Requested { t: 4, request: 1 },
-        Event::Matched { t: 9, request: 1, driver: 7, pickup_s: 200.0 / SPEED, detour_s: 0.0 },
-        Event::PickedUp { t: 27, request: 1, driver: 7 },
-        Event::DroppedOff { t: 54, request: 1, driver: 7 },
-        Event::VehicleFree { t: 54, driver: 7, node: node(2, 3) },
+        Event::Matched {
+            t: 9,
+            request: 1,
+            driver: 7,
+            pickup_s: 200.0 / SPEED,
+            detour_s: 0.0,
+        },
+        Event::PickedUp {
+            t: 27,
+            request: 1,
+            driver: 7,
+        },
+        Event::DroppedOff {
+            t: 54,
+            request: 1,
+            driver: 7,
+        },
+        Event::VehicleFree {
+            t: 54,
+            driver: 7,
+            node: node(2, 3),
+        },
     ];
     assert_eq!(events, expected);
     let m = w.metrics();
@@ -103,11 +173,32 @@ fn single_ride_lifecycle_and_metrics() {
 
 #[test]
 fn persistent_driver_serves_again_from_the_drop_off() {
-    let requests = vec![req(1, 0, node(1, 0), node(5, 0)), req(2, 100, node(5, 2), node(0, 0))];
-    let drivers = vec![DriverSpec { id: 3, t: 0, node: node(0, 0) }];
-    let mut w = world(Mode::Hailing, Fleet::Persistent, 200, requests.clone(), drivers.clone());
+    let requests = vec![
+        req(1, 0, node(1, 0), node(5, 0)),
+        req(2, 100, node(5, 2), node(0, 0)),
+    ];
+    let drivers = vec![DriverSpec {
+        id: 3,
+        t: 0,
+        node: node(0, 0),
+    }];
+    let mut w = world(
+        Mode::Hailing,
+        Fleet::Persistent,
+        200,
+        requests.clone(),
+        drivers.clone(),
+    );
     let events = run(&mut w, &mut FixedInterval { seconds: 1 });
-    assert!(events.iter().any(|e| matches!(e, Event::Matched { t: 100, request: 2, driver: 3, .. })));
+    assert!(events.iter().any(|e| matches!(
+        e,
+        Event::Matched {
+            t: 100,
+            request: 2,
+            driver: 3,
+            ..
+        }
+    )));
     // Second pickup drives from the first drop-off (5,0) to (5,2): 200 m.
     let m = w.metrics();
     assert_eq!(m.served, 2);
@@ -124,19 +215,74 @@ fn persistent_driver_serves_again_from_the_drop_off() {
 fn pooled_pair_follows_its_sequence_with_hand_computed_detours() {
     // i: (0,0) → (6,0), j: (1,0) → (5,0): j nested in i, case (b): Oi Oj Dj Di, no detour.
     // k: (0,9) → (0,5) is far and rides alone.
-    let requests = vec![req(1, 0, node(0, 0), node(6, 0)), req(2, 0, node(1, 0), node(5, 0)), req(3, 0, node(0, 9), node(0, 5))];
-    let drivers = vec![DriverSpec { id: 1, t: 0, node: node(0, 1) }, DriverSpec { id: 2, t: 0, node: node(1, 9) }];
+    let requests = vec![
+        req(1, 0, node(0, 0), node(6, 0)),
+        req(2, 0, node(1, 0), node(5, 0)),
+        req(3, 0, node(0, 9), node(0, 5)),
+    ];
+    let drivers = vec![
+        DriverSpec {
+            id: 1,
+            t: 0,
+            node: node(0, 1),
+        },
+        DriverSpec {
+            id: 2,
+            t: 0,
+            node: node(1, 9),
+        },
+    ];
     let mut w = world(Mode::Pooling, Fleet::Exogenous, 120, requests, drivers);
     let events = run(&mut w, &mut FixedInterval { seconds: 1 });
-    assert!(events.iter().any(|e| matches!(e, Event::Matched { t: 0, request: 1, driver: 1, .. })));
-    assert!(events.iter().any(|e| matches!(e, Event::Matched { t: 0, request: 2, driver: 1, .. })));
-    assert!(events.iter().any(|e| matches!(e, Event::Matched { t: 0, request: 3, driver: 2, .. })));
+    assert!(events.iter().any(|e| matches!(
+        e,
+        Event::Matched {
+            t: 0,
+            request: 1,
+            driver: 1,
+            ..
+        }
+    )));
+    assert!(events.iter().any(|e| matches!(
+        e,
+        Event::Matched {
+            t: 0,
+            request: 2,
+            driver: 1,
+            ..
+        }
+    )));
+    assert!(events.iter().any(|e| matches!(
+        e,
+        Event::Matched {
+            t: 0,
+            request: 3,
+            driver: 2,
+            ..
+        }
+    )));
     // Driver 1: (0,1) → (0,0) 100 m → (1,0) 100 m → (5,0) drop j at 600 m → (6,0) drop i at 700 m.
     let t = |m: f64| (m / SPEED).ceil() as u32;
-    assert!(events.contains(&Event::PickedUp { t: t(100.0), request: 1, driver: 1 }));
-    assert!(events.contains(&Event::PickedUp { t: t(200.0), request: 2, driver: 1 }));
-    assert!(events.contains(&Event::DroppedOff { t: t(600.0), request: 2, driver: 1 }));
-    assert!(events.contains(&Event::DroppedOff { t: t(700.0), request: 1, driver: 1 }));
+    assert!(events.contains(&Event::PickedUp {
+        t: t(100.0),
+        request: 1,
+        driver: 1
+    }));
+    assert!(events.contains(&Event::PickedUp {
+        t: t(200.0),
+        request: 2,
+        driver: 1
+    }));
+    assert!(events.contains(&Event::DroppedOff {
+        t: t(600.0),
+        request: 2,
+        driver: 1
+    }));
+    assert!(events.contains(&Event::DroppedOff {
+        t: t(700.0),
+        request: 1,
+        driver: 1
+    }));
     let m = w.metrics();
     // Pickups: i 100 m, j 200 m, k 100 m; detours all zero.
     assert!((m.total_pickup_s - 400.0 / SPEED).abs() < 1e-9);
@@ -146,8 +292,15 @@ fn pooled_pair_follows_its_sequence_with_hand_computed_detours() {
 #[test]
 fn pooled_pair_with_detour_counts_it() {
     // i: (0,0) → (4,0) and j: (0,2) → (4,2). Every sequence detours 400 m in total.
-    let requests = vec![req(1, 0, node(0, 0), node(4, 0)), req(2, 0, node(0, 2), node(4, 2))];
-    let drivers = vec![DriverSpec { id: 1, t: 0, node: node(0, 0) }];
+    let requests = vec![
+        req(1, 0, node(0, 0), node(4, 0)),
+        req(2, 0, node(0, 2), node(4, 2)),
+    ];
+    let drivers = vec![DriverSpec {
+        id: 1,
+        t: 0,
+        node: node(0, 0),
+    }];
     let mut w = world(Mode::Pooling, Fleet::Exogenous, 100, requests, drivers);
     run(&mut w, &mut FixedInterval { seconds: 1 });
     let m = w.metrics();
@@ -156,49 +309,127 @@ fn pooled_pair_with_detour_counts_it() {
     // j rides (0,2)→(4,0)→(4,2) = 600 + 200 = 800 m (DDR 0.5, detour 400).
     // Case (b), i first: i rides 200 + 400 + 200 = 800 m (DDR 0.5), j direct.
     // Every order has DDR 0.5 = min_ddr (feasible); ties keep case (a): total detour 800 m.
-    assert!((m.total_detour_s - 800.0 / SPEED).abs() < 1e-9, "{}", m.total_detour_s * SPEED);
+    assert!(
+        (m.total_detour_s - 800.0 / SPEED).abs() < 1e-9,
+        "{}",
+        m.total_detour_s * SPEED
+    );
 }
 
 #[test]
 fn apply_assignments_validates_everything_before_applying() {
-    let requests = vec![req(1, 0, node(0, 0), node(3, 0)), req(2, 0, node(1, 1), node(3, 3))];
-    let drivers = vec![DriverSpec { id: 5, t: 0, node: node(0, 1) }, DriverSpec { id: 6, t: 0, node: node(2, 2) }];
+    let requests = vec![
+        req(1, 0, node(0, 0), node(3, 0)),
+        req(2, 0, node(1, 1), node(3, 3)),
+    ];
+    let drivers = vec![
+        DriverSpec {
+            id: 5,
+            t: 0,
+            node: node(0, 1),
+        },
+        DriverSpec {
+            id: 6,
+            t: 0,
+            node: node(2, 2),
+        },
+    ];
     let mut w = world(Mode::Hailing, Fleet::Exogenous, 10, requests, drivers);
     w.begin_tick();
-    let a = |driver, requests: Vec<u64>| Assignment { driver, requests, sequence: None };
-    assert_eq!(w.apply_assignments(&[a(9, vec![1])]), Err(ApplyError::DriverNotIdle(9)));
-    assert_eq!(w.apply_assignments(&[a(5, vec![42])]), Err(ApplyError::RequestNotWaiting(42)));
-    assert_eq!(w.apply_assignments(&[a(5, vec![1, 2])]), Err(ApplyError::BadSize(5, 2)));
-    assert_eq!(w.apply_assignments(&[a(5, vec![1]), a(6, vec![1])]), Err(ApplyError::Duplicate(1)));
-    assert_eq!(w.apply_assignments(&[a(5, vec![1]), a(5, vec![2])]), Err(ApplyError::DriverNotIdle(5)));
+    let a = |driver, requests: Vec<u64>| Assignment {
+        driver,
+        requests,
+        sequence: None,
+    };
+    assert_eq!(
+        w.apply_assignments(&[a(9, vec![1])]),
+        Err(ApplyError::DriverNotIdle(9))
+    );
+    assert_eq!(
+        w.apply_assignments(&[a(5, vec![42])]),
+        Err(ApplyError::RequestNotWaiting(42))
+    );
+    assert_eq!(
+        w.apply_assignments(&[a(5, vec![1, 2])]),
+        Err(ApplyError::BadSize(5, 2))
+    );
+    assert_eq!(
+        w.apply_assignments(&[a(5, vec![1]), a(6, vec![1])]),
+        Err(ApplyError::Duplicate(1))
+    );
+    assert_eq!(
+        w.apply_assignments(&[a(5, vec![1]), a(5, vec![2])]),
+        Err(ApplyError::DriverNotIdle(5))
+    );
     assert_eq!(w.metrics().served, 0, "nothing applied after errors");
     let report = w.apply_assignments(&[a(5, vec![1])]).unwrap();
     assert_eq!((report.requests_matched, report.unmatched_after), (1, 1));
-    assert_eq!(w.apply_assignments(&[a(5, vec![2])]), Err(ApplyError::DriverNotIdle(5)), "driver 5 is busy now");
+    assert_eq!(
+        w.apply_assignments(&[a(5, vec![2])]),
+        Err(ApplyError::DriverNotIdle(5)),
+        "driver 5 is busy now"
+    );
 }
 
 #[test]
 fn observation_follows_the_pools() {
-    let requests = vec![req(1, 0, node(0, 0), node(3, 0)), req(2, 2, node(1, 1), node(3, 3))];
-    let mut w = world(Mode::Hailing, Fleet::Exogenous, 10, requests, vec![DriverSpec { id: 1, t: 4, node: node(0, 0) }]);
+    let requests = vec![
+        req(1, 0, node(0, 0), node(3, 0)),
+        req(2, 2, node(1, 1), node(3, 3)),
+    ];
+    let mut w = world(
+        Mode::Hailing,
+        Fleet::Exogenous,
+        10,
+        requests,
+        vec![DriverSpec {
+            id: 1,
+            t: 4,
+            node: node(0, 0),
+        }],
+    );
     let mut seen = Vec::new();
     while !w.is_done() {
         let (obs, _) = w.step(|o| o.t == 5).unwrap();
         seen.push(obs);
     }
     assert_eq!(seen[3].t, 3);
-    assert_eq!((seen[3].unmatched, seen[3].mean_wait_s, seen[3].max_wait_s, seen[3].idle_drivers), (2, 2.0, 3.0, 0));
+    assert_eq!(
+        (
+            seen[3].unmatched,
+            seen[3].mean_wait_s,
+            seen[3].max_wait_s,
+            seen[3].idle_drivers
+        ),
+        (2, 2.0, 3.0, 0)
+    );
     assert_eq!(seen[3].since_last_match_s, 4);
-    assert_eq!((seen[5].unmatched, seen[5].idle_drivers), (2, 1), "observation is taken before the decision");
-    assert_eq!((seen[6].unmatched, seen[6].idle_drivers, seen[6].since_last_match_s), (1, 0, 1));
+    assert_eq!(
+        (seen[5].unmatched, seen[5].idle_drivers),
+        (2, 1),
+        "observation is taken before the decision"
+    );
+    assert_eq!(
+        (
+            seen[6].unmatched,
+            seen[6].idle_drivers,
+            seen[6].since_last_match_s
+        ),
+        (1, 0, 1)
+    );
 }
 
 #[test]
 fn cached_hypothetical_batch_always_equals_a_fresh_solve() {
-    use ridematch::experiment::{episode_seed, SeedPurpose, Setup};
     use ridematch::matching::solve_batch;
+    use ridematch::scenario::{episode_seed, SeedPurpose, Setup};
     let (data, _) = common::manhattan();
-    let setup = Setup::new(data, Default::default(), WorldConfig::new(MatchParams::new(Mode::Pooling))).unwrap();
+    let setup = Setup::new(
+        data,
+        Default::default(),
+        WorldConfig::new(MatchParams::new(Mode::Pooling)),
+    )
+    .unwrap();
     let mut w = setup.world(setup.scenario(episode_seed(SeedPurpose::Evaluation, 3, 0)));
     let mut policy = FixedInterval { seconds: 20 };
     let mut compared = 0;
@@ -209,7 +440,10 @@ fn cached_hypothetical_batch_always_equals_a_fresh_solve() {
             let trips: Vec<_> = requests.iter().map(|r| (r.origin, r.destination)).collect();
             let positions: Vec<_> = drivers.iter().map(|d| d.1).collect();
             let net = w.network();
-            let fresh = solve_batch(&w.config().params, &trips, &positions, |&a, &b| net.distance_m(a, b)).unwrap();
+            let fresh = solve_batch(&w.config().params, &trips, &positions, |&a, &b| {
+                net.distance_m(a, b)
+            })
+            .unwrap();
             assert_eq!(w.hypothetical_batch().unwrap(), &fresh, "tick {}", obs.t);
             compared += 1;
         }

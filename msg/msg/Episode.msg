@@ -23,5 +23,20 @@ uint32 driver_patience_s
 float64 speed_mps
 # Pooling: a pair needs a detour-to-distance ratio >= this.
 float64 min_ddr
+# Pooling: how a pair's wait for pickup counts in f_pick: "per-rider" (the paper's: every matched
+# passenger's wait) or "per-vehicle" (the drive to the first pickup only).
+string pickup_cost
+# Name of the scenario the episode was drawn from (a file under data/scenarios/, or "custom").
+string scenario
+# World ticks before the scored window (unscored warm-up); the window is warmup_s .. warmup_s + duration_s.
+uint32 warmup_s
+# true: the window's requests are followed after it until each is served or cancelled.
+bool drain
+# "step" (rates constant within each 15-minute bin) or "interpolated".
+string rates
+# Seconds added to each cancelled request in the drained metric.
+float64 cancel_penalty_s
+# Demand shocks of the episode.
+DemandShock[] shocks
 # Number of road nodes of the network the world routes on (node ids are 0 .. road_nodes-1).
 uint32 road_nodes

@@ -44,14 +44,24 @@ impl BagWriter {
     /// Creates `dir` (which must not exist yet, or be empty) with `<name>_0.mcap` in it.
     pub fn create(dir: &Path) -> Result<Self> {
         if dir.exists() {
-            let empty = std::fs::read_dir(dir).map(|mut d| d.next().is_none()).unwrap_or(false);
-            ensure!(empty, "{} already exists and is not empty: choose another run id", dir.display());
+            let empty = std::fs::read_dir(dir)
+                .map(|mut d| d.next().is_none())
+                .unwrap_or(false);
+            ensure!(
+                empty,
+                "{} already exists and is not empty: choose another run id",
+                dir.display()
+            );
         }
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "bag".into());
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_else(|| "bag".into());
         let file_name = format!("{name}_0.mcap");
         let path = dir.join(&file_name);
-        let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+        let file =
+            File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
         let mcap = mcap::WriteOptions::new()
             .profile("ros2")
             .library(format!("ridematch {}", env!("CARGO_PKG_VERSION")))
@@ -85,17 +95,41 @@ impl BagWriter {
         let qos_yaml = topic.qos.rosbag2_yaml();
         let metadata = BTreeMap::from([("offered_qos_profiles".to_string(), qos_yaml.clone())]);
         let id = mcap.add_channel(schema, topic.name, "cdr", &metadata)?;
-        self.channels.push(Channel { id, topic: topic.name.into(), ros_type, qos_yaml, count: 0, sequence: 0 });
+        self.channels.push(Channel {
+            id,
+            topic: topic.name.into(),
+            ros_type,
+            qos_yaml,
+            count: 0,
+            sequence: 0,
+        });
         Ok(self.channels.len() - 1)
     }
 
     /// Writes one serialised message (CDR with encapsulation header) received at `log_time_ns`.
-    pub fn write(&mut self, channel: usize, log_time_ns: u64, publish_time_ns: u64, cdr: &[u8]) -> Result<()> {
-        let c = self.channels.get_mut(channel).context("unknown channel index")?;
+    pub fn write(
+        &mut self,
+        channel: usize,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        cdr: &[u8],
+    ) -> Result<()> {
+        let c = self
+            .channels
+            .get_mut(channel)
+            .context("unknown channel index")?;
         c.sequence = c.sequence.wrapping_add(1);
         c.count += 1;
-        let header = mcap::records::MessageHeader { channel_id: c.id, sequence: c.sequence, log_time: log_time_ns, publish_time: publish_time_ns };
-        self.mcap.as_mut().context("bag already finished")?.write_to_known_channel(&header, cdr)?;
+        let header = mcap::records::MessageHeader {
+            channel_id: c.id,
+            sequence: c.sequence,
+            log_time: log_time_ns,
+            publish_time: publish_time_ns,
+        };
+        self.mcap
+            .as_mut()
+            .context("bag already finished")?
+            .write_to_known_channel(&header, cdr)?;
         self.first_ns = Some(self.first_ns.map_or(log_time_ns, |f| f.min(log_time_ns)));
         self.last_ns = self.last_ns.max(log_time_ns);
         if self.last_flush.elapsed() >= self.flush_interval {
@@ -106,7 +140,10 @@ impl BagWriter {
 
     /// Closes the current chunk and pushes it to the file: everything written so far survives a kill.
     pub fn flush(&mut self) -> Result<()> {
-        self.mcap.as_mut().context("bag already finished")?.flush()?;
+        self.mcap
+            .as_mut()
+            .context("bag already finished")?
+            .flush()?;
         self.last_flush = Instant::now();
         Ok(())
     }
@@ -122,7 +159,10 @@ impl BagWriter {
 
     /// Messages written per topic.
     pub fn counts(&self) -> Vec<(String, u64)> {
-        self.channels.iter().map(|c| (c.topic.clone(), c.count)).collect()
+        self.channels
+            .iter()
+            .map(|c| (c.topic.clone(), c.count))
+            .collect()
     }
 
     /// rosbag2's `metadata.yaml` (version 5; QoS as an embedded YAML string).
@@ -198,7 +238,11 @@ pub fn mcap_file(bag: &Path) -> Result<PathBuf> {
     if bag.is_file() {
         return Ok(bag.to_path_buf());
     }
-    ensure!(bag.is_dir(), "{} is neither a bag directory nor an .mcap file", bag.display());
+    ensure!(
+        bag.is_dir(),
+        "{} is neither a bag directory nor an .mcap file",
+        bag.display()
+    );
     let mut files: Vec<PathBuf> = std::fs::read_dir(bag)?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
@@ -216,16 +260,28 @@ pub fn mcap_file(bag: &Path) -> Result<PathBuf> {
 pub fn read_bag(bag: &Path) -> Result<BagContents> {
     let path = mcap_file(bag)?;
     let buf = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    ensure!(buf.starts_with(MCAP_MAGIC), "{} is not an MCAP file (it does not start with the MCAP magic)", path.display());
-    let stream = mcap::MessageStream::new_with_options(&buf, enumset::enum_set!(mcap::read::Options::IgnoreEndMagic))
-        .with_context(|| format!("{} is not an MCAP file", path.display()))?;
+    ensure!(
+        buf.starts_with(MCAP_MAGIC),
+        "{} is not an MCAP file (it does not start with the MCAP magic)",
+        path.display()
+    );
+    let stream = mcap::MessageStream::new_with_options(
+        &buf,
+        enumset::enum_set!(mcap::read::Options::IgnoreEndMagic),
+    )
+    .with_context(|| format!("{} is not an MCAP file", path.display()))?;
     let mut messages = Vec::new();
     let mut truncated = None;
     for m in stream {
         match m {
             Ok(m) => messages.push(BagMessage {
                 topic: m.channel.topic.clone(),
-                ros_type: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                ros_type: m
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default(),
                 log_time_ns: m.log_time,
                 data: m.data.into_owned(),
             }),
@@ -238,5 +294,9 @@ pub fn read_bag(bag: &Path) -> Result<BagContents> {
     if truncated.is_none() && !buf.ends_with(MCAP_MAGIC) {
         truncated = Some("the file has no footer (the recorder did not finish)".into());
     }
-    Ok(BagContents { mcap_path: path, messages, truncated })
+    Ok(BagContents {
+        mcap_path: path,
+        messages,
+        truncated,
+    })
 }

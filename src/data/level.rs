@@ -29,7 +29,11 @@ pub struct Level2022 {
 
 /// The constants in force.
 pub const LEVEL_2022: Level2022 = Level2022 {
-    hvfhv_trips_per_day: [("2022-01", 31, 475_854.0), ("2022-02", 28, 572_114.0), ("2022-03", 31, 595_270.0)],
+    hvfhv_trips_per_day: [
+        ("2022-01", 31, 475_854.0),
+        ("2022-02", 28, 572_114.0),
+        ("2022-03", 31, 595_270.0),
+    ],
     manhattan_to_manhattan_pct: 29.71,
     trips_by_weekday_millions: [25.9, 27.2, 28.4, 30.3, 33.6, 36.3, 30.7],
     avg_minutes_per_trip: [17.0, 18.0, 18.0],
@@ -39,7 +43,11 @@ impl Level2022 {
     /// Day-weighted mean of HVFHV trips per day over Q1 2022 (citywide), ≈ 546,934.
     pub fn q1_trips_per_day(&self) -> f64 {
         let days: u32 = self.hvfhv_trips_per_day.iter().map(|m| m.1).sum();
-        let trips: f64 = self.hvfhv_trips_per_day.iter().map(|m| m.1 as f64 * m.2).sum();
+        let trips: f64 = self
+            .hvfhv_trips_per_day
+            .iter()
+            .map(|m| m.1 as f64 * m.2)
+            .sum();
         trips / days as f64
     }
 

@@ -118,32 +118,82 @@ impl CityData {
             destinations: read_csv(&dir.join("destinations.csv.gz"))?,
             supply: read_csv(&dir.join("supply_rates.csv"))?,
         };
-        data.validate().with_context(|| format!("invalid data in {}", dir.display()))?;
+        data.validate()
+            .with_context(|| format!("invalid data in {}", dir.display()))?;
         Ok(data)
     }
 
     /// Cross-file consistency: ids resolve, numbers are finite and non-negative.
     pub fn validate(&self) -> Result<()> {
-        let zone_ids: HashMap<ZoneId, usize> = self.zones.iter().enumerate().map(|(i, z)| (z.zone, i)).collect();
-        ensure!(zone_ids.len() == self.zones.len(), "zones.csv has duplicate zone ids");
-        ensure!(!zone_ids.contains_key(&0), "zone id 0 is reserved for 'no zone'");
+        let zone_ids: HashMap<ZoneId, usize> = self
+            .zones
+            .iter()
+            .enumerate()
+            .map(|(i, z)| (z.zone, i))
+            .collect();
+        ensure!(
+            zone_ids.len() == self.zones.len(),
+            "zones.csv has duplicate zone ids"
+        );
+        ensure!(
+            !zone_ids.contains_key(&0),
+            "zone id 0 is reserved for 'no zone'"
+        );
         for z in &self.zones {
-            ensure!(finite_lon_lat(z.centroid_lon, z.centroid_lat), "zone {}: bad centroid", z.zone);
-            ensure!(z.area_km2.is_finite() && z.area_km2 > 0.0, "zone {}: bad area", z.zone);
+            ensure!(
+                finite_lon_lat(z.centroid_lon, z.centroid_lat),
+                "zone {}: bad centroid",
+                z.zone
+            );
+            ensure!(
+                z.area_km2.is_finite() && z.area_km2 > 0.0,
+                "zone {}: bad area",
+                z.zone
+            );
         }
         for (i, n) in self.nodes.iter().enumerate() {
-            ensure!(n.node as usize == i, "road_nodes.csv row {}: node index {} out of order", i + 2, n.node);
-            ensure!(finite_lon_lat(n.lon, n.lat), "road node {}: bad coordinates", n.node);
-            ensure!(n.zone == 0 || zone_ids.contains_key(&n.zone), "road node {}: unknown zone {}", n.node, n.zone);
+            ensure!(
+                n.node as usize == i,
+                "road_nodes.csv row {}: node index {} out of order",
+                i + 2,
+                n.node
+            );
+            ensure!(
+                finite_lon_lat(n.lon, n.lat),
+                "road node {}: bad coordinates",
+                n.node
+            );
+            ensure!(
+                n.zone == 0 || zone_ids.contains_key(&n.zone),
+                "road node {}: unknown zone {}",
+                n.node,
+                n.zone
+            );
         }
         let n = self.nodes.len() as u32;
         for e in &self.edges {
-            ensure!(e.from < n && e.to < n, "road edge {}->{}: unknown node", e.from, e.to);
-            ensure!(e.length_m.is_finite() && e.length_m >= 0.0, "road edge {}->{}: bad length", e.from, e.to);
+            ensure!(
+                e.from < n && e.to < n,
+                "road edge {}->{}: unknown node",
+                e.from,
+                e.to
+            );
+            ensure!(
+                e.length_m.is_finite() && e.length_m >= 0.0,
+                "road edge {}->{}: bad length",
+                e.from,
+                e.to
+            );
         }
         let check_key = |weekday: u8, bin: u8, zones: &[ZoneId], what: &str| -> Result<()> {
-            ensure!((weekday as usize) < WEEKDAYS, "{what}: weekday {weekday} out of range 0..5");
-            ensure!((bin as usize) < BINS_PER_DAY, "{what}: bin {bin} out of range 0..96");
+            ensure!(
+                (weekday as usize) < WEEKDAYS,
+                "{what}: weekday {weekday} out of range 0..5"
+            );
+            ensure!(
+                (bin as usize) < BINS_PER_DAY,
+                "{what}: bin {bin} out of range 0..96"
+            );
             for z in zones {
                 ensure!(zone_ids.contains_key(z), "{what}: unknown zone {z}");
             }
@@ -151,14 +201,20 @@ impl CityData {
         };
         for r in &self.demand {
             check_key(r.weekday, r.bin, &[r.zone], "demand_rates.csv")?;
-            ensure!(r.requests_per_hour.is_finite() && r.requests_per_hour >= 0.0, "demand_rates.csv: bad rate");
+            ensure!(
+                r.requests_per_hour.is_finite() && r.requests_per_hour >= 0.0,
+                "demand_rates.csv: bad rate"
+            );
         }
         for r in &self.destinations {
             check_key(r.weekday, r.bin, &[r.origin, r.dest], "destinations.csv.gz")?;
         }
         for r in &self.supply {
             check_key(r.weekday, r.bin, &[r.zone], "supply_rates.csv")?;
-            ensure!(r.idle_drivers_per_hour.is_finite() && r.idle_drivers_per_hour >= 0.0, "supply_rates.csv: bad rate");
+            ensure!(
+                r.idle_drivers_per_hour.is_finite() && r.idle_drivers_per_hour >= 0.0,
+                "supply_rates.csv: bad rate"
+            );
         }
         Ok(())
     }
@@ -170,12 +226,16 @@ impl CityData {
 }
 
 pub fn finite_lon_lat(lon: f64, lat: f64) -> bool {
-    lon.is_finite() && lat.is_finite() && (-180.0..=180.0).contains(&lon) && (-90.0..=90.0).contains(&lat)
+    lon.is_finite()
+        && lat.is_finite()
+        && (-180.0..=180.0).contains(&lon)
+        && (-90.0..=90.0).contains(&lat)
 }
 
 /// Reads a CSV (gzip-compressed when the name ends in `.gz`) into typed rows; errors name the row.
 pub fn read_csv<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
-    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let file =
+        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let reader: Box<dyn Read> = if path.extension().is_some_and(|e| e == "gz") {
         Box::new(flate2::read::GzDecoder::new(std::io::BufReader::new(file)))
     } else {

@@ -2,8 +2,9 @@
 //!
 //! * Hailing: requests × idle drivers, minimum total pickup time over the maximum number of pairs.
 //! * Pooling: first a maximum-DDR pairing of the requests ([`pairing`]); pairs and unpaired
-//!   requests then become *units* assigned to drivers the same way, a unit's pickup time being the
-//!   drive to its first pickup.
+//!   requests then become *units* assigned to drivers the same way, a unit's pickup cost being its
+//!   riders' waits for pickup (the second rider of a pair waits for the first pickup plus the leg
+//!   between the origins; [`PickupCost`]).
 //!
 //! The functions are generic over the location type `P` and a distance function in metres, so the
 //! same code serves road-node ids (the world) and raw coordinates (`ridematch match --distance haversine`).
@@ -35,6 +36,43 @@ impl Mode {
     }
 }
 
+/// How a pooled pair's wait for pickup enters f_pick (the assignment objective, R_w and the
+/// potential). Hailing is the same either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum PickupCost {
+    /// The paper's f_pick: every matched passenger's wait for pickup; the second rider of a pair
+    /// waits for the drive to the first origin plus the leg between the origins.
+    #[default]
+    PerRider,
+    /// One pickup per vehicle (the drive to the first origin only): what ridematch computed before
+    /// the paper's definition was adopted; kept so earlier pooling numbers can be reproduced.
+    PerVehicle,
+}
+
+impl PickupCost {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PickupCost::PerRider => "per-rider",
+            PickupCost::PerVehicle => "per-vehicle",
+        }
+    }
+
+    /// Parses [`PickupCost::as_str`] (message fields; empty = the default, per rider).
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "per-rider" | "" => Some(PickupCost::PerRider),
+            "per-vehicle" => Some(PickupCost::PerVehicle),
+            _ => None,
+        }
+    }
+
+    /// Serde default of files written before the field existed: they were computed per vehicle.
+    fn legacy() -> Self {
+        PickupCost::PerVehicle
+    }
+}
+
 /// Parameters of one batch.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct MatchParams {
@@ -43,6 +81,9 @@ pub struct MatchParams {
     pub speed_mps: f64,
     /// Pooling feasibility: a pair needs DDR ≥ this.
     pub min_ddr: f64,
+    /// Pooling: how a pair's pickup waiting counts (absent in older files = per vehicle).
+    #[serde(default = "PickupCost::legacy")]
+    pub pickup_cost: PickupCost,
 }
 
 /// Paper's vehicle speed, 40 km/h.
@@ -52,7 +93,12 @@ pub const DEFAULT_MIN_DDR: f64 = 0.5;
 
 impl MatchParams {
     pub fn new(mode: Mode) -> Self {
-        MatchParams { mode, speed_mps: DEFAULT_SPEED_KMH / 3.6, min_ddr: DEFAULT_MIN_DDR }
+        MatchParams {
+            mode,
+            speed_mps: DEFAULT_SPEED_KMH / 3.6,
+            min_ddr: DEFAULT_MIN_DDR,
+            pickup_cost: PickupCost::PerRider,
+        }
     }
 }
 
@@ -95,7 +141,9 @@ pub struct BatchOutcome {
     pub pairs: Vec<PairPlan>,
     /// Requests left in the pool.
     pub unassigned_requests: Vec<usize>,
-    /// f_pick: Σ over dispatches of the drive to the first pickup / speed, seconds (the optimum).
+    /// f_pick, seconds (the optimum): Σ over dispatched riders of their drive-to-pickup / speed
+    /// ([`PickupCost::PerRider`]), or Σ over dispatches of the drive to the first pickup
+    /// ([`PickupCost::PerVehicle`]).
     pub f_pick_s: f64,
     /// f_detour: Σ over dispatched pooled riders of detour / speed, seconds.
     pub f_detour_s: f64,
@@ -114,6 +162,17 @@ impl Unit {
         match self {
             Unit::Single(r) => *r,
             Unit::Pair(p) => p.first,
+        }
+    }
+
+    /// Pickup waiting of this unit's riders when its driver is `to_first_m` from the first origin.
+    fn pickup_s(&self, to_first_m: f64, params: &MatchParams) -> f64 {
+        match (self, params.pickup_cost) {
+            // Written as the world sums its riders' boarding distances, so both give the same bits.
+            (Unit::Pair(p), PickupCost::PerRider) => {
+                (to_first_m + (to_first_m + p.between_pickups_m)) / params.speed_mps
+            }
+            _ => to_first_m / params.speed_mps,
         }
     }
 }
@@ -168,17 +227,25 @@ pub fn solve_batch<P>(
     let mut cost = Vec::with_capacity(rows * cols);
     for u in &units {
         let origin = &requests[u.first_request()].0;
-        cost.extend(drivers.iter().map(|d| dist(d, origin) / params.speed_mps));
+        cost.extend(drivers.iter().map(|d| u.pickup_s(dist(d, origin), params)));
     }
     let assignment = min_cost_assignment(rows, cols, &cost)?;
     let mut assigned = vec![false; requests.len()];
     for (unit, driver) in assignment {
         let to_first = dist(&drivers[driver], &requests[units[unit].first_request()].0);
-        outcome.f_pick_s += to_first / params.speed_mps;
+        outcome.f_pick_s += units[unit].pickup_s(to_first, params);
         let dispatch = match &units[unit] {
             Unit::Single(r) => {
                 assigned[*r] = true;
-                Dispatch { driver, riders: vec![Rider { request: *r, to_pickup_m: to_first, detour_m: 0.0 }], sequence: None }
+                Dispatch {
+                    driver,
+                    riders: vec![Rider {
+                        request: *r,
+                        to_pickup_m: to_first,
+                        detour_m: 0.0,
+                    }],
+                    sequence: None,
+                }
             }
             Unit::Pair(p) => {
                 assigned[p.first] = true;
@@ -187,8 +254,16 @@ pub fn solve_batch<P>(
                 Dispatch {
                     driver,
                     riders: vec![
-                        Rider { request: p.first, to_pickup_m: to_first, detour_m: p.detour_m[0] },
-                        Rider { request: p.second, to_pickup_m: to_first + p.between_pickups_m, detour_m: p.detour_m[1] },
+                        Rider {
+                            request: p.first,
+                            to_pickup_m: to_first,
+                            detour_m: p.detour_m[0],
+                        },
+                        Rider {
+                            request: p.second,
+                            to_pickup_m: to_first + p.between_pickups_m,
+                            detour_m: p.detour_m[1],
+                        },
                     ],
                     sequence: Some(p.sequence),
                 }
@@ -196,7 +271,11 @@ pub fn solve_batch<P>(
         };
         outcome.dispatches.push(dispatch);
     }
-    outcome.dispatches.sort_by_key(|d| d.riders[0].request.min(d.riders.last().map_or(usize::MAX, |r| r.request)));
+    outcome.dispatches.sort_by_key(|d| {
+        d.riders[0]
+            .request
+            .min(d.riders.last().map_or(usize::MAX, |r| r.request))
+    });
     outcome.unassigned_requests = (0..requests.len()).filter(|&r| !assigned[r]).collect();
     Ok(outcome)
 }

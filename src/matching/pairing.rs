@@ -48,7 +48,12 @@ fn ratio(direct: f64, via: f64) -> f64 {
 }
 
 /// Evaluates one pickup order (i first) in both cases and keeps the better.
-fn plan_ordered<P>(i: usize, j: usize, trips: &[(P, P)], dist: &impl Fn(&P, &P) -> f64) -> PairPlan {
+fn plan_ordered<P>(
+    i: usize,
+    j: usize,
+    trips: &[(P, P)],
+    dist: &impl Fn(&P, &P) -> f64,
+) -> PairPlan {
     let ((oi, di), (oj, dj)) = (&trips[i], &trips[j]);
     let (d_ii, d_jj) = (dist(oi, di), dist(oj, dj));
     let oi_oj = dist(oi, oj);
@@ -81,7 +86,12 @@ fn plan_ordered<P>(i: usize, j: usize, trips: &[(P, P)], dist: &impl Fn(&P, &P) 
 }
 
 /// Best plan for pooling requests `i` and `j` (trips are `(origin, destination)`); ties keep `i` first.
-pub fn plan_pair<P>(i: usize, j: usize, trips: &[(P, P)], dist: &impl Fn(&P, &P) -> f64) -> PairPlan {
+pub fn plan_pair<P>(
+    i: usize,
+    j: usize,
+    trips: &[(P, P)],
+    dist: &impl Fn(&P, &P) -> f64,
+) -> PairPlan {
     let ij = plan_ordered(i, j, trips, dist);
     let ji = plan_ordered(j, i, trips, dist);
     if ji.ddr > ij.ddr {
@@ -92,7 +102,11 @@ pub fn plan_pair<P>(i: usize, j: usize, trips: &[(P, P)], dist: &impl Fn(&P, &P)
 }
 
 /// All feasible pairs (DDR ≥ `min_ddr`) as plans, for i < j in index order.
-pub fn feasible_pairs<P>(trips: &[(P, P)], dist: &impl Fn(&P, &P) -> f64, min_ddr: f64) -> Vec<PairPlan> {
+pub fn feasible_pairs<P>(
+    trips: &[(P, P)],
+    dist: &impl Fn(&P, &P) -> f64,
+    min_ddr: f64,
+) -> Vec<PairPlan> {
     let mut plans = Vec::new();
     for i in 0..trips.len() {
         for j in i + 1..trips.len() {
@@ -111,8 +125,10 @@ pub fn max_ddr_pairing(candidates: &[PairPlan]) -> Vec<PairPlan> {
     if candidates.is_empty() {
         return Vec::new();
     }
-    let edges: Vec<(usize, usize, i32)> =
-        candidates.iter().map(|p| (p.first, p.second, (p.ddr * DDR_WEIGHT_SCALE).round() as i32)).collect();
+    let edges: Vec<(usize, usize, i32)> = candidates
+        .iter()
+        .map(|p| (p.first, p.second, (p.ddr * DDR_WEIGHT_SCALE).round() as i32))
+        .collect();
     let mate = mwmatching::Matching::new(edges).solve();
     let mut chosen: Vec<PairPlan> = candidates
         .iter()

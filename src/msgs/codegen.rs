@@ -66,7 +66,11 @@ fn primitive(name: &str) -> Option<&'static str> {
     })
 }
 
-fn parse_body(package: &str, text: &str, origin: &Path) -> Result<(Vec<Field>, Vec<Constant>), String> {
+fn parse_body(
+    package: &str,
+    text: &str,
+    origin: &Path,
+) -> Result<(Vec<Field>, Vec<Constant>), String> {
     let mut fields = Vec::new();
     let mut constants = Vec::new();
     for (lineno, raw) in text.lines().enumerate() {
@@ -75,11 +79,18 @@ fn parse_body(package: &str, text: &str, origin: &Path) -> Result<(Vec<Field>, V
             continue;
         }
         let at = || format!("{}:{}", origin.display(), lineno + 1);
-        let (ty, rest) = line.split_once(char::is_whitespace).ok_or_else(|| format!("{}: expected `type name`", at()))?;
+        let (ty, rest) = line
+            .split_once(char::is_whitespace)
+            .ok_or_else(|| format!("{}: expected `type name`", at()))?;
         let rest = rest.trim();
         if let Some((name, value)) = rest.split_once('=') {
-            let rust_type = primitive(ty).ok_or_else(|| format!("{}: constants must have a primitive type", at()))?;
-            constants.push(Constant { name: name.trim().to_string(), rust_type, value: value.trim().to_string() });
+            let rust_type = primitive(ty)
+                .ok_or_else(|| format!("{}: constants must have a primitive type", at()))?;
+            constants.push(Constant {
+                name: name.trim().to_string(),
+                rust_type,
+                value: value.trim().to_string(),
+            });
             continue;
         }
         if rest.contains(char::is_whitespace) {
@@ -87,14 +98,21 @@ fn parse_body(package: &str, text: &str, origin: &Path) -> Result<(Vec<Field>, V
         }
         let (base_name, array) = match ty.split_once('[') {
             Some((b, dims)) => {
-                let dims = dims.strip_suffix(']').ok_or_else(|| format!("{}: bad array type {ty}", at()))?;
+                let dims = dims
+                    .strip_suffix(']')
+                    .ok_or_else(|| format!("{}: bad array type {ty}", at()))?;
                 let array = if dims.is_empty() {
                     Some(None)
                 } else if let Some(bound) = dims.strip_prefix("<=") {
-                    bound.parse::<usize>().map_err(|_| format!("{}: bad bound {dims}", at()))?;
+                    bound
+                        .parse::<usize>()
+                        .map_err(|_| format!("{}: bad bound {dims}", at()))?;
                     Some(None)
                 } else {
-                    Some(Some(dims.parse::<usize>().map_err(|_| format!("{}: bad array size {dims}", at()))?))
+                    Some(Some(
+                        dims.parse::<usize>()
+                            .map_err(|_| format!("{}: bad array size {dims}", at()))?,
+                    ))
                 };
                 (b, array)
             }
@@ -106,12 +124,19 @@ fn parse_body(package: &str, text: &str, origin: &Path) -> Result<(Vec<Field>, V
             Base::String
         } else if let Some((pkg, name)) = base_name.split_once('/') {
             Base::Nested(pkg.to_string(), name.trim_start_matches("msg/").to_string())
-        } else if base_name.chars().next().is_some_and(|c| c.is_ascii_uppercase()) {
+        } else if base_name
+            .chars()
+            .next()
+            .is_some_and(|c| c.is_ascii_uppercase())
+        {
             Base::Nested(package.to_string(), base_name.to_string())
         } else {
             return Err(format!("{}: unsupported type {base_name}", at()));
         };
-        fields.push(Field { name: rest.to_string(), ty: FieldType { base, array } });
+        fields.push(Field {
+            name: rest.to_string(),
+            ty: FieldType { base, array },
+        });
     }
     Ok((fields, constants))
 }
@@ -120,7 +145,9 @@ fn parse_body(package: &str, text: &str, origin: &Path) -> Result<(Vec<Field>, V
 pub fn read_package(package: &str, dir: &Path) -> Result<Vec<Interface>, String> {
     let mut out = Vec::new();
     for kind in ["msg", "srv"] {
-        let Ok(entries) = std::fs::read_dir(dir.join(kind)) else { continue };
+        let Ok(entries) = std::fs::read_dir(dir.join(kind)) else {
+            continue;
+        };
         let mut paths: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
         paths.sort();
         for path in paths {
@@ -128,12 +155,22 @@ pub fn read_package(package: &str, dir: &Path) -> Result<Vec<Interface>, String>
                 continue;
             }
             let name = path.file_stem().unwrap().to_string_lossy().to_string();
-            let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+            let text =
+                std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
             if kind == "msg" {
                 let (fields, constants) = parse_body(package, &text, &path)?;
-                out.push(Interface { package: package.into(), kind: "msg", name, text, fields, constants, path });
+                out.push(Interface {
+                    package: package.into(),
+                    kind: "msg",
+                    name,
+                    text,
+                    fields,
+                    constants,
+                    path,
+                });
             } else {
-                let (req, resp) = split_service(&text).ok_or_else(|| format!("{}: a service needs one `---` line", path.display()))?;
+                let (req, resp) = split_service(&text)
+                    .ok_or_else(|| format!("{}: a service needs one `---` line", path.display()))?;
                 for (suffix, part) in [("_Request", req), ("_Response", resp)] {
                     let (fields, constants) = parse_body(package, &part, &path)?;
                     out.push(Interface {
@@ -155,16 +192,20 @@ pub fn read_package(package: &str, dir: &Path) -> Result<Vec<Interface>, String>
 fn split_service(text: &str) -> Option<(String, String)> {
     let mut parts = text.split("\n---\n");
     let (a, b) = (parts.next()?, parts.next()?);
-    parts.next().is_none().then(|| (format!("{a}\n"), b.to_string()))
+    parts
+        .next()
+        .is_none()
+        .then(|| (format!("{a}\n"), b.to_string()))
 }
 
 /// A field name as a Rust identifier (`r#match` for a keyword; serde still names it `match`).
 fn field_ident(name: &str) -> String {
     const KEYWORDS: &[&str] = &[
-        "as", "async", "await", "break", "const", "continue", "crate", "dyn", "else", "enum", "extern", "false", "fn",
-        "for", "if", "impl", "in", "let", "loop", "match", "mod", "move", "mut", "pub", "ref", "return", "static",
-        "struct", "trait", "true", "type", "unsafe", "use", "where", "while", "yield", "box", "final", "macro",
-        "override", "priv", "try", "typeof", "unsized", "virtual", "become", "abstract", "do",
+        "as", "async", "await", "break", "const", "continue", "crate", "dyn", "else", "enum",
+        "extern", "false", "fn", "for", "if", "impl", "in", "let", "loop", "match", "mod", "move",
+        "mut", "pub", "ref", "return", "static", "struct", "trait", "true", "type", "unsafe",
+        "use", "where", "while", "yield", "box", "final", "macro", "override", "priv", "try",
+        "typeof", "unsized", "virtual", "become", "abstract", "do",
     ];
     if KEYWORDS.contains(&name) {
         format!("r#{name}")
@@ -192,7 +233,10 @@ fn rust_type(ty: &FieldType) -> String {
 
 /// The ros2msg schema text: the type's own definition, then every (transitive) dependency after a
 /// line of 80 `=` and `MSG: pkg/Type`, as rosbag2 writes them.
-fn full_definition(ty: &Interface, all: &BTreeMap<(String, String), &Interface>) -> Result<String, String> {
+fn full_definition(
+    ty: &Interface,
+    all: &BTreeMap<(String, String), &Interface>,
+) -> Result<String, String> {
     let mut text = ty.text.clone();
     let mut seen = Vec::new();
     let mut stack: Vec<(String, String)> = deps(ty);
@@ -200,11 +244,21 @@ fn full_definition(ty: &Interface, all: &BTreeMap<(String, String), &Interface>)
         if seen.contains(&dep) {
             continue;
         }
-        let d = all.get(&dep).ok_or_else(|| format!("{}: unknown type {}/{}", ty.path.display(), dep.0, dep.1))?;
+        let d = all
+            .get(&dep)
+            .ok_or_else(|| format!("{}: unknown type {}/{}", ty.path.display(), dep.0, dep.1))?;
         if !text.ends_with('\n') {
             text.push('\n');
         }
-        write!(text, "{}\nMSG: {}/{}\n{}", "=".repeat(80), dep.0, dep.1, d.text).unwrap();
+        write!(
+            text,
+            "{}\nMSG: {}/{}\n{}",
+            "=".repeat(80),
+            dep.0,
+            dep.1,
+            d.text
+        )
+        .unwrap();
         let mut more = deps(d);
         more.reverse();
         stack.extend(more);
@@ -228,13 +282,16 @@ fn deps(ty: &Interface) -> Vec<(String, String)> {
 
 /// Rust source of all modules.
 pub fn generate(interfaces: &[Interface]) -> Result<String, String> {
-    let all: BTreeMap<(String, String), &Interface> =
-        interfaces.iter().map(|i| ((i.package.clone(), i.name.clone()), i)).collect();
+    let all: BTreeMap<(String, String), &Interface> = interfaces
+        .iter()
+        .map(|i| ((i.package.clone(), i.name.clone()), i))
+        .collect();
     let mut by_pkg: BTreeMap<&str, Vec<&Interface>> = BTreeMap::new();
     for i in interfaces {
         by_pkg.entry(&i.package).or_default().push(i);
     }
-    let mut out = String::from("// Generated by build.rs from the ROS 2 interface files. Do not edit.\n");
+    let mut out =
+        String::from("// Generated by build.rs from the ROS 2 interface files. Do not edit.\n");
     for (pkg, types) in by_pkg {
         writeln!(out, "pub mod {pkg} {{").unwrap();
         for ty in types {
@@ -243,19 +300,35 @@ pub fn generate(interfaces: &[Interface]) -> Result<String, String> {
                 "msg" => format!("{pkg}/msg/{}", ty.name),
                 _ => format!("{pkg}/srv/{}", ty.name),
             };
-            writeln!(out, "    /// `{ros_name}`, generated from `{}`.", ty.path.file_name().unwrap().to_string_lossy()).unwrap();
+            writeln!(
+                out,
+                "    /// `{ros_name}`, generated from `{}`.",
+                ty.path.file_name().unwrap().to_string_lossy()
+            )
+            .unwrap();
             for line in ty.text.lines().take_while(|l| l.starts_with('#')) {
                 writeln!(out, "    ///{}", line.trim_start_matches('#')).unwrap();
             }
             writeln!(out, "    #[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]").unwrap();
             writeln!(out, "    pub struct {name} {{").unwrap();
             for f in &ty.fields {
-                writeln!(out, "        pub {}: {},", field_ident(&f.name), rust_type(&f.ty)).unwrap();
+                writeln!(
+                    out,
+                    "        pub {}: {},",
+                    field_ident(&f.name),
+                    rust_type(&f.ty)
+                )
+                .unwrap();
             }
             writeln!(out, "    }}").unwrap();
             writeln!(out, "    impl {name} {{").unwrap();
             for c in &ty.constants {
-                writeln!(out, "        pub const {}: {} = {};", c.name, c.rust_type, c.value).unwrap();
+                writeln!(
+                    out,
+                    "        pub const {}: {} = {};",
+                    c.name, c.rust_type, c.value
+                )
+                .unwrap();
             }
             writeln!(out, "    }}").unwrap();
             let def = full_definition(ty, &all)?;
@@ -265,9 +338,18 @@ pub fn generate(interfaces: &[Interface]) -> Result<String, String> {
             writeln!(out, "        const NAME: &'static str = {:?};", ty.name).unwrap();
             writeln!(out, "        const DEFINITION: &'static str = {def:?};").unwrap();
             let fields: Vec<String> = ty.fields.iter().map(|f| format!("{:?}", f.name)).collect();
-            writeln!(out, "        const FIELDS: &'static [&'static str] = &[{}];", fields.join(", ")).unwrap();
+            writeln!(
+                out,
+                "        const FIELDS: &'static [&'static str] = &[{}];",
+                fields.join(", ")
+            )
+            .unwrap();
             writeln!(out, "    }}").unwrap();
-            writeln!(out, "    #[cfg(feature = \"ros\")]\n    impl ros2_client::Message for {name} {{}}").unwrap();
+            writeln!(
+                out,
+                "    #[cfg(feature = \"ros\")]\n    impl ros2_client::Message for {name} {{}}"
+            )
+            .unwrap();
         }
         writeln!(out, "}}").unwrap();
     }

@@ -49,7 +49,10 @@ pub fn cdr_encode<T: Serialize>(msg: &T) -> Result<Vec<u8>> {
 /// allowed; a truncated or mistyped payload is an error.
 pub fn cdr_decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T> {
     if bytes.len() < 4 {
-        bail!("CDR payload of {} bytes has no encapsulation header", bytes.len());
+        bail!(
+            "CDR payload of {} bytes has no encapsulation header",
+            bytes.len()
+        );
     }
     let body = &bytes[4..];
     let (value, _) = match bytes[..2] {
@@ -64,7 +67,10 @@ pub fn cdr_decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T> {
 
 /// Sim time of a tick (whole seconds since the episode start).
 pub fn stamp(tick: u32) -> builtin_interfaces::Time {
-    builtin_interfaces::Time { sec: tick as i32, nanosec: 0 }
+    builtin_interfaces::Time {
+        sec: tick as i32,
+        nanosec: 0,
+    }
 }
 
 /// The tick a stamp denotes, if it is a whole non-negative second.

@@ -15,7 +15,7 @@
 //! A match at s_t uses exactly the batch Φ(s_t) was computed from (the world caches it), so PBRS
 //! costs one extra batch per *skipped* tick only.
 
-use crate::experiment::Setup;
+use crate::scenario::Setup;
 use crate::world::{Observation, World};
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -42,7 +42,12 @@ pub struct RewardConfig {
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        RewardConfig { phi: 1.0, tau: 1.0, pbrs: true, terminal_cost: false }
+        RewardConfig {
+            phi: 1.0,
+            tau: 1.0,
+            pbrs: true,
+            terminal_cost: false,
+        }
     }
 }
 
@@ -63,17 +68,25 @@ pub struct ObsScales {
 
 impl ObsScales {
     pub fn for_setup(setup: &Setup) -> Self {
-        let cfg = setup.demand.config();
-        let (expected_requests, _) = setup.demand.expected_counts();
-        let per_minute = (expected_requests / cfg.duration_s as f64 * 60.0).max(1.0);
-        ObsScales { hide_time: false, duration_s: cfg.duration_s as f64, interval_s: 60.0, count: per_minute, wait_s: setup.world.cancel_after_s as f64 }
+        let per_minute = setup.expected_requests_per_minute().max(1.0);
+        ObsScales {
+            hide_time: false,
+            duration_s: setup.spec.duration_s as f64,
+            interval_s: 60.0,
+            count: per_minute,
+            wait_s: setup.world.cancel_after_s as f64,
+        }
     }
 }
 
 /// The normalised observation the policy network sees.
 pub fn normalise(obs: &Observation, s: &ObsScales) -> [f32; OBS_DIM] {
     [
-        if s.hide_time { 0.0 } else { (obs.t as f64 / s.duration_s) as f32 },
+        if s.hide_time {
+            0.0
+        } else {
+            (obs.t as f64 / s.duration_s) as f32
+        },
         (obs.since_last_match_s as f64 / s.interval_s) as f32,
         (obs.unmatched as f64 / s.count) as f32,
         (obs.mean_wait_s / s.wait_s) as f32,
@@ -106,7 +119,14 @@ pub struct MatchTimingEnv {
 
 impl MatchTimingEnv {
     pub fn new(setup: Arc<Setup>, reward: RewardConfig) -> Self {
-        MatchTimingEnv { setup, reward, world: None, obs: Observation::default(), phi_now: 0.0, phi_start: 0.0 }
+        MatchTimingEnv {
+            setup,
+            reward,
+            world: None,
+            obs: Observation::default(),
+            phi_now: 0.0,
+            phi_start: 0.0,
+        }
     }
 
     pub fn setup(&self) -> &Setup {
@@ -120,14 +140,18 @@ impl MatchTimingEnv {
     }
 
     /// An environment positioned at s_0 of a given scenario (e.g. hand-built, or replayed from a bag).
-    pub fn with_scenario(setup: Arc<Setup>, reward: RewardConfig, scenario: crate::demand::Scenario) -> Result<Self> {
+    pub fn with_scenario(
+        setup: Arc<Setup>,
+        reward: RewardConfig,
+        scenario: crate::demand::Scenario,
+    ) -> Result<Self> {
         let mut env = Self::new(setup, reward);
         env.reset_to(scenario)?;
         Ok(env)
     }
 
     fn reset_to(&mut self, scenario: crate::demand::Scenario) -> Result<Observation> {
-        let mut world = self.setup.world(scenario);
+        let mut world = self.setup.warmed_up_world(scenario)?;
         self.obs = world.begin_tick();
         self.phi_now = self.potential(&mut world)?;
         self.phi_start = self.phi_now;
@@ -145,10 +169,14 @@ impl MatchTimingEnv {
 
     /// Applies a_t at s_t and advances to s_{t+1}.
     pub fn step(&mut self, do_match: bool) -> Result<Transition> {
-        let mut world = self.world.take().ok_or_else(|| anyhow::anyhow!("step() before reset()"))?;
+        let mut world = self
+            .world
+            .take()
+            .ok_or_else(|| anyhow::anyhow!("step() before reset()"))?;
         let report = world.act(do_match)?;
         let r = &self.reward;
-        let mut reward = -(r.phi * report.unmatched_after as f64 + report.f_pick_s + r.tau * report.f_detour_s);
+        let mut reward =
+            -(r.phi * report.unmatched_after as f64 + report.f_pick_s + r.tau * report.f_detour_s);
         world.end_tick();
         let done = world.is_done();
         if done && r.terminal_cost {
@@ -166,7 +194,12 @@ impl MatchTimingEnv {
             shaped
         };
         self.world = Some(world);
-        Ok(Transition { obs: self.obs, shaped_reward: if r.pbrs { shaped_reward } else { reward }, reward, done })
+        Ok(Transition {
+            obs: self.obs,
+            shaped_reward: if r.pbrs { shaped_reward } else { reward },
+            reward,
+            done,
+        })
     }
 
     pub fn observation(&self) -> &Observation {

@@ -16,7 +16,12 @@ pub fn gae(
     lambda: f32,
 ) -> (Vec<f32>, Vec<f32>) {
     let n = next_value.len();
-    assert!(n > 0 && rewards.len() % n == 0 && values.len() == rewards.len() && dones.len() == rewards.len());
+    assert!(
+        n > 0
+            && rewards.len() % n == 0
+            && values.len() == rewards.len()
+            && dones.len() == rewards.len()
+    );
     let steps = rewards.len() / n;
     let mut adv = vec![0.0f32; rewards.len()];
     for e in 0..n {
@@ -25,7 +30,10 @@ pub fn gae(
             let (next_nonterminal, next_v) = if t == steps - 1 {
                 (if next_done[e] { 0.0 } else { 1.0 }, next_value[e])
             } else {
-                (if dones[(t + 1) * n + e] { 0.0 } else { 1.0 }, values[(t + 1) * n + e])
+                (
+                    if dones[(t + 1) * n + e] { 0.0 } else { 1.0 },
+                    values[(t + 1) * n + e],
+                )
             };
             let i = t * n + e;
             let delta = rewards[i] + gamma * next_v * next_nonterminal - values[i];

@@ -64,28 +64,47 @@ impl ActorNet {
     pub fn load(path: &Path) -> Result<Self> {
         let meta_file = meta_path(path);
         let meta: CheckpointMeta = serde_json::from_str(
-            &std::fs::read_to_string(&meta_file).with_context(|| format!("cannot read {}", meta_file.display()))?,
+            &std::fs::read_to_string(&meta_file)
+                .with_context(|| format!("cannot read {}", meta_file.display()))?,
         )
         .with_context(|| format!("{} is not a checkpoint description", meta_file.display()))?;
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes).with_context(|| format!("{} is not a safetensors file", path.display()))?;
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes)
+            .with_context(|| format!("{} is not a safetensors file", path.display()))?;
         let mut layers = Vec::new();
         let mut inputs = OBS_DIM;
         for k in 0..=meta.layers {
             let idx = 2 * k;
             let get = |what: &str| -> Result<(Vec<usize>, Vec<f32>)> {
                 let name = format!("actor.{idx}.{what}");
-                let t = st.tensor(&name).with_context(|| format!("{}: no tensor {name}", path.display()))?;
+                let t = st
+                    .tensor(&name)
+                    .with_context(|| format!("{}: no tensor {name}", path.display()))?;
                 ensure!(t.dtype() == safetensors::Dtype::F32, "{name}: expected f32");
-                let data = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+                let data = t
+                    .data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect();
                 Ok((t.shape().to_vec(), data))
             };
             let (wshape, weight) = get("weight")?;
             let (bshape, bias) = get("bias")?;
             let outputs = if k == meta.layers { 2 } else { meta.hidden };
-            ensure!(wshape == [outputs, inputs] && bshape == [outputs], "actor.{idx}: shape {wshape:?} does not fit the architecture");
-            ensure!(weight.iter().chain(&bias).all(|v| v.is_finite()), "actor.{idx}: non-finite weights");
-            layers.push(Dense { weight, bias, inputs });
+            ensure!(
+                wshape == [outputs, inputs] && bshape == [outputs],
+                "actor.{idx}: shape {wshape:?} does not fit the architecture"
+            );
+            ensure!(
+                weight.iter().chain(&bias).all(|v| v.is_finite()),
+                "actor.{idx}: non-finite weights"
+            );
+            layers.push(Dense {
+                weight,
+                bias,
+                inputs,
+            });
             inputs = outputs;
         }
         Ok(ActorNet { layers, meta })
@@ -122,7 +141,12 @@ pub struct LearnedPolicy {
 
 impl LearnedPolicy {
     pub fn new(net: Arc<ActorNet>, name: String, sample: bool) -> Self {
-        LearnedPolicy { net, name, sample, rng: Xoshiro256PlusPlus::seed_from_u64(0) }
+        LearnedPolicy {
+            net,
+            name,
+            sample,
+            rng: Xoshiro256PlusPlus::seed_from_u64(0),
+        }
     }
 }
 
@@ -146,7 +170,12 @@ impl TimingPolicy for LearnedPolicy {
 /// Checks a checkpoint was trained for `mode`.
 pub fn ensure_mode(net: &ActorNet, mode: Mode, path: &Path) -> Result<()> {
     if net.meta.mode != mode {
-        bail!("{} was trained for {} but the run is {}", path.display(), net.meta.mode.as_str(), mode.as_str());
+        bail!(
+            "{} was trained for {} but the run is {}",
+            path.display(),
+            net.meta.mode.as_str(),
+            mode.as_str()
+        );
     }
     Ok(())
 }

@@ -12,7 +12,7 @@ use super::env::{RewardConfig, OBS_DIM};
 use super::gae::gae;
 use super::mlp::CheckpointMeta;
 use super::vec_env::{FinishedEpisode, VecEnv};
-use crate::experiment::Setup;
+use crate::scenario::Setup;
 use anyhow::{ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::seq::SliceRandom;
@@ -103,13 +103,35 @@ impl PpoArgs {
         self.total_timesteps / self.batch_size() as u64
     }
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.num_envs > 0 && self.num_steps > 0, "--num-envs and --num-steps must be positive");
-        ensure!(self.num_minibatches > 0 && self.batch_size() % self.num_minibatches == 0, "--num-minibatches must divide num_envs × num_steps");
-        ensure!(self.num_iterations() > 0, "--total-timesteps must cover at least one rollout ({} steps)", self.batch_size());
-        ensure!(self.learning_rate > 0.0 && self.learning_rate.is_finite(), "--learning-rate must be positive");
-        ensure!((0.0..=1.0).contains(&self.gamma) && (0.0..=1.0).contains(&self.gae_lambda), "--gamma and --gae-lambda must be in [0, 1]");
-        ensure!(self.layers > 0 && self.hidden > 0, "--layers and --hidden must be positive");
-        ensure!(self.reward_scale > 0.0 && self.reward_scale.is_finite(), "--reward-scale must be positive");
+        ensure!(
+            self.num_envs > 0 && self.num_steps > 0,
+            "--num-envs and --num-steps must be positive"
+        );
+        ensure!(
+            self.num_minibatches > 0 && self.batch_size() % self.num_minibatches == 0,
+            "--num-minibatches must divide num_envs × num_steps"
+        );
+        ensure!(
+            self.num_iterations() > 0,
+            "--total-timesteps must cover at least one rollout ({} steps)",
+            self.batch_size()
+        );
+        ensure!(
+            self.learning_rate > 0.0 && self.learning_rate.is_finite(),
+            "--learning-rate must be positive"
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.gamma) && (0.0..=1.0).contains(&self.gae_lambda),
+            "--gamma and --gae-lambda must be in [0, 1]"
+        );
+        ensure!(
+            self.layers > 0 && self.hidden > 0,
+            "--layers and --hidden must be positive"
+        );
+        ensure!(
+            self.reward_scale > 0.0 && self.reward_scale.is_finite(),
+            "--reward-scale must be positive"
+        );
         Ok(())
     }
 }
@@ -117,14 +139,30 @@ impl PpoArgs {
 /// `nn.Sequential(Linear, Tanh, …, Linear)` with CleanRL's orthogonal initialisation:
 /// hidden layers gain √2, output layer gain `out_gain`, zero biases.
 fn mlp(p: nn::Path, hidden: i64, layers: usize, outputs: i64, out_gain: f64) -> nn::Sequential {
-    let init = |gain: f64| nn::LinearConfig { ws_init: nn::Init::Orthogonal { gain }, bs_init: Some(nn::Init::Const(0.0)), bias: true };
+    let init = |gain: f64| nn::LinearConfig {
+        ws_init: nn::Init::Orthogonal { gain },
+        bs_init: Some(nn::Init::Const(0.0)),
+        bias: true,
+    };
     let mut seq = nn::seq();
     let mut inputs = OBS_DIM as i64;
     for k in 0..layers {
-        seq = seq.add(nn::linear(&p / (2 * k).to_string(), inputs, hidden, init(2f64.sqrt()))).add_fn(|x| x.tanh());
+        seq = seq
+            .add(nn::linear(
+                &p / (2 * k).to_string(),
+                inputs,
+                hidden,
+                init(2f64.sqrt()),
+            ))
+            .add_fn(|x| x.tanh());
         inputs = hidden;
     }
-    seq.add(nn::linear(&p / (2 * layers).to_string(), inputs, outputs, init(out_gain)))
+    seq.add(nn::linear(
+        &p / (2 * layers).to_string(),
+        inputs,
+        outputs,
+        init(out_gain),
+    ))
 }
 
 /// Separate actor and critic, as CleanRL's `Agent`.
@@ -158,7 +196,9 @@ impl Agent {
 /// Log-probabilities and entropy of a categorical over `logits` for the taken `actions`.
 pub fn logprob_entropy(logits: &Tensor, actions: &Tensor) -> (Tensor, Tensor) {
     let logp = logits.log_softmax(-1, Kind::Float);
-    let taken = logp.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
+    let taken = logp
+        .gather(-1, &actions.unsqueeze(-1), false)
+        .squeeze_dim(-1);
     let entropy = -(logp.exp() * &logp).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
     (taken, entropy)
 }
@@ -190,11 +230,22 @@ pub fn ppo_losses(
     let ratio = logratio.exp();
     let (old_approx_kl, approx_kl, clipfrac) = tch::no_grad(|| {
         let old_kl = (-&logratio).mean(Kind::Float).double_value(&[]);
-        let kl = ((&ratio - 1.0) - &logratio).mean(Kind::Float).double_value(&[]);
-        let cf = (&ratio - 1.0).abs().gt(a.clip_coef).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+        let kl = ((&ratio - 1.0) - &logratio)
+            .mean(Kind::Float)
+            .double_value(&[]);
+        let cf = (&ratio - 1.0)
+            .abs()
+            .gt(a.clip_coef)
+            .to_kind(Kind::Float)
+            .mean(Kind::Float)
+            .double_value(&[]);
         (old_kl, kl, cf)
     });
-    let adv = if a.norm_adv { (advantages - advantages.mean(Kind::Float)) / (advantages.std(true) + 1e-8) } else { advantages.shallow_clone() };
+    let adv = if a.norm_adv {
+        (advantages - advantages.mean(Kind::Float)) / (advantages.std(true) + 1e-8)
+    } else {
+        advantages.shallow_clone()
+    };
     let pg1 = -&adv * &ratio;
     let pg2 = -&adv * ratio.clamp(1.0 - a.clip_coef, 1.0 + a.clip_coef);
     let pg_loss = pg1.maximum(&pg2).mean(Kind::Float);
@@ -234,7 +285,15 @@ impl Adam {
     pub fn new(params: Vec<(String, Tensor)>, eps: f64) -> Self {
         let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
         let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        Adam { params, m, v, step: 0, beta1: 0.9, beta2: 0.999, eps }
+        Adam {
+            params,
+            m,
+            v,
+            step: 0,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps,
+        }
     }
 
     pub fn zero_grad(&mut self) {
@@ -249,8 +308,17 @@ impl Adam {
     /// `nn.utils.clip_grad_norm_` over all parameters; returns the norm before clipping.
     pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
         tch::no_grad(|| {
-            let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
-            let total = grads.iter().map(|g| g.square().sum(Kind::Float).double_value(&[])).sum::<f64>().sqrt();
+            let grads: Vec<Tensor> = self
+                .params
+                .iter()
+                .map(|(_, p)| p.grad())
+                .filter(|g| g.defined())
+                .collect();
+            let total = grads
+                .iter()
+                .map(|g| g.square().sum(Kind::Float).double_value(&[]))
+                .sum::<f64>()
+                .sqrt();
             let coef = max_norm / (total + 1e-6);
             if coef < 1.0 {
                 for mut g in grads {
@@ -271,8 +339,12 @@ impl Adam {
                 if !g.defined() {
                     continue;
                 }
-                let _ = self.m[k].g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
-                let _ = self.v[k].g_mul_scalar_(self.beta2).g_add_(&(g.square() * (1.0 - self.beta2)));
+                let _ = self.m[k]
+                    .g_mul_scalar_(self.beta1)
+                    .g_add_(&(&g * (1.0 - self.beta1)));
+                let _ = self.v[k]
+                    .g_mul_scalar_(self.beta2)
+                    .g_add_(&(g.square() * (1.0 - self.beta2)));
                 let denom = self.v[k].sqrt() / bc2.sqrt() + self.eps;
                 let update = &self.m[k] / denom * (lr / bc1);
                 let _ = p.g_sub_(&update);
@@ -309,7 +381,10 @@ pub struct TrainOptions {
 impl TrainOptions {
     /// The observation scales the run's policy sees.
     pub fn obs_scales(&self, setup: &Setup) -> super::env::ObsScales {
-        super::env::ObsScales { hide_time: self.hide_time, ..super::env::ObsScales::for_setup(setup) }
+        super::env::ObsScales {
+            hide_time: self.hide_time,
+            ..super::env::ObsScales::for_setup(setup)
+        }
     }
 }
 
@@ -349,19 +424,28 @@ fn rng_from_state(s: [u64; 4]) -> Xoshiro256PlusPlus {
 
 /// Trains; writes `config.json`, `updates.csv`, `episodes.csv`, checkpoints and resume state under
 /// `opts.out`. Resumes when `opts.out` holds a resume state of the same configuration.
-pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_update: impl FnMut(&UpdateInfo)) -> Result<Vec<PathBuf>> {
+pub fn train(
+    setup: Arc<Setup>,
+    args: &PpoArgs,
+    opts: &TrainOptions,
+    mut on_update: impl FnMut(&UpdateInfo),
+) -> Result<Vec<PathBuf>> {
     args.validate()?;
     tch::set_num_threads(1);
     std::fs::create_dir_all(opts.out.join("checkpoints"))?;
     let config = serde_json::json!({
-        "ppo": args, "train": opts, "scenario": setup.demand.config(), "world": setup.world,
+        "ppo": args, "train": opts, "scenario": setup.demand.config(), "scenario_spec": setup.spec, "world": setup.world,
     });
     let config_path = opts.out.join("config.json");
     let resume_path = opts.out.join("resume.json");
     let resuming = resume_path.exists();
     if resuming {
         let old: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path)?)?;
-        ensure!(old == config, "{} holds a run with another configuration; choose another --out", opts.out.display());
+        ensure!(
+            old == config,
+            "{} holds a run with another configuration; choose another --out",
+            opts.out.display()
+        );
     } else {
         std::fs::write(&config_path, serde_json::to_string_pretty(&config)? + "\n")?;
     }
@@ -379,11 +463,18 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
         env_episodes: vec![0; args.num_envs],
         next_checkpoint: 0,
     };
-    let mut envs = VecEnv::new(setup.clone(), opts.reward, args.num_envs, args.seed)?.with_scales(opts.obs_scales(&setup));
+    let mut envs = VecEnv::new(setup.clone(), opts.reward, args.num_envs, args.seed)?
+        .with_scales(opts.obs_scales(&setup));
     if resuming {
         state = serde_json::from_str(&std::fs::read_to_string(&resume_path)?)?;
         let tensors = Tensor::read_safetensors(opts.out.join("resume.safetensors"))?;
-        let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t.shallow_clone()).with_context(|| format!("resume state lacks {name}"));
+        let find = |name: &str| {
+            tensors
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, t)| t.shallow_clone())
+                .with_context(|| format!("resume state lacks {name}"))
+        };
         tch::no_grad(|| -> Result<()> {
             for (k, (name, p)) in opt.params.iter_mut().enumerate() {
                 p.copy_(&find(name)?);
@@ -399,7 +490,10 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
     let open_csv = |name: &str, header: &str| -> Result<std::fs::File> {
         let path = opts.out.join(name);
         let fresh = !resuming || !path.exists();
-        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)?;
         if fresh {
             writeln!(f, "{header}")?;
         }
@@ -426,11 +520,18 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
 
     let first_update = state.update;
     while state.update < iterations {
-        if opts.stop_after_updates.is_some_and(|k| state.update - first_update >= k) {
+        if opts
+            .stop_after_updates
+            .is_some_and(|k| state.update - first_update >= k)
+        {
             return Ok(checkpoints);
         }
         state.update += 1;
-        let lr = if args.anneal_lr { (1.0 - (state.update - 1) as f64 / iterations as f64) * args.learning_rate } else { args.learning_rate };
+        let lr = if args.anneal_lr {
+            (1.0 - (state.update - 1) as f64 / iterations as f64) * args.learning_rate
+        } else {
+            args.learning_rate
+        };
         let mut obs_buf: Vec<f32> = Vec::with_capacity(batch * OBS_DIM);
         let mut actions: Vec<i64> = Vec::with_capacity(batch);
         let mut logprobs: Vec<f32> = Vec::with_capacity(batch);
@@ -442,7 +543,12 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
             let obs_t = Tensor::from_slice(&next_obs.concat()).view([n as i64, OBS_DIM as i64]);
             obs_buf.extend(next_obs.iter().flatten());
             dones.extend(&next_done);
-            let (probs, value) = tch::no_grad(|| (agent.logits(&obs_t).softmax(-1, Kind::Float), agent.value(&obs_t)));
+            let (probs, value) = tch::no_grad(|| {
+                (
+                    agent.logits(&obs_t).softmax(-1, Kind::Float),
+                    agent.value(&obs_t),
+                )
+            });
             let probs: Vec<f32> = Vec::<f32>::try_from(probs.flatten(0, -1))?;
             let value: Vec<f32> = Vec::<f32>::try_from(value)?;
             let mut act = Vec::with_capacity(n);
@@ -470,7 +576,15 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
         // Bootstrap value (zero past a finished episode, handled by next_done).
         let next_obs_t = Tensor::from_slice(&next_obs.concat()).view([n as i64, OBS_DIM as i64]);
         let next_value: Vec<f32> = Vec::<f32>::try_from(tch::no_grad(|| agent.value(&next_obs_t)))?;
-        let (adv, ret) = gae(&rewards, &values, &dones, &next_value, &next_done, args.gamma as f32, args.gae_lambda as f32);
+        let (adv, ret) = gae(
+            &rewards,
+            &values,
+            &dones,
+            &next_value,
+            &next_done,
+            args.gamma as f32,
+            args.gae_lambda as f32,
+        );
 
         let b_obs = Tensor::from_slice(&obs_buf).view([batch as i64, OBS_DIM as i64]);
         let b_actions = Tensor::from_slice(&actions);
@@ -486,7 +600,8 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
             for mb in inds.chunks(args.minibatch_size()) {
                 let idx = Tensor::from_slice(mb);
                 let logits = agent.logits(&b_obs.index_select(0, &idx));
-                let (newlogprob, entropy) = logprob_entropy(&logits, &b_actions.index_select(0, &idx));
+                let (newlogprob, entropy) =
+                    logprob_entropy(&logits, &b_actions.index_select(0, &idx));
                 let newvalue = agent.value(&b_obs.index_select(0, &idx));
                 let l = ppo_losses(
                     &newlogprob,
@@ -536,12 +651,26 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
             clipfracs.iter().sum::<f64>() / clipfracs.len() as f64,
             explained_variance
         )?;
-        ensure!(l.v_loss.is_finite() && l.pg_loss.is_finite(), "update {}: non-finite loss", state.update);
+        ensure!(
+            l.v_loss.is_finite() && l.pg_loss.is_finite(),
+            "update {}: non-finite loss",
+            state.update
+        );
 
         // Checkpoints at the paper's episode counts (and at the end).
-        while state.next_checkpoint < opts.checkpoint_episodes.len() && state.episodes >= opts.checkpoint_episodes[state.next_checkpoint] {
+        while state.next_checkpoint < opts.checkpoint_episodes.len()
+            && state.episodes >= opts.checkpoint_episodes[state.next_checkpoint]
+        {
             let ep = opts.checkpoint_episodes[state.next_checkpoint];
-            checkpoints.push(save_checkpoint(&agent, args, opts, &setup, &format!("episode_{ep:05}"), state.episodes, state.global_step)?);
+            checkpoints.push(save_checkpoint(
+                &agent,
+                args,
+                opts,
+                &setup,
+                &format!("episode_{ep:05}"),
+                state.episodes,
+                state.global_step,
+            )?);
             state.next_checkpoint += 1;
         }
         // Resume points: where every environment is at an episode start.
@@ -556,10 +685,25 @@ pub fn train(setup: Arc<Setup>, args: &PpoArgs, opts: &TrainOptions, mut on_upda
             updates_csv.flush()?;
             episodes_csv.flush()?;
         }
-        let recent_return = (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64);
-        on_update(&UpdateInfo { update: state.update, updates: iterations, global_step: state.global_step, sps, recent_return });
+        let recent_return =
+            (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64);
+        on_update(&UpdateInfo {
+            update: state.update,
+            updates: iterations,
+            global_step: state.global_step,
+            sps,
+            recent_return,
+        });
     }
-    checkpoints.push(save_checkpoint(&agent, args, opts, &setup, "final", state.episodes, state.global_step)?);
+    checkpoints.push(save_checkpoint(
+        &agent,
+        args,
+        opts,
+        &setup,
+        "final",
+        state.episodes,
+        state.global_step,
+    )?);
     Ok(checkpoints)
 }
 
@@ -591,23 +735,41 @@ fn log_episode(f: &mut std::fs::File, episode: u64, step: u64, e: &FinishedEpiso
 }
 
 /// Writes `checkpoints/NAME.safetensors` and its `NAME.json`.
-fn save_checkpoint(agent: &Agent, args: &PpoArgs, opts: &TrainOptions, setup: &Setup, name: &str, episodes: u64, global_step: u64) -> Result<PathBuf> {
-    let path = opts.out.join("checkpoints").join(format!("{name}.safetensors"));
-    write_checkpoint(agent, &path, &CheckpointMeta {
-        mode: setup.world.params.mode,
-        scales: opts.obs_scales(setup),
-        hidden: args.hidden,
-        layers: args.layers,
-        pbrs: opts.reward.pbrs,
-        seed: args.seed,
-        episodes,
-        global_step,
-    })?;
+fn save_checkpoint(
+    agent: &Agent,
+    args: &PpoArgs,
+    opts: &TrainOptions,
+    setup: &Setup,
+    name: &str,
+    episodes: u64,
+    global_step: u64,
+) -> Result<PathBuf> {
+    let path = opts
+        .out
+        .join("checkpoints")
+        .join(format!("{name}.safetensors"));
+    write_checkpoint(
+        agent,
+        &path,
+        &CheckpointMeta {
+            mode: setup.world.params.mode,
+            scales: opts.obs_scales(setup),
+            hidden: args.hidden,
+            layers: args.layers,
+            pbrs: opts.reward.pbrs,
+            seed: args.seed,
+            episodes,
+            global_step,
+        },
+    )?;
     Ok(path)
 }
 
 pub fn write_checkpoint(agent: &Agent, path: &Path, meta: &CheckpointMeta) -> Result<()> {
     Tensor::write_safetensors(&agent.parameters(), path)?;
-    std::fs::write(super::mlp::meta_path(path), serde_json::to_string_pretty(meta)? + "\n")?;
+    std::fs::write(
+        super::mlp::meta_path(path),
+        serde_json::to_string_pretty(meta)? + "\n",
+    )?;
     Ok(())
 }

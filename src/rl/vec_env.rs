@@ -5,8 +5,8 @@
 //! and none is an evaluation episode.
 
 use super::env::{normalise, MatchTimingEnv, ObsScales, RewardConfig, Transition, OBS_DIM};
-use crate::experiment::{episode_seed, SeedPurpose, Setup};
 use crate::metrics::EpisodeMetrics;
+use crate::scenario::{episode_seed, SeedPurpose, Setup};
 use anyhow::Result;
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -47,16 +47,31 @@ pub struct VecStep {
 }
 
 impl VecEnv {
-    pub fn new(setup: Arc<Setup>, reward: RewardConfig, num_envs: usize, base_seed: u64) -> Result<Self> {
+    pub fn new(
+        setup: Arc<Setup>,
+        reward: RewardConfig,
+        num_envs: usize,
+        base_seed: u64,
+    ) -> Result<Self> {
         let scales = ObsScales::for_setup(&setup);
         let mut slots: Vec<Slot> = (0..num_envs)
-            .map(|_| Slot { env: MatchTimingEnv::new(setup.clone(), reward), episode: 0, seed: 0, ret: 0.0, shaped: 0.0 })
+            .map(|_| Slot {
+                env: MatchTimingEnv::new(setup.clone(), reward),
+                episode: 0,
+                seed: 0,
+                ret: 0.0,
+                shaped: 0.0,
+            })
             .collect();
         for (i, s) in slots.iter_mut().enumerate() {
             s.seed = episode_seed(SeedPurpose::Training, base_seed, i as u64);
             s.env.reset(s.seed)?;
         }
-        Ok(VecEnv { slots, base_seed, scales })
+        Ok(VecEnv {
+            slots,
+            base_seed,
+            scales,
+        })
     }
 
     /// Episodes finished by each environment so far (what a resume needs).
@@ -66,7 +81,12 @@ impl VecEnv {
 
     /// Restarts every environment at the start of its `episodes[i]`-th episode.
     pub fn resume_at(&mut self, episodes: &[u64]) -> Result<()> {
-        anyhow::ensure!(episodes.len() == self.slots.len(), "resume state has {} environments, the run {}", episodes.len(), self.slots.len());
+        anyhow::ensure!(
+            episodes.len() == self.slots.len(),
+            "resume state has {} environments, the run {}",
+            episodes.len(),
+            self.slots.len()
+        );
         let n = self.slots.len() as u64;
         for (i, (slot, &e)) in self.slots.iter_mut().zip(episodes).enumerate() {
             slot.episode = e;
@@ -94,7 +114,10 @@ impl VecEnv {
 
     /// Current normalised observations.
     pub fn observations(&self) -> Vec<[f32; OBS_DIM]> {
-        self.slots.iter().map(|s| normalise(s.env.observation(), &self.scales)).collect()
+        self.slots
+            .iter()
+            .map(|s| normalise(s.env.observation(), &self.scales))
+            .collect()
     }
 
     /// Steps every environment with its action (in parallel).
@@ -113,9 +136,19 @@ impl VecEnv {
                 let mut finished = None;
                 if tr.done {
                     let metrics = slot.env.world().expect("running").metrics();
-                    finished = Some(FinishedEpisode { env: i, seed: slot.seed, episode_return: slot.ret, shaped_return: slot.shaped, metrics });
+                    finished = Some(FinishedEpisode {
+                        env: i,
+                        seed: slot.seed,
+                        episode_return: slot.ret,
+                        shaped_return: slot.shaped,
+                        metrics,
+                    });
                     slot.episode += 1;
-                    slot.seed = episode_seed(SeedPurpose::Training, base, slot.episode * n as u64 + i as u64);
+                    slot.seed = episode_seed(
+                        SeedPurpose::Training,
+                        base,
+                        slot.episode * n as u64 + i as u64,
+                    );
                     slot.ret = 0.0;
                     slot.shaped = 0.0;
                     slot.env.reset(slot.seed)?;
@@ -123,7 +156,12 @@ impl VecEnv {
                 Ok((tr, normalise(slot.env.observation(), &scales), finished))
             })
             .collect();
-        let mut out = VecStep { obs: Vec::with_capacity(n), rewards: Vec::with_capacity(n), dones: Vec::with_capacity(n), finished: Vec::new() };
+        let mut out = VecStep {
+            obs: Vec::with_capacity(n),
+            rewards: Vec::with_capacity(n),
+            dones: Vec::with_capacity(n),
+            finished: Vec::new(),
+        };
         for r in results {
             let (tr, obs, fin) = r?;
             out.obs.push(obs);

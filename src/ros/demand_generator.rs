@@ -2,9 +2,9 @@
 //! publishing what happens and applying the assignments it receives.
 
 use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
-use crate::experiment::Setup;
 use crate::metrics::EpisodeMetrics;
 use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs, stamp};
+use crate::scenario::Setup;
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
 use crate::world::{ApplyError, Assignment, Event, Fleet};
@@ -45,13 +45,16 @@ pub struct Outcome {
 pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     let ctx = ros.context()?;
     let cfg = setup.world;
-    let sc = setup.demand.config();
+    let sc = setup.conditions(opts.seed);
     let mut node = ros.node(
         &ctx,
         NODE,
         &[
             ("run_id", ParameterValue::String(opts.run_id.clone())),
-            ("mode", ParameterValue::String(cfg.params.mode.as_str().into())),
+            (
+                "mode",
+                ParameterValue::String(cfg.params.mode.as_str().into()),
+            ),
             ("seed", ParameterValue::Integer(opts.seed as i64)),
             ("duration_s", ParameterValue::Integer(sc.duration_s as i64)),
         ],
@@ -100,8 +103,9 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     std::thread::sleep(Duration::from_millis(300));
     let started = Instant::now();
 
-    let scenario = setup.scenario(opts.seed);
-    let requests_by_id: HashMap<u64, crate::demand::RequestSpec> = scenario.requests.iter().map(|r| (r.id, *r)).collect();
+    let scenario = setup.scenario_of(&sc, opts.seed);
+    let requests_by_id: HashMap<u64, crate::demand::RequestSpec> =
+        scenario.requests.iter().map(|r| (r.id, *r)).collect();
     let net = setup.net.clone();
     pub_episode
         .publish(rm::Episode {
@@ -121,6 +125,22 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
             driver_patience_s: cfg.driver_patience_s,
             speed_mps: cfg.params.speed_mps,
             min_ddr: cfg.params.min_ddr,
+            pickup_cost: cfg.params.pickup_cost.as_str().into(),
+            scenario: setup.spec.name.clone(),
+            warmup_s: sc.warmup_s,
+            drain: sc.drain,
+            rates: sc.rates.as_str().into(),
+            cancel_penalty_s: sc.cancel_penalty_s,
+            shocks: sc
+                .shocks
+                .iter()
+                .map(|s| rm::DemandShock {
+                    zones: s.zones.clone(),
+                    start_s: s.start_s,
+                    length_s: s.length_s,
+                    multiplier: s.multiplier,
+                })
+                .collect(),
             road_nodes: net.node_count() as u32,
         })
         .map_err(|e| anyhow::anyhow!("publish /ride/episode: {e:?}"))?;
@@ -134,47 +154,60 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     let mut applied = Vec::new();
 
     // Publishes everything the world did since the last call.
-    let mut publish_events = |world: &mut crate::world::World, totals: &mut (u64, u64, u64)| -> Result<()> {
-        for e in world.drain_events() {
-            let mut state = |t: u32, id: u64, status: u8, node: u32| -> Result<()> {
-                if driver_status.insert(id, status) != Some(status) {
-                    pub_drivers.publish(wire::driver_msg(&net, t, id, status, node)).map_err(|e| anyhow::anyhow!("publish driver state: {e:?}"))?;
-                    totals.1 += 1;
-                }
-                Ok(())
-            };
-            match e {
-                Event::Requested { request, .. } => {
-                    let spec = requests_by_id.get(&request).context("world event for an unknown request")?;
-                    pub_requests.publish(wire::request_msg(&net, spec)).map_err(|e| anyhow::anyhow!("publish request: {e:?}"))?;
-                    totals.0 += 1;
-                }
-                Event::DriverIdle { t, driver, node } => {
-                    driver_node.insert(driver, node);
-                    state(t, driver, rm::DriverState::IDLE, node)?;
-                }
-                Event::DriverLeft { t, driver } => state(t, driver, rm::DriverState::OFFLINE, driver_node[&driver])?,
-                Event::VehicleFree { t, driver, node } => {
-                    driver_node.insert(driver, node);
-                    if cfg.fleet == Fleet::Exogenous {
-                        state(t, driver, rm::DriverState::OFFLINE, node)?;
+    let mut publish_events =
+        |world: &mut crate::world::World, totals: &mut (u64, u64, u64)| -> Result<()> {
+            for e in world.drain_events() {
+                let mut state = |t: u32, id: u64, status: u8, node: u32| -> Result<()> {
+                    if driver_status.insert(id, status) != Some(status) {
+                        pub_drivers
+                            .publish(wire::driver_msg(&net, t, id, status, node))
+                            .map_err(|e| anyhow::anyhow!("publish driver state: {e:?}"))?;
+                        totals.1 += 1;
                     }
+                    Ok(())
+                };
+                match e {
+                    Event::Requested { request, .. } => {
+                        let spec = requests_by_id
+                            .get(&request)
+                            .context("world event for an unknown request")?;
+                        pub_requests
+                            .publish(wire::request_msg(&net, spec))
+                            .map_err(|e| anyhow::anyhow!("publish request: {e:?}"))?;
+                        totals.0 += 1;
+                    }
+                    Event::DriverIdle { t, driver, node } => {
+                        driver_node.insert(driver, node);
+                        state(t, driver, rm::DriverState::IDLE, node)?;
+                    }
+                    Event::DriverLeft { t, driver } => {
+                        state(t, driver, rm::DriverState::OFFLINE, driver_node[&driver])?
+                    }
+                    Event::VehicleFree { t, driver, node } => {
+                        driver_node.insert(driver, node);
+                        if cfg.fleet == Fleet::Exogenous {
+                            state(t, driver, rm::DriverState::OFFLINE, node)?;
+                        }
+                    }
+                    Event::Matched { t, driver, .. } => {
+                        state(t, driver, rm::DriverState::EN_ROUTE, driver_node[&driver])?
+                    }
+                    Event::PickedUp { t, request, driver } => {
+                        let origin = requests_by_id[&request].origin;
+                        driver_node.insert(driver, origin);
+                        state(t, driver, rm::DriverState::ON_TRIP, origin)?;
+                    }
+                    Event::DroppedOff { .. } | Event::Cancelled { .. } => {}
                 }
-                Event::Matched { t, driver, .. } => state(t, driver, rm::DriverState::EN_ROUTE, driver_node[&driver])?,
-                Event::PickedUp { t, request, driver } => {
-                    let origin = requests_by_id[&request].origin;
-                    driver_node.insert(driver, origin);
-                    state(t, driver, rm::DriverState::ON_TRIP, origin)?;
+                if let Some(m) = wire::event_msg(&e) {
+                    pub_events
+                        .publish(m)
+                        .map_err(|e| anyhow::anyhow!("publish event: {e:?}"))?;
+                    totals.2 += 1;
                 }
-                Event::DroppedOff { .. } | Event::Cancelled { .. } => {}
             }
-            if let Some(m) = wire::event_msg(&e) {
-                pub_events.publish(m).map_err(|e| anyhow::anyhow!("publish event: {e:?}"))?;
-                totals.2 += 1;
-            }
-        }
-        Ok(())
-    };
+            Ok(())
+        };
 
     let mut decisions = samples(&sub_decisions).fuse();
     let mut assignment_msgs = samples(&sub_assignments).fuse();
@@ -187,7 +220,10 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
         let mut pending_batches: BTreeMap<u32, rm::Assignments> = BTreeMap::new();
         for t in 0..=duration {
             // Never run too far ahead of the recorder.
-            while opts.with_recorder && t > topics::RECORDER_MAX_LAG_TICKS && recorder_tick.is_none_or(|r| r + topics::RECORDER_MAX_LAG_TICKS < t) {
+            while opts.with_recorder
+                && t > topics::RECORDER_MAX_LAG_TICKS
+                && recorder_tick.is_none_or(|r| r + topics::RECORDER_MAX_LAG_TICKS < t)
+            {
                 futures::select! {
                     p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
                     _ = after(opts.decision_timeout).fuse() => bail!("the recorder stopped at tick {recorder_tick:?} (world at {t})"),
@@ -199,9 +235,18 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
             }
             publish_events(&mut world, &mut totals)?;
             pub_tick
-                .publish(rm::WorldTick { stamp: stamp(t), tick: t, requests_total: totals.0, driver_states_total: totals.1, events_total: totals.2, done })
+                .publish(rm::WorldTick {
+                    stamp: stamp(t),
+                    tick: t,
+                    requests_total: totals.0,
+                    driver_states_total: totals.1,
+                    events_total: totals.2,
+                    done,
+                })
                 .map_err(|e| anyhow::anyhow!("publish tick: {e:?}"))?;
-            pub_clock.publish(rosgraph_msgs::Clock { clock: stamp(t) }).map_err(|e| anyhow::anyhow!("publish clock: {e:?}"))?;
+            pub_clock
+                .publish(rosgraph_msgs::Clock { clock: stamp(t) })
+                .map_err(|e| anyhow::anyhow!("publish clock: {e:?}"))?;
             if done {
                 break;
             }
@@ -244,10 +289,28 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                         Ok(_) => break,
                         Err(e) => {
                             let (bad, r) = match &e {
-                                ApplyError::DriverNotIdle(d) => (list.iter().position(|a| a.driver == *d), Reject::DriverNotIdle(*d)),
-                                ApplyError::RequestNotWaiting(q) => (list.iter().position(|a| a.requests.contains(q)), Reject::UnknownId { what: "waiting request", id: *q }),
-                                ApplyError::Duplicate(q) => (list.iter().rposition(|a| a.requests.contains(q)), Reject::DuplicateId { what: "request", id: *q }),
-                                ApplyError::BadSize(d, _) => (list.iter().position(|a| a.driver == *d), Reject::BadField(e.to_string())),
+                                ApplyError::DriverNotIdle(d) => (
+                                    list.iter().position(|a| a.driver == *d),
+                                    Reject::DriverNotIdle(*d),
+                                ),
+                                ApplyError::RequestNotWaiting(q) => (
+                                    list.iter().position(|a| a.requests.contains(q)),
+                                    Reject::UnknownId {
+                                        what: "waiting request",
+                                        id: *q,
+                                    },
+                                ),
+                                ApplyError::Duplicate(q) => (
+                                    list.iter().rposition(|a| a.requests.contains(q)),
+                                    Reject::DuplicateId {
+                                        what: "request",
+                                        id: *q,
+                                    },
+                                ),
+                                ApplyError::BadSize(d, _) => (
+                                    list.iter().position(|a| a.driver == *d),
+                                    Reject::BadField(e.to_string()),
+                                ),
                                 ApplyError::Matching(_) => (None, Reject::BadField(e.to_string())),
                             };
                             reject(&mut counters, &log, "assignment", r);
@@ -271,7 +334,9 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
         // Stay until the consumers confirm they hold everything (our writers must outlive the
         // retransmissions of the last samples).
         let deadline = Instant::now() + opts.decision_timeout;
-        while !match_maker_done || (opts.with_recorder && recorder_tick.is_none_or(|r| r < duration)) {
+        while !match_maker_done
+            || (opts.with_recorder && recorder_tick.is_none_or(|r| r < duration))
+        {
             futures::select! {
                 p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
                 _ = after(Duration::from_millis(100)).fuse() => {
@@ -286,16 +351,32 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     })?;
     let _ = pub_counters.publish(counters.to_msg(&node.fully_qualified_name(), duration));
     std::thread::sleep(Duration::from_millis(50));
-    Ok(Outcome { metrics: world.metrics(), counters, wall_s: started.elapsed().as_secs_f64(), applied })
+    Ok(Outcome {
+        metrics: world.metrics(),
+        counters,
+        wall_s: started.elapsed().as_secs_f64(),
+        applied,
+    })
 }
 
 /// Keeps a message stamped for the tick being decided (or a later one) until its tick comes;
 /// refuses older ones (time going backwards) and a second one for the same tick.
-fn buffer_for_tick<T>(pending: &mut BTreeMap<u32, T>, tick: u32, now: u32, msg: T, what: &str, counters: &mut Counters, log: &super::NodeLog) {
+fn buffer_for_tick<T>(
+    pending: &mut BTreeMap<u32, T>,
+    tick: u32,
+    now: u32,
+    msg: T,
+    what: &str,
+    counters: &mut Counters,
+    log: &super::NodeLog,
+) {
     let refused = if tick < now {
         Some(Reject::TimeBackwards { got: tick, now })
     } else if pending.contains_key(&tick) {
-        Some(Reject::DuplicateId { what: "message for tick", id: tick as u64 })
+        Some(Reject::DuplicateId {
+            what: "message for tick",
+            id: tick as u64,
+        })
     } else {
         pending.insert(tick, msg);
         None
@@ -305,9 +386,17 @@ fn buffer_for_tick<T>(pending: &mut BTreeMap<u32, T>, tick: u32, now: u32, msg: 
     }
 }
 
-fn handle_progress(p: Option<Result<rm::Progress, Reject>>, recorder: &mut Option<u32>, match_maker_done: &mut bool, counters: &mut Counters, log: &super::NodeLog) {
+fn handle_progress(
+    p: Option<Result<rm::Progress, Reject>>,
+    recorder: &mut Option<u32>,
+    match_maker_done: &mut bool,
+    counters: &mut Counters,
+    log: &super::NodeLog,
+) {
     match p {
-        Some(Ok(p)) if p.node.ends_with(super::recorder::NODE) => *recorder = Some(recorder.map_or(p.tick, |r| r.max(p.tick))),
+        Some(Ok(p)) if p.node.ends_with(super::recorder::NODE) => {
+            *recorder = Some(recorder.map_or(p.tick, |r| r.max(p.tick)))
+        }
         Some(Ok(p)) if p.node.ends_with(super::match_maker::NODE) => *match_maker_done = true,
         Some(Ok(_)) => {}
         Some(Err(r)) => reject(counters, log, "progress", r),

@@ -57,7 +57,10 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
     let mut node = ros.node(
         &ctx,
         NODE,
-        &[("policy", ParameterValue::String(opts.policy.clone())), ("sample", ParameterValue::Boolean(opts.sample))],
+        &[
+            ("policy", ParameterValue::String(opts.policy.clone())),
+            ("sample", ParameterValue::Boolean(opts.sample)),
+        ],
     )?;
     let client = super::match_batch_client(&mut node, ros)?;
     spin(&mut node)?;
@@ -185,7 +188,12 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                 let tick = ticks.pop_front().expect("checked");
                 if tick.done {
                     let _ = pub_counters.publish(counters.to_msg(&me, tick.tick));
-                    pub_progress.publish(rm::Progress { stamp: stamp(tick.tick), node: me.clone(), tick: tick.tick })
+                    pub_progress
+                        .publish(rm::Progress {
+                            stamp: stamp(tick.tick),
+                            node: me.clone(),
+                            tick: tick.tick,
+                        })
                         .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
                     // Let the last samples be acknowledged before the writers go away.
                     smol::Timer::after(Duration::from_millis(300)).await;
@@ -193,7 +201,12 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                 }
                 let t = tick.tick;
                 let (ep, mode, policy) = episode.as_mut().expect("checked");
-                let obs = Observation::of_pool(t, last_match, pool.waiting.values().map(|(s, _)| s.t), pool.idle.len());
+                let obs = Observation::of_pool(
+                    t,
+                    last_match,
+                    pool.waiting.values().map(|(s, _)| s.t),
+                    pool.idle.len(),
+                );
                 let do_match = policy.decide(&obs);
                 decisions += 1;
                 if do_match {
@@ -202,13 +215,17 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         mode: mode.as_str().into(),
                         speed_mps: ep.speed_mps,
                         min_ddr: ep.min_ddr,
+                        pickup_cost: ep.pickup_cost.clone(),
                         requests: pool.waiting.values().map(|(_, m)| m.clone()).collect(),
                         drivers: pool.idle.values().cloned().collect(),
                     };
                     let response = match client.async_call_service(request).await {
                         Ok(r) if r.ok => r,
                         Ok(r) => {
-                            log.warn(&format!("matcher refused the batch of tick {t}: {}", r.error));
+                            log.warn(&format!(
+                                "matcher refused the batch of tick {t}: {}",
+                                r.error
+                            ));
                             counters.handled("matcher_errors");
                             rm::MatchBatchResponse::default()
                         }
@@ -252,5 +269,9 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
             }
         }
     })?;
-    Ok(Outcome { counters, decisions, matches })
+    Ok(Outcome {
+        counters,
+        decisions,
+        matches,
+    })
 }

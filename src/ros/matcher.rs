@@ -4,7 +4,7 @@
 use super::{reject, samples, spin, subscription, RosArgs};
 
 use crate::city::RoadNetwork;
-use crate::matching::{solve_batch, MatchParams, Mode};
+use crate::matching::{solve_batch, MatchParams, Mode, PickupCost};
 use crate::msgs::ridematch_msgs as rm;
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
@@ -21,18 +21,31 @@ pub const NODE: &str = "matcher";
 pub const MAX_POOL: usize = 5_000;
 
 /// Solves one service request; a malformed pool is refused with the reason (never a panic).
-pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::MatchBatchResponse, Reject> {
+pub fn solve(
+    net: &RoadNetwork,
+    req: &rm::MatchBatchRequest,
+) -> Result<rm::MatchBatchResponse, Reject> {
     let started = Instant::now();
     let mode = match req.mode.as_str() {
         "hailing" => Mode::Hailing,
         "pooling" => Mode::Pooling,
-        m => return Err(Reject::BadField(format!("mode `{m}` is neither hailing nor pooling"))),
+        m => {
+            return Err(Reject::BadField(format!(
+                "mode `{m}` is neither hailing nor pooling"
+            )))
+        }
     };
     if !(req.speed_mps.is_finite() && req.speed_mps > 0.0) {
-        return Err(Reject::BadField(format!("speed_mps {} must be finite and positive", req.speed_mps)));
+        return Err(Reject::BadField(format!(
+            "speed_mps {} must be finite and positive",
+            req.speed_mps
+        )));
     }
     if !(0.0..=1.0).contains(&req.min_ddr) {
-        return Err(Reject::BadField(format!("min_ddr {} must be within [0, 1]", req.min_ddr)));
+        return Err(Reject::BadField(format!(
+            "min_ddr {} must be within [0, 1]",
+            req.min_ddr
+        )));
     }
     if req.requests.len() > MAX_POOL || req.drivers.len() > MAX_POOL {
         return Err(Reject::BadField(format!(
@@ -46,7 +59,10 @@ pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::Match
     for r in &req.requests {
         let spec = wire::parse_request(net, r)?;
         if !ids.insert(spec.id) {
-            return Err(Reject::DuplicateId { what: "request", id: spec.id });
+            return Err(Reject::DuplicateId {
+                what: "request",
+                id: spec.id,
+            });
         }
         requests.push(spec);
     }
@@ -65,10 +81,22 @@ pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::Match
     // The canonical batch order (the world's `pool_snapshot`): by id.
     requests.sort_by_key(|r| r.id);
     drivers.sort_by_key(|d| d.0);
-    let params = MatchParams { mode, speed_mps: req.speed_mps, min_ddr: req.min_ddr };
+    let Some(pickup_cost) = PickupCost::parse(&req.pickup_cost) else {
+        return Err(Reject::BadField(format!(
+            "pickup_cost `{}` is neither per-rider nor per-vehicle",
+            req.pickup_cost
+        )));
+    };
+    let params = MatchParams {
+        mode,
+        speed_mps: req.speed_mps,
+        min_ddr: req.min_ddr,
+        pickup_cost,
+    };
     let trips: Vec<_> = requests.iter().map(|r| (r.origin, r.destination)).collect();
     let positions: Vec<_> = drivers.iter().map(|d| d.1).collect();
-    let out = solve_batch(&params, &trips, &positions, |&a, &b| net.distance_m(a, b)).map_err(|e| Reject::BadField(e.to_string()))?;
+    let out = solve_batch(&params, &trips, &positions, |&a, &b| net.distance_m(a, b))
+        .map_err(|e| Reject::BadField(e.to_string()))?;
     let assignments = out
         .dispatches
         .iter()
@@ -76,7 +104,10 @@ pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::Match
             driver: drivers[d.driver].0,
             requests: d.riders.iter().map(|r| requests[r.request].id).collect(),
             sequence: wire::sequence_code(d.sequence),
-            pickup_s: d.riders.first().map_or(0.0, |r| r.to_pickup_m / params.speed_mps),
+            pickup_s: d
+                .riders
+                .first()
+                .map_or(0.0, |r| r.to_pickup_m / params.speed_mps),
             detour_s: d.riders.iter().map(|r| r.detour_m / params.speed_mps).sum(),
         })
         .collect();
@@ -93,7 +124,11 @@ pub fn solve(net: &RoadNetwork, req: &rm::MatchBatchRequest) -> Result<rm::Match
 /// Serves `MatchBatch` until an episode's final tick is seen (`once`) or forever.
 pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
     let ctx = ros.context()?;
-    let mut node = ros.node(&ctx, NODE, &[("exit_after_episode", ParameterValue::Boolean(once))])?;
+    let mut node = ros.node(
+        &ctx,
+        NODE,
+        &[("exit_after_episode", ParameterValue::Boolean(once))],
+    )?;
     let server = super::match_batch_server(&mut node, ros)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
     spin(&mut node)?;
@@ -140,7 +175,12 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
 /// Round-trip latency of `MatchBatch` against a running matcher, for the pools a policy really
 /// builds: snapshots of the default hailing/pooling episode's pool at every decision of
 /// `first-dispatch`, `fixed:30` and `fixed:60` (small, typical and large pools).
-pub fn bench_latency(ros: &RosArgs, setup_hailing: &crate::experiment::Setup, setup_pooling: &crate::experiment::Setup, calls: usize) -> Result<()> {
+pub fn bench_latency(
+    ros: &RosArgs,
+    setup_hailing: &crate::scenario::Setup,
+    setup_pooling: &crate::scenario::Setup,
+    calls: usize,
+) -> Result<()> {
     use crate::policy::{FirstDispatch, FixedInterval, TimingPolicy};
     let ctx = ros.context()?;
     let mut node = ros.node(&ctx, "matcher_bench", &[])?;
@@ -148,12 +188,30 @@ pub fn bench_latency(ros: &RosArgs, setup_hailing: &crate::experiment::Setup, se
     spin(&mut node)?;
     super::wait_for_matcher(&client, &node, std::time::Duration::from_secs(30))?;
     std::thread::sleep(std::time::Duration::from_millis(300));
-    println!("{:<8} {:<15} {:>9} {:>9} {:>12} {:>12} {:>12} {:>14}", "mode", "pools of", "requests", "drivers", "rtt p50 ms", "rtt p99 ms", "solve p50 ms", "overhead p50 ms");
-    for (setup, mode) in [(setup_hailing, Mode::Hailing), (setup_pooling, Mode::Pooling)] {
-        let policies: Vec<Box<dyn TimingPolicy>> = vec![Box::new(FirstDispatch), Box::new(FixedInterval { seconds: 30 }), Box::new(FixedInterval { seconds: 60 })];
+    println!(
+        "{:<8} {:<15} {:>9} {:>9} {:>12} {:>12} {:>12} {:>14}",
+        "mode",
+        "pools of",
+        "requests",
+        "drivers",
+        "rtt p50 ms",
+        "rtt p99 ms",
+        "solve p50 ms",
+        "overhead p50 ms"
+    );
+    for (setup, mode) in [
+        (setup_hailing, Mode::Hailing),
+        (setup_pooling, Mode::Pooling),
+    ] {
+        let policies: Vec<Box<dyn TimingPolicy>> = vec![
+            Box::new(FirstDispatch),
+            Box::new(FixedInterval { seconds: 30 }),
+            Box::new(FixedInterval { seconds: 60 }),
+        ];
         for mut p in policies {
             let name = p.name();
-            let seed = crate::experiment::episode_seed(crate::experiment::SeedPurpose::Evaluation, 1, 0);
+            let seed =
+                crate::scenario::episode_seed(crate::scenario::SeedPurpose::Evaluation, 1, 0);
             let mut world = setup.world(setup.scenario(seed));
             let mut pools = Vec::new();
             while !world.is_done() {
@@ -166,8 +224,23 @@ pub fn bench_latency(ros: &RosArgs, setup_hailing: &crate::experiment::Setup, se
                             mode: mode.as_str().into(),
                             speed_mps: setup.world.params.speed_mps,
                             min_ddr: setup.world.params.min_ddr,
-                            requests: reqs.iter().map(|r| wire::request_msg(&setup.net, r)).collect(),
-                            drivers: drvs.iter().map(|&(id, n)| wire::driver_msg(&setup.net, world.tick(), id, rm::DriverState::IDLE, n)).collect(),
+                            pickup_cost: setup.world.params.pickup_cost.as_str().into(),
+                            requests: reqs
+                                .iter()
+                                .map(|r| wire::request_msg(&setup.net, r))
+                                .collect(),
+                            drivers: drvs
+                                .iter()
+                                .map(|&(id, n)| {
+                                    wire::driver_msg(
+                                        &setup.net,
+                                        world.tick(),
+                                        id,
+                                        rm::DriverState::IDLE,
+                                        n,
+                                    )
+                                })
+                                .collect(),
                         });
                     }
                 }
@@ -182,7 +255,8 @@ pub fn bench_latency(ros: &RosArgs, setup_hailing: &crate::experiment::Setup, se
             for i in 0..calls {
                 let req = pools[i % pools.len()].clone();
                 let t0 = Instant::now();
-                let resp = smol::block_on(client.async_call_service(req)).map_err(|e| anyhow::anyhow!("call failed: {e:?}"))?;
+                let resp = smol::block_on(client.async_call_service(req))
+                    .map_err(|e| anyhow::anyhow!("call failed: {e:?}"))?;
                 rtt.push(t0.elapsed().as_secs_f64() * 1e3);
                 anyhow::ensure!(resp.ok, "matcher refused a benchmark pool: {}", resp.error);
                 solve.push(resp.solve_time_s * 1e3);
@@ -191,11 +265,23 @@ pub fn bench_latency(ros: &RosArgs, setup_hailing: &crate::experiment::Setup, se
                 v.sort_by(f64::total_cmp);
                 v[((v.len() - 1) as f64 * p).round() as usize]
             };
-            let nr = pools.iter().map(|p| p.requests.len()).sum::<usize>() as f64 / pools.len() as f64;
-            let nd = pools.iter().map(|p| p.drivers.len()).sum::<usize>() as f64 / pools.len() as f64;
+            let nr =
+                pools.iter().map(|p| p.requests.len()).sum::<usize>() as f64 / pools.len() as f64;
+            let nd =
+                pools.iter().map(|p| p.drivers.len()).sum::<usize>() as f64 / pools.len() as f64;
             let (r50, r99, s50) = (q(&mut rtt, 0.5), q(&mut rtt, 0.99), q(&mut solve, 0.5));
             // Overhead: what DDS, CDR and validation add to the matcher's own solve time.
-            println!("{:<8} {:<15} {:>9.1} {:>9.1} {:>12.3} {:>12.3} {:>12.3} {:>14.3}", mode.as_str(), name, nr, nd, r50, r99, s50, r50 - s50);
+            println!(
+                "{:<8} {:<15} {:>9.1} {:>9.1} {:>12.3} {:>12.3} {:>12.3} {:>14.3}",
+                mode.as_str(),
+                name,
+                nr,
+                nd,
+                r50,
+                r99,
+                s50,
+                r50 - s50
+            );
         }
     }
     Ok(())

@@ -34,7 +34,8 @@ use anyhow::{Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::{
     qos::{Durability, History, Reliability, WhenFull},
-    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, QosProfile, ServiceMapping, ServiceTypeName,
+    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, QosProfile,
+    ServiceMapping, ServiceTypeName,
 };
 use std::net::{IpAddr, Ipv4Addr};
 use std::time::Duration;
@@ -78,7 +79,10 @@ impl RosArgs {
             return Ok(d);
         }
         match std::env::var("ROS_DOMAIN_ID") {
-            Ok(s) if !s.trim().is_empty() => s.trim().parse().with_context(|| format!("ROS_DOMAIN_ID=`{s}` is not a domain id")),
+            Ok(s) if !s.trim().is_empty() => s
+                .trim()
+                .parse()
+                .with_context(|| format!("ROS_DOMAIN_ID=`{s}` is not a domain id")),
             _ => Ok(0),
         }
     }
@@ -89,29 +93,48 @@ impl RosArgs {
         if !self.all_interfaces {
             builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
         }
-        let dp = builder.build().context("cannot create the DDS participant")?;
+        let dp = builder
+            .build()
+            .context("cannot create the DDS participant")?;
         Context::from_domain_participant(dp).context("cannot create the ROS 2 context")
     }
 
     /// A node named `name` in the namespace, with read-only parameters describing its settings
     /// (visible to `ros2 param list/get`).
-    pub fn node(&self, ctx: &Context, name: &str, params: &[(&str, ParameterValue)]) -> Result<Node> {
-        let mut opts = NodeOptions::new().enable_rosout(true).start_parameter_services(true);
+    pub fn node(
+        &self,
+        ctx: &Context,
+        name: &str,
+        params: &[(&str, ParameterValue)],
+    ) -> Result<Node> {
+        let mut opts = NodeOptions::new()
+            .enable_rosout(true)
+            .start_parameter_services(true);
         for (k, v) in params {
             opts = opts.declare_parameter(k, v.clone());
         }
-        let node_name = NodeName::new(&self.namespace, name).with_context(|| format!("bad node name {}/{name}", self.namespace))?;
-        ctx.new_node(node_name, opts).context("cannot create the node")
+        let node_name = NodeName::new(&self.namespace, name)
+            .with_context(|| format!("bad node name {}/{name}", self.namespace))?;
+        ctx.new_node(node_name, opts)
+            .context("cannot create the node")
     }
 }
 
 /// The DDS QoS of a topic's table entry; writers and readers use the same.
 pub fn qos(q: Qos) -> QosProfile {
     let p = QosProfile::publisher_default()
-        .history(History::KeepLast { depth: q.depth as usize })
-        .durability(if q.transient_local { Durability::TransientLocal } else { Durability::Volatile });
+        .history(History::KeepLast {
+            depth: q.depth as usize,
+        })
+        .durability(if q.transient_local {
+            Durability::TransientLocal
+        } else {
+            Durability::Volatile
+        });
     if q.reliable {
-        p.reliability(Reliability::Reliable { when_full: WhenFull::Block })
+        p.reliability(Reliability::Reliable {
+            when_full: WhenFull::Block,
+        })
     } else {
         p.reliability(Reliability::BestEffort)
     }
@@ -119,33 +142,59 @@ pub fn qos(q: Qos) -> QosProfile {
 
 fn topic_of<T: RosMessage>(node: &mut Node, t: &Topic) -> Result<rustdds::Topic> {
     let name = Name::parse(t.name).with_context(|| format!("bad topic name {}", t.name))?;
-    node.create_topic(&name, MessageTypeName::new(T::PACKAGE, T::NAME), &qos(t.qos))
-        .with_context(|| format!("cannot create topic {}", t.name))
+    node.create_topic(
+        &name,
+        MessageTypeName::new(T::PACKAGE, T::NAME),
+        &qos(t.qos),
+    )
+    .with_context(|| format!("cannot create topic {}", t.name))
 }
 
-pub fn publisher<T: RosMessage + ros2_client::Message>(node: &mut Node, t: &Topic) -> Result<ros2_client::Publisher<T>> {
+pub fn publisher<T: RosMessage + ros2_client::Message>(
+    node: &mut Node,
+    t: &Topic,
+) -> Result<ros2_client::Publisher<T>> {
     let topic = topic_of::<T>(node, t)?;
-    node.create_publisher(&topic, Some(qos(t.qos))).with_context(|| format!("cannot publish {}", t.name))
+    node.create_publisher(&topic, Some(qos(t.qos)))
+        .with_context(|| format!("cannot publish {}", t.name))
 }
 
-pub fn subscription<T: RosMessage + ros2_client::Message + 'static>(node: &mut Node, t: &Topic) -> Result<ros2_client::Subscription<T>> {
+pub fn subscription<T: RosMessage + ros2_client::Message + 'static>(
+    node: &mut Node,
+    t: &Topic,
+) -> Result<ros2_client::Subscription<T>> {
     let topic = topic_of::<T>(node, t)?;
-    node.create_subscription(&topic, Some(qos(t.qos))).with_context(|| format!("cannot subscribe to {}", t.name))
+    node.create_subscription(&topic, Some(qos(t.qos)))
+        .with_context(|| format!("cannot subscribe to {}", t.name))
 }
 
 /// A subscription's samples as `Result<T, Reject>`: undecodable samples become
 /// [`Reject::Undecodable`] instead of ending the stream.
-pub fn samples<T: serde::de::DeserializeOwned + 'static>(sub: &ros2_client::Subscription<T>) -> futures::stream::LocalBoxStream<'_, Result<T, Reject>> {
-    sub.async_stream().map(|r| r.map(|(m, _info)| m).map_err(|e| Reject::Undecodable(e.to_string()))).boxed_local()
+pub fn samples<T: serde::de::DeserializeOwned + 'static>(
+    sub: &ros2_client::Subscription<T>,
+) -> futures::stream::LocalBoxStream<'_, Result<T, Reject>> {
+    sub.async_stream()
+        .map(|r| {
+            r.map(|(m, _info)| m)
+                .map_err(|e| Reject::Undecodable(e.to_string()))
+        })
+        .boxed_local()
 }
 
 /// The request/reply QoS of `MatchBatch`.
 fn service_qos() -> QosProfile {
-    qos(Qos { reliable: true, transient_local: false, depth: crate::topics::SERVICE_DEPTH })
+    qos(Qos {
+        reliable: true,
+        transient_local: false,
+        depth: crate::topics::SERVICE_DEPTH,
+    })
 }
 
 fn match_batch_name() -> Result<(Name, ServiceTypeName)> {
-    Ok((Name::parse(crate::topics::MATCH_BATCH_SERVICE)?, ServiceTypeName::new("ridematch_msgs", "MatchBatch")))
+    Ok((
+        Name::parse(crate::topics::MATCH_BATCH_SERVICE)?,
+        ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
+    ))
 }
 
 pub type MatchBatchClient = ros2_client::Client<rm::MatchBatchRequest, rm::MatchBatchResponse>;
@@ -154,13 +203,27 @@ pub type MatchBatchServer = ros2_client::Server<rm::MatchBatchRequest, rm::Match
 /// A `MatchBatch` client with the configured service mapping.
 pub fn match_batch_client(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchClient> {
     let (name, ty) = match_batch_name()?;
-    node.create_client(ros.service_mapping.to_ros(), &name, &ty, service_qos(), service_qos()).context("cannot create the MatchBatch client")
+    node.create_client(
+        ros.service_mapping.to_ros(),
+        &name,
+        &ty,
+        service_qos(),
+        service_qos(),
+    )
+    .context("cannot create the MatchBatch client")
 }
 
 /// The `MatchBatch` server with the configured service mapping.
 pub fn match_batch_server(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchServer> {
     let (name, ty) = match_batch_name()?;
-    node.create_server(ros.service_mapping.to_ros(), &name, &ty, service_qos(), service_qos()).context("cannot create the MatchBatch server")
+    node.create_server(
+        ros.service_mapping.to_ros(),
+        &name,
+        &ty,
+        service_qos(),
+        service_qos(),
+    )
+    .context("cannot create the MatchBatch server")
 }
 
 /// Waits until a matcher serves `MatchBatch`, or fails after `timeout`.
@@ -194,13 +257,24 @@ pub struct NodeLog {
 
 impl NodeLog {
     pub fn new(name: &'static str, node: &Node) -> Self {
-        NodeLog { name, rosout: node.logging_handle() }
+        NodeLog {
+            name,
+            rosout: node.logging_handle(),
+        }
     }
 
     fn log(&self, level: ros2_client::log::LogLevel, msg: &str) {
         use ros2_client::rosout::RosoutRaw;
         eprintln!("[{}] {msg}", self.name);
-        self.rosout.rosout_raw(ros2_client::builtin_interfaces::Time::now(), level, self.name, msg, file!(), "", line!());
+        self.rosout.rosout_raw(
+            ros2_client::builtin_interfaces::Time::now(),
+            level,
+            self.name,
+            msg,
+            file!(),
+            "",
+            line!(),
+        );
     }
 
     pub fn info(&self, msg: &str) {

@@ -26,7 +26,9 @@ pub struct Outcome {
 }
 
 fn now_ns() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// Messages that arrive before the episode message names the bag.
@@ -37,9 +39,21 @@ struct Pending {
 }
 
 /// Records one episode into `<bags_dir>/<run_id>/` (or exactly `out` when given).
-pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Duration) -> Result<Outcome> {
+pub fn run(
+    ros: &RosArgs,
+    bags_dir: &Path,
+    out: Option<&Path>,
+    idle_timeout: Duration,
+) -> Result<Outcome> {
     let ctx = ros.context()?;
-    let mut node = ros.node(&ctx, NODE, &[("bags_dir", ParameterValue::String(bags_dir.display().to_string()))])?;
+    let mut node = ros.node(
+        &ctx,
+        NODE,
+        &[(
+            "bags_dir",
+            ParameterValue::String(bags_dir.display().to_string()),
+        )],
+    )?;
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
     let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
@@ -80,7 +94,8 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
         }
         Ok(writer)
     }
-    let ch = |t: &topics::Topic| topics::recorded_channel(t).expect("the recorder records this topic");
+    let ch =
+        |t: &topics::Topic| topics::recorded_channel(t).expect("the recorder records this topic");
 
     let result: Result<()> = smol::block_on(async {
         loop {
@@ -131,16 +146,27 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
                 let t = now_ns();
                 match sink.as_mut() {
                     Some(s) => s.write(channel, t, t, &data)?,
-                    None => pending.push(Pending { channel, time: t, data }),
+                    None => pending.push(Pending {
+                        channel,
+                        time: t,
+                        data,
+                    }),
                 }
                 counters.handled("messages");
             }
             // Advance the confirmed tick: world data of t complete, and t decided (with its batch).
             loop {
                 let next = confirmed.map_or(0, |c| c + 1);
-                let Some(wt) = world_ticks.get(&next) else { break };
-                let data_complete = received.0 >= wt.requests_total && received.1 >= wt.driver_states_total && received.2 >= wt.events_total;
-                let decision_complete = wt.done || decided.get(&next).is_some_and(|&m| !m || batches.contains(&next));
+                let Some(wt) = world_ticks.get(&next) else {
+                    break;
+                };
+                let data_complete = received.0 >= wt.requests_total
+                    && received.1 >= wt.driver_states_total
+                    && received.2 >= wt.events_total;
+                let decision_complete = wt.done
+                    || decided
+                        .get(&next)
+                        .is_some_and(|&m| !m || batches.contains(&next));
                 if !(data_complete && decision_complete && sink.is_some()) {
                     break;
                 }
@@ -150,7 +176,13 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
                     break;
                 }
                 if next % topics::RECORDER_MAX_LAG_TICKS == 0 {
-                    pub_progress.publish(rm::Progress { stamp: stamp(next), node: me.clone(), tick: next }).map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+                    pub_progress
+                        .publish(rm::Progress {
+                            stamp: stamp(next),
+                            node: me.clone(),
+                            tick: next,
+                        })
+                        .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
                 }
             }
             if complete {
@@ -164,14 +196,35 @@ pub fn run(ros: &RosArgs, bags_dir: &Path, out: Option<&Path>, idle_timeout: Dur
     };
     let messages = writer.counts();
     let bag = writer.finish()?;
-    result.with_context(|| format!("recording stopped early; {} holds what arrived", bag.display()))?;
+    result.with_context(|| {
+        format!(
+            "recording stopped early; {} holds what arrived",
+            bag.display()
+        )
+    })?;
     let last = confirmed.expect("complete");
-    pub_progress.publish(rm::Progress { stamp: stamp(last), node: me, tick: last }).map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+    pub_progress
+        .publish(rm::Progress {
+            stamp: stamp(last),
+            node: me,
+            tick: last,
+        })
+        .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
     std::thread::sleep(Duration::from_millis(300));
-    Ok(Outcome { bag, messages, counters, complete })
+    Ok(Outcome {
+        bag,
+        messages,
+        counters,
+        complete,
+    })
 }
 
-fn encode<T: serde::Serialize>(channel: usize, m: Option<Result<T, crate::wire::Reject>>, counters: &mut Counters, log: &super::NodeLog) -> Result<Option<(usize, Vec<u8>)>> {
+fn encode<T: serde::Serialize>(
+    channel: usize,
+    m: Option<Result<T, crate::wire::Reject>>,
+    counters: &mut Counters,
+    log: &super::NodeLog,
+) -> Result<Option<(usize, Vec<u8>)>> {
     match m {
         Some(Ok(msg)) => Ok(Some((channel, cdr_encode(&msg)?))),
         Some(Err(r)) => {

@@ -2,7 +2,9 @@
 #![allow(dead_code)]
 
 use ridematch::city::RoadNetwork;
-use ridematch::data::{CityData, DemandRate, DestinationCount, RoadEdge, RoadNode, SupplyRate, Zone};
+use ridematch::data::{
+    CityData, DemandRate, DestinationCount, RoadEdge, RoadNode, SupplyRate, Zone,
+};
 use std::sync::{Arc, OnceLock};
 
 /// Spacing of the synthetic grid, degrees (≈ 111 m north–south).
@@ -30,18 +32,48 @@ pub fn grid_city(side: u32, rate_per_hour: f64) -> CityData {
         for x in 0..side {
             let a = y * side + x;
             if x + 1 < side {
-                edges.push(RoadEdge { from: a, to: a + 1, length_m: 100.0 });
-                edges.push(RoadEdge { from: a + 1, to: a, length_m: 100.0 });
+                edges.push(RoadEdge {
+                    from: a,
+                    to: a + 1,
+                    length_m: 100.0,
+                });
+                edges.push(RoadEdge {
+                    from: a + 1,
+                    to: a,
+                    length_m: 100.0,
+                });
             }
             if y + 1 < side {
-                edges.push(RoadEdge { from: a, to: a + side, length_m: 100.0 });
-                edges.push(RoadEdge { from: a + side, to: a, length_m: 100.0 });
+                edges.push(RoadEdge {
+                    from: a,
+                    to: a + side,
+                    length_m: 100.0,
+                });
+                edges.push(RoadEdge {
+                    from: a + side,
+                    to: a,
+                    length_m: 100.0,
+                });
             }
         }
     }
     let zones = vec![
-        Zone { zone: 1, name: "West".into(), centroid_lon: -74.0, centroid_lat: 40.7, area_km2: 1.0, road_nodes: 0 },
-        Zone { zone: 2, name: "East".into(), centroid_lon: -73.99, centroid_lat: 40.7, area_km2: 1.0, road_nodes: 0 },
+        Zone {
+            zone: 1,
+            name: "West".into(),
+            centroid_lon: -74.0,
+            centroid_lat: 40.7,
+            area_km2: 1.0,
+            road_nodes: 0,
+        },
+        Zone {
+            zone: 2,
+            name: "East".into(),
+            centroid_lon: -73.99,
+            centroid_lat: 40.7,
+            area_km2: 1.0,
+            road_nodes: 0,
+        },
     ];
     let mut demand = Vec::new();
     let mut supply = Vec::new();
@@ -49,15 +81,38 @@ pub fn grid_city(side: u32, rate_per_hour: f64) -> CityData {
     for weekday in 0..5u8 {
         for bin in 0..96u8 {
             for zone in [1u16, 2] {
-                demand.push(DemandRate { weekday, bin, zone, requests_per_hour: rate_per_hour });
-                supply.push(SupplyRate { weekday, bin, zone, idle_drivers_per_hour: rate_per_hour });
+                demand.push(DemandRate {
+                    weekday,
+                    bin,
+                    zone,
+                    requests_per_hour: rate_per_hour,
+                });
+                supply.push(SupplyRate {
+                    weekday,
+                    bin,
+                    zone,
+                    idle_drivers_per_hour: rate_per_hour,
+                });
                 for dest in [1u16, 2] {
-                    destinations.push(DestinationCount { weekday, bin, origin: zone, dest, trips_2018: 1 });
+                    destinations.push(DestinationCount {
+                        weekday,
+                        bin,
+                        origin: zone,
+                        dest,
+                        trips_2018: 1,
+                    });
                 }
             }
         }
     }
-    let data = CityData { zones, nodes, edges, demand, destinations, supply };
+    let data = CityData {
+        zones,
+        nodes,
+        edges,
+        demand,
+        destinations,
+        supply,
+    };
     data.validate().expect("synthetic city is valid");
     data
 }

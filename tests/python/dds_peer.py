@@ -211,7 +211,8 @@ def asdict(x):
 def episode(net, **kw):
     e = dict(run_id="peer", mode="hailing", seed=1, weekday=2, start_s=30600, duration_s=3, demand_scale=1.0,
              supply_scale=1.0, fleet="exogenous", cancel_after_s=300, driver_patience_s=600,
-             speed_mps=40 / 3.6, min_ddr=0.5, road_nodes=len(net))
+             speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider", scenario="custom", warmup_s=0,
+             drain=False, rates="step", cancel_penalty_s=0.0, shocks=[], road_nodes=len(net))
     e.update(kw)
     return Msg.Episode(**e)
 
@@ -266,12 +267,12 @@ def crafted_world(peer):
 
     # The service, called directly: a good pool, then a malformed one.
     client = MatchBatchClient(peer)
-    good = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5,
+    good = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider",
                        requests=[request(net, 21, 0, 100, 2000), request(net, 22, 0, 3000, 500)],
                        drivers=[driver(net, 31, 0, 3000), driver(net, 32, 0, 100)])
-    bad = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5,
+    bad = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider",
                       requests=[request(net, 21, 0, 100, 2000, destination_lon=math.inf)], drivers=[driver(net, 31, 0, 3000)])
-    nomode = client.call(mode="teleport", speed_mps=1.0, min_ddr=0.5, requests=[], drivers=[])
+    nomode = client.call(mode="teleport", speed_mps=1.0, min_ddr=0.5, pickup_cost="per-rider", requests=[], drivers=[])
     w_tick.write(Msg.WorldTick(stamp=stamp(3), tick=3, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True))
     time.sleep(0.2)
     logs = [f"{m.name}: {m.msg}" for m in take(r_log) if m.level == 30]
@@ -311,7 +312,7 @@ def observer(peer):
     # A pool from what was seen: the first 20 requests and the first 20 idle drivers.
     idle = [d for d in drvs if d.status == 0][:20]
     client = MatchBatchClient(peer)
-    resp = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, requests=reqs[:20], drivers=idle)
+    resp = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider", requests=reqs[:20], drivers=idle)
     last = ticks[-1]
     print(json.dumps({
         "episode": asdict(ep[0]) if ep else None,
