@@ -13,6 +13,7 @@
 //! | [`metrics`] | per-passenger metrics and mean ± 95 % CI over episodes |
 //! | [`scenario`] | scenario files (distributions of episodes), the setup, seeds of episodes |
 //! | [`experiment`] | running several policies on the same episodes; grid-search tuning |
+//! | [`headroom`] | yardsticks of what timing can gain: best and hindsight fixed interval, clairvoyant lookahead |
 //! | [`msgs`] | ROS 2 message types generated from the interface package `msg/` |
 //! | [`batch`] | the JSON batch format of `ridematch match` |
 //! | [`results`] | `docs/RESULTS.md` and training plots regenerated from runs |
@@ -39,6 +40,7 @@ pub mod city;
 pub mod data;
 pub mod demand;
 pub mod experiment;
+pub mod headroom;
 pub mod matching;
 pub mod metrics;
 pub mod msgs;

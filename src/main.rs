@@ -83,6 +83,9 @@ enum Command {
         #[arg(long, default_value_os_t = data::default_data_dir())]
         data: PathBuf,
     },
+    /// How much timing could gain on a scenario: best fixed interval, hindsight-best fixed interval
+    /// per episode, a clairvoyant lookahead, and the fraction of that headroom other policies capture.
+    Headroom(HeadroomArgs),
     /// Train a PPO timing policy (needs the `rl` feature: libtorch).
     #[cfg(feature = "rl")]
     Train(TrainArgs),
@@ -381,6 +384,39 @@ struct SimulateArgs {
 }
 
 #[derive(Args)]
+struct HeadroomArgs {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Episodes for the fixed intervals and the hindsight choice.
+    #[arg(long, default_value_t = 200)]
+    episodes: u64,
+    /// Episodes (the first of --episodes) for the lookahead and the --policy rows (costly).
+    #[arg(long, default_value_t = 50)]
+    lookahead_episodes: u64,
+    /// Fixed intervals to search, seconds (1 = first-dispatch).
+    #[arg(long, value_delimiter = ',', default_values_t = ridematch::headroom::DEFAULT_GRID)]
+    grid: Vec<u32>,
+    /// Seconds each lookahead rollout looks ahead.
+    #[arg(long, default_value_t = 60)]
+    horizon: u32,
+    /// Policy inside the lookahead's rollouts [default: the best fixed interval of the grid].
+    #[arg(long)]
+    base: Option<String>,
+    /// Other policies whose captured headroom to report (repeatable).
+    #[arg(long = "policy")]
+    policies: Vec<String>,
+    /// Base seed of the episodes.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Seed family of the episodes.
+    #[arg(long, value_enum, default_value_t = SeedPurpose::Evaluation)]
+    split: SeedPurpose,
+    /// Print JSON instead of the tables.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
 struct TuneArgs {
     #[command(flatten)]
     world: WorldArgs,
@@ -438,6 +474,7 @@ fn run(cli: Cli) -> Result<()> {
             data,
         } => reproduce(&scenarios, episodes, seed, out.as_deref(), &data)?,
         Command::TuneRule(args) => tune(args)?,
+        Command::Headroom(args) => headroom(args)?,
         Command::Match { file, data } => {
             let text = match &file {
                 Some(f) => std::fs::read_to_string(f)
@@ -791,6 +828,41 @@ fn reproduce(
     if let Some(path) = out {
         std::fs::write(path, md).with_context(|| format!("cannot write {}", path.display()))?;
         eprintln!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn headroom(args: HeadroomArgs) -> Result<()> {
+    let setup = args.world.setup()?;
+    let mode = setup.world.params.mode;
+    let parse = |p: &String| PolicySpec::parse(p, mode, &args.world.data);
+    let policies: Vec<PolicySpec> = args.policies.iter().map(parse).collect::<Result<_>>()?;
+    let base = args.base.as_ref().map(parse).transpose()?;
+    let started = std::time::Instant::now();
+    let bars = indicatif::MultiProgress::new();
+    let grid_bar = bars.add(progress_bar(args.episodes, &format!("{} fixed intervals", args.grid.len())));
+    let look_bar = bars.add(progress_bar(args.lookahead_episodes.min(args.episodes), "lookahead"));
+    if args.json {
+        bars.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let report = ridematch::headroom::headroom(
+        &setup,
+        &args.grid,
+        args.episodes,
+        args.lookahead_episodes,
+        args.horizon,
+        base,
+        &policies,
+        args.split,
+        args.seed,
+        Some((&grid_bar, &look_bar)),
+    )?;
+    bars.clear()?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "scenario": setup.spec, "world": setup.world, "seed": args.seed, "split": args.split, "report": report }))?);
+    } else {
+        println!("{} · {} {} episodes · seed {} · {:.1} s wall", setup.describe(), args.episodes, args.split.as_str(), args.seed, started.elapsed().as_secs_f64());
+        print!("{}", report.to_text(Yardstick::for_drain(setup.spec.drain)));
     }
     Ok(())
 }

@@ -247,7 +247,8 @@ struct Vehicle {
 pub struct World {
     net: Arc<RoadNetwork>,
     config: WorldConfig,
-    scenario: Scenario,
+    /// Shared, so a clone of the world does not copy the whole episode's streams.
+    scenario: Arc<Scenario>,
     t: u32,
     next_request: usize,
     next_driver: usize,
@@ -271,7 +272,7 @@ impl World {
         World {
             net,
             config,
-            scenario,
+            scenario: Arc::new(scenario),
             t: 0,
             next_request: 0,
             next_driver: 0,
