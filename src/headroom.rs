@@ -9,7 +9,9 @@
 //!   the conditions (time of day, supply level) can at best reach it.
 //! * **Lookahead** (clairvoyant, [`lookahead_episode`]): at every tick of the scored window and the
 //!   drain it clones the world — same future demand — and rolls out "match now" and "wait", each
-//!   followed by the base policy for `horizon_s` seconds, then takes the cheaper. The cost of a
+//!   followed for `horizon_s` seconds by every base policy in turn; an action's cost is that of its
+//!   best continuation, and the cheaper action is taken (a rollout policy over several base
+//!   heuristics: at least as good as the best of them, up to the horizon). The cost of a
 //!   rollout is the growth of the headline numerator (matching, pickup and detour waiting of
 //!   scored requests, cancellations with their penalty) plus the pickup and detour cost of the batch
 //!   that would clear the pool at the rollout's end (so that postponing a match past the horizon
@@ -36,8 +38,8 @@ pub const DEFAULT_GRID: [u32; 10] = [1, 5, 10, 15, 20, 30, 40, 60, 90, 120];
 pub struct Lookahead {
     /// Seconds each rollout looks ahead.
     pub horizon_s: u32,
-    /// The policy that decides inside the rollouts after their first action.
-    pub base: PolicySpec,
+    /// The policies that decide inside the rollouts after their first action.
+    pub bases: Vec<PolicySpec>,
 }
 
 /// The headline numerator of the world so far: Σ over scored requests of their waiting, a
@@ -49,11 +51,11 @@ fn numerator(world: &World) -> f64 {
 
 /// Cost of taking `do_match` now in `world` (positioned after `begin_tick`), then following
 /// `base` for the rest of the horizon.
-fn rollout_cost(world: &World, do_match: bool, la: &Lookahead, base: &mut dyn TimingPolicy) -> Result<f64> {
+fn rollout_cost(world: &World, do_match: bool, horizon_s: u32, base: &mut dyn TimingPolicy) -> Result<f64> {
     let mut w = world.clone();
     w.act(do_match)?;
     w.end_tick();
-    for _ in 1..la.horizon_s {
+    for _ in 1..horizon_s {
         if w.is_done() {
             break;
         }
@@ -72,8 +74,17 @@ fn rollout_cost(world: &World, do_match: bool, la: &Lookahead, base: &mut dyn Ti
 /// Runs one episode under the clairvoyant lookahead; returns its metrics.
 pub fn lookahead_episode(setup: &Setup, seed: u64, la: &Lookahead) -> Result<EpisodeMetrics> {
     let mut world = setup.warmed_up_world(setup.scenario(seed))?;
-    let mut base = la.base.build();
-    base.reset(seed);
+    let mut bases: Vec<Box<dyn TimingPolicy>> = la.bases.iter().map(|b| b.build()).collect();
+    for b in &mut bases {
+        b.reset(seed);
+    }
+    let mut best_of = |world: &World, do_match: bool| -> Result<f64> {
+        let mut best = f64::INFINITY;
+        for b in &mut bases {
+            best = best.min(rollout_cost(world, do_match, la.horizon_s, b.as_mut())?);
+        }
+        Ok(best)
+    };
     while !world.is_done() {
         let obs = world.begin_tick();
         // With nothing to match, matching changes nothing but the clock of the base policy.
@@ -82,9 +93,7 @@ pub fn lookahead_episode(setup: &Setup, seed: u64, la: &Lookahead) -> Result<Epi
         } else {
             // Solved once here, so every clone (and the real match, if chosen) reuses the batch.
             world.hypothetical_batch()?;
-            let now = rollout_cost(&world, true, la, base.as_mut())?;
-            let wait = rollout_cost(&world, false, la, base.as_mut())?;
-            now < wait
+            best_of(&world, true)? < best_of(&world, false)?
         };
         world.act(do_match)?;
         world.end_tick();
@@ -118,7 +127,7 @@ pub struct HeadroomReport {
     /// How often each interval was the hindsight choice.
     pub hindsight_choices: Vec<(u32, u64)>,
     pub lookahead_horizon_s: u32,
-    pub lookahead_base: String,
+    pub lookahead_bases: String,
     /// Best fixed, hindsight fixed, lookahead, then the other policies, all on the lookahead's
     /// episodes (the first `lookahead_episodes`).
     pub rows: Vec<HeadroomRow>,
@@ -145,8 +154,8 @@ fn row(policy: String, eps: Vec<EpisodeMetrics>, best: &[f64], yardstick: Yardst
     }
 }
 
-/// Best fixed and hindsight fixed over `episodes`, the lookahead (base: `base`, or the best fixed
-/// interval when `None`) over the first `lookahead_episodes`, and `policies` on those.
+/// Best fixed and hindsight fixed over `episodes`, the lookahead (bases: `bases`, or when empty
+/// first-dispatch, the best fixed interval k and fixed:2k) over the first `lookahead_episodes`, and `policies` on those.
 #[allow(clippy::too_many_arguments)]
 pub fn headroom(
     setup: &Setup,
@@ -154,7 +163,7 @@ pub fn headroom(
     episodes: u64,
     lookahead_episodes: u64,
     horizon_s: u32,
-    base: Option<PolicySpec>,
+    bases: Vec<PolicySpec>,
     policies: &[PolicySpec],
     purpose: SeedPurpose,
     base_seed: u64,
@@ -185,7 +194,19 @@ pub fn headroom(
         row("hindsight fixed (per episode)".into(), hindsight_eps.clone(), &best, yardstick),
     ];
 
-    let la = Lookahead { horizon_s, base: base.unwrap_or_else(|| specs[best_k].clone()) };
+    let bases = if bases.is_empty() {
+        let k = grid[best_k];
+        let mut v = vec![PolicySpec::FirstDispatch];
+        if k > 1 {
+            v.push(PolicySpec::Fixed(k));
+        }
+        v.push(PolicySpec::Fixed(2 * k));
+        v
+    } else {
+        bases
+    };
+    let base_names = bases.iter().map(|b| b.name()).collect::<Vec<_>>().join(", ");
+    let la = Lookahead { horizon_s, bases };
     let n = lookahead_episodes as usize;
     let look_eps: Vec<EpisodeMetrics> = (0..lookahead_episodes)
         .into_par_iter()
@@ -201,7 +222,7 @@ pub fn headroom(
     let mut rows = vec![
         row(format!("best fixed ({best_name})"), grid_results[best_k].episodes[..n].to_vec(), &best, yardstick),
         row("hindsight fixed (per episode)".into(), hindsight_eps[..n].to_vec(), &best, yardstick),
-        row(format!("lookahead (H = {horizon_s} s, base {})", la.base.name()), look_eps, &best, yardstick),
+        row(format!("lookahead (H = {horizon_s} s; {base_names})"), look_eps, &best, yardstick),
     ];
     rows.extend(others.into_iter().map(|r| row(r.policy, r.episodes, &best, yardstick)));
     let mean = |r: &HeadroomRow| MeanCi::of(r.episodes.iter().map(|e| yardstick.of(e))).mean;
@@ -219,7 +240,7 @@ pub fn headroom(
         best_fixed: grid[best_k],
         hindsight_choices: grid.iter().copied().zip(choices).collect(),
         lookahead_horizon_s: horizon_s,
-        lookahead_base: la.base.name(),
+        lookahead_bases: base_names,
         rows,
         all_episode_rows,
     })

@@ -399,9 +399,10 @@ struct HeadroomArgs {
     /// Seconds each lookahead rollout looks ahead.
     #[arg(long, default_value_t = 60)]
     horizon: u32,
-    /// Policy inside the lookahead's rollouts [default: the best fixed interval of the grid].
-    #[arg(long)]
-    base: Option<String>,
+    /// Policies continuing the lookahead's rollouts, repeatable; an action is worth its best
+    /// continuation [default: first-dispatch, the best fixed interval k of the grid, fixed:2k].
+    #[arg(long = "base")]
+    bases: Vec<String>,
     /// Other policies whose captured headroom to report (repeatable).
     #[arg(long = "policy")]
     policies: Vec<String>,
@@ -837,7 +838,7 @@ fn headroom(args: HeadroomArgs) -> Result<()> {
     let mode = setup.world.params.mode;
     let parse = |p: &String| PolicySpec::parse(p, mode, &args.world.data);
     let policies: Vec<PolicySpec> = args.policies.iter().map(parse).collect::<Result<_>>()?;
-    let base = args.base.as_ref().map(parse).transpose()?;
+    let bases: Vec<PolicySpec> = args.bases.iter().map(parse).collect::<Result<_>>()?;
     let started = std::time::Instant::now();
     let bars = indicatif::MultiProgress::new();
     let grid_bar = bars.add(progress_bar(args.episodes, &format!("{} fixed intervals", args.grid.len())));
@@ -851,7 +852,7 @@ fn headroom(args: HeadroomArgs) -> Result<()> {
         args.episodes,
         args.lookahead_episodes,
         args.horizon,
-        base,
+        bases,
         &policies,
         args.split,
         args.seed,
