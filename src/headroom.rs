@@ -51,7 +51,12 @@ fn numerator(world: &World) -> f64 {
 
 /// Cost of taking `do_match` now in `world` (positioned after `begin_tick`), then following
 /// `base` for the rest of the horizon.
-fn rollout_cost(world: &World, do_match: bool, horizon_s: u32, base: &mut dyn TimingPolicy) -> Result<f64> {
+fn rollout_cost(
+    world: &World,
+    do_match: bool,
+    horizon_s: u32,
+    base: &mut dyn TimingPolicy,
+) -> Result<f64> {
     let mut w = world.clone();
     w.act(do_match)?;
     w.end_tick();
@@ -143,7 +148,12 @@ fn spec_of(k: u32) -> PolicySpec {
     }
 }
 
-fn row(policy: String, eps: Vec<EpisodeMetrics>, best: &[f64], yardstick: Yardstick) -> HeadroomRow {
+fn row(
+    policy: String,
+    eps: Vec<EpisodeMetrics>,
+    best: &[f64],
+    yardstick: Yardstick,
+) -> HeadroomRow {
     let mine: Vec<f64> = eps.iter().map(|e| yardstick.of(e)).collect();
     HeadroomRow {
         policy,
@@ -174,24 +184,51 @@ pub fn headroom(
     let lookahead_episodes = lookahead_episodes.min(episodes);
     let yardstick = Yardstick::for_drain(setup.spec.drain);
     let specs: Vec<PolicySpec> = grid.iter().map(|&k| spec_of(k)).collect();
-    let grid_results: Vec<PolicyResult> = compare(setup, &specs, episodes, purpose, base_seed, progress.map(|p| p.0))?;
-    let per_k: Vec<Vec<f64>> = grid_results.iter().map(|r| r.per_episode(|e| yardstick.of(e))).collect();
-    let means: Vec<f64> = per_k.iter().map(|v| MeanCi::of(v.iter().copied()).mean).collect();
-    let best_k = (0..grid.len()).min_by(|&a, &b| means[a].total_cmp(&means[b])).expect("grid is not empty");
+    let grid_results: Vec<PolicyResult> = compare(
+        setup,
+        &specs,
+        episodes,
+        purpose,
+        base_seed,
+        progress.map(|p| p.0),
+    )?;
+    let per_k: Vec<Vec<f64>> = grid_results
+        .iter()
+        .map(|r| r.per_episode(|e| yardstick.of(e)))
+        .collect();
+    let means: Vec<f64> = per_k
+        .iter()
+        .map(|v| MeanCi::of(v.iter().copied()).mean)
+        .collect();
+    let best_k = (0..grid.len())
+        .min_by(|&a, &b| means[a].total_cmp(&means[b]))
+        .expect("grid is not empty");
     let best = per_k[best_k].clone();
     // Hindsight: per episode, the interval with the lowest headline value.
     let mut choices = vec![0u64; grid.len()];
     let hindsight_eps: Vec<EpisodeMetrics> = (0..episodes as usize)
         .map(|i| {
-            let k = (0..grid.len()).min_by(|&a, &b| per_k[a][i].total_cmp(&per_k[b][i])).expect("grid is not empty");
+            let k = (0..grid.len())
+                .min_by(|&a, &b| per_k[a][i].total_cmp(&per_k[b][i]))
+                .expect("grid is not empty");
             choices[k] += 1;
             grid_results[k].episodes[i].clone()
         })
         .collect();
     let best_name = grid_results[best_k].policy.clone();
     let all_episode_rows = vec![
-        row(format!("best fixed ({best_name})"), grid_results[best_k].episodes.clone(), &best, yardstick),
-        row("hindsight fixed (per episode)".into(), hindsight_eps.clone(), &best, yardstick),
+        row(
+            format!("best fixed ({best_name})"),
+            grid_results[best_k].episodes.clone(),
+            &best,
+            yardstick,
+        ),
+        row(
+            "hindsight fixed (per episode)".into(),
+            hindsight_eps.clone(),
+            &best,
+            yardstick,
+        ),
     ];
 
     let bases = if bases.is_empty() {
@@ -205,7 +242,11 @@ pub fn headroom(
     } else {
         bases
     };
-    let base_names = bases.iter().map(|b| b.name()).collect::<Vec<_>>().join(", ");
+    let base_names = bases
+        .iter()
+        .map(|b| b.name())
+        .collect::<Vec<_>>()
+        .join(", ");
     let la = Lookahead { horizon_s, bases };
     let n = lookahead_episodes as usize;
     let look_eps: Vec<EpisodeMetrics> = (0..lookahead_episodes)
@@ -218,13 +259,39 @@ pub fn headroom(
             out
         })
         .collect::<Result<_>>()?;
-    let others = compare(setup, policies, lookahead_episodes, purpose, base_seed, None)?;
+    let others = compare(
+        setup,
+        policies,
+        lookahead_episodes,
+        purpose,
+        base_seed,
+        None,
+    )?;
     let mut rows = vec![
-        row(format!("best fixed ({best_name})"), grid_results[best_k].episodes[..n].to_vec(), &best, yardstick),
-        row("hindsight fixed (per episode)".into(), hindsight_eps[..n].to_vec(), &best, yardstick),
-        row(format!("lookahead (H = {horizon_s} s; {base_names})"), look_eps, &best, yardstick),
+        row(
+            format!("best fixed ({best_name})"),
+            grid_results[best_k].episodes[..n].to_vec(),
+            &best,
+            yardstick,
+        ),
+        row(
+            "hindsight fixed (per episode)".into(),
+            hindsight_eps[..n].to_vec(),
+            &best,
+            yardstick,
+        ),
+        row(
+            format!("lookahead (H = {horizon_s} s; {base_names})"),
+            look_eps,
+            &best,
+            yardstick,
+        ),
     ];
-    rows.extend(others.into_iter().map(|r| row(r.policy, r.episodes, &best, yardstick)));
+    rows.extend(
+        others
+            .into_iter()
+            .map(|r| row(r.policy, r.episodes, &best, yardstick)),
+    );
     let mean = |r: &HeadroomRow| MeanCi::of(r.episodes.iter().map(|e| yardstick.of(e))).mean;
     let (b, l) = (mean(&rows[0]), mean(&rows[2]));
     for r in rows.iter_mut().skip(1) {
@@ -251,17 +318,43 @@ impl HeadroomReport {
     pub fn to_text(&self, yardstick: Yardstick) -> String {
         use std::fmt::Write;
         let mut s = String::new();
-        let _ = writeln!(s, "Fixed intervals, mean {} over {} episodes:", self.yardstick, self.episodes);
+        let _ = writeln!(
+            s,
+            "Fixed intervals, mean {} over {} episodes:",
+            self.yardstick, self.episodes
+        );
         for (k, m) in &self.grid_means {
-            let chosen = self.hindsight_choices.iter().find(|c| c.0 == *k).map_or(0, |c| c.1);
-            let _ = writeln!(s, "  {:>10} {:>10.3} s{}   hindsight choice in {chosen} episodes", spec_of(*k).name(), m, if *k == self.best_fixed { " *" } else { "  " });
+            let chosen = self
+                .hindsight_choices
+                .iter()
+                .find(|c| c.0 == *k)
+                .map_or(0, |c| c.1);
+            let _ = writeln!(
+                s,
+                "  {:>10} {:>10.3} s{}   hindsight choice in {chosen} episodes",
+                spec_of(*k).name(),
+                m,
+                if *k == self.best_fixed { " *" } else { "  " }
+            );
         }
         let table = |s: &mut String, rows: &[HeadroomRow], n: u64| {
-            let w = rows.iter().map(|r| r.policy.chars().count()).max().unwrap_or(0).max(20);
+            let w = rows
+                .iter()
+                .map(|r| r.policy.chars().count())
+                .max()
+                .unwrap_or(0)
+                .max(20);
             let _ = writeln!(
                 s,
                 "\n{:<w$} {:>20} {:>22} {:>9} {:>10} {:>10} {:>10} {:>12}   ({n} episodes)",
-                "Policy", "Headline (s)", "Δ vs best fixed", "Served", "Cancelled", "Unresolved", "Decisions", "Captured"
+                "Policy",
+                "Headline (s)",
+                "Δ vs best fixed",
+                "Served",
+                "Cancelled",
+                "Unresolved",
+                "Decisions",
+                "Captured"
             );
             for r in rows {
                 let h = MeanCi::of(r.episodes.iter().map(|e| yardstick.of(e)));
@@ -270,12 +363,17 @@ impl HeadroomReport {
                     "{:<w$} {:>20} {:>22} {:>9.1} {:>10.1} {:>10.1} {:>10.1} {:>12}",
                     r.policy,
                     h.display(),
-                    if r.policy.starts_with("best fixed") { "-".to_string() } else { r.vs_best_fixed.display() },
+                    if r.policy.starts_with("best fixed") {
+                        "-".to_string()
+                    } else {
+                        r.vs_best_fixed.display()
+                    },
                     r.summary.served.mean,
                     r.summary.cancelled.mean,
                     r.summary.still_waiting.mean,
                     r.summary.decisions.mean,
-                    r.headroom_captured.map_or("-".to_string(), |f| format!("{:.0} %", f * 100.0))
+                    r.headroom_captured
+                        .map_or("-".to_string(), |f| format!("{:.0} %", f * 100.0))
                 );
             }
         };

@@ -245,6 +245,9 @@ pub struct ScenarioSpec {
     pub fleet: Fleet,
     pub speed_kmh: f64,
     pub pickup_cost: PickupCost,
+    /// The file it was read from (for error messages; not part of the scenario's identity).
+    #[serde(skip)]
+    pub source: Option<PathBuf>,
 }
 
 /// The file layout (see `data/scenarios/README.md`); [`ScenarioSpec::parse`] checks and converts it.
@@ -433,7 +436,10 @@ impl ScenarioSpec {
         let name = path
             .file_stem()
             .map_or_else(|| "custom".into(), |s| s.to_string_lossy().into_owned());
-        Self::parse(&name, &text).with_context(|| format!("scenario file {}", path.display()))
+        let mut spec = Self::parse(&name, &text)
+            .with_context(|| format!("scenario file {}", path.display()))?;
+        spec.source = Some(path);
+        Ok(spec)
     }
 
     /// Parses and checks the text of a scenario file.
@@ -480,6 +486,7 @@ impl ScenarioSpec {
             fleet: f.fleet,
             speed_kmh: f.speed_kmh,
             pickup_cost: f.pickup_cost,
+            source: None,
         };
         spec.check()?;
         Ok(spec)
@@ -517,6 +524,7 @@ impl ScenarioSpec {
             fleet: world.fleet,
             speed_kmh: world.params.speed_mps * 3.6,
             pickup_cost: world.params.pickup_cost,
+            source: None,
         }
     }
 
@@ -572,7 +580,13 @@ impl ScenarioSpec {
     pub fn check_zones(&self, data: &CityData) -> Result<()> {
         for (i, s) in self.shocks.iter().enumerate() {
             for z in &s.zones {
-                ensure!(data.zone_index(*z).is_some(), "field `shocks[{i}].zones`: zone {z} is not a zone of the data (see data/zones.csv)");
+                if data.zone_index(*z).is_none() {
+                    let file = self.source.as_ref().map_or_else(
+                        || format!("scenario `{}`", self.name),
+                        |p| format!("scenario file {}", p.display()),
+                    );
+                    bail!("{file}: field `shocks[{i}].zones`: zone {z} is not a zone of the data (see data/zones.csv)");
+                }
             }
         }
         Ok(())

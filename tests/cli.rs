@@ -178,7 +178,7 @@ fn bad_flags_fail_with_a_clear_message() {
                 "--demand-scale",
                 "-1",
             ],
-            "demand scale",
+            "field `demand_scale`",
         ),
         (
             vec![
@@ -358,6 +358,10 @@ fn reproduce_writes_both_paper_tables_with_the_learned_policy() {
     let out = dir.path().join("tables.md");
     let o = ridematch(&[
         "reproduce",
+        "--scenario",
+        "paper",
+        "--scenario",
+        "day",
         "--episodes",
         "2",
         "--out",
@@ -367,8 +371,11 @@ fn reproduce_writes_both_paper_tables_with_the_learned_policy() {
     let md = std::fs::read_to_string(&out).unwrap();
     let stdout = String::from_utf8(o.stdout).unwrap();
     for needle in [
-        "Table II: ride-hailing",
-        "Table III: ride-pooling",
+        "Table II on `paper`: scenario paper · ride-hailing",
+        "Table III on `paper`: scenario paper · ride-pooling",
+        "Table II on `day`: scenario day · ride-hailing",
+        "Table III on `day`: scenario day · ride-pooling",
+        "best average total waiting over all scored requests (drained)",
         "fixed:60",
         "fixed:80",
         "rule:",

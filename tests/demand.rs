@@ -16,7 +16,7 @@ fn bin_0830_wed() -> (u8, u8) {
 fn request_and_driver_counts_match_the_calibrated_poisson_rates() {
     let (data, net) = common::manhattan();
     let config = ScenarioConfig::default();
-    let model = DemandModel::new(data, config).unwrap();
+    let model = DemandModel::new(data, config.clone()).unwrap();
     let (weekday, bin) = bin_0830_wed();
     let hours = config.duration_s as f64 / 3600.0;
     let in_bin = |w: u8, b: u8| w == weekday && b == bin;
@@ -187,6 +187,9 @@ fn scenario_config_rejects_bad_values() {
             ..Default::default()
         },
     ] {
-        assert!(DemandModel::new(data, bad).is_err(), "{bad:?} accepted");
+        assert!(
+            DemandModel::new(data, bad.clone()).is_err(),
+            "{bad:?} accepted"
+        );
     }
 }

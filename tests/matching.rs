@@ -4,7 +4,7 @@ use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use ridematch::matching::pairing::{feasible_pairs, max_ddr_pairing, plan_pair, DDR_WEIGHT_SCALE};
 use ridematch::matching::{
-    min_cost_assignment, solve_batch, AssignmentError, MatchParams, Mode, Sequence,
+    min_cost_assignment, solve_batch, AssignmentError, MatchParams, Mode, PickupCost, Sequence,
 };
 
 /// Points on a line; distance = |a − b| (a metric, symmetric).
@@ -240,7 +240,7 @@ fn pairing_is_optimal_against_brute_force() {
 fn pooling_batch_dispatches_pairs_and_singles_with_consistent_totals() {
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(4);
     let d = |a: &(f64, f64), b: &(f64, f64)| (a.0 - b.0).abs() + (a.1 - b.1).abs();
-    for _ in 0..200 {
+    for trial in 0..400 {
         let n = rng.random_range(1..=8);
         let m = rng.random_range(0..=6);
         let pt = |rng: &mut Xoshiro256PlusPlus| {
@@ -248,30 +248,58 @@ fn pooling_batch_dispatches_pairs_and_singles_with_consistent_totals() {
         };
         let trips: Vec<_> = (0..n).map(|_| (pt(&mut rng), pt(&mut rng))).collect();
         let drivers: Vec<_> = (0..m).map(|_| pt(&mut rng)).collect();
-        let params = MatchParams::new(Mode::Pooling);
+        let mut params = MatchParams::new(Mode::Pooling);
+        let per_rider = trial % 2 == 0;
+        params.pickup_cost = if per_rider {
+            PickupCost::PerRider
+        } else {
+            PickupCost::PerVehicle
+        };
         let out = solve_batch(&params, &trips, &drivers, d).unwrap();
         // Units = pairs + singles; dispatches = min(units, drivers).
         let units = out.pairs.len() + (n - 2 * out.pairs.len());
         assert_eq!(out.dispatches.len(), units.min(m));
         let dispatched: usize = out.dispatches.iter().map(|d| d.riders.len()).sum();
         assert_eq!(dispatched + out.unassigned_requests.len(), n);
-        // f_pick = Σ drive to first pickup; the optimum over units × drivers (brute force).
+        // f_pick = Σ every rider's drive to pickup (per rider) or Σ drive to the first pickup
+        // (per vehicle); the optimum over units × drivers (brute force).
         let f_pick: f64 = out
             .dispatches
             .iter()
-            .map(|d| d.riders[0].to_pickup_m)
+            .map(|d| {
+                if per_rider {
+                    d.riders.iter().map(|r| r.to_pickup_m).sum()
+                } else {
+                    d.riders[0].to_pickup_m
+                }
+            })
             .sum::<f64>()
             / params.speed_mps;
-        assert!((f_pick - out.f_pick_s).abs() < 1e-9);
-        let mut unit_first: Vec<usize> = out.pairs.iter().map(|p| p.first).collect();
+        assert!(
+            (f_pick - out.f_pick_s).abs() < 1e-6,
+            "{f_pick} vs {}",
+            out.f_pick_s
+        );
+        // (first request, extra metres of the second rider's wait) per unit.
+        let mut unit_first: Vec<(usize, Option<f64>)> = out
+            .pairs
+            .iter()
+            .map(|p| (p.first, Some(p.between_pickups_m)))
+            .collect();
         let paired: std::collections::HashSet<usize> =
             out.pairs.iter().flat_map(|p| [p.first, p.second]).collect();
-        unit_first.extend((0..n).filter(|r| !paired.contains(r)));
+        unit_first.extend((0..n).filter(|r| !paired.contains(r)).map(|r| (r, None)));
         if m > 0 {
             let cost: Vec<f64> = unit_first
                 .iter()
                 .flat_map(|&u| drivers.iter().map(move |dr| (u, dr)))
-                .map(|(u, dr)| d(dr, &trips[u].0) / params.speed_mps)
+                .map(|((u, between), dr)| {
+                    let to_first = d(dr, &trips[u].0);
+                    match between {
+                        Some(b) if per_rider => (2.0 * to_first + b) / params.speed_mps,
+                        _ => to_first / params.speed_mps,
+                    }
+                })
                 .collect();
             let best = brute_force_assignment(unit_first.len(), m, &cost);
             assert!(

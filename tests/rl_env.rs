@@ -137,6 +137,7 @@ fn reward_terms_on_a_hand_built_state() {
             t: 0,
             node: 0,
         }], // (0,0)
+        ..Default::default()
     };
     let setup = Arc::new(setup);
     let reward = RewardConfig {
@@ -194,6 +195,7 @@ fn terminal_cost_charges_the_leftover_pool_its_pickup_time() {
             t: 0,
             node: 0,
         }],
+        ..Default::default()
     };
     for (on, extra) in [(false, 0.0), (true, 200.0 / speed)] {
         let reward = RewardConfig {

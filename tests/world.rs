@@ -36,6 +36,7 @@ fn world(
             duration_s,
             requests,
             drivers,
+            ..Default::default()
         },
     );
     w.record_events(true);
