@@ -6,13 +6,11 @@
 mod common;
 
 use ridematch::bag::read_bag;
-use ridematch::demand::ScenarioConfig;
 use ridematch::experiment::run_episode;
-use ridematch::matching::{MatchParams, Mode};
+use ridematch::matching::Mode;
 use ridematch::policy::PolicySpec;
 use ridematch::replay::{replay, Recording};
-use ridematch::scenario::{episode_seed, SeedPurpose, Setup};
-use ridematch::world::WorldConfig;
+use ridematch::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -62,11 +60,10 @@ fn in_process(
     policy: &str,
 ) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
     let (data, _) = common::manhattan();
-    let scenario = ScenarioConfig {
-        duration_s,
-        ..Default::default()
-    };
-    let setup = Setup::new(data, scenario, WorldConfig::new(MatchParams::new(mode))).unwrap();
+    // What the nodes run by default: the `paper` scenario, here shortened as on their command line.
+    let mut scenario = ScenarioSpec::load("paper", &ridematch::data::default_data_dir()).unwrap();
+    scenario.duration_s = duration_s;
+    let setup = Setup::from_spec(data, scenario.clone(), scenario.world(Some(mode))).unwrap();
     let seed = episode_seed(SeedPurpose::Evaluation, 1, 0);
     let spec = PolicySpec::parse(policy, mode, &ridematch::data::default_data_dir()).unwrap();
     let metrics = run_episode(&setup, setup.scenario(seed), seed, spec.build().as_mut()).unwrap();
@@ -425,6 +422,7 @@ fn matcher_refuses_malformed_pools_without_panicking() {
         mode: "hailing".into(),
         speed_mps: 11.1,
         min_ddr: 0.5,
+        pickup_cost: String::new(),
         requests: vec![request_msg(net, &spec)],
         drivers: vec![driver_msg(net, 0, 7, rm::DriverState::IDLE, 30)],
     };
@@ -449,6 +447,9 @@ fn matcher_refuses_malformed_pools_without_panicking() {
             id: 7
         }
     ));
+    let mut bad_cost = base.clone();
+    bad_cost.pickup_cost = "per-mile".into();
+    assert!(matches!(solve(net, &bad_cost).unwrap_err(), Reject::BadField(m) if m.contains("pickup_cost")));
     let mut nan_speed = base.clone();
     nan_speed.speed_mps = f64::NAN;
     assert!(matches!(
