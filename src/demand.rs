@@ -255,6 +255,7 @@ fn rate_per_tick(zone: ZoneId, rate_per_hour: f64, scale: f64) -> Result<Option<
 type Destinations = HashMap<ZoneId, (Vec<ZoneId>, WeightedAliasIndex<f64>)>;
 
 /// Per-hour rates of every zone in every bin of one weekday.
+#[derive(Clone)]
 struct WeekdayRates {
     /// (zone, rate of each of the 96 bins), in zone order; zones with a positive rate somewhere.
     demand: Vec<(ZoneId, [f64; BINS_PER_DAY])>,
@@ -263,6 +264,7 @@ struct WeekdayRates {
 }
 
 /// The calibrated demand/supply model: samples the streams of any [`ScenarioConfig`].
+#[derive(Clone)]
 pub struct DemandModel {
     /// The configuration of [`DemandModel::sample`] (the model's default episode).
     config: ScenarioConfig,

@@ -132,3 +132,76 @@ pub fn tune_rule(
     ranked.sort_by(|a, b| key(&a.1).total_cmp(&key(&b.1)));
     Ok(ranked)
 }
+
+/// The default min_ddr values `tune-pairing` sweeps.
+pub const PAIRING_GRID_MIN_DDR: [f64; 8] = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+
+/// One row of the pairing sweep: a min_ddr and the best of the timing policies under it.
+#[derive(Debug, Clone, Serialize)]
+pub struct PairingRow {
+    pub min_ddr: f64,
+    /// The timing policy with the lowest mean headline under this threshold.
+    pub best_policy: String,
+    pub headline: crate::metrics::MeanCi,
+    /// Share of served passengers who rode pooled.
+    pub pooled_share: f64,
+}
+
+/// Sweeps the pooling threshold on training episodes: for every `min_ddr`, every timing policy of
+/// `policies` on the same episodes; rows in `min_ddr` order, and the index of the best row.
+pub fn tune_pairing(
+    setup: &Setup,
+    min_ddrs: &[f64],
+    policies: &[PolicySpec],
+    episodes: u64,
+    base_seed: u64,
+    yardstick: Yardstick,
+    progress: Option<&ProgressBar>,
+) -> Result<(Vec<PairingRow>, usize)> {
+    anyhow::ensure!(
+        !min_ddrs.is_empty() && !policies.is_empty(),
+        "the sweep needs thresholds and policies"
+    );
+    let mut rows = Vec::new();
+    for &min_ddr in min_ddrs {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&min_ddr),
+            "min_ddr {min_ddr} is not within [0, 1]"
+        );
+        let mut world = setup.world;
+        world.params.min_ddr = min_ddr;
+        let s = setup.with_world(world);
+        let results = compare(
+            &s,
+            policies,
+            episodes,
+            SeedPurpose::Training,
+            base_seed,
+            progress,
+        )?;
+        let mean =
+            |r: &PolicyResult| crate::metrics::MeanCi::of(r.per_episode(|e| yardstick.of(e)));
+        let best = results
+            .iter()
+            .min_by(|a, b| mean(a).mean.total_cmp(&mean(b).mean))
+            .expect("policies are not empty");
+        let (pooled, served) = best
+            .episodes
+            .iter()
+            .fold((0u64, 0u64), |acc, e| (acc.0 + e.pooled, acc.1 + e.served));
+        rows.push(PairingRow {
+            min_ddr,
+            best_policy: best.policy.clone(),
+            headline: mean(best),
+            pooled_share: if served == 0 {
+                0.0
+            } else {
+                pooled as f64 / served as f64
+            },
+        });
+    }
+    let best = (0..rows.len())
+        .min_by(|&a, &b| rows[a].headline.mean.total_cmp(&rows[b].headline.mean))
+        .expect("rows are not empty");
+    Ok((rows, best))
+}

@@ -12,6 +12,9 @@ use ridematch::report::Yardstick;
 use ridematch::scenario::{self, ScenarioSpec, SeedPurpose, Setup};
 use ridematch::world::Fleet;
 use std::io::Read;
+
+#[path = "cli/figures.rs"]
+mod figures;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -40,6 +43,9 @@ enum Command {
     Simulate(SimulateArgs),
     /// Grid-search the rule-based policy's thresholds on training seeds; writes data/policies/rule-<mode>.json.
     TuneRule(TuneArgs),
+    /// Sweep the pooling threshold min_ddr on training episodes (the best timing policy per value);
+    /// writes the winner and the sweep table into the scenario file.
+    TunePairing(TunePairingArgs),
     /// Solve one batch given as JSON (FILE, or stdin when absent) and print the result as JSON.
     Match {
         file: Option<PathBuf>,
@@ -65,6 +71,28 @@ enum Command {
         /// Also write both tables as Markdown to this file.
         #[arg(long)]
         out: Option<PathBuf>,
+        #[arg(long, default_value_os_t = data::default_data_dir())]
+        data: PathBuf,
+    },
+    /// Figures (SVG): per scenario, average total waiting against the fixed interval in both modes
+    /// (the paper's trade-off curve) and the matching-interval histograms of policies.
+    Figures {
+        /// Scenarios (repeatable).
+        #[arg(long = "scenario", default_values_t = ["paper".to_string(), "day".into()])]
+        scenarios: Vec<String>,
+        /// Policies whose interval histograms to draw (repeatable), beside the lookahead's.
+        #[arg(long = "policy", default_values_t = ["rule".to_string(), "ppo".into()])]
+        policies: Vec<String>,
+        /// Evaluation episodes per point and policy.
+        #[arg(long, default_value_t = 200)]
+        episodes: u64,
+        /// Episodes of the lookahead's histogram (0: leave it out).
+        #[arg(long, default_value_t = 20)]
+        lookahead_episodes: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "docs/figures")]
+        out: PathBuf,
         #[arg(long, default_value_os_t = data::default_data_dir())]
         data: PathBuf,
     },
@@ -421,6 +449,27 @@ struct HeadroomArgs {
 }
 
 #[derive(Args)]
+struct TunePairingArgs {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Training episodes per (min_ddr, policy).
+    #[arg(long, default_value_t = 30)]
+    episodes: u64,
+    /// Base seed of the training episodes.
+    #[arg(long, default_value_t = 10)]
+    seed: u64,
+    /// min_ddr values to sweep.
+    #[arg(long, value_delimiter = ',', default_values_t = experiment::PAIRING_GRID_MIN_DDR)]
+    grid: Vec<f64>,
+    /// Timing policies tried under every threshold (the best one counts).
+    #[arg(long = "policy", default_values_t = ["first-dispatch".to_string(), "fixed:10".into(), "fixed:20".into(), "fixed:40".into(), "fixed:80".into()])]
+    policies: Vec<String>,
+    /// Print the sweep without writing the scenario file.
+    #[arg(long)]
+    dry_run: bool,
+}
+
+#[derive(Args)]
 struct TuneArgs {
     #[command(flatten)]
     world: WorldArgs,
@@ -478,6 +527,29 @@ fn run(cli: Cli) -> Result<()> {
             data,
         } => reproduce(&scenarios, episodes, seed, out.as_deref(), &data)?,
         Command::TuneRule(args) => tune(args)?,
+        Command::Figures {
+            scenarios,
+            policies,
+            episodes,
+            lookahead_episodes,
+            seed,
+            out,
+            data,
+        } => {
+            for path in figures::write(
+                &scenarios,
+                &policies,
+                episodes,
+                lookahead_episodes,
+                seed,
+                &data,
+                &out,
+                progress_bar,
+            )? {
+                println!("wrote {}", path.display());
+            }
+        }
+        Command::TunePairing(args) => tune_pairing(args)?,
         Command::Headroom(args) => headroom(args)?,
         Command::Match { file, data } => {
             let text = match &file {
@@ -897,6 +969,92 @@ fn headroom(args: HeadroomArgs) -> Result<()> {
             path.with_extension("json").display()
         );
     }
+    Ok(())
+}
+
+fn tune_pairing(args: TunePairingArgs) -> Result<()> {
+    let mut w = args.world.clone();
+    w.mode = Some(Mode::Pooling);
+    let setup = w.setup()?;
+    let yardstick = Yardstick::for_drain(setup.spec.drain);
+    let policies: Vec<PolicySpec> = args
+        .policies
+        .iter()
+        .map(|p| PolicySpec::parse(p, Mode::Pooling, &w.data))
+        .collect::<Result<_>>()?;
+    let bar = progress_bar(
+        args.episodes * args.grid.len() as u64,
+        &format!(
+            "{} thresholds × {} policies",
+            args.grid.len(),
+            policies.len()
+        ),
+    );
+    let (rows, best) = experiment::tune_pairing(
+        &setup,
+        &args.grid,
+        &policies,
+        args.episodes,
+        args.seed,
+        yardstick,
+        Some(&bar),
+    )?;
+    bar.finish_and_clear();
+    let command = format!(
+        "ridematch tune-pairing --scenario {} --episodes {} --seed {} --grid {} {}",
+        setup.spec.name,
+        args.episodes,
+        args.seed,
+        args.grid
+            .iter()
+            .map(|g| g.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+        args.policies
+            .iter()
+            .map(|p| format!("--policy {p}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    println!(
+        "{} · {} training episodes · seed {} · best timing policy per min_ddr by {}:",
+        setup.describe(),
+        args.episodes,
+        args.seed,
+        yardstick.label()
+    );
+    println!(
+        "{:>8} {:>16} {:>20} {:>12}",
+        "min_ddr", "best policy", "headline (s)", "pooled"
+    );
+    for (i, r) in rows.iter().enumerate() {
+        println!(
+            "{:>8} {:>16} {:>20} {:>11.1}%{}",
+            r.min_ddr,
+            r.best_policy,
+            r.headline.display(),
+            r.pooled_share * 100.0,
+            if i == best { " *" } else { "" }
+        );
+    }
+    if args.dry_run {
+        return Ok(());
+    }
+    let path = setup
+        .spec
+        .source
+        .clone()
+        .context("the scenario was not read from a file")?;
+    let text = std::fs::read_to_string(&path)?;
+    let updated = scenario::with_pairing_sweep(&text, rows[best].min_ddr, &command, &rows)?;
+    ScenarioSpec::parse(&setup.spec.name, &updated)
+        .context("the updated scenario file does not parse (not written)")?;
+    std::fs::write(&path, updated).with_context(|| format!("cannot write {}", path.display()))?;
+    println!(
+        "wrote min_ddr = {} and the sweep into {}",
+        rows[best].min_ddr,
+        path.display()
+    );
     Ok(())
 }
 

@@ -34,6 +34,9 @@ pub struct EpisodeMetrics {
     pub ticks: u32,
     pub requests: u64,
     pub served: u64,
+    /// Served passengers who shared their vehicle (pooling).
+    #[serde(default)]
+    pub pooled: u64,
     pub cancelled: u64,
     pub still_waiting: u64,
     pub dropped_off: u64,
@@ -66,6 +69,7 @@ impl EpisodeMetrics {
             ticks: 0,
             requests: 0,
             served: 0,
+            pooled: 0,
             cancelled: 0,
             still_waiting: 0,
             dropped_off: 0,

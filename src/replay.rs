@@ -225,6 +225,17 @@ impl Recording {
         }
         m.requests = request_tick.len() as u64;
         let mut open: HashMap<u64, u32> = request_tick.clone();
+        // Riders per (tick, driver) dispatch: two = pooled.
+        let mut riders: HashMap<(u32, u64), u64> = HashMap::new();
+        for e in self
+            .events
+            .iter()
+            .filter(|e| e.kind == rm::RideEvent::MATCHED)
+        {
+            *riders
+                .entry((tick_of(&e.stamp).unwrap_or(u32::MAX), e.driver))
+                .or_default() += 1;
+        }
         for e in &self.events {
             let t = tick_of(&e.stamp).context("fractional event stamp")?;
             match e.kind {
@@ -239,6 +250,7 @@ impl Recording {
                         )
                     })?;
                     m.record_served(waited as f64, e.pickup_s, e.detour_s);
+                    m.pooled += (riders.get(&(t, e.driver)).copied().unwrap_or(0) >= 2) as u64;
                     open.remove(&e.request);
                 }
                 rm::RideEvent::CANCELLED => {

@@ -742,6 +742,23 @@ impl Setup {
         )
     }
 
+    /// The same episodes under other world rules (sharing the road network).
+    pub fn with_world(&self, world: WorldConfig) -> Setup {
+        let mut spec = self.spec.clone();
+        spec.min_ddr = world.params.min_ddr;
+        spec.pickup_cost = world.params.pickup_cost;
+        spec.speed_kmh = world.params.speed_mps * 3.6;
+        spec.cancel_after_s = world.cancel_after_s;
+        spec.driver_patience_s = world.driver_patience_s;
+        spec.fleet = world.fleet;
+        Setup {
+            net: self.net.clone(),
+            demand: self.demand.clone(),
+            spec,
+            world,
+        }
+    }
+
     /// The conditions of the episode of `seed`.
     pub fn conditions(&self, seed: u64) -> ScenarioConfig {
         self.spec.resolve(seed)
@@ -805,4 +822,72 @@ impl Setup {
     pub fn describe(&self) -> String {
         self.spec.describe(self.world.params.mode)
     }
+}
+
+const SWEEP_COMMENT: [&str; 2] = [
+    "# Written by `ridematch tune-pairing`: the sweep that chose min_ddr (training episodes; the best",
+    "# timing policy under each threshold, its mean headline metric and the share of riders pooled).",
+];
+
+/// The text of a scenario file with `min_ddr` set to `min_ddr` and its `[pairing_sweep]` table
+/// (the provenance of that value) replaced by one holding `command` and `rows`. Comments and
+/// every other line are kept.
+pub fn with_pairing_sweep(
+    text: &str,
+    min_ddr: f64,
+    command: &str,
+    rows: &[crate::experiment::PairingRow],
+) -> Result<String> {
+    let mut lines: Vec<String> = Vec::new();
+    let (mut in_sweep, mut replaced, mut in_table) = (false, false, false);
+    for line in text.lines() {
+        let trimmed = line.trim_start();
+        if trimmed.starts_with('[') {
+            in_table = true;
+            in_sweep = trimmed.starts_with("[pairing_sweep]");
+        }
+        if in_sweep {
+            continue;
+        }
+        if !in_table && trimmed.starts_with("min_ddr") && trimmed[7..].trim_start().starts_with('=')
+        {
+            lines.push(format!("min_ddr = {min_ddr}"));
+            replaced = true;
+            continue;
+        }
+        lines.push(line.to_string());
+    }
+    if !replaced {
+        // Top-level keys must come before the first table.
+        let at = lines
+            .iter()
+            .position(|l| l.trim_start().starts_with('['))
+            .unwrap_or(lines.len());
+        lines.insert(at, format!("min_ddr = {min_ddr}"));
+    }
+    // Drop trailing blank lines and the comment of an earlier sweep.
+    while lines.last().is_some_and(|l| {
+        l.trim().is_empty() || l.starts_with(SWEEP_COMMENT[0]) || l.starts_with(SWEEP_COMMENT[1])
+    }) {
+        lines.pop();
+    }
+    let mut out = lines.join("\n");
+    out += &format!(
+        "\n\n{}\n{}\n[pairing_sweep]\n",
+        SWEEP_COMMENT[0], SWEEP_COMMENT[1]
+    );
+    out += &format!("command = {}\n", toml::Value::String(command.to_string()));
+    out += &format!("chosen_min_ddr = {min_ddr}\nrows = [\n");
+    for r in rows {
+        out += &format!(
+            "  {{ min_ddr = {}, best_policy = {}, headline_s = {:.3}, ci95_s = {:.3}, pooled_share = {:.4} }},\n",
+            r.min_ddr,
+            toml::Value::String(r.best_policy.clone()),
+            r.headline.mean,
+            r.headline.ci95,
+            r.pooled_share
+        );
+    }
+    out += "]\n";
+    Ok(out)
 }

@@ -620,6 +620,7 @@ impl World {
                 if riders[k].scored {
                     self.metrics
                         .record_served((t - s.t) as f64, board_m[k] / speed, detour_s);
+                    self.metrics.pooled += (specs.len() == 2) as u64;
                 }
                 self.emit(Event::Matched {
                     t,

@@ -449,7 +449,9 @@ fn matcher_refuses_malformed_pools_without_panicking() {
     ));
     let mut bad_cost = base.clone();
     bad_cost.pickup_cost = "per-mile".into();
-    assert!(matches!(solve(net, &bad_cost).unwrap_err(), Reject::BadField(m) if m.contains("pickup_cost")));
+    assert!(
+        matches!(solve(net, &bad_cost).unwrap_err(), Reject::BadField(m) if m.contains("pickup_cost"))
+    );
     let mut nan_speed = base.clone();
     nan_speed.speed_mps = f64::NAN;
     assert!(matches!(
