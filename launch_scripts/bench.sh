@@ -5,3 +5,11 @@ ensure_apt build-essential pkg-config python3-venv
 ensure_venv "$RIDEMATCH_ROOT/tests/python/requirements-bench.txt"
 build_release
 "$RIDEMATCH_BIN" bench --reference "$VENV/bin/python" "$@"
+# The headroom benchmark: wall time of `headroom` on 100 episodes of `day` (grid, hindsight and the
+# lookahead on all 100), both modes. HEADROOM=0 skips it.
+if [ "${HEADROOM:-1}" != 0 ]; then
+  for mode in hailing pooling; do
+    out=$("$RIDEMATCH_BIN" headroom --scenario day --mode "$mode" --episodes 100 --lookahead-episodes 100)
+    echo "${out%%$'\n'*}"
+  done
+fi
