@@ -298,8 +298,9 @@ impl WeekdayRates {
                 .filter(|r| r.weekday == w)
                 .map(|r| (r.zone, r.bin, r.idle_drivers_per_hour)),
         );
-        let mut by_bin: Vec<HashMap<ZoneId, (Vec<ZoneId>, Vec<f64>)>> =
-            (0..BINS_PER_DAY).map(|_| HashMap::new()).collect();
+        // Per bin: origin zone → (destination zones, trip counts).
+        type Counts = HashMap<ZoneId, (Vec<ZoneId>, Vec<f64>)>;
+        let mut by_bin: Vec<Counts> = (0..BINS_PER_DAY).map(|_| HashMap::new()).collect();
         for c in data
             .destinations
             .iter()
@@ -490,14 +491,11 @@ impl DemandModel {
             let fresh;
             let (demand, supply) = match config.rates {
                 RateShape::Step => {
-                    if !step_cache.contains_key(&bin) {
-                        step_cache.insert(
-                            bin,
-                            (
-                                laws(&w.demand, config.demand_scale, tod)?,
-                                laws(&w.supply, config.supply_scale, tod)?,
-                            ),
-                        );
+                    if let std::collections::hash_map::Entry::Vacant(e) = step_cache.entry(bin) {
+                        e.insert((
+                            laws(&w.demand, config.demand_scale, tod)?,
+                            laws(&w.supply, config.supply_scale, tod)?,
+                        ));
                     }
                     let (d, s) = &step_cache[&bin];
                     (d, s)

@@ -322,7 +322,7 @@ impl World {
         self.t >= end
             && (!self.scenario.drain
                 || !self.waiting.iter().any(|w| w.scored)
-                || self.t >= end + self.config.cancel_after_s + 1)
+                || self.t > end + self.config.cancel_after_s)
     }
 
     /// Whether the current tick belongs to the warm-up (decided by the warm-up policy, unscored).

@@ -29,7 +29,8 @@ fn shaped_return_equals_natural_return_for_any_policy() {
     for mode in [Mode::Hailing, Mode::Pooling] {
         let setup = manhattan_setup(mode);
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(11);
-        let policies: Vec<(&str, Box<dyn FnMut(u32) -> bool>)> = vec![
+        type Decide = Box<dyn FnMut(u32) -> bool>;
+        let policies: Vec<(&str, Decide)> = vec![
             ("first-dispatch", Box::new(|_| true)),
             ("fixed:15", Box::new(|t| (t + 1) % 15 == 0)),
             // Never matching lets the pools grow without bound (until cancellations): a hypothetical

@@ -436,7 +436,7 @@ fn cached_hypothetical_batch_always_equals_a_fresh_solve() {
     let mut compared = 0;
     while !w.is_done() {
         let obs = w.begin_tick();
-        if obs.t % 7 == 0 || policy.decide(&obs) {
+        if obs.t.is_multiple_of(7) || policy.decide(&obs) {
             let (requests, drivers) = w.pool_snapshot();
             let trips: Vec<_> = requests.iter().map(|r| (r.origin, r.destination)).collect();
             let positions: Vec<_> = drivers.iter().map(|d| d.1).collect();

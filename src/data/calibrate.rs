@@ -527,11 +527,11 @@ fn provenance_markdown(p: &Provenance) -> String {
         l.mean_trip_minutes(),
         d.dropoff_lag_bins,
     );
-    for w in 0..WEEKDAYS {
+    for (w, name) in WEEKDAY_NAMES.iter().enumerate().take(WEEKDAYS) {
         let _ = writeln!(
             s,
             "| {} | {:.0} | {} | {:.1} | {:.1} |",
-            WEEKDAY_NAMES[w],
+            name,
             d.manhattan_internal_trips_per_weekday_2022[w],
             d.trips_2018_per_weekday_total[w],
             d.requests_per_10_min_at_0830[w],

@@ -202,7 +202,7 @@ pub fn solve_batch<P>(
             outcome.total_ddr = pairs.iter().map(|p| p.ddr).sum();
             // Units in order of their lowest request index, so ties resolve by arrival order.
             let mut pair_iter = pairs.iter().peekable();
-            for r in 0..requests.len() {
+            for (r, &is_paired) in paired.iter().enumerate() {
                 while let Some(p) = pair_iter.peek() {
                     if p.first.min(p.second) == r {
                         units.push(Unit::Pair(**p));
@@ -211,7 +211,7 @@ pub fn solve_batch<P>(
                         break;
                     }
                 }
-                if !paired[r] {
+                if !is_paired {
                     units.push(Unit::Single(r));
                 }
             }

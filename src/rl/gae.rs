@@ -18,7 +18,7 @@ pub fn gae(
     let n = next_value.len();
     assert!(
         n > 0
-            && rewards.len() % n == 0
+            && rewards.len().is_multiple_of(n)
             && values.len() == rewards.len()
             && dones.len() == rewards.len()
     );

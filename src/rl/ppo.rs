@@ -108,7 +108,7 @@ impl PpoArgs {
             "--num-envs and --num-steps must be positive"
         );
         ensure!(
-            self.num_minibatches > 0 && self.batch_size() % self.num_minibatches == 0,
+            self.num_minibatches > 0 && self.batch_size().is_multiple_of(self.num_minibatches),
             "--num-minibatches must divide num_envs × num_steps"
         );
         ensure!(

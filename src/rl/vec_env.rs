@@ -46,6 +46,10 @@ pub struct VecStep {
     pub finished: Vec<FinishedEpisode>,
 }
 
+/// One environment's step: its transition, the next normalised observation, and the episode it
+/// finished, if any.
+type SlotStep = (Transition, [f32; OBS_DIM], Option<FinishedEpisode>);
+
 impl VecEnv {
     pub fn new(
         setup: Arc<Setup>,
@@ -124,7 +128,7 @@ impl VecEnv {
     pub fn step(&mut self, actions: &[bool]) -> Result<VecStep> {
         let n = self.slots.len();
         let (base, scales) = (self.base_seed, self.scales);
-        let results: Vec<Result<(Transition, [f32; OBS_DIM], Option<FinishedEpisode>)>> = self
+        let results: Vec<Result<SlotStep>> = self
             .slots
             .par_iter_mut()
             .zip(actions.par_iter())

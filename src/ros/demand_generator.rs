@@ -372,14 +372,14 @@ fn buffer_for_tick<T>(
 ) {
     let refused = if tick < now {
         Some(Reject::TimeBackwards { got: tick, now })
-    } else if pending.contains_key(&tick) {
+    } else if let std::collections::btree_map::Entry::Vacant(e) = pending.entry(tick) {
+        e.insert(msg);
+        None
+    } else {
         Some(Reject::DuplicateId {
             what: "message for tick",
             id: tick as u64,
         })
-    } else {
-        pending.insert(tick, msg);
-        None
     };
     if let Some(r) = refused {
         reject(counters, log, what, r);

@@ -263,7 +263,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     })
                     .map_err(|e| anyhow::anyhow!("publish decision: {e:?}"))?;
                 next_tick = t + 1;
-                if t % 50 == 0 {
+                if t.is_multiple_of(50) {
                     let _ = pub_counters.publish(counters.to_msg(&me, t));
                 }
             }

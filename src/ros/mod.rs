@@ -296,8 +296,6 @@ pub fn reject(counters: &mut Counters, log: &NodeLog, what: &str, r: Reject) {
 pub const FOREVER: Duration = Duration::from_secs(100 * 365 * 86_400);
 
 /// A timer future for `select!`.
-pub fn after(d: Duration) -> impl std::future::Future<Output = ()> {
-    async move {
-        smol::Timer::after(d).await;
-    }
+pub async fn after(d: Duration) {
+    smol::Timer::after(d).await;
 }

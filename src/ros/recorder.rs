@@ -175,7 +175,7 @@ pub fn run(
                     complete = true;
                     break;
                 }
-                if next % topics::RECORDER_MAX_LAG_TICKS == 0 {
+                if next.is_multiple_of(topics::RECORDER_MAX_LAG_TICKS) {
                     pub_progress
                         .publish(rm::Progress {
                             stamp: stamp(next),
