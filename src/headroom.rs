@@ -76,9 +76,13 @@ fn rollout_cost(
     Ok(numerator(&w) + leftover)
 }
 
-/// Runs one episode under the clairvoyant lookahead; returns its metrics.
+/// Runs one episode of `setup` under the clairvoyant lookahead; returns its metrics.
 pub fn lookahead_episode(setup: &Setup, seed: u64, la: &Lookahead) -> Result<EpisodeMetrics> {
-    let mut world = setup.warmed_up_world(setup.scenario(seed))?;
+    lookahead_run(setup.warmed_up_world(setup.scenario(seed))?, seed, la)
+}
+
+/// Runs `world` (e.g. warmed up, or hand-built) to its end under the clairvoyant lookahead.
+pub fn lookahead_run(mut world: World, seed: u64, la: &Lookahead) -> Result<EpisodeMetrics> {
     let mut bases: Vec<Box<dyn TimingPolicy>> = la.bases.iter().map(|b| b.build()).collect();
     for b in &mut bases {
         b.reset(seed);

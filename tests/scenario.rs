@@ -495,3 +495,134 @@ fn sampled_values_are_checked() {
     spec.start_s = Sampled::List(vec![]);
     assert!(format!("{:#}", spec.check().unwrap_err()).contains("`start`"));
 }
+
+#[test]
+fn the_lookahead_waits_for_a_closer_driver_it_knows_is_coming() {
+    use ridematch::demand::{DriverSpec, RequestSpec, Scenario};
+    use ridematch::headroom::{lookahead_run, Lookahead};
+    use ridematch::world::World;
+    // 10 × 10 grid of 100-m blocks: node (x, y) = 10·y + x. One request at (0,0) at t = 0; a driver
+    // idle 900 m away from t = 0, and one 100 m away from t = 10.
+    let data = common::grid_city(10, 0.0);
+    let net = std::sync::Arc::new(ridematch::city::RoadNetwork::new(&data).unwrap());
+    let world = || {
+        let scenario = Scenario {
+            duration_s: 60,
+            drain: true,
+            requests: vec![RequestSpec {
+                id: 1,
+                t: 0,
+                origin: 0,
+                destination: 99,
+            }],
+            drivers: vec![
+                DriverSpec {
+                    id: 1,
+                    t: 0,
+                    node: 9,
+                },
+                DriverSpec {
+                    id: 2,
+                    t: 10,
+                    node: 10,
+                },
+            ],
+            ..Default::default()
+        };
+        World::new(
+            net.clone(),
+            WorldConfig::new(MatchParams::new(Mode::Hailing)),
+            scenario,
+        )
+    };
+    let v = 40.0 / 3.6;
+    // First-dispatch takes the far driver at once: 900 m of pickup.
+    let mut greedy = world();
+    while !greedy.is_done() {
+        greedy.step(|_| true).unwrap();
+    }
+    assert!((greedy.metrics().avg_wait_drained_s() - 900.0 / v).abs() < 1e-9);
+    // The lookahead sees the near driver coming: 10 s of waiting + 100 m of pickup. (It is a
+    // rollout policy: it needs a continuation that waits long enough, here fixed:15; under
+    // first-dispatch alone "wait" would mean taking the far driver a second later.)
+    let bases = vec![PolicySpec::FirstDispatch, PolicySpec::Fixed(15)];
+    let la = Lookahead {
+        horizon_s: 30,
+        bases: bases.clone(),
+    };
+    let m = lookahead_run(world(), 0, &la).unwrap();
+    assert_eq!((m.served, m.decisions), (1, 1));
+    assert!(
+        (m.avg_wait_drained_s() - (10.0 + 100.0 / v)).abs() < 1e-9,
+        "{}",
+        m.avg_wait_drained_s()
+    );
+    // With a horizon too short to see it, it matches at once like first-dispatch.
+    let short = Lookahead {
+        horizon_s: 5,
+        bases,
+    };
+    assert!(
+        (lookahead_run(world(), 0, &short)
+            .unwrap()
+            .avg_wait_drained_s()
+            - 900.0 / v)
+            .abs()
+            < 1e-9
+    );
+}
+
+#[test]
+fn tune_pairing_rewrites_min_ddr_and_its_sweep_and_keeps_everything_else() {
+    use ridematch::experiment::PairingRow;
+    let text = std::fs::read_to_string(ScenarioSpec::locate("shock", &default_data_dir())).unwrap();
+    let row = |d: f64| PairingRow {
+        min_ddr: d,
+        best_policy: "fixed:20".into(),
+        headline: MeanCi {
+            mean: 100.0 + d,
+            ci95: 1.0,
+            n: 30,
+        },
+        pooled_share: 0.5,
+    };
+    let once = ridematch::scenario::with_pairing_sweep(
+        &text,
+        0.7,
+        "ridematch tune-pairing --scenario shock",
+        &[row(0.5), row(0.7)],
+    )
+    .unwrap();
+    let twice = ridematch::scenario::with_pairing_sweep(
+        &once,
+        0.8,
+        "ridematch tune-pairing --scenario shock",
+        &[row(0.8)],
+    )
+    .unwrap();
+    for (t, ddr) in [(&once, 0.7), (&twice, 0.8)] {
+        let spec = ScenarioSpec::parse("shock", t).unwrap();
+        assert_eq!(spec.min_ddr, ddr);
+        let original = ScenarioSpec::parse("shock", &text).unwrap();
+        assert_eq!(
+            ScenarioSpec {
+                min_ddr: original.min_ddr,
+                ..spec
+            },
+            original,
+            "only min_ddr changed"
+        );
+    }
+    assert_eq!(twice.matches("[pairing_sweep]").count(), 1);
+    assert_eq!(
+        twice
+            .matches("# Written by `ridematch tune-pairing`")
+            .count(),
+        1
+    );
+    assert!(twice.contains("min_ddr = 0.8, best_policy = \"fixed:20\""));
+    assert!(
+        twice.contains("# A demand surge in Midtown"),
+        "comments kept"
+    );
+}
