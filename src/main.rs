@@ -680,8 +680,8 @@ fn node(cmd: NodeCommand) -> Result<()> {
         NodeCommand::DemandGenerator(a) => {
             let setup = a.world.setup()?;
             anyhow::ensure!(
-                setup.spec.warmup_s == 0 && !setup.spec.drain,
-                "the ROS nodes do not run warm-up or drain yet: use a scenario without them (e.g. --scenario paper, or --warmup 0 --drain off)"
+                setup.spec.warmup_s == 0,
+                "the ROS nodes do not run a warm-up yet: use a scenario without one (e.g. --scenario paper, or --warmup 0)"
             );
             let seed = scenario::episode_seed(SeedPurpose::Evaluation, a.seed, a.episode);
             let run_id = a.run_id.clone().unwrap_or_else(|| {

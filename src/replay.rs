@@ -223,8 +223,17 @@ impl Recording {
                 request_tick.insert(r.id, t);
             }
         }
-        m.requests = request_tick.len() as u64;
-        let mut open: HashMap<u64, u32> = request_tick.clone();
+        // Scored: requested in the window (the world's rule; later arrivals of a drain are served
+        // but never counted).
+        let ep = self.episode()?;
+        let window = ep.warmup_s..ep.warmup_s + ep.duration_s;
+        let scored = |id: &u64| request_tick.get(id).is_some_and(|t| window.contains(t));
+        let mut open: HashMap<u64, u32> = request_tick
+            .iter()
+            .filter(|(id, _)| scored(id))
+            .map(|(&id, &t)| (id, t))
+            .collect();
+        m.requests = open.len() as u64;
         // Riders per (tick, driver) dispatch: two = pooled.
         let mut riders: HashMap<(u32, u64), u64> = HashMap::new();
         for e in self
@@ -249,16 +258,18 @@ impl Recording {
                             e.request
                         )
                     })?;
-                    m.record_served(waited as f64, e.pickup_s, e.detour_s);
-                    m.pooled += (riders.get(&(t, e.driver)).copied().unwrap_or(0) >= 2) as u64;
+                    if scored(&e.request) {
+                        m.record_served(waited as f64, e.pickup_s, e.detour_s);
+                        m.pooled += (riders.get(&(t, e.driver)).copied().unwrap_or(0) >= 2) as u64;
+                    }
                     open.remove(&e.request);
                 }
-                rm::RideEvent::CANCELLED => {
+                rm::RideEvent::CANCELLED if scored(&e.request) => {
                     m.cancelled += 1;
                     m.unserved_wait_s += cfg.cancel_after_s as f64;
                     open.remove(&e.request);
                 }
-                rm::RideEvent::DROPPED_OFF if t <= end => m.dropped_off += 1,
+                rm::RideEvent::DROPPED_OFF if t <= end && scored(&e.request) => m.dropped_off += 1,
                 _ => {}
             }
         }

@@ -57,12 +57,14 @@ fn distributed_episode(bag: &Path, world_flags: &str, policy: &str) -> serde_jso
 fn in_process(
     mode: Mode,
     duration_s: u32,
+    drain: bool,
     policy: &str,
 ) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
     let (data, _) = common::manhattan();
     // What the nodes run by default: the `paper` scenario, here shortened as on their command line.
     let mut scenario = ScenarioSpec::load("paper", &ridematch::data::default_data_dir()).unwrap();
     scenario.duration_s = duration_s;
+    scenario.drain = drain;
     let setup = Setup::from_spec(data, scenario.clone(), scenario.world(Some(mode))).unwrap();
     let seed = episode_seed(SeedPurpose::Evaluation, 1, 0);
     let spec = PolicySpec::parse(policy, mode, &ridematch::data::default_data_dir()).unwrap();
@@ -104,15 +106,19 @@ fn python_readers(bag: &Path, truncated: bool) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, policy: &str) {
+fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, drain: bool, policy: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("bag");
     let live = distributed_episode(
         &bag,
-        &format!("--mode {} --duration {duration_s}", mode.as_str()),
+        &format!(
+            "--mode {} --duration {duration_s} --drain {}",
+            mode.as_str(),
+            if drain { "on" } else { "off" }
+        ),
         policy,
     );
-    let (expected, expected_matches) = in_process(mode, duration_s, policy);
+    let (expected, expected_matches) = in_process(mode, duration_s, drain, policy);
     let expected_json = serde_json::to_value(&expected).unwrap();
     assert_eq!(
         live["outcome"]["metrics"], expected_json,
@@ -148,8 +154,15 @@ fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, policy: &str
     let spec = PolicySpec::parse(policy, mode, &ridematch::data::default_data_dir()).unwrap();
     let replayed = replay(&rec, &ridematch::data::default_data_dir(), &[spec]).unwrap();
     assert_eq!(replayed[0].episodes[0], expected);
-    assert_eq!(rec.decisions.len(), duration_s as usize);
-    assert_eq!(rec.requests.len() as u64, expected.requests);
+    assert_eq!(rec.decisions.len(), expected.ticks as usize);
+    if drain {
+        // The drain ran past the window; its arrivals are recorded (and served) but not scored.
+        assert!(expected.ticks > duration_s && rec.requests.len() as u64 > expected.requests);
+        assert_eq!(expected.still_waiting, 0);
+    } else {
+        assert_eq!(expected.ticks, duration_s);
+        assert_eq!(rec.requests.len() as u64, expected.requests);
+    }
 
     // Every message decodes with the PyPI readers, and they see what we wrote.
     let ours = read_bag(&bag).unwrap();
@@ -172,12 +185,12 @@ fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, policy: &str
 
 #[test]
 fn hailing_with_the_shipped_learned_policy_over_dds_equals_in_process() {
-    check_distributed_equals_in_process(Mode::Hailing, 600, "ppo");
+    check_distributed_equals_in_process(Mode::Hailing, 600, false, "ppo");
 }
 
 #[test]
-fn pooling_over_dds_equals_in_process() {
-    check_distributed_equals_in_process(Mode::Pooling, 300, "fixed:20");
+fn drained_pooling_over_dds_equals_in_process() {
+    check_distributed_equals_in_process(Mode::Pooling, 310, true, "fixed:20");
 }
 
 #[test]

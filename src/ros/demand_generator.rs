@@ -214,11 +214,14 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     let mut progress = samples(&sub_progress).fuse();
     let mut recorder_tick: Option<u32> = None;
     let mut match_maker_done = false;
-    let duration = sc.duration_s;
+    // The tick that says `done` (the window's length, or later with drain).
+    let mut final_tick = sc.duration_s;
     smol::block_on(async {
         let mut pending_decisions: BTreeMap<u32, rm::MatchDecision> = BTreeMap::new();
         let mut pending_batches: BTreeMap<u32, rm::Assignments> = BTreeMap::new();
-        for t in 0..=duration {
+        // Tick by tick until the world is done: the window's end, or with drain the end of the
+        // last scored request (the final /ride/tick says `done`).
+        for t in 0.. {
             // Never run too far ahead of the recorder.
             while opts.with_recorder
                 && t > topics::RECORDER_MAX_LAG_TICKS
@@ -229,7 +232,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                     _ = after(opts.decision_timeout).fuse() => bail!("the recorder stopped at tick {recorder_tick:?} (world at {t})"),
                 }
             }
-            let done = t == duration;
+            let done = world.is_done();
             if !done {
                 world.begin_tick();
             }
@@ -248,6 +251,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                 .publish(rosgraph_msgs::Clock { clock: stamp(t) })
                 .map_err(|e| anyhow::anyhow!("publish clock: {e:?}"))?;
             if done {
+                final_tick = t;
                 break;
             }
             // Wait for this tick's decision (and its batch when it matches).
@@ -335,7 +339,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
         // retransmissions of the last samples).
         let deadline = Instant::now() + opts.decision_timeout;
         while !match_maker_done
-            || (opts.with_recorder && recorder_tick.is_none_or(|r| r < duration))
+            || (opts.with_recorder && recorder_tick.is_none_or(|r| r < final_tick))
         {
             futures::select! {
                 p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
@@ -349,7 +353,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
         }
         Ok::<(), anyhow::Error>(())
     })?;
-    let _ = pub_counters.publish(counters.to_msg(&node.fully_qualified_name(), duration));
+    let _ = pub_counters.publish(counters.to_msg(&node.fully_qualified_name(), final_tick));
     std::thread::sleep(Duration::from_millis(50));
     Ok(Outcome {
         metrics: world.metrics(),
