@@ -679,10 +679,6 @@ fn node(cmd: NodeCommand) -> Result<()> {
     match cmd {
         NodeCommand::DemandGenerator(a) => {
             let setup = a.world.setup()?;
-            anyhow::ensure!(
-                setup.spec.warmup_s == 0,
-                "the ROS nodes do not run a warm-up yet: use a scenario without one (e.g. --scenario paper, or --warmup 0)"
-            );
             let seed = scenario::episode_seed(SeedPurpose::Evaluation, a.seed, a.episode);
             let run_id = a.run_id.clone().unwrap_or_else(|| {
                 let now = std::time::SystemTime::now()

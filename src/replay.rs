@@ -278,29 +278,33 @@ impl Recording {
             .values()
             .map(|&t| end.saturating_sub(t) as f64)
             .sum::<f64>();
-        // Driver idle spells.
+        // Driver idle spells, from the window's start on (the world's rule: warm-up spells count
+        // only their time after it).
+        let from = ep.warmup_s;
         let mut idle_since: HashMap<u64, u32> = HashMap::new();
         let mut known = std::collections::HashSet::new();
         for d in &self.driver_states {
             let t = tick_of(&d.stamp).context("fractional driver-state stamp")?;
             match d.status {
                 rm::DriverState::IDLE => {
-                    if known.insert(d.id) {
+                    if known.insert(d.id) && t >= from {
                         m.drivers_arrived += 1;
                     }
-                    m.idle_spells += 1;
+                    if t >= from {
+                        m.idle_spells += 1;
+                    }
                     idle_since.insert(d.id, t);
                 }
                 rm::DriverState::EN_ROUTE => {
-                    if let Some(s) = idle_since.remove(&d.id) {
+                    if let Some(s) = idle_since.remove(&d.id).filter(|_| t >= from) {
                         m.driver_matches += 1;
-                        m.driver_idle_s += t.saturating_sub(s) as f64;
+                        m.driver_idle_s += t.saturating_sub(s.max(from)) as f64;
                     }
                 }
                 rm::DriverState::OFFLINE => {
-                    if let Some(s) = idle_since.remove(&d.id) {
+                    if let Some(s) = idle_since.remove(&d.id).filter(|_| t >= from) {
                         m.drivers_left += 1;
-                        m.driver_idle_s += t.saturating_sub(s) as f64;
+                        m.driver_idle_s += t.saturating_sub(s.max(from)) as f64;
                     }
                 }
                 _ => {}
@@ -308,13 +312,19 @@ impl Recording {
         }
         m.driver_idle_s += idle_since
             .values()
-            .map(|&s| end.saturating_sub(s) as f64)
+            .map(|&s| end.saturating_sub(s.max(from)) as f64)
             .sum::<f64>();
         m.cancel_penalty_s = self.episode()?.cancel_penalty_s;
-        for d in self.decisions.iter().filter(|d| d.r#match) {
-            m.record_decision(d.tick);
+        for d in self
+            .decisions
+            .iter()
+            .filter(|d| d.r#match && d.tick >= from)
+        {
+            // The interval the decision was made after (the first one counts from the warm-up's
+            // last match), exactly as the world records it.
+            m.record_decision_after(d.tick, d.since_last_match_s);
         }
-        m.ticks = end;
+        m.ticks = end.saturating_sub(from);
         Ok(m)
     }
 }
@@ -326,7 +336,12 @@ pub fn replay(
     policies: &[PolicySpec],
 ) -> Result<Vec<PolicyResult>> {
     let data = crate::data::CityData::load(data_dir)?;
-    let setup = Setup::new(&data, rec.scenario_config()?, rec.world_config()?)?;
+    let mut setup = Setup::new(&data, rec.scenario_config()?, rec.world_config()?)?;
+    let recorded = &rec.episode()?.warmup_policy;
+    if !recorded.is_empty() {
+        setup.spec.warmup_policy = crate::scenario::WarmupPolicy::parse(recorded)
+            .context("the recorded warm-up policy")?;
+    }
     let e = rec.episode()?;
     anyhow::ensure!(
         setup.net.node_count() == e.road_nodes as usize,

@@ -325,6 +325,11 @@ impl World {
                 || self.t > end + self.config.cancel_after_s)
     }
 
+    /// Tick of the last match decision (−1 before the first).
+    pub fn last_match_tick(&self) -> i64 {
+        self.last_match
+    }
+
     /// Whether the current tick belongs to the warm-up (decided by the warm-up policy, unscored).
     pub fn in_warmup(&self) -> bool {
         self.t < self.scenario.warmup_s

@@ -57,6 +57,7 @@ fn distributed_episode(bag: &Path, world_flags: &str, policy: &str) -> serde_jso
 fn in_process(
     mode: Mode,
     duration_s: u32,
+    warmup_s: u32,
     drain: bool,
     policy: &str,
 ) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
@@ -65,11 +66,13 @@ fn in_process(
     let mut scenario = ScenarioSpec::load("paper", &ridematch::data::default_data_dir()).unwrap();
     scenario.duration_s = duration_s;
     scenario.drain = drain;
+    scenario.warmup_s = warmup_s;
     let setup = Setup::from_spec(data, scenario.clone(), scenario.world(Some(mode))).unwrap();
     let seed = episode_seed(SeedPurpose::Evaluation, 1, 0);
     let spec = PolicySpec::parse(policy, mode, &ridematch::data::default_data_dir()).unwrap();
     let metrics = run_episode(&setup, setup.scenario(seed), seed, spec.build().as_mut()).unwrap();
-    let mut world = setup.world(setup.scenario(seed));
+    // The evaluated policy's matches: from the end of the warm-up (the world's own) on.
+    let mut world = setup.warmed_up_world(setup.scenario(seed)).unwrap();
     world.record_events(true);
     let mut p = spec.build();
     p.reset(seed);
@@ -106,19 +109,25 @@ fn python_readers(bag: &Path, truncated: bool) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, drain: bool, policy: &str) {
+fn check_distributed_equals_in_process(
+    mode: Mode,
+    duration_s: u32,
+    warmup_s: u32,
+    drain: bool,
+    policy: &str,
+) {
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("bag");
     let live = distributed_episode(
         &bag,
         &format!(
-            "--mode {} --duration {duration_s} --drain {}",
+            "--mode {} --duration {duration_s} --warmup {warmup_s} --drain {}",
             mode.as_str(),
             if drain { "on" } else { "off" }
         ),
         policy,
     );
-    let (expected, expected_matches) = in_process(mode, duration_s, drain, policy);
+    let (expected, expected_matches) = in_process(mode, duration_s, warmup_s, drain, policy);
     let expected_json = serde_json::to_value(&expected).unwrap();
     assert_eq!(
         live["outcome"]["metrics"], expected_json,
@@ -185,12 +194,12 @@ fn check_distributed_equals_in_process(mode: Mode, duration_s: u32, drain: bool,
 
 #[test]
 fn hailing_with_the_shipped_learned_policy_over_dds_equals_in_process() {
-    check_distributed_equals_in_process(Mode::Hailing, 600, false, "ppo");
+    check_distributed_equals_in_process(Mode::Hailing, 600, 0, false, "ppo");
 }
 
 #[test]
-fn drained_pooling_over_dds_equals_in_process() {
-    check_distributed_equals_in_process(Mode::Pooling, 310, true, "fixed:20");
+fn drained_pooling_after_a_warm_up_over_dds_equals_in_process() {
+    check_distributed_equals_in_process(Mode::Pooling, 310, 120, true, "fixed:20");
 }
 
 #[test]

@@ -30,6 +30,8 @@ string pickup_cost
 string scenario
 # World ticks before the scored window (unscored warm-up); the window is warmup_s .. warmup_s + duration_s.
 uint32 warmup_s
+# The baseline that decides during the warm-up (first-dispatch, fixed:<k> or rule:<n>,<k>).
+string warmup_policy
 # true: the window's requests are followed after it until each is served or cancelled.
 bool drain
 # "step" (rates constant within each 15-minute bin) or "interpolated".

@@ -7,5 +7,10 @@ uint32 tick
 uint64 requests_total
 uint64 driver_states_total
 uint64 events_total
-# The episode is over (tick = duration_s): no decision is expected and nothing follows.
+# The episode is over (the scored window has passed and, with drain, every scored request has
+# ended): no decision is expected and nothing follows.
 bool done
+# Tick of the last match decision the world applied before this tick (-1: none yet). During the
+# warm-up (tick < Episode.warmup_s) the world decides itself and no decision is expected; the
+# match-maker takes over at tick warmup_s from this state.
+int64 last_match_tick

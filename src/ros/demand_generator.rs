@@ -128,6 +128,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
             pickup_cost: cfg.params.pickup_cost.as_str().into(),
             scenario: setup.spec.name.clone(),
             warmup_s: sc.warmup_s,
+            warmup_policy: setup.spec.warmup_policy.name(),
             drain: sc.drain,
             rates: sc.rates.as_str().into(),
             cancel_penalty_s: sc.cancel_penalty_s,
@@ -233,9 +234,8 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                 }
             }
             let done = world.is_done();
-            if !done {
-                world.begin_tick();
-            }
+            let last_match_tick = world.last_match_tick();
+            let obs = if done { None } else { Some(world.begin_tick()) };
             publish_events(&mut world, &mut totals)?;
             pub_tick
                 .publish(rm::WorldTick {
@@ -245,6 +245,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                     driver_states_total: totals.1,
                     events_total: totals.2,
                     done,
+                    last_match_tick,
                 })
                 .map_err(|e| anyhow::anyhow!("publish tick: {e:?}"))?;
             pub_clock
@@ -253,6 +254,15 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
             if done {
                 final_tick = t;
                 break;
+            }
+            // Warm-up: the world decides itself (no decision is expected from the match-maker).
+            if world.in_warmup() {
+                let warmup = setup.spec.warmup_policy;
+                if warmup.decide(&obs.expect("not done")) {
+                    world.act(true)?;
+                }
+                world.end_tick();
+                continue;
             }
             // Wait for this tick's decision (and its batch when it matches).
             let decision = loop {

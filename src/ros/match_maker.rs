@@ -41,6 +41,9 @@ struct Pool {
     idle: BTreeMap<u64, rm::DriverState>,
     /// Every id seen, to refuse duplicates.
     seen_requests: std::collections::HashSet<u64>,
+    /// Requests whose MATCHED or CANCELLED event came before the request itself: DDS does not
+    /// order across topics, and during the warm-up the world matches without waiting for us.
+    ended_early: std::collections::HashSet<u64>,
     received: (u64, u64, u64),
 }
 
@@ -122,7 +125,9 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                             } else if !pool.seen_requests.insert(spec.id) {
                                 reject(&mut counters, &log, "request", Reject::DuplicateId { what: "request", id: spec.id });
                             } else {
-                                pool.waiting.insert(spec.id, (spec, msg));
+                                if !pool.ended_early.remove(&spec.id) {
+                                    pool.waiting.insert(spec.id, (spec, msg));
+                                }
                                 counters.handled("requests");
                             }
                         }
@@ -153,8 +158,11 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     pool.received.2 += 1;
                     match m {
                         Some(Ok(e)) => {
-                            if e.kind == rm::RideEvent::MATCHED || e.kind == rm::RideEvent::CANCELLED {
-                                pool.waiting.remove(&e.request);
+                            if (e.kind == rm::RideEvent::MATCHED || e.kind == rm::RideEvent::CANCELLED)
+                                && pool.waiting.remove(&e.request).is_none()
+                                && !pool.seen_requests.contains(&e.request)
+                            {
+                                pool.ended_early.insert(e.request);
                             }
                             counters.handled("events");
                         }
@@ -201,12 +209,22 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                 }
                 let t = tick.tick;
                 let (ep, mode, policy) = episode.as_mut().expect("checked");
-                let obs = Observation::of_pool(
+                if t <= ep.warmup_s {
+                    // The world decided the warm-up itself; take over from its last match.
+                    last_match = tick.last_match_tick;
+                }
+                if t < ep.warmup_s {
+                    next_tick = t + 1;
+                    continue;
+                }
+                let mut obs = Observation::of_pool(
                     t,
                     last_match,
                     pool.waiting.values().map(|(s, _)| s.t),
                     pool.idle.len(),
                 );
+                // T_t counts from the scored window's start, as in the world.
+                obs.t = t - ep.warmup_s;
                 let do_match = policy.decide(&obs);
                 decisions += 1;
                 if do_match {

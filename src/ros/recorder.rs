@@ -97,6 +97,8 @@ pub fn run(
     let ch =
         |t: &topics::Topic| topics::recorded_channel(t).expect("the recorder records this topic");
 
+    // Ticks before this are the world's warm-up: no decision is expected for them.
+    let mut warmup_s = 0u32;
     let result: Result<()> = smol::block_on(async {
         loop {
             // (channel, bytes) of the sample that arrived.
@@ -104,6 +106,7 @@ pub fn run(
                 m = s_episode.next() => match m {
                     Some(Ok(e)) => {
                         if sink.is_none() {
+                            warmup_s = e.warmup_s;
                             let dir = out.map(Path::to_path_buf).unwrap_or_else(|| bags_dir.join(&e.run_id));
                             log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
                             let mut s = open(&dir)?;
@@ -164,6 +167,7 @@ pub fn run(
                     && received.1 >= wt.driver_states_total
                     && received.2 >= wt.events_total;
                 let decision_complete = wt.done
+                    || next < warmup_s
                     || decided
                         .get(&next)
                         .is_some_and(|&m| !m || batches.contains(&next));

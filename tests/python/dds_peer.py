@@ -211,7 +211,7 @@ def asdict(x):
 def episode(net, **kw):
     e = dict(run_id="peer", mode="hailing", seed=1, weekday=2, start_s=30600, duration_s=3, demand_scale=1.0,
              supply_scale=1.0, fleet="exogenous", cancel_after_s=300, driver_patience_s=600,
-             speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider", scenario="custom", warmup_s=0,
+             speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider", scenario="custom", warmup_s=0, warmup_policy="fixed:30",
              drain=False, rates="step", cancel_penalty_s=0.0, shocks=[], road_nodes=len(net))
     e.update(kw)
     return Msg.Episode(**e)
@@ -256,13 +256,13 @@ def crafted_world(peer):
     req(request(net, 6, 0, 100, 2000, stamp=Msg.Time(sec=0, nanosec=5)))  # bad_stamp
     w_bogus.write(Bogus(stamp=stamp(0)))                       # undecodable
     sent[0] += 1
-    w_tick.write(Msg.WorldTick(stamp=stamp(0), tick=0, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False))
+    w_tick.write(Msg.WorldTick(stamp=stamp(0), tick=0, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False, last_match_tick=-1))
     asg = take_until(r_asg, lambda s: s.tick == 0)
     dec = take_until(r_dec, lambda s: s.tick == 0)
     # Tick 1: a request stamped in the past (time_backwards), a good one far from any driver.
     req(request(net, 7, 0, 100, 2000))
     req(request(net, 8, 1, 2500, 10))
-    w_tick.write(Msg.WorldTick(stamp=stamp(1), tick=1, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False))
+    w_tick.write(Msg.WorldTick(stamp=stamp(1), tick=1, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False, last_match_tick=-1))
     dec += take_until(r_dec, lambda s: s.tick == 1)
 
     # The service, called directly: a good pool, then a malformed one.
@@ -273,7 +273,7 @@ def crafted_world(peer):
     bad = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider",
                       requests=[request(net, 21, 0, 100, 2000, destination_lon=math.inf)], drivers=[driver(net, 31, 0, 3000)])
     nomode = client.call(mode="teleport", speed_mps=1.0, min_ddr=0.5, pickup_cost="per-rider", requests=[], drivers=[])
-    w_tick.write(Msg.WorldTick(stamp=stamp(3), tick=3, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True))
+    w_tick.write(Msg.WorldTick(stamp=stamp(3), tick=3, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True, last_match_tick=-1))
     time.sleep(0.2)
     logs = [f"{m.name}: {m.msg}" for m in take(r_log) if m.level == 30]
     print(json.dumps({
