@@ -383,6 +383,18 @@ impl WorldArgs {
     }
 }
 
+/// Which episodes: a base seed and a seed family.
+#[derive(Args)]
+struct EpisodeFamily {
+    /// Base seed of the episodes.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Which seed family the episodes come from: evaluation (the reported tables) or validation
+    /// (for choosing between trained configurations without touching evaluation episodes).
+    #[arg(long, value_enum, default_value_t = SeedPurpose::Evaluation)]
+    split: SeedPurpose,
+}
+
 #[derive(Args)]
 struct SimulateArgs {
     #[command(flatten)]
@@ -393,13 +405,8 @@ struct SimulateArgs {
     /// Number of episodes (every policy runs on the same ones).
     #[arg(long, default_value_t = 100)]
     episodes: u64,
-    /// Base seed of the evaluation episodes.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Which seed family the episodes come from: evaluation (the reported tables) or validation
-    /// (for choosing between trained configurations without touching evaluation episodes).
-    #[arg(long, value_enum, default_value_t = SeedPurpose::Evaluation)]
-    split: SeedPurpose,
+    #[command(flatten)]
+    episodes_of: EpisodeFamily,
     /// Print JSON instead of the table.
     #[arg(long)]
     json: bool,
@@ -434,12 +441,8 @@ struct HeadroomArgs {
     /// Other policies whose captured headroom to report (repeatable).
     #[arg(long = "policy")]
     policies: Vec<String>,
-    /// Base seed of the episodes.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Seed family of the episodes.
-    #[arg(long, value_enum, default_value_t = SeedPurpose::Evaluation)]
-    split: SeedPurpose,
+    #[command(flatten)]
+    episodes_of: EpisodeFamily,
     /// Print JSON instead of the tables.
     #[arg(long)]
     json: bool,
@@ -800,8 +803,8 @@ fn simulate(args: SimulateArgs) -> Result<()> {
         &setup,
         &specs,
         args.episodes,
-        args.split,
-        args.seed,
+        args.episodes_of.split,
+        args.episodes_of.seed,
         bar.as_ref(),
     )?;
     if let Some(b) = bar {
@@ -823,8 +826,8 @@ fn simulate(args: SimulateArgs) -> Result<()> {
             "scenario": setup.spec,
             "world": setup.world,
             "episodes": args.episodes,
-            "seed": args.seed,
-            "split": args.split,
+            "seed": args.episodes_of.seed,
+            "split": args.episodes_of.split,
             "results": rows,
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
@@ -833,8 +836,8 @@ fn simulate(args: SimulateArgs) -> Result<()> {
             "{} · {} {} episodes · seed {}",
             setup.describe(),
             args.episodes,
-            args.split.as_str(),
-            args.seed
+            args.episodes_of.split.as_str(),
+            args.episodes_of.seed
         );
         print!(
             "{}",
@@ -931,21 +934,21 @@ fn headroom(args: HeadroomArgs) -> Result<()> {
         args.horizon,
         bases,
         &policies,
-        args.split,
-        args.seed,
+        args.episodes_of.split,
+        args.episodes_of.seed,
         Some((&grid_bar, &look_bar)),
     )?;
     bars.clear()?;
     let wall_s = started.elapsed().as_secs_f64();
     let json = serde_json::to_string_pretty(&serde_json::json!({
-        "scenario": setup.spec, "world": setup.world, "seed": args.seed, "split": args.split, "wall_s": wall_s, "report": report
+        "scenario": setup.spec, "world": setup.world, "seed": args.episodes_of.seed, "split": args.episodes_of.split, "wall_s": wall_s, "report": report
     }))?;
     let heading = format!(
         "{} · {} {} episodes · seed {} · {wall_s:.1} s wall",
         setup.describe(),
         args.episodes,
-        args.split.as_str(),
-        args.seed
+        args.episodes_of.split.as_str(),
+        args.episodes_of.seed
     );
     let text = report.to_text(Yardstick::for_drain(setup.spec.drain));
     if args.json {
