@@ -382,7 +382,9 @@ impl HeadroomReport {
             }
         };
         table(&mut s, &self.all_episode_rows, self.episodes);
-        table(&mut s, &self.rows, self.lookahead_episodes);
+        if self.lookahead_episodes > 0 {
+            table(&mut s, &self.rows, self.lookahead_episodes);
+        }
         let _ = writeln!(
             s,
             "(headline = {}; mean ± 95% CI; Δ = paired per-episode difference to the best fixed interval;\n Captured = (best fixed − policy) / (best fixed − lookahead))",
