@@ -29,6 +29,15 @@ struct Curve {
     points: Vec<(u32, MeanCi, MeanCi)>,
 }
 
+/// A CI that plotters can draw: no error bar when it is undefined (one episode). NaN coordinates
+/// must never reach the backend (its line drawing does not terminate on them).
+fn drawable(m: MeanCi) -> MeanCi {
+    MeanCi {
+        ci95: if m.ci95.is_finite() { m.ci95 } else { 0.0 },
+        ..m
+    }
+}
+
 fn curve(setup: &Setup, episodes: u64, seed: u64, bar: &indicatif::ProgressBar) -> Result<Curve> {
     let specs: Vec<PolicySpec> = CURVE_INTERVALS.iter().map(|&k| fixed(k)).collect();
     let results = compare(
@@ -46,8 +55,8 @@ fn curve(setup: &Setup, episodes: u64, seed: u64, bar: &indicatif::ProgressBar) 
         .map(|(&k, r)| {
             (
                 k,
-                r.summary.avg_total_waiting_s,
-                MeanCi::of(r.per_episode(|e| yardstick.of(e))),
+                drawable(r.summary.avg_total_waiting_s),
+                drawable(MeanCi::of(r.per_episode(|e| yardstick.of(e)))),
             )
         })
         .collect();
@@ -82,6 +91,12 @@ fn plot_curves(spec: &ScenarioSpec, curves: &[Curve], path: &Path) -> Result<()>
         let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
             (l.min(v), h.max(v))
         });
+        anyhow::ensure!(
+            lo.is_finite() && hi.is_finite(),
+            "nothing to plot for {} ride-{}",
+            spec.name,
+            c.mode.as_str()
+        );
         let pad = (hi - lo).max(1.0) * 0.08;
         let x_max = *CURVE_INTERVALS.last().expect("not empty") as f64 + 5.0;
         let mut chart = ChartBuilder::on(area)
@@ -106,6 +121,7 @@ fn plot_curves(spec: &ScenarioSpec, curves: &[Curve], path: &Path) -> Result<()>
                 .points
                 .iter()
                 .map(|(k, a, b)| (*k as f64, if pick == 0 { *a } else { *b }))
+                .filter(|(_, m)| m.mean.is_finite())
                 .collect();
             chart
                 .draw_series(LineSeries::new(
