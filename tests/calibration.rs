@@ -1,5 +1,6 @@
 //! `calibrate` reproduces the committed data/ byte for byte, and the embedded 2022 level
-//! constants match the reference copies of the TLC tables (when `../shared/data-raw/nyc` exists).
+//! constants match the reference copies of the TLC tables (a directory named by the environment
+//! variable `RIDEMATCH_TLC_TABLES`; without it that test says so and checks nothing).
 
 mod common;
 
@@ -41,9 +42,11 @@ fn calibrate_reproduces_committed_data_byte_for_byte() {
     }
 }
 
+/// The TLC reference tables (`tlc_data_reports_monthly.csv`, …), when provided.
 fn raw_dir() -> Option<PathBuf> {
-    let dir = repo().join("../shared/data-raw/nyc");
-    dir.is_dir().then_some(dir)
+    let dir = PathBuf::from(std::env::var_os("RIDEMATCH_TLC_TABLES")?);
+    assert!(dir.is_dir(), "RIDEMATCH_TLC_TABLES={} is not a directory", dir.display());
+    Some(dir)
 }
 
 fn number(s: &str) -> f64 {
@@ -62,7 +65,7 @@ fn read_rows(path: &Path) -> Vec<csv::StringRecord> {
 fn level_constants_match_the_reference_tables() {
     let Some(raw) = raw_dir() else {
         eprintln!(
-            "../shared/data-raw/nyc not present: nothing to compare the transcribed constants with"
+            "RIDEMATCH_TLC_TABLES not set: nothing to compare the transcribed constants with"
         );
         return;
     };

@@ -1,4 +1,4 @@
-//! rosbag2-compatible bags (DESIGN §8): a directory with `metadata.yaml` and one `.mcap` file,
+//! rosbag2-compatible bags (docs/DESIGN.md §8): a directory with `metadata.yaml` and one `.mcap` file,
 //! profile `ros2`, schemas in `ros2msg` with their dependencies, messages in `cdr`, each topic's
 //! offered QoS as YAML in the channel metadata, zstd-compressed chunks with message indexes and a
 //! summary — what `ros2 bag info/play`, Foxglove, the PyPI `mcap`/`mcap-ros2-support` readers and

@@ -7,7 +7,7 @@
 //! chart of TLC data); the derivation is [`Level2022::manhattan_internal_trips_per_day`].
 //!
 //! `tests/calibration.rs` re-derives every constant from the reference copies of these tables
-//! when `../shared/data-raw/nyc/` is present, so a wrong transcription fails a test.
+//! when `RIDEMATCH_TLC_TABLES` names a directory holding them, so a wrong transcription fails a test.
 
 use serde::Serialize;
 
