@@ -164,11 +164,6 @@ impl ScenarioConfig {
         self.warmup_s + self.duration_s
     }
 
-    /// Whether a request at world tick `t` is scored.
-    pub fn in_window(&self, t: u32) -> bool {
-        (self.warmup_s..self.window_end()).contains(&t)
-    }
-
     /// Demand multiplier of `zone` at world tick `t` from the shocks (1 when none applies).
     fn shock_multiplier(&self, zone: ZoneId, t: u32) -> Option<f64> {
         let rel = t.checked_sub(self.warmup_s)?;
@@ -409,12 +404,6 @@ impl DemandModel {
                 config.weekday
             ),
         }
-    }
-
-    /// Expected requests and idle drivers over the scored window of the default episode.
-    pub fn expected_counts(&self) -> (f64, f64) {
-        self.expected_counts_of(&self.config)
-            .expect("the default weekday is loaded")
     }
 
     /// Expected requests and idle drivers over the scored window of `config`.

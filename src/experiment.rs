@@ -125,11 +125,12 @@ pub fn tune_rule(
             _ => unreachable!("grid holds rule policies only"),
         })
         .collect();
-    let key = |s: &Summary| match yardstick {
-        Yardstick::Drained => s.avg_wait_drained_s.mean,
-        Yardstick::PerServed => s.avg_total_waiting_s.mean,
-    };
-    ranked.sort_by(|a, b| key(&a.1).total_cmp(&key(&b.1)));
+    ranked.sort_by(|a, b| {
+        yardstick
+            .of_summary(&a.1)
+            .mean
+            .total_cmp(&yardstick.of_summary(&b.1).mean)
+    });
     Ok(ranked)
 }
 

@@ -350,15 +350,15 @@ impl WorldArgs {
         if let Some(w) = self.weekday {
             s.weekdays = vec![w];
         }
-        if let Some(v) = self.start {
-            s.start_s = Sampled::Fixed(v);
+        // A flag pins a sampled field to its value.
+        fn pin<T>(field: &mut Sampled<T>, flag: Option<T>) {
+            if let Some(v) = flag {
+                *field = Sampled::Fixed(v);
+            }
         }
-        if let Some(v) = self.demand_scale {
-            s.demand_scale = Sampled::Fixed(v);
-        }
-        if let Some(v) = self.supply_scale {
-            s.supply_scale = Sampled::Fixed(v);
-        }
+        pin(&mut s.start_s, self.start);
+        pin(&mut s.demand_scale, self.demand_scale);
+        pin(&mut s.supply_scale, self.supply_scale);
         s.duration_s = self.duration.unwrap_or(s.duration_s);
         s.warmup_s = self.warmup.unwrap_or(s.warmup_s);
         s.drain = self.drain.unwrap_or(s.drain);

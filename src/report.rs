@@ -3,7 +3,7 @@
 
 use crate::experiment::PolicyResult;
 use crate::matching::Mode;
-use crate::metrics::EpisodeMetrics;
+use crate::metrics::{EpisodeMetrics, MeanCi, Summary};
 use std::fmt::Write;
 
 /// Which number ranks the policies (the `*` and the paired Δ column).
@@ -29,6 +29,14 @@ impl Yardstick {
         match self {
             Yardstick::Drained => e.avg_wait_drained_s(),
             Yardstick::PerServed => e.avg_total_waiting_s(),
+        }
+    }
+
+    /// The same metric over episodes (mean ± CI of the episodes' values).
+    pub fn of_summary(self, s: &Summary) -> MeanCi {
+        match self {
+            Yardstick::Drained => s.avg_wait_drained_s,
+            Yardstick::PerServed => s.avg_total_waiting_s,
         }
     }
 
@@ -67,10 +75,7 @@ pub fn paper_table(mode: Mode, results: &[PolicyResult], yardstick: Yardstick) -
         "Decisions",
         "Δ vs * (paired)"
     );
-    let headline = |r: &PolicyResult| match yardstick {
-        Yardstick::Drained => r.summary.avg_wait_drained_s.mean,
-        Yardstick::PerServed => r.summary.avg_total_waiting_s.mean,
-    };
+    let headline = |r: &PolicyResult| yardstick.of_summary(&r.summary).mean;
     let best = results.iter().map(headline).fold(f64::INFINITY, f64::min);
     let per_episode = |r: &PolicyResult| r.per_episode(|e| yardstick.of(e));
     let best_episodes = results

@@ -335,11 +335,6 @@ impl World {
         self.t < self.scenario.warmup_s
     }
 
-    /// Scored requests still waiting to be matched.
-    pub fn scored_waiting(&self) -> usize {
-        self.waiting.iter().filter(|w| w.scored).count()
-    }
-
     /// First tick at which driver tallies count.
     fn scored_from(&self) -> u32 {
         self.scenario.warmup_s

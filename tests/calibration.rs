@@ -45,7 +45,11 @@ fn calibrate_reproduces_committed_data_byte_for_byte() {
 /// The TLC reference tables (`tlc_data_reports_monthly.csv`, …), when provided.
 fn raw_dir() -> Option<PathBuf> {
     let dir = PathBuf::from(std::env::var_os("RIDEMATCH_TLC_TABLES")?);
-    assert!(dir.is_dir(), "RIDEMATCH_TLC_TABLES={} is not a directory", dir.display());
+    assert!(
+        dir.is_dir(),
+        "RIDEMATCH_TLC_TABLES={} is not a directory",
+        dir.display()
+    );
     Some(dir)
 }
 
