@@ -78,9 +78,9 @@ pub fn sim_ticks_per_s(
         let mut policy: Box<dyn TimingPolicy> = spec.build();
         let mut world = setup.world(scenario);
         while !world.is_done() {
-            let obs = world.begin_tick();
-            if hypothetical {
-                world.hypothetical_batch()?;
+            let mut obs = world.begin_tick();
+            if hypothetical || policy.wants_preview() {
+                obs.preview = Some(world.preview()?);
             }
             world.act(policy.decide(&obs))?;
             world.end_tick();

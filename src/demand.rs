@@ -202,6 +202,9 @@ pub struct DriverSpec {
 pub struct Scenario {
     /// Length of the scored window, ticks.
     pub duration_s: u32,
+    /// Time of day at the scored window's start, seconds after midnight.
+    #[serde(default)]
+    pub start_s: u32,
     /// Ticks before the scored window (not scored, decided by the warm-up policy).
     #[serde(default)]
     pub warmup_s: u32,
@@ -451,6 +454,7 @@ impl DemandModel {
         let mut drv_rng = Xoshiro256PlusPlus::seed_from_u64(seed ^ 0x9E37_79B9_7F4A_7C15);
         let mut scenario = Scenario {
             duration_s: config.duration_s,
+            start_s: config.start_s,
             warmup_s: config.warmup_s,
             drain: config.drain,
             cancel_penalty_s: config.cancel_penalty_s,

@@ -24,8 +24,9 @@ pub fn run_episode(
 ) -> Result<EpisodeMetrics> {
     policy.reset(seed);
     let mut world = setup.warmed_up_world(scenario)?;
+    let preview = policy.wants_preview();
     while !world.is_done() {
-        world.step(|obs| policy.decide(obs))?;
+        world.step_previewed(preview, |obs| policy.decide(obs))?;
     }
     Ok(world.metrics())
 }

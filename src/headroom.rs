@@ -64,7 +64,8 @@ fn rollout_cost(
         if w.is_done() {
             break;
         }
-        w.step(|obs| base.decide(obs))?;
+        let preview = base.wants_preview();
+        w.step_previewed(preview, |obs| base.decide(obs))?;
     }
     let leftover = if w.is_done() {
         0.0

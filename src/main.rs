@@ -274,6 +274,16 @@ struct TrainArgs {
     /// Charge requests left unmatched at the horizon their pickup cost (paper: off).
     #[arg(long, value_parser = ["on", "off"], default_value = "off")]
     terminal_cost: String,
+    /// What the reward counts: `paper` (R^H/R^P over every request in the world) or `scored`
+    /// (exactly the headline metric: Σ reward = −Σ drained wait of the scored requests)
+    /// [default: scored when the scenario drains, else paper].
+    #[arg(long, value_enum)]
+    reward_target: Option<ridematch::rl::env::RewardTarget>,
+    /// Observation: the paper's six features, or `extended` (adds time of day, recent arrivals,
+    /// idle-driver trend, time since the last dispatch and the quality of the batch a match now
+    /// would make).
+    #[arg(long, value_enum, default_value = "paper")]
+    features: ridematch::rl::env::Features,
     /// Run directory (config, CSV logs, checkpoints; an existing run resumes).
     #[arg(long)]
     out: PathBuf,
@@ -1142,7 +1152,7 @@ fn tune(args: TuneArgs) -> Result<()> {
 
 #[cfg(feature = "rl")]
 fn train(args: TrainArgs) -> Result<()> {
-    use ridematch::rl::env::RewardConfig;
+    use ridematch::rl::env::{RewardConfig, RewardTarget};
     use ridematch::rl::ppo::{self, TrainOptions, PAPER_CHECKPOINTS};
     let setup = std::sync::Arc::new(args.world.setup()?);
     let opts = TrainOptions {
@@ -1152,10 +1162,14 @@ fn train(args: TrainArgs) -> Result<()> {
             tau: args.tau,
             pbrs: args.pbrs == "on",
             terminal_cost: args.terminal_cost == "on",
+            target: args
+                .reward_target
+                .unwrap_or(RewardTarget::for_drain(setup.spec.drain)),
         },
         checkpoint_episodes: PAPER_CHECKPOINTS.to_vec(),
         stop_after_updates: args.stop_after_updates,
         hide_time: args.observe_time == "off",
+        features: args.features,
     };
     let bar = ProgressBar::new(args.ppo.num_iterations());
     bar.set_style(
@@ -1166,10 +1180,9 @@ fn train(args: TrainArgs) -> Result<()> {
     let mut warned = false;
     let checkpoints = ppo::train(setup, &args.ppo, &opts, |u| {
         bar.set_position(u.update);
-        if let Some(r) = u
-            .recent_return
-            .filter(|r| !warned && (r * args.ppo.reward_scale).abs() > 100.0)
-        {
+        if let Some(r) = u.recent_return.filter(|r| {
+            !warned && !args.ppo.norm_reward && (r * args.ppo.reward_scale).abs() > 100.0
+        }) {
             warned = true;
             // `suspend`, not `println`: the warning must also reach a non-terminal stderr.
             bar.suspend(|| eprintln!(

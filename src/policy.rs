@@ -17,7 +17,8 @@
 //! | `ppo:<checkpoint>` | a learned actor ([`crate::rl::mlp`]), greedy; `simulate --sample` samples instead |
 //! | `ppo` | the shipped learned policy of the mode, `data/policies/ppo-<mode>.safetensors` |
 //!
-//! Every policy sees only the [`Observation`].
+//! Every policy sees only the [`Observation`]; the preview in it is filled for policies that ask
+//! ([`TimingPolicy::wants_preview`]).
 
 use crate::matching::Mode;
 use crate::world::Observation;
@@ -33,6 +34,11 @@ pub trait TimingPolicy: Send {
     fn decide(&mut self, obs: &Observation) -> bool;
     /// Called before each episode with its seed (stochastic policies seed their RNG from it).
     fn reset(&mut self, _episode_seed: u64) {}
+    /// Whether `decide` needs [`Observation::preview`] (the batch a match now would make): the
+    /// caller then runs one matching per tick to fill it.
+    fn wants_preview(&self) -> bool {
+        false
+    }
 }
 
 pub struct FirstDispatch;

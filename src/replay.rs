@@ -202,6 +202,7 @@ impl Recording {
         let e = self.episode()?;
         Ok(Scenario {
             duration_s: e.duration_s,
+            start_s: e.start_s,
             warmup_s: e.warmup_s,
             drain: e.drain,
             cancel_penalty_s: e.cancel_penalty_s,

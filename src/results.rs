@@ -366,9 +366,10 @@ fn mean_return(
     let returns: Vec<f64> = seeds
         .par_iter()
         .map(|&seed| {
-            let mut env = MatchTimingEnv::new(setup.clone(), reward);
-            let mut obs = env.reset(seed)?;
             let mut policy = spec.build();
+            let mut env =
+                MatchTimingEnv::new(setup.clone(), reward).with_preview(policy.wants_preview());
+            let mut obs = env.reset(seed)?;
             let mut total = 0.0;
             loop {
                 let tr = env.step(policy.decide(&obs))?;

@@ -83,6 +83,116 @@ pub struct Observation {
     pub max_wait_s: f64,
     /// N_d: idle drivers.
     pub idle_drivers: u32,
+    // --- What a dispatcher also sees (the extended observation; not in the paper's s_t) ---
+    /// Time of day of this tick, seconds after midnight.
+    #[serde(default)]
+    pub clock_s: u32,
+    /// Requests that arrived in the last [`RECENT_S`] seconds (this tick included).
+    #[serde(default)]
+    pub arrivals_recent: u32,
+    /// Idle drivers now minus [`RECENT_S`] seconds ago (or at the window's start, if later).
+    #[serde(default)]
+    pub idle_trend: i32,
+    /// Seconds since a match last dispatched at least one request (ΔT_t counts from the last
+    /// "match" decision, which may have found nothing to match).
+    #[serde(default)]
+    pub since_dispatch_s: u32,
+    /// The batch a match now would make; filled only for policies that ask for it
+    /// ([`crate::policy::TimingPolicy::wants_preview`]), as it costs one matching per tick.
+    #[serde(default)]
+    pub preview: Option<MatchPreview>,
+}
+
+/// How far back the extended observation's rates and trends look, seconds.
+pub const RECENT_S: u32 = 60;
+
+/// The batch a match at this tick would produce (the potential of PBRS is computed from the same).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct MatchPreview {
+    /// Requests it would dispatch.
+    pub riders: u32,
+    /// Its f_pick (per the world's pickup cost) and f_detour, seconds.
+    pub f_pick_s: f64,
+    pub f_detour_s: f64,
+}
+
+/// The recent history behind the extended observation's fields. The world and the `match_maker`
+/// node both keep one, fed the same way, so both compute bit-identical observations:
+/// [`RecentActivity::request_arrived`] for every request, [`RecentActivity::dispatched`] for
+/// every match that dispatched someone, and [`RecentActivity::decision_tick`] once per decided
+/// tick (the scored window and the drain; warm-up ticks are not recorded).
+#[derive(Debug, Clone)]
+pub struct RecentActivity {
+    /// Request ticks of (at least) the last [`RECENT_S`] seconds.
+    request_ticks: VecDeque<u32>,
+    /// (tick, idle drivers) of the decided ticks of the last [`RECENT_S`] seconds.
+    idle: VecDeque<(u32, u32)>,
+    last_dispatch: i64,
+    /// Seconds after midnight of world tick 0.
+    clock_at_tick0_s: u32,
+}
+
+impl RecentActivity {
+    /// History of a world whose tick 0 is `clock_at_tick0_s` seconds after midnight.
+    pub fn new(clock_at_tick0_s: u32) -> Self {
+        RecentActivity {
+            request_ticks: VecDeque::new(),
+            idle: VecDeque::new(),
+            last_dispatch: -1,
+            clock_at_tick0_s,
+        }
+    }
+
+    /// Seconds after midnight of world tick 0 for a window starting at `start_s` after `warmup_s`.
+    pub fn clock_at_tick0(start_s: u32, warmup_s: u32) -> u32 {
+        (start_s + 86_400 - warmup_s % 86_400) % 86_400
+    }
+
+    pub fn request_arrived(&mut self, t: u32) {
+        self.request_ticks.push_back(t);
+        while self
+            .request_ticks
+            .front()
+            .is_some_and(|&f| f + RECENT_S <= t)
+        {
+            self.request_ticks.pop_front();
+        }
+    }
+
+    pub fn dispatched(&mut self, t: u32) {
+        self.last_dispatch = t as i64;
+    }
+
+    /// Tick of the last match that dispatched someone (−1 before any).
+    pub fn last_dispatch(&self) -> i64 {
+        self.last_dispatch
+    }
+
+    /// Adopts the last dispatch of a world decided elsewhere (the node taking over after warm-up).
+    pub fn set_last_dispatch(&mut self, tick: i64) {
+        self.last_dispatch = tick;
+    }
+
+    /// Records the idle drivers of decided tick `t`.
+    pub fn decision_tick(&mut self, t: u32, idle_drivers: u32) {
+        self.idle.push_back((t, idle_drivers));
+        while self.idle.front().is_some_and(|&(f, _)| f + RECENT_S < t) {
+            self.idle.pop_front();
+        }
+    }
+
+    /// Fills the extended fields of `obs`, the observation of world tick `t`.
+    pub fn fill(&self, obs: &mut Observation, t: u32) {
+        obs.clock_s = (self.clock_at_tick0_s + t % 86_400) % 86_400;
+        obs.arrivals_recent = self
+            .request_ticks
+            .iter()
+            .filter(|&&r| r <= t && r + RECENT_S > t)
+            .count() as u32;
+        let then = self.idle.front().map_or(obs.idle_drivers, |&(_, n)| n);
+        obs.idle_trend = obs.idle_drivers as i32 - then as i32;
+        obs.since_dispatch_s = (t as i64 - self.last_dispatch) as u32;
+    }
 }
 
 impl Observation {
@@ -109,6 +219,7 @@ impl Observation {
             mean_wait_s: if n == 0 { 0.0 } else { sum as f64 / n as f64 },
             max_wait_s: max as f64,
             idle_drivers: idle_drivers as u32,
+            ..Default::default()
         }
     }
 
@@ -209,6 +320,12 @@ pub struct StepReport {
     pub unmatched_after: u32,
     /// Requests dispatched by this action.
     pub requests_matched: u32,
+    /// The same for scored requests only (what the headline metric counts): unmatched scored
+    /// requests after the action, and the pickup (per rider) and detour seconds of the scored
+    /// riders dispatched.
+    pub scored_unmatched_after: u32,
+    pub scored_pick_s: f64,
+    pub scored_detour_s: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -264,11 +381,16 @@ pub struct World {
     /// Bumped whenever the pools change; keys the cached hypothetical batch.
     pool_version: u64,
     cached: Option<(u64, BatchOutcome)>,
+    activity: RecentActivity,
 }
 
 impl World {
     pub fn new(net: Arc<RoadNetwork>, config: WorldConfig, scenario: Scenario) -> Self {
         let metrics = EpisodeMetrics::new(config.params.mode);
+        let activity = RecentActivity::new(RecentActivity::clock_at_tick0(
+            scenario.start_s,
+            scenario.warmup_s,
+        ));
         World {
             net,
             config,
@@ -286,6 +408,7 @@ impl World {
             record_events: false,
             pool_version: 0,
             cached: None,
+            activity,
         }
     }
 
@@ -358,6 +481,7 @@ impl World {
             .copied()
         {
             self.next_request += 1;
+            self.activity.request_arrived(r.t);
             let scored = self.scenario.in_window(r.t);
             self.waiting.push(Waiting { spec: r, scored });
             if scored {
@@ -445,7 +569,34 @@ impl World {
         if changed || before != self.waiting.len() {
             self.pool_version += 1;
         }
+        if !self.in_warmup() {
+            self.activity.decision_tick(t, self.idle.len() as u32);
+        }
         self.observe()
+    }
+
+    /// Scored requests cancelled so far.
+    pub fn scored_cancelled(&self) -> u64 {
+        self.metrics.cancelled
+    }
+
+    /// Tick of the last match that dispatched at least one request (−1 before any).
+    pub fn last_dispatch_tick(&self) -> i64 {
+        self.activity.last_dispatch()
+    }
+
+    /// The batch a match now would make ([`Observation::preview`]); shares the PBRS cache.
+    pub fn preview(&mut self) -> Result<MatchPreview, AssignmentError> {
+        let b = self.hypothetical_batch()?;
+        Ok(MatchPreview {
+            riders: b.dispatches.iter().map(|d| d.riders.len() as u32).sum(),
+            f_pick_s: b.f_pick_s,
+            f_detour_s: b.f_detour_s,
+        })
+    }
+
+    fn scored_waiting(&self) -> u32 {
+        self.waiting.iter().filter(|w| w.scored).count() as u32
     }
 
     /// The observation of the current pools (no side effects).
@@ -456,6 +607,7 @@ impl World {
             self.waiting.iter().map(|w| w.spec.t),
             self.idle.len(),
         );
+        self.activity.fill(&mut obs, self.t);
         obs.t = self.t.saturating_sub(self.scenario.warmup_s);
         obs
     }
@@ -498,6 +650,7 @@ impl World {
         if !do_match {
             return Ok(StepReport {
                 unmatched_after: self.waiting.len() as u32,
+                scored_unmatched_after: self.scored_waiting(),
                 ..Default::default()
             });
         }
@@ -618,6 +771,8 @@ impl World {
                 };
                 report.f_detour_s += detour_s;
                 if riders[k].scored {
+                    report.scored_pick_s += board_m[k] / speed;
+                    report.scored_detour_s += detour_s;
                     self.metrics
                         .record_served((t - s.t) as f64, board_m[k] / speed, detour_s);
                     self.metrics.pooled += (specs.len() == 2) as u64;
@@ -641,9 +796,13 @@ impl World {
                 .record_decision_after(t, (t as i64 - self.last_match) as u32);
         }
         self.last_match = t as i64;
+        if !assignments.is_empty() {
+            self.activity.dispatched(t);
+        }
         self.pool_version += 1;
         self.cached = None;
         report.unmatched_after = self.waiting.len() as u32;
+        report.scored_unmatched_after = self.scored_waiting();
         Ok(report)
     }
 
@@ -703,7 +862,19 @@ impl World {
         &mut self,
         decide: impl FnOnce(&Observation) -> bool,
     ) -> Result<(Observation, StepReport), ApplyError> {
-        let obs = self.begin_tick();
+        self.step_previewed(false, decide)
+    }
+
+    /// [`World::step`], with [`Observation::preview`] filled when `preview` is set.
+    pub fn step_previewed(
+        &mut self,
+        preview: bool,
+        decide: impl FnOnce(&Observation) -> bool,
+    ) -> Result<(Observation, StepReport), ApplyError> {
+        let mut obs = self.begin_tick();
+        if preview {
+            obs.preview = Some(self.preview()?);
+        }
         let report = self.act(decide(&obs))?;
         self.end_tick();
         Ok((obs, report))

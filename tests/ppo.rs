@@ -6,7 +6,6 @@
 mod common;
 
 use clap::Parser;
-use ridematch::rl::env::OBS_DIM;
 use ridematch::rl::mlp::ActorNet;
 use ridematch::rl::ppo::{logprob_entropy, ppo_losses, Adam, PpoArgs};
 use tch::{Kind, Tensor};
@@ -157,7 +156,7 @@ fn adam_and_gradient_clipping_follow_their_formulas() {
 fn train(out: &std::path::Path, extra: &[&str]) -> String {
     let mut args = vec!["train", "--mode", "hailing", "--out", out.to_str().unwrap()];
     args.extend_from_slice(extra);
-    for (flag, default) in [("--total-timesteps", "9600"), ("--reward-scale", "1e-5")] {
+    for (flag, default) in [("--total-timesteps", "9600")] {
         if !extra.contains(&flag) {
             args.extend_from_slice(&[flag, default]);
         }
@@ -174,18 +173,46 @@ fn train(out: &std::path::Path, extra: &[&str]) -> String {
 #[test]
 fn training_warns_when_returns_are_too_large_for_the_critic() {
     let dir = tempfile::tempdir().unwrap();
-    // Raw rewards (the paper's scale): episode returns ≈ −2·10⁵ saturate the tanh critic.
+    // Raw rewards (the paper's scale, no normalisation): episode returns ≈ −2·10⁵ saturate the
+    // tanh critic.
     let raw = train(
         &dir.path().join("raw"),
-        &["--total-timesteps", "2880", "--reward-scale", "1"],
+        &["--total-timesteps", "2880", "--norm-reward", "false"],
     );
     assert!(
         raw.contains("warning: scaled episode returns are ≈ -"),
         "{raw}"
     );
     assert!(raw.contains("Try --reward-scale"), "{raw}");
-    let scaled = train(&dir.path().join("scaled"), &["--total-timesteps", "2880"]);
+    let scaled = train(
+        &dir.path().join("scaled"),
+        &[
+            "--total-timesteps",
+            "2880",
+            "--norm-reward",
+            "false",
+            "--reward-scale",
+            "1e-5",
+        ],
+    );
     assert!(!scaled.contains("warning"), "{scaled}");
+    // Normalised rewards (the default) need no scale.
+    let normalised = train(
+        &dir.path().join("normalised"),
+        &["--total-timesteps", "2880"],
+    );
+    assert!(!normalised.contains("warning"), "{normalised}");
+    let updates = std::fs::read_to_string(dir.path().join("normalised/updates.csv")).unwrap();
+    let divisor: f64 = updates
+        .lines()
+        .last()
+        .unwrap()
+        .rsplit(',')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(divisor > 100.0, "the return's spread is ≫ 1: {divisor}");
 }
 
 #[test]
@@ -222,7 +249,7 @@ fn smoke_training_produces_finite_losses_and_loadable_checkpoints_and_resumes_ex
             .shallow_clone()
     };
     let x = [0.3f32, 0.5, 1.2, 0.1, 0.4, 0.8];
-    let mut h = Tensor::from_slice(&x).view([1, OBS_DIM as i64]);
+    let mut h = Tensor::from_slice(&x).view([1, x.len() as i64]);
     for k in 0..=3 {
         h = h.matmul(&weight(&format!("actor.{}.weight", 2 * k)).tr())
             + weight(&format!("actor.{}.bias", 2 * k));
@@ -258,9 +285,20 @@ fn smoke_training_produces_finite_losses_and_loadable_checkpoints_and_resumes_ex
         );
     }
 
-    // Interrupted after 10 updates (two episodes per env), then resumed: same final weights.
+    // Interrupted after 7 updates (840 steps per env: in the middle of each env's second
+    // episode), then resumed: the environments replay their running episodes, and the run ends
+    // with the same weights and logs as the straight one.
     let resumed = dir.path().join("resumed");
-    train(&resumed, &["--stop-after-updates", "10"]);
+    train(&resumed, &["--stop-after-updates", "7"]);
+    // A session killed after its last resume state leaves rows the resume must drop.
+    for log in ["updates.csv", "episodes.csv"] {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(resumed.join(log))
+            .unwrap();
+        writeln!(f, "a row written after the resume state").unwrap();
+    }
     assert!(!resumed.join("checkpoints/final.safetensors").exists());
     train(&resumed, &[]);
     assert_eq!(
@@ -300,4 +338,37 @@ fn smoke_training_produces_finite_losses_and_loadable_checkpoints_and_resumes_ex
     assert!(
         !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("trained for hailing")
     );
+}
+
+#[test]
+fn extended_observation_trains_and_its_checkpoint_decides_in_simulate() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("extended");
+    train(
+        &run,
+        &[
+            "--features",
+            "extended",
+            "--total-timesteps",
+            "1920",
+            "--pbrs",
+            "off",
+        ],
+    );
+    let ckpt = run.join("checkpoints/final.safetensors");
+    let net = ActorNet::load(&ckpt).unwrap();
+    assert_eq!(net.meta.scales.dim(), 13);
+    let x = vec![0.1f32; 13];
+    assert!(net.logits(&x).iter().all(|v| v.is_finite()));
+    let o = std::process::Command::new(common::ridematch_bin())
+        .args([
+            "simulate",
+            "--policy",
+            &format!("ppo:{}", ckpt.display()),
+            "--episodes",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }

@@ -1,11 +1,18 @@
 //! The match-timing MDP (paper §3) over the world, with potential-based reward shaping.
 //!
 //! * **State / observation** s_t = [T_t, ΔT_t, N_p, W̄_p, W_max, N_d], taken after the tick's
-//!   arrivals and expiries. The network sees it normalised ([`normalise`]).
+//!   arrivals and expiries ([`Features::Paper`]); [`Features::Extended`] adds what a dispatcher
+//!   also sees (time of day, recent arrivals, idle-driver trend, time since the last dispatch, and
+//!   the quality of the batch a match now would make). The network sees it normalised ([`normalise`]).
 //! * **Action** a_t ∈ {0 skip, 1 match}.
-//! * **Reward** R^H = −(φ·R_m + R_w), R^P = −(φ·R_m + τ·R_d + R_w) with R_m = Δt·N_unmatched after
-//!   the action, R_w = f_pick and R_d = f_detour of the batch when a_t = 1 (else 0). Hailing batches
-//!   have f_detour = 0, so one formula serves both modes.
+//! * **Reward** ([`RewardTarget`]). The paper's: R^H = −(φ·R_m + R_w), R^P = −(φ·R_m + τ·R_d + R_w)
+//!   with R_m = Δt·N_unmatched after the action, R_w = f_pick and R_d = f_detour of the batch when
+//!   a_t = 1 (else 0), over every request in the world. Hailing batches have f_detour = 0, so one
+//!   formula serves both modes. The scored target counts the same terms for the *scored* requests
+//!   only (pickup per rider) and charges each scored cancellation the scenario's penalty, so that
+//!   with φ = τ = 1 the undiscounted return is exactly −(the headline numerator): −Σ over scored
+//!   requests of their drained wait ([`crate::metrics::EpisodeMetrics::avg_wait_drained_s`] ×
+//!   requests). The policy decides through the drain, so leaving work at the horizon is charged.
 //! * Optional **terminal cost** (not in the paper, see [`RewardConfig::terminal_cost`]).
 //! * **PBRS** Φ(s) = −(f_pick(s) + f_detour(s)) of the batch a match at s *would* produce
 //!   (Φ^h = −f_pick in hailing), and R' = R + Φ(s_{t+1}) − Φ(s_t) for t ≠ T−1,
@@ -13,7 +20,8 @@
 //!   episode, so Σ R' = Σ R for every policy (checked by `tests/rl_env.rs`).
 //!
 //! A match at s_t uses exactly the batch Φ(s_t) was computed from (the world caches it), so PBRS
-//! costs one extra batch per *skipped* tick only.
+//! costs one extra batch per *skipped* tick only; the extended observation's preview is that
+//! same batch.
 
 use crate::scenario::Setup;
 use crate::world::{Observation, World};
@@ -21,8 +29,67 @@ use anyhow::Result;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
-/// Observation length.
-pub const OBS_DIM: usize = 6;
+/// Which observation the policy sees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Features {
+    /// The paper's six: [T_t, ΔT_t, N_p, W̄_p, W_max, N_d].
+    #[default]
+    Paper,
+    /// The six, then time of day, arrivals of the last minute, idle-driver trend over the last
+    /// minute, time since the last dispatch, and the batch a match now would make: the fraction of
+    /// waiting requests it dispatches, its f_pick and its f_detour per dispatched rider.
+    Extended,
+}
+
+impl Features {
+    /// Length of the observation vector.
+    pub fn dim(self) -> usize {
+        match self {
+            Features::Paper => 6,
+            Features::Extended => 13,
+        }
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Features::Paper => "paper",
+            Features::Extended => "extended",
+        }
+    }
+    /// Whether the observation needs [`Observation::preview`] (one matching per tick).
+    pub fn needs_preview(self) -> bool {
+        self == Features::Extended
+    }
+}
+
+/// What the reward accounts for (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardTarget {
+    /// The paper's R^H / R^P over every request in the world, f_pick per the world's pickup cost.
+    #[default]
+    Paper,
+    /// The headline metric: scored requests only, pickup per rider, cancellations charged the
+    /// scenario's penalty. Σ R = −(headline numerator) when φ = τ = 1.
+    Scored,
+}
+
+impl RewardTarget {
+    /// The target that matches a scenario's yardstick: scored when it drains, else the paper's.
+    pub fn for_drain(drain: bool) -> Self {
+        if drain {
+            RewardTarget::Scored
+        } else {
+            RewardTarget::Paper
+        }
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RewardTarget::Paper => "paper",
+            RewardTarget::Scored => "scored",
+        }
+    }
+}
 
 /// Reward and shaping settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -36,8 +103,12 @@ pub struct RewardConfig {
     /// Charge the requests still unmatched at the horizon the pickup (and detour) time a match
     /// would cost them, in the last step's reward. Off in the paper: there, leaving requests
     /// unmatched at the end saves their pickup cost, and a policy learns to stop matching early.
+    /// (Unneeded with drain: the episode goes on until every scored request has ended.)
     #[serde(default)]
     pub terminal_cost: bool,
+    /// Which requests and terms the reward counts. Absent in older runs = the paper's.
+    #[serde(default)]
+    pub target: RewardTarget,
 }
 
 impl Default for RewardConfig {
@@ -47,19 +118,26 @@ impl Default for RewardConfig {
             tau: 1.0,
             pbrs: true,
             terminal_cost: false,
+            target: RewardTarget::Paper,
         }
     }
 }
 
 /// Scales that bring the observation to O(1) for the network:
 /// T_t / duration, ΔT_t / 60 s, N_p and N_d / (expected requests per 60 s of the scenario),
-/// W̄_p and W_max / cancellation time (300 s). They depend on the scenario only, never on the episode.
+/// W̄_p and W_max / cancellation time (300 s); extended: (hour of day − 12) / 12, arrivals and the
+/// idle trend of the last minute / the same count, time since the last dispatch / 60 s, the
+/// preview's dispatched fraction as is and its per-rider f_pick and f_detour / 300 s.
+/// They depend on the scenario only, never on the episode.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ObsScales {
     /// Show the policy 0 instead of T_t (`train --observe-time off`, not in the paper): it then
     /// cannot tell that the horizon is near. Absent in older checkpoints = false.
     #[serde(default)]
     pub hide_time: bool,
+    /// Absent in older checkpoints = the paper's six.
+    #[serde(default)]
+    pub features: Features,
     pub duration_s: f64,
     pub interval_s: f64,
     pub count: f64,
@@ -71,28 +149,62 @@ impl ObsScales {
         let per_minute = setup.expected_requests_per_minute().max(1.0);
         ObsScales {
             hide_time: false,
+            features: Features::Paper,
             duration_s: setup.spec.duration_s as f64,
             interval_s: 60.0,
             count: per_minute,
             wait_s: setup.world.cancel_after_s as f64,
         }
     }
+
+    pub fn dim(&self) -> usize {
+        self.features.dim()
+    }
 }
 
-/// The normalised observation the policy network sees.
-pub fn normalise(obs: &Observation, s: &ObsScales) -> [f32; OBS_DIM] {
-    [
-        if s.hide_time {
-            0.0
-        } else {
-            (obs.t as f64 / s.duration_s) as f32
-        },
-        (obs.since_last_match_s as f64 / s.interval_s) as f32,
-        (obs.unmatched as f64 / s.count) as f32,
-        (obs.mean_wait_s / s.wait_s) as f32,
-        (obs.max_wait_s / s.wait_s) as f32,
-        (obs.idle_drivers as f64 / s.count) as f32,
-    ]
+/// The normalised observation the policy network sees (length [`ObsScales::dim`]).
+pub fn normalise(obs: &Observation, s: &ObsScales) -> Vec<f32> {
+    let mut x = Vec::with_capacity(s.dim());
+    normalise_into(obs, s, &mut x);
+    x
+}
+
+/// [`normalise`], appending to `out`.
+pub fn normalise_into(obs: &Observation, s: &ObsScales, out: &mut Vec<f32>) {
+    let t = if s.hide_time {
+        0.0
+    } else {
+        obs.t as f64 / s.duration_s
+    };
+    let paper = [
+        t,
+        obs.since_last_match_s as f64 / s.interval_s,
+        obs.unmatched as f64 / s.count,
+        obs.mean_wait_s / s.wait_s,
+        obs.max_wait_s / s.wait_s,
+        obs.idle_drivers as f64 / s.count,
+    ];
+    out.extend(paper.iter().map(|&v| v as f32));
+    if s.features == Features::Extended {
+        let p = obs.preview.unwrap_or_default();
+        let per_rider = |v: f64| {
+            if p.riders == 0 {
+                0.0
+            } else {
+                v / p.riders as f64 / s.wait_s
+            }
+        };
+        let extended = [
+            (obs.clock_s as f64 / 3600.0 - 12.0) / 12.0,
+            obs.arrivals_recent as f64 / s.count,
+            obs.idle_trend as f64 / s.count,
+            obs.since_dispatch_s as f64 / s.interval_s,
+            p.riders as f64 / obs.unmatched.max(1) as f64,
+            per_rider(p.f_pick_s),
+            per_rider(p.f_detour_s),
+        ];
+        out.extend(extended.iter().map(|&v| v as f32));
+    }
 }
 
 /// What one step returns.
@@ -111,6 +223,8 @@ pub struct Transition {
 pub struct MatchTimingEnv {
     setup: Arc<Setup>,
     reward: RewardConfig,
+    /// Fill [`Observation::preview`] (for the extended observation).
+    preview: bool,
     world: Option<World>,
     obs: Observation,
     phi_now: f64,
@@ -122,11 +236,18 @@ impl MatchTimingEnv {
         MatchTimingEnv {
             setup,
             reward,
+            preview: false,
             world: None,
             obs: Observation::default(),
             phi_now: 0.0,
             phi_start: 0.0,
         }
+    }
+
+    /// Fill [`Observation::preview`] in every observation (the extended observation needs it).
+    pub fn with_preview(mut self, on: bool) -> Self {
+        self.preview = on;
+        self
     }
 
     pub fn setup(&self) -> &Setup {
@@ -143,20 +264,30 @@ impl MatchTimingEnv {
     pub fn with_scenario(
         setup: Arc<Setup>,
         reward: RewardConfig,
+        preview: bool,
         scenario: crate::demand::Scenario,
     ) -> Result<Self> {
-        let mut env = Self::new(setup, reward);
+        let mut env = Self::new(setup, reward).with_preview(preview);
         env.reset_to(scenario)?;
         Ok(env)
     }
 
     fn reset_to(&mut self, scenario: crate::demand::Scenario) -> Result<Observation> {
         let mut world = self.setup.warmed_up_world(scenario)?;
-        self.obs = world.begin_tick();
+        self.obs = self.observe(&mut world)?;
         self.phi_now = self.potential(&mut world)?;
         self.phi_start = self.phi_now;
         self.world = Some(world);
         Ok(self.obs)
+    }
+
+    /// Steps 1–3 of the next tick: s_t, with its preview when asked for.
+    fn observe(&self, world: &mut World) -> Result<Observation> {
+        let mut obs = world.begin_tick();
+        if self.preview {
+            obs.preview = Some(world.preview()?);
+        }
+        Ok(obs)
     }
 
     fn potential(&self, world: &mut World) -> Result<f64> {
@@ -174,9 +305,19 @@ impl MatchTimingEnv {
             .take()
             .ok_or_else(|| anyhow::anyhow!("step() before reset()"))?;
         let report = world.act(do_match)?;
-        let r = &self.reward;
-        let mut reward =
-            -(r.phi * report.unmatched_after as f64 + report.f_pick_s + r.tau * report.f_detour_s);
+        let r = self.reward;
+        let mut reward = match r.target {
+            RewardTarget::Paper => {
+                -(r.phi * report.unmatched_after as f64
+                    + report.f_pick_s
+                    + r.tau * report.f_detour_s)
+            }
+            RewardTarget::Scored => {
+                -(r.phi * report.scored_unmatched_after as f64
+                    + report.scored_pick_s
+                    + r.tau * report.scored_detour_s)
+            }
+        };
         world.end_tick();
         let done = world.is_done();
         if done && r.terminal_cost {
@@ -187,7 +328,13 @@ impl MatchTimingEnv {
             // t = T−1: R − Φ(s_{T−1}) + Φ(s_0).
             reward - self.phi_now + self.phi_start
         } else {
-            self.obs = world.begin_tick();
+            // Cancellations happen in the next tick's expiries: they are this action's consequence.
+            let cancelled_before = world.scored_cancelled();
+            self.obs = self.observe(&mut world)?;
+            if r.target == RewardTarget::Scored {
+                let cancelled = world.scored_cancelled() - cancelled_before;
+                reward -= cancelled as f64 * world.scenario().cancel_penalty_s;
+            }
             let phi_next = self.potential(&mut world)?;
             let shaped = reward + phi_next - self.phi_now;
             self.phi_now = phi_next;

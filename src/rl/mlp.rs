@@ -6,7 +6,7 @@
 //! architecture, training progress). Simulation, the ROS nodes and the evaluator all decide with
 //! this forward pass, so every execution path makes identical decisions.
 
-use super::env::{normalise, ObsScales, OBS_DIM};
+use super::env::{normalise, ObsScales};
 use crate::matching::Mode;
 use crate::policy::TimingPolicy;
 use crate::world::Observation;
@@ -73,7 +73,7 @@ impl ActorNet {
         let st = safetensors::SafeTensors::deserialize(&bytes)
             .with_context(|| format!("{} is not a safetensors file", path.display()))?;
         let mut layers = Vec::new();
-        let mut inputs = OBS_DIM;
+        let mut inputs = meta.scales.dim();
         for k in 0..=meta.layers {
             let idx = 2 * k;
             let get = |what: &str| -> Result<(Vec<usize>, Vec<f32>)> {
@@ -110,8 +110,8 @@ impl ActorNet {
         Ok(ActorNet { layers, meta })
     }
 
-    /// Action logits [skip, match] of a normalised observation.
-    pub fn logits(&self, x: &[f32; OBS_DIM]) -> [f32; 2] {
+    /// Action logits [skip, match] of a normalised observation (length `meta.scales.dim()`).
+    pub fn logits(&self, x: &[f32]) -> [f32; 2] {
         let (mut a, mut b) = (x.to_vec(), Vec::with_capacity(self.meta.hidden));
         let last = self.layers.len() - 1;
         for (k, layer) in self.layers.iter().enumerate() {
@@ -157,7 +157,14 @@ impl TimingPolicy for LearnedPolicy {
     fn reset(&mut self, seed: u64) {
         self.rng = Xoshiro256PlusPlus::seed_from_u64(seed ^ 0x5050_4f5f_5341_4d50);
     }
+    fn wants_preview(&self) -> bool {
+        self.net.meta.scales.features.needs_preview()
+    }
     fn decide(&mut self, obs: &Observation) -> bool {
+        debug_assert!(
+            obs.preview.is_some() || !self.wants_preview(),
+            "an extended-observation policy decided without the preview"
+        );
         let p = self.net.match_probability(obs);
         if self.sample {
             self.rng.random_bool(p.clamp(0.0, 1.0))

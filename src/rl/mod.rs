@@ -1,9 +1,11 @@
 //! Reinforcement learning of the match timing (paper §3): the MDP environment, its vectorised
-//! form and GAE (all torch-free), and — behind the `rl` feature — PPO on libtorch.
+//! form, GAE and reward normalisation (all torch-free), and — behind the `rl` feature — PPO on
+//! libtorch.
 
 pub mod env;
 pub mod gae;
 pub mod mlp;
+pub mod normalize;
 #[cfg(feature = "rl")]
 pub mod ppo;
 pub mod vec_env;

@@ -8,10 +8,11 @@
 //! * actions and minibatch permutations are drawn from our own seeded RNG (saved on resume too);
 //! * environments are the world of this crate, stepped in parallel ([`super::vec_env`]).
 
-use super::env::{RewardConfig, OBS_DIM};
+use super::env::{Features, ObsScales, RewardConfig};
 use super::gae::gae;
 use super::mlp::CheckpointMeta;
-use super::vec_env::{FinishedEpisode, VecEnv};
+use super::normalize::RewardNormalizer;
+use super::vec_env::{EnvPosition, FinishedEpisode, VecEnv};
 use crate::scenario::Setup;
 use anyhow::{ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
@@ -84,12 +85,19 @@ pub struct PpoArgs {
     /// Hidden layers of actor and critic (paper: 3).
     #[arg(long, default_value_t = 3)]
     pub layers: usize,
-    /// Multiply rewards by this before learning (1 = the paper's raw rewards). Choose it so that
-    /// episode returns are O(1), e.g. 1e-5 for the default scenarios (returns ≈ −2·10⁵): with
-    /// returns of −20 or more the tanh critic saturates, predicts one constant for every state
-    /// (explained variance ≈ 0 in `updates.csv`) and the advantages are noise.
+    /// Multiply rewards by this before learning (1 = the paper's raw rewards). Needed only with
+    /// `--norm-reward false`: then choose it so that episode returns are O(1), e.g. 1e-5 for
+    /// returns ≈ −2·10⁵ (with returns of −20 or more the tanh critic saturates, predicts one
+    /// constant for every state — explained variance ≈ 0 in `updates.csv` — and the advantages
+    /// are noise).
     #[arg(long, default_value_t = 1.0)]
     pub reward_scale: f64,
+    /// Divide rewards by the running standard deviation of the discounted return (gym's
+    /// `NormalizeReward`, as CleanRL's continuous-action PPO; not in the paper, whose raw returns
+    /// a tanh critic cannot fit). See [`super::normalize`].
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    #[serde(default)]
+    pub norm_reward: bool,
 }
 
 impl PpoArgs {
@@ -138,14 +146,21 @@ impl PpoArgs {
 
 /// `nn.Sequential(Linear, Tanh, …, Linear)` with CleanRL's orthogonal initialisation:
 /// hidden layers gain √2, output layer gain `out_gain`, zero biases.
-fn mlp(p: nn::Path, hidden: i64, layers: usize, outputs: i64, out_gain: f64) -> nn::Sequential {
+fn mlp(
+    p: nn::Path,
+    inputs: i64,
+    hidden: i64,
+    layers: usize,
+    outputs: i64,
+    out_gain: f64,
+) -> nn::Sequential {
     let init = |gain: f64| nn::LinearConfig {
         ws_init: nn::Init::Orthogonal { gain },
         bs_init: Some(nn::Init::Const(0.0)),
         bias: true,
     };
     let mut seq = nn::seq();
-    let mut inputs = OBS_DIM as i64;
+    let mut inputs = inputs;
     for k in 0..layers {
         seq = seq
             .add(nn::linear(
@@ -173,10 +188,12 @@ pub struct Agent {
 }
 
 impl Agent {
-    pub fn new(hidden: usize, layers: usize) -> Self {
+    /// Actor and critic over observations of length `obs_dim`.
+    pub fn new(obs_dim: usize, hidden: usize, layers: usize) -> Self {
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let actor = mlp(vs.root() / "actor", hidden as i64, layers, 2, 0.01);
-        let critic = mlp(vs.root() / "critic", hidden as i64, layers, 1, 1.0);
+        let (d, h) = (obs_dim as i64, hidden as i64);
+        let actor = mlp(vs.root() / "actor", d, h, layers, 2, 0.01);
+        let critic = mlp(vs.root() / "critic", d, h, layers, 1, 1.0);
         Agent { vs, actor, critic }
     }
     pub fn logits(&self, obs: &Tensor) -> Tensor {
@@ -376,14 +393,18 @@ pub struct TrainOptions {
     /// Hide T_t from the policy (see [`super::env::ObsScales::hide_time`]).
     #[serde(default)]
     pub hide_time: bool,
+    /// The observation the policy sees.
+    #[serde(default)]
+    pub features: Features,
 }
 
 impl TrainOptions {
     /// The observation scales the run's policy sees.
-    pub fn obs_scales(&self, setup: &Setup) -> super::env::ObsScales {
-        super::env::ObsScales {
+    pub fn obs_scales(&self, setup: &Setup) -> ObsScales {
+        ObsScales {
             hide_time: self.hide_time,
-            ..super::env::ObsScales::for_setup(setup)
+            features: self.features,
+            ..ObsScales::for_setup(setup)
         }
     }
 }
@@ -400,7 +421,10 @@ pub struct UpdateInfo {
     pub recent_return: Option<f64>,
 }
 
-/// Training state saved for resuming (JSON part; tensors go to `resume.safetensors`).
+/// Training state saved for resuming (JSON part; tensors go to `resume.safetensors`). Written
+/// after every [`RESUME_EVERY_UPDATES`]-th update, when a session stops, and at the end: a
+/// resumed run continues exactly as the uninterrupted one would (the environments replay their
+/// running episodes, see [`EnvPosition`]).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct ResumeState {
     update: u64,
@@ -408,9 +432,17 @@ struct ResumeState {
     episodes: u64,
     adam_step: i64,
     rng: [u64; 4],
-    env_episodes: Vec<u64>,
+    envs: Vec<EnvPosition>,
+    next_done: Vec<bool>,
+    normalizer: RewardNormalizer,
     next_checkpoint: usize,
+    /// Lengths of `updates.csv` and `episodes.csv` at this point: a resume cuts off the rows a
+    /// killed session wrote after it, so that no row appears twice.
+    csv_bytes: [u64; 2],
 }
+
+/// How often the resume state is saved, in updates.
+pub const RESUME_EVERY_UPDATES: u64 = 25;
 
 fn rng_state(rng: &Xoshiro256PlusPlus) -> [u64; 4] {
     // rand's serde form of Xoshiro256++ is `{"s": [u64; 4]}`: the whole generator state.
@@ -451,20 +483,24 @@ pub fn train(
     }
 
     tch::manual_seed(args.seed as i64);
-    let agent = Agent::new(args.hidden, args.layers);
+    let scales = opts.obs_scales(&setup);
+    let obs_dim = scales.dim();
+    let agent = Agent::new(obs_dim, args.hidden, args.layers);
     let mut opt = Adam::new(agent.parameters(), 1e-5);
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(args.seed);
+    let mut envs = VecEnv::new(setup.clone(), opts.reward, scales, args.num_envs, args.seed)?;
     let mut state = ResumeState {
         update: 0,
         global_step: 0,
         episodes: 0,
         adam_step: 0,
         rng: rng_state(&rng),
-        env_episodes: vec![0; args.num_envs],
+        envs: envs.positions(),
+        next_done: vec![false; args.num_envs],
+        normalizer: RewardNormalizer::new(args.num_envs, args.gamma),
         next_checkpoint: 0,
+        csv_bytes: [0, 0],
     };
-    let mut envs = VecEnv::new(setup.clone(), opts.reward, args.num_envs, args.seed)?
-        .with_scales(opts.obs_scales(&setup));
     if resuming {
         state = serde_json::from_str(&std::fs::read_to_string(&resume_path)?)?;
         let tensors = Tensor::read_safetensors(opts.out.join("resume.safetensors"))?;
@@ -485,27 +521,38 @@ pub fn train(
         })?;
         opt.step = state.adam_step;
         rng = rng_from_state(state.rng);
-        envs.resume_at(&state.env_episodes)?;
+        envs.resume_at(&state.envs)?;
     }
-    let open_csv = |name: &str, header: &str| -> Result<std::fs::File> {
+    // A fresh run starts its logs anew; a resumed one keeps exactly the rows up to its state.
+    let open_csv = |name: &str, header: &str, keep: u64| -> Result<std::fs::File> {
         let path = opts.out.join(name);
-        let fresh = !resuming || !path.exists();
         let mut f = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(&path)?;
-        if fresh {
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        if resuming {
+            ensure!(
+                f.metadata()?.len() >= keep,
+                "{} is shorter than the resume state says; the run directory was modified",
+                path.display()
+            );
+            f.set_len(keep)?;
+        } else {
+            f.set_len(0)?;
             writeln!(f, "{header}")?;
         }
         Ok(f)
     };
     let mut updates_csv = open_csv(
         "updates.csv",
-        "update,global_step,sps,learning_rate,policy_loss,value_loss,entropy,old_approx_kl,approx_kl,clipfrac,explained_variance",
+        "update,global_step,sps,learning_rate,policy_loss,value_loss,entropy,old_approx_kl,approx_kl,clipfrac,explained_variance,reward_divisor",
+        state.csv_bytes[0],
     )?;
     let mut episodes_csv = open_csv(
         "episodes.csv",
-        "episode,global_step,env,seed,return,shaped_return,avg_pickup_s,avg_matching_s,avg_detour_s,avg_total_waiting_s,served,cancelled,still_waiting,decisions",
+        "episode,global_step,env,seed,return,shaped_return,avg_pickup_s,avg_matching_s,avg_detour_s,avg_total_waiting_s,served,cancelled,still_waiting,decisions,requests,avg_wait_drained_s",
+        state.csv_bytes[1],
     )?;
 
     let (n, steps) = (args.num_envs, args.num_steps);
@@ -516,7 +563,29 @@ pub fn train(
     let start = Instant::now();
     let start_step = state.global_step;
     let mut next_obs = envs.observations();
-    let mut next_done = vec![false; n];
+    let mut next_done = state.next_done.clone();
+    let save_resume = |state: &mut ResumeState,
+                       opt: &Adam,
+                       rng: &Xoshiro256PlusPlus,
+                       envs: &VecEnv,
+                       next_done: &[bool],
+                       files: [&mut std::fs::File; 2]|
+     -> Result<()> {
+        state.adam_step = opt.step;
+        state.rng = rng_state(rng);
+        state.envs = envs.positions();
+        state.next_done = next_done.to_vec();
+        let mut tensors = agent.parameters();
+        tensors.extend(opt.state_tensors());
+        Tensor::write_safetensors(&tensors, opts.out.join("resume.safetensors"))?;
+        for (k, f) in files.into_iter().enumerate() {
+            f.flush()?;
+            state.csv_bytes[k] = f.metadata()?.len();
+        }
+        // The JSON last: it is what marks the state as complete.
+        std::fs::write(&resume_path, serde_json::to_string_pretty(state)?)?;
+        Ok(())
+    };
 
     let first_update = state.update;
     while state.update < iterations {
@@ -524,6 +593,14 @@ pub fn train(
             .stop_after_updates
             .is_some_and(|k| state.update - first_update >= k)
         {
+            save_resume(
+                &mut state,
+                &opt,
+                &rng,
+                &envs,
+                &next_done,
+                [&mut updates_csv, &mut episodes_csv],
+            )?;
             return Ok(checkpoints);
         }
         state.update += 1;
@@ -532,7 +609,7 @@ pub fn train(
         } else {
             args.learning_rate
         };
-        let mut obs_buf: Vec<f32> = Vec::with_capacity(batch * OBS_DIM);
+        let mut obs_buf: Vec<f32> = Vec::with_capacity(batch * obs_dim);
         let mut actions: Vec<i64> = Vec::with_capacity(batch);
         let mut logprobs: Vec<f32> = Vec::with_capacity(batch);
         let mut values: Vec<f32> = Vec::with_capacity(batch);
@@ -540,8 +617,8 @@ pub fn train(
         let mut dones: Vec<bool> = Vec::with_capacity(batch);
         for _ in 0..steps {
             state.global_step += n as u64;
-            let obs_t = Tensor::from_slice(&next_obs.concat()).view([n as i64, OBS_DIM as i64]);
-            obs_buf.extend(next_obs.iter().flatten());
+            let obs_t = Tensor::from_slice(&next_obs).view([n as i64, obs_dim as i64]);
+            obs_buf.extend(&next_obs);
             dones.extend(&next_done);
             let (probs, value) = tch::no_grad(|| {
                 (
@@ -561,7 +638,11 @@ pub fn train(
             }
             values.extend(value);
             let out = envs.step(&act)?;
-            rewards.extend(out.rewards.iter().map(|r| (r * args.reward_scale) as f32));
+            let mut r: Vec<f64> = out.rewards.iter().map(|r| r * args.reward_scale).collect();
+            if args.norm_reward {
+                state.normalizer.normalise(&mut r, &out.dones);
+            }
+            rewards.extend(r.iter().map(|&r| r as f32));
             next_obs = out.obs;
             next_done = out.dones;
             for fin in out.finished {
@@ -574,7 +655,7 @@ pub fn train(
             }
         }
         // Bootstrap value (zero past a finished episode, handled by next_done).
-        let next_obs_t = Tensor::from_slice(&next_obs.concat()).view([n as i64, OBS_DIM as i64]);
+        let next_obs_t = Tensor::from_slice(&next_obs).view([n as i64, obs_dim as i64]);
         let next_value: Vec<f32> = Vec::<f32>::try_from(tch::no_grad(|| agent.value(&next_obs_t)))?;
         let (adv, ret) = gae(
             &rewards,
@@ -586,7 +667,7 @@ pub fn train(
             args.gae_lambda as f32,
         );
 
-        let b_obs = Tensor::from_slice(&obs_buf).view([batch as i64, OBS_DIM as i64]);
+        let b_obs = Tensor::from_slice(&obs_buf).view([batch as i64, obs_dim as i64]);
         let b_actions = Tensor::from_slice(&actions);
         let b_logprobs = Tensor::from_slice(&logprobs);
         let b_adv = Tensor::from_slice(&adv);
@@ -638,7 +719,7 @@ pub fn train(
         let sps = (state.global_step - start_step) as f64 / start.elapsed().as_secs_f64();
         writeln!(
             updates_csv,
-            "{},{},{:.1},{:e},{},{},{},{},{},{},{}",
+            "{},{},{:.1},{:e},{},{},{},{},{},{},{},{}",
             state.update,
             state.global_step,
             sps,
@@ -649,7 +730,12 @@ pub fn train(
             l.old_approx_kl,
             l.approx_kl,
             clipfracs.iter().sum::<f64>() / clipfracs.len() as f64,
-            explained_variance
+            explained_variance,
+            if args.norm_reward {
+                state.normalizer.scale()
+            } else {
+                1.0
+            }
         )?;
         ensure!(
             l.v_loss.is_finite() && l.pg_loss.is_finite(),
@@ -673,17 +759,15 @@ pub fn train(
             )?);
             state.next_checkpoint += 1;
         }
-        // Resume points: where every environment is at an episode start.
-        if next_done.iter().all(|&d| d) || state.update == iterations {
-            state.adam_step = opt.step;
-            state.rng = rng_state(&rng);
-            state.env_episodes = envs.episode_indices();
-            let mut tensors = agent.parameters();
-            tensors.extend(opt.state_tensors());
-            Tensor::write_safetensors(&tensors, opts.out.join("resume.safetensors"))?;
-            std::fs::write(&resume_path, serde_json::to_string_pretty(&state)?)?;
-            updates_csv.flush()?;
-            episodes_csv.flush()?;
+        if state.update.is_multiple_of(RESUME_EVERY_UPDATES) || state.update == iterations {
+            save_resume(
+                &mut state,
+                &opt,
+                &rng,
+                &envs,
+                &next_done,
+                [&mut updates_csv, &mut episodes_csv],
+            )?;
         }
         let recent_return =
             (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64);
@@ -717,7 +801,7 @@ fn log_episode(f: &mut std::fs::File, episode: u64, step: u64, e: &FinishedEpiso
     let m = &e.metrics;
     writeln!(
         f,
-        "{episode},{step},{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{episode},{step},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         e.env,
         e.seed,
         e.episode_return,
@@ -729,7 +813,9 @@ fn log_episode(f: &mut std::fs::File, episode: u64, step: u64, e: &FinishedEpiso
         m.served,
         m.cancelled,
         m.still_waiting,
-        m.decisions
+        m.decisions,
+        m.requests,
+        m.avg_wait_drained_s()
     )?;
     Ok(())
 }

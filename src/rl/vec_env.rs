@@ -4,11 +4,12 @@
 //! [`episode_seed`]`(Training, base_seed, k · num_envs + i)`: every episode of a run is distinct,
 //! and none is an evaluation episode.
 
-use super::env::{normalise, MatchTimingEnv, ObsScales, RewardConfig, Transition, OBS_DIM};
+use super::env::{normalise_into, MatchTimingEnv, ObsScales, RewardConfig, Transition};
 use crate::metrics::EpisodeMetrics;
 use crate::scenario::{episode_seed, SeedPurpose, Setup};
-use anyhow::Result;
+use anyhow::{ensure, Result};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 /// A finished episode, reported when its environment auto-resets.
@@ -28,6 +29,17 @@ struct Slot {
     seed: u64,
     ret: f64,
     shaped: f64,
+    /// Actions taken so far in the running episode (what an exact resume replays).
+    actions: Vec<bool>,
+}
+
+/// Where one environment is, for resuming a run exactly: its episode index and the actions taken
+/// so far in that episode, as a string of `0` (skip) and `1` (match). Episodes are deterministic
+/// given their seed and actions, so replaying them restores the world bit for bit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvPosition {
+    pub episode: u64,
+    pub actions: String,
 }
 
 pub struct VecEnv {
@@ -38,8 +50,9 @@ pub struct VecEnv {
 
 /// One step of all environments.
 pub struct VecStep {
-    /// Next observations (normalised), `num_envs × OBS_DIM`; after a `done`, the new episode's s_0.
-    pub obs: Vec<[f32; OBS_DIM]>,
+    /// Next observations (normalised), row-major `num_envs × obs_dim`; after a `done`, the new
+    /// episode's s_0.
+    pub obs: Vec<f32>,
     /// Rewards the learner sees (shaped when PBRS is on).
     pub rewards: Vec<f64>,
     pub dones: Vec<bool>,
@@ -48,23 +61,26 @@ pub struct VecStep {
 
 /// One environment's step: its transition, the next normalised observation, and the episode it
 /// finished, if any.
-type SlotStep = (Transition, [f32; OBS_DIM], Option<FinishedEpisode>);
+type SlotStep = (Transition, Vec<f32>, Option<FinishedEpisode>);
 
 impl VecEnv {
+    /// `num_envs` environments whose policy sees observations normalised by `scales`.
     pub fn new(
         setup: Arc<Setup>,
         reward: RewardConfig,
+        scales: ObsScales,
         num_envs: usize,
         base_seed: u64,
     ) -> Result<Self> {
-        let scales = ObsScales::for_setup(&setup);
+        let preview = scales.features.needs_preview();
         let mut slots: Vec<Slot> = (0..num_envs)
             .map(|_| Slot {
-                env: MatchTimingEnv::new(setup.clone(), reward),
+                env: MatchTimingEnv::new(setup.clone(), reward).with_preview(preview),
                 episode: 0,
                 seed: 0,
                 ret: 0.0,
                 shaped: 0.0,
+                actions: Vec::new(),
             })
             .collect();
         for (i, s) in slots.iter_mut().enumerate() {
@@ -78,50 +94,82 @@ impl VecEnv {
         })
     }
 
-    /// Episodes finished by each environment so far (what a resume needs).
-    pub fn episode_indices(&self) -> Vec<u64> {
-        self.slots.iter().map(|s| s.episode).collect()
+    /// Where every environment is (what an exact resume needs).
+    pub fn positions(&self) -> Vec<EnvPosition> {
+        self.slots
+            .iter()
+            .map(|s| EnvPosition {
+                episode: s.episode,
+                actions: s
+                    .actions
+                    .iter()
+                    .map(|&a| if a { '1' } else { '0' })
+                    .collect(),
+            })
+            .collect()
     }
 
-    /// Restarts every environment at the start of its `episodes[i]`-th episode.
-    pub fn resume_at(&mut self, episodes: &[u64]) -> Result<()> {
-        anyhow::ensure!(
-            episodes.len() == self.slots.len(),
+    /// Puts every environment where [`VecEnv::positions`] said it was: at the start of its
+    /// episode, then replays that episode's actions.
+    pub fn resume_at(&mut self, positions: &[EnvPosition]) -> Result<()> {
+        ensure!(
+            positions.len() == self.slots.len(),
             "resume state has {} environments, the run {}",
-            episodes.len(),
+            positions.len(),
             self.slots.len()
         );
         let n = self.slots.len() as u64;
-        for (i, (slot, &e)) in self.slots.iter_mut().zip(episodes).enumerate() {
-            slot.episode = e;
-            slot.seed = episode_seed(SeedPurpose::Training, self.base_seed, e * n + i as u64);
-            slot.ret = 0.0;
-            slot.shaped = 0.0;
-            slot.env.reset(slot.seed)?;
-        }
-        Ok(())
+        let base = self.base_seed;
+        self.slots
+            .par_iter_mut()
+            .zip(positions.par_iter())
+            .enumerate()
+            .try_for_each(|(i, (slot, p))| -> Result<()> {
+                slot.episode = p.episode;
+                slot.seed = episode_seed(SeedPurpose::Training, base, p.episode * n + i as u64);
+                slot.ret = 0.0;
+                slot.shaped = 0.0;
+                slot.actions.clear();
+                slot.env.reset(slot.seed)?;
+                for c in p.actions.chars() {
+                    ensure!(
+                        c == '0' || c == '1',
+                        "resume state: action `{c}` is not 0 or 1"
+                    );
+                    let a = c == '1';
+                    let tr = slot.env.step(a)?;
+                    ensure!(
+                        !tr.done,
+                        "resume state: environment {i}'s episode ends before its recorded actions"
+                    );
+                    slot.ret += tr.reward;
+                    slot.shaped += tr.shaped_reward;
+                    slot.actions.push(a);
+                }
+                Ok(())
+            })
     }
 
     pub fn num_envs(&self) -> usize {
         self.slots.len()
     }
 
-    /// Replaces the observation scales (e.g. to hide T_t).
-    pub fn with_scales(mut self, scales: ObsScales) -> Self {
-        self.scales = scales;
-        self
-    }
-
     pub fn scales(&self) -> &ObsScales {
         &self.scales
     }
 
-    /// Current normalised observations.
-    pub fn observations(&self) -> Vec<[f32; OBS_DIM]> {
-        self.slots
-            .iter()
-            .map(|s| normalise(s.env.observation(), &self.scales))
-            .collect()
+    /// Length of one observation.
+    pub fn obs_dim(&self) -> usize {
+        self.scales.dim()
+    }
+
+    /// Current normalised observations, row-major `num_envs × obs_dim`.
+    pub fn observations(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.slots.len() * self.obs_dim());
+        for s in &self.slots {
+            normalise_into(s.env.observation(), &self.scales, &mut out);
+        }
+        out
     }
 
     /// Steps every environment with its action (in parallel).
@@ -137,6 +185,7 @@ impl VecEnv {
                 let tr = slot.env.step(a)?;
                 slot.ret += tr.reward;
                 slot.shaped += tr.shaped_reward;
+                slot.actions.push(a);
                 let mut finished = None;
                 if tr.done {
                     let metrics = slot.env.world().expect("running").metrics();
@@ -155,20 +204,23 @@ impl VecEnv {
                     );
                     slot.ret = 0.0;
                     slot.shaped = 0.0;
+                    slot.actions.clear();
                     slot.env.reset(slot.seed)?;
                 }
-                Ok((tr, normalise(slot.env.observation(), &scales), finished))
+                let mut obs = Vec::with_capacity(scales.dim());
+                normalise_into(slot.env.observation(), &scales, &mut obs);
+                Ok((tr, obs, finished))
             })
             .collect();
         let mut out = VecStep {
-            obs: Vec::with_capacity(n),
+            obs: Vec::with_capacity(n * self.scales.dim()),
             rewards: Vec::with_capacity(n),
             dones: Vec::with_capacity(n),
             finished: Vec::new(),
         };
         for r in results {
             let (tr, obs, fin) = r?;
-            out.obs.push(obs);
+            out.obs.extend(obs);
             out.rewards.push(tr.shaped_reward);
             out.dones.push(tr.done);
             out.finished.extend(fin);
