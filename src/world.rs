@@ -168,6 +168,11 @@ impl RecentActivity {
         self.last_dispatch
     }
 
+    /// Sets the time of day of world tick 0 (known once the episode's description arrives).
+    pub fn set_clock_at_tick0(&mut self, clock_at_tick0_s: u32) {
+        self.clock_at_tick0_s = clock_at_tick0_s;
+    }
+
     /// Adopts the last dispatch of a world decided elsewhere (the node taking over after warm-up).
     pub fn set_last_dispatch(&mut self, tick: i64) {
         self.last_dispatch = tick;

@@ -14,6 +14,7 @@ fn obs(since: u32, unmatched: u32, idle: u32) -> Observation {
         mean_wait_s: 3.0,
         max_wait_s: 9.0,
         idle_drivers: idle,
+        ..Default::default()
     }
 }
 

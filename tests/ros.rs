@@ -78,7 +78,8 @@ fn in_process(
     p.reset(seed);
     let mut matches = Vec::new();
     while !world.is_done() {
-        world.step(|o| p.decide(o)).unwrap();
+        let preview = p.wants_preview();
+        world.step_previewed(preview, |o| p.decide(o)).unwrap();
         for e in world.drain_events() {
             if let ridematch::world::Event::Matched {
                 t, request, driver, ..
@@ -128,11 +129,6 @@ fn check_distributed_equals_in_process(
         policy,
     );
     let (expected, expected_matches) = in_process(mode, duration_s, warmup_s, drain, policy);
-    let expected_json = serde_json::to_value(&expected).unwrap();
-    assert_eq!(
-        live["outcome"]["metrics"], expected_json,
-        "live distributed metrics ≠ in-process"
-    );
     // The same assignments, tick by tick, in the same order.
     let mut live_matches = Vec::new();
     for batch in live["outcome"]["applied"].as_array().unwrap() {
@@ -146,6 +142,14 @@ fn check_distributed_equals_in_process(
     assert_eq!(
         live_matches, expected_matches,
         "the distributed run dispatched differently"
+    );
+    // Through the same text form as the live JSON (serde_json's default float parsing can be
+    // 1 ulp off, so a value parsed from text and one converted directly may differ).
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(
+        live["outcome"]["metrics"], expected_json,
+        "live distributed metrics ≠ in-process"
     );
     assert!(expected.served > 100 && expected.decisions > 0);
     let counters = &live["outcome"]["counters"]["rejected"];
@@ -200,6 +204,24 @@ fn hailing_with_the_shipped_learned_policy_over_dds_equals_in_process() {
 #[test]
 fn drained_pooling_after_a_warm_up_over_dds_equals_in_process() {
     check_distributed_equals_in_process(Mode::Pooling, 310, 120, true, "fixed:20");
+}
+
+/// A policy on the extended observation (time of day, recent arrivals, idle trend, time since
+/// dispatch, and the batch a match would make, which match_maker asks the matcher for before
+/// deciding): the nodes rebuild every feature from the topics, so they decide as in-process.
+#[test]
+fn an_extended_observation_policy_over_dds_equals_in_process() {
+    let tmp = tempfile::tempdir().unwrap();
+    let actor = common::write_extended_actor(tmp.path(), Mode::Pooling);
+    let policy = format!("ppo:{}", actor.display());
+    check_distributed_equals_in_process(Mode::Pooling, 240, 90, true, &policy);
+    let (m, _) = in_process(Mode::Pooling, 240, 90, true, &policy);
+    assert!(
+        m.decisions > 10 && m.decisions < m.ticks as u64 - 10,
+        "the crafted policy should both match and wait: {} of {} ticks",
+        m.decisions,
+        m.ticks
+    );
 }
 
 #[test]

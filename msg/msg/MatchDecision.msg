@@ -13,3 +13,14 @@ uint32 idle_drivers
 # Mean and longest wait of the unmatched requests, seconds.
 float64 mean_wait_s
 float64 max_wait_s
+# What the extended observation adds (filled for every policy; the preview only for policies
+# that use it, else zero): time of day (seconds after midnight), requests of the last 60 s,
+# idle drivers now minus 60 s ago, seconds since the last dispatch, and the batch a match now
+# would make (riders dispatched, f_pick and f_detour in seconds).
+uint32 clock_s
+uint32 arrivals_recent
+int32 idle_trend
+uint32 since_dispatch_s
+uint32 preview_riders
+float64 preview_f_pick_s
+float64 preview_f_detour_s

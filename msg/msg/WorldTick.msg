@@ -14,3 +14,6 @@ bool done
 # warm-up (tick < Episode.warmup_s) the world decides itself and no decision is expected; the
 # match-maker takes over at tick warmup_s from this state.
 int64 last_match_tick
+# Tick of the last match that dispatched at least one request (-1: none yet); the match-maker
+# adopts it with last_match_tick (the extended observation's time since the last dispatch).
+int64 last_dispatch_tick

@@ -234,7 +234,8 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                 }
             }
             let done = world.is_done();
-            let last_match_tick = world.last_match_tick();
+            let (last_match_tick, last_dispatch_tick) =
+                (world.last_match_tick(), world.last_dispatch_tick());
             let obs = if done { None } else { Some(world.begin_tick()) };
             publish_events(&mut world, &mut totals)?;
             pub_tick
@@ -246,6 +247,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                     events_total: totals.2,
                     done,
                     last_match_tick,
+                    last_dispatch_tick,
                 })
                 .map_err(|e| anyhow::anyhow!("publish tick: {e:?}"))?;
             pub_clock

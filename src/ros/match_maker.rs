@@ -10,7 +10,7 @@ use crate::msgs::{ridematch_msgs as rm, stamp};
 use crate::policy::{PolicySpec, TimingPolicy};
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
-use crate::world::Observation;
+use crate::world::{MatchPreview, Observation, RecentActivity};
 use anyhow::{bail, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
@@ -45,6 +45,8 @@ struct Pool {
     /// order across topics, and during the warm-up the world matches without waiting for us.
     ended_early: std::collections::HashSet<u64>,
     received: (u64, u64, u64),
+    /// The history behind the extended observation, fed as the world feeds its own.
+    activity: Option<RecentActivity>,
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -108,6 +110,9 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                             bail!("the world routes on {} road nodes, {} has {}", e.road_nodes, opts.data_dir.display(), data.nodes.len());
                         }
                         let spec = PolicySpec::parse(&opts.policy, mode, &opts.data_dir)?.sampling(opts.sample);
+                        pool.activity
+                            .get_or_insert_with(|| RecentActivity::new(0))
+                            .set_clock_at_tick0(RecentActivity::clock_at_tick0(e.start_s, e.warmup_s));
                         let mut policy = spec.build();
                         policy.reset(e.seed);
                         log.info(&format!("episode {} ({}, seed {}) with policy {}", e.run_id, e.mode, e.seed, policy.name()));
@@ -125,6 +130,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                             } else if !pool.seen_requests.insert(spec.id) {
                                 reject(&mut counters, &log, "request", Reject::DuplicateId { what: "request", id: spec.id });
                             } else {
+                                pool.activity.get_or_insert_with(|| RecentActivity::new(0)).request_arrived(spec.t);
                                 if !pool.ended_early.remove(&spec.id) {
                                     pool.waiting.insert(spec.id, (spec, msg));
                                 }
@@ -209,9 +215,11 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                 }
                 let t = tick.tick;
                 let (ep, mode, policy) = episode.as_mut().expect("checked");
+                let activity = pool.activity.get_or_insert_with(|| RecentActivity::new(0));
                 if t <= ep.warmup_s {
                     // The world decided the warm-up itself; take over from its last match.
                     last_match = tick.last_match_tick;
+                    activity.set_last_dispatch(tick.last_dispatch_tick);
                 }
                 if t < ep.warmup_s {
                     next_tick = t + 1;
@@ -223,32 +231,46 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     pool.waiting.values().map(|(s, _)| s.t),
                     pool.idle.len(),
                 );
+                activity.decision_tick(t, obs.idle_drivers);
+                activity.fill(&mut obs, t);
                 // T_t counts from the scored window's start, as in the world.
                 obs.t = t - ep.warmup_s;
+                let request = rm::MatchBatchRequest {
+                    mode: mode.as_str().into(),
+                    speed_mps: ep.speed_mps,
+                    min_ddr: ep.min_ddr,
+                    pickup_cost: ep.pickup_cost.clone(),
+                    requests: pool.waiting.values().map(|(_, m)| m.clone()).collect(),
+                    drivers: pool.idle.values().cloned().collect(),
+                };
+                // A policy that looks at the batch a match would make gets it before deciding;
+                // a match then dispatches exactly that batch (as in the world).
+                let mut batch = None;
+                if policy.wants_preview() {
+                    let response =
+                        call_match_batch(&client, request.clone(), t, &log, &mut counters).await?;
+                    obs.preview = Some(MatchPreview {
+                        riders: response
+                            .assignments
+                            .iter()
+                            .map(|a| a.requests.len() as u32)
+                            .sum(),
+                        f_pick_s: response.f_pick_s,
+                        f_detour_s: response.f_detour_s,
+                    });
+                    batch = Some(response);
+                }
                 let do_match = policy.decide(&obs);
                 decisions += 1;
                 if do_match {
                     matches += 1;
-                    let request = rm::MatchBatchRequest {
-                        mode: mode.as_str().into(),
-                        speed_mps: ep.speed_mps,
-                        min_ddr: ep.min_ddr,
-                        pickup_cost: ep.pickup_cost.clone(),
-                        requests: pool.waiting.values().map(|(_, m)| m.clone()).collect(),
-                        drivers: pool.idle.values().cloned().collect(),
+                    let response = match batch {
+                        Some(b) => b,
+                        None => call_match_batch(&client, request, t, &log, &mut counters).await?,
                     };
-                    let response = match client.async_call_service(request).await {
-                        Ok(r) if r.ok => r,
-                        Ok(r) => {
-                            log.warn(&format!(
-                                "matcher refused the batch of tick {t}: {}",
-                                r.error
-                            ));
-                            counters.handled("matcher_errors");
-                            rm::MatchBatchResponse::default()
-                        }
-                        Err(e) => bail!("MatchBatch call for tick {t} failed: {e:?}"),
-                    };
+                    if !response.assignments.is_empty() {
+                        pool.activity.as_mut().expect("created above").dispatched(t);
+                    }
                     for a in &response.assignments {
                         pool.idle.remove(&a.driver);
                         for r in &a.requests {
@@ -278,6 +300,13 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         idle_drivers: obs.idle_drivers,
                         mean_wait_s: obs.mean_wait_s,
                         max_wait_s: obs.max_wait_s,
+                        clock_s: obs.clock_s,
+                        arrivals_recent: obs.arrivals_recent,
+                        idle_trend: obs.idle_trend,
+                        since_dispatch_s: obs.since_dispatch_s,
+                        preview_riders: obs.preview.map_or(0, |p| p.riders),
+                        preview_f_pick_s: obs.preview.map_or(0.0, |p| p.f_pick_s),
+                        preview_f_detour_s: obs.preview.map_or(0.0, |p| p.f_detour_s),
                     })
                     .map_err(|e| anyhow::anyhow!("publish decision: {e:?}"))?;
                 next_tick = t + 1;
@@ -292,4 +321,26 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
         decisions,
         matches,
     })
+}
+
+/// One `MatchBatch` call; a refused batch is logged, counted and matches nobody.
+async fn call_match_batch(
+    client: &super::MatchBatchClient,
+    request: rm::MatchBatchRequest,
+    t: u32,
+    log: &super::NodeLog,
+    counters: &mut Counters,
+) -> Result<rm::MatchBatchResponse> {
+    match client.async_call_service(request).await {
+        Ok(r) if r.ok => Ok(r),
+        Ok(r) => {
+            log.warn(&format!(
+                "matcher refused the batch of tick {t}: {}",
+                r.error
+            ));
+            counters.handled("matcher_errors");
+            Ok(rm::MatchBatchResponse::default())
+        }
+        Err(e) => bail!("MatchBatch call for tick {t} failed: {e:?}"),
+    }
 }

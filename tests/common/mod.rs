@@ -131,3 +131,53 @@ pub fn manhattan() -> &'static (CityData, Arc<RoadNetwork>) {
 pub fn ridematch_bin() -> std::path::PathBuf {
     std::path::PathBuf::from(env!("CARGO_BIN_EXE_ridematch"))
 }
+
+/// Writes a hand-made extended-observation actor (one hidden layer of 2) as a checkpoint: it
+/// matches roughly every 15–40 s, sooner when the previewed batch's pickup per rider is short,
+/// nudged by the time of day, the recent arrivals, the idle trend and the time since the last
+/// dispatch, so its decisions depend on every extended feature. Returns the `.safetensors` path.
+pub fn write_extended_actor(
+    dir: &std::path::Path,
+    mode: ridematch::matching::Mode,
+) -> std::path::PathBuf {
+    use safetensors::tensor::{Dtype, TensorView};
+    let n = 13;
+    let mut w1 = vec![0f32; 2 * n];
+    w1[1] = 4.0; // ΔT / 60 s
+    w1[6] = 0.2; // time of day
+    w1[7] = 0.3; // arrivals of the last minute
+    w1[8] = 0.5; // idle trend
+    w1[9] = 0.5; // time since the last dispatch
+    w1[10] = 0.3; // share of the waiting requests the batch would dispatch
+    w1[11] = -1.5; // f_pick per dispatched rider / 300 s
+    w1[12] = -0.5; // f_detour per dispatched rider / 300 s
+    let b1 = [-1.0f32, 0.0];
+    let w2 = [0.0f32, 0.0, 4.0, 0.0];
+    let b2 = [0.0f32, 0.0];
+    let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let data = [
+        ("actor.0.weight", vec![2, n], bytes(&w1)),
+        ("actor.0.bias", vec![2], bytes(&b1)),
+        ("actor.2.weight", vec![2, 2], bytes(&w2)),
+        ("actor.2.bias", vec![2], bytes(&b2)),
+    ];
+    let views: Vec<(&str, TensorView)> = data
+        .iter()
+        .map(|(name, shape, b)| {
+            (
+                *name,
+                TensorView::new(Dtype::F32, shape.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    let path = dir.join("extended-actor.safetensors");
+    std::fs::write(&path, safetensors::serialize(views, None).unwrap()).unwrap();
+    let meta = serde_json::json!({
+        "mode": mode.as_str(),
+        "scales": {"hide_time": false, "features": "extended", "duration_s": 600.0,
+                   "interval_s": 60.0, "count": 160.0, "wait_s": 300.0},
+        "hidden": 2, "layers": 1, "pbrs": false, "seed": 0, "episodes": 0, "global_step": 0
+    });
+    std::fs::write(path.with_extension("json"), meta.to_string()).unwrap();
+    path
+}
