@@ -102,10 +102,17 @@ enum Command {
         runs: PathBuf,
         #[arg(long, default_value = "docs")]
         out: PathBuf,
-        /// Held-out evaluation episodes per policy.
+        /// Held-out evaluation episodes of the headline table.
         #[arg(long, default_value_t = 1000)]
         episodes: u64,
-        /// Base seed of the evaluation episodes.
+        /// Validation episodes per checkpoint (choosing checkpoints, configurations and the best
+        /// fixed interval).
+        #[arg(long, default_value_t = 100)]
+        validation_episodes: u64,
+        /// Evaluation episodes of the per-run table (seed spread, ablation).
+        #[arg(long, default_value_t = 200)]
+        spread_episodes: u64,
+        /// Base seed of the evaluation and validation episodes.
         #[arg(long, default_value_t = 1)]
         seed: u64,
         #[arg(long, default_value_os_t = data::default_data_dir())]
@@ -593,16 +600,28 @@ fn run(cli: Cli) -> Result<()> {
             runs,
             out,
             episodes,
+            validation_episodes,
+            spread_episodes,
             seed,
             data,
         } => {
             let command = format!(
-                "ridematch results --runs {} --out {} --episodes {episodes} --seed {seed}",
+                "ridematch results --runs {} --out {} --episodes {episodes} --validation-episodes {validation_episodes} --spread-episodes {spread_episodes} --seed {seed}",
                 runs.display(),
                 out.display()
             );
-            ridematch::results::write_results(&runs, &data, &out, episodes, seed, &command)?;
-            println!("wrote {}", out.join("RESULTS.md").display());
+            let out_md = out.join("RESULTS.md");
+            ridematch::results::write_results(&ridematch::results::ResultsConfig {
+                runs_dir: runs,
+                data_dir: data,
+                out,
+                eval_episodes: episodes,
+                seed,
+                validation_episodes,
+                spread_episodes,
+                command,
+            })?;
+            println!("wrote {}", out_md.display());
         }
         #[cfg(feature = "rl")]
         Command::Train(args) => train(args)?,

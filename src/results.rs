@@ -1,45 +1,76 @@
 //! `ridematch results`: regenerate `docs/RESULTS.md` and its plots from training runs.
 //!
-//! Reads every run directory under `--runs` (`config.json`, `episodes.csv`, `checkpoints/`),
-//! draws the training curves (episode return, moving mean over 50 episodes, one line per run,
-//! PBRS on/off distinguished), evaluates each run's final checkpoint and the baselines on the same
-//! held-out evaluation episodes, and writes the tables. Nothing in the file is typed by hand.
+//! Reads every run directory under `--runs` (`config.json`, `episodes.csv`, `updates.csv`,
+//! `checkpoints/`). Runs named `<configuration>-s<seed>` are seeds of one configuration. Per mode:
+//!
+//! 1. **Validation** (never the evaluation episodes): the fixed-interval grid, first-dispatch and
+//!    the tuned rule, and every checkpoint of every run, on the validation episodes. A checkpoint
+//!    whose greedy policy is worse than 1.5 × the best fixed interval on one of the first
+//!    [`SCREEN_EPISODES`] validation episodes is rejected there (its episode is stopped as soon as
+//!    its cost passes that bound: a policy that never matches would otherwise spend minutes per
+//!    episode matching pools of thousands). Each run keeps its best checkpoint; the configuration
+//!    with the best mean over its seeds wins, and its best seed's checkpoint is the one to ship.
+//! 2. **Evaluation**: the chosen policy, the best fixed interval (chosen on validation),
+//!    first-dispatch and the tuned rule on the held-out evaluation episodes, paired; the fraction
+//!    of the clairvoyant lookahead's headroom captured, against `docs/headroom/<scenario>-<mode>.json`
+//!    (same episodes: its first `lookahead_episodes` evaluation episodes).
+//! 3. **Seeds and ablation**: every run's chosen checkpoint on the first `--spread-episodes`
+//!    evaluation episodes, paired with the best fixed interval there; spread across seeds per
+//!    configuration; learning speed (validation metric at each checkpoint) with PBRS on and off.
+//!
+//! Every number is the scenario's headline ([`Yardstick::for_drain`]). Nothing is typed by hand.
 
 use crate::data::CityData;
 use crate::demand::ScenarioConfig;
 use crate::experiment::{compare, PolicyResult};
 use crate::matching::Mode;
-use crate::policy::PolicySpec;
-use crate::rl::env::{MatchTimingEnv, RewardConfig};
-use crate::scenario::{ScenarioSpec, SeedPurpose, Setup};
+use crate::metrics::{EpisodeMetrics, MeanCi};
+use crate::policy::{PolicySpec, TimingPolicy};
+use crate::report::{paper_table, Yardstick};
+use crate::rl::env::{Features, RewardConfig};
+use crate::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
 use crate::world::WorldConfig;
 use anyhow::{ensure, Context, Result};
 use plotters::prelude::*;
+use rayon::prelude::*;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+
+/// Validation episodes on which a checkpoint must stay within [`SCREEN_FACTOR`] × the best fixed
+/// interval before it is validated in full.
+pub const SCREEN_EPISODES: u64 = 10;
+/// See [`SCREEN_EPISODES`].
+pub const SCREEN_FACTOR: f64 = 1.5;
 
 /// One training run as found on disk.
 #[derive(Debug, Clone)]
 pub struct Run {
     pub name: String,
+    /// The name without its `-s<seed>` suffix: runs that differ only in the seed share it.
+    pub config: String,
     pub dir: PathBuf,
     pub mode: Mode,
     pub pbrs: bool,
+    pub features: Features,
     pub seed: u64,
     pub total_timesteps: u64,
     pub reward_scale: f64,
-    /// (episode, return) in order.
-    pub returns: Vec<(u64, f64)>,
-    /// Scenario seed of each logged episode, in the same order.
-    pub episode_seeds: Vec<u64>,
-    /// The reward the run was trained on (its logged returns are of this reward).
+    pub norm_reward: bool,
+    /// (global step, episode seed, headline metric of the episode) of every logged training
+    /// episode, in order (runs logged before the drained column: their average total waiting per
+    /// served passenger). Runs of the same `--seed` train on the same episode seeds.
+    pub curve: Vec<(u64, u64, f64)>,
+    /// The reward the run was trained on.
     pub reward: RewardConfig,
-    pub final_checkpoint: Option<PathBuf>,
+    /// `checkpoints/*.safetensors`, by training progress (the final one last).
+    pub checkpoints: Vec<PathBuf>,
     /// The scenario the run trained on (runs written before scenario files: their one fixed episode configuration).
     pub scenario: ScenarioSpec,
     pub world: WorldConfig,
-    /// Mean SPS of the last logged update.
+    /// Mean SPS of the run (last logged update) and the explained variance averaged over its
+    /// last 100 updates.
     pub sps: Option<f64>,
+    pub explained_variance: Option<f64>,
 }
 
 pub fn load_runs(root: &Path) -> Result<Vec<Run>> {
@@ -71,146 +102,253 @@ pub fn load_runs(root: &Path) -> Result<Vec<Run>> {
         };
         let reward: RewardConfig = serde_json::from_value(c["train"]["reward"].clone())
             .context("config.json: train.reward")?;
-        let (mut returns, mut episode_seeds) = (Vec::new(), Vec::new());
-        let mut reader = csv::Reader::from_path(dir.join("episodes.csv"))?;
+        let features: Features =
+            serde_json::from_value(c["train"]["features"].clone()).unwrap_or_default();
+        let mut curve = Vec::new();
+        let episodes = dir.join("episodes.csv");
+        let mut reader = csv::Reader::from_path(&episodes)
+            .with_context(|| format!("cannot read {}", episodes.display()))?;
+        let headers = reader.headers()?.clone();
+        let col = |name: &str| headers.iter().position(|h| h == name);
+        let metric = col("avg_wait_drained_s")
+            .or_else(|| col("avg_total_waiting_s"))
+            .with_context(|| format!("{}: no metric column", episodes.display()))?;
+        let step = col("global_step").context("episodes.csv: no global_step")?;
+        let seed_col = col("seed").context("episodes.csv: no seed")?;
         for rec in reader.records() {
             let rec = rec?;
-            returns.push((rec[0].parse()?, rec[4].parse()?));
-            episode_seeds.push(rec[3].parse()?);
+            curve.push((
+                rec[step].parse()?,
+                rec[seed_col].parse()?,
+                rec[metric].parse()?,
+            ));
         }
-        let sps = std::fs::read_to_string(dir.join("updates.csv"))
-            .ok()
-            .and_then(|t| {
-                t.lines()
-                    .last()
-                    .and_then(|l| l.split(',').nth(2))
-                    .and_then(|v| v.parse().ok())
-            });
-        let final_checkpoint =
-            Some(dir.join("checkpoints/final.safetensors")).filter(|p| p.exists());
+        let updates = std::fs::read_to_string(dir.join("updates.csv")).unwrap_or_default();
+        let rows: Vec<Vec<&str>> = updates
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').collect())
+            .collect();
+        let sps = rows
+            .last()
+            .and_then(|r| r.get(2))
+            .and_then(|v| v.parse().ok());
+        let ev: Vec<f64> = rows
+            .iter()
+            .rev()
+            .take(100)
+            .filter_map(|r| r.get(10).and_then(|v| v.parse::<f64>().ok()))
+            .filter(|v| v.is_finite())
+            .collect();
+        let explained_variance = (!ev.is_empty()).then(|| ev.iter().sum::<f64>() / ev.len() as f64);
+        let mut checkpoints: Vec<PathBuf> = std::fs::read_dir(dir.join("checkpoints"))
+            .map(|d| {
+                d.flatten()
+                    .map(|e| e.path())
+                    .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+                    .collect()
+            })
+            .unwrap_or_default();
+        // episode_00050 < … < episode_04800 < final.
+        checkpoints.sort_by_key(|p| {
+            let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned());
+            (stem.as_deref() == Some("final"), stem)
+        });
+        let name = e.file_name().to_string_lossy().into_owned();
+        let seed = c["ppo"]["seed"].as_u64().unwrap_or(0);
+        let config = match name.rsplit_once("-s") {
+            Some((c, s)) if s.parse::<u64>().is_ok() => c.to_string(),
+            _ => name.clone(),
+        };
         runs.push(Run {
-            name: e.file_name().to_string_lossy().into_owned(),
+            name,
+            config,
             mode: world.params.mode,
             pbrs: reward.pbrs,
+            features,
             reward,
-            episode_seeds,
-            seed: c["ppo"]["seed"].as_u64().unwrap_or(0),
+            seed,
             total_timesteps: c["ppo"]["total_timesteps"].as_u64().unwrap_or(0),
             reward_scale: c["ppo"]["reward_scale"].as_f64().unwrap_or(1.0),
-            returns,
-            final_checkpoint,
+            norm_reward: c["ppo"]["norm_reward"].as_bool().unwrap_or(false),
+            curve,
+            checkpoints,
             scenario,
             world,
             sps,
+            explained_variance,
             dir,
         });
     }
     Ok(runs)
 }
 
-fn moving_mean(points: &[(u64, f64)], window: usize) -> Vec<(f64, f64)> {
+/// Moving mean over `window` points.
+fn moving_mean(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
     let mut out = Vec::new();
     let mut sum = 0.0;
-    for (i, &(ep, r)) in points.iter().enumerate() {
-        sum += r;
+    for (i, &(x, y)) in points.iter().enumerate() {
+        sum += y;
         if i >= window {
             sum -= points[i - window].1;
         }
         let n = (i + 1).min(window) as f64;
-        out.push((ep as f64, sum / n));
+        out.push((x, sum / n));
     }
     out
 }
 
-/// Draws the training curves of one mode as SVG, with the best fixed interval's return as a line.
+/// Every [`CURVE_SUBSAMPLE`]-th training episode (by seed) is paired with the reference policy
+/// in the training plot.
+pub const CURVE_SUBSAMPLE: u64 = 4;
+
+/// The reference policy's headline on the training episodes the plot pairs with (seeds divisible
+/// by [`CURVE_SUBSAMPLE`]): conditions vary far more between episodes than policies differ, so a
+/// raw training curve shows the weather, a paired one the learning.
+fn reference_on_training_episodes(
+    setup: &Setup,
+    runs: &[&Run],
+    reference: &PolicySpec,
+    yardstick: Yardstick,
+) -> Result<std::collections::HashMap<u64, f64>> {
+    let mut seeds: Vec<u64> = runs
+        .iter()
+        .flat_map(|r| r.curve.iter().map(|c| c.1))
+        .filter(|s| s.is_multiple_of(CURVE_SUBSAMPLE))
+        .collect();
+    seeds.sort_unstable();
+    seeds.dedup();
+    seeds
+        .par_iter()
+        .map(|&seed| {
+            let mut p = reference.build();
+            let m = crate::experiment::run_episode(setup, setup.scenario(seed), seed, p.as_mut())?;
+            Ok((seed, yardstick.of(&m)))
+        })
+        .collect()
+}
+
+/// Draws the training curves of one mode as SVG: per training episode, the run's (sampled)
+/// policy minus the reference policy on the same episode, moving mean over 50 such pairs; one
+/// colour per configuration, one dash pattern per seed.
 pub fn plot_training(
     runs: &[&Run],
     mode: Mode,
-    baseline: Option<(String, f64)>,
+    yardstick: Yardstick,
+    reference_name: &str,
+    reference: &std::collections::HashMap<u64, f64>,
     path: &Path,
 ) -> Result<()> {
     let curves: Vec<(&Run, Vec<(f64, f64)>)> = runs
         .iter()
-        .map(|r| (*r, moving_mean(&r.returns, 50)))
+        .map(|r| {
+            let paired: Vec<(f64, f64)> = r
+                .curve
+                .iter()
+                .filter_map(|&(step, seed, v)| reference.get(&seed).map(|b| (step as f64, v - b)))
+                .filter(|p| p.1.is_finite())
+                .collect();
+            (*r, moving_mean(&paired, 50))
+        })
         .collect();
     let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
     for (_, c) in &curves {
-        for &(x, y) in c {
-            x_max = x_max.max(x);
-            y_min = y_min.min(y);
-            y_max = y_max.max(y);
+        // Skip the first moving-mean points (a handful of episodes) when scaling the axis.
+        for &(x, y) in c.iter().skip(c.len().min(50)) {
+            if y.is_finite() {
+                x_max = x_max.max(x);
+                y_min = y_min.min(y);
+                y_max = y_max.max(y);
+            }
         }
     }
-    if let Some((_, b)) = &baseline {
-        y_min = y_min.min(*b);
-        y_max = y_max.max(*b);
-    }
+    y_min = y_min.min(0.0);
+    y_max = y_max.max(0.0);
     ensure!(
         y_min.is_finite(),
-        "no episodes to plot for {}",
+        "no paired training episodes to plot for {}",
         mode.as_str()
     );
     let pad = (y_max - y_min).max(1.0) * 0.05;
-    let root = SVGBackend::new(path, (900, 520)).into_drawing_area();
+    let root = SVGBackend::new(path, (960, 560)).into_drawing_area();
     root.fill(&WHITE)?;
     let mut chart = ChartBuilder::on(&root)
         .caption(
             format!(
-                "Training return, ride-{} (moving mean over 50 episodes)",
-                mode.as_str()
+                "Training, ride-{}: policy − {reference_name} on the same training episode (moving mean over 50)",
+                mode.as_str(),
             ),
-            ("sans-serif", 20),
+            ("sans-serif", 17),
         )
         .margin(12)
         .x_label_area_size(40)
-        .y_label_area_size(80)
+        .y_label_area_size(70)
         .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
     chart
         .configure_mesh()
-        .x_desc("episode")
-        .y_desc("episode return")
+        .x_desc("environment steps")
+        .y_desc(format!("Δ {} (s; < 0 = better)", yardstick.label()))
         .draw()?;
-    let palette = [&BLUE, &RED, &GREEN, &MAGENTA, &CYAN, &BLACK];
-    for (k, (run, c)) in curves.iter().enumerate() {
+    let palette = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+    ];
+    let mut configs: Vec<&str> = runs.iter().map(|r| r.config.as_str()).collect();
+    configs.dedup();
+    for (run, c) in &curves {
+        let k = configs.iter().position(|c| *c == run.config).unwrap_or(0);
         let colour = palette[k % palette.len()];
-        let style = if run.pbrs {
-            colour.stroke_width(2)
-        } else {
-            colour.mix(0.5).stroke_width(2)
+        let seed_rank = runs
+            .iter()
+            .filter(|r| r.config == run.config && r.seed < run.seed)
+            .count();
+        let style = colour.stroke_width(2);
+        let points: Vec<(f64, f64)> = c.iter().copied().filter(|p| p.1.is_finite()).collect();
+        let label = format!(
+            "{} (PBRS {}, {} observation)",
+            run.name,
+            if run.pbrs { "on" } else { "off" },
+            run.features.as_str()
+        );
+        let legend = move |(x, y): (i32, i32)| {
+            PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
         };
-        chart
-            .draw_series(LineSeries::new(c.iter().copied(), style))?
-            .label(format!(
-                "{} (PBRS {})",
-                run.name,
-                if run.pbrs { "on" } else { "off" }
-            ))
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-            });
-    }
-    if let Some((name, b)) = baseline {
-        chart
-            .draw_series(LineSeries::new(
-                vec![(0.0, b), (x_max, b)],
-                BLACK.mix(0.6).stroke_width(1),
-            ))?
-            .label(format!(
-                "{name} (mean return on the first 40 training episodes)"
-            ))
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.6)));
+        if seed_rank == 0 {
+            chart
+                .draw_series(LineSeries::new(points, style))?
+                .label(label)
+                .legend(legend);
+        } else {
+            let (dash, gap) = if seed_rank == 1 { (8, 4) } else { (2, 3) };
+            chart
+                .draw_series(DashedLineSeries::new(points, dash, gap, style))?
+                .label(label)
+                .legend(legend);
+        }
     }
     chart
+        .draw_series(LineSeries::new(
+            vec![(0.0, 0.0), (x_max, 0.0)],
+            BLACK.mix(0.7).stroke_width(1),
+        ))?
+        .label(format!("{reference_name} (0)"))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.7)));
+    chart
         .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
+        .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
-        .position(SeriesLabelPosition::LowerRight)
+        .label_font(("sans-serif", 12))
+        .position(SeriesLabelPosition::UpperRight)
         .draw()?;
     root.present()?;
     Ok(())
 }
 
-/// Baselines compared in the tables (the paper's intervals, first-dispatch, the tuned rule).
+/// Baselines compared in the paper's tables (the paper's intervals, first-dispatch, the tuned rule).
 pub fn baselines(mode: Mode) -> Vec<String> {
     let fixed: &[u32] = match mode {
         Mode::Hailing => &[5, 15, 30, 60],
@@ -222,400 +360,605 @@ pub fn baselines(mode: Mode) -> Vec<String> {
     v
 }
 
-/// Regenerates `out/RESULTS.md` and `out/training-<mode>.svg`.
-pub fn write_results(
-    runs_dir: &Path,
-    data_dir: &Path,
-    out: &Path,
-    episodes: u64,
+/// What `ridematch results` evaluates, and where.
+#[derive(Debug, Clone)]
+pub struct ResultsConfig {
+    pub runs_dir: PathBuf,
+    pub data_dir: PathBuf,
+    pub out: PathBuf,
+    /// Held-out evaluation episodes of the headline table.
+    pub eval_episodes: u64,
+    /// Base seed of the evaluation and validation episodes.
+    pub seed: u64,
+    /// Validation episodes per checkpoint.
+    pub validation_episodes: u64,
+    /// Evaluation episodes for the per-run (seed spread, ablation) table.
+    pub spread_episodes: u64,
+    /// The command line, for the file's header.
+    pub command: String,
+}
+
+/// Runs `spec` on one episode; `None` when its drained numerator (Σ of the scored requests'
+/// drained waits) exceeds `give_up_s`. The episode stops as soon as that happens: the numerator
+/// only grows (a waiting request's wait does, and ends as a wait plus pickup, or 300 s plus the
+/// penalty), so a stopped episode is certainly over the bound.
+fn bounded_episode(
+    setup: &Setup,
+    spec: &PolicySpec,
     seed: u64,
-    command: &str,
-) -> Result<()> {
-    let runs = load_runs(runs_dir)?;
+    give_up_s: f64,
+) -> Result<Option<EpisodeMetrics>> {
+    let mut policy: Box<dyn TimingPolicy> = spec.build();
+    policy.reset(seed);
+    let mut world = setup.warmed_up_world(setup.scenario(seed))?;
+    let preview = policy.wants_preview();
+    let over = |m: &EpisodeMetrics| m.avg_wait_drained_s() * m.requests as f64 > give_up_s;
+    while !world.is_done() {
+        world.step_previewed(preview, |o| policy.decide(o))?;
+        if world.tick().is_multiple_of(50) && over(&world.metrics()) {
+            return Ok(None);
+        }
+    }
+    let m = world.metrics();
+    Ok((!over(&m)).then_some(m))
+}
+
+/// One checkpoint's validation: rejected on the screening episodes, or its mean headline.
+#[derive(Debug, Clone)]
+struct Validated {
+    checkpoint: PathBuf,
+    /// Mean headline over the validation episodes; `None` = rejected in screening.
+    mean: Option<f64>,
+}
+
+fn checkpoint_label(path: &Path) -> String {
+    path.file_stem()
+        .map_or_else(String::new, |s| s.to_string_lossy().into_owned())
+}
+
+fn ppo_spec(path: &Path, mode: Mode, data_dir: &Path) -> Result<PolicySpec> {
+    PolicySpec::parse(&format!("ppo:{}", path.display()), mode, data_dir)
+}
+
+/// Screens then validates every checkpoint of `run`.
+fn validate_run(
+    setup: &Setup,
+    run: &Run,
+    cfg: &ResultsConfig,
+    best_fixed: &[EpisodeMetrics],
+    yardstick: Yardstick,
+) -> Result<Vec<Validated>> {
+    let mut out = Vec::new();
+    for c in &run.checkpoints {
+        let spec = ppo_spec(c, run.mode, &cfg.data_dir)?;
+        let screen = cfg.validation_episodes.min(SCREEN_EPISODES);
+        let passed: Vec<Option<EpisodeMetrics>> = (0..screen)
+            .into_par_iter()
+            .map(|i| {
+                let b = &best_fixed[i as usize];
+                let bound = SCREEN_FACTOR * b.avg_wait_drained_s() * b.requests as f64;
+                bounded_episode(
+                    setup,
+                    &spec,
+                    episode_seed(SeedPurpose::Validation, cfg.seed, i),
+                    bound,
+                )
+            })
+            .collect::<Result<_>>()?;
+        if passed.iter().any(Option::is_none) {
+            out.push(Validated {
+                checkpoint: c.clone(),
+                mean: None,
+            });
+            continue;
+        }
+        let r = compare(
+            setup,
+            std::slice::from_ref(&spec),
+            cfg.validation_episodes,
+            SeedPurpose::Validation,
+            cfg.seed,
+            None,
+        )?;
+        out.push(Validated {
+            checkpoint: c.clone(),
+            mean: Some(yardstick.of_summary(&r[0].summary).mean),
+        });
+    }
+    Ok(out)
+}
+
+/// Regenerates `out/RESULTS.md` and `out/training-<mode>.svg`.
+pub fn write_results(cfg: &ResultsConfig) -> Result<()> {
+    let runs = load_runs(&cfg.runs_dir)?;
     ensure!(
         !runs.is_empty(),
         "no training runs under {}",
-        runs_dir.display()
+        cfg.runs_dir.display()
     );
-    std::fs::create_dir_all(out)?;
-    let data = CityData::load(data_dir)?;
+    ensure!(
+        cfg.eval_episodes > 0 && cfg.validation_episodes > 0 && cfg.spread_episodes > 0,
+        "--episodes, --validation-episodes and --spread-episodes must be positive"
+    );
+    std::fs::create_dir_all(&cfg.out)?;
+    let data = CityData::load(&cfg.data_dir)?;
     let mut md = format!(
-        "# Results\n\nGenerated by `{command}` from the runs under `{}`; do not edit by hand.\n\
-         Evaluation: {episodes} held-out evaluation episodes (base seed {seed}, never used in training), every policy on the same episodes; mean ± 95 % CI.\n",
-        runs_dir.display()
+        "# Results\n\nGenerated by `{}` from the runs under `{}`; do not edit by hand.\n\n\
+         Checkpoints and configurations are chosen on {} validation episodes; the tables report \
+         {} held-out evaluation episodes (base seed {}); neither set is ever trained on. Every \
+         policy runs on the same episodes; Δ = per-episode (paired) difference, mean ± 95 % CI.\n",
+        cfg.command,
+        cfg.runs_dir.display(),
+        cfg.validation_episodes,
+        cfg.eval_episodes,
+        cfg.seed
     );
     for mode in [Mode::Hailing, Mode::Pooling] {
         let mode_runs: Vec<&Run> = runs.iter().filter(|r| r.mode == mode).collect();
         if mode_runs.is_empty() {
             continue;
         }
-        let first = mode_runs[0];
-        // Every run of a mode is evaluated on one setup: runs of another scenario belong elsewhere.
-        if let Some(other) = mode_runs
-            .iter()
-            .find(|r| r.scenario != first.scenario || r.world != first.world)
-        {
-            anyhow::bail!(
-                "runs `{}` and `{}` were trained on different scenarios or world rules; put them under separate --runs directories",
-                first.name,
-                other.name
-            );
-        }
-        let setup = std::sync::Arc::new(Setup::from_spec(
-            &data,
-            first.scenario.clone(),
-            first.world,
-        )?);
-        let _ = write!(md, "\n## Ride-{}\n\n### Runs\n\n| run | PBRS | terminal cost | seed | steps | episodes | reward scale | final SPS |\n|---|---|---|---|---|---|---|---|\n", mode.as_str());
-        for r in &mode_runs {
-            let _ = writeln!(
-                md,
-                "| `{}` | {} | {} | {} | {} | {} | {} | {} |",
-                r.name,
-                if r.pbrs { "on" } else { "off" },
-                if r.reward.terminal_cost { "on" } else { "off" },
-                r.seed,
-                r.total_timesteps,
-                r.returns.len(),
-                r.reward_scale,
-                r.sps.map_or("-".into(), |s| format!("{s:.0}"))
-            );
-        }
-        // Best fixed interval's return on training-like episodes, for the plot's reference line.
-        let mut specs: Vec<PolicySpec> = baselines(mode)
-            .iter()
-            .map(|s| PolicySpec::parse(s, mode, data_dir))
-            .collect::<Result<_>>()?;
-        let mut names: Vec<String> = specs.iter().map(|s| s.name()).collect();
-        for r in &mode_runs {
-            if let Some(c) = &r.final_checkpoint {
-                specs.push(PolicySpec::parse(
-                    &format!("ppo:{}", c.display()),
-                    mode,
-                    data_dir,
-                )?);
-                names.push(format!("ppo `{}`", r.name));
-            }
-        }
-        let shipped = data_dir
-            .join("policies")
-            .join(format!("ppo-{}.safetensors", mode.as_str()));
-        if shipped.exists() {
-            // The shipped default is usually one run's final checkpoint: name it instead of evaluating it twice.
-            let bytes = std::fs::read(&shipped)?;
-            let twin = mode_runs.iter().position(|r| {
-                r.final_checkpoint
-                    .as_ref()
-                    .is_some_and(|c| std::fs::read(c).is_ok_and(|b| b == bytes))
-            });
-            match twin {
-                Some(i) => {
-                    let k = names
-                        .iter()
-                        .position(|n| n == &format!("ppo `{}`", mode_runs[i].name))
-                        .expect("listed above");
-                    names[k] += " (= shipped default)";
-                }
-                None => {
-                    specs.push(PolicySpec::parse(
-                        &format!("ppo:{}", shipped.display()),
-                        mode,
-                        data_dir,
-                    )?);
-                    names.push("ppo (shipped default)".into());
-                }
-            }
-        }
-        let results = compare(
-            &setup,
-            &specs,
-            episodes,
-            SeedPurpose::Evaluation,
-            seed,
-            None,
-        )?;
-        let svg = out.join(format!("training-{}.svg", mode.as_str()));
-        let best_fixed = best_fixed_return(&setup, mode, 40, data_dir)?;
-        plot_training(&mode_runs, mode, Some(best_fixed), &svg)?;
-        let _ = write!(
-            md,
-            "\n![training curves](training-{}.svg)\n\n### Held-out evaluation\n\n",
-            mode.as_str()
-        );
-        md += &results_table(mode, &names, &results);
-        md += &paired_table(&names, &results);
-        md += &training_return_table(&setup, &mode_runs, mode, data_dir)?;
-        md += &seed_table(&mode_runs, &names, &results);
+        md += &mode_section(&data, cfg, mode, &mode_runs)?;
     }
-    std::fs::write(out.join("RESULTS.md"), md)?;
+    std::fs::write(cfg.out.join("RESULTS.md"), md)?;
     Ok(())
 }
 
-/// The mean natural return of `spec` on the episodes of `seeds` under `reward`.
-fn mean_return(
-    setup: &std::sync::Arc<Setup>,
-    reward: RewardConfig,
-    spec: &PolicySpec,
-    seeds: &[u64],
-) -> Result<f64> {
-    use rayon::prelude::*;
-    let reward = RewardConfig {
-        pbrs: false,
-        ..reward
+fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run]) -> Result<String> {
+    let first = runs[0];
+    // Every run of a mode is evaluated on one setup: runs of another scenario belong elsewhere.
+    if let Some(other) = runs
+        .iter()
+        .find(|r| r.scenario != first.scenario || r.world != first.world)
+    {
+        anyhow::bail!(
+            "runs `{}` and `{}` were trained on different scenarios or world rules; put them under separate --runs directories",
+            first.name,
+            other.name
+        );
+    }
+    let setup = Setup::from_spec(data, first.scenario.clone(), first.world)?;
+    let yardstick = Yardstick::for_drain(setup.spec.drain);
+    let scenario = setup.spec.name.clone();
+    let mut s = format!(
+        "\n## Ride-{} on `{scenario}`\n\n{}\n\nMetric: {}.\n",
+        mode.as_str(),
+        setup.describe(),
+        yardstick.label()
+    );
+
+    // --- Baselines on validation: the best fixed interval is chosen there. ---
+    let rule_name = if scenario == "paper" {
+        "rule".to_string()
+    } else {
+        format!("rule@{scenario}")
     };
-    let returns: Vec<f64> = seeds
-        .par_iter()
-        .map(|&seed| {
-            let mut policy = spec.build();
-            let mut env =
-                MatchTimingEnv::new(setup.clone(), reward).with_preview(policy.wants_preview());
-            let mut obs = env.reset(seed)?;
-            let mut total = 0.0;
-            loop {
-                let tr = env.step(policy.decide(&obs))?;
-                total += tr.reward;
-                obs = tr.obs;
-                if tr.done {
-                    return Ok(total);
-                }
+    let rule = PolicySpec::parse(&rule_name, mode, &cfg.data_dir).ok();
+    let grid: Vec<PolicySpec> = crate::headroom::DEFAULT_GRID
+        .iter()
+        .map(|&k| {
+            if k == 1 {
+                PolicySpec::FirstDispatch
+            } else {
+                PolicySpec::Fixed(k)
             }
         })
-        .collect::<Result<_>>()?;
-    Ok(returns.iter().sum::<f64>() / returns.len().max(1) as f64)
-}
+        .collect();
+    let val_grid = compare(
+        &setup,
+        &grid,
+        cfg.validation_episodes,
+        SeedPurpose::Validation,
+        cfg.seed,
+        None,
+    )?;
+    let best_k = (0..grid.len())
+        .min_by(|&a, &b| {
+            yardstick
+                .of_summary(&val_grid[a].summary)
+                .mean
+                .total_cmp(&yardstick.of_summary(&val_grid[b].summary).mean)
+        })
+        .expect("grid");
+    let best_fixed = grid[best_k].clone();
+    let best_fixed_val = yardstick.of_summary(&val_grid[best_k].summary).mean;
+    let rule_val = match &rule {
+        Some(r) => Some(
+            yardstick
+                .of_summary(
+                    &compare(
+                        &setup,
+                        std::slice::from_ref(r),
+                        cfg.validation_episodes,
+                        SeedPurpose::Validation,
+                        cfg.seed,
+                        None,
+                    )?[0]
+                        .summary,
+                )
+                .mean,
+        ),
+        None => None,
+    };
 
-/// The fixed interval with the best mean return on `seeds`: (its name, that return).
-fn best_fixed_on(
-    setup: &std::sync::Arc<Setup>,
-    reward: RewardConfig,
-    mode: Mode,
-    seeds: &[u64],
-    data_dir: &Path,
-) -> Result<(String, f64)> {
-    let mut best = (String::new(), f64::NEG_INFINITY);
-    for spec in baselines(mode).iter().filter(|s| s.starts_with("fixed:")) {
-        let spec = PolicySpec::parse(spec, mode, data_dir)?;
-        let r = mean_return(setup, reward, &spec, seeds)?;
-        if r > best.1 {
-            best = (spec.name(), r);
+    // --- Every checkpoint on validation. ---
+    let mut validated: Vec<(&Run, Vec<Validated>)> = Vec::new();
+    for r in runs {
+        validated.push((
+            r,
+            validate_run(&setup, r, cfg, &val_grid[best_k].episodes, yardstick)?,
+        ));
+    }
+    let chosen_of = |v: &[Validated]| -> Option<(PathBuf, f64)> {
+        v.iter()
+            .filter_map(|c| c.mean.map(|m| (c.checkpoint.clone(), m)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    };
+    // Configurations by their mean over seeds of each seed's chosen checkpoint.
+    let mut configs: Vec<(String, Vec<f64>)> = Vec::new();
+    for (r, v) in &validated {
+        if let Some((_, m)) = chosen_of(v) {
+            match configs.iter_mut().find(|c| c.0 == r.config) {
+                Some(c) => c.1.push(m),
+                None => configs.push((r.config.clone(), vec![m])),
+            }
         }
     }
-    Ok(best)
-}
+    let best_config = configs
+        .iter()
+        .min_by(|a, b| {
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+            mean(&a.1).total_cmp(&mean(&b.1))
+        })
+        .map(|c| c.0.clone());
+    let shipped: Option<(&Run, PathBuf, f64)> = best_config.as_ref().and_then(|bc| {
+        validated
+            .iter()
+            .filter(|(r, _)| &r.config == bc)
+            .filter_map(|(r, v)| chosen_of(v).map(|(c, m)| (*r, c, m)))
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+    });
 
-/// The mean episode return (natural reward) of the best fixed interval over `n` training episodes.
-fn best_fixed_return(
-    setup: &std::sync::Arc<Setup>,
-    mode: Mode,
-    n: u64,
-    data_dir: &Path,
-) -> Result<(String, f64)> {
-    let seeds: Vec<u64> = (0..n)
-        .map(|i| crate::scenario::episode_seed(SeedPurpose::Training, 10, i))
-        .collect();
-    best_fixed_on(
-        setup,
-        RewardConfig {
-            pbrs: false,
-            ..Default::default()
-        },
-        mode,
-        &seeds,
-        data_dir,
-    )
-}
-
-/// The paper's "learns" criterion, on exactly the episodes each run last trained on: its logged
-/// (sampled) returns of the last 100 training episodes, its final greedy policy, the best fixed
-/// interval and the tuned rule, all on those episodes and under the run's reward.
-fn training_return_table(
-    setup: &std::sync::Arc<Setup>,
-    runs: &[&Run],
-    mode: Mode,
-    data_dir: &Path,
-) -> Result<String> {
-    let mut s = String::from(
-        "\n### Return on the last 100 training episodes\n\n| run | PPO while training (sampled) | PPO final (greedy) | best fixed interval | rule | final − best fixed |\n|---|---|---|---|---|---|\n",
+    // --- Headline evaluation. ---
+    let mut specs = vec![PolicySpec::FirstDispatch];
+    if best_fixed != PolicySpec::FirstDispatch {
+        specs.push(best_fixed.clone());
+    }
+    specs.extend(rule.clone());
+    if let Some((_, c, _)) = &shipped {
+        specs.push(ppo_spec(c, mode, &cfg.data_dir)?);
+    }
+    let eval = compare(
+        &setup,
+        &specs,
+        cfg.eval_episodes,
+        SeedPurpose::Evaluation,
+        cfg.seed,
+        None,
+    )?;
+    let find = |name: &str| eval.iter().find(|r| r.policy == name);
+    let fixed_eval = find(&best_fixed.name()).expect("evaluated");
+    let rule_eval = rule.as_ref().and_then(|r| find(&r.name()));
+    let ppo_eval = eval.iter().find(|r| r.policy.starts_with("ppo:"));
+    let per = |r: &PolicyResult, n: usize| -> Vec<f64> {
+        r.episodes[..n].iter().map(|e| yardstick.of(e)).collect()
+    };
+    let n_eval = cfg.eval_episodes as usize;
+    let _ = write!(
+        s,
+        "\n### Held-out evaluation ({} episodes)\n\nBest fixed interval on validation: `{}` ({:.3} s); tuned rule `{}`: {}.\n",
+        cfg.eval_episodes,
+        best_fixed.name(),
+        best_fixed_val,
+        rule_name,
+        rule_val.map_or("not tuned on this scenario".into(), |v| format!("{v:.3} s on validation"))
     );
-    let rule = PolicySpec::parse("rule", mode, data_dir)?;
-    // Runs of the same seed and budget trained on the same episodes: their baselines are computed once.
-    type BaselineKey = (Vec<u64>, [u64; 2], bool);
-    let mut baselines: std::collections::HashMap<BaselineKey, ((String, f64), f64)> =
-        std::collections::HashMap::new();
-    for r in runs {
-        let k = r.returns.len().saturating_sub(100);
-        let seeds = &r.episode_seeds[k..];
-        if seeds.is_empty() {
-            continue;
+    match &shipped {
+        Some((r, c, m)) => {
+            let _ = writeln!(
+                s,
+                "Chosen on validation: configuration `{}`, run `{}`, checkpoint `{}` ({m:.3} s).\n",
+                r.config,
+                r.name,
+                checkpoint_label(c)
+            );
         }
-        let logged = r.returns[k..].iter().map(|x| x.1).sum::<f64>() / seeds.len() as f64;
-        let greedy = match &r.final_checkpoint {
-            Some(c) => Some(mean_return(
-                setup,
-                r.reward,
-                &PolicySpec::parse(&format!("ppo:{}", c.display()), mode, data_dir)?,
-                seeds,
-            )?),
-            None => None,
-        };
-        // The natural return (PBRS never changes it) depends on φ, τ and the terminal cost only.
-        let key = (
-            seeds.to_vec(),
-            [r.reward.phi.to_bits(), r.reward.tau.to_bits()],
-            r.reward.terminal_cost,
-        );
-        let ((fixed_name, fixed), rule_return) = match baselines.get(&key) {
-            Some(b) => b.clone(),
-            None => {
-                let b = (
-                    best_fixed_on(setup, r.reward, mode, seeds, data_dir)?,
-                    mean_return(setup, r.reward, &rule, seeds)?,
-                );
-                baselines.entry(key).or_insert(b).clone()
-            }
-        };
+        None => s += "No checkpoint passed validation.\n\n",
+    }
+    s += "```text\n";
+    s += &paper_table(mode, &eval, yardstick);
+    s += "```\n";
+    if let Some(p) = ppo_eval {
+        s += "\n| chosen PPO − baseline | Δ (s) | verdict |\n|---|---|---|\n";
+        for b in [Some(fixed_eval), rule_eval].into_iter().flatten() {
+            let d = MeanCi::paired_difference(&per(p, n_eval), &per(b, n_eval));
+            let _ = writeln!(
+                s,
+                "| vs `{}` | {} | {} |",
+                b.policy,
+                d.display(),
+                verdict(&d)
+            );
+        }
+        s += &headroom_section(cfg, &scenario, mode, &eval, p, fixed_eval, yardstick)?;
+    }
+
+    // --- Seeds, ablation, learning speed. ---
+    let n_spread = cfg.spread_episodes.min(cfg.eval_episodes) as usize;
+    let chosen: Vec<(&Run, PathBuf, f64)> = validated
+        .iter()
+        .filter_map(|(r, v)| chosen_of(v).map(|(c, m)| (*r, c, m)))
+        .collect();
+    let chosen_specs: Vec<PolicySpec> = chosen
+        .iter()
+        .map(|(_, c, _)| ppo_spec(c, mode, &cfg.data_dir))
+        .collect::<Result<_>>()?;
+    let spread = compare(
+        &setup,
+        &chosen_specs,
+        n_spread as u64,
+        SeedPurpose::Evaluation,
+        cfg.seed,
+        None,
+    )?;
+    let _ = write!(
+        s,
+        "\n### Every run (chosen checkpoint; first {n_spread} evaluation episodes)\n\n\
+         | run | PBRS | observation | checkpoint | validation (s) | evaluation (s) | Δ vs `{}` (s) | served | cancelled | explained variance (last 100 updates) | SPS | wall time |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        best_fixed.name()
+    );
+    let fixed_spread = per(fixed_eval, n_spread);
+    let mut per_config: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for ((r, c, m), res) in chosen.iter().zip(&spread) {
+        let mine = per(res, n_spread);
+        let d = MeanCi::paired_difference(&mine, &fixed_spread);
+        let e = yardstick.of_summary(&res.summary);
         let _ = writeln!(
             s,
-            "| `{}` | {logged:.0} | {} | {fixed:.0} ({fixed_name}) | {rule_return:.0} | {} |",
+            "| `{}` | {} | {} | `{}` | {m:.3} | {} | {} | {:.1} | {:.1} | {} | {} | {} |",
             r.name,
-            greedy.map_or("-".into(), |g| format!("{g:.0}")),
-            greedy.map_or("-".into(), |g| format!("{:+.0}", g - fixed))
+            if r.pbrs { "on" } else { "off" },
+            r.features.as_str(),
+            checkpoint_label(c),
+            e.display(),
+            d.display(),
+            res.summary.served.mean,
+            res.summary.cancelled.mean,
+            r.explained_variance
+                .map_or("-".into(), |v| format!("{v:.3}")),
+            r.sps.map_or("-".into(), |v| format!("{v:.0}")),
+            r.sps.map_or("-".into(), |v| format!(
+                "{:.1} min",
+                r.total_timesteps as f64 / v / 60.0
+            )),
+        );
+        match per_config.iter_mut().find(|x| x.0 == r.config) {
+            Some(x) => x.1.push((e.mean, d.mean)),
+            None => per_config.push((r.config.clone(), vec![(e.mean, d.mean)])),
+        }
+    }
+    for (r, v) in &validated {
+        if chosen_of(v).is_none() {
+            let _ = writeln!(
+                s,
+                "| `{}` | {} | {} | none passed validation | - | - | - | - | - | - | - | - |",
+                r.name,
+                if r.pbrs { "on" } else { "off" },
+                r.features.as_str()
+            );
+        }
+    }
+    let _ = write!(
+        s,
+        "\n### Across seeds (configuration = run name without `-s<seed>`)\n\n\
+         | configuration | seeds | evaluation mean (s) | spread across seeds: sd (min – max) | Δ vs `{}`: mean over seeds (s) |\n|---|---|---|---|---|\n",
+        best_fixed.name()
+    );
+    for (config, v) in &per_config {
+        let vals: Vec<f64> = v.iter().map(|x| x.0).collect();
+        let n = vals.len() as f64;
+        let mean = vals.iter().sum::<f64>() / n;
+        let sd = if vals.len() > 1 {
+            (vals.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+        } else {
+            f64::NAN
+        };
+        let (lo, hi) = vals
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |a, &x| {
+                (a.0.min(x), a.1.max(x))
+            });
+        let _ = writeln!(
+            s,
+            "| `{config}` | {} | {mean:.3} | {} ({lo:.3} – {hi:.3}) | {:+.3} |",
+            vals.len(),
+            if sd.is_nan() {
+                "-".into()
+            } else {
+                format!("{sd:.3}")
+            },
+            v.iter().map(|x| x.1).sum::<f64>() / n
         );
     }
-    s += "\n(Mean natural return over the run's last 100 training episodes, every policy on those same episodes; higher is better.)\n";
+    s += &learning_speed_table(&validated);
+    let svg = format!("training-{}.svg", mode.as_str());
+    let reference = reference_on_training_episodes(&setup, runs, &best_fixed, yardstick)?;
+    plot_training(
+        runs,
+        mode,
+        yardstick,
+        &best_fixed.name(),
+        &reference,
+        &cfg.out.join(&svg),
+    )?;
+    let _ = write!(
+        s,
+        "\n![training curves]({svg})\n\n(Training curves: each logged training episode whose seed is divisible by {CURVE_SUBSAMPLE}, the run's sampled policy minus `{}` on that same episode; runs of one seed train on the same episodes.)\n",
+        best_fixed.name()
+    );
     Ok(s)
 }
 
-/// Runs that differ only in their seed (`<config>-s<seed>`), summarised across seeds: the held-out
-/// average total waiting of each seed's final policy and its final training return (mean of its
-/// last 100 episodes), as mean ± 95 % CI over seeds.
-fn seed_table(runs: &[&Run], names: &[String], results: &[PolicyResult]) -> String {
-    use crate::metrics::MeanCi;
-    let mut groups: std::collections::BTreeMap<String, Vec<(f64, f64)>> =
-        std::collections::BTreeMap::new();
-    for r in runs {
-        let Some(k) = names
-            .iter()
-            .position(|n| n.starts_with(&format!("ppo `{}`", r.name)))
-        else {
-            continue;
-        };
-        let config = match r.name.rsplit_once("-s") {
-            Some((c, s)) if s.parse::<u64>().is_ok() => c.to_string(),
-            _ => r.name.clone(),
-        };
-        let tail: Vec<f64> = r.returns.iter().rev().take(100).map(|x| x.1).collect();
-        let final_return = tail.iter().sum::<f64>() / tail.len().max(1) as f64;
-        groups
-            .entry(config)
-            .or_default()
-            .push((results[k].summary.avg_total_waiting_s.mean, final_return));
+fn verdict(d: &MeanCi) -> &'static str {
+    if d.ci95.is_nan() {
+        "-"
+    } else if d.mean + d.ci95 < 0.0 {
+        "better (CI excludes 0)"
+    } else if d.mean - d.ci95 > 0.0 {
+        "worse (CI excludes 0)"
+    } else {
+        "no significant difference"
     }
-    let mut s = String::from("\n### Across seeds\n\n| configuration | seeds | held-out avg total waiting (s) | final training return (last 100 episodes) |\n|---|---|---|---|\n");
-    for (config, v) in groups {
-        let w = MeanCi::of(v.iter().map(|x| x.0));
-        let ret = MeanCi::of(v.iter().map(|x| x.1));
-        let _ = writeln!(
-            s,
-            "| `{config}` | {} | {} | {} |",
-            v.len(),
-            w.display(),
-            if ret.ci95.is_nan() {
-                format!("{:.0}", ret.mean)
-            } else {
-                format!("{:.0} ± {:.0}", ret.mean, ret.ci95)
-            }
-        );
-    }
-    s += "\n(95 % CI over seeds, Student t; a single seed has none.)\n";
-    s
 }
 
-/// Each learned policy against the best fixed interval (best on these episodes, which favours the
-/// baseline) and the tuned rule, as paired per-episode differences of the average total waiting.
-fn paired_table(names: &[String], results: &[PolicyResult]) -> String {
-    use crate::metrics::MeanCi;
-    let waiting = |r: &PolicyResult| r.per_episode(|e| e.avg_total_waiting_s());
-    let best_fixed = results
-        .iter()
-        .filter(|r| r.policy.starts_with("fixed:"))
-        .min_by(|a, b| {
-            a.summary
-                .avg_total_waiting_s
-                .mean
-                .total_cmp(&b.summary.avg_total_waiting_s.mean)
-        });
-    let rule = results.iter().find(|r| r.policy.starts_with("rule"));
-    let baselines: Vec<&PolicyResult> = best_fixed.into_iter().chain(rule).collect();
-    if baselines.is_empty() {
-        return String::new();
+/// The validation metric of every checkpoint, averaged over the seeds of each configuration: how
+/// fast each configuration learns at equal budget (PBRS on vs off, observation).
+fn learning_speed_table(validated: &[(&Run, Vec<Validated>)]) -> String {
+    let mut labels: Vec<String> = Vec::new();
+    for (_, v) in validated {
+        for c in v {
+            let l = checkpoint_label(&c.checkpoint);
+            if !labels.contains(&l) {
+                labels.push(l);
+            }
+        }
     }
+    labels.sort_by_key(|l| (l == "final", l.clone()));
     let mut s = String::from(
-        "\n### Paired differences (learned − baseline, same episodes)\n\n| strategy |",
+        "\n### Learning speed (validation metric of each checkpoint, mean over seeds; lower is better)\n\n| configuration |",
     );
-    for b in &baselines {
-        let _ = write!(s, " Δ vs {} (s) |", b.policy);
+    for l in &labels {
+        let _ = write!(s, " {l} |");
     }
-    let _ = writeln!(s, "\n|---|{}", "---|".repeat(baselines.len()));
-    for (name, r) in names
-        .iter()
-        .zip(results)
-        .filter(|(_, r)| r.policy.starts_with("ppo:"))
-    {
-        let _ = write!(s, "| {name} |");
-        for b in &baselines {
-            let d = MeanCi::paired_difference(&waiting(r), &waiting(b));
-            let verdict = if d.mean + d.ci95 < 0.0 {
-                " (better)"
-            } else if d.mean - d.ci95 > 0.0 {
-                " (worse)"
+    let _ = writeln!(s, "\n|---|{}", "---|".repeat(labels.len()));
+    let mut configs: Vec<&str> = validated.iter().map(|(r, _)| r.config.as_str()).collect();
+    configs.dedup();
+    for config in configs {
+        let _ = write!(s, "| `{config}` |");
+        for l in &labels {
+            let vals: Vec<Option<f64>> = validated
+                .iter()
+                .filter(|(r, _)| r.config == config)
+                .filter_map(|(_, v)| v.iter().find(|c| checkpoint_label(&c.checkpoint) == *l))
+                .map(|c| c.mean)
+                .collect();
+            let ok: Vec<f64> = vals.iter().flatten().copied().collect();
+            let rejected = vals.len() - ok.len();
+            let cell = if ok.is_empty() {
+                if rejected > 0 {
+                    "rejected".into()
+                } else {
+                    "-".into()
+                }
             } else {
-                " (no significant difference)"
+                let m = ok.iter().sum::<f64>() / ok.len() as f64;
+                if rejected > 0 {
+                    format!("{m:.2} ({rejected} rejected)")
+                } else {
+                    format!("{m:.2}")
+                }
             };
-            let _ = write!(
-                s,
-                " {}{} |",
-                d.display(),
-                if d.ci95.is_nan() { "" } else { verdict }
-            );
+            let _ = write!(s, " {cell} |");
         }
         s += "\n";
     }
-    s += "\n(Mean ± 95 % CI over episodes of the per-episode difference in average total waiting; negative = the learned policy waits less. Episodes where either policy served nobody are skipped.)\n";
+    let _ = writeln!(
+        s,
+        "\n(Checkpoints are saved after 50, 500, 1,000 and 2,000 training episodes and at the end. \
+         \"rejected\": the greedy policy was worse than {SCREEN_FACTOR} × the best fixed interval on one of the first {SCREEN_EPISODES} validation episodes.)"
+    );
     s
 }
 
-fn results_table(mode: Mode, names: &[String], results: &[PolicyResult]) -> String {
-    let mut s = String::from("| strategy | avg pickup (s) | avg matching (s) | avg detour (s) | avg total waiting (s) | served | cancelled | waiting at end | decisions |\n|---|---|---|---|---|---|---|---|---|\n");
-    let best = results
-        .iter()
-        .map(|r| r.summary.avg_total_waiting_s.mean)
-        .fold(f64::INFINITY, f64::min);
-    for (name, r) in names.iter().zip(results) {
-        let m = &r.summary;
-        let total = m.avg_total_waiting_s.display();
-        let total = if m.avg_total_waiting_s.mean == best {
-            format!("**{total}**")
-        } else {
-            total
-        };
+/// The fraction of the lookahead's headroom the chosen policy captures, on the lookahead's
+/// episodes, from the committed `docs/headroom/<scenario>-<mode>.json`.
+fn headroom_section(
+    cfg: &ResultsConfig,
+    scenario: &str,
+    mode: Mode,
+    eval: &[PolicyResult],
+    ppo: &PolicyResult,
+    fixed: &PolicyResult,
+    yardstick: Yardstick,
+) -> Result<String> {
+    let path = cfg
+        .out
+        .join("headroom")
+        .join(format!("{scenario}-{}.json", mode.as_str()));
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(format!(
+            "\n(No headroom report at `{}`: run `ridematch headroom --scenario {scenario} --mode {}` for the captured fraction.)\n",
+            path.display(),
+            mode.as_str()
+        ));
+    };
+    let h: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+    let n = h["report"]["lookahead_episodes"].as_u64().unwrap_or(0) as usize;
+    let same_family = h["split"] == "evaluation" && h["seed"].as_u64() == Some(cfg.seed);
+    let rows = h["report"]["rows"].as_array().cloned().unwrap_or_default();
+    let mean_of = |row: &serde_json::Value| {
+        row["summary"][match yardstick {
+            Yardstick::Drained => "avg_wait_drained_s",
+            Yardstick::PerServed => "avg_total_waiting_s",
+        }]["mean"]
+            .as_f64()
+    };
+    let (Some(b_h), Some(look), Some(hind)) = (
+        rows.first().and_then(mean_of),
+        rows.get(2).and_then(mean_of),
+        rows.get(1).and_then(mean_of),
+    ) else {
+        return Ok(format!("\n(`{}` has no lookahead rows.)\n", path.display()));
+    };
+    if !same_family || n == 0 || n > eval[0].episodes.len() {
+        return Ok(format!(
+            "\n(`{}` was computed on other episodes (split {}, seed {}, {n} episodes): no captured fraction.)\n",
+            path.display(),
+            h["split"],
+            h["seed"]
+        ));
+    }
+    let mean = |r: &PolicyResult| MeanCi::of(r.episodes[..n].iter().map(|e| yardstick.of(e))).mean;
+    let (b, m) = (mean(fixed), mean(ppo));
+    let mut s = format!(
+        "\n#### Headroom (first {n} evaluation episodes, those of `{}`)\n\n\
+         | policy | {} (s) | gain over `{}` (s) | share of the lookahead's gain |\n|---|---|---|---|\n",
+        path.strip_prefix(&cfg.out).unwrap_or(&path).display(),
+        yardstick.label(),
+        fixed.policy
+    );
+    let best_fixed_there = h["report"]["best_fixed"].as_u64();
+    let _ = writeln!(s, "| `{}` | {b:.3} | - | - |", fixed.policy);
+    for (name, v) in [
+        ("hindsight fixed (per episode, clairvoyant)", hind),
+        ("lookahead (clairvoyant)", look),
+    ] {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} |",
-            name,
-            m.avg_pickup_s.display(),
-            m.avg_matching_s.display(),
-            if mode == Mode::Hailing {
-                "-".into()
-            } else {
-                m.avg_detour_s.display()
-            },
-            total,
-            m.served.mean,
-            m.cancelled.mean,
-            m.still_waiting.mean,
-            m.decisions.mean
+            "| {name} | {v:.3} | {:.3} | {:.0} % |",
+            b_h - v,
+            100.0 * (b_h - v) / (b_h - look)
         );
     }
-    s
+    let _ = writeln!(
+        s,
+        "| **`{}`** | {m:.3} | {:.3} | **{:.0} %** |",
+        ppo.policy,
+        b - m,
+        100.0 * (b - m) / (b_h - look)
+    );
+    if best_fixed_there.map(|k| {
+        fixed.policy != format!("fixed:{k}") && !(k == 1 && fixed.policy == "first-dispatch")
+    }) == Some(true)
+    {
+        let _ = writeln!(
+            s,
+            "\n(The headroom report's best fixed interval is {}; ours, chosen on validation, is `{}`, so the gains above are measured from different references: {b_h:.3} s there, {b:.3} s here.)",
+            best_fixed_there.unwrap_or(0),
+            fixed.policy
+        );
+    }
+    Ok(s)
 }
