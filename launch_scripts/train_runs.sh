@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Re-trains every committed run under runs/ from its name and regenerates docs/RESULTS.md.
+# Re-trains every committed paper.toml run under runs/ from its name and regenerates docs/paper-runs/RESULTS.md.
 # A run that already has checkpoints/final.safetensors is skipped; an interrupted one resumes
 # where it stopped (same command). Two runs train at a time (one per core).
 #
@@ -32,12 +32,12 @@ train_one() {
   if [[ -n "${BASH_REMATCH[4]}" ]]; then steps=2880000; elif [[ "$mode" == hailing ]]; then steps=960000; else steps=480000; fi
   if [[ -f "runs/$name/checkpoints/final.safetensors" ]]; then echo "$name: done, skipped" >&2; return 0; fi
   echo "$name: training $mode, PBRS $pbrs, terminal cost $tc, $steps steps, seed $seed" >&2
-  "$RIDEMATCH_BIN" train --mode "$mode" --pbrs "$pbrs" --terminal-cost "$tc" --reward-scale 1e-5 --total-timesteps "$steps" \
+  "$RIDEMATCH_BIN" train --mode "$mode" --pbrs "$pbrs" --terminal-cost "$tc" --norm-reward false --reward-scale 1e-5 --total-timesteps "$steps" \
     --seed "$seed" --out "runs/$name" > "runs/$name.log" 2>&1 && rm -f "runs/$name.log"
 }
 export -f train_one
 export RIDEMATCH_BIN
 cd "$RIDEMATCH_ROOT"
 printf '%s\n' "${RUNS[@]}" | xargs -P 2 -I{} bash -c 'train_one {}'
-log "regenerating docs/RESULTS.md (1,000 held-out episodes per policy)"
-"$RIDEMATCH_BIN" results --runs runs --out docs --episodes 1000
+log "regenerating docs/paper-runs/RESULTS.md (1,000 held-out episodes per policy)"
+"$RIDEMATCH_BIN" results --runs runs --out docs/paper-runs --episodes 1000

@@ -85,9 +85,11 @@ pub fn compare(
         .collect())
 }
 
-/// The default grid of `tune-rule`: matchable-pair counts and maximum intervals.
-pub const RULE_GRID_MIN_PAIRS: [u32; 10] = [4, 8, 16, 24, 32, 48, 64, 96, 128, 192];
-pub const RULE_GRID_MAX_INTERVAL_S: [u32; 10] = [5, 10, 15, 20, 25, 30, 40, 50, 60, 90];
+/// The default grid of `tune-rule`: matchable-pair counts and maximum intervals. Intervals start
+/// at 1 s (`rule:n,1` is first-dispatch), so a scenario where matching every tick is best (pooling
+/// on `day`) gets a rule at least as good as first-dispatch on the tuning episodes.
+pub const RULE_GRID_MIN_PAIRS: [u32; 12] = [1, 2, 4, 8, 16, 24, 32, 48, 64, 96, 128, 192];
+pub const RULE_GRID_MAX_INTERVAL_S: [u32; 12] = [1, 2, 3, 5, 10, 15, 20, 25, 30, 40, 60, 90];
 
 /// Grid search of the rule-based policy on training episodes, ranked by the mean of `yardstick`.
 pub fn tune_rule(

@@ -358,8 +358,25 @@ fn extended_observation_trains_and_its_checkpoint_decides_in_simulate() {
     let ckpt = run.join("checkpoints/final.safetensors");
     let net = ActorNet::load(&ckpt).unwrap();
     assert_eq!(net.meta.scales.dim(), 13);
-    let x = vec![0.1f32; 13];
-    assert!(net.logits(&x).iter().all(|v| v.is_finite()));
+    let x: Vec<f32> = (0..13).map(|i| 0.1 * i as f32 - 0.4).collect();
+    let ours = net.logits(&x);
+    assert!(ours.iter().all(|v| v.is_finite()));
+    // PyTorch reads the 13-input actor too (the README's snippet).
+    let python = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    if python.exists() {
+        let o = std::process::Command::new(&python)
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/load_checkpoint.py"))
+            .arg(&ckpt)
+            .args(x.iter().map(|v| v.to_string()))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let py: Vec<f32> = serde_json::from_slice(&o.stdout).unwrap();
+        assert!(
+            (py[0] - ours[0]).abs() < 1e-5 && (py[1] - ours[1]).abs() < 1e-5,
+            "PyTorch {py:?} vs {ours:?}"
+        );
+    }
     let o = std::process::Command::new(common::ridematch_bin())
         .args([
             "simulate",
