@@ -112,6 +112,10 @@ enum Command {
         /// Evaluation episodes of the per-run table (seed spread, ablation).
         #[arg(long, default_value_t = 200)]
         spread_episodes: u64,
+        /// Reject a checkpoint worse than this × the best fixed interval on one of the first 10
+        /// validation episodes (degenerate greedy policies, e.g. one that never matches).
+        #[arg(long, default_value_t = ridematch::results::SCREEN_FACTOR)]
+        screen_factor: f64,
         /// Base seed of the evaluation and validation episodes.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -602,11 +606,12 @@ fn run(cli: Cli) -> Result<()> {
             episodes,
             validation_episodes,
             spread_episodes,
+            screen_factor,
             seed,
             data,
         } => {
             let command = format!(
-                "ridematch results --runs {} --out {} --episodes {episodes} --validation-episodes {validation_episodes} --spread-episodes {spread_episodes} --seed {seed}",
+                "ridematch results --runs {} --out {} --episodes {episodes} --validation-episodes {validation_episodes} --spread-episodes {spread_episodes} --screen-factor {screen_factor} --seed {seed}",
                 runs.display(),
                 out.display()
             );
@@ -619,6 +624,7 @@ fn run(cli: Cli) -> Result<()> {
                 seed,
                 validation_episodes,
                 spread_episodes,
+                screen_factor,
                 command,
             })?;
             println!("wrote {}", out_md.display());

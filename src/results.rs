@@ -36,8 +36,8 @@ use rayon::prelude::*;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-/// Validation episodes on which a checkpoint must stay within [`SCREEN_FACTOR`] × the best fixed
-/// interval before it is validated in full.
+/// Validation episodes on which a checkpoint must stay within `screen_factor` (default
+/// [`SCREEN_FACTOR`]) × the best fixed interval before it is validated in full.
 pub const SCREEN_EPISODES: u64 = 10;
 /// See [`SCREEN_EPISODES`].
 pub const SCREEN_FACTOR: f64 = 1.5;
@@ -374,6 +374,9 @@ pub struct ResultsConfig {
     pub validation_episodes: u64,
     /// Evaluation episodes for the per-run (seed spread, ablation) table.
     pub spread_episodes: u64,
+    /// A checkpoint worse than this × the best fixed interval on one screening episode is
+    /// rejected ([`SCREEN_EPISODES`]).
+    pub screen_factor: f64,
     /// The command line, for the file's header.
     pub command: String,
 }
@@ -436,7 +439,7 @@ fn validate_run(
             .into_par_iter()
             .map(|i| {
                 let b = &best_fixed[i as usize];
-                let bound = SCREEN_FACTOR * b.avg_wait_drained_s() * b.requests as f64;
+                let bound = cfg.screen_factor * b.avg_wait_drained_s() * b.requests as f64;
                 bounded_episode(
                     setup,
                     &spec,
@@ -479,6 +482,10 @@ pub fn write_results(cfg: &ResultsConfig) -> Result<()> {
     ensure!(
         cfg.eval_episodes > 0 && cfg.validation_episodes > 0 && cfg.spread_episodes > 0,
         "--episodes, --validation-episodes and --spread-episodes must be positive"
+    );
+    ensure!(
+        cfg.screen_factor > 1.0 && cfg.screen_factor.is_finite(),
+        "--screen-factor must be a number above 1"
     );
     std::fs::create_dir_all(&cfg.out)?;
     let data = CityData::load(&cfg.data_dir)?;
@@ -781,7 +788,7 @@ fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run])
             v.iter().map(|x| x.1).sum::<f64>() / n
         );
     }
-    s += &learning_speed_table(&validated);
+    s += &learning_speed_table(&validated, cfg.screen_factor);
     let svg = format!("training-{}.svg", mode.as_str());
     let reference = reference_on_training_episodes(&setup, runs, &best_fixed, yardstick)?;
     plot_training(
@@ -814,7 +821,7 @@ fn verdict(d: &MeanCi) -> &'static str {
 
 /// The validation metric of every checkpoint, averaged over the seeds of each configuration: how
 /// fast each configuration learns at equal budget (PBRS on vs off, observation).
-fn learning_speed_table(validated: &[(&Run, Vec<Validated>)]) -> String {
+fn learning_speed_table(validated: &[(&Run, Vec<Validated>)], screen_factor: f64) -> String {
     let mut labels: Vec<String> = Vec::new();
     for (_, v) in validated {
         for c in v {
@@ -866,7 +873,7 @@ fn learning_speed_table(validated: &[(&Run, Vec<Validated>)]) -> String {
     let _ = writeln!(
         s,
         "\n(Checkpoints are saved after 50, 500, 1,000 and 2,000 training episodes and at the end. \
-         \"rejected\": the greedy policy was worse than {SCREEN_FACTOR} × the best fixed interval on one of the first {SCREEN_EPISODES} validation episodes.)"
+         \"rejected\": the greedy policy was worse than {screen_factor} × the best fixed interval on one of the first {SCREEN_EPISODES} validation episodes.)"
     );
     s
 }

@@ -365,7 +365,10 @@ fn extended_observation_trains_and_its_checkpoint_decides_in_simulate() {
     let python = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
     if python.exists() {
         let o = std::process::Command::new(&python)
-            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/load_checkpoint.py"))
+            .arg(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/tests/python/load_checkpoint.py"
+            ))
             .arg(&ckpt)
             .args(x.iter().map(|v| v.to_string()))
             .output()
@@ -388,4 +391,76 @@ fn extended_observation_trains_and_its_checkpoint_decides_in_simulate() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// `results` end to end on two tiny day runs (two seeds of one configuration): validation,
+/// held-out table, paired Δ, per-run and across-seed tables, learning speed, the paired plot.
+#[test]
+fn results_chooses_on_validation_and_reports_on_evaluation_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = dir.path().join("runs");
+    for seed in ["1", "2"] {
+        train(
+            &runs.join(format!("hailing-ext-pbrs-s{seed}")),
+            &[
+                "--scenario",
+                "day",
+                "--duration",
+                "60",
+                "--warmup",
+                "60",
+                "--features",
+                "extended",
+                "--seed",
+                seed,
+                "--total-timesteps",
+                "1920",
+            ],
+        );
+    }
+    let out = dir.path().join("docs");
+    let o = std::process::Command::new(common::ridematch_bin())
+        .args([
+            "results",
+            "--runs",
+            runs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args([
+            "--episodes",
+            "4",
+            "--validation-episodes",
+            "3",
+            "--spread-episodes",
+            "2",
+        ])
+        // Barely trained policies: screen out only the absurd.
+        .args(["--screen-factor", "20"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = std::fs::read_to_string(out.join("RESULTS.md")).unwrap();
+    for needle in [
+        "## Ride-hailing on `day`",
+        "Best fixed interval on validation:",
+        "### Every run (chosen checkpoint; first 2 evaluation episodes)",
+        "`hailing-ext-pbrs-s1`",
+        "`hailing-ext-pbrs-s2`",
+        "| `hailing-ext-pbrs` | 2 |",
+        "### Learning speed",
+        "No headroom report at",
+    ] {
+        assert!(md.contains(needle), "missing {needle:?} in\n{md}");
+    }
+    assert!(
+        md.contains("Chosen on validation: configuration `hailing-ext-pbrs`"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| chosen PPO − baseline | Δ (s) | verdict |"),
+        "{md}"
+    );
+    let svg = std::fs::read_to_string(out.join("training-hailing.svg")).unwrap();
+    assert!(svg.contains("hailing-ext-pbrs-s2 (PBRS on, extended observation)"));
 }
