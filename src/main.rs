@@ -299,7 +299,7 @@ struct TrainArgs {
     #[arg(long)]
     out: PathBuf,
     /// Stop after this many updates; the same command later resumes the run.
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     stop_after_updates: Option<u64>,
 }
 

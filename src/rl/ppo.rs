@@ -589,20 +589,6 @@ pub fn train(
 
     let first_update = state.update;
     while state.update < iterations {
-        if opts
-            .stop_after_updates
-            .is_some_and(|k| state.update - first_update >= k)
-        {
-            save_resume(
-                &mut state,
-                &opt,
-                &rng,
-                &envs,
-                &next_done,
-                [&mut updates_csv, &mut episodes_csv],
-            )?;
-            return Ok(checkpoints);
-        }
         state.update += 1;
         let lr = if args.anneal_lr {
             (1.0 - (state.update - 1) as f64 / iterations as f64) * args.learning_rate
@@ -759,7 +745,13 @@ pub fn train(
             )?);
             state.next_checkpoint += 1;
         }
-        if state.update.is_multiple_of(RESUME_EVERY_UPDATES) || state.update == iterations {
+        let stopping = opts
+            .stop_after_updates
+            .is_some_and(|k| state.update - first_update >= k);
+        if stopping
+            || state.update.is_multiple_of(RESUME_EVERY_UPDATES)
+            || state.update == iterations
+        {
             save_resume(
                 &mut state,
                 &opt,
@@ -778,6 +770,9 @@ pub fn train(
             sps,
             recent_return,
         });
+        if stopping && state.update < iterations {
+            return Ok(checkpoints);
+        }
     }
     checkpoints.push(save_checkpoint(
         &agent,
