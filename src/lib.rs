@@ -9,7 +9,8 @@
 //! | [`demand`] | Poisson requests and idle drivers of one episode, drawn from one seed |
 //! | [`matching`] | exact passenger–driver assignment and passenger–passenger pairing |
 //! | [`world`] | the 1-second time-stepped ride-hailing / ride-pooling world |
-//! | [`policy`] | timing policies: first-dispatch, fixed interval, rule-based |
+//! | [`baseline`] | the baselines (first-dispatch, fixed interval, rule) as plain data and their decision |
+//! | [`policy`] | timing policy specs and the trait: the baselines, tuned rules, learned policies |
 //! | [`metrics`] | per-passenger metrics and mean ± 95 % CI over episodes |
 //! | [`scenario`] | scenario files (distributions of episodes), the setup, seeds of episodes |
 //! | [`experiment`] | running several policies on the same episodes; grid-search tuning |
@@ -34,6 +35,7 @@
 //! ```
 
 pub mod bag;
+pub mod baseline;
 pub mod batch;
 pub mod bench;
 pub mod city;

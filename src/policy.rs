@@ -41,53 +41,14 @@ pub trait TimingPolicy: Send {
     }
 }
 
-pub struct FirstDispatch;
+pub use crate::baseline::{Baseline, RuleThresholds};
 
-impl TimingPolicy for FirstDispatch {
+impl TimingPolicy for Baseline {
     fn name(&self) -> String {
-        "first-dispatch".into()
-    }
-    fn decide(&mut self, _obs: &Observation) -> bool {
-        true
-    }
-}
-
-pub struct FixedInterval {
-    pub seconds: u32,
-}
-
-impl TimingPolicy for FixedInterval {
-    fn name(&self) -> String {
-        format!("fixed:{}", self.seconds)
+        Baseline::name(self)
     }
     fn decide(&mut self, obs: &Observation) -> bool {
-        obs.since_last_match_s >= self.seconds
-    }
-}
-
-/// Thresholds of the rule-based dynamic policy.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct RuleThresholds {
-    /// Match once both pools hold at least this many (requests and idle drivers) …
-    pub min_pairs: u32,
-    /// … or once this many seconds have passed since the last match.
-    pub max_interval_s: u32,
-}
-
-pub struct RuleBased {
-    pub thresholds: RuleThresholds,
-}
-
-impl TimingPolicy for RuleBased {
-    fn name(&self) -> String {
-        format!(
-            "rule:{},{}",
-            self.thresholds.min_pairs, self.thresholds.max_interval_s
-        )
-    }
-    fn decide(&mut self, obs: &Observation) -> bool {
-        obs.unmatched.min(obs.idle_drivers) >= self.thresholds.min_pairs
-            || obs.since_last_match_s >= self.thresholds.max_interval_s
+        Baseline::decide(self, obs)
     }
 }
 
@@ -143,17 +104,12 @@ impl PolicySpec {
     /// Parses a spec string; `rule` without thresholds reads the tuned file of `mode`.
     pub fn parse(spec: &str, mode: Mode, data_dir: &Path) -> Result<Self> {
         let spec = spec.trim();
-        if spec == "first-dispatch" {
-            return Ok(PolicySpec::FirstDispatch);
-        }
-        if let Some(k) = spec.strip_prefix("fixed:") {
-            let k: u32 = k
-                .parse()
-                .with_context(|| format!("`{spec}`: interval must be a whole number of seconds"))?;
-            if k == 0 {
-                bail!("`{spec}`: interval must be at least 1 s (fixed:1 = first-dispatch)");
-            }
-            return Ok(PolicySpec::Fixed(k));
+        if let Some(baseline) = Baseline::parse(spec) {
+            return Ok(match baseline? {
+                Baseline::FirstDispatch => PolicySpec::FirstDispatch,
+                Baseline::Fixed(k) => PolicySpec::Fixed(k),
+                Baseline::Rule(t) => PolicySpec::Rule(t),
+            });
         }
         let tuned_on = if spec == "rule" {
             Some(None)
@@ -173,26 +129,6 @@ impl PolicySpec {
             let tuned: TunedRule = serde_json::from_str(&text)
                 .with_context(|| format!("{} is malformed", path.display()))?;
             return Ok(PolicySpec::Rule(tuned.thresholds));
-        }
-        if let Some(args) = spec.strip_prefix("rule:") {
-            let (n, k) = args
-                .split_once(',')
-                .with_context(|| format!("`{spec}`: expected rule:<min_pairs>,<max_interval_s>"))?;
-            let min_pairs = n
-                .trim()
-                .parse()
-                .with_context(|| format!("`{spec}`: min_pairs must be a whole number"))?;
-            let max_interval_s: u32 = k
-                .trim()
-                .parse()
-                .with_context(|| format!("`{spec}`: max_interval_s must be whole seconds"))?;
-            if min_pairs == 0 || max_interval_s == 0 {
-                bail!("`{spec}`: thresholds must be at least 1");
-            }
-            return Ok(PolicySpec::Rule(RuleThresholds {
-                min_pairs,
-                max_interval_s,
-            }));
         }
         let ppo_path = if spec == "ppo" {
             Some(shipped_ppo_path(data_dir, mode))
@@ -241,11 +177,9 @@ impl PolicySpec {
 
     pub fn build(&self) -> Box<dyn TimingPolicy> {
         match self {
-            PolicySpec::FirstDispatch => Box::new(FirstDispatch),
-            PolicySpec::Fixed(seconds) => Box::new(FixedInterval { seconds: *seconds }),
-            PolicySpec::Rule(thresholds) => Box::new(RuleBased {
-                thresholds: *thresholds,
-            }),
+            PolicySpec::FirstDispatch => Box::new(Baseline::FirstDispatch),
+            PolicySpec::Fixed(seconds) => Box::new(Baseline::Fixed(*seconds)),
+            PolicySpec::Rule(thresholds) => Box::new(Baseline::Rule(*thresholds)),
             PolicySpec::Learned { net, spec, sample } => {
                 let name = if *sample {
                     format!("{spec} (sampled)")

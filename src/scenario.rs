@@ -13,6 +13,7 @@
 //! its own, and [`DemandModel::sample_config`] the requests and drivers, so every policy of a
 //! comparison runs on exactly the same episodes (common random numbers).
 
+use crate::baseline::{Baseline, RuleThresholds};
 use crate::city::RoadNetwork;
 use crate::data::{CityData, ZoneId};
 use crate::demand::{DemandModel, RateShape, Scenario, ScenarioConfig, Shock};
@@ -154,8 +155,8 @@ pub struct ShockSpec {
     pub multiplier: f64,
 }
 
-/// A timing policy that drives the warm-up: a baseline, so the warm-up never depends on a
-/// checkpoint or a tuned file.
+/// A timing policy that drives the warm-up: a [`Baseline`], so the warm-up never depends on a
+/// checkpoint or a tuned file. (Its own type only for the serialised form in run configs.)
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum WarmupPolicy {
     FirstDispatch,
@@ -165,56 +166,37 @@ pub enum WarmupPolicy {
 }
 
 impl WarmupPolicy {
+    /// A baseline spec with explicit values (`first-dispatch`, `fixed:<k>`, `rule:<n>,<k>`).
     pub fn parse(spec: &str) -> Result<Self> {
-        let s = spec.trim();
-        if s == "first-dispatch" {
-            return Ok(WarmupPolicy::FirstDispatch);
+        let expected = "expected first-dispatch, fixed:<k> or rule:<n>,<k> (a baseline with explicit thresholds)";
+        let baseline = Baseline::parse(spec)
+            .with_context(|| format!("warm-up policy `{spec}`: {expected}"))?
+            .with_context(|| format!("warm-up policy `{spec}`"))?;
+        Ok(match baseline {
+            Baseline::FirstDispatch => WarmupPolicy::FirstDispatch,
+            Baseline::Fixed(k) => WarmupPolicy::Fixed(k),
+            Baseline::Rule(t) => WarmupPolicy::Rule(t.min_pairs, t.max_interval_s),
+        })
+    }
+
+    /// The baseline it names.
+    pub fn baseline(&self) -> Baseline {
+        match *self {
+            WarmupPolicy::FirstDispatch => Baseline::FirstDispatch,
+            WarmupPolicy::Fixed(k) => Baseline::Fixed(k),
+            WarmupPolicy::Rule(min_pairs, max_interval_s) => Baseline::Rule(RuleThresholds {
+                min_pairs,
+                max_interval_s,
+            }),
         }
-        if let Some(k) = s.strip_prefix("fixed:") {
-            let k: u32 = k.parse().with_context(|| {
-                format!("warm-up policy `{spec}`: interval must be whole seconds")
-            })?;
-            ensure!(
-                k > 0,
-                "warm-up policy `{spec}`: interval must be at least 1 s"
-            );
-            return Ok(WarmupPolicy::Fixed(k));
-        }
-        if let Some((n, k)) = s.strip_prefix("rule:").and_then(|a| a.split_once(',')) {
-            let n: u32 = n
-                .trim()
-                .parse()
-                .with_context(|| format!("warm-up policy `{spec}`: bad min_pairs"))?;
-            let k: u32 = k
-                .trim()
-                .parse()
-                .with_context(|| format!("warm-up policy `{spec}`: bad max_interval_s"))?;
-            ensure!(
-                n > 0 && k > 0,
-                "warm-up policy `{spec}`: thresholds must be at least 1"
-            );
-            return Ok(WarmupPolicy::Rule(n, k));
-        }
-        bail!("warm-up policy `{spec}`: expected first-dispatch, fixed:<k> or rule:<n>,<k> (a baseline with explicit thresholds)")
     }
 
     pub fn name(&self) -> String {
-        match self {
-            WarmupPolicy::FirstDispatch => "first-dispatch".into(),
-            WarmupPolicy::Fixed(k) => format!("fixed:{k}"),
-            WarmupPolicy::Rule(n, k) => format!("rule:{n},{k}"),
-        }
+        self.baseline().name()
     }
 
-    /// The same decisions as the policy of the same name in [`crate::policy`].
     pub fn decide(&self, obs: &Observation) -> bool {
-        match *self {
-            WarmupPolicy::FirstDispatch => true,
-            WarmupPolicy::Fixed(k) => obs.since_last_match_s >= k,
-            WarmupPolicy::Rule(n, k) => {
-                obs.unmatched.min(obs.idle_drivers) >= n || obs.since_last_match_s >= k
-            }
-        }
+        self.baseline().decide(obs)
     }
 }
 

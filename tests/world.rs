@@ -5,7 +5,7 @@ mod common;
 use ridematch::city::RoadNetwork;
 use ridematch::demand::{DriverSpec, RequestSpec, Scenario};
 use ridematch::matching::{MatchParams, Mode};
-use ridematch::policy::{FixedInterval, TimingPolicy};
+use ridematch::policy::{Baseline, TimingPolicy};
 use ridematch::world::{ApplyError, Assignment, Event, Fleet, World, WorldConfig};
 use std::sync::Arc;
 
@@ -106,7 +106,7 @@ fn idle_driver_leaves_after_600_s() {
             node: node(1, 1),
         }],
     );
-    let events = run(&mut w, &mut FixedInterval { seconds: 1 });
+    let events = run(&mut w, &mut Baseline::Fixed(1));
     assert!(events.contains(&Event::DriverLeft { t: 605, driver: 9 }));
     let m = w.metrics();
     assert_eq!(
@@ -129,7 +129,7 @@ fn single_ride_lifecycle_and_metrics() {
             node: node(0, 0),
         }],
     );
-    let events = run(&mut w, &mut FixedInterval { seconds: 10 });
+    let events = run(&mut w, &mut Baseline::Fixed(10));
     // fixed:10 decides at t = 9: matching time 5 s; pickup at 9 + 18 = 27; drop-off at 9 + 45 = 54.
     let expected = [
         Event::DriverIdle {
@@ -190,7 +190,7 @@ fn persistent_driver_serves_again_from_the_drop_off() {
         requests.clone(),
         drivers.clone(),
     );
-    let events = run(&mut w, &mut FixedInterval { seconds: 1 });
+    let events = run(&mut w, &mut Baseline::Fixed(1));
     assert!(events.iter().any(|e| matches!(
         e,
         Event::Matched {
@@ -207,7 +207,7 @@ fn persistent_driver_serves_again_from_the_drop_off() {
     assert!((m.total_pickup_s - (first_pickup + 200.0 / SPEED)).abs() < 1e-9);
     // The same streams with the paper's exogenous supply: the driver leaves, request 2 cancels.
     let mut w = world(Mode::Hailing, Fleet::Exogenous, 450, requests, drivers);
-    run(&mut w, &mut FixedInterval { seconds: 1 });
+    run(&mut w, &mut Baseline::Fixed(1));
     let m = w.metrics();
     assert_eq!((m.served, m.cancelled), (1, 1));
 }
@@ -234,7 +234,7 @@ fn pooled_pair_follows_its_sequence_with_hand_computed_detours() {
         },
     ];
     let mut w = world(Mode::Pooling, Fleet::Exogenous, 120, requests, drivers);
-    let events = run(&mut w, &mut FixedInterval { seconds: 1 });
+    let events = run(&mut w, &mut Baseline::Fixed(1));
     assert!(events.iter().any(|e| matches!(
         e,
         Event::Matched {
@@ -303,7 +303,7 @@ fn pooled_pair_with_detour_counts_it() {
         node: node(0, 0),
     }];
     let mut w = world(Mode::Pooling, Fleet::Exogenous, 100, requests, drivers);
-    run(&mut w, &mut FixedInterval { seconds: 1 });
+    run(&mut w, &mut Baseline::Fixed(1));
     let m = w.metrics();
     assert_eq!(m.served, 2);
     // Case (a), i first: i rides (0,0)→(0,2)→(4,0) = 200 + 600 = 800 m (DDR 0.5, detour 400);
@@ -432,7 +432,7 @@ fn cached_hypothetical_batch_always_equals_a_fresh_solve() {
     )
     .unwrap();
     let mut w = setup.world(setup.scenario(episode_seed(SeedPurpose::Evaluation, 3, 0)));
-    let mut policy = FixedInterval { seconds: 20 };
+    let policy = Baseline::Fixed(20);
     let mut compared = 0;
     while !w.is_done() {
         let obs = w.begin_tick();

@@ -181,7 +181,7 @@ pub fn bench_latency(
     setup_pooling: &crate::scenario::Setup,
     calls: usize,
 ) -> Result<()> {
-    use crate::policy::{FirstDispatch, FixedInterval, TimingPolicy};
+    use crate::policy::{Baseline, TimingPolicy};
     let ctx = ros.context()?;
     let mut node = ros.node(&ctx, "matcher_bench", &[])?;
     let client = super::match_batch_client(&mut node, ros)?;
@@ -204,9 +204,9 @@ pub fn bench_latency(
         (setup_pooling, Mode::Pooling),
     ] {
         let policies: Vec<Box<dyn TimingPolicy>> = vec![
-            Box::new(FirstDispatch),
-            Box::new(FixedInterval { seconds: 30 }),
-            Box::new(FixedInterval { seconds: 60 }),
+            Box::new(Baseline::FirstDispatch),
+            Box::new(Baseline::Fixed(30)),
+            Box::new(Baseline::Fixed(60)),
         ];
         for mut p in policies {
             let name = p.name();
