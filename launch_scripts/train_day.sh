@@ -39,6 +39,6 @@ for name in "${RUNS[@]}"; do
   [[ "${BASH_REMATCH[3]}" == pbrs ]] && pbrs=on || pbrs=off
   if [[ -f "runs/day/$name/checkpoints/final.safetensors" ]]; then log "$name: done, skipped"; continue; fi
   log "$name: training $mode on day.toml, $features observation, PBRS $pbrs, seed $seed"
-  "$RIDEMATCH_TRAIN_BIN" train --scenario day --mode "$mode" --features "$features" --pbrs "$pbrs" \
+  "$RIDEMATCH_TRAIN_BIN" train --scenario day --mode "$mode" --features "$features" --pbrs "$pbrs" --checkpoint-every 250 \
     --seed "$seed" --out "runs/day/$name" 2> "runs/day-$name.log" && rm -f "runs/day-$name.log"
 done

@@ -298,6 +298,11 @@ struct TrainArgs {
     /// Run directory (config, CSV logs, checkpoints; an existing run resumes).
     #[arg(long)]
     out: PathBuf,
+    /// Also save a checkpoint every this many episodes (besides the paper's 50, 500, 1000, 2000,
+    /// 4800 and the final one): more candidates for choosing on validation, and a finer
+    /// learning-speed table.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    checkpoint_every: Option<u64>,
     /// Stop after this many updates; the same command later resumes the run.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     stop_after_updates: Option<u64>,
@@ -1191,7 +1196,17 @@ fn train(args: TrainArgs) -> Result<()> {
                 .reward_target
                 .unwrap_or(RewardTarget::for_drain(setup.spec.drain)),
         },
-        checkpoint_episodes: PAPER_CHECKPOINTS.to_vec(),
+        checkpoint_episodes: {
+            // Episodes last at least the scored window, which bounds how many a run can finish.
+            let max_episodes = args.ppo.total_timesteps / u64::from(setup.spec.duration_s.max(1));
+            let mut v = PAPER_CHECKPOINTS.to_vec();
+            if let Some(every) = args.checkpoint_every {
+                v.extend((1..=max_episodes / every).map(|k| k * every));
+            }
+            v.sort_unstable();
+            v.dedup();
+            v
+        },
         stop_after_updates: args.stop_after_updates,
         hide_time: args.observe_time == "off",
         features: args.features,
