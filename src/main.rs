@@ -116,6 +116,10 @@ enum Command {
         /// validation episodes (degenerate greedy policies, e.g. one that never matches).
         #[arg(long, default_value_t = ridematch::results::SCREEN_FACTOR)]
         screen_factor: f64,
+        /// Copy each mode's chosen checkpoint to <data>/policies/ppo-<mode>.safetensors (+ .json):
+        /// the shipped policy of `--policy ppo`, the demo and the nodes.
+        #[arg(long)]
+        ship: bool,
         /// Base seed of the evaluation and validation episodes.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -612,13 +616,15 @@ fn run(cli: Cli) -> Result<()> {
             validation_episodes,
             spread_episodes,
             screen_factor,
+            ship,
             seed,
             data,
         } => {
             let command = format!(
-                "ridematch results --runs {} --out {} --episodes {episodes} --validation-episodes {validation_episodes} --spread-episodes {spread_episodes} --screen-factor {screen_factor} --seed {seed}",
+                "ridematch results --runs {} --out {} --episodes {episodes} --validation-episodes {validation_episodes} --spread-episodes {spread_episodes} --screen-factor {screen_factor} --seed {seed}{}",
                 runs.display(),
-                out.display()
+                out.display(),
+                if ship { " --ship" } else { "" }
             );
             let out_md = out.join("RESULTS.md");
             ridematch::results::write_results(&ridematch::results::ResultsConfig {
@@ -630,6 +636,7 @@ fn run(cli: Cli) -> Result<()> {
                 validation_episodes,
                 spread_episodes,
                 screen_factor,
+                ship,
                 command,
             })?;
             println!("wrote {}", out_md.display());

@@ -377,6 +377,9 @@ pub struct ResultsConfig {
     /// A checkpoint worse than this × the best fixed interval on one screening episode is
     /// rejected ([`SCREEN_EPISODES`]).
     pub screen_factor: f64,
+    /// Copy each mode's chosen checkpoint to `data_dir/policies/ppo-<mode>.*` (what `--policy ppo`,
+    /// the demo and the nodes use).
+    pub ship: bool,
     /// The command line, for the file's header.
     pub command: String,
 }
@@ -669,6 +672,18 @@ fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run])
                 r.name,
                 checkpoint_label(c)
             );
+            if cfg.ship {
+                let to = crate::policy::shipped_ppo_path(&cfg.data_dir, mode);
+                std::fs::copy(c, &to)
+                    .with_context(|| format!("cannot ship {} to {}", c.display(), to.display()))?;
+                std::fs::copy(crate::rl::mlp::meta_path(c), crate::rl::mlp::meta_path(&to))?;
+                let _ = writeln!(
+                    s,
+                    "Shipped as `data/policies/{}` (`--policy ppo`, the demo and the nodes).\n",
+                    to.file_name()
+                        .map_or_else(String::new, |f| f.to_string_lossy().into_owned())
+                );
+            }
         }
         None => s += "No checkpoint passed validation.\n\n",
     }

@@ -419,6 +419,20 @@ fn results_chooses_on_validation_and_reports_on_evaluation_episodes() {
         );
     }
     let out = dir.path().join("docs");
+    // A data directory of our own (the city links to the real one), so that --ship writes there.
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(data.join("policies")).unwrap();
+    let real = ridematch::data::default_data_dir();
+    for e in std::fs::read_dir(&real).unwrap().flatten() {
+        if e.file_name() != "policies" {
+            std::os::unix::fs::symlink(e.path(), data.join(e.file_name())).unwrap();
+        }
+    }
+    for e in std::fs::read_dir(real.join("policies")).unwrap().flatten() {
+        if e.file_name().to_string_lossy().starts_with("rule-") {
+            std::fs::copy(e.path(), data.join("policies").join(e.file_name())).unwrap();
+        }
+    }
     let o = std::process::Command::new(common::ridematch_bin())
         .args([
             "results",
@@ -427,6 +441,7 @@ fn results_chooses_on_validation_and_reports_on_evaluation_episodes() {
             "--out",
             out.to_str().unwrap(),
         ])
+        .args(["--data", data.to_str().unwrap(), "--ship"])
         .args([
             "--episodes",
             "4",
@@ -461,6 +476,13 @@ fn results_chooses_on_validation_and_reports_on_evaluation_episodes() {
         md.contains("| chosen PPO − baseline | Δ (s) | verdict |"),
         "{md}"
     );
+    // The chosen checkpoint is now the shipped hailing policy of that data directory.
+    assert!(
+        md.contains("Shipped as `data/policies/ppo-hailing.safetensors`"),
+        "{md}"
+    );
+    let shipped = ActorNet::load(&data.join("policies/ppo-hailing.safetensors")).unwrap();
+    assert_eq!(shipped.meta.scales.dim(), 13);
     let svg = std::fs::read_to_string(out.join("training-hailing.svg")).unwrap();
     assert!(svg.contains("hailing-ext-pbrs-s2 (PBRS on, extended observation)"));
 }
