@@ -63,7 +63,7 @@ enum Command {
         #[arg(long = "scenario", default_value = "paper")]
         scenarios: Vec<String>,
         /// Evaluation episodes per strategy (the paper's tables: 1,000).
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
         episodes: u64,
         /// Base seed of the evaluation episodes.
         #[arg(long, default_value_t = 1)]
@@ -84,10 +84,10 @@ enum Command {
         #[arg(long = "policy", default_values_t = ["rule".to_string(), "ppo".into()])]
         policies: Vec<String>,
         /// Evaluation episodes per point and policy.
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..))]
         episodes: u64,
         /// Episodes of the lookahead's histogram (0: leave it out).
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
         lookahead_episodes: u64,
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -103,14 +103,14 @@ enum Command {
         #[arg(long, default_value = "docs")]
         out: PathBuf,
         /// Held-out evaluation episodes of the headline table.
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
         episodes: u64,
         /// Validation episodes per checkpoint (choosing checkpoints, configurations and the best
         /// fixed interval).
-        #[arg(long, default_value_t = 100)]
+        #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
         validation_episodes: u64,
         /// Evaluation episodes of the per-run table (seed spread, ablation).
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..))]
         spread_episodes: u64,
         /// Reject a checkpoint worse than this × the best fixed interval on one of the first 10
         /// validation episodes (degenerate greedy policies, e.g. one that never matches).
@@ -220,8 +220,9 @@ struct DemandGeneratorArgs {
     /// Episode index under the base seed.
     #[arg(long, default_value_t = 0)]
     episode: u64,
-    /// Run id (names the bag); default: <mode>-s<seed>-e<episode>-<unix time>.
-    #[arg(long)]
+    /// Run id (names the bag directory: 1–64 of A–Z a–z 0–9 . _ -, not starting with a dot);
+    /// default: <mode>-s<seed>-e<episode>-<unix time>.
+    #[arg(long, value_parser = parse_run_id)]
     run_id: Option<String>,
     /// Also wait for a recorder (start, and at most a few ticks ahead of it).
     #[arg(long)]
@@ -433,7 +434,7 @@ struct SimulateArgs {
     #[arg(long = "policy", required = true)]
     policies: Vec<String>,
     /// Number of episodes (every policy runs on the same ones).
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
     episodes: u64,
     #[command(flatten)]
     episodes_of: EpisodeFamily,
@@ -453,10 +454,10 @@ struct HeadroomArgs {
     #[command(flatten)]
     world: WorldArgs,
     /// Episodes for the fixed intervals and the hindsight choice.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..))]
     episodes: u64,
     /// Episodes (the first of --episodes) for the lookahead and the --policy rows (costly).
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..))]
     lookahead_episodes: u64,
     /// Fixed intervals to search, seconds (1 = first-dispatch).
     #[arg(long, value_delimiter = ',', default_values_t = ridematch::headroom::DEFAULT_GRID)]
@@ -486,7 +487,7 @@ struct TunePairingArgs {
     #[command(flatten)]
     world: WorldArgs,
     /// Training episodes per (min_ddr, policy).
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..))]
     episodes: u64,
     /// Base seed of the training episodes.
     #[arg(long, default_value_t = 10)]
@@ -507,7 +508,7 @@ struct TuneArgs {
     #[command(flatten)]
     world: WorldArgs,
     /// Training episodes per grid point.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..))]
     episodes: u64,
     /// Base seed of the training episodes (disjoint from evaluation seeds).
     #[arg(long, default_value_t = 10)]
@@ -720,6 +721,13 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(feature = "ros")]
+fn parse_run_id(s: &str) -> Result<String, String> {
+    ridematch::wire::check_run_id(s)
+        .map(|()| s.to_string())
+        .map_err(|e| e.to_string())
 }
 
 #[cfg(feature = "ros")]

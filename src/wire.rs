@@ -43,6 +43,23 @@ pub enum Reject {
     BadField(String),
 }
 
+/// Longest run id accepted (it names a bag directory).
+pub const MAX_RUN_ID_LEN: usize = 64;
+
+/// A run id names the bag directory `<bags>/<run_id>/`, so it must be a plain file name: 1–64
+/// characters of `A–Z a–z 0–9 . _ -`, not starting with a dot (no `..`, no `/`, no hidden files).
+pub fn check_run_id(id: &str) -> Result<(), Reject> {
+    let ok_char = |c: char| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-');
+    if id.is_empty() || id.len() > MAX_RUN_ID_LEN || id.starts_with('.') || !id.chars().all(ok_char)
+    {
+        return Err(Reject::BadField(format!(
+            "run id {:?} is not a safe file name (1–{MAX_RUN_ID_LEN} of A–Z a–z 0–9 . _ -, not starting with a dot)",
+            id.chars().take(80).collect::<String>()
+        )));
+    }
+    Ok(())
+}
+
 impl Reject {
     /// Counter name of the reason.
     pub fn counter(&self) -> &'static str {

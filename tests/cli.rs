@@ -511,3 +511,36 @@ fn headroom_figures_and_tune_pairing_run_end_to_end() {
         "{stdout}"
     );
 }
+
+#[test]
+fn zero_episodes_and_unsafe_run_ids_are_refused_up_front() {
+    for cmd in [
+        vec!["simulate", "--policy", "fixed:10", "--episodes", "0"],
+        vec!["headroom", "--episodes", "0"],
+        vec!["results", "--episodes", "0"],
+    ] {
+        let o = ridematch(&cmd);
+        assert!(!o.status.success(), "{cmd:?} succeeded");
+        assert!(
+            stderr(&o).contains("0 is not in 1.."),
+            "{cmd:?}: {}",
+            stderr(&o)
+        );
+    }
+    // Every id the recorder would not accept as a bag directory name, nor the CLI.
+    for bad in ["../../x", "/tmp/x", ".hidden", "", &"a".repeat(65), "a b"] {
+        assert!(ridematch::wire::check_run_id(bad).is_err(), "{bad:?}");
+    }
+    for good in ["test", "hailing-s1-e0-1765780000", "run_1.v2"] {
+        assert!(ridematch::wire::check_run_id(good).is_ok(), "{good:?}");
+    }
+    if cfg!(feature = "ros") {
+        let o = ridematch(&["node", "demand-generator", "--run-id", "../escape"]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("is not a safe file name"),
+            "{}",
+            stderr(&o)
+        );
+    }
+}

@@ -104,6 +104,12 @@ pub fn run(
             // (channel, bytes) of the sample that arrived.
             let got: Option<(usize, Vec<u8>)> = futures::select! {
                 m = s_episode.next() => match m {
+                    Some(Ok(e)) if out.is_none() && crate::wire::check_run_id(&e.run_id).is_err() => {
+                        // Never a path from the network: the id names a directory under --bags.
+                        let r = crate::wire::check_run_id(&e.run_id).expect_err("checked");
+                        reject(&mut counters, &log, "episode", r);
+                        None
+                    }
                     Some(Ok(e)) => {
                         if sink.is_none() {
                             warmup_s = e.warmup_s;
