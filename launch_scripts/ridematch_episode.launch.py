@@ -12,7 +12,7 @@ import os
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, ExecuteProcess, RegisterEventHandler, Shutdown
 from launch.event_handlers import OnProcessExit
-from launch.substitutions import LaunchConfiguration, PythonExpression
+from launch.substitutions import LaunchConfiguration
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "target", "release", "ridematch")
@@ -23,7 +23,8 @@ def generate_launch_description():
     policy = LaunchConfiguration("policy")
     seed = LaunchConfiguration("seed")
     bags = LaunchConfiguration("bags_dir")
-    net = PythonExpression(["'--all-interfaces' if '", LaunchConfiguration("all_interfaces"), "' == 'true' else ''"])
+    # One token, never an empty argument: `--all-interfaces=false` is the loopback default.
+    net = ["--all-interfaces=", LaunchConfiguration("all_interfaces")]
     common = ["--domain-id", LaunchConfiguration("domain_id"), net]
     world = ExecuteProcess(
         cmd=[BIN, "node", "demand-generator", "--mode", mode, "--seed", seed, "--with-recorder", *common],

@@ -544,3 +544,21 @@ fn zero_episodes_and_unsafe_run_ids_are_refused_up_front() {
         );
     }
 }
+
+/// The launch file passes `--all-interfaces=<true|false>` as one token; a bare flag means true.
+#[test]
+fn all_interfaces_takes_an_optional_value() {
+    if !cfg!(feature = "ros") {
+        return;
+    }
+    for form in [
+        "--all-interfaces",
+        "--all-interfaces=false",
+        "--all-interfaces=true",
+    ] {
+        let o = ridematch(&["node", "matcher", form, "--help"]);
+        assert!(o.status.success(), "{form}: {}", stderr(&o));
+    }
+    let o = ridematch(&["node", "matcher", "--all-interfaces=maybe", "--help"]);
+    assert!(!o.status.success());
+}

@@ -53,8 +53,9 @@ pub struct RosArgs {
     /// rmw_cyclonedds peers (both sides must agree).
     #[arg(long, value_enum, default_value_t = Mapping::Enhanced)]
     pub service_mapping: Mapping,
-    /// Discover and talk on every network interface instead of loopback only.
-    #[arg(long)]
+    /// Discover and talk on every network interface instead of loopback only (`--all-interfaces`
+    /// alone = true; `--all-interfaces=false` as launch files pass it).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", default_value_t = false, action = clap::ArgAction::Set)]
     pub all_interfaces: bool,
 }
 
