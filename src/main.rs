@@ -112,7 +112,7 @@ enum Command {
         /// Evaluation episodes of the per-run table (seed spread, ablation).
         #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..))]
         spread_episodes: u64,
-        /// Reject a checkpoint worse than this × the best fixed interval on one of the first 10
+        /// Reject a checkpoint worse than this × the best fixed interval on one of the first 20
         /// validation episodes (degenerate greedy policies, e.g. one that never matches).
         #[arg(long, default_value_t = ridematch::results::SCREEN_FACTOR)]
         screen_factor: f64,
@@ -120,6 +120,10 @@ enum Command {
         /// the shipped policy of `--policy ppo`, the demo and the nodes.
         #[arg(long)]
         ship: bool,
+        /// Checkpoints per run validated on all --validation-episodes: the best by their mean on
+        /// the first 20 (every checkpoint runs those).
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+        validate_top: u64,
         /// Base seed of the evaluation and validation episodes.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -618,11 +622,12 @@ fn run(cli: Cli) -> Result<()> {
             spread_episodes,
             screen_factor,
             ship,
+            validate_top,
             seed,
             data,
         } => {
             let command = format!(
-                "ridematch results --runs {} --out {} --episodes {episodes} --validation-episodes {validation_episodes} --spread-episodes {spread_episodes} --screen-factor {screen_factor} --seed {seed}{}",
+                "ridematch results --runs {} --out {} --episodes {episodes} --validation-episodes {validation_episodes} --spread-episodes {spread_episodes} --screen-factor {screen_factor} --validate-top {validate_top} --seed {seed}{}",
                 runs.display(),
                 out.display(),
                 if ship { " --ship" } else { "" }
@@ -637,6 +642,7 @@ fn run(cli: Cli) -> Result<()> {
                 validation_episodes,
                 spread_episodes,
                 screen_factor,
+                validate_top: validate_top as usize,
                 ship,
                 command,
             })?;

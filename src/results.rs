@@ -36,9 +36,10 @@ use rayon::prelude::*;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-/// Validation episodes on which a checkpoint must stay within `screen_factor` (default
-/// [`SCREEN_FACTOR`]) × the best fixed interval before it is validated in full.
-pub const SCREEN_EPISODES: u64 = 10;
+/// Validation episodes every checkpoint runs on first ("screening"): it must stay within
+/// `screen_factor` (default [`SCREEN_FACTOR`]) × the best fixed interval on each, and the run's
+/// best `validate_top` by their mean are then validated on all validation episodes.
+pub const SCREEN_EPISODES: u64 = 20;
 /// See [`SCREEN_EPISODES`].
 pub const SCREEN_FACTOR: f64 = 1.5;
 
@@ -377,6 +378,8 @@ pub struct ResultsConfig {
     /// A checkpoint worse than this × the best fixed interval on one screening episode is
     /// rejected ([`SCREEN_EPISODES`]).
     pub screen_factor: f64,
+    /// Checkpoints per run validated on all validation episodes (the best by the screening mean).
+    pub validate_top: usize,
     /// Copy each mode's chosen checkpoint to `data_dir/policies/ppo-<mode>.*` (what `--policy ppo`,
     /// the demo and the nodes use).
     pub ship: bool,
@@ -409,11 +412,15 @@ fn bounded_episode(
     Ok((!over(&m)).then_some(m))
 }
 
-/// One checkpoint's validation: rejected on the screening episodes, or its mean headline.
+/// One checkpoint's validation.
 #[derive(Debug, Clone)]
 struct Validated {
     checkpoint: PathBuf,
-    /// Mean headline over the validation episodes; `None` = rejected in screening.
+    /// Mean headline over the first [`SCREEN_EPISODES`] validation episodes; `None` = rejected
+    /// there.
+    screen: Option<f64>,
+    /// Mean headline over all validation episodes: only for the run's best `validate_top`
+    /// checkpoints by `screen`.
     mean: Option<f64>,
 }
 
@@ -426,7 +433,8 @@ fn ppo_spec(path: &Path, mode: Mode, data_dir: &Path) -> Result<PolicySpec> {
     PolicySpec::parse(&format!("ppo:{}", path.display()), mode, data_dir)
 }
 
-/// Screens then validates every checkpoint of `run`.
+/// Screens every checkpoint of `run` on the first validation episodes, then validates its best
+/// `cfg.validate_top` in full.
 fn validate_run(
     setup: &Setup,
     run: &Run,
@@ -434,11 +442,11 @@ fn validate_run(
     best_fixed: &[EpisodeMetrics],
     yardstick: Yardstick,
 ) -> Result<Vec<Validated>> {
+    let screen_n = cfg.validation_episodes.min(SCREEN_EPISODES);
     let mut out = Vec::new();
     for c in &run.checkpoints {
         let spec = ppo_spec(c, run.mode, &cfg.data_dir)?;
-        let screen = cfg.validation_episodes.min(SCREEN_EPISODES);
-        let passed: Vec<Option<EpisodeMetrics>> = (0..screen)
+        let passed: Vec<Option<EpisodeMetrics>> = (0..screen_n)
             .into_par_iter()
             .map(|i| {
                 let b = &best_fixed[i as usize];
@@ -451,13 +459,24 @@ fn validate_run(
                 )
             })
             .collect::<Result<_>>()?;
-        if passed.iter().any(Option::is_none) {
-            out.push(Validated {
-                checkpoint: c.clone(),
-                mean: None,
-            });
-            continue;
-        }
+        let screen = passed
+            .iter()
+            .map(|p| p.as_ref().map(|m| yardstick.of(m)))
+            .collect::<Option<Vec<f64>>>()
+            .map(|v| MeanCi::of(v).mean);
+        out.push(Validated {
+            checkpoint: c.clone(),
+            screen,
+            mean: None,
+        });
+    }
+    let mut ranked: Vec<usize> = (0..out.len())
+        .filter(|&k| out[k].screen.is_some())
+        .collect();
+    let screened = |k: usize| out[k].screen.unwrap_or(f64::INFINITY);
+    ranked.sort_by(|&a, &b| screened(a).total_cmp(&screened(b)));
+    for &k in ranked.iter().take(cfg.validate_top) {
+        let spec = ppo_spec(&out[k].checkpoint, run.mode, &cfg.data_dir)?;
         let r = compare(
             setup,
             std::slice::from_ref(&spec),
@@ -466,10 +485,7 @@ fn validate_run(
             cfg.seed,
             None,
         )?;
-        out.push(Validated {
-            checkpoint: c.clone(),
-            mean: Some(yardstick.of_summary(&r[0].summary).mean),
-        });
+        out[k].mean = Some(yardstick.of_summary(&r[0].summary).mean);
     }
     Ok(out)
 }
@@ -848,7 +864,7 @@ fn learning_speed_table(validated: &[(&Run, Vec<Validated>)], screen_factor: f64
     }
     labels.sort_by_key(|l| (l == "final", l.clone()));
     let mut s = String::from(
-        "\n### Learning speed (validation metric of each checkpoint, mean over seeds; lower is better)\n\n| configuration |",
+        "\n### Learning speed (each checkpoint on the first screening validation episodes, mean over seeds; lower is better)\n\n| configuration |",
     );
     for l in &labels {
         let _ = write!(s, " {l} |");
@@ -863,7 +879,7 @@ fn learning_speed_table(validated: &[(&Run, Vec<Validated>)], screen_factor: f64
                 .iter()
                 .filter(|(r, _)| r.config == config)
                 .filter_map(|(_, v)| v.iter().find(|c| checkpoint_label(&c.checkpoint) == *l))
-                .map(|c| c.mean)
+                .map(|c| c.screen)
                 .collect();
             let ok: Vec<f64> = vals.iter().flatten().copied().collect();
             let rejected = vals.len() - ok.len();
