@@ -256,13 +256,13 @@ def crafted_world(peer):
     req(request(net, 6, 0, 100, 2000, stamp=Msg.Time(sec=0, nanosec=5)))  # bad_stamp
     w_bogus.write(Bogus(stamp=stamp(0)))                       # undecodable
     sent[0] += 1
-    w_tick.write(Msg.WorldTick(stamp=stamp(0), tick=0, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False, last_match_tick=-1))
+    w_tick.write(Msg.WorldTick(stamp=stamp(0), tick=0, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False, last_match_tick=-1, last_dispatch_tick=-1))
     asg = take_until(r_asg, lambda s: s.tick == 0)
     dec = take_until(r_dec, lambda s: s.tick == 0)
     # Tick 1: a request stamped in the past (time_backwards), a good one far from any driver.
     req(request(net, 7, 0, 100, 2000))
     req(request(net, 8, 1, 2500, 10))
-    w_tick.write(Msg.WorldTick(stamp=stamp(1), tick=1, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False, last_match_tick=-1))
+    w_tick.write(Msg.WorldTick(stamp=stamp(1), tick=1, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False, last_match_tick=-1, last_dispatch_tick=-1))
     dec += take_until(r_dec, lambda s: s.tick == 1)
 
     # The service, called directly: a good pool, then a malformed one.
@@ -273,7 +273,7 @@ def crafted_world(peer):
     bad = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider",
                       requests=[request(net, 21, 0, 100, 2000, destination_lon=math.inf)], drivers=[driver(net, 31, 0, 3000)])
     nomode = client.call(mode="teleport", speed_mps=1.0, min_ddr=0.5, pickup_cost="per-rider", requests=[], drivers=[])
-    w_tick.write(Msg.WorldTick(stamp=stamp(3), tick=3, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True, last_match_tick=-1))
+    w_tick.write(Msg.WorldTick(stamp=stamp(3), tick=3, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True, last_match_tick=-1, last_dispatch_tick=-1))
     time.sleep(0.2)
     logs = [f"{m.name}: {m.msg}" for m in take(r_log) if m.level == 30]
     print(json.dumps({
@@ -352,7 +352,9 @@ def crafted_match_maker(peer):
                 break
             t = tk.tick
             decide = lambda m: Msg.MatchDecision(stamp=stamp(t), tick=t, match=m, policy="crafted", since_last_match_s=0,
-                                                 unmatched=len(waiting), idle_drivers=len(idle), mean_wait_s=0.0, max_wait_s=0.0)
+                                                 unmatched=len(waiting), idle_drivers=len(idle), mean_wait_s=0.0, max_wait_s=0.0,
+                                                 clock_s=0, arrivals_recent=0, idle_trend=0, since_dispatch_s=0, preview_riders=0,
+                                                 preview_f_pick_s=0.0, preview_f_detour_s=0.0)
             if t in (10, 20) and waiting and idle:
                 rid, did = min(waiting), min(idle)
                 asg = [Msg.Assignment(driver=did, requests=[rid], sequence=0, pickup_s=0.0, detour_s=0.0)]
