@@ -87,7 +87,7 @@ enum Command {
         #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..))]
         episodes: u64,
         /// Episodes of the lookahead's histogram (0: leave it out).
-        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+        #[arg(long, default_value_t = 20)]
         lookahead_episodes: u64,
         #[arg(long, default_value_t = 1)]
         seed: u64,
