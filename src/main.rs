@@ -633,7 +633,13 @@ fn run(cli: Cli) -> Result<()> {
                 if ship { " --ship" } else { "" }
             );
             let out_md = out.join("RESULTS.md");
-            ridematch::results::write_results(&ridematch::results::ResultsConfig {
+            let spinner = ProgressBar::new_spinner();
+            spinner.set_style(
+                ProgressStyle::with_template("{spinner} {elapsed_precise} {msg}")
+                    .expect("valid template"),
+            );
+            spinner.enable_steady_tick(std::time::Duration::from_millis(250));
+            let cfg = ridematch::results::ResultsConfig {
                 runs_dir: runs,
                 data_dir: data,
                 out,
@@ -645,7 +651,11 @@ fn run(cli: Cli) -> Result<()> {
                 validate_top: validate_top as usize,
                 ship,
                 command,
+            };
+            ridematch::results::write_results(&cfg, &|what: &str| {
+                spinner.set_message(what.to_string())
             })?;
+            spinner.finish_and_clear();
             println!("wrote {}", out_md.display());
         }
         #[cfg(feature = "rl")]

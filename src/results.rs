@@ -490,8 +490,9 @@ fn validate_run(
     Ok(out)
 }
 
-/// Regenerates `out/RESULTS.md` and `out/training-<mode>.svg`.
-pub fn write_results(cfg: &ResultsConfig) -> Result<()> {
+/// Regenerates `out/RESULTS.md` and `out/training-<mode>.svg`; `stage` hears what is being
+/// computed (the job takes about an hour on the full grid).
+pub fn write_results(cfg: &ResultsConfig, stage: &(dyn Fn(&str) + Sync)) -> Result<()> {
     let runs = load_runs(&cfg.runs_dir)?;
     ensure!(
         !runs.is_empty(),
@@ -524,13 +525,20 @@ pub fn write_results(cfg: &ResultsConfig) -> Result<()> {
         if mode_runs.is_empty() {
             continue;
         }
-        md += &mode_section(&data, cfg, mode, &mode_runs)?;
+        md += &mode_section(&data, cfg, mode, &mode_runs, stage)?;
     }
     std::fs::write(cfg.out.join("RESULTS.md"), md)?;
     Ok(())
 }
 
-fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run]) -> Result<String> {
+fn mode_section(
+    data: &CityData,
+    cfg: &ResultsConfig,
+    mode: Mode,
+    runs: &[&Run],
+    stage: &(dyn Fn(&str) + Sync),
+) -> Result<String> {
+    let m = mode.as_str();
     let first = runs[0];
     // Every run of a mode is evaluated on one setup: runs of another scenario belong elsewhere.
     if let Some(other) = runs
@@ -570,6 +578,10 @@ fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run])
             }
         })
         .collect();
+    stage(&format!(
+        "{m}: fixed intervals on {} validation episodes",
+        cfg.validation_episodes
+    ));
     let val_grid = compare(
         &setup,
         &grid,
@@ -609,7 +621,13 @@ fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run])
 
     // --- Every checkpoint on validation. ---
     let mut validated: Vec<(&Run, Vec<Validated>)> = Vec::new();
-    for r in runs {
+    for (k, r) in runs.iter().enumerate() {
+        stage(&format!(
+            "{m}: validating the checkpoints of {} ({}/{})",
+            r.name,
+            k + 1,
+            runs.len()
+        ));
         validated.push((
             r,
             validate_run(&setup, r, cfg, &val_grid[best_k].episodes, yardstick)?,
@@ -654,6 +672,7 @@ fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run])
     if let Some((_, c, _)) = &shipped {
         specs.push(ppo_spec(c, mode, &cfg.data_dir)?);
     }
+    stage(&format!("{m}: {} evaluation episodes", cfg.eval_episodes));
     let eval = compare(
         &setup,
         &specs,
@@ -731,6 +750,9 @@ fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run])
         .iter()
         .map(|(_, c, _)| ppo_spec(c, mode, &cfg.data_dir))
         .collect::<Result<_>>()?;
+    stage(&format!(
+        "{m}: every run's chosen checkpoint on {n_spread} evaluation episodes"
+    ));
     let spread = compare(
         &setup,
         &chosen_specs,
@@ -821,6 +843,10 @@ fn mode_section(data: &CityData, cfg: &ResultsConfig, mode: Mode, runs: &[&Run])
     }
     s += &learning_speed_table(&validated, cfg.screen_factor);
     let svg = format!("training-{}.svg", mode.as_str());
+    stage(&format!(
+        "{m}: {} on the training episodes of the plot",
+        best_fixed.name()
+    ));
     let reference = reference_on_training_episodes(&setup, runs, &best_fixed, yardstick)?;
     plot_training(
         runs,
