@@ -453,3 +453,36 @@ fn cached_hypothetical_batch_always_equals_a_fresh_solve() {
     }
     assert!(compared > 100);
 }
+
+/// The match-maker feeds `RecentActivity` from DDS, where requests of one tick may arrive in any
+/// order and warm-up requests ahead of their tick: the counts still follow the definition.
+#[test]
+fn recent_activity_counts_requests_arriving_out_of_order() {
+    use ridematch::world::{Observation, RecentActivity, RECENT_S};
+    let mut a = RecentActivity::new(RecentActivity::clock_at_tick0(8 * 3600, 100));
+    for t in [5, 3, 70, 4, 69, 11, 70] {
+        a.request_arrived(t);
+    }
+    let mut obs = Observation {
+        idle_drivers: 7,
+        ..Default::default()
+    };
+    a.decision_tick(70, 7);
+    a.fill(&mut obs, 70);
+    let expected = [5, 3, 70, 4, 69, 11, 70]
+        .iter()
+        .filter(|&&r| r <= 70 && r + RECENT_S > 70)
+        .count() as u32;
+    assert_eq!(obs.arrivals_recent, expected);
+    assert_eq!(obs.clock_s, 8 * 3600 - 100 + 70);
+    assert_eq!((obs.idle_trend, obs.since_dispatch_s), (0, 71));
+    a.dispatched(72);
+    a.decision_tick(131, 2);
+    let mut later = Observation {
+        idle_drivers: 2,
+        ..Default::default()
+    };
+    a.fill(&mut later, 131);
+    // 61 s after tick 70 its idle count has left the window: the trend counts from tick 131 itself.
+    assert_eq!((later.idle_trend, later.since_dispatch_s), (0, 59));
+}
