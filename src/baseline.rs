@@ -1,6 +1,7 @@
 //! The baseline timing policies — first-dispatch, fixed intervals and the rule — as plain data
 //! with their decision. They read no file and need neither torch nor a checkpoint, so scenarios
-//! drive their warm-up with them and [`crate::policy`] builds its baselines from them.
+//! drive their warm-up with them (a scenario's `warmup_policy`) and [`crate::policy`] builds its
+//! baselines from them.
 
 use crate::world::Observation;
 use anyhow::{bail, Context, Result};
@@ -15,8 +16,9 @@ pub struct RuleThresholds {
     pub max_interval_s: u32,
 }
 
-/// A baseline with explicit values.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// A baseline with explicit values. (Serialised as `"FirstDispatch"`, `{"Fixed": 30}`, … in run
+/// configs and reports.)
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Baseline {
     /// Match every tick.
     FirstDispatch,
@@ -39,6 +41,14 @@ impl Baseline {
         }
         spec.strip_prefix("rule:")
             .map(|args| parse_rule(spec, args))
+    }
+
+    /// [`Baseline::parse`] for places that take nothing else (a scenario's warm-up policy).
+    pub fn parse_explicit(spec: &str) -> Result<Self> {
+        Baseline::parse(spec).with_context(|| {
+            format!("warm-up policy `{spec}`: expected first-dispatch, fixed:<k> or rule:<n>,<k> (a baseline with explicit thresholds)")
+        })?
+        .with_context(|| format!("warm-up policy `{spec}`"))
     }
 
     pub fn name(&self) -> String {

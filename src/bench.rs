@@ -78,10 +78,7 @@ pub fn sim_ticks_per_s(
         let mut policy: Box<dyn TimingPolicy> = spec.build();
         let mut world = setup.world(scenario);
         while !world.is_done() {
-            let mut obs = world.begin_tick();
-            if hypothetical || policy.wants_preview() {
-                obs.preview = Some(world.preview()?);
-            }
+            let obs = world.begin_tick_previewed(hypothetical || policy.wants_preview())?;
             world.act(policy.decide(&obs))?;
             world.end_tick();
             ticks += 1;

@@ -340,7 +340,7 @@ pub fn replay(
     let mut setup = Setup::new(&data, rec.scenario_config()?, rec.world_config()?)?;
     let recorded = &rec.episode()?.warmup_policy;
     if !recorded.is_empty() {
-        setup.spec.warmup_policy = crate::scenario::WarmupPolicy::parse(recorded)
+        setup.spec.warmup_policy = crate::baseline::Baseline::parse_explicit(recorded)
             .context("the recorded warm-up policy")?;
     }
     let e = rec.episode()?;

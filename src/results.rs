@@ -298,8 +298,7 @@ pub fn plot_training(
         RGBColor(148, 103, 189),
         RGBColor(140, 86, 75),
     ];
-    let mut configs: Vec<&str> = runs.iter().map(|r| r.config.as_str()).collect();
-    configs.dedup();
+    let configs = unique(runs.iter().map(|r| r.config.as_str()));
     for (run, c) in &curves {
         let k = configs.iter().position(|c| *c == run.config).unwrap_or(0);
         let colour = palette[k % palette.len()];
@@ -864,6 +863,17 @@ fn mode_section(
     Ok(s)
 }
 
+/// The distinct items, in order of first appearance.
+fn unique<'a>(items: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
+    let mut out: Vec<&str> = Vec::new();
+    for i in items {
+        if !out.contains(&i) {
+            out.push(i);
+        }
+    }
+    out
+}
+
 fn verdict(d: &MeanCi) -> &'static str {
     if d.ci95.is_nan() {
         "-"
@@ -896,8 +906,7 @@ fn learning_speed_table(validated: &[(&Run, Vec<Validated>)], screen_factor: f64
         let _ = write!(s, " {l} |");
     }
     let _ = writeln!(s, "\n|---|{}", "---|".repeat(labels.len()));
-    let mut configs: Vec<&str> = validated.iter().map(|(r, _)| r.config.as_str()).collect();
-    configs.dedup();
+    let configs = unique(validated.iter().map(|(r, _)| r.config.as_str()));
     for config in configs {
         let _ = write!(s, "| `{config}` |");
         for l in &labels {

@@ -13,12 +13,12 @@
 //! its own, and [`DemandModel::sample_config`] the requests and drivers, so every policy of a
 //! comparison runs on exactly the same episodes (common random numbers).
 
-use crate::baseline::{Baseline, RuleThresholds};
+use crate::baseline::Baseline;
 use crate::city::RoadNetwork;
 use crate::data::{CityData, ZoneId};
 use crate::demand::{DemandModel, RateShape, Scenario, ScenarioConfig, Shock};
 use crate::matching::{MatchParams, Mode, PickupCost, DEFAULT_MIN_DDR, DEFAULT_SPEED_KMH};
-use crate::world::{ApplyError, Fleet, Observation, World, WorldConfig};
+use crate::world::{ApplyError, Fleet, World, WorldConfig};
 use anyhow::{bail, ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -155,51 +155,6 @@ pub struct ShockSpec {
     pub multiplier: f64,
 }
 
-/// A timing policy that drives the warm-up: a [`Baseline`], so the warm-up never depends on a
-/// checkpoint or a tuned file. (Its own type only for the serialised form in run configs.)
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum WarmupPolicy {
-    FirstDispatch,
-    Fixed(u32),
-    /// Match when min(N_p, N_d) ≥ the first value or the second number of seconds have passed.
-    Rule(u32, u32),
-}
-
-impl WarmupPolicy {
-    /// A baseline spec with explicit values (`first-dispatch`, `fixed:<k>`, `rule:<n>,<k>`).
-    pub fn parse(spec: &str) -> Result<Self> {
-        let expected = "expected first-dispatch, fixed:<k> or rule:<n>,<k> (a baseline with explicit thresholds)";
-        let baseline = Baseline::parse(spec)
-            .with_context(|| format!("warm-up policy `{spec}`: {expected}"))?
-            .with_context(|| format!("warm-up policy `{spec}`"))?;
-        Ok(match baseline {
-            Baseline::FirstDispatch => WarmupPolicy::FirstDispatch,
-            Baseline::Fixed(k) => WarmupPolicy::Fixed(k),
-            Baseline::Rule(t) => WarmupPolicy::Rule(t.min_pairs, t.max_interval_s),
-        })
-    }
-
-    /// The baseline it names.
-    pub fn baseline(&self) -> Baseline {
-        match *self {
-            WarmupPolicy::FirstDispatch => Baseline::FirstDispatch,
-            WarmupPolicy::Fixed(k) => Baseline::Fixed(k),
-            WarmupPolicy::Rule(min_pairs, max_interval_s) => Baseline::Rule(RuleThresholds {
-                min_pairs,
-                max_interval_s,
-            }),
-        }
-    }
-
-    pub fn name(&self) -> String {
-        self.baseline().name()
-    }
-
-    pub fn decide(&self, obs: &Observation) -> bool {
-        self.baseline().decide(obs)
-    }
-}
-
 /// A distribution of episodes and the world rules they run under: a parsed, checked scenario file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScenarioSpec {
@@ -212,7 +167,7 @@ pub struct ScenarioSpec {
     pub start_s: Sampled<u32>,
     pub duration_s: u32,
     pub warmup_s: u32,
-    pub warmup_policy: WarmupPolicy,
+    pub warmup_policy: Baseline,
     pub drain: bool,
     pub demand_scale: Sampled<f64>,
     pub supply_scale: Sampled<f64>,
@@ -442,7 +397,7 @@ impl ScenarioSpec {
             start_s,
             duration_s: f.duration_s,
             warmup_s: f.warmup_s,
-            warmup_policy: WarmupPolicy::parse(&f.warmup_policy)
+            warmup_policy: Baseline::parse_explicit(&f.warmup_policy)
                 .context("field `warmup_policy`")?,
             drain: f.drain,
             demand_scale: f.demand_scale.map(Ok)?,
@@ -483,7 +438,7 @@ impl ScenarioSpec {
             start_s: Sampled::Fixed(config.start_s),
             duration_s: config.duration_s,
             warmup_s: config.warmup_s,
-            warmup_policy: WarmupPolicy::Fixed(30),
+            warmup_policy: Baseline::Fixed(30),
             drain: config.drain,
             demand_scale: Sampled::Fixed(config.demand_scale),
             supply_scale: Sampled::Fixed(config.supply_scale),

@@ -132,6 +132,13 @@ pub struct RecentActivity {
     clock_at_tick0_s: u32,
 }
 
+/// An empty history; the clock is set when the episode's description arrives.
+impl Default for RecentActivity {
+    fn default() -> Self {
+        RecentActivity::new(0)
+    }
+}
+
 impl RecentActivity {
     /// History of a world whose tick 0 is `clock_at_tick0_s` seconds after midnight.
     pub fn new(clock_at_tick0_s: u32) -> Self {
@@ -385,6 +392,8 @@ pub struct World {
     record_events: bool,
     /// Bumped whenever the pools change; keys the cached hypothetical batch.
     pool_version: u64,
+    /// Scored requests in `waiting` (kept, not counted: the scored reward needs it every tick).
+    scored_waiting: u32,
     cached: Option<(u64, BatchOutcome)>,
     activity: RecentActivity,
 }
@@ -412,6 +421,7 @@ impl World {
             events: Vec::new(),
             record_events: false,
             pool_version: 0,
+            scored_waiting: 0,
             cached: None,
             activity,
         }
@@ -449,7 +459,7 @@ impl World {
         let end = self.scenario.window_end();
         self.t >= end
             && (!self.scenario.drain
-                || !self.waiting.iter().any(|w| w.scored)
+                || self.scored_waiting == 0
                 || self.t > end + self.config.cancel_after_s)
     }
 
@@ -491,6 +501,7 @@ impl World {
             self.waiting.push(Waiting { spec: r, scored });
             if scored {
                 self.metrics.requests += 1;
+                self.scored_waiting += 1;
             }
             self.emit(Event::Requested { t, request: r.id });
             changed = true;
@@ -549,6 +560,7 @@ impl World {
             keep
         });
         self.metrics.cancelled += scored_cancelled as u64;
+        self.scored_waiting -= scored_cancelled;
         self.metrics.unserved_wait_s += (scored_cancelled * cancel_after) as f64;
         for request in cancelled {
             self.emit(Event::Cancelled { t, request });
@@ -598,10 +610,6 @@ impl World {
             f_pick_s: b.f_pick_s,
             f_detour_s: b.f_detour_s,
         })
-    }
-
-    fn scored_waiting(&self) -> u32 {
-        self.waiting.iter().filter(|w| w.scored).count() as u32
     }
 
     /// The observation of the current pools (no side effects).
@@ -655,7 +663,7 @@ impl World {
         if !do_match {
             return Ok(StepReport {
                 unmatched_after: self.waiting.len() as u32,
-                scored_unmatched_after: self.scored_waiting(),
+                scored_unmatched_after: self.scored_waiting,
                 ..Default::default()
             });
         }
@@ -734,6 +742,7 @@ impl World {
                     self.waiting.swap_remove(wi)
                 })
                 .collect();
+            self.scored_waiting -= riders.iter().filter(|w| w.scored).count() as u32;
             let specs: Vec<RequestSpec> = riders.iter().map(|w| w.spec).collect();
             // Stop sequence and distances along it.
             let order = crate::matching::stop_order(specs.len(), a.sequence);
@@ -807,7 +816,7 @@ impl World {
         self.pool_version += 1;
         self.cached = None;
         report.unmatched_after = self.waiting.len() as u32;
-        report.scored_unmatched_after = self.scored_waiting();
+        report.scored_unmatched_after = self.scored_waiting;
         Ok(report)
     }
 
@@ -870,16 +879,22 @@ impl World {
         self.step_previewed(false, decide)
     }
 
+    /// [`World::begin_tick`], with [`Observation::preview`] filled when `preview` is set.
+    pub fn begin_tick_previewed(&mut self, preview: bool) -> Result<Observation, AssignmentError> {
+        let mut obs = self.begin_tick();
+        if preview {
+            obs.preview = Some(self.preview()?);
+        }
+        Ok(obs)
+    }
+
     /// [`World::step`], with [`Observation::preview`] filled when `preview` is set.
     pub fn step_previewed(
         &mut self,
         preview: bool,
         decide: impl FnOnce(&Observation) -> bool,
     ) -> Result<(Observation, StepReport), ApplyError> {
-        let mut obs = self.begin_tick();
-        if preview {
-            obs.preview = Some(self.preview()?);
-        }
+        let obs = self.begin_tick_previewed(preview)?;
         let report = self.act(decide(&obs))?;
         self.end_tick();
         Ok((obs, report))

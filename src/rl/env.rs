@@ -283,11 +283,7 @@ impl MatchTimingEnv {
 
     /// Steps 1–3 of the next tick: s_t, with its preview when asked for.
     fn observe(&self, world: &mut World) -> Result<Observation> {
-        let mut obs = world.begin_tick();
-        if self.preview {
-            obs.preview = Some(world.preview()?);
-        }
-        Ok(obs)
+        Ok(world.begin_tick_previewed(self.preview)?)
     }
 
     fn potential(&self, world: &mut World) -> Result<f64> {

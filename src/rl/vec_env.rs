@@ -42,6 +42,15 @@ pub struct EnvPosition {
     pub actions: String,
 }
 
+/// The seed of environment `env`'s `episode`-th episode (see the module docs).
+fn training_seed(base: u64, num_envs: usize, env: usize, episode: u64) -> u64 {
+    episode_seed(
+        SeedPurpose::Training,
+        base,
+        episode * num_envs as u64 + env as u64,
+    )
+}
+
 pub struct VecEnv {
     slots: Vec<Slot>,
     base_seed: u64,
@@ -84,7 +93,7 @@ impl VecEnv {
             })
             .collect();
         for (i, s) in slots.iter_mut().enumerate() {
-            s.seed = episode_seed(SeedPurpose::Training, base_seed, i as u64);
+            s.seed = training_seed(base_seed, num_envs, i, 0);
             s.env.reset(s.seed)?;
         }
         Ok(VecEnv {
@@ -118,7 +127,7 @@ impl VecEnv {
             positions.len(),
             self.slots.len()
         );
-        let n = self.slots.len() as u64;
+        let n = self.slots.len();
         let base = self.base_seed;
         self.slots
             .par_iter_mut()
@@ -126,7 +135,7 @@ impl VecEnv {
             .enumerate()
             .try_for_each(|(i, (slot, p))| -> Result<()> {
                 slot.episode = p.episode;
-                slot.seed = episode_seed(SeedPurpose::Training, base, p.episode * n + i as u64);
+                slot.seed = training_seed(base, n, i, p.episode);
                 slot.ret = 0.0;
                 slot.shaped = 0.0;
                 slot.actions.clear();
@@ -197,11 +206,7 @@ impl VecEnv {
                         metrics,
                     });
                     slot.episode += 1;
-                    slot.seed = episode_seed(
-                        SeedPurpose::Training,
-                        base,
-                        slot.episode * n as u64 + i as u64,
-                    );
+                    slot.seed = training_seed(base, n, i, slot.episode);
                     slot.ret = 0.0;
                     slot.shaped = 0.0;
                     slot.actions.clear();

@@ -46,7 +46,21 @@ struct Pool {
     ended_early: std::collections::HashSet<u64>,
     received: (u64, u64, u64),
     /// The history behind the extended observation, fed as the world feeds its own.
-    activity: Option<RecentActivity>,
+    activity: RecentActivity,
+}
+
+impl Pool {
+    /// The `MatchBatch` request of the current pool (by id: the world's canonical batch order).
+    fn batch_request(&self, ep: &rm::Episode, mode: Mode) -> rm::MatchBatchRequest {
+        rm::MatchBatchRequest {
+            mode: mode.as_str().into(),
+            speed_mps: ep.speed_mps,
+            min_ddr: ep.min_ddr,
+            pickup_cost: ep.pickup_cost.clone(),
+            requests: self.waiting.values().map(|(_, m)| m.clone()).collect(),
+            drivers: self.idle.values().cloned().collect(),
+        }
+    }
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -110,9 +124,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                             bail!("the world routes on {} road nodes, {} has {}", e.road_nodes, opts.data_dir.display(), data.nodes.len());
                         }
                         let spec = PolicySpec::parse(&opts.policy, mode, &opts.data_dir)?.sampling(opts.sample);
-                        pool.activity
-                            .get_or_insert_with(|| RecentActivity::new(0))
-                            .set_clock_at_tick0(RecentActivity::clock_at_tick0(e.start_s, e.warmup_s));
+                        pool.activity.set_clock_at_tick0(RecentActivity::clock_at_tick0(e.start_s, e.warmup_s));
                         let mut policy = spec.build();
                         policy.reset(e.seed);
                         log.info(&format!("episode {} ({}, seed {}) with policy {}", e.run_id, e.mode, e.seed, policy.name()));
@@ -130,7 +142,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                             } else if !pool.seen_requests.insert(spec.id) {
                                 reject(&mut counters, &log, "request", Reject::DuplicateId { what: "request", id: spec.id });
                             } else {
-                                pool.activity.get_or_insert_with(|| RecentActivity::new(0)).request_arrived(spec.t);
+                                pool.activity.request_arrived(spec.t);
                                 if !pool.ended_early.remove(&spec.id) {
                                     pool.waiting.insert(spec.id, (spec, msg));
                                 }
@@ -215,11 +227,10 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                 }
                 let t = tick.tick;
                 let (ep, mode, policy) = episode.as_mut().expect("checked");
-                let activity = pool.activity.get_or_insert_with(|| RecentActivity::new(0));
                 if t <= ep.warmup_s {
                     // The world decided the warm-up itself; take over from its last match.
                     last_match = tick.last_match_tick;
-                    activity.set_last_dispatch(tick.last_dispatch_tick);
+                    pool.activity.set_last_dispatch(tick.last_dispatch_tick);
                 }
                 if t < ep.warmup_s {
                     next_tick = t + 1;
@@ -231,24 +242,17 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     pool.waiting.values().map(|(s, _)| s.t),
                     pool.idle.len(),
                 );
-                activity.decision_tick(t, obs.idle_drivers);
-                activity.fill(&mut obs, t);
+                pool.activity.decision_tick(t, obs.idle_drivers);
+                pool.activity.fill(&mut obs, t);
                 // T_t counts from the scored window's start, as in the world.
                 obs.t = t - ep.warmup_s;
-                let request = rm::MatchBatchRequest {
-                    mode: mode.as_str().into(),
-                    speed_mps: ep.speed_mps,
-                    min_ddr: ep.min_ddr,
-                    pickup_cost: ep.pickup_cost.clone(),
-                    requests: pool.waiting.values().map(|(_, m)| m.clone()).collect(),
-                    drivers: pool.idle.values().cloned().collect(),
-                };
                 // A policy that looks at the batch a match would make gets it before deciding;
                 // a match then dispatches exactly that batch (as in the world).
                 let mut batch = None;
                 if policy.wants_preview() {
+                    let request = pool.batch_request(ep, *mode);
                     let response =
-                        call_match_batch(&client, request.clone(), t, &log, &mut counters).await?;
+                        call_match_batch(&client, request, t, &log, &mut counters).await?;
                     obs.preview = Some(MatchPreview {
                         riders: response
                             .assignments
@@ -266,10 +270,13 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     matches += 1;
                     let response = match batch {
                         Some(b) => b,
-                        None => call_match_batch(&client, request, t, &log, &mut counters).await?,
+                        None => {
+                            let request = pool.batch_request(ep, *mode);
+                            call_match_batch(&client, request, t, &log, &mut counters).await?
+                        }
                     };
                     if !response.assignments.is_empty() {
-                        pool.activity.as_mut().expect("created above").dispatched(t);
+                        pool.activity.dispatched(t);
                     }
                     for a in &response.assignments {
                         pool.idle.remove(&a.driver);

@@ -103,13 +103,8 @@ pub fn run(
         loop {
             // (channel, bytes) of the sample that arrived.
             let got: Option<(usize, Vec<u8>)> = futures::select! {
-                m = s_episode.next() => match m {
-                    Some(Ok(e)) if out.is_none() && crate::wire::check_run_id(&e.run_id).is_err() => {
-                        // Never a path from the network: the id names a directory under --bags.
-                        let r = crate::wire::check_run_id(&e.run_id).expect_err("checked");
-                        reject(&mut counters, &log, "episode", r);
-                        None
-                    }
+                // Never a path from the network: the run id names a directory under --bags.
+                m = s_episode.next() => match m.map(|m| m.and_then(|e| if out.is_none() { crate::wire::check_run_id(&e.run_id).map(|()| e) } else { Ok(e) })) {
                     Some(Ok(e)) => {
                         if sink.is_none() {
                             warmup_s = e.warmup_s;
