@@ -3,7 +3,7 @@
 source "$(dirname "$0")/setup.sh"
 ensure_apt build-essential pkg-config python3-venv
 ensure_venv "$RIDEMATCH_ROOT/tests/python/requirements-bench.txt"
-build_release
+build_release full
 "$RIDEMATCH_BIN" bench --reference "$VENV/bin/python" "$@"
 # The headroom benchmark: wall time of `headroom` on 100 episodes of `day` (grid, hindsight and the
 # lookahead on all 100), both modes. HEADROOM=0 skips it.

@@ -43,13 +43,27 @@ ensure_torch() {
   export PATH="$VENV/bin:$PATH"
 }
 
-# Every script builds the same feature set into the same target dir: no rebuild ping-pong.
-CARGO_FEATURES="rl,ros"
+# Two feature sets share one target dir (dependencies are built once for both):
+#   lean  `ros`    the nodes, simulation, evaluation, learned policies (inference is pure Rust);
+#                  what the main job and most scripts need, no torch anywhere.
+#   full  `rl,ros` adds the PPO trainer on libtorch (PyTorch 2.15.0 from the venv).
+# Switching between them relinks only ridematch itself.
+LEAN_FEATURES="ros"
+FULL_FEATURES="rl,ros"
 
+# build_release [lean|full]
 build_release() {
-  ensure_torch
-  log "building ridematch (release, features: $CARGO_FEATURES)"
-  (cd "$RIDEMATCH_ROOT" && cargo build --release --locked -q --features "$CARGO_FEATURES")
+  local features="$LEAN_FEATURES"
+  if [ "${1:-lean}" = full ]; then
+    ensure_torch
+    features="$FULL_FEATURES"
+  fi
+  log "building ridematch (release, features: $features)"
+  (cd "$RIDEMATCH_ROOT" && cargo build --release --locked -q --features "$features")
 }
+
+# Scripts run the checkout's data/ (what `results --ship` and `tune-rule` write), not the copy
+# built into the binary.
+export RIDEMATCH_DATA="${RIDEMATCH_DATA:-$RIDEMATCH_ROOT/data}"
 
 RIDEMATCH_BIN="$CARGO_TARGET_DIR/release/ridematch"

@@ -1,8 +1,20 @@
 #!/usr/bin/env bash
-# The whole test suite, from a fresh machine: installs what the tests need, then `cargo test`.
+# The whole test suite, from a fresh machine: installs what the tests need (Debian packages, the
+# torch venv for the trainer's tests, the Python peers), then `cargo test` with every feature,
+# formatting and lints, and the lean install (no torch) checked from another directory.
+# Arguments go to `cargo test` (e.g. `--test ros`) and skip the format, lint and install checks.
 source "$(dirname "$0")/setup.sh"
 ensure_apt build-essential pkg-config python3-venv util-linux iproute2
-build_release
+build_release full
 ensure_venv "$RIDEMATCH_ROOT/tests/python/requirements-ros.txt"
 cd "$RIDEMATCH_ROOT"
-cargo test --release --locked --features "$CARGO_FEATURES" "$@"
+cargo test --release --locked --features "$FULL_FEATURES" "$@"
+if [ $# -eq 0 ]; then
+  log "cargo fmt --check"
+  cargo fmt --check
+  log "cargo clippy --all-targets (features $FULL_FEATURES, warnings are errors)"
+  cargo clippy --release --locked -q --all-targets --features "$FULL_FEATURES" -- -D warnings
+  log "the offline core without ROS or torch"
+  cargo clippy --release --locked -q --lib --no-default-features -- -D warnings
+  bash tests/install_check.sh
+fi

@@ -16,7 +16,7 @@ source "$(dirname "$0")/setup.sh"
 ensure_apt build-essential pkg-config python3-venv
 ensure_torch
 if [[ -z "${RIDEMATCH_TRAIN_BIN:-}" ]]; then
-  build_release
+  build_release full
   RIDEMATCH_TRAIN_BIN="$RIDEMATCH_BIN"
 fi
 

@@ -12,7 +12,7 @@
 source "$(dirname "$0")/setup.sh"
 ensure_apt build-essential pkg-config python3-venv
 ensure_torch
-build_release
+build_release full
 
 ALL=()
 for seed in 10 11 12; do

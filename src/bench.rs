@@ -14,10 +14,12 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// The Python reference (SciPy's `linear_sum_assignment`, networkx's `max_weight_matching`).
+const REFERENCE_SCRIPT: &str = include_str!("../tests/python/bench_reference.py");
+
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// Data directory.
-    #[arg(long, default_value_os_t = data::default_data_dir())]
+    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
     pub data: PathBuf,
     /// Episodes per simulator measurement (single thread).
     #[arg(long, default_value_t = 20)]
@@ -123,6 +125,19 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         table_s,
         rayon::current_num_threads()
     );
+    // What every later process pays instead: the same table read back from the on-disk cache.
+    let cache = std::env::temp_dir().join(format!("ridematch-bench-cache.{}", std::process::id()));
+    RoadNetwork::cached(&data, &cache)?;
+    let t0 = Instant::now();
+    let cached = RoadNetwork::cached(&data, &cache)?;
+    let cached_s = t0.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&cache);
+    ensure!(
+        cached.distance_m(0, (cached.node_count() - 1) as u32)
+            == net.distance_m(0, (net.node_count() - 1) as u32),
+        "the cached distance table differs from the built one"
+    );
+    println!("distance table read back from the cache in {cached_s:.3} s");
 
     let mut sims = Vec::new();
     if !args.solvers_only {
@@ -251,8 +266,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     )?;
 
     if let Some(python) = &args.reference {
-        let script =
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python/bench_reference.py");
+        // The reference script is built in, so an installed binary benchmarks from anywhere.
+        let script = args.instances.join("bench_reference.py");
+        std::fs::write(&script, REFERENCE_SCRIPT)
+            .with_context(|| format!("cannot write {}", script.display()))?;
         let out = std::process::Command::new(python)
             .arg(&script)
             .arg(&args.instances)
@@ -294,7 +311,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         std::fs::write(
             path,
             serde_json::to_string_pretty(
-                &serde_json::json!({"table_build_s": table_s, "sim": sims, "solve": solves}),
+                &serde_json::json!({"table_build_s": table_s, "table_cached_s": cached_s, "sim": sims, "solve": solves}),
             )?,
         )?;
     }

@@ -36,7 +36,7 @@ enum Command {
         #[arg(long, default_value = ".cache/sources")]
         cache: PathBuf,
         /// Output directory.
-        #[arg(long, default_value_os_t = data::default_data_dir())]
+        #[arg(long, default_value = "data")]
         out: PathBuf,
     },
     /// Run timing policies on the same simulated episodes and print the paper's table.
@@ -49,7 +49,7 @@ enum Command {
     /// Solve one batch given as JSON (FILE, or stdin when absent) and print the result as JSON.
     Match {
         file: Option<PathBuf>,
-        #[arg(long, default_value_os_t = data::default_data_dir())]
+        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
         data: PathBuf,
     },
     /// Benchmarks: simulator ticks/s, assignment and pairing solve times.
@@ -71,7 +71,7 @@ enum Command {
         /// Also write both tables as Markdown to this file.
         #[arg(long)]
         out: Option<PathBuf>,
-        #[arg(long, default_value_os_t = data::default_data_dir())]
+        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
         data: PathBuf,
     },
     /// Figures (SVG): per scenario, average total waiting against the fixed interval in both modes
@@ -93,7 +93,7 @@ enum Command {
         seed: u64,
         #[arg(long, default_value = "docs/figures")]
         out: PathBuf,
-        #[arg(long, default_value_os_t = data::default_data_dir())]
+        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
         data: PathBuf,
     },
     /// Regenerate docs/RESULTS.md and the training plots from the runs under --runs.
@@ -127,7 +127,7 @@ enum Command {
         /// Base seed of the evaluation and validation episodes.
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        #[arg(long, default_value_os_t = data::default_data_dir())]
+        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
         data: PathBuf,
     },
     /// How much timing could gain on a scenario: best fixed interval, hindsight-best fixed interval
@@ -160,7 +160,7 @@ struct EvaluateArgs {
     /// Print JSON instead of the table.
     #[arg(long)]
     json: bool,
-    #[arg(long, default_value_os_t = data::default_data_dir())]
+    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
     data: PathBuf,
 }
 
@@ -181,7 +181,7 @@ enum NodeCommand {
         /// Print the counters as JSON at exit.
         #[arg(long)]
         json: bool,
-        #[arg(long, default_value_os_t = data::default_data_dir())]
+        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
         data: PathBuf,
     },
     /// Benchmark: MatchBatch round trips against a running matcher, on real episode pools.
@@ -191,7 +191,7 @@ enum NodeCommand {
         /// Calls per pool family.
         #[arg(long, default_value_t = 200)]
         calls: usize,
-        #[arg(long, default_value_os_t = data::default_data_dir())]
+        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
         data: PathBuf,
     },
     /// Records the episode's topics to bags/<run-id>/ (rosbag2 MCAP) and exits at its end.
@@ -267,7 +267,7 @@ struct MatchMakerArgs {
     /// Print decisions, matches and counters as JSON at exit.
     #[arg(long)]
     json: bool,
-    #[arg(long, default_value_os_t = data::default_data_dir())]
+    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
     data: PathBuf,
 }
 
@@ -372,8 +372,7 @@ struct WorldArgs {
     /// Idle drivers leave after this many seconds without a match.
     #[arg(long)]
     driver_patience: Option<u32>,
-    /// Data directory.
-    #[arg(long, default_value_os_t = data::default_data_dir())]
+    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
     data: PathBuf,
 }
 
@@ -603,9 +602,10 @@ fn run(cli: Cli) -> Result<()> {
             };
             let input = ridematch::batch::BatchInput::from_json(&text)?;
             let net = match input.distance {
-                ridematch::batch::DistanceKind::Road => {
-                    Some(ridematch::city::RoadNetwork::new(&CityData::load(&data)?)?)
-                }
+                ridematch::batch::DistanceKind::Road => Some(ridematch::city::RoadNetwork::cached(
+                    &data::RoadData::load(&data)?,
+                    &data::cache_dir(),
+                )?),
                 ridematch::batch::DistanceKind::Haversine => None,
             };
             println!(
@@ -819,7 +819,10 @@ fn node(cmd: NodeCommand) -> Result<()> {
             json,
             data,
         } => {
-            let net = ridematch::city::RoadNetwork::new(&CityData::load(&data)?)?;
+            let net = ridematch::city::RoadNetwork::cached(
+                &data::RoadData::load(&data)?,
+                &data::cache_dir(),
+            )?;
             let counters = ros::matcher::run(&r, &net, once)?;
             if json {
                 println!("{}", serde_json::to_string(&counters)?);
@@ -1115,6 +1118,9 @@ fn tune_pairing(args: TunePairingArgs) -> Result<()> {
         .source
         .clone()
         .context("the scenario was not read from a file")?;
+    if path.starts_with(&args.world.data) {
+        data::ensure_writable(&args.world.data, "tune-pairing")?;
+    }
     let text = std::fs::read_to_string(&path)?;
     let updated = scenario::with_pairing_sweep(&text, rows[best].min_ddr, &command, &rows)?;
     ScenarioSpec::parse(&setup.spec.name, &updated)
@@ -1194,10 +1200,13 @@ fn tune(args: TuneArgs) -> Result<()> {
         ),
     };
     let scenario_name = (setup.spec.name != "paper").then_some(setup.spec.name.as_str());
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| policy::tuned_rule_path(&w.data, mode, scenario_name));
+    let out = match &args.out {
+        Some(out) => out.clone(),
+        None => {
+            data::ensure_writable(&w.data, "tune-rule without --out")?;
+            policy::tuned_rule_path(&w.data, mode, scenario_name)
+        }
+    };
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir)?;
     }

@@ -506,6 +506,9 @@ pub fn write_results(cfg: &ResultsConfig, stage: &(dyn Fn(&str) + Sync)) -> Resu
         cfg.screen_factor > 1.0 && cfg.screen_factor.is_finite(),
         "--screen-factor must be a number above 1"
     );
+    if cfg.ship {
+        crate::data::ensure_writable(&cfg.data_dir, "--ship")?;
+    }
     std::fs::create_dir_all(&cfg.out)?;
     let data = CityData::load(&cfg.data_dir)?;
     let mut md = format!(

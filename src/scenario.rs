@@ -663,7 +663,7 @@ impl Setup {
         let default = spec.resolve(0);
         let demand = DemandModel::for_weekdays(data, &spec.weekdays, default)?;
         Ok(Setup {
-            net: Arc::new(RoadNetwork::new(data)?),
+            net: Arc::new(RoadNetwork::cached(data, &crate::data::cache_dir())?),
             demand,
             spec,
             world,

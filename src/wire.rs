@@ -5,6 +5,7 @@
 //! and publish on `/ridematch/counters`.
 
 use crate::city::{NodeId, RoadNetwork};
+use crate::data::RoadGraph;
 use crate::demand::RequestSpec;
 use crate::matching::{Mode, Sequence};
 use crate::msgs::{ridematch_msgs as rm, stamp, tick_of};
@@ -125,7 +126,7 @@ pub fn tick_of_stamp(s: &crate::msgs::builtin_interfaces::Time) -> Result<u32, R
 }
 
 /// What validation needs to know about road nodes (the full [`RoadNetwork`] or just the node list
-/// of [`crate::data::CityData`], which spares a node the distance table).
+/// of any [`RoadGraph`], which spares a node the distance table).
 pub trait NodeLookup {
     fn node_count(&self) -> usize;
     fn zone_of(&self, node: NodeId) -> u16;
@@ -145,15 +146,15 @@ impl NodeLookup for RoadNetwork {
     }
 }
 
-impl NodeLookup for crate::data::CityData {
+impl<G: RoadGraph> NodeLookup for G {
     fn node_count(&self) -> usize {
-        self.nodes.len()
+        self.nodes().len()
     }
     fn zone_of(&self, node: NodeId) -> u16 {
-        self.nodes[node as usize].zone
+        self.nodes()[node as usize].zone
     }
     fn lon_lat(&self, node: NodeId) -> (f64, f64) {
-        let n = &self.nodes[node as usize];
+        let n = &self.nodes()[node as usize];
         (n.lon, n.lat)
     }
 }

@@ -102,3 +102,76 @@ fn level_constants_match_the_reference_tables() {
     }
     assert!((LEVEL_2022.q1_trips_per_day() - 546_933.7).abs() < 1.0);
 }
+
+/// Every file under `dir`, relative path → bytes (hidden files skipped, as the build embeds).
+fn tree(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
+    fn walk(root: &Path, rel: &Path, out: &mut std::collections::BTreeMap<PathBuf, Vec<u8>>) {
+        for e in std::fs::read_dir(root.join(rel)).unwrap() {
+            let e = e.unwrap();
+            if e.file_name().to_string_lossy().starts_with('.') {
+                continue;
+            }
+            let path = rel.join(e.file_name());
+            if e.file_type().unwrap().is_dir() {
+                walk(root, &path, out);
+            } else {
+                out.insert(path.clone(), std::fs::read(root.join(&path)).unwrap());
+            }
+        }
+    }
+    let mut out = std::collections::BTreeMap::new();
+    walk(dir, Path::new(""), &mut out);
+    out
+}
+
+#[test]
+fn the_embedded_data_unpacks_to_exactly_the_checkouts_data_and_refuses_writes() {
+    let cache = tempfile::tempdir().unwrap();
+    let dir = ridematch::data::unpack_embedded(cache.path()).unwrap();
+    assert!(dir.starts_with(cache.path()));
+    assert_eq!(
+        tree(&dir),
+        tree(&repo().join("data")),
+        "rebuild: data/ changed since the build"
+    );
+    // A second call reuses the copy; a half-written one (no completion marker) is never used.
+    assert_eq!(ridematch::data::unpack_embedded(cache.path()).unwrap(), dir);
+    assert!(ridematch::data::is_embedded_copy(&dir));
+    assert!(!ridematch::data::is_embedded_copy(&repo().join("data")));
+    let err = ridematch::data::ensure_writable(&dir, "--ship").unwrap_err();
+    assert!(
+        format!("{err:#}").contains("built into this binary"),
+        "{err:#}"
+    );
+    ridematch::data::ensure_writable(&repo().join("data"), "--ship").unwrap();
+    std::fs::remove_file(dir.join(".complete")).unwrap();
+    std::fs::remove_file(dir.join("zones.csv")).unwrap();
+    assert!(!ridematch::data::is_embedded_copy(&dir));
+    let again = ridematch::data::unpack_embedded(cache.path());
+    // The incomplete directory is in the way of the rename: a clear error, never a partial copy.
+    match again {
+        Ok(d) => assert!(d.join("zones.csv").is_file()),
+        Err(e) => assert!(
+            format!("{e:#}").contains("cannot move the unpacked data"),
+            "{e:#}"
+        ),
+    }
+}
+
+#[test]
+fn the_road_loader_reads_only_the_graph_and_agrees_with_the_full_load() {
+    let dir = repo().join("data");
+    let roads = ridematch::data::RoadData::load(&dir).unwrap();
+    let city = ridematch::data::CityData::load(&dir).unwrap();
+    assert_eq!(roads.zones, city.zones);
+    assert_eq!(roads.nodes, city.nodes);
+    assert_eq!(roads.edges, city.edges);
+    let bad = tempfile::tempdir().unwrap();
+    for f in ["zones.csv", "road_nodes.csv", "road_edges.csv"] {
+        std::fs::copy(dir.join(f), bad.path().join(f)).unwrap();
+    }
+    let edges = std::fs::read_to_string(dir.join("road_edges.csv")).unwrap();
+    std::fs::write(bad.path().join("road_edges.csv"), edges + "0,99999,10.0\n").unwrap();
+    let err = ridematch::data::RoadData::load(bad.path()).unwrap_err();
+    assert!(format!("{err:#}").contains("unknown node"), "{err:#}");
+}

@@ -1,5 +1,7 @@
 //! Timing policies decide from the observation alone; metrics aggregate with Student-t CIs.
 
+mod common;
+
 use ridematch::matching::Mode;
 use ridematch::metrics::{student_t_975, EpisodeMetrics, MeanCi, Summary};
 use ridematch::policy::{PolicySpec, RuleThresholds};
@@ -20,7 +22,7 @@ fn obs(since: u32, unmatched: u32, idle: u32) -> Observation {
 
 #[test]
 fn policies_follow_their_rules() {
-    let data = ridematch::data::default_data_dir();
+    let data = common::data_dir();
     let parse = |s: &str| PolicySpec::parse(s, Mode::Hailing, &data).unwrap().build();
     let mut fd = parse("first-dispatch");
     assert!(fd.decide(&obs(1, 0, 0)));
@@ -36,7 +38,7 @@ fn policies_follow_their_rules() {
 
 #[test]
 fn rule_without_thresholds_reads_the_tuned_file() {
-    let data = ridematch::data::default_data_dir();
+    let data = common::data_dir();
     for mode in [Mode::Hailing, Mode::Pooling] {
         let spec = PolicySpec::parse("rule", mode, &data).unwrap();
         assert!(matches!(
@@ -114,7 +116,7 @@ fn episode_averages_are_per_served_passenger() {
 
 #[test]
 fn shipped_learned_policies_load_for_their_mode_only() {
-    let data = ridematch::data::default_data_dir();
+    let data = common::data_dir();
     for mode in [Mode::Hailing, Mode::Pooling] {
         let spec = PolicySpec::parse("ppo", mode, &data).unwrap();
         assert_eq!(spec.name(), format!("ppo:ppo-{}", mode.as_str()));

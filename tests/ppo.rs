@@ -422,7 +422,7 @@ fn results_chooses_on_validation_and_reports_on_evaluation_episodes() {
     // A data directory of our own (the city links to the real one), so that --ship writes there.
     let data = dir.path().join("data");
     std::fs::create_dir_all(data.join("policies")).unwrap();
-    let real = ridematch::data::default_data_dir();
+    let real = common::data_dir();
     for e in std::fs::read_dir(&real).unwrap().flatten() {
         if e.file_name() != "policies" {
             std::os::unix::fs::symlink(e.path(), data.join(e.file_name())).unwrap();

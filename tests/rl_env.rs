@@ -261,7 +261,7 @@ fn hiding_the_time_zeroes_only_t_and_old_checkpoint_metadata_still_loads() {
 fn day_setup(mode: Mode) -> Arc<Setup> {
     use ridematch::scenario::ScenarioSpec;
     let (data, _) = common::manhattan();
-    let spec = ScenarioSpec::load("day", &ridematch::data::default_data_dir()).unwrap();
+    let spec = ScenarioSpec::load("day", &common::data_dir()).unwrap();
     Arc::new(Setup::from_spec(data, spec.clone(), spec.world(Some(mode))).unwrap())
 }
 
@@ -278,7 +278,7 @@ fn scored_return_equals_minus_the_headline_numerator_on_drained_episodes() {
             .into_iter()
             .enumerate()
         {
-            let spec = PolicySpec::parse(spec, mode, &ridematch::data::default_data_dir()).unwrap();
+            let spec = PolicySpec::parse(spec, mode, &common::data_dir()).unwrap();
             for pbrs in [false, true] {
                 let seed = 100 + k as u64;
                 let reward = RewardConfig {

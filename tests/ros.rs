@@ -63,13 +63,13 @@ fn in_process(
 ) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
     let (data, _) = common::manhattan();
     // What the nodes run by default: the `paper` scenario, here shortened as on their command line.
-    let mut scenario = ScenarioSpec::load("paper", &ridematch::data::default_data_dir()).unwrap();
+    let mut scenario = ScenarioSpec::load("paper", &common::data_dir()).unwrap();
     scenario.duration_s = duration_s;
     scenario.drain = drain;
     scenario.warmup_s = warmup_s;
     let setup = Setup::from_spec(data, scenario.clone(), scenario.world(Some(mode))).unwrap();
     let seed = episode_seed(SeedPurpose::Evaluation, 1, 0);
-    let spec = PolicySpec::parse(policy, mode, &ridematch::data::default_data_dir()).unwrap();
+    let spec = PolicySpec::parse(policy, mode, &common::data_dir()).unwrap();
     let metrics = run_episode(&setup, setup.scenario(seed), seed, spec.build().as_mut()).unwrap();
     // The evaluated policy's matches: from the end of the warm-up (the world's own) on.
     let mut world = setup.warmed_up_world(setup.scenario(seed)).unwrap();
@@ -164,8 +164,8 @@ fn check_distributed_equals_in_process(
     let rec = Recording::from_bag(&bag).unwrap();
     assert!(rec.truncated.is_none() && rec.complete() && rec.undecodable == 0);
     assert_eq!(rec.metrics().unwrap(), expected);
-    let spec = PolicySpec::parse(policy, mode, &ridematch::data::default_data_dir()).unwrap();
-    let replayed = replay(&rec, &ridematch::data::default_data_dir(), &[spec]).unwrap();
+    let spec = PolicySpec::parse(policy, mode, &common::data_dir()).unwrap();
+    let replayed = replay(&rec, &common::data_dir(), &[spec]).unwrap();
     assert_eq!(replayed[0].episodes[0], expected);
     assert_eq!(rec.decisions.len(), expected.ticks as usize);
     if drain {

@@ -3,7 +3,6 @@
 
 mod common;
 
-use ridematch::data::default_data_dir;
 use ridematch::demand::{RateShape, ScenarioConfig, Shock};
 use ridematch::experiment::{compare, run_episode};
 use ridematch::matching::{solve_batch, MatchParams, Mode, PickupCost};
@@ -13,7 +12,7 @@ use ridematch::scenario::{episode_seed, Sampled, ScenarioSpec, SeedPurpose, Setu
 use ridematch::world::{Observation, WorldConfig};
 
 fn shipped(name: &str) -> ScenarioSpec {
-    ScenarioSpec::load(name, &default_data_dir()).unwrap_or_else(|e| panic!("{name}: {e:#}"))
+    ScenarioSpec::load(name, &common::data_dir()).unwrap_or_else(|e| panic!("{name}: {e:#}"))
 }
 
 fn setup_of(spec: &ScenarioSpec, mode: Mode) -> Setup {
@@ -56,7 +55,7 @@ fn paper_toml_reproduces_the_previous_tables_bit_for_bit() {
                     n if n.starts_with("ppo:") => "ppo".to_string(),
                     n => n.to_string(),
                 };
-                PolicySpec::parse(&spec, mode, &default_data_dir()).unwrap()
+                PolicySpec::parse(&spec, mode, &common::data_dir()).unwrap()
             })
             .collect();
         let episodes = old["episodes"].as_u64().unwrap();
@@ -131,7 +130,7 @@ fn shipped_scenarios_parse_and_day_varies_per_episode() {
 #[test]
 fn bad_scenario_files_fail_naming_the_file_and_field() {
     let dir = tempfile::tempdir().unwrap();
-    let base = std::fs::read_to_string(ScenarioSpec::locate("paper", &default_data_dir())).unwrap();
+    let base = std::fs::read_to_string(ScenarioSpec::locate("paper", &common::data_dir())).unwrap();
     let cases: [(&str, String, &str); 6] = [
         (
             "unknown-field",
@@ -173,7 +172,7 @@ fn bad_scenario_files_fail_naming_the_file_and_field() {
     for (name, text, expected) in cases {
         let path = dir.path().join(format!("{name}.toml"));
         std::fs::write(&path, text).unwrap();
-        let err = ScenarioSpec::load(path.to_str().unwrap(), &default_data_dir())
+        let err = ScenarioSpec::load(path.to_str().unwrap(), &common::data_dir())
             .and_then(|s| Setup::from_spec(data, s.clone(), s.world(None)).map(|_| ()));
         let msg = format!("{:#}", err.expect_err(name));
         assert!(
@@ -184,7 +183,7 @@ fn bad_scenario_files_fail_naming_the_file_and_field() {
     }
     let missing = format!(
         "{:#}",
-        ScenarioSpec::load("no-such-scenario", &default_data_dir()).unwrap_err()
+        ScenarioSpec::load("no-such-scenario", &common::data_dir()).unwrap_err()
     );
     assert!(
         missing.contains("no-such-scenario.toml") && missing.contains("paper"),
@@ -575,7 +574,7 @@ fn the_lookahead_waits_for_a_closer_driver_it_knows_is_coming() {
 #[test]
 fn tune_pairing_rewrites_min_ddr_and_its_sweep_and_keeps_everything_else() {
     use ridematch::experiment::PairingRow;
-    let text = std::fs::read_to_string(ScenarioSpec::locate("shock", &default_data_dir())).unwrap();
+    let text = std::fs::read_to_string(ScenarioSpec::locate("shock", &common::data_dir())).unwrap();
     let row = |d: f64| PairingRow {
         min_ddr: d,
         best_policy: "fixed:20".into(),

@@ -16,6 +16,42 @@ fn net() -> Arc<RoadNetwork> {
     Arc::new(RoadNetwork::new(&common::grid_city(SIDE, 10.0)).unwrap())
 }
 
+#[test]
+fn a_cached_distance_table_equals_the_built_one_and_a_bad_cache_is_rebuilt() {
+    let city = common::grid_city(SIDE, 10.0);
+    let built = RoadNetwork::new(&city).unwrap();
+    let cache = tempfile::tempdir().unwrap();
+    let first = RoadNetwork::cached(&city, cache.path()).unwrap();
+    let files: Vec<_> = std::fs::read_dir(cache.path())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(
+        files.len(),
+        1,
+        "one table file, no temporary left: {files:?}"
+    );
+    let second = RoadNetwork::cached(&city, cache.path()).unwrap();
+    let n = built.node_count() as u32;
+    for a in 0..n {
+        for b in 0..n {
+            assert_eq!(first.distance_m(a, b), built.distance_m(a, b));
+            assert_eq!(second.distance_m(a, b), built.distance_m(a, b));
+        }
+    }
+    // A truncated table is ignored and rewritten.
+    let len = std::fs::metadata(&files[0]).unwrap().len();
+    std::fs::write(&files[0], b"RMDIST01 truncated").unwrap();
+    let third = RoadNetwork::cached(&city, cache.path()).unwrap();
+    assert_eq!(third.distance_m(0, n - 1), built.distance_m(0, n - 1));
+    assert_eq!(std::fs::metadata(&files[0]).unwrap().len(), len);
+    // Another graph gets its own file.
+    let mut longer = city.clone();
+    longer.edges[0].length_m += 1.0;
+    RoadNetwork::cached(&longer, cache.path()).unwrap();
+    assert_eq!(std::fs::read_dir(cache.path()).unwrap().count(), 2);
+}
+
 fn node(x: u32, y: u32) -> u32 {
     y * SIDE + x
 }

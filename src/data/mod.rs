@@ -34,9 +34,118 @@ pub const BIN_SECONDS: u32 = 900;
 /// A TLC taxi-zone `LocationID`.
 pub type ZoneId = u16;
 
-/// The `data/` directory of this checkout: the default everywhere a data directory is taken.
-pub fn default_data_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data")
+/// Environment variable naming the data directory when `--data` is not given.
+pub const DATA_ENV: &str = "RIDEMATCH_DATA";
+/// Environment variable naming the cache directory (unpacked data, road distance tables).
+pub const CACHE_ENV: &str = "RIDEMATCH_CACHE";
+
+/// The files of `data/` as this binary was built with, and their SHA-256.
+mod embedded {
+    include!(concat!(env!("OUT_DIR"), "/embedded_data.rs"));
+}
+
+/// The data directory to use: `explicit` (a `--data` flag) if given, else `$RIDEMATCH_DATA`, else
+/// the copy of `data/` embedded in this binary, unpacked once into [`cache_dir`]. Nothing of the
+/// build machine's paths is used, so an installed binary works from any directory.
+pub fn resolve_data_dir(explicit: Option<&Path>) -> Result<PathBuf> {
+    if let Some(dir) = explicit {
+        return Ok(dir.to_path_buf());
+    }
+    match std::env::var_os(DATA_ENV) {
+        Some(dir) if !dir.is_empty() => Ok(PathBuf::from(dir)),
+        _ => unpack_embedded(&cache_dir()),
+    }
+}
+
+/// Where ridematch keeps what it can rebuild: `$RIDEMATCH_CACHE`, else `$XDG_CACHE_HOME/ridematch`,
+/// else `~/.cache/ridematch`, else `<temp>/ridematch-cache`.
+pub fn cache_dir() -> PathBuf {
+    let var = |name: &str| {
+        std::env::var_os(name)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    };
+    var(CACHE_ENV)
+        .or_else(|| var("XDG_CACHE_HOME").map(|d| d.join("ridematch")))
+        .or_else(|| var("HOME").map(|d| d.join(".cache").join("ridematch")))
+        .unwrap_or_else(|| std::env::temp_dir().join("ridematch-cache"))
+}
+
+/// What `--data` takes, for the flag's help.
+pub const DATA_HELP: &str =
+    "Data directory (city, scenarios, policies); `embedded` = the copy built into this binary";
+
+/// The value parser of every `--data` flag: `embedded` unpacks the built-in copy (see
+/// [`resolve_data_dir`]); anything else is a directory.
+pub fn parse_data_arg(value: &str) -> std::result::Result<PathBuf, String> {
+    if value == "embedded" {
+        unpack_embedded(&cache_dir()).map_err(|e| format!("{e:#}"))
+    } else {
+        Ok(PathBuf::from(value))
+    }
+}
+
+/// SHA-256 of the embedded data (paths and bytes).
+pub fn embedded_digest() -> &'static str {
+    embedded::DIGEST
+}
+
+/// Unpacks the embedded data into `cache/data-<digest>` unless a complete copy is there, and
+/// returns that directory. Unpacking goes to a private temporary directory renamed into place
+/// last, so concurrent processes never see a half-written copy.
+pub fn unpack_embedded(cache: &Path) -> Result<PathBuf> {
+    const COMPLETE: &str = ".complete";
+    let dir = cache.join(format!("data-{}", &embedded::DIGEST[..16]));
+    if dir.join(COMPLETE).is_file() {
+        return Ok(dir);
+    }
+    std::fs::create_dir_all(cache).with_context(|| {
+        format!(
+            "cannot create the cache directory {} (set {CACHE_ENV} or pass --data)",
+            cache.display()
+        )
+    })?;
+    let tmp = cache.join(format!(
+        ".data-{}.{}",
+        &embedded::DIGEST[..16],
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&tmp);
+    for (rel, bytes) in embedded::FILES {
+        let path = tmp.join(rel);
+        std::fs::create_dir_all(path.parent().expect("a file has a parent"))
+            .and_then(|_| std::fs::write(&path, bytes))
+            .with_context(|| format!("cannot unpack the embedded data into {}", tmp.display()))?;
+    }
+    std::fs::write(tmp.join(COMPLETE), embedded::DIGEST)?;
+    if let Err(e) = std::fs::rename(&tmp, &dir) {
+        let _ = std::fs::remove_dir_all(&tmp);
+        // Another process may have won the race; its copy is as good as ours.
+        if !dir.join(COMPLETE).is_file() {
+            return Err(e)
+                .with_context(|| format!("cannot move the unpacked data to {}", dir.display()));
+        }
+    }
+    Ok(dir)
+}
+
+/// Fails when `dir` is an unpacked embedded copy: `what` would write there and be lost.
+pub fn ensure_writable(dir: &Path, what: &str) -> Result<()> {
+    ensure!(
+        !is_embedded_copy(dir),
+        "{what} writes into the data directory, but {} is the copy built into this binary \
+         (replaced on the next build): pass --data <checkout>/data or set {DATA_ENV}",
+        dir.display()
+    );
+    Ok(())
+}
+
+/// True when `dir` is an unpacked embedded copy (writing there would be lost on the next build).
+pub fn is_embedded_copy(dir: &Path) -> bool {
+    dir.file_name()
+        .and_then(|n| n.to_str())
+        .is_some_and(|n| n.starts_with("data-"))
+        && dir.join(".complete").is_file()
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -92,6 +201,134 @@ pub struct SupplyRate {
     pub idle_drivers_per_hour: f64,
 }
 
+/// The road part of `data/` (zones, nodes, edges): all that routing needs. Loading it skips the
+/// rate tables, so a process that only matches (the matcher, `ridematch match`) starts fast.
+#[derive(Debug, Clone)]
+pub struct RoadData {
+    pub zones: Vec<Zone>,
+    pub nodes: Vec<RoadNode>,
+    pub edges: Vec<RoadEdge>,
+}
+
+/// What the road network is built from: [`RoadData`] or the whole [`CityData`].
+pub trait RoadGraph {
+    fn zones(&self) -> &[Zone];
+    fn nodes(&self) -> &[RoadNode];
+    fn edges(&self) -> &[RoadEdge];
+}
+
+impl RoadGraph for RoadData {
+    fn zones(&self) -> &[Zone] {
+        &self.zones
+    }
+    fn nodes(&self) -> &[RoadNode] {
+        &self.nodes
+    }
+    fn edges(&self) -> &[RoadEdge] {
+        &self.edges
+    }
+}
+
+impl RoadGraph for CityData {
+    fn zones(&self) -> &[Zone] {
+        &self.zones
+    }
+    fn nodes(&self) -> &[RoadNode] {
+        &self.nodes
+    }
+    fn edges(&self) -> &[RoadEdge] {
+        &self.edges
+    }
+}
+
+impl RoadData {
+    pub fn load(dir: &Path) -> Result<Self> {
+        ensure_data_dir(dir)?;
+        let data = RoadData {
+            zones: read_csv(&dir.join("zones.csv"))?,
+            nodes: read_csv(&dir.join("road_nodes.csv"))?,
+            edges: read_csv(&dir.join("road_edges.csv"))?,
+        };
+        validate_roads(&data.zones, &data.nodes, &data.edges)
+            .with_context(|| format!("invalid data in {}", dir.display()))?;
+        Ok(data)
+    }
+}
+
+fn ensure_data_dir(dir: &Path) -> Result<()> {
+    ensure!(
+        dir.is_dir(),
+        "data directory {} does not exist (run `ridematch calibrate` or pass --data)",
+        dir.display()
+    );
+    Ok(())
+}
+
+/// Zones, nodes and edges are consistent; returns each zone id's index.
+fn validate_roads(
+    zones: &[Zone],
+    nodes: &[RoadNode],
+    edges: &[RoadEdge],
+) -> Result<HashMap<ZoneId, usize>> {
+    let zone_ids: HashMap<ZoneId, usize> =
+        zones.iter().enumerate().map(|(i, z)| (z.zone, i)).collect();
+    ensure!(
+        zone_ids.len() == zones.len(),
+        "zones.csv has duplicate zone ids"
+    );
+    ensure!(
+        !zone_ids.contains_key(&0),
+        "zone id 0 is reserved for 'no zone'"
+    );
+    for z in zones {
+        ensure!(
+            finite_lon_lat(z.centroid_lon, z.centroid_lat),
+            "zone {}: bad centroid",
+            z.zone
+        );
+        ensure!(
+            z.area_km2.is_finite() && z.area_km2 > 0.0,
+            "zone {}: bad area",
+            z.zone
+        );
+    }
+    for (i, n) in nodes.iter().enumerate() {
+        ensure!(
+            n.node as usize == i,
+            "road_nodes.csv row {}: node index {} out of order",
+            i + 2,
+            n.node
+        );
+        ensure!(
+            finite_lon_lat(n.lon, n.lat),
+            "road node {}: bad coordinates",
+            n.node
+        );
+        ensure!(
+            n.zone == 0 || zone_ids.contains_key(&n.zone),
+            "road node {}: unknown zone {}",
+            n.node,
+            n.zone
+        );
+    }
+    let n = nodes.len() as u32;
+    for e in edges {
+        ensure!(
+            e.from < n && e.to < n,
+            "road edge {}->{}: unknown node",
+            e.from,
+            e.to
+        );
+        ensure!(
+            e.length_m.is_finite() && e.length_m >= 0.0,
+            "road edge {}->{}: bad length",
+            e.from,
+            e.to
+        );
+    }
+    Ok(zone_ids)
+}
+
 /// Everything under `data/`, validated.
 #[derive(Debug, Clone)]
 pub struct CityData {
@@ -105,11 +342,7 @@ pub struct CityData {
 
 impl CityData {
     pub fn load(dir: &Path) -> Result<Self> {
-        ensure!(
-            dir.is_dir(),
-            "data directory {} does not exist (run `ridematch calibrate` or pass --data)",
-            dir.display()
-        );
+        ensure_data_dir(dir)?;
         let data = CityData {
             zones: read_csv(&dir.join("zones.csv"))?,
             nodes: read_csv(&dir.join("road_nodes.csv"))?,
@@ -125,66 +358,7 @@ impl CityData {
 
     /// Cross-file consistency: ids resolve, numbers are finite and non-negative.
     pub fn validate(&self) -> Result<()> {
-        let zone_ids: HashMap<ZoneId, usize> = self
-            .zones
-            .iter()
-            .enumerate()
-            .map(|(i, z)| (z.zone, i))
-            .collect();
-        ensure!(
-            zone_ids.len() == self.zones.len(),
-            "zones.csv has duplicate zone ids"
-        );
-        ensure!(
-            !zone_ids.contains_key(&0),
-            "zone id 0 is reserved for 'no zone'"
-        );
-        for z in &self.zones {
-            ensure!(
-                finite_lon_lat(z.centroid_lon, z.centroid_lat),
-                "zone {}: bad centroid",
-                z.zone
-            );
-            ensure!(
-                z.area_km2.is_finite() && z.area_km2 > 0.0,
-                "zone {}: bad area",
-                z.zone
-            );
-        }
-        for (i, n) in self.nodes.iter().enumerate() {
-            ensure!(
-                n.node as usize == i,
-                "road_nodes.csv row {}: node index {} out of order",
-                i + 2,
-                n.node
-            );
-            ensure!(
-                finite_lon_lat(n.lon, n.lat),
-                "road node {}: bad coordinates",
-                n.node
-            );
-            ensure!(
-                n.zone == 0 || zone_ids.contains_key(&n.zone),
-                "road node {}: unknown zone {}",
-                n.node,
-                n.zone
-            );
-        }
-        let n = self.nodes.len() as u32;
-        for e in &self.edges {
-            ensure!(
-                e.from < n && e.to < n,
-                "road edge {}->{}: unknown node",
-                e.from,
-                e.to
-            );
-            ensure!(
-                e.length_m.is_finite() && e.length_m >= 0.0,
-                "road edge {}->{}: bad length",
-                e.from,
-                e.to
-            );
-        }
+        let zone_ids = validate_roads(&self.zones, &self.nodes, &self.edges)?;
         let check_key = |weekday: u8, bin: u8, zones: &[ZoneId], what: &str| -> Result<()> {
             ensure!(
                 (weekday as usize) < WEEKDAYS,

@@ -3,7 +3,7 @@
 //! publishes every decision (with its observation) and batch.
 
 use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
-use crate::data::CityData;
+use crate::data::RoadData;
 use crate::demand::RequestSpec;
 use crate::matching::Mode;
 use crate::msgs::{ridematch_msgs as rm, stamp};
@@ -71,7 +71,7 @@ pub struct Outcome {
 }
 
 pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
-    let data = CityData::load(&opts.data_dir)?;
+    let data = RoadData::load(&opts.data_dir)?;
     let ctx = ros.context()?;
     let mut node = ros.node(
         &ctx,

@@ -117,12 +117,19 @@ pub fn grid_city(side: u32, rate_per_hour: f64) -> CityData {
     data
 }
 
+/// The checkout's `data/` directory (what the tests were built with).
+pub fn data_dir() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data")
+}
+
 /// The committed calibrated data and its road network, built once per test binary.
 pub fn manhattan() -> &'static (CityData, Arc<RoadNetwork>) {
     static CITY: OnceLock<(CityData, Arc<RoadNetwork>)> = OnceLock::new();
     CITY.get_or_init(|| {
-        let data = CityData::load(&ridematch::data::default_data_dir()).expect("data/ loads");
-        let net = Arc::new(RoadNetwork::new(&data).expect("network builds"));
+        let data = CityData::load(&data_dir()).expect("data/ loads");
+        let net = Arc::new(
+            RoadNetwork::cached(&data, &ridematch::data::cache_dir()).expect("network builds"),
+        );
         (data, net)
     })
 }
