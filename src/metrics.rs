@@ -1,4 +1,5 @@
-//! Metrics (docs/DESIGN.md §6): per passenger within an episode, then mean ± 95 % CI over episodes.
+//! Metrics (docs/ARCHITECTURE.md, "Metrics"): per passenger within an episode, then mean ± 95 % CI
+//! over episodes.
 //!
 //! Counting rules (only *scored* requests count: those arriving in the scenario's scored window,
 //! see [`crate::world`]; warm-up and post-window arrivals are served but never counted):

@@ -38,6 +38,8 @@ pub struct Topic {
     pub ros_type: fn() -> String,
     /// The ros2msg definition with dependencies (the MCAP schema).
     pub definition: &'static str,
+    /// RIHS01 hash of the type (discovery, rosbag2 metadata).
+    pub type_hash: &'static str,
     pub qos: Qos,
     pub publisher: &'static str,
     pub subscribers: &'static str,
@@ -50,6 +52,7 @@ macro_rules! topic {
             name: $name,
             ros_type: <$ty as RosMessage>::ros_type,
             definition: <$ty as RosMessage>::DEFINITION,
+            type_hash: <$ty as RosMessage>::TYPE_HASH,
             qos: $qos,
             publisher: $pubr,
             subscribers: $subs,

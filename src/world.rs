@@ -1,4 +1,4 @@
-//! The 1-second time-stepped world (docs/DESIGN.md §2).
+//! The 1-second time-stepped world (docs/ARCHITECTURE.md, "The world").
 //!
 //! Passenger: REQUESTED → MATCHED → PICKED_UP → DROPPED_OFF, or REQUESTED → CANCELLED when still
 //! unmatched `cancel_after_s` (300) seconds after the request. Driver: IDLE → EN_ROUTE → ON_TRIP →

@@ -106,3 +106,27 @@ fn readme_shows_the_topic_table_of_the_code() {
         "README topic table is stale: paste `ridematch topics`"
     );
 }
+
+/// The RIHS01 hashes of the standard types are the ones ROS 2 Jazzy publishes for them (values
+/// from the Jazzy type store of `rosbags`; rosidl gives the same), so our hashing of our own types
+/// follows the same rules. The ROS tests check every recorded type against rosbags' hashing too.
+#[test]
+fn type_hashes_of_standard_types_are_jazzys() {
+    use ridematch::msgs::rosgraph_msgs;
+    assert_eq!(
+        Time::TYPE_HASH,
+        "RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197"
+    );
+    assert_eq!(
+        rosgraph_msgs::Clock::TYPE_HASH,
+        "RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564"
+    );
+    // Every type has its own hash.
+    let mut hashes: Vec<&str> = ridematch::topics::RECORDED
+        .iter()
+        .map(|t| t.type_hash)
+        .collect();
+    hashes.sort();
+    hashes.dedup();
+    assert_eq!(hashes.len(), ridematch::topics::RECORDED.len());
+}

@@ -194,6 +194,38 @@ fn check_distributed_equals_in_process(
     }
     let meta = std::fs::read_to_string(bag.join("metadata.yaml")).unwrap();
     assert!(meta.contains(&format!("message_count: {}", ours.messages.len())));
+
+    // As a Jazzy tool sees it: version 8 metadata, the distro, and per topic the same RIHS01 hash
+    // in metadata.yaml, in the channel and from rosbags' hashing of the bag's own schema (and of
+    // its Jazzy type store for the standard types).
+    let jazzy = &py["jazzy"];
+    assert_eq!(jazzy["version"], 8);
+    assert_eq!(jazzy["ros_distro"], "jazzy");
+    assert_eq!(
+        jazzy["metadata_records"]["rosbag2"],
+        serde_json::json!(["ROS_DISTRO", "serialized_metadata"])
+    );
+    let topics = jazzy["topics"].as_object().unwrap();
+    assert_eq!(topics.len(), ridematch::topics::RECORDED.len());
+    for t in ridematch::topics::RECORDED {
+        let seen = &topics[t.name];
+        for key in ["metadata_hash", "channel_hash", "rosbags_hash"] {
+            assert_eq!(seen[key], t.type_hash, "{}: {key}", t.name);
+        }
+        if let Some(h) = seen.get("jazzy_store_hash") {
+            assert_eq!(
+                h, t.type_hash,
+                "{}: Jazzy's own definition hashes differently",
+                t.name
+            );
+        }
+    }
+    assert!(topics["/clock"].get("jazzy_store_hash").is_some());
+    // The timeline is simulated time: tick 0 at 0 s, the last tick after warm-up and episode.
+    assert_eq!(
+        jazzy["log_time_ns"],
+        serde_json::json!([0, (warmup_s + expected.ticks) as u64 * 1_000_000_000])
+    );
 }
 
 #[test]

@@ -1,8 +1,15 @@
-//! rosbag2-compatible bags (docs/DESIGN.md §8): a directory with `metadata.yaml` and one `.mcap` file,
-//! profile `ros2`, schemas in `ros2msg` with their dependencies, messages in `cdr`, each topic's
-//! offered QoS as YAML in the channel metadata, zstd-compressed chunks with message indexes and a
-//! summary — what `ros2 bag info/play`, Foxglove, the PyPI `mcap`/`mcap-ros2-support` readers and
-//! `rosbags` expect.
+//! rosbag2-compatible bags (docs/ARCHITECTURE.md, "Bags"): a directory with `metadata.yaml` and one
+//! `.mcap` file, laid out as rosbag2 of ROS 2 Jazzy writes them: profile `ros2`, schemas in
+//! `ros2msg` with their dependencies, messages in `cdr`, each channel's offered QoS (YAML) and
+//! `topic_type_hash` (RIHS01) in its metadata, a `rosbag2` metadata record (`ROS_DISTRO`, and the
+//! bag metadata as `serialized_metadata`), zstd-compressed chunks with message indexes and a
+//! summary, and `metadata.yaml` version 8 (`type_description_hash` per topic, `custom_data`,
+//! `ros_distro`) — what `ros2 bag info/play`, Foxglove, the PyPI `mcap`/`mcap-ros2-support` readers
+//! and `rosbags` expect.
+//!
+//! Times: the recorder logs each message at its simulated time (as `ros2 bag record` does with
+//! `use_sim_time`), so a 600-s episode spans 600 s on a bag timeline, and keeps the wall-clock
+//! receive time as the publish time.
 //!
 //! Crash safety: the writer closes a chunk at least every [`BagWriter::flush_interval`] and at
 //! every [`BagWriter::flush`]; `metadata.yaml` is written when the bag is opened and rewritten when
@@ -22,6 +29,7 @@ struct Channel {
     id: u16,
     topic: String,
     ros_type: String,
+    type_hash: &'static str,
     qos_yaml: String,
     count: u64,
     sequence: u32,
@@ -93,12 +101,16 @@ impl BagWriter {
         let mcap = self.mcap.as_mut().context("bag already finished")?;
         let schema = mcap.add_schema(&ros_type, "ros2msg", topic.definition.as_bytes())?;
         let qos_yaml = topic.qos.rosbag2_yaml();
-        let metadata = BTreeMap::from([("offered_qos_profiles".to_string(), qos_yaml.clone())]);
+        let metadata = BTreeMap::from([
+            ("offered_qos_profiles".to_string(), qos_yaml.clone()),
+            ("topic_type_hash".to_string(), topic.type_hash.to_string()),
+        ]);
         let id = mcap.add_channel(schema, topic.name, "cdr", &metadata)?;
         self.channels.push(Channel {
             id,
             topic: topic.name.into(),
             ros_type,
+            type_hash: topic.type_hash,
             qos_yaml,
             count: 0,
             sequence: 0,
@@ -106,7 +118,8 @@ impl BagWriter {
         Ok(self.channels.len() - 1)
     }
 
-    /// Writes one serialised message (CDR with encapsulation header) received at `log_time_ns`.
+    /// Writes one serialised message (CDR with encapsulation header): `log_time_ns` is when it
+    /// belongs on the bag's timeline (simulated time), `publish_time_ns` when it arrived (wall).
     pub fn write(
         &mut self,
         channel: usize,
@@ -148,9 +161,18 @@ impl BagWriter {
         Ok(())
     }
 
-    /// Writes the summary and the final `metadata.yaml`.
+    /// Writes the `rosbag2` metadata record, the summary and the final `metadata.yaml`.
     pub fn finish(mut self) -> Result<PathBuf> {
+        let info = self.bagfile_information();
         let mut mcap = self.mcap.take().context("bag already finished")?;
+        mcap.write_metadata(&mcap::records::Metadata {
+            name: "rosbag2".into(),
+            metadata: BTreeMap::from([
+                ("ROS_DISTRO".to_string(), ROS_DISTRO.to_string()),
+                ("serialized_metadata".to_string(), info),
+            ]),
+        })
+        .context("cannot write the rosbag2 metadata record")?;
         mcap.finish().context("cannot finish the MCAP file")?;
         drop(mcap);
         self.write_metadata()?;
@@ -165,36 +187,57 @@ impl BagWriter {
             .collect()
     }
 
-    /// rosbag2's `metadata.yaml` (version 5; QoS as an embedded YAML string).
-    fn write_metadata(&self) -> Result<()> {
+    /// The body of rosbag2's `metadata.yaml` (version 8; QoS as an embedded YAML string), i.e.
+    /// what goes under `rosbag2_bagfile_information:` (and, unindented, into the MCAP record).
+    fn bagfile_information(&self) -> String {
         let start = self.first_ns.unwrap_or(0);
         let duration = self.last_ns.saturating_sub(start);
         let total: u64 = self.channels.iter().map(|c| c.count).sum();
-        let mut y = String::new();
-        y += "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n";
-        y += &format!("  duration:\n    nanoseconds: {duration}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n");
-        y += &format!("  message_count: {total}\n  topics_with_message_count:\n");
+        let mut y = format!("version: {METADATA_VERSION}\nstorage_identifier: mcap\n");
+        y += &format!("duration:\n  nanoseconds: {duration}\nstarting_time:\n  nanoseconds_since_epoch: {start}\n");
+        y += &format!("message_count: {total}\ntopics_with_message_count:\n");
         for c in &self.channels {
             y += &format!(
-                "    - topic_metadata:\n        name: {}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles: {}\n      message_count: {}\n",
+                "  - topic_metadata:\n      name: {}\n      type: {}\n      serialization_format: cdr\n      offered_qos_profiles: {}\n      type_description_hash: {}\n    message_count: {}\n",
                 c.topic,
                 c.ros_type,
                 yaml_quoted(&c.qos_yaml),
+                c.type_hash,
                 c.count
             );
         }
-        y += "  compression_format: \"\"\n  compression_mode: \"\"\n";
-        y += &format!("  relative_file_paths:\n    - {}\n", self.file_name);
+        y += "compression_format: \"\"\ncompression_mode: \"\"\n";
+        y += &format!("relative_file_paths:\n  - {}\n", self.file_name);
         y += &format!(
-            "  files:\n    - path: {}\n      starting_time:\n        nanoseconds_since_epoch: {start}\n      duration:\n        nanoseconds: {duration}\n      message_count: {total}\n",
+            "files:\n  - path: {}\n    starting_time:\n      nanoseconds_since_epoch: {start}\n    duration:\n      nanoseconds: {duration}\n    message_count: {total}\n",
             self.file_name
         );
+        y += &format!(
+            "custom_data:\n  ridematch_version: {}\nros_distro: {ROS_DISTRO}\n",
+            yaml_quoted(env!("CARGO_PKG_VERSION"))
+        );
+        y
+    }
+
+    /// Writes `metadata.yaml` atomically (a reader never sees half of it).
+    fn write_metadata(&self) -> Result<()> {
+        let mut y = String::from("rosbag2_bagfile_information:\n");
+        for line in self.bagfile_information().lines() {
+            y += "  ";
+            y += line;
+            y += "\n";
+        }
         let tmp = self.dir.join("metadata.yaml.tmp");
         std::fs::write(&tmp, y)?;
         std::fs::rename(&tmp, self.dir.join("metadata.yaml"))?;
         Ok(())
     }
 }
+
+/// The rosbag2 metadata version written: Jazzy's (type hashes, custom data, distro).
+pub const METADATA_VERSION: u32 = 8;
+/// The ROS 2 distribution whose bag layout and type hashes the bags follow.
+pub const ROS_DISTRO: &str = "jazzy";
 
 /// A YAML double-quoted scalar.
 fn yaml_quoted(s: &str) -> String {

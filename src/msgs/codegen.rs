@@ -6,7 +6,12 @@
 //! Supported subset of the ROS 2 interface language (everything the project's files use; anything
 //! else is a build error, never a silent mistranslation): primitive types, `string`, unbounded
 //! `T[]` and fixed `T[N]` arrays, nested types (`pkg/Type`, or `Type` of the same package),
-//! constants of primitive types (`uint8 IDLE=0`), `#` comments. Field default values are refused.
+//! constants of primitive types (`uint8 IDLE=0`), `#` comments. Field default values and bounded
+//! strings or sequences (`string<=N`, `T[<=N]`) are refused.
+//!
+//! Each type also gets its RIHS01 type hash, as rosidl computes it for Jazzy and later (REP 2011):
+//! SHA-256 of the JSON of its type description (fields as type ids, capacities and nested type
+//! names; the referenced types sorted by name), the hash discovery and rosbag2 metadata carry.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -37,7 +42,8 @@ pub struct Constant {
 }
 
 pub enum Base {
-    Primitive(&'static str),
+    /// (ROS type name, Rust type)
+    Primitive(&'static str, &'static str),
     String,
     /// (package, type name)
     Nested(String, String),
@@ -49,21 +55,34 @@ pub struct FieldType {
     pub array: Option<Option<usize>>,
 }
 
-fn primitive(name: &str) -> Option<&'static str> {
-    Some(match name {
-        "bool" => "bool",
-        "byte" | "char" | "uint8" => "u8",
-        "int8" => "i8",
-        "int16" => "i16",
-        "uint16" => "u16",
-        "int32" => "i32",
-        "uint32" => "u32",
-        "int64" => "i64",
-        "uint64" => "u64",
-        "float32" => "f32",
-        "float64" => "f64",
-        _ => return None,
-    })
+/// (ROS name, Rust type, rosidl type id) of each primitive type.
+const PRIMITIVES: &[(&str, &str, u8)] = &[
+    ("int8", "i8", 2),
+    ("uint8", "u8", 3),
+    ("int16", "i16", 4),
+    ("uint16", "u16", 5),
+    ("int32", "i32", 6),
+    ("uint32", "u32", 7),
+    ("int64", "i64", 8),
+    ("uint64", "u64", 9),
+    ("float32", "f32", 10),
+    ("float64", "f64", 11),
+    ("char", "u8", 13),
+    ("bool", "bool", 15),
+    ("byte", "u8", 16),
+];
+/// rosidl type id of `string`, of a nested type, and the offsets of fixed arrays and unbounded
+/// sequences (rosidl `FIELD_TYPE_*`; bounded sequences, +96, are not supported here).
+const TYPE_ID_STRING: u8 = 17;
+const TYPE_ID_NESTED: u8 = 1;
+const TYPE_ID_ARRAY_OFFSET: u8 = 48;
+const TYPE_ID_SEQUENCE_OFFSET: u8 = 144;
+
+fn primitive(name: &str) -> Option<(&'static str, &'static str)> {
+    PRIMITIVES
+        .iter()
+        .find(|(ros, _, _)| *ros == name)
+        .map(|&(ros, rust, _)| (ros, rust))
 }
 
 fn parse_body(
@@ -84,7 +103,7 @@ fn parse_body(
             .ok_or_else(|| format!("{}: expected `type name`", at()))?;
         let rest = rest.trim();
         if let Some((name, value)) = rest.split_once('=') {
-            let rust_type = primitive(ty)
+            let (_, rust_type) = primitive(ty)
                 .ok_or_else(|| format!("{}: constants must have a primitive type", at()))?;
             constants.push(Constant {
                 name: name.trim().to_string(),
@@ -103,11 +122,8 @@ fn parse_body(
                     .ok_or_else(|| format!("{}: bad array type {ty}", at()))?;
                 let array = if dims.is_empty() {
                     Some(None)
-                } else if let Some(bound) = dims.strip_prefix("<=") {
-                    bound
-                        .parse::<usize>()
-                        .map_err(|_| format!("{}: bad bound {dims}", at()))?;
-                    Some(None)
+                } else if dims.starts_with("<=") {
+                    return Err(format!("{}: bounded sequences are not supported", at()));
                 } else {
                     Some(Some(
                         dims.parse::<usize>()
@@ -118,10 +134,12 @@ fn parse_body(
             }
             None => (ty, None),
         };
-        let base = if let Some(p) = primitive(base_name) {
-            Base::Primitive(p)
-        } else if base_name == "string" || base_name.starts_with("string<=") {
+        let base = if let Some((ros, rust)) = primitive(base_name) {
+            Base::Primitive(ros, rust)
+        } else if base_name == "string" {
             Base::String
+        } else if base_name.starts_with("string<=") {
+            return Err(format!("{}: bounded strings are not supported", at()));
         } else if let Some((pkg, name)) = base_name.split_once('/') {
             Base::Nested(pkg.to_string(), name.trim_start_matches("msg/").to_string())
         } else if base_name
@@ -220,7 +238,7 @@ fn rust_name(name: &str) -> String {
 
 fn rust_type(ty: &FieldType) -> String {
     let base = match &ty.base {
-        Base::Primitive(p) => p.to_string(),
+        Base::Primitive(_, rust) => rust.to_string(),
         Base::String => "String".into(),
         Base::Nested(pkg, name) => format!("crate::msgs::{pkg}::{}", rust_name(name)),
     };
@@ -265,6 +283,92 @@ fn full_definition(
         seen.push(dep);
     }
     Ok(text)
+}
+
+/// `pkg/msg/Name` (or `pkg/srv/Name_Request`) of a type.
+fn ros_name(ty: &Interface) -> String {
+    format!("{}/{}/{}", ty.package, ty.kind, ty.name)
+}
+
+/// The type description of one type as rosidl's JSON (`json.dumps` with default separators).
+fn description_json(
+    ty: &Interface,
+    all: &BTreeMap<(String, String), &Interface>,
+) -> Result<String, String> {
+    let mut fields = Vec::new();
+    for f in &ty.fields {
+        let (base_id, nested) = match &f.ty.base {
+            Base::Primitive(ros, _) => {
+                let id = PRIMITIVES
+                    .iter()
+                    .find(|p| p.0 == *ros)
+                    .map(|p| p.2)
+                    .expect("known primitive");
+                (id, String::new())
+            }
+            Base::String => (TYPE_ID_STRING, String::new()),
+            Base::Nested(p, n) => {
+                let d = all
+                    .get(&(p.clone(), n.clone()))
+                    .ok_or_else(|| format!("{}: unknown type {p}/{n}", ty.path.display()))?;
+                (TYPE_ID_NESTED, ros_name(d))
+            }
+        };
+        let (type_id, capacity) = match f.ty.array {
+            None => (base_id, 0),
+            Some(Some(n)) => (base_id + TYPE_ID_ARRAY_OFFSET, n),
+            Some(None) => (base_id + TYPE_ID_SEQUENCE_OFFSET, 0),
+        };
+        fields.push(format!(
+            "{{\"name\": \"{}\", \"type\": {{\"type_id\": {type_id}, \"capacity\": {capacity}, \"string_capacity\": 0, \"nested_type_name\": \"{nested}\"}}}}",
+            f.name
+        ));
+    }
+    if fields.is_empty() {
+        // rosidl gives an empty message one placeholder member.
+        fields.push(format!(
+            "{{\"name\": \"structure_needs_at_least_one_member\", \"type\": {{\"type_id\": {}, \"capacity\": 0, \"string_capacity\": 0, \"nested_type_name\": \"\"}}}}",
+            PRIMITIVES.iter().find(|p| p.0 == "uint8").expect("uint8").2
+        ));
+    }
+    Ok(format!(
+        "{{\"type_name\": \"{}\", \"fields\": [{}]}}",
+        ros_name(ty),
+        fields.join(", ")
+    ))
+}
+
+/// RIHS01 hash of a type: its description and every type it references (transitively), sorted.
+fn type_hash(
+    ty: &Interface,
+    all: &BTreeMap<(String, String), &Interface>,
+) -> Result<String, String> {
+    use sha2::{Digest, Sha256};
+    let mut referenced: BTreeMap<String, String> = BTreeMap::new();
+    let mut stack = deps(ty);
+    while let Some(dep) = stack.pop() {
+        let d = all
+            .get(&dep)
+            .ok_or_else(|| format!("{}: unknown type {}/{}", ty.path.display(), dep.0, dep.1))?;
+        if referenced.contains_key(&ros_name(d)) {
+            continue;
+        }
+        referenced.insert(ros_name(d), description_json(d, all)?);
+        stack.extend(deps(d));
+    }
+    let json = format!(
+        "{{\"type_description\": {}, \"referenced_type_descriptions\": [{}]}}",
+        description_json(ty, all)?,
+        referenced.into_values().collect::<Vec<_>>().join(", ")
+    );
+    let digest = Sha256::digest(json.as_bytes());
+    Ok(format!(
+        "RIHS01_{}",
+        digest
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect::<String>()
+    ))
 }
 
 fn deps(ty: &Interface) -> Vec<(String, String)> {
@@ -337,6 +441,12 @@ pub fn generate(interfaces: &[Interface]) -> Result<String, String> {
             writeln!(out, "        const KIND: &'static str = {:?};", ty.kind).unwrap();
             writeln!(out, "        const NAME: &'static str = {:?};", ty.name).unwrap();
             writeln!(out, "        const DEFINITION: &'static str = {def:?};").unwrap();
+            writeln!(
+                out,
+                "        const TYPE_HASH: &'static str = {:?};",
+                type_hash(ty, &all)?
+            )
+            .unwrap();
             let fields: Vec<String> = ty.fields.iter().map(|f| format!("{:?}", f.name)).collect();
             writeln!(
                 out,
@@ -344,6 +454,20 @@ pub fn generate(interfaces: &[Interface]) -> Result<String, String> {
                 fields.join(", ")
             )
             .unwrap();
+            // The simulated time a message belongs to: its `stamp` (or a Clock's `clock`).
+            let stamp_field = ty.fields.iter().find(|f| {
+                (f.name == "stamp" || (ty.package == "rosgraph_msgs" && f.name == "clock"))
+                    && f.ty.array.is_none()
+                    && matches!(&f.ty.base, Base::Nested(p, n) if p == "builtin_interfaces" && n == "Time")
+            });
+            if let Some(f) = stamp_field {
+                writeln!(
+                    out,
+                    "        fn sim_stamp(&self) -> Option<&crate::msgs::builtin_interfaces::Time> {{ Some(&self.{}) }}",
+                    field_ident(&f.name)
+                )
+                .unwrap();
+            }
             writeln!(out, "    }}").unwrap();
             writeln!(
                 out,

@@ -24,6 +24,13 @@ pub trait RosMessage: Serialize + DeserializeOwned {
     const DEFINITION: &'static str;
     /// Field names in `.msg` order.
     const FIELDS: &'static [&'static str];
+    /// RIHS01 type hash (REP 2011), as rosidl computes it from the same definition.
+    const TYPE_HASH: &'static str;
+
+    /// The simulated time the message belongs to (its `stamp`; a Clock's `clock`), if it has one.
+    fn sim_stamp(&self) -> Option<&builtin_interfaces::Time> {
+        None
+    }
 
     /// `pkg/msg/Name`, the name ROS 2 tools (and rosbag2) use.
     fn ros_type() -> String {

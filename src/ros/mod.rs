@@ -8,7 +8,7 @@
 //! | `matcher` | [`matcher`] | the `MatchBatch` service |
 //! | `recorder` | [`recorder`] | writes every topic of [`crate::topics::RECORDED`] to a rosbag2-compatible MCAP bag |
 //!
-//! ## Lockstep protocol (docs/DESIGN.md §7)
+//! ## Lockstep protocol (docs/ARCHITECTURE.md, "Lockstep protocol")
 //! For tick t the world publishes the tick's requests, driver-state changes and events, then a
 //! `WorldTick` with running totals per topic, then `/clock` = t. The match-maker decides for t
 //! only when it holds as many messages as the totals say (DDS orders samples per writer, not

@@ -34,8 +34,14 @@ fn now_ns() -> u64 {
 /// Messages that arrive before the episode message names the bag.
 struct Pending {
     channel: usize,
-    time: u64,
+    sim_ns: u64,
+    wall_ns: u64,
     data: Vec<u8>,
+}
+
+/// Nanoseconds of a stamp (negative stamps, refused elsewhere, count as 0).
+fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
+    (t.sec.max(0) as u64) * 1_000_000_000 + t.nanosec as u64
 }
 
 /// Records one episode into `<bags_dir>/<run_id>/` (or exactly `out` when given).
@@ -99,10 +105,10 @@ pub fn run(
 
     // Ticks before this are the world's warm-up: no decision is expected for them.
     let mut warmup_s = 0u32;
+    let mut sim_now_ns = 0u64;
     let result: Result<()> = smol::block_on(async {
         loop {
-            // (channel, bytes) of the sample that arrived.
-            let got: Option<(usize, Vec<u8>)> = futures::select! {
+            let got: Option<Received> = futures::select! {
                 // Never a path from the network: the run id names a directory under --bags.
                 m = s_episode.next() => match m.map(|m| m.and_then(|e| if out.is_none() { crate::wire::check_run_id(&e.run_id).map(|()| e) } else { Ok(e) })) {
                     Some(Ok(e)) => {
@@ -112,11 +118,11 @@ pub fn run(
                             log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
                             let mut s = open(&dir)?;
                             for p in pending.drain(..) {
-                                s.write(p.channel, p.time, p.time, &p.data)?;
+                                s.write(p.channel, p.sim_ns, p.wall_ns, &p.data)?;
                             }
                             sink = Some(s);
                         }
-                        Some((ch(&topics::EPISODE), cdr_encode(&e)?))
+                        Some((ch(&topics::EPISODE), None, cdr_encode(&e)?))
                     }
                     Some(Err(r)) => { reject(&mut counters, &log, "episode", r); None }
                     None => bail!("episode stream closed"),
@@ -146,13 +152,18 @@ pub fn run(
                 // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
                 _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
             };
-            if let Some((channel, data)) = got {
-                let t = now_ns();
+            if let Some((channel, sim_ns, data)) = got {
+                // The bag's timeline is simulated time: the message's own stamp, else (the
+                // episode message) the latest simulated time seen. Wall receive time is kept too.
+                let sim_ns = sim_ns.unwrap_or(sim_now_ns);
+                sim_now_ns = sim_now_ns.max(sim_ns);
+                let wall_ns = now_ns();
                 match sink.as_mut() {
-                    Some(s) => s.write(channel, t, t, &data)?,
+                    Some(s) => s.write(channel, sim_ns, wall_ns, &data)?,
                     None => pending.push(Pending {
                         channel,
-                        time: t,
+                        sim_ns,
+                        wall_ns,
                         data,
                     }),
                 }
@@ -224,14 +235,21 @@ pub fn run(
     })
 }
 
-fn encode<T: serde::Serialize>(
+/// (channel, the message's simulated time if it carries one, CDR bytes) of a received sample.
+type Received = (usize, Option<u64>, Vec<u8>);
+
+fn encode<T: crate::msgs::RosMessage>(
     channel: usize,
     m: Option<Result<T, crate::wire::Reject>>,
     counters: &mut Counters,
     log: &super::NodeLog,
-) -> Result<Option<(usize, Vec<u8>)>> {
+) -> Result<Option<Received>> {
     match m {
-        Some(Ok(msg)) => Ok(Some((channel, cdr_encode(&msg)?))),
+        Some(Ok(msg)) => Ok(Some((
+            channel,
+            msg.sim_stamp().map(stamp_ns),
+            cdr_encode(&msg)?,
+        ))),
         Some(Err(r)) => {
             reject(counters, log, "sample", r);
             Ok(None)

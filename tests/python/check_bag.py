@@ -2,8 +2,12 @@
 
 usage: check_bag.py BAG_DIR [--truncated]
 
-Prints JSON: per reader, messages decoded per topic. --truncated: the recorder was killed, so only
-a linear MCAP read (up to the last complete chunk) is expected to work; the others are skipped.
+Prints JSON: per reader, messages decoded per topic, and under "jazzy" what a ROS 2 Jazzy tool
+sees: metadata version and distro, per topic the RIHS01 hash the bag carries (metadata.yaml and
+channel metadata) next to the one rosbags computes from the bag's own schema and the one of
+rosbags' Jazzy type store (standard types), the rosbag2 metadata record, and the log-time span.
+--truncated: the recorder was killed, so only a linear MCAP read (up to the last complete chunk)
+is expected to work; the others are skipped.
 """
 import json
 import sys
@@ -65,6 +69,40 @@ def with_rosbags(bag_dir):
     return counts
 
 
+def jazzy_view(bag_dir, mcap_path):
+    """What Jazzy-era rosbag2 readers rely on, checked with rosbags' own type hashing."""
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from ruamel.yaml import YAML
+
+    out = {"topics": {}}
+    jazzy = get_typestore(Stores.ROS2_JAZZY)
+    meta = YAML(typ="safe").load((Path(bag_dir) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    out["version"] = meta["version"]
+    out["custom_data"] = meta.get("custom_data")
+    with Reader(Path(bag_dir)) as reader:
+        out["ros_distro"] = reader.ros_distro
+        for conn in reader.connections:
+            out["topics"][conn.topic] = {"type": conn.msgtype, "metadata_hash": conn.digest}
+    with open(mcap_path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        for ch in summary.channels.values():
+            schema = summary.schemas[ch.schema_id]
+            # A fresh store with only the bag's own definitions: the hash comes from the schema text.
+            own = get_typestore(Stores.EMPTY)
+            own.register(get_types_from_msg(schema.data.decode(), schema.name))
+            entry = out["topics"].setdefault(ch.topic, {})
+            entry["channel_hash"] = ch.metadata.get("topic_type_hash")
+            entry["rosbags_hash"] = own.hash_rihs01(schema.name)
+            if schema.name in jazzy.fielddefs:
+                entry["jazzy_store_hash"] = jazzy.hash_rihs01(schema.name)
+        out["log_time_ns"] = [summary.statistics.message_start_time, summary.statistics.message_end_time]
+        out["metadata_records"] = {m.name: sorted(m.metadata) for m in reader.iter_metadata()}
+    return out
+
+
 def main():
     bag = Path(sys.argv[1])
     truncated = "--truncated" in sys.argv
@@ -73,6 +111,7 @@ def main():
     out = {"mcap": with_mcap(mcaps[0], truncated)}
     if not truncated:
         out["rosbags"] = with_rosbags(bag)
+        out["jazzy"] = jazzy_view(bag, mcaps[0])
     print(json.dumps(out, sort_keys=True))
 
 
