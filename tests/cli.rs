@@ -318,14 +318,27 @@ fn evaluate_refuses_what_is_not_a_bag_with_a_clear_error() {
     let o = ridematch(&["evaluate", "--bag", missing.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(
-        stderr(&o).contains("neither a bag directory nor an .mcap file"),
+        stderr(&o).contains("neither a bag directory nor an .mcap or .db3 file"),
         "{}",
         stderr(&o)
     );
     let empty = tmp.path().join("empty");
     std::fs::create_dir(&empty).unwrap();
     let o = ridematch(&["evaluate", "--bag", empty.to_str().unwrap()]);
-    assert!(stderr(&o).contains("holds no .mcap file"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("holds no .mcap or .db3 file"),
+        "{}",
+        stderr(&o)
+    );
+    let garbage_db3 = tmp.path().join("x.db3");
+    std::fs::write(&garbage_db3, b"this is not an sqlite3 database either").unwrap();
+    let o = ridematch(&["evaluate", "--bag", garbage_db3.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("not a rosbag2 sqlite3 bag"),
+        "{}",
+        stderr(&o)
+    );
     let garbage = tmp.path().join("x.mcap");
     std::fs::write(&garbage, b"this is not an mcap file at all").unwrap();
     let o = ridematch(&["evaluate", "--bag", garbage.to_str().unwrap()]);

@@ -221,6 +221,26 @@ fn check_distributed_equals_in_process(
         }
     }
     assert!(topics["/clock"].get("jazzy_store_hash").is_some());
+    // rosbag2's other storage: rosbags-convert writes the bag as sqlite3 (.db3); the evaluator
+    // reads that too and gets the same metrics.
+    let db3 = tmp.path().join("db3");
+    let out = Command::new(root().join(".venv/bin/rosbags-convert"))
+        .arg("--src")
+        .arg(&bag)
+        .arg("--dst")
+        .arg(&db3)
+        .args(["--dst-storage", "sqlite3"])
+        .output()
+        .expect("rosbags-convert (launch_scripts/test.sh installs it)");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let from_db3 = Recording::from_bag(&db3).unwrap();
+    assert!(from_db3.complete() && from_db3.undecodable == 0);
+    assert_eq!(from_db3.metrics().unwrap(), expected);
+
     // The timeline is simulated time: tick 0 at 0 s, the last tick after warm-up and episode.
     assert_eq!(
         jazzy["log_time_ns"],

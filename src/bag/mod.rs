@@ -269,6 +269,7 @@ pub struct BagMessage {
 /// What [`read_bag`] found.
 #[derive(Debug)]
 pub struct BagContents {
+    /// The storage file read (`.mcap`, or `.db3` for a rosbag2 sqlite3 bag).
     pub mcap_path: PathBuf,
     /// In file order (the order the recorder received them).
     pub messages: Vec<BagMessage>,
@@ -276,32 +277,87 @@ pub struct BagContents {
     pub truncated: Option<String>,
 }
 
-/// Finds the `.mcap` of a bag directory (or takes an `.mcap` path).
-pub fn mcap_file(bag: &Path) -> Result<PathBuf> {
+/// The storage file of a bag: a directory's one `.mcap` (ours) or `.db3` (rosbag2's sqlite3
+/// storage, e.g. what `rosbags-convert --dst-storage sqlite3` makes of ours), or such a file.
+pub fn storage_file(bag: &Path) -> Result<PathBuf> {
+    let is_storage = |p: &Path| p.extension().is_some_and(|e| e == "mcap" || e == "db3");
     if bag.is_file() {
+        ensure!(
+            is_storage(bag),
+            "{} is not a bag: expected a bag directory, an .mcap or a .db3 file",
+            bag.display()
+        );
         return Ok(bag.to_path_buf());
     }
     ensure!(
         bag.is_dir(),
-        "{} is neither a bag directory nor an .mcap file",
+        "{} is neither a bag directory nor an .mcap or .db3 file",
         bag.display()
     );
     let mut files: Vec<PathBuf> = std::fs::read_dir(bag)?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .filter(|p| is_storage(p))
         .collect();
     files.sort();
     match files.len() {
-        0 => bail!("{} holds no .mcap file", bag.display()),
+        0 => bail!("{} holds no .mcap or .db3 file", bag.display()),
         1 => Ok(files.remove(0)),
-        n => bail!("{} holds {n} .mcap files; pass one of them", bag.display()),
+        n => bail!(
+            "{} holds {n} storage files; pass one of them",
+            bag.display()
+        ),
     }
 }
 
-/// Reads every message of a bag in file order. A damaged or cut-off tail is reported in
+/// Finds the `.mcap` of a bag directory (or takes an `.mcap` path).
+pub fn mcap_file(bag: &Path) -> Result<PathBuf> {
+    let path = storage_file(bag)?;
+    ensure!(
+        path.extension().is_some_and(|e| e == "mcap"),
+        "{} is not an MCAP file",
+        path.display()
+    );
+    Ok(path)
+}
+
+/// Reads a rosbag2 sqlite3 storage file: every message in insertion order (rosbag2 inserts in
+/// the order it receives), with its topic and type from the `topics` table.
+fn read_db3(path: &Path) -> Result<BagContents> {
+    use rusqlite::{Connection, OpenFlags};
+    let db = Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .with_context(|| format!("cannot open {} as sqlite3", path.display()))?;
+    let mut stmt = db
+        .prepare(
+            "SELECT topics.name, topics.type, messages.timestamp, messages.data \
+             FROM messages JOIN topics ON messages.topic_id = topics.id ORDER BY messages.id",
+        )
+        .with_context(|| format!("{} is not a rosbag2 sqlite3 bag", path.display()))?;
+    let rows = stmt.query_map([], |row| {
+        Ok(BagMessage {
+            topic: row.get(0)?,
+            ros_type: row.get(1)?,
+            log_time_ns: row.get::<_, i64>(2)?.max(0) as u64,
+            data: row.get(3)?,
+        })
+    })?;
+    let mut messages = Vec::new();
+    for row in rows {
+        messages.push(row.with_context(|| format!("a damaged row in {}", path.display()))?);
+    }
+    Ok(BagContents {
+        mcap_path: path.to_path_buf(),
+        messages,
+        truncated: None,
+    })
+}
+
+/// Reads every message of a bag (MCAP, or rosbag2 sqlite3) in file order. A damaged or cut-off tail is reported in
 /// [`BagContents::truncated`], not an error, as long as the file starts as an MCAP file.
 pub fn read_bag(bag: &Path) -> Result<BagContents> {
-    let path = mcap_file(bag)?;
+    let path = storage_file(bag)?;
+    if path.extension().is_some_and(|e| e == "db3") {
+        return read_db3(&path);
+    }
     let buf = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
     ensure!(
         buf.starts_with(MCAP_MAGIC),
