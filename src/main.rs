@@ -158,6 +158,10 @@ struct EvaluateArgs {
     #[arg(long)]
     sample: bool,
     /// Print JSON instead of the table.
+    /// Also write one CSV row per recorded request: times of request, match, pickup, drop-off
+    /// or cancellation (simulated seconds), driver, pooled partner, planned pickup and detour.
+    #[arg(long, value_name = "FILE")]
+    requests_csv: Option<PathBuf>,
     #[arg(long)]
     json: bool,
     #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
@@ -669,8 +673,18 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn evaluate(args: EvaluateArgs) -> Result<()> {
-    use ridematch::replay::{replay, Recording};
+    use ridematch::replay::{replay, request_rows, Recording};
     let rec = Recording::from_bag(&args.bag)?;
+    if let Some(path) = &args.requests_csv {
+        let rows = request_rows(&rec)?;
+        let mut w = csv::Writer::from_path(path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        for row in &rows {
+            w.serialize(row)?;
+        }
+        w.flush()?;
+        eprintln!("wrote {} requests to {}", rows.len(), path.display());
+    }
     if let Some(why) = &rec.truncated {
         eprintln!(
             "warning: {} is cut short ({why}); evaluating what it holds",

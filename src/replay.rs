@@ -364,3 +364,109 @@ pub fn replay(
         })
         .collect()
 }
+
+/// One passenger's story in a recording, as `evaluate --requests-csv` writes it. Times are
+/// simulated seconds since the start of the recording (tick numbers); a missing time is `None`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RequestRow {
+    pub request: u64,
+    /// Inside the scored window (not warm-up, not drain): what the metrics count.
+    pub scored: bool,
+    pub origin_zone: u16,
+    pub destination_zone: u16,
+    pub requested_s: u32,
+    pub matched_s: Option<u32>,
+    pub driver: Option<u64>,
+    /// The other request the same driver took in the same match (ride-pooling).
+    pub pooled_with: Option<u64>,
+    /// Planned drive to the pickup and detour delay at the match, seconds.
+    pub planned_pickup_s: Option<f64>,
+    pub detour_s: Option<f64>,
+    pub picked_up_s: Option<u32>,
+    pub dropped_off_s: Option<u32>,
+    pub cancelled_s: Option<u32>,
+    /// `dropped_off`, `picked_up`, `matched`, `cancelled` or `waiting` at the end of the recording.
+    pub outcome: &'static str,
+}
+
+/// Every request of the recording with its events (in request order). Events of unknown requests
+/// are ignored; a request's repeated event keeps the first time.
+pub fn request_rows(rec: &Recording) -> Result<Vec<RequestRow>> {
+    let episode = rec.episode()?;
+    let window = episode.warmup_s..episode.warmup_s.saturating_add(episode.duration_s);
+    let mut rows: Vec<RequestRow> = Vec::with_capacity(rec.requests.len());
+    let mut index: HashMap<u64, usize> = HashMap::with_capacity(rec.requests.len());
+    for r in &rec.requests {
+        let t = tick_of(&r.stamp).unwrap_or(0);
+        if index.insert(r.id, rows.len()).is_some() {
+            continue;
+        }
+        rows.push(RequestRow {
+            request: r.id,
+            scored: window.contains(&t),
+            origin_zone: r.origin_zone,
+            destination_zone: r.destination_zone,
+            requested_s: t,
+            matched_s: None,
+            driver: None,
+            pooled_with: None,
+            planned_pickup_s: None,
+            detour_s: None,
+            picked_up_s: None,
+            dropped_off_s: None,
+            cancelled_s: None,
+            outcome: "waiting",
+        });
+    }
+    // Requests matched to one driver in one tick ride together.
+    let mut matched_together: HashMap<(u32, u64), Vec<u64>> = HashMap::new();
+    for e in &rec.events {
+        let Some(&i) = index.get(&e.request) else {
+            continue;
+        };
+        let t = tick_of(&e.stamp).unwrap_or(0);
+        let row = &mut rows[i];
+        match e.kind {
+            rm::RideEvent::MATCHED if row.matched_s.is_none() => {
+                row.matched_s = Some(t);
+                row.driver = Some(e.driver);
+                row.planned_pickup_s = Some(e.pickup_s);
+                row.detour_s = Some(e.detour_s);
+                matched_together
+                    .entry((t, e.driver))
+                    .or_default()
+                    .push(e.request);
+            }
+            rm::RideEvent::PICKED_UP => {
+                row.picked_up_s.get_or_insert(t);
+            }
+            rm::RideEvent::DROPPED_OFF => {
+                row.dropped_off_s.get_or_insert(t);
+            }
+            rm::RideEvent::CANCELLED => {
+                row.cancelled_s.get_or_insert(t);
+            }
+            _ => {}
+        }
+    }
+    for group in matched_together.values() {
+        if let [a, b] = group[..] {
+            rows[index[&a]].pooled_with = Some(b);
+            rows[index[&b]].pooled_with = Some(a);
+        }
+    }
+    for row in &mut rows {
+        row.outcome = if row.dropped_off_s.is_some() {
+            "dropped_off"
+        } else if row.cancelled_s.is_some() {
+            "cancelled"
+        } else if row.picked_up_s.is_some() {
+            "picked_up"
+        } else if row.matched_s.is_some() {
+            "matched"
+        } else {
+            "waiting"
+        };
+    }
+    Ok(rows)
+}

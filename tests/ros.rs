@@ -221,6 +221,37 @@ fn check_distributed_equals_in_process(
         }
     }
     assert!(topics["/clock"].get("jazzy_store_hash").is_some());
+    // One row per request: the scored ones add up to the metrics.
+    let rows = ridematch::replay::request_rows(&rec).unwrap();
+    assert_eq!(rows.len(), rec.requests.len());
+    let scored: Vec<_> = rows.iter().filter(|r| r.scored).collect();
+    assert_eq!(scored.len() as u64, expected.requests);
+    let served: Vec<_> = scored.iter().filter(|r| r.matched_s.is_some()).collect();
+    assert_eq!(served.len() as u64, expected.served);
+    assert_eq!(
+        scored.iter().filter(|r| r.outcome == "cancelled").count() as u64,
+        expected.cancelled
+    );
+    let matching: u32 = served
+        .iter()
+        .map(|r| r.matched_s.unwrap() - r.requested_s)
+        .sum();
+    assert_eq!(matching as f64, expected.total_matching_s);
+    let pickup: f64 = served.iter().map(|r| r.planned_pickup_s.unwrap()).sum();
+    assert!((pickup - expected.total_pickup_s).abs() < 1e-6 * expected.total_pickup_s.max(1.0));
+    for r in &rows {
+        if let Some(p) = r.pooled_with {
+            let partner = rows.iter().find(|q| q.request == p).unwrap();
+            assert_eq!(partner.pooled_with, Some(r.request));
+            assert_eq!((partner.matched_s, partner.driver), (r.matched_s, r.driver));
+        }
+    }
+    assert_eq!(
+        served.iter().filter(|r| r.pooled_with.is_some()).count() as u64,
+        expected.pooled,
+        "pooled riders"
+    );
+
     // rosbag2's other storage: rosbags-convert writes the bag as sqlite3 (.db3); the evaluator
     // reads that too and gets the same metrics.
     let db3 = tmp.path().join("db3");
