@@ -17,6 +17,7 @@
 //! | [`headroom`] | yardsticks of what timing can gain: best and hindsight fixed interval, clairvoyant lookahead |
 //! | [`msgs`] | ROS 2 message types generated from the interface package `msg/` |
 //! | [`batch`] | the JSON batch format of `ridematch match` |
+//! | [`mapview`] | a map-ready view of each tick (GeoJSON for Foxglove's Map panel) |
 //! | [`results`] | `docs/RESULTS.md` and training plots regenerated from runs |
 //! | [`rl`] | the match-timing MDP with PBRS, vectorised environments |
 
@@ -43,6 +44,7 @@ pub mod data;
 pub mod demand;
 pub mod experiment;
 pub mod headroom;
+pub mod mapview;
 pub mod matching;
 pub mod metrics;
 pub mod msgs;

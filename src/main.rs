@@ -15,6 +15,8 @@ use std::io::Read;
 
 #[path = "cli/figures.rs"]
 mod figures;
+#[path = "cli/mapfig.rs"]
+mod mapfig;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -49,6 +51,21 @@ enum Command {
     /// Solve one batch given as JSON (FILE, or stdin when absent) and print the result as JSON.
     Match {
         file: Option<PathBuf>,
+        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
+        data: PathBuf,
+    },
+    /// Draw one tick of a recorded episode on the road network (SVG or PNG): idle drivers,
+    /// en-route and on-trip vehicles, waiting passengers and the tick's matches, as the bag's
+    /// `/ride/map` shows them in Foxglove.
+    Map {
+        #[arg(long)]
+        bag: PathBuf,
+        /// The tick (simulated second) to draw.
+        #[arg(long)]
+        tick: u32,
+        /// Output file, `.svg` or `.png`.
+        #[arg(long)]
+        out: PathBuf,
         #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
         data: PathBuf,
     },
@@ -616,6 +633,15 @@ fn run(cli: Cli) -> Result<()> {
                 "{}",
                 serde_json::to_string_pretty(&input.solve(net.as_ref())?)?
             );
+        }
+        Command::Map {
+            bag,
+            tick,
+            out,
+            data,
+        } => {
+            mapfig::write_map(&bag, tick, &out, &data)?;
+            println!("wrote {}", out.display());
         }
         Command::Bench(args) => ridematch::bench::run(&args)?,
         Command::Results {

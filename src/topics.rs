@@ -2,7 +2,7 @@
 //! The nodes, the recorder's bag metadata and the README table (`ridematch topics`) all read this
 //! one table.
 
-use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs, RosMessage};
+use crate::msgs::{foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, RosMessage};
 
 /// The QoS a topic is offered with (and requested with: readers use the same).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -40,6 +40,8 @@ pub struct Topic {
     pub definition: &'static str,
     /// RIHS01 hash of the type (discovery, rosbag2 metadata).
     pub type_hash: &'static str,
+    /// Field names of the type, in `.msg` order.
+    pub fields: &'static [&'static str],
     pub qos: Qos,
     pub publisher: &'static str,
     pub subscribers: &'static str,
@@ -53,6 +55,7 @@ macro_rules! topic {
             ros_type: <$ty as RosMessage>::ros_type,
             definition: <$ty as RosMessage>::DEFINITION,
             type_hash: <$ty as RosMessage>::TYPE_HASH,
+            fields: <$ty as RosMessage>::FIELDS,
             qos: $qos,
             publisher: $pubr,
             subscribers: $subs,
@@ -149,6 +152,16 @@ topic!(
     "last tick the recorder holds in full (bounds how far the world runs ahead)"
 );
 
+topic!(
+    MAP,
+    "/ride/map",
+    foxglove_msgs::GeoJSON,
+    RELIABLE_STREAM,
+    "recorder (into the bag, from the world's topics)",
+    "Foxglove's Map panel, GeoJSON tools",
+    "per tick: idle drivers, en-route and on-trip vehicles, waiting passengers, the tick's matches (GeoJSON)"
+);
+
 /// The service of the matcher.
 pub const MATCH_BATCH_SERVICE: &str = "/match/match_batch";
 
@@ -170,7 +183,7 @@ pub fn recorded_channel(topic: &Topic) -> Option<usize> {
 }
 
 /// All topics.
-pub const ALL: [&Topic; 10] = [
+pub const ALL: [&Topic; 11] = [
     &EPISODE,
     &REQUESTS,
     &DRIVER_STATES,
@@ -181,6 +194,7 @@ pub const ALL: [&Topic; 10] = [
     &ASSIGNMENTS,
     &COUNTERS,
     &PROGRESS,
+    &MAP,
 ];
 
 impl Qos {

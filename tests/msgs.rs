@@ -130,3 +130,32 @@ fn type_hashes_of_standard_types_are_jazzys() {
     hashes.dedup();
     assert_eq!(hashes.len(), ridematch::topics::RECORDED.len());
 }
+
+/// The shipped Foxglove layout only names topics and fields that exist, and its Map panel has a
+/// GeoJSON topic (Foxglove's `foxglove_msgs/msg/GeoJSON`, one `string geojson`) to show.
+#[test]
+fn the_foxglove_layout_names_real_topics_and_fields() {
+    let text = std::fs::read_to_string(root().join("docs/foxglove/ridematch-layout.json")).unwrap();
+    let layout: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let mut paths = 0;
+    for (id, panel) in layout["configById"].as_object().unwrap() {
+        for p in panel["paths"].as_array().into_iter().flatten() {
+            let value = p["value"].as_str().unwrap();
+            let (topic, field) = value.split_once('.').unwrap();
+            let t = ridematch::topics::ALL
+                .iter()
+                .find(|t| t.name == topic)
+                .unwrap_or_else(|| panic!("{id}: unknown topic {topic}"));
+            assert!(
+                t.fields.contains(&field),
+                "{id}: {topic} has no field {field}"
+            );
+            paths += 1;
+        }
+    }
+    assert!(paths >= 4);
+    assert!(layout["configById"]["map!ridematch"].is_object());
+    let map = &ridematch::topics::MAP;
+    assert_eq!((map.ros_type)(), "foxglove_msgs/msg/GeoJSON");
+    assert_eq!(map.fields, ["geojson"]);
+}

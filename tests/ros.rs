@@ -206,8 +206,11 @@ fn check_distributed_equals_in_process(
         serde_json::json!(["ROS_DISTRO", "serialized_metadata"])
     );
     let topics = jazzy["topics"].as_object().unwrap();
-    assert_eq!(topics.len(), ridematch::topics::RECORDED.len());
-    for t in ridematch::topics::RECORDED {
+    assert_eq!(topics.len(), ridematch::topics::RECORDED.len() + 1);
+    for t in ridematch::topics::RECORDED
+        .iter()
+        .chain([&&ridematch::topics::MAP])
+    {
         let seen = &topics[t.name];
         for key in ["metadata_hash", "channel_hash", "rosbags_hash"] {
             assert_eq!(seen[key], t.type_hash, "{}: {key}", t.name);
@@ -250,6 +253,34 @@ fn check_distributed_equals_in_process(
         served.iter().filter(|r| r.pooled_with.is_some()).count() as u64,
         expected.pooled,
         "pooled riders"
+    );
+
+    // The bag's map of every tick equals the map rebuilt from the recorded world messages.
+    let maps: Vec<String> = ours
+        .messages
+        .iter()
+        .filter(|m| m.topic == ridematch::topics::MAP.name)
+        .map(|m| {
+            ridematch::msgs::cdr_decode::<ridematch::msgs::foxglove_msgs::GeoJSON>(&m.data)
+                .unwrap()
+                .geojson
+        })
+        .collect();
+    let last_tick = rec.ticks.iter().map(|t| t.tick).max().unwrap();
+    assert_eq!(maps.len() as u32, last_tick + 1, "one map per tick");
+    let mut view = ridematch::mapview::MapView::new();
+    rec.requests.iter().for_each(|r| view.request(r));
+    rec.driver_states.iter().for_each(|d| view.driver(d));
+    rec.events.iter().for_each(|e| view.event(e));
+    let mut drawn_matches = 0;
+    for (t, live) in maps.iter().enumerate() {
+        let snap = view.render(t as u32).unwrap();
+        drawn_matches += snap.matches.len();
+        assert_eq!(live, &snap.geojson(), "map of tick {t}");
+    }
+    assert_eq!(
+        drawn_matches,
+        rows.iter().filter(|r| r.matched_s.is_some()).count()
     );
 
     // rosbag2's other storage: rosbags-convert writes the bag as sqlite3 (.db3); the evaluator

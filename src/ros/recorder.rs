@@ -5,7 +5,7 @@
 
 use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
 use crate::bag::BagWriter;
-use crate::msgs::{cdr_encode, ridematch_msgs as rm, rosgraph_msgs, stamp};
+use crate::msgs::{cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, stamp};
 use crate::topics;
 use crate::wire::Counters;
 use anyhow::{bail, Context as _, Result};
@@ -98,6 +98,7 @@ pub fn run(
         for t in topics::RECORDED {
             writer.add_topic(t)?;
         }
+        writer.add_topic(&topics::MAP)?;
         Ok(writer)
     }
     let ch =
@@ -106,6 +107,8 @@ pub fn run(
     // Ticks before this are the world's warm-up: no decision is expected for them.
     let mut warmup_s = 0u32;
     let mut sim_now_ns = 0u64;
+    let mut map = crate::mapview::MapView::new();
+    let map_channel = topics::RECORDED.len();
     let result: Result<()> = smol::block_on(async {
         loop {
             let got: Option<Received> = futures::select! {
@@ -127,9 +130,21 @@ pub fn run(
                     Some(Err(r)) => { reject(&mut counters, &log, "episode", r); None }
                     None => bail!("episode stream closed"),
                 },
-                m = s_requests.next() => { received.0 += 1; encode(ch(&topics::REQUESTS), m, &mut counters, &log)? },
-                m = s_drivers.next() => { received.1 += 1; encode(ch(&topics::DRIVER_STATES), m, &mut counters, &log)? },
-                m = s_events.next() => { received.2 += 1; encode(ch(&topics::EVENTS), m, &mut counters, &log)? },
+                m = s_requests.next() => {
+                    received.0 += 1;
+                    if let Some(Ok(r)) = &m { map.request(r) }
+                    encode(ch(&topics::REQUESTS), m, &mut counters, &log)?
+                },
+                m = s_drivers.next() => {
+                    received.1 += 1;
+                    if let Some(Ok(d)) = &m { map.driver(d) }
+                    encode(ch(&topics::DRIVER_STATES), m, &mut counters, &log)?
+                },
+                m = s_events.next() => {
+                    received.2 += 1;
+                    if let Some(Ok(e)) = &m { map.event(e) }
+                    encode(ch(&topics::EVENTS), m, &mut counters, &log)?
+                },
                 m = s_tick.next() => {
                     if let Some(Ok(t)) = &m {
                         world_ticks.insert(t.tick, t.clone());
@@ -187,6 +202,27 @@ pub fn run(
                     break;
                 }
                 confirmed = Some(next);
+                // A tick's matches reach the world after its WorldTick, so the map of tick t is
+                // complete once tick t + 1 is (or at the end).
+                let drawable = if wt.done {
+                    Some(next)
+                } else {
+                    next.checked_sub(1)
+                };
+                let from = map.next_tick();
+                for t in drawable.into_iter().flat_map(|d| from..=d) {
+                    if let (Some(snap), Some(s)) = (map.render(t), sink.as_mut()) {
+                        let msg = foxglove_msgs::GeoJSON {
+                            geojson: snap.geojson(),
+                        };
+                        s.write(
+                            map_channel,
+                            t as u64 * 1_000_000_000,
+                            now_ns(),
+                            &cdr_encode(&msg)?,
+                        )?;
+                    }
+                }
                 if wt.done {
                     complete = true;
                     break;

@@ -1,0 +1,207 @@
+//! A map-ready view of each tick: where idle drivers wait, where busy vehicles last stopped, where
+//! unmatched passengers wait, and the tick's matches as lines, as GeoJSON (Foxglove's Map panel
+//! shows `foxglove_msgs/msg/GeoJSON`; any GeoJSON tool reads the text).
+//!
+//! [`MapView`] is fed the world's messages (requests, driver states, ride events) in any order
+//! across topics and renders tick `t` once everything stamped up to `t` has been fed: within a
+//! tick it applies requests, then driver states, then events, the order the world produces them.
+//! The recorder feeds it live and writes `/ride/map` into the bag; `ridematch map` feeds it a
+//! recording after the fact.
+
+use crate::msgs::{ridematch_msgs as rm, tick_of};
+use serde_json::{json, Value};
+use std::collections::{BTreeMap, HashMap};
+
+/// Layers of the map, in drawing order: name, colour, marker radius (px).
+pub const LAYERS: [(&str, &str, u32); 4] = [
+    ("en route to a pickup", "#1f77b4", 2),
+    ("on a trip", "#9467bd", 2),
+    ("idle driver", "#2ca02c", 3),
+    ("waiting passenger", "#d62728", 3),
+];
+/// Colour of the lines from a matched driver to its passenger's origin.
+pub const MATCH_COLOUR: &str = "#ff7f0e";
+
+/// One input of a tick.
+#[derive(Debug, Clone)]
+enum Input {
+    Request(rm::RideRequest),
+    Driver(rm::DriverState),
+    Event(rm::RideEvent),
+}
+
+impl Input {
+    /// Requests, then driver states, then events within one tick.
+    fn rank(&self) -> u8 {
+        match self {
+            Input::Request(_) => 0,
+            Input::Driver(_) => 1,
+            Input::Event(_) => 2,
+        }
+    }
+}
+
+/// A WGS84 point, (lon, lat).
+pub type LonLat = (f64, f64);
+
+/// What the map shows at one tick.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Snapshot {
+    pub tick: u32,
+    /// Points per layer of [`LAYERS`].
+    pub layers: [Vec<LonLat>; 4],
+    /// (driver, passenger origin) of the tick's matches.
+    pub matches: Vec<(LonLat, LonLat)>,
+}
+
+/// The state the map is drawn from, advanced tick by tick.
+#[derive(Debug, Default)]
+pub struct MapView {
+    pending: BTreeMap<u32, Vec<Input>>,
+    /// Unmatched passengers: id → origin (lon, lat).
+    waiting: BTreeMap<u64, (f64, f64)>,
+    /// Every driver seen: id → (status, lon, lat).
+    drivers: BTreeMap<u64, (u8, f64, f64)>,
+    origins: HashMap<u64, (f64, f64)>,
+    next_tick: u32,
+}
+
+impl MapView {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Inputs stamped before the last rendered tick are applied at the next one (never lost).
+    fn push(&mut self, stamp: &crate::msgs::builtin_interfaces::Time, input: Input) {
+        let t = tick_of(stamp).unwrap_or(0).max(self.next_tick);
+        self.pending.entry(t).or_default().push(input);
+    }
+
+    pub fn request(&mut self, r: &rm::RideRequest) {
+        self.push(&r.stamp, Input::Request(r.clone()));
+    }
+
+    pub fn driver(&mut self, d: &rm::DriverState) {
+        self.push(&d.stamp, Input::Driver(d.clone()));
+    }
+
+    pub fn event(&mut self, e: &rm::RideEvent) {
+        self.push(&e.stamp, Input::Event(e.clone()));
+    }
+
+    /// The first tick not rendered yet.
+    pub fn next_tick(&self) -> u32 {
+        self.next_tick
+    }
+
+    /// Applies everything stamped up to `tick` and returns the map of `tick` (ticks already
+    /// rendered are not rendered again: `None`).
+    pub fn render(&mut self, tick: u32) -> Option<Snapshot> {
+        if tick < self.next_tick {
+            return None;
+        }
+        let mut matches = Vec::new();
+        let due: Vec<u32> = self.pending.range(..=tick).map(|(&t, _)| t).collect();
+        for t in due {
+            let mut inputs = self.pending.remove(&t).unwrap_or_default();
+            inputs.sort_by_key(Input::rank); // stable: arrival order within a topic is kept
+            for input in inputs {
+                self.apply(input, (t == tick).then_some(&mut matches));
+            }
+        }
+        self.next_tick = tick + 1;
+        let mut layers: [Vec<LonLat>; 4] = Default::default();
+        for &(status, lon, lat) in self.drivers.values() {
+            let layer = match status {
+                rm::DriverState::EN_ROUTE => 0,
+                rm::DriverState::ON_TRIP => 1,
+                rm::DriverState::IDLE => 2,
+                _ => continue,
+            };
+            layers[layer].push((lon, lat));
+        }
+        layers[3].extend(self.waiting.values().copied());
+        Some(Snapshot {
+            tick,
+            layers,
+            matches,
+        })
+    }
+
+    fn apply(&mut self, input: Input, matches: Option<&mut Vec<(LonLat, LonLat)>>) {
+        match input {
+            Input::Request(r) => {
+                let at = (r.origin_lon, r.origin_lat);
+                if at.0.is_finite() && at.1.is_finite() {
+                    self.origins.insert(r.id, at);
+                    self.waiting.insert(r.id, at);
+                }
+            }
+            Input::Driver(d) => {
+                if d.lon.is_finite() && d.lat.is_finite() {
+                    self.drivers.insert(d.id, (d.status, d.lon, d.lat));
+                }
+            }
+            Input::Event(e) => {
+                if matches!(e.kind, rm::RideEvent::MATCHED | rm::RideEvent::CANCELLED) {
+                    self.waiting.remove(&e.request);
+                }
+                if e.kind == rm::RideEvent::MATCHED {
+                    // The driver's position is still where it was matched (the last stop reached).
+                    if let (Some(m), Some(&(_, lon, lat)), Some(&origin)) = (
+                        matches,
+                        self.drivers.get(&e.driver),
+                        self.origins.get(&e.request),
+                    ) {
+                        m.push(((lon, lat), origin));
+                    }
+                }
+                if matches!(
+                    e.kind,
+                    rm::RideEvent::DROPPED_OFF | rm::RideEvent::CANCELLED
+                ) {
+                    self.origins.remove(&e.request);
+                }
+            }
+        }
+    }
+}
+
+/// Rounds to 1e-5 degrees (≈ 1 m): GeoJSON stays small and the map loses nothing visible.
+fn round(v: f64) -> f64 {
+    (v * 1e5).round() / 1e5
+}
+
+impl Snapshot {
+    /// The snapshot as a GeoJSON FeatureCollection: one MultiPoint per layer and one
+    /// MultiLineString of matches, each with a `name` and a Leaflet `style` (what Foxglove's Map
+    /// panel reads from feature properties).
+    pub fn geojson(&self) -> String {
+        let mut features: Vec<Value> = Vec::new();
+        for ((name, colour, radius), points) in LAYERS.iter().zip(&self.layers) {
+            let coords: Vec<[f64; 2]> = points.iter().map(|&(x, y)| [round(x), round(y)]).collect();
+            features.push(json!({
+                "type": "Feature",
+                "properties": {
+                    "name": format!("{name} ({})", points.len()),
+                    "style": {"color": colour, "fillColor": colour, "radius": radius, "weight": 1, "opacity": 0.9, "fillOpacity": 0.8},
+                },
+                "geometry": {"type": "MultiPoint", "coordinates": coords},
+            }));
+        }
+        let lines: Vec<[[f64; 2]; 2]> = self
+            .matches
+            .iter()
+            .map(|&((a, b), (c, d))| [[round(a), round(b)], [round(c), round(d)]])
+            .collect();
+        features.push(json!({
+            "type": "Feature",
+            "properties": {
+                "name": format!("matched at t = {} s ({})", self.tick, self.matches.len()),
+                "style": {"color": MATCH_COLOUR, "weight": 2, "opacity": 0.9},
+            },
+            "geometry": {"type": "MultiLineString", "coordinates": lines},
+        }));
+        json!({"type": "FeatureCollection", "features": features}).to_string()
+    }
+}
