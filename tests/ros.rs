@@ -622,3 +622,42 @@ fn matcher_refuses_malformed_pools_without_panicking() {
         .collect();
     assert!(matches!(solve(net, &huge).unwrap_err(), Reject::BadField(m) if m.contains("limit")));
 }
+
+/// Two episodes side by side on one domain, told apart only by their namespace (one by
+/// `--namespace`, one by `--ros-args -r __ns:=…` with a parameter from `-p`): neither sees the
+/// other, and each bag evaluates to its own in-process metrics.
+#[test]
+fn two_namespaced_episodes_share_a_domain_without_seeing_each_other() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (bag_a, bag_b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let world = "--mode hailing --duration 120 --seed 1 --episode 0 --with-recorder --json";
+    let script = format!(
+        "A='--namespace /fleet_a'; R='--ros-args -r __ns:=/fleet_b'\n\
+         $B node matcher --once $A & p1=$!\n$B node match-maker --policy fixed:10 $A & p2=$!\n\
+         $B node recorder --out {a} $A & p3=$!\n\
+         $B node matcher --once $R & p4=$!\n$B node match-maker $R -p policy:=fixed:30 & p5=$!\n\
+         $B node recorder --out {b} $R & p6=$!\n\
+         $B node demand-generator {world} --run-id ep_a $A > {a}.json & w1=$!\n\
+         $B node demand-generator {world} --run-id ep_b $R > {b}.json & w2=$!\n\
+         wait $w1 $w2 $p1 $p2 $p3 $p4 $p5 $p6",
+        a = bag_a.display(),
+        b = bag_b.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "namespaced episodes failed:\n{err}");
+    for (bag, policy) in [(&bag_a, "fixed:10"), (&bag_b, "fixed:30")] {
+        let rec = Recording::from_bag(bag).unwrap();
+        assert!(rec.complete() && rec.undecodable == 0);
+        let (expected, _) = in_process(Mode::Hailing, 120, 0, false, policy);
+        assert_eq!(rec.metrics().unwrap(), expected, "{}", bag.display());
+        assert_eq!(rec.decisions[0].policy, policy);
+        let live: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(bag.with_extension("json")).unwrap())
+                .unwrap();
+        assert_eq!(
+            live["outcome"]["counters"]["rejected"],
+            serde_json::json!({}),
+            "nothing of the other episode reached it"
+        );
+    }
+}

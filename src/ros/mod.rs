@@ -25,6 +25,7 @@
 pub mod demand_generator;
 pub mod match_maker;
 pub mod matcher;
+pub mod names;
 pub mod recorder;
 
 use crate::msgs::{ridematch_msgs as rm, RosMessage};
@@ -46,7 +47,8 @@ pub struct RosArgs {
     /// DDS domain id (default: ROS_DOMAIN_ID, else 0).
     #[arg(long)]
     pub domain_id: Option<u16>,
-    /// Node namespace (ROS style, e.g. /fleet_a); topics stay absolute.
+    /// Node namespace (ROS style, e.g. /fleet_a); every topic and the service resolve against it
+    /// (`--ros-args -r __ns:=/fleet_a` does the same).
     #[arg(long, default_value = "/")]
     pub namespace: String,
     /// Service mapping of MatchBatch: `enhanced` talks to rmw_fastrtps peers, `cyclone` to
@@ -114,8 +116,11 @@ impl RosArgs {
         for (k, v) in params {
             opts = opts.declare_parameter(k, v.clone());
         }
-        let node_name = NodeName::new(&self.namespace, name)
-            .with_context(|| format!("bad node name {}/{name}", self.namespace))?;
+        let args = process_ros_args();
+        let name = args.node_name(name);
+        let namespace = args.namespace(&name, &self.namespace)?;
+        let node_name = NodeName::new(&namespace, &name)
+            .with_context(|| format!("bad node name {namespace}/{name}"))?;
         ctx.new_node(node_name, opts)
             .context("cannot create the node")
     }
@@ -141,8 +146,30 @@ pub fn qos(q: Qos) -> QosProfile {
     }
 }
 
+/// The `--ros-args` of this process (remaps, parameters), set once by the CLI.
+static ROS_ARGS: std::sync::OnceLock<names::RosCliArgs> = std::sync::OnceLock::new();
+
+/// Sets the process's ROS arguments (before any node is created; later calls are ignored).
+pub fn set_process_ros_args(args: names::RosCliArgs) {
+    let _ = ROS_ARGS.set(args);
+}
+
+fn process_ros_args() -> &'static names::RosCliArgs {
+    ROS_ARGS.get_or_init(names::RosCliArgs::default)
+}
+
+/// The full name of one of our topics or services for `node`: the table's name taken relative to
+/// the node's namespace, then the process's remaps.
+pub fn resolved_name(node: &Node, name: &str) -> Result<Name> {
+    let fq = node.fully_qualified_name();
+    let base = fq.rsplit('/').next().unwrap_or_default();
+    let full =
+        process_ros_args().topic_name(name.trim_start_matches('/'), node.namespace(), base)?;
+    Name::parse(&full).with_context(|| format!("bad topic name {full}"))
+}
+
 fn topic_of<T: RosMessage>(node: &mut Node, t: &Topic) -> Result<rustdds::Topic> {
-    let name = Name::parse(t.name).with_context(|| format!("bad topic name {}", t.name))?;
+    let name = resolved_name(node, t.name)?;
     node.create_topic(
         &name,
         MessageTypeName::new(T::PACKAGE, T::NAME),
@@ -191,9 +218,9 @@ fn service_qos() -> QosProfile {
     })
 }
 
-fn match_batch_name() -> Result<(Name, ServiceTypeName)> {
+fn match_batch_name(node: &Node) -> Result<(Name, ServiceTypeName)> {
     Ok((
-        Name::parse(crate::topics::MATCH_BATCH_SERVICE)?,
+        resolved_name(node, crate::topics::MATCH_BATCH_SERVICE)?,
         ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
     ))
 }
@@ -203,7 +230,7 @@ pub type MatchBatchServer = ros2_client::Server<rm::MatchBatchRequest, rm::Match
 
 /// A `MatchBatch` client with the configured service mapping.
 pub fn match_batch_client(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchClient> {
-    let (name, ty) = match_batch_name()?;
+    let (name, ty) = match_batch_name(node)?;
     node.create_client(
         ros.service_mapping.to_ros(),
         &name,
@@ -216,7 +243,7 @@ pub fn match_batch_client(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchCl
 
 /// The `MatchBatch` server with the configured service mapping.
 pub fn match_batch_server(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchServer> {
-    let (name, ty) = match_batch_name()?;
+    let (name, ty) = match_batch_name(node)?;
     node.create_server(
         ros.service_mapping.to_ros(),
         &name,
