@@ -2,10 +2,13 @@
 
     ros2 launch launch_scripts/ridematch_episode.launch.py mode:=hailing policy:=ppo seed:=1
 
-Untested in this repository (no ROS 2 distribution can be installed on its machines); the same
-four processes are started and tested by launch_scripts/episode.sh. Build first:
-`cargo build --release --features rl,ros`. The nodes are plain executables, so they are launched
-with ExecuteProcess; they bind to loopback only unless all_interfaces:=true.
+No ROS 2 distribution can be installed on this repository's machines, so `ros2 launch` itself is
+not run here; tests/python/check_launch.py evaluates this description with `launch`'s semantics
+(defaults, overrides, substitutions) and the tests check that every command line it yields is
+accepted by the binary, and launch_scripts/episode.sh starts and tests the same four processes.
+Build first: `cargo build --release`. The nodes are plain executables, so they are launched with
+ExecuteProcess; they bind to loopback only unless all_interfaces:=true. namespace:=/fleet_a puts
+all four nodes and their topics under /fleet_a.
 """
 import os
 
@@ -25,7 +28,7 @@ def generate_launch_description():
     bags = LaunchConfiguration("bags_dir")
     # One token, never an empty argument: `--all-interfaces=false` is the loopback default.
     net = ["--all-interfaces=", LaunchConfiguration("all_interfaces")]
-    common = ["--domain-id", LaunchConfiguration("domain_id"), net]
+    common = ["--domain-id", LaunchConfiguration("domain_id"), net, "--namespace", LaunchConfiguration("namespace")]
     world = ExecuteProcess(
         cmd=[BIN, "node", "demand-generator", "--mode", mode, "--seed", seed, "--with-recorder", *common],
         output="screen",
@@ -37,6 +40,7 @@ def generate_launch_description():
         DeclareLaunchArgument("bags_dir", default_value=os.path.join(ROOT, "bags")),
         DeclareLaunchArgument("domain_id", default_value=os.environ.get("ROS_DOMAIN_ID", "0")),
         DeclareLaunchArgument("all_interfaces", default_value="false"),
+        DeclareLaunchArgument("namespace", default_value="/"),
         ExecuteProcess(cmd=[BIN, "node", "matcher", "--once", *common], output="screen"),
         ExecuteProcess(cmd=[BIN, "node", "match-maker", "--policy", policy, *common], output="screen"),
         ExecuteProcess(cmd=[BIN, "node", "recorder", "--bags-dir", bags, *common], output="screen"),

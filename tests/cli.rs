@@ -575,3 +575,69 @@ fn all_interfaces_takes_an_optional_value() {
     let o = ridematch(&["node", "matcher", "--all-interfaces=maybe", "--help"]);
     assert!(!o.status.success());
 }
+
+/// The launch file, evaluated with `launch`'s semantics (tests/python/check_launch.py: defaults,
+/// `name:=value` overrides, substitutions, nested lists joined into one argument), yields command
+/// lines the binary accepts, with and without overrides, and ends the launch with the world.
+#[test]
+fn the_launch_file_yields_command_lines_the_nodes_accept() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    for overrides in [
+        vec![],
+        vec![
+            "mode:=pooling",
+            "policy:=fixed:30",
+            "all_interfaces:=true",
+            "namespace:=/fleet_a",
+            "domain_id:=7",
+        ],
+    ] {
+        let out = std::process::Command::new("python3")
+            .arg(root.join("tests/python/check_launch.py"))
+            .arg(root.join("launch_scripts/ridematch_episode.launch.py"))
+            .args(&overrides)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let cmds = v["commands"].as_array().unwrap();
+        assert_eq!(cmds.len(), 4);
+        let nodes: Vec<&str> = cmds.iter().map(|c| c[2].as_str().unwrap()).collect();
+        assert_eq!(
+            nodes,
+            ["matcher", "match-maker", "recorder", "demand-generator"]
+        );
+        assert_eq!(
+            v["shutdown_on_exit_of"],
+            serde_json::json!([3]),
+            "the world's exit ends the launch"
+        );
+        for c in cmds {
+            let args: Vec<&str> = c.as_array().unwrap()[1..]
+                .iter()
+                .map(|a| a.as_str().unwrap())
+                .collect();
+            assert!(
+                args.iter().all(|a| !a.is_empty()),
+                "an empty argument: {args:?}"
+            );
+            for o in &overrides {
+                let value = o.split_once(":=").unwrap().1;
+                if o.starts_with("mode") && args[1] == "demand-generator"
+                    || o.starts_with("policy") && args[1] == "match-maker"
+                    || o.starts_with("namespace")
+                    || o.starts_with("domain_id")
+                {
+                    assert!(args.contains(&value), "{o} missing from {args:?}");
+                }
+            }
+            // `--help` last: clap rejects any bad token before it and exits 0 only if all parse.
+            let o = ridematch(&[args.as_slice(), &["--help"]].concat());
+            assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        }
+    }
+}
