@@ -343,13 +343,30 @@ pub struct CityData {
 impl CityData {
     pub fn load(dir: &Path) -> Result<Self> {
         ensure_data_dir(dir)?;
+        // The destination table (1.6 M rows) dominates; the rest loads beside it.
+        let (destinations, rest) = rayon::join(
+            || read_csv(&dir.join("destinations.csv.gz")),
+            || -> Result<_> {
+                let (roads, rates) = rayon::join(
+                    || RoadData::load(dir),
+                    || -> Result<_> {
+                        Ok((
+                            read_csv(&dir.join("demand_rates.csv"))?,
+                            read_csv(&dir.join("supply_rates.csv"))?,
+                        ))
+                    },
+                );
+                Ok((roads?, rates?))
+            },
+        );
+        let (roads, (demand, supply)) = rest?;
         let data = CityData {
-            zones: read_csv(&dir.join("zones.csv"))?,
-            nodes: read_csv(&dir.join("road_nodes.csv"))?,
-            edges: read_csv(&dir.join("road_edges.csv"))?,
-            demand: read_csv(&dir.join("demand_rates.csv"))?,
-            destinations: read_csv(&dir.join("destinations.csv.gz"))?,
-            supply: read_csv(&dir.join("supply_rates.csv"))?,
+            zones: roads.zones,
+            nodes: roads.nodes,
+            edges: roads.edges,
+            demand,
+            destinations: destinations?,
+            supply,
         };
         data.validate()
             .with_context(|| format!("invalid data in {}", dir.display()))?;

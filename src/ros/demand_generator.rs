@@ -71,6 +71,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
+    log.info(&format!("ready as {}", node.fully_qualified_name()));
 
     // Wait until every reader of the world's streams and every writer it listens to is matched.
     let readers = 1 + opts.with_recorder as usize + opts.extra_readers;

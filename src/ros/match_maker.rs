@@ -84,6 +84,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
     let client = super::match_batch_client(&mut node, ros)?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
+    log.info(&format!("ready as {}", node.fully_qualified_name()));
     // Only join the episode's topics once the matcher is there: the world starts when it sees us.
     super::wait_for_matcher(&client, &node, opts.startup_timeout)?;
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;

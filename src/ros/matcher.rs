@@ -133,6 +133,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
+    log.info(&format!("ready as {}", node.fully_qualified_name()));
     let mut counters = Counters::default();
     let mut requests = server.receive_request_stream().fuse();
     let mut ticks = samples(&sub_tick).fuse();

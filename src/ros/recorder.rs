@@ -71,6 +71,7 @@ pub fn run(
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
+    log.info(&format!("ready as {}", node.fully_qualified_name()));
     let me = node.fully_qualified_name();
 
     let mut counters = Counters::default();
