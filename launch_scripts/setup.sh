@@ -43,6 +43,46 @@ ensure_torch() {
   export PATH="$VENV/bin:$PATH"
 }
 
+# The genuine ROS 2 peer of the tests: rclpy (rmw_fastrtps_cpp) in its own venv, and msg/ built by
+# the real rosidl generators into build/msg-install (rebuilt when msg/ changes).
+ROS_VENV="$RIDEMATCH_ROOT/.venv-ros"
+MSG_INSTALL="$RIDEMATCH_ROOT/build/msg-install"
+ensure_ros_peer() {
+  local requirements="$RIDEMATCH_ROOT/tests/python/requirements-rclpy.txt"
+  if [ ! -x "$ROS_VENV/bin/python" ]; then
+    log "creating $ROS_VENV"
+    python3 -m venv "$ROS_VENV"
+  fi
+  local stamp="$ROS_VENV/.installed-requirements-rclpy.txt"
+  if [ ! -f "$stamp" ] || ! cmp -s "$requirements" "$stamp"; then
+    log "installing rclpy and the rosidl generators from $requirements"
+    "$ROS_VENV/bin/pip" install -q --disable-pip-version-check -r "$requirements"
+    # The wheels' exported CMake files name the wheel builder's Python paths: point them here.
+    local inc np
+    inc=$("$ROS_VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
+    np=$("$ROS_VENV/bin/python" -c 'import numpy; print(numpy.get_include())')
+    grep -rl /opt/python/cp311-cp311 "$ROS_VENV/share" 2>/dev/null | xargs -r sed -i \
+      -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#$np#g" \
+      -e "s#/opt/python/cp311-cp311/include/python3.11#$inc#g"
+    cp "$requirements" "$stamp"
+    rm -rf "$MSG_INSTALL"
+  fi
+  local msg_sum
+  msg_sum=$(cd "$RIDEMATCH_ROOT" && find msg -type f | sort | xargs sha256sum | sha256sum | cut -d' ' -f1)
+  if [ ! -f "$MSG_INSTALL/.msg-sha256" ] || [ "$(cat "$MSG_INSTALL/.msg-sha256")" != "$msg_sum" ]; then
+    log "building msg/ with the rosidl generators into $MSG_INSTALL"
+    rm -rf "$RIDEMATCH_ROOT/build/msg" "$MSG_INSTALL"
+    (
+      export PATH="$ROS_VENV/bin:$PATH" AMENT_PREFIX_PATH="$ROS_VENV" CMAKE_PREFIX_PATH="$ROS_VENV"
+      cmake -S "$RIDEMATCH_ROOT/msg" -B "$RIDEMATCH_ROOT/build/msg" -DCMAKE_INSTALL_PREFIX="$MSG_INSTALL" \
+        -DPython3_EXECUTABLE="$ROS_VENV/bin/python" -DBUILD_TESTING=OFF > "$RIDEMATCH_ROOT/build/msg.log" 2>&1 &&
+      cmake --build "$RIDEMATCH_ROOT/build/msg" -j2 >> "$RIDEMATCH_ROOT/build/msg.log" 2>&1 &&
+      cmake --install "$RIDEMATCH_ROOT/build/msg" >> "$RIDEMATCH_ROOT/build/msg.log" 2>&1
+    ) || { tail -n 30 "$RIDEMATCH_ROOT/build/msg.log" >&2; log "building msg/ failed (log: build/msg.log)"; return 1; }
+    echo "$msg_sum" > "$MSG_INSTALL/.msg-sha256"
+  fi
+}
+
 # Two feature sets share one target dir (dependencies are built once for both):
 #   lean  `ros`    the nodes, simulation, evaluation, learned policies (inference is pure Rust);
 #                  what the main job and most scripts need, no torch anywhere.

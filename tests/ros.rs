@@ -661,3 +661,157 @@ fn two_namespaced_episodes_share_a_domain_without_seeing_each_other() {
         );
     }
 }
+
+/// A genuine rclpy node (PyPI `ros-rclpy` on rmw_fastrtps_cpp, Fast DDS) with the `ridematch_msgs`
+/// types the real rosidl generators built from msg/ (launch_scripts/setup.sh: ensure_ros_peer),
+/// next to a live episode: it sees the four nodes by name and every writer attributed to its node,
+/// receives every sample of every topic, follows /clock with use_sim_time, reads the nodes'
+/// parameters and gets from MatchBatch the assignments `ridematch match` computes.
+#[test]
+fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
+    let venv = root().join(".venv-ros");
+    let install = root().join("build/msg-install");
+    assert!(
+        venv.join("bin/python").exists() && install.join(".msg-sha256").exists(),
+        "launch_scripts/test.sh installs rclpy and builds msg/ (ensure_ros_peer)"
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let env = format!(
+        "PYTHONPATH={i}/lib/python3.11/site-packages LD_LIBRARY_PATH={i}/lib AMENT_PREFIX_PATH={i}:{v} RMW_IMPLEMENTATION=rmw_fastrtps_cpp",
+        i = install.display(),
+        v = venv.display()
+    );
+    let script = format!(
+        "$B node matcher & M=$!\n$B node match-maker --policy fixed:30 & P=$!\n$B node recorder --out {t}/bag & R=$!\n\
+         env -u LD_LIBRARY_PATH {env} {v}/bin/python tests/python/rclpy_peer.py > {t}/peer.json & PEER=$!\n\
+         $B node demand-generator --duration 120 --json --with-recorder --extra-readers 1 > {t}/world.json\n\
+         wait $PEER; kill $M; wait $P $R",
+        t = tmp.path().display(),
+        v = venv.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "rclpy episode failed:\n{err}");
+    let peer: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("peer.json")).unwrap())
+            .unwrap();
+    let world: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("world.json")).unwrap())
+            .unwrap();
+
+    for n in ["demand_generator", "match_maker", "matcher", "recorder"] {
+        assert!(
+            peer["nodes"].as_array().unwrap().iter().any(|x| x == n),
+            "{n} not seen: {}",
+            peer["nodes"]
+        );
+    }
+    for t in ridematch::topics::RECORDED {
+        let writers = peer["writers"][t.name].as_array().unwrap();
+        let expected = t.publisher.split(' ').next().unwrap();
+        assert_eq!(writers.len(), 1, "{}: {writers:?}", t.name);
+        assert_eq!(
+            writers[0]["node"], expected,
+            "{} attributed to {}",
+            t.name, writers[0]["node"]
+        );
+        assert_eq!(writers[0]["type"], (t.ros_type)());
+    }
+    // Every sample of every stream, as many as the world's totals (and as it reports).
+    let (counts, totals) = (&peer["counts"], &peer["totals"]);
+    for k in ["requests", "driver_states", "events", "ticks"] {
+        assert_eq!(
+            counts[k], totals[k],
+            "{k}: rclpy got {} of {}",
+            counts[k], totals[k]
+        );
+    }
+    assert_eq!(totals["done"], true);
+    assert_eq!(counts["clock"], totals["ticks"]);
+    assert_eq!(counts["requests"], world["outcome"]["metrics"]["requests"]);
+    assert_eq!(counts["episode"], 1);
+    // use_sim_time: the rclpy clock stands at the last /clock (tick 120).
+    assert_eq!(peer["sim_now_ns"], 120_000_000_000u64);
+    assert_eq!(peer["last_clock_ns"], 120_000_000_000u64);
+    // Parameters through rcl_interfaces' services.
+    let params = &peer["parameters"];
+    assert_eq!(params["match_maker"]["policy"], "fixed:30", "{params}");
+    assert_eq!(params["demand_generator"]["duration_s"], 120, "{params}");
+    assert_eq!(params["demand_generator"]["mode"], "hailing", "{params}");
+    assert_eq!(params["matcher"]["exit_after_episode"], false, "{params}");
+    assert!(params["recorder"].is_object(), "{params}");
+    // MatchBatch from rclpy = `ridematch match` on the same pool.
+    let service = &peer["service"];
+    assert_eq!(service["ok"], true, "{service}");
+    let batch = tmp.path().join("batch.json");
+    std::fs::write(&batch, peer["batch"].to_string()).unwrap();
+    let cli = Command::new(common::ridematch_bin())
+        .arg("match")
+        .arg(&batch)
+        .output()
+        .unwrap();
+    assert!(
+        cli.status.success(),
+        "{}",
+        String::from_utf8_lossy(&cli.stderr)
+    );
+    let cli: serde_json::Value = serde_json::from_slice(&cli.stdout).unwrap();
+    let mut from_cli: Vec<(u64, Vec<u64>)> = cli["assignments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| {
+            (
+                d["driver"].as_u64().unwrap(),
+                serde_json::from_value(d["requests"].clone()).unwrap(),
+            )
+        })
+        .collect();
+    from_cli.sort();
+    let from_rclpy: Vec<(u64, Vec<u64>)> =
+        serde_json::from_value(service["assignments"].clone()).unwrap();
+    assert!(from_rclpy.len() >= 10, "{service}");
+    assert_eq!(from_rclpy, from_cli);
+    let f_pick = cli["f_pick_s"].as_f64().unwrap();
+    assert!((service["f_pick_s"].as_f64().unwrap() - f_pick).abs() < 1e-6 * f_pick.max(1.0));
+}
+
+/// The RIHS01 hash of every interface type equals the one the real rosidl generators wrote for
+/// msg/ (build/msg-install/share/ridematch_msgs/{msg,srv}/*.json).
+#[test]
+fn type_hashes_equal_the_rosidl_generators() {
+    use ridematch::msgs::{ridematch_msgs as rm, RosMessage};
+    let share = root().join("build/msg-install/share/ridematch_msgs");
+    assert!(
+        share.exists(),
+        "launch_scripts/test.sh builds msg/ (ensure_ros_peer)"
+    );
+    fn check<T: RosMessage>(share: &Path) {
+        let file = share
+            .join(T::KIND)
+            .join(format!("{}.json", T::NAME.split('_').next().unwrap()));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+        let name = T::ros_type();
+        let hash = v["type_hashes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|h| h["type_name"] == name.as_str())
+            .unwrap_or_else(|| panic!("{name} not in {}", file.display()))["hash_string"]
+            .clone();
+        assert_eq!(hash, T::TYPE_HASH, "{name}");
+    }
+    check::<rm::Assignment>(&share);
+    check::<rm::Assignments>(&share);
+    check::<rm::DemandShock>(&share);
+    check::<rm::DriverState>(&share);
+    check::<rm::Episode>(&share);
+    check::<rm::MatchDecision>(&share);
+    check::<rm::NodeCounters>(&share);
+    check::<rm::Progress>(&share);
+    check::<rm::RideEvent>(&share);
+    check::<rm::RideRequest>(&share);
+    check::<rm::WorldTick>(&share);
+    check::<rm::MatchBatchRequest>(&share);
+    check::<rm::MatchBatchResponse>(&share);
+}

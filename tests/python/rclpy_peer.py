@@ -1,0 +1,129 @@
+"""A genuine rclpy node (PyPI `ros-rclpy` on rmw_fastrtps_cpp) next to a live ridematch episode,
+using the `ridematch_msgs` Python types the real rosidl generators built from msg/.
+
+usage: rclpy_peer.py   (run in the test's network namespace, with the environment that
+                        launch_scripts/setup.sh's ros_peer_env prints)
+
+Before it subscribes (the world waits for its readers, so all nodes are up) it lists the nodes,
+the writers of every topic with the node they belong to and their type hash, and reads every
+node's parameters through the standard parameter services. Then it subscribes to every world
+topic (reliable, KeepLast(16384), as the world offers them) and to /clock with use_sim_time,
+follows the episode to its last /ride/tick, and calls /match/match_batch with a pool taken from
+what it received (the test keeps the matcher serving). Prints one JSON object.
+"""
+import json
+import time
+
+import rclpy
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rcl_interfaces.srv import GetParameters, ListParameters
+from rosgraph_msgs.msg import Clock
+from ridematch_msgs.msg import DriverState, Episode, RideEvent, RideRequest, WorldTick
+from ridematch_msgs.srv import MatchBatch
+
+STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16384, reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE)
+LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+TOPICS = ["/ride/episode", "/ride/requests", "/ride/driver_states", "/ride/events", "/ride/tick", "/clock",
+          "/match/decisions", "/match/assignments"]
+NODES = ["demand_generator", "match_maker", "matcher", "recorder"]
+
+
+def spin_until(node, cond, timeout):
+    end = time.time() + timeout
+    while time.time() < end and not cond():
+        rclpy.spin_once(node, timeout_sec=0.05)
+    return cond()
+
+
+def call(node, client, request, timeout=10.0):
+    if not client.wait_for_service(timeout_sec=timeout):
+        return None
+    fut = client.call_async(request)
+    spin_until(node, fut.done, timeout)
+    return fut.result() if fut.done() else None
+
+
+def main():
+    rclpy.init()
+    node = Node("rclpy_peer", parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+    # Before subscribing (the world waits for this peer's readers, so every node is up): the
+    # graph, every writer with its node and type hash, and each node's parameters.
+    spin_until(node, lambda: set(NODES) <= {n for n, _ in node.get_node_names_and_namespaces()}, 60)
+    spin_until(node, lambda: all(node.get_publishers_info_by_topic(t) for t in TOPICS), 20)
+    names = sorted(n for n, _ns in node.get_node_names_and_namespaces())
+    writers = {}
+    for t in TOPICS:
+        writers[t] = [{"node": i.node_name, "namespace": i.node_namespace, "type": i.topic_type,
+                       "type_hash": str(i.topic_type_hash)} for i in node.get_publishers_info_by_topic(t)]
+    params = {}
+    for n in NODES:
+        listed = call(node, node.create_client(ListParameters, f"/{n}/list_parameters"), ListParameters.Request())
+        if listed is None:
+            params[n] = None
+            continue
+        req = GetParameters.Request()
+        req.names = list(listed.result.names)
+        values = call(node, node.create_client(GetParameters, f"/{n}/get_parameters"), req)
+        params[n] = {k: _value(v) for k, v in zip(req.names, values.values if values else [])}
+
+    got = {"requests": [], "driver_states": [], "events": [], "ticks": [], "clock": [], "episode": []}
+    node.create_subscription(RideRequest, "/ride/requests", got["requests"].append, STREAM)
+    node.create_subscription(DriverState, "/ride/driver_states", got["driver_states"].append, STREAM)
+    node.create_subscription(RideEvent, "/ride/events", got["events"].append, STREAM)
+    node.create_subscription(WorldTick, "/ride/tick", got["ticks"].append, STREAM)
+    node.create_subscription(Clock, "/clock", got["clock"].append, STREAM)
+    node.create_subscription(Episode, "/ride/episode", got["episode"].append, LATCHED)
+    spin_until(node, lambda: got["ticks"], 60)
+
+    # The whole episode, then stragglers (the world publishes /clock right after its last tick).
+    spin_until(node, lambda: got["ticks"] and got["ticks"][-1].done, 120)
+    last = got["ticks"][-1]
+    spin_until(node, lambda: len(got["requests"]) >= last.requests_total and len(got["driver_states"]) >= last.driver_states_total
+               and len(got["events"]) >= last.events_total and len(got["clock"]) >= len(got["ticks"]), 10)
+    sim_now = node.get_clock().now().nanoseconds
+
+    # MatchBatch with a pool from what was seen: the first 20 requests, the first 20 idle drivers.
+    pool_requests = got["requests"][:20]
+    idle = [d for d in got["driver_states"] if d.status == DriverState.IDLE][:20]
+    ep = got["episode"][0] if got["episode"] else None
+    req = MatchBatch.Request()
+    req.mode, req.speed_mps, req.min_ddr, req.pickup_cost = "hailing", 40 / 3.6, 0.5, "per-rider"
+    req.requests, req.drivers = pool_requests, idle
+    resp = call(node, node.create_client(MatchBatch, "/match/match_batch"), req)
+    print(json.dumps({
+        "nodes": names,
+        "writers": writers,
+        "parameters": params,
+        "counts": {k: len(v) for k, v in got.items()},
+        "totals": {"requests": last.requests_total, "driver_states": last.driver_states_total, "events": last.events_total,
+                   "ticks": last.tick + 1, "done": last.done},
+        "sim_now_ns": sim_now,
+        "last_clock_ns": got["clock"][-1].clock.sec * 1_000_000_000 + got["clock"][-1].clock.nanosec if got["clock"] else None,
+        "episode_run_id": ep.run_id if ep else None,
+        "batch": {
+            "mode": "hailing", "distance": "road", "speed_kmh": 40, "min_ddr": 0.5,
+            "requests": [{"id": r.id, "origin": {"lon": r.origin_lon, "lat": r.origin_lat},
+                          "destination": {"lon": r.destination_lon, "lat": r.destination_lat}} for r in pool_requests],
+            "drivers": [{"id": d.id, "position": {"lon": d.lon, "lat": d.lat}} for d in idle],
+        },
+        "service": None if resp is None else {
+            "ok": resp.ok, "error": resp.error, "f_pick_s": resp.f_pick_s,
+            "assignments": sorted([a.driver, list(a.requests)] for a in resp.assignments),
+        },
+    }))
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def _value(v):
+    # rcl_interfaces/ParameterValue: the field named by its type.
+    kinds = {1: "bool_value", 2: "integer_value", 3: "double_value", 4: "string_value"}
+    return getattr(v, kinds[v.type]) if v.type in kinds else None
+
+
+if __name__ == "__main__":
+    main()
