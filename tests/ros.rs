@@ -737,6 +737,16 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
     assert_eq!(params["match_maker"]["policy"], "fixed:30", "{params}");
     assert_eq!(params["demand_generator"]["duration_s"], 120, "{params}");
     assert_eq!(params["demand_generator"]["mode"], "hailing", "{params}");
+    let episode_seed = Recording::from_bag(&tmp.path().join("bag"))
+        .unwrap()
+        .episode()
+        .unwrap()
+        .seed;
+    assert_eq!(
+        params["demand_generator"]["seed"],
+        episode_seed.to_string(),
+        "the u64 seed, exact: {params}"
+    );
     assert_eq!(params["matcher"]["exit_after_episode"], false, "{params}");
     assert!(params["recorder"].is_object(), "{params}");
     // MatchBatch from rclpy = `ridematch match` on the same pool.

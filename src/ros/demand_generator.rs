@@ -55,7 +55,8 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                 "mode",
                 ParameterValue::String(cfg.params.mode.as_str().into()),
             ),
-            ("seed", ParameterValue::Integer(opts.seed as i64)),
+            // A string: ROS integers are i64 and the seed is a u64.
+            ("seed", ParameterValue::String(opts.seed.to_string())),
             ("duration_s", ParameterValue::Integer(sc.duration_s as i64)),
         ],
     )?;
