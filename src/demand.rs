@@ -33,7 +33,8 @@ use std::collections::{BTreeMap, HashMap};
 const DAY_S: u32 = 86_400;
 
 /// How request and idle-driver rates vary within an episode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum RateShape {
     /// The rate of the 15-minute bin that contains the tick (the paper's setting).

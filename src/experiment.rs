@@ -11,9 +11,11 @@ use crate::policy::{PolicySpec, RuleThresholds, TimingPolicy};
 use crate::report::Yardstick;
 use crate::scenario::{episode_seed, SeedPurpose, Setup};
 use anyhow::Result;
-use indicatif::ProgressBar;
 use rayon::prelude::*;
 use serde::Serialize;
+
+/// Called with the number of episodes just finished (the CLI advances a progress bar with it).
+pub type Progress<'a> = &'a (dyn Fn(u64) + Sync);
 
 /// Runs one policy over one whole episode (warm-up, window, and drain when the scenario drains).
 pub fn run_episode(
@@ -54,7 +56,7 @@ pub fn compare(
     episodes: u64,
     purpose: SeedPurpose,
     base_seed: u64,
-    progress: Option<&ProgressBar>,
+    progress: Option<Progress<'_>>,
 ) -> Result<Vec<PolicyResult>> {
     let per_episode: Vec<Vec<EpisodeMetrics>> = (0..episodes)
         .into_par_iter()
@@ -66,7 +68,7 @@ pub fn compare(
                 .map(|spec| run_episode(setup, scenario.clone(), seed, spec.build().as_mut()))
                 .collect::<Result<Vec<_>>>();
             if let Some(p) = progress {
-                p.inc(1);
+                p(1);
             }
             out
         })
@@ -99,7 +101,7 @@ pub fn tune_rule(
     episodes: u64,
     base_seed: u64,
     yardstick: Yardstick,
-    progress: Option<&ProgressBar>,
+    progress: Option<Progress<'_>>,
 ) -> Result<Vec<(RuleThresholds, Summary)>> {
     let specs: Vec<PolicySpec> = min_pairs
         .iter()
@@ -160,7 +162,7 @@ pub fn tune_pairing(
     episodes: u64,
     base_seed: u64,
     yardstick: Yardstick,
-    progress: Option<&ProgressBar>,
+    progress: Option<Progress<'_>>,
 ) -> Result<(Vec<PairingRow>, usize)> {
     anyhow::ensure!(
         !min_ddrs.is_empty() && !policies.is_empty(),

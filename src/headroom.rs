@@ -19,14 +19,13 @@
 //!
 //! The fraction of the headroom a policy captures is (best fixed − policy) / (best fixed − lookahead).
 
-use crate::experiment::{compare, PolicyResult};
+use crate::experiment::{compare, PolicyResult, Progress};
 use crate::metrics::{EpisodeMetrics, MeanCi, Summary};
 use crate::policy::{PolicySpec, TimingPolicy};
 use crate::report::Yardstick;
 use crate::scenario::{episode_seed, SeedPurpose, Setup};
 use crate::world::World;
 use anyhow::Result;
-use indicatif::ProgressBar;
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -182,7 +181,7 @@ pub fn headroom(
     policies: &[PolicySpec],
     purpose: SeedPurpose,
     base_seed: u64,
-    progress: Option<(&ProgressBar, &ProgressBar)>,
+    progress: Option<(Progress<'_>, Progress<'_>)>,
 ) -> Result<HeadroomReport> {
     anyhow::ensure!(!grid.is_empty(), "the grid of fixed intervals is empty");
     anyhow::ensure!(horizon_s > 0, "the lookahead horizon must be at least 1 s");
@@ -259,7 +258,7 @@ pub fn headroom(
         .map(|i| {
             let out = lookahead_episode(setup, episode_seed(purpose, base_seed, i), &la);
             if let Some(p) = progress {
-                p.1.inc(1);
+                (p.1)(1);
             }
             out
         })

@@ -1,6 +1,7 @@
 //! ridematch: learning *when* to run batched matching for ride-hailing and ride-pooling.
 //!
-//! The offline core (this crate without features) has no ROS or torch dependency:
+//! The offline core (`--no-default-features`) has no ROS, torch, clap, progress-bar or plotting
+//! dependency; features `cli` (the command line), `ros` (the nodes) and `rl` (the trainer) add them:
 //!
 //! | module | concept |
 //! |---|---|
@@ -38,6 +39,7 @@
 pub mod bag;
 pub mod baseline;
 pub mod batch;
+#[cfg(feature = "cli")]
 pub mod bench;
 pub mod city;
 pub mod data;

@@ -17,6 +17,8 @@ use std::io::Read;
 mod figures;
 #[path = "cli/mapfig.rs"]
 mod mapfig;
+#[path = "cli/training_plot.rs"]
+mod training_plot;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -783,9 +785,11 @@ fn run(cli: Cli) -> Result<()> {
                 ship,
                 command,
             };
-            ridematch::results::write_results(&cfg, &|what: &str| {
-                spinner.set_message(what.to_string())
-            })?;
+            ridematch::results::write_results(
+                &cfg,
+                &|what: &str| spinner.set_message(what.to_string()),
+                &training_plot::draw,
+            )?;
             spinner.finish_and_clear();
             println!("wrote {}", out_md.display());
         }
@@ -1020,7 +1024,11 @@ fn simulate(args: SimulateArgs) -> Result<()> {
         args.episodes,
         args.episodes_of.split,
         args.episodes_of.seed,
-        bar.as_ref(),
+        Some(&|n| {
+            if let Some(b) = &bar {
+                b.inc(n)
+            }
+        }),
     )?;
     if let Some(b) = bar {
         b.finish_and_clear();
@@ -1100,7 +1108,7 @@ fn reproduce(
                 episodes,
                 SeedPurpose::Evaluation,
                 seed,
-                Some(&bar),
+                Some(&|n| bar.inc(n)),
             )?;
             bar.finish_and_clear();
             let heading = format!(
@@ -1151,7 +1159,7 @@ fn headroom(args: HeadroomArgs) -> Result<()> {
         &policies,
         args.episodes_of.split,
         args.episodes_of.seed,
-        Some((&grid_bar, &look_bar)),
+        Some((&|n| grid_bar.inc(n), &|n| look_bar.inc(n))),
     )?;
     bars.clear()?;
     let wall_s = started.elapsed().as_secs_f64();
@@ -1211,7 +1219,7 @@ fn tune_pairing(args: TunePairingArgs) -> Result<()> {
         args.episodes,
         args.seed,
         yardstick,
-        Some(&bar),
+        Some(&|n| bar.inc(n)),
     )?;
     bar.finish_and_clear();
     let command = format!(
@@ -1295,7 +1303,7 @@ fn tune(args: TuneArgs) -> Result<()> {
         args.episodes,
         args.seed,
         yardstick,
-        Some(&bar),
+        Some(&|n| bar.inc(n)),
     )?;
     bar.finish_and_clear();
     println!(

@@ -31,7 +31,6 @@ use crate::rl::env::{Features, RewardConfig};
 use crate::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
 use crate::world::WorldConfig;
 use anyhow::{ensure, Context, Result};
-use plotters::prelude::*;
 use rayon::prelude::*;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -229,18 +228,42 @@ fn reference_on_training_episodes(
         .collect()
 }
 
-/// Draws the training curves of one mode as SVG: per training episode, the run's (sampled)
-/// policy minus the reference policy on the same episode, moving mean over 50 such pairs; one
-/// colour per configuration, one dash pattern per seed.
-pub fn plot_training(
+/// One run's curve on the training plot: per training episode, the run's (sampled) policy minus
+/// the reference policy on the same episode, moving mean over 50 such pairs.
+#[derive(Debug, Clone)]
+pub struct TrainingCurve {
+    pub label: String,
+    /// Index of the run's configuration (one colour each).
+    pub config_index: usize,
+    /// Rank of the run's seed within its configuration (one line style each).
+    pub seed_rank: usize,
+    /// (environment steps, Δ seconds)
+    pub points: Vec<(f64, f64)>,
+}
+
+/// What the training plot of one mode shows; drawn by a [`PlotTraining`] the caller supplies (the
+/// library computes, the CLI draws).
+#[derive(Debug, Clone)]
+pub struct TrainingPlot {
+    pub title: String,
+    pub y_label: String,
+    pub reference_name: String,
+    pub curves: Vec<TrainingCurve>,
+}
+
+/// Draws a [`TrainingPlot`] into a file (SVG).
+pub type PlotTraining<'a> = &'a (dyn Fn(&TrainingPlot, &Path) -> Result<()> + Sync);
+
+/// The training curves of one mode, paired with `reference` on the same training episodes.
+pub fn training_plot(
     runs: &[&Run],
     mode: Mode,
     yardstick: Yardstick,
     reference_name: &str,
     reference: &std::collections::HashMap<u64, f64>,
-    path: &Path,
-) -> Result<()> {
-    let curves: Vec<(&Run, Vec<(f64, f64)>)> = runs
+) -> Result<TrainingPlot> {
+    let configs = unique(runs.iter().map(|r| r.config.as_str()));
+    let curves: Vec<TrainingCurve> = runs
         .iter()
         .map(|r| {
             let paired: Vec<(f64, f64)> = r
@@ -249,103 +272,39 @@ pub fn plot_training(
                 .filter_map(|&(step, seed, v)| reference.get(&seed).map(|b| (step as f64, v - b)))
                 .filter(|p| p.1.is_finite())
                 .collect();
-            (*r, moving_mean(&paired, 50))
+            TrainingCurve {
+                label: format!(
+                    "{} (PBRS {}, {} observation)",
+                    r.name,
+                    if r.pbrs { "on" } else { "off" },
+                    r.features.as_str()
+                ),
+                config_index: configs.iter().position(|c| *c == r.config).unwrap_or(0),
+                seed_rank: runs
+                    .iter()
+                    .filter(|o| o.config == r.config && o.seed < r.seed)
+                    .count(),
+                points: moving_mean(&paired, 50)
+                    .into_iter()
+                    .filter(|p| p.1.is_finite())
+                    .collect(),
+            }
         })
         .collect();
-    let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
-    for (_, c) in &curves {
-        // Skip the first moving-mean points (a handful of episodes) when scaling the axis.
-        for &(x, y) in c.iter().skip(c.len().min(50)) {
-            if y.is_finite() {
-                x_max = x_max.max(x);
-                y_min = y_min.min(y);
-                y_max = y_max.max(y);
-            }
-        }
-    }
-    y_min = y_min.min(0.0);
-    y_max = y_max.max(0.0);
     ensure!(
-        y_min.is_finite(),
+        curves.iter().any(|c| !c.points.is_empty()),
         "no paired training episodes to plot for {}",
         mode.as_str()
     );
-    let pad = (y_max - y_min).max(1.0) * 0.05;
-    let root = SVGBackend::new(path, (960, 560)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!(
-                "Training, ride-{}: policy − {reference_name} on the same training episode (moving mean over 50)",
-                mode.as_str(),
-            ),
-            ("sans-serif", 17),
-        )
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
-    chart
-        .configure_mesh()
-        .x_desc("environment steps")
-        .y_desc(format!("Δ {} (s; < 0 = better)", yardstick.label()))
-        .draw()?;
-    let palette = [
-        RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
-        RGBColor(44, 160, 44),
-        RGBColor(214, 39, 40),
-        RGBColor(148, 103, 189),
-        RGBColor(140, 86, 75),
-    ];
-    let configs = unique(runs.iter().map(|r| r.config.as_str()));
-    for (run, c) in &curves {
-        let k = configs.iter().position(|c| *c == run.config).unwrap_or(0);
-        let colour = palette[k % palette.len()];
-        let seed_rank = runs
-            .iter()
-            .filter(|r| r.config == run.config && r.seed < run.seed)
-            .count();
-        let style = colour.stroke_width(2);
-        let points: Vec<(f64, f64)> = c.iter().copied().filter(|p| p.1.is_finite()).collect();
-        let label = format!(
-            "{} (PBRS {}, {} observation)",
-            run.name,
-            if run.pbrs { "on" } else { "off" },
-            run.features.as_str()
-        );
-        let legend = move |(x, y): (i32, i32)| {
-            PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-        };
-        if seed_rank == 0 {
-            chart
-                .draw_series(LineSeries::new(points, style))?
-                .label(label)
-                .legend(legend);
-        } else {
-            let (dash, gap) = if seed_rank == 1 { (8, 4) } else { (2, 3) };
-            chart
-                .draw_series(DashedLineSeries::new(points, dash, gap, style))?
-                .label(label)
-                .legend(legend);
-        }
-    }
-    chart
-        .draw_series(LineSeries::new(
-            vec![(0.0, 0.0), (x_max, 0.0)],
-            BLACK.mix(0.7).stroke_width(1),
-        ))?
-        .label(format!("{reference_name} (0)"))
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.7)));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 12))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()?;
-    root.present()?;
-    Ok(())
+    Ok(TrainingPlot {
+        title: format!(
+            "Training, ride-{}: policy − {reference_name} on the same training episode (moving mean over 50)",
+            mode.as_str(),
+        ),
+        y_label: format!("Δ {} (s; < 0 = better)", yardstick.label()),
+        reference_name: reference_name.to_string(),
+        curves,
+    })
 }
 
 /// Baselines compared in the paper's tables (the paper's intervals, first-dispatch, the tuned rule).
@@ -489,9 +448,13 @@ fn validate_run(
     Ok(out)
 }
 
-/// Regenerates `out/RESULTS.md` and `out/training-<mode>.svg`; `stage` hears what is being
-/// computed (the job takes about an hour on the full grid).
-pub fn write_results(cfg: &ResultsConfig, stage: &(dyn Fn(&str) + Sync)) -> Result<()> {
+/// Regenerates `out/RESULTS.md` and `out/training-<mode>.svg` (drawn by `plot`); `stage` hears
+/// what is being computed (the job takes about an hour on the full grid).
+pub fn write_results(
+    cfg: &ResultsConfig,
+    stage: &(dyn Fn(&str) + Sync),
+    plot: PlotTraining<'_>,
+) -> Result<()> {
     let runs = load_runs(&cfg.runs_dir)?;
     ensure!(
         !runs.is_empty(),
@@ -527,7 +490,7 @@ pub fn write_results(cfg: &ResultsConfig, stage: &(dyn Fn(&str) + Sync)) -> Resu
         if mode_runs.is_empty() {
             continue;
         }
-        md += &mode_section(&data, cfg, mode, &mode_runs, stage)?;
+        md += &mode_section(&data, cfg, mode, &mode_runs, stage, plot)?;
     }
     std::fs::write(cfg.out.join("RESULTS.md"), md)?;
     Ok(())
@@ -539,6 +502,7 @@ fn mode_section(
     mode: Mode,
     runs: &[&Run],
     stage: &(dyn Fn(&str) + Sync),
+    plot: PlotTraining<'_>,
 ) -> Result<String> {
     let m = mode.as_str();
     let first = runs[0];
@@ -850,14 +814,8 @@ fn mode_section(
         best_fixed.name()
     ));
     let reference = reference_on_training_episodes(&setup, runs, &best_fixed, yardstick)?;
-    plot_training(
-        runs,
-        mode,
-        yardstick,
-        &best_fixed.name(),
-        &reference,
-        &cfg.out.join(&svg),
-    )?;
+    let curves = training_plot(runs, mode, yardstick, &best_fixed.name(), &reference)?;
+    plot(&curves, &cfg.out.join(&svg))?;
     let _ = write!(
         s,
         "\n![training curves]({svg})\n\n(Training curves: each logged training episode whose seed is divisible by {CURVE_SUBSAMPLE}, the run's sampled policy minus `{}` on that same episode; runs of one seed train on the same episodes.)\n",

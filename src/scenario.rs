@@ -28,7 +28,8 @@ use std::sync::Arc;
 
 /// Which family of seeds: training, validation (choosing between trained configurations) and
 /// evaluation (the reported tables) episodes never coincide.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum SeedPurpose {
     Evaluation,

@@ -37,7 +37,8 @@ use std::sync::Arc;
 use thiserror::Error;
 
 /// What happens to drivers after their last drop-off.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Fleet {
     /// Drivers leave after the trip; supply is the exogenous idle-driver stream (paper).

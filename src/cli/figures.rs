@@ -46,7 +46,7 @@ fn curve(setup: &Setup, episodes: u64, seed: u64, bar: &indicatif::ProgressBar) 
         episodes,
         SeedPurpose::Evaluation,
         seed,
-        Some(bar),
+        Some(&|n| bar.inc(n)),
     )?;
     let yardstick = Yardstick::for_drain(setup.spec.drain);
     let points = CURVE_INTERVALS

@@ -18,7 +18,8 @@ pub use pairing::{PairPlan, Sequence};
 use serde::{Deserialize, Serialize};
 
 /// Service mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
     /// One request per vehicle.
@@ -38,7 +39,8 @@ impl Mode {
 
 /// How a pooled pair's wait for pickup enters f_pick (the assignment objective, R_w and the
 /// potential). Hailing is the same either way.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum PickupCost {
     /// The paper's f_pick: every matched passenger's wait for pickup; the second rider of a pair

@@ -30,7 +30,8 @@ use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 /// Which observation the policy sees.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Features {
     /// The paper's six: [T_t, ΔT_t, N_p, W̄_p, W_max, N_d].
@@ -63,7 +64,8 @@ impl Features {
 }
 
 /// What the reward accounts for (see the module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum RewardTarget {
     /// The paper's R^H / R^P over every request in the world, f_pick per the world's pickup cost.
