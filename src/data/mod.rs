@@ -217,29 +217,23 @@ pub trait RoadGraph {
     fn edges(&self) -> &[RoadEdge];
 }
 
-impl RoadGraph for RoadData {
-    fn zones(&self) -> &[Zone] {
-        &self.zones
-    }
-    fn nodes(&self) -> &[RoadNode] {
-        &self.nodes
-    }
-    fn edges(&self) -> &[RoadEdge] {
-        &self.edges
-    }
+/// Both hold the graph as the same three fields.
+macro_rules! road_graph_fields {
+    ($($t:ty),*) => {$(
+        impl RoadGraph for $t {
+            fn zones(&self) -> &[Zone] {
+                &self.zones
+            }
+            fn nodes(&self) -> &[RoadNode] {
+                &self.nodes
+            }
+            fn edges(&self) -> &[RoadEdge] {
+                &self.edges
+            }
+        }
+    )*};
 }
-
-impl RoadGraph for CityData {
-    fn zones(&self) -> &[Zone] {
-        &self.zones
-    }
-    fn nodes(&self) -> &[RoadNode] {
-        &self.nodes
-    }
-    fn edges(&self) -> &[RoadEdge] {
-        &self.edges
-    }
-}
+road_graph_fields!(RoadData, CityData);
 
 impl RoadData {
     pub fn load(dir: &Path) -> Result<Self> {
