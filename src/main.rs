@@ -177,6 +177,10 @@ struct EvaluateArgs {
     #[arg(long)]
     sample: bool,
     /// Print JSON instead of the table.
+    /// Evaluate a bag that is cut short, damaged, incomplete or without valid metadata (what it
+    /// holds; each problem is reported) instead of refusing it.
+    #[arg(long)]
+    allow_partial: bool,
     /// Also write one CSV row per recorded request: times of request, match, pickup, drop-off
     /// or cancellation (simulated seconds), driver, pooled partner, planned pickup and detour.
     #[arg(long, value_name = "FILE")]
@@ -805,7 +809,9 @@ fn run(cli: Cli) -> Result<()> {
 
 fn evaluate(args: EvaluateArgs) -> Result<()> {
     use ridematch::replay::{replay, request_rows, Recording};
-    let rec = Recording::from_bag(&args.bag)?;
+    let contents = ridematch::bag::read_bag(&args.bag)?;
+    let mut problems = ridematch::bag::metadata_problems(&args.bag, &contents);
+    let rec = Recording::from_contents(contents);
     if let Some(path) = &args.requests_csv {
         let rows = request_rows(&rec)?;
         let mut w = csv::Writer::from_path(path)
@@ -817,17 +823,29 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         eprintln!("wrote {} requests to {}", rows.len(), path.display());
     }
     if let Some(why) = &rec.truncated {
-        eprintln!(
-            "warning: {} is cut short ({why}); evaluating what it holds",
-            args.bag.display()
-        );
+        problems.push(format!("the bag is cut short ({why})"));
     }
     if rec.undecodable > 0 {
-        eprintln!(
-            "warning: {} messages did not decode (first: {})",
+        problems.push(format!(
+            "{} messages did not decode (first: {})",
             rec.undecodable,
             rec.first_decode_error.as_deref().unwrap_or("?")
-        );
+        ));
+    }
+    if rec.episode.is_some() && !rec.complete() {
+        problems.push("the recording ends before the episode's last tick".into());
+    }
+    if !problems.is_empty() {
+        if !args.allow_partial {
+            anyhow::bail!(
+                "{} is not a complete, intact bag:\n  {}\n(--allow-partial evaluates what it holds)",
+                args.bag.display(),
+                problems.join("\n  ")
+            );
+        }
+        for p in &problems {
+            eprintln!("warning: {p}; evaluating what the bag holds");
+        }
     }
     let mode = rec.mode()?;
     let recorded = rec.metrics()?;

@@ -379,6 +379,95 @@ fn a_recorder_killed_with_sigkill_leaves_a_readable_bag() {
         decoded as usize >= rec.requests.len() + rec.ticks.len(),
         "python decoded {decoded}"
     );
+    // `evaluate` refuses the cut bag unless told to evaluate what it holds.
+    let evaluate = |extra: &[&str]| {
+        Command::new(common::ridematch_bin())
+            .args(["evaluate", "--bag"])
+            .arg(&bag)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let refused = evaluate(&[]);
+    assert!(!refused.status.success());
+    let why = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        why.contains("cut short") && why.contains("--allow-partial"),
+        "{why}"
+    );
+    let partial = evaluate(&["--allow-partial"]);
+    assert!(
+        partial.status.success(),
+        "{}",
+        String::from_utf8_lossy(&partial.stderr)
+    );
+    assert!(String::from_utf8_lossy(&partial.stderr).contains("warning: the bag is cut short"));
+}
+
+/// SIGTERM (and SIGINT) make the recorder finish its bag, footer, summary and metadata, and exit
+/// 0; `evaluate` still says the episode is incomplete. A bag without metadata.yaml, or a FIFO
+/// where a bag file should be, is refused with a clear error instead of trusted or hung on.
+#[test]
+fn a_recorder_stopped_with_sigterm_finishes_its_bag_and_evaluate_refuses_partial_bags() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bag = tmp.path().join("bag");
+    let script = format!(
+        "$B node matcher --once & M=$!\n$B node match-maker --policy fixed:10 & P=$!\n$B node recorder --out {bag} & R=$!\n\
+         ($B node demand-generator --duration 3600 --decision-timeout 3 --with-recorder > /dev/null 2>&1 || true) & W=$!\n\
+         for i in $(seq 1 3000); do s=$(stat -c %s {bag}/bag_0.mcap 2>/dev/null || echo 0); [ \"$s\" -gt 100000 ] && break; sleep 0.01; done\n\
+         kill -TERM $R; wait $R; echo recorder-exit $?\nwait $W || true\nkill $M $P 2>/dev/null || true",
+        bag = bag.display()
+    );
+    let (ok, out, err) = in_netns(&script);
+    assert!(ok, "{err}");
+    assert!(out.contains("recorder-exit 0"), "{out}\n{err}");
+    let contents = read_bag(&bag).unwrap();
+    assert!(
+        contents.truncated.is_none(),
+        "a finished bag has its footer: {:?}",
+        contents.truncated
+    );
+    assert!(ridematch::bag::metadata_problems(&bag, &contents).is_empty());
+    let rec = Recording::from_contents(contents);
+    assert!(rec.episode.is_some() && !rec.complete() && rec.undecodable == 0);
+    // The indexed readers (summary, chunk indexes) open it, not only a linear scan.
+    let py = python_readers(&bag, false);
+    assert!(py["rosbags"]["/ride/tick"].as_u64().unwrap() > 0);
+    let evaluate = |b: &Path, extra: &[&str]| {
+        Command::new(common::ridematch_bin())
+            .args(["evaluate", "--bag"])
+            .arg(b)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let refused = evaluate(&bag, &[]);
+    assert!(!refused.status.success());
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("ends before the episode's last tick")
+    );
+    assert!(evaluate(&bag, &["--allow-partial"]).status.success());
+    // No metadata.yaml: refused, and evaluated only when allowed.
+    std::fs::remove_file(bag.join("metadata.yaml")).unwrap();
+    let o = evaluate(&bag, &[]);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("metadata.yaml is missing"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // A FIFO: never opened (it would block), refused at once.
+    let fifo_dir = tmp.path().join("fifo");
+    std::fs::create_dir(&fifo_dir).unwrap();
+    let fifo = fifo_dir.join("x_0.mcap");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let o = evaluate(&fifo_dir, &[]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("holds no .mcap or .db3 file"));
+    let o = evaluate(&fifo, &[]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a regular file"));
 }
 
 /// Runs the Cyclone DDS peer scenario next to `nodes` (shell lines) in one namespace; returns the

@@ -281,6 +281,9 @@ pub struct BagContents {
 /// storage, e.g. what `rosbags-convert --dst-storage sqlite3` makes of ours), or such a file.
 pub fn storage_file(bag: &Path) -> Result<PathBuf> {
     let is_storage = |p: &Path| p.extension().is_some_and(|e| e == "mcap" || e == "db3");
+    if bag.exists() && !bag.is_dir() && !bag.is_file() {
+        bail!("{} is not a regular file or a directory", bag.display());
+    }
     if bag.is_file() {
         ensure!(
             is_storage(bag),
@@ -294,8 +297,11 @@ pub fn storage_file(bag: &Path) -> Result<PathBuf> {
         "{} is neither a bag directory nor an .mcap or .db3 file",
         bag.display()
     );
+    // Regular files only: a FIFO or device named like a bag file would block the reader.
     let mut files: Vec<PathBuf> = std::fs::read_dir(bag)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
+        .map(|e| e.path())
         .filter(|p| is_storage(p))
         .collect();
     files.sort();
@@ -349,6 +355,64 @@ fn read_db3(path: &Path) -> Result<BagContents> {
         messages,
         truncated: None,
     })
+}
+
+/// What is wrong with a bag's `metadata.yaml` given what its storage file held: missing, not a
+/// regular file, not rosbag2 metadata, or counting other messages than were read. Empty = fine.
+/// (A bare `.mcap` or `.db3` file has no metadata to check.)
+pub fn metadata_problems(bag: &Path, contents: &BagContents) -> Vec<String> {
+    if !bag.is_dir() {
+        return Vec::new();
+    }
+    let path = bag.join("metadata.yaml");
+    if !path.exists() {
+        return vec![format!("{} is missing", path.display())];
+    }
+    if !path.is_file() {
+        return vec![format!("{} is not a regular file", path.display())];
+    }
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) => return vec![format!("cannot read {}: {e}", path.display())],
+    };
+    let docs = match yaml_rust2::YamlLoader::load_from_str(&text) {
+        Ok(d) => d,
+        Err(e) => return vec![format!("{} is not YAML: {e}", path.display())],
+    };
+    let info = &docs
+        .first()
+        .map(|d| d["rosbag2_bagfile_information"].clone());
+    let Some(info) = info.as_ref().filter(|i| !i.is_badvalue()) else {
+        return vec![format!(
+            "{} has no rosbag2_bagfile_information",
+            path.display()
+        )];
+    };
+    let mut problems = Vec::new();
+    if info["version"].as_i64().is_none() {
+        problems.push(format!("{} has no version", path.display()));
+    }
+    match info["message_count"].as_i64() {
+        Some(n) if n as usize == contents.messages.len() => {}
+        Some(n) => problems.push(format!(
+            "{} counts {n} messages, the storage file holds {}",
+            path.display(),
+            contents.messages.len()
+        )),
+        None => problems.push(format!("{} has no message_count", path.display())),
+    }
+    let file = contents
+        .mcap_path
+        .file_name()
+        .map(|f| f.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let listed = info["relative_file_paths"]
+        .as_vec()
+        .is_some_and(|v| v.iter().any(|p| p.as_str() == Some(file.as_str())));
+    if !listed {
+        problems.push(format!("{} does not list {file}", path.display()));
+    }
+    problems
 }
 
 /// Reads every message of a bag (MCAP, or rosbag2 sqlite3) in file order. A damaged or cut-off tail is reported in

@@ -109,6 +109,11 @@ pub fn run(
     let mut warmup_s = 0u32;
     let mut sim_now_ns = 0u64;
     let mut map = crate::mapview::MapView::new();
+    let mut signals =
+        async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
+            .context("cannot listen for SIGINT/SIGTERM")?
+            .fuse();
+    let mut interrupted = false;
     let map_channel = topics::RECORDED.len();
     let result: Result<()> = smol::block_on(async {
         loop {
@@ -167,6 +172,12 @@ pub fn run(
                 },
                 // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
                 _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
+                // SIGINT / SIGTERM: stop recording and finish the bag (footer, summary, metadata).
+                sig = signals.next() => {
+                    log.info(&format!("stopping on {sig:?}: finishing the bag"));
+                    interrupted = true;
+                    return Ok(());
+                },
             };
             if let Some((channel, sim_ns, data)) = got {
                 // The bag's timeline is simulated time: the message's own stamp, else (the
@@ -229,6 +240,10 @@ pub fn run(
                     break;
                 }
                 if next.is_multiple_of(topics::RECORDER_MAX_LAG_TICKS) {
+                    // Progress promises what is on disk: close the chunk first.
+                    if let Some(s) = sink.as_mut() {
+                        s.flush()?;
+                    }
                     pub_progress
                         .publish(rm::Progress {
                             stamp: stamp(next),
@@ -249,6 +264,18 @@ pub fn run(
     };
     let messages = writer.counts();
     let bag = writer.finish()?;
+    if interrupted {
+        log.info(&format!(
+            "stopped before the episode's end; {} is finished and holds what arrived",
+            bag.display()
+        ));
+        return Ok(Outcome {
+            bag,
+            messages,
+            counters,
+            complete: false,
+        });
+    }
     result.with_context(|| {
         format!(
             "recording stopped early; {} holds what arrived",
