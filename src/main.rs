@@ -437,7 +437,7 @@ impl WorldArgs {
     }
 
     fn setup(&self) -> Result<Setup> {
-        let data = CityData::load(&self.data)?;
+        let data = CityData::cached(&self.data, &data::cache_dir())?;
         let spec = self.spec()?;
         let world = spec.world(None);
         Setup::from_spec(&data, spec, world)
@@ -1095,7 +1095,7 @@ fn reproduce(
     out: Option<&std::path::Path>,
     data_dir: &std::path::Path,
 ) -> Result<()> {
-    let city = CityData::load(data_dir)?;
+    let city = CityData::cached(data_dir, &data::cache_dir())?;
     let flags: String = scenarios
         .iter()
         .map(|s| format!(" --scenario {s}"))

@@ -336,7 +336,7 @@ pub fn replay(
     data_dir: &Path,
     policies: &[PolicySpec],
 ) -> Result<Vec<PolicyResult>> {
-    let data = crate::data::CityData::load(data_dir)?;
+    let data = crate::data::CityData::cached(data_dir, &crate::data::cache_dir())?;
     let mut setup = Setup::new(&data, rec.scenario_config()?, rec.world_config()?)?;
     let recorded = &rec.episode()?.warmup_policy;
     if !recorded.is_empty() {

@@ -175,3 +175,38 @@ fn the_road_loader_reads_only_the_graph_and_agrees_with_the_full_load() {
     let err = ridematch::data::RoadData::load(bad.path()).unwrap_err();
     assert!(format!("{err:#}").contains("unknown node"), "{err:#}");
 }
+
+#[test]
+fn the_cached_city_equals_the_parsed_one_and_follows_the_files() {
+    let cache = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    for (rel, _) in tree(&repo().join("data")) {
+        if rel.components().count() == 1 {
+            std::fs::copy(repo().join("data").join(&rel), data.path().join(&rel)).unwrap();
+        }
+    }
+    let parsed = ridematch::data::CityData::load(data.path()).unwrap();
+    let first = ridematch::data::CityData::cached(data.path(), cache.path()).unwrap();
+    let files = || std::fs::read_dir(cache.path()).unwrap().count();
+    assert_eq!(files(), 1, "one cached copy, no temporary left");
+    let second = ridematch::data::CityData::cached(data.path(), cache.path()).unwrap();
+    for c in [&first, &second] {
+        assert_eq!(c.zones, parsed.zones);
+        assert_eq!(c.edges, parsed.edges);
+        assert_eq!(c.demand, parsed.demand);
+        assert_eq!(c.destinations, parsed.destinations);
+        assert_eq!(c.supply, parsed.supply);
+    }
+    // An edited file is a new key: the edit is seen, never the stale copy.
+    let zones = std::fs::read_to_string(data.path().join("zones.csv")).unwrap();
+    let edited = zones.replacen(&parsed.zones[0].name, "Renamed Zone", 1);
+    std::fs::write(data.path().join("zones.csv"), edited).unwrap();
+    let third = ridematch::data::CityData::cached(data.path(), cache.path()).unwrap();
+    assert_eq!(third.zones[0].name, "Renamed Zone");
+    // A damaged cached copy is ignored.
+    for e in std::fs::read_dir(cache.path()).unwrap() {
+        std::fs::write(e.unwrap().path(), b"garbage").unwrap();
+    }
+    let fourth = ridematch::data::CityData::cached(data.path(), cache.path()).unwrap();
+    assert_eq!(fourth.zones[0].name, "Renamed Zone");
+}

@@ -31,6 +31,16 @@ pub const BINS_PER_DAY: usize = 96;
 /// Seconds in one bin.
 pub const BIN_SECONDS: u32 = 900;
 
+/// The files [`CityData`] is read from.
+const CITY_FILES: [&str; 6] = [
+    "zones.csv",
+    "road_nodes.csv",
+    "road_edges.csv",
+    "demand_rates.csv",
+    "destinations.csv.gz",
+    "supply_rates.csv",
+];
+
 /// A TLC taxi-zone `LocationID`.
 pub type ZoneId = u16;
 
@@ -324,7 +334,7 @@ fn validate_roads(
 }
 
 /// Everything under `data/`, validated.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CityData {
     pub zones: Vec<Zone>,
     pub nodes: Vec<RoadNode>,
@@ -364,6 +374,51 @@ impl CityData {
         };
         data.validate()
             .with_context(|| format!("invalid data in {}", dir.display()))?;
+        Ok(data)
+    }
+
+    /// As [`CityData::load`], through a binary copy in `cache/` (postcard) named by a SHA-256 of
+    /// the files' names, sizes and modification times: parsing the 1.6 M destination rows is most
+    /// of a world's start-up. A missing, stale or unreadable copy only costs the parse (and is
+    /// rewritten, best effort).
+    pub fn cached(dir: &Path, cache: &Path) -> Result<Self> {
+        use sha2::{Digest, Sha256};
+        ensure_data_dir(dir)?;
+        let mut h = Sha256::new();
+        h.update(b"ridematch-city-v1");
+        for f in CITY_FILES {
+            let meta = std::fs::metadata(dir.join(f))
+                .with_context(|| format!("cannot open {}", dir.join(f).display()))?;
+            let mtime = meta
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_nanos());
+            h.update(f.as_bytes());
+            h.update(meta.len().to_le_bytes());
+            h.update(mtime.to_le_bytes());
+        }
+        let key: String = h
+            .finalize()
+            .iter()
+            .take(8)
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        let path = cache.join(format!("city-{key}.postcard"));
+        if let Some(data) = std::fs::read(&path)
+            .ok()
+            .and_then(|bytes| postcard::from_bytes::<CityData>(&bytes).ok())
+        {
+            return Ok(data);
+        }
+        let data = Self::load(dir)?;
+        if let Ok(bytes) = postcard::to_stdvec(&data) {
+            let tmp = cache.join(format!(".city-{key}.{}", std::process::id()));
+            let _ = std::fs::create_dir_all(cache)
+                .and_then(|_| std::fs::write(&tmp, bytes))
+                .and_then(|_| std::fs::rename(&tmp, &path));
+            let _ = std::fs::remove_file(&tmp);
+        }
         Ok(data)
     }
 
