@@ -97,6 +97,15 @@ pub struct BatchOutput {
     pub unassigned_drivers: Vec<u64>,
 }
 
+/// Largest pool per side a batch may have (the matcher node's limit too): the assignment is
+/// cubic, and 5,000 × 5,000 already takes seconds.
+pub const MAX_BATCH_SIDE: usize = 5_000;
+/// Speeds a batch may assume, km/h: anything else is a unit mistake, not a vehicle.
+pub const SPEED_RANGE_KMH: std::ops::RangeInclusive<f64> = 1.0..=200.0;
+/// How far a point may lie from the nearest road node for `road` distances, metres: farther is
+/// outside the city, not a rounding of it.
+pub const MAX_SNAP_M: f64 = 1_000.0;
+
 impl BatchInput {
     /// Parses and validates: bad JSON, wrong types, unknown fields, NaN or out-of-range
     /// coordinates and duplicate ids are errors that say where.
@@ -109,8 +118,17 @@ impl BatchInput {
 
     pub fn validate(&self) -> Result<()> {
         ensure!(
-            self.speed_kmh.is_finite() && self.speed_kmh > 0.0,
-            "speed_kmh must be a positive number"
+            self.speed_kmh.is_finite() && SPEED_RANGE_KMH.contains(&self.speed_kmh),
+            "speed_kmh must be within {}..={} km/h, got {}",
+            SPEED_RANGE_KMH.start(),
+            SPEED_RANGE_KMH.end(),
+            self.speed_kmh
+        );
+        ensure!(
+            self.requests.len() <= MAX_BATCH_SIDE && self.drivers.len() <= MAX_BATCH_SIDE,
+            "a batch holds at most {MAX_BATCH_SIDE} requests and {MAX_BATCH_SIDE} drivers, got {} and {}",
+            self.requests.len(),
+            self.drivers.len()
         );
         ensure!(
             (0.0..=1.0).contains(&self.min_ddr),
@@ -171,13 +189,36 @@ impl BatchInput {
                 let Some(net) = net else {
                     bail!("road distances need the road network")
                 };
-                let snap = |p: LonLat| net.nearest_node(p.lon, p.lat);
+                // Snap to the nearest node, refusing points outside the city.
+                let snap = |p: LonLat, what: &dyn Fn() -> String| -> Result<NodeId> {
+                    let n = net.nearest_node(p.lon, p.lat);
+                    let (lon, lat) = net.lon_lat(n);
+                    let off = haversine_m(p.lon, p.lat, lon, lat);
+                    ensure!(
+                        off <= MAX_SNAP_M,
+                        "{}: ({}, {}) is {:.0} m from the nearest road node of the city (at most {MAX_SNAP_M} m)",
+                        what(),
+                        p.lon,
+                        p.lat,
+                        off
+                    );
+                    Ok(n)
+                };
                 let trips: Vec<(NodeId, NodeId)> = self
                     .requests
                     .iter()
-                    .map(|r| (snap(r.origin), snap(r.destination)))
-                    .collect();
-                let drivers: Vec<NodeId> = self.drivers.iter().map(|d| snap(d.position)).collect();
+                    .map(|r| {
+                        Ok((
+                            snap(r.origin, &|| format!("request {} origin", r.id))?,
+                            snap(r.destination, &|| format!("request {} destination", r.id))?,
+                        ))
+                    })
+                    .collect::<Result<_>>()?;
+                let drivers: Vec<NodeId> = self
+                    .drivers
+                    .iter()
+                    .map(|d| snap(d.position, &|| format!("driver {}", d.id)))
+                    .collect::<Result<_>>()?;
                 solve_batch(&params, &trips, &drivers, |&a, &b| net.distance_m(a, b))?
             }
         };

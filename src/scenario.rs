@@ -142,9 +142,17 @@ impl Sampled<f64> {
             lo.is_finite() && hi.is_finite() && lo >= 0.0,
             "field `{field}`: scales must be finite and ≥ 0"
         );
+        ensure!(
+            hi <= MAX_SCALE,
+            "field `{field}`: at most {MAX_SCALE}× the calibrated level (got {hi}): a city of that size does not fit a simulation here"
+        );
         Ok(())
     }
 }
+
+/// Largest demand or supply scale a scenario may ask for: 20× the calibrated Manhattan level is
+/// already ≈ 60,000 requests an hour; beyond it memory and time grow without bound.
+pub const MAX_SCALE: f64 = 20.0;
 
 /// A demand shock of a scenario: its start may be drawn per episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -185,6 +185,16 @@ fn bad_flags_fail_with_a_clear_message() {
                 "simulate",
                 "--policy",
                 "first-dispatch",
+                "--demand-scale",
+                "1e6",
+            ],
+            "at most 20× the calibrated level",
+        ),
+        (
+            vec![
+                "simulate",
+                "--policy",
+                "first-dispatch",
                 "--data",
                 "/nonexistent",
             ],
@@ -298,6 +308,29 @@ fn match_rejects_bad_input_with_a_clear_error() {
         (
             r#"{"mode":"pooling","min_ddr":1.5,"requests":[],"drivers":[]}"#.to_string(),
             "min_ddr",
+        ),
+        (
+            r#"{"mode":"hailing","speed_kmh":1e308,"requests":[],"drivers":[]}"#.to_string(),
+            "speed_kmh must be within",
+        ),
+        (
+            r#"{"mode":"hailing","speed_kmh":1e-300,"requests":[],"drivers":[]}"#.to_string(),
+            "speed_kmh must be within",
+        ),
+        // Road distances: a point off the map is refused, not snapped across the world.
+        (
+            r#"{"mode":"hailing","distance":"road","requests":[{"id":1,"origin":{"lon":0.0,"lat":0.0},"destination":{"lon":151.21,"lat":-33.87}}],"drivers":[{"id":7,"position":{"lon":-73.99,"lat":40.74}}]}"#.to_string(),
+            "request 1 origin: (0, 0) is",
+        ),
+        (
+            format!(
+                r#"{{"mode":"hailing","distance":"haversine","requests":[],"drivers":[{}]}}"#,
+                (0..5_001)
+                    .map(|i| format!(r#"{{"id":{i},"position":{{"lon":-73.99,"lat":40.74}}}}"#))
+                    .collect::<Vec<_>>()
+                    .join(",")
+            ),
+            "at most 5000 requests and 5000 drivers",
         ),
     ] {
         let o = match_stdin(&input);

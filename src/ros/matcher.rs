@@ -18,7 +18,7 @@ pub const NODE: &str = "matcher";
 
 /// Largest pool side served: bounds the memory one request can make the matcher use (an
 /// assignment of n × m costs n·m·8 bytes; a pooling batch checks n² pairs).
-pub const MAX_POOL: usize = 5_000;
+pub const MAX_POOL: usize = crate::batch::MAX_BATCH_SIDE;
 
 /// Solves one service request; a malformed pool is refused with the reason (never a panic).
 pub fn solve(
