@@ -72,6 +72,7 @@ ensure_ros_peer() {
   if [ ! -f "$MSG_INSTALL/.msg-sha256" ] || [ "$(cat "$MSG_INSTALL/.msg-sha256")" != "$msg_sum" ]; then
     log "building msg/ with the rosidl generators into $MSG_INSTALL"
     rm -rf "$RIDEMATCH_ROOT/build/msg" "$MSG_INSTALL"
+    mkdir -p "$RIDEMATCH_ROOT/build"
     (
       export PATH="$ROS_VENV/bin:$PATH" AMENT_PREFIX_PATH="$ROS_VENV" CMAKE_PREFIX_PATH="$ROS_VENV"
       cmake -S "$RIDEMATCH_ROOT/msg" -B "$RIDEMATCH_ROOT/build/msg" -DCMAKE_INSTALL_PREFIX="$MSG_INSTALL" \
