@@ -202,9 +202,13 @@ enum NodeCommand {
     Matcher {
         #[command(flatten)]
         ros: ridematch::ros::RosArgs,
-        /// Exit after the episode's last tick instead of serving forever.
+        /// Exit after the episode's last tick instead of serving forever (and fail when its
+        /// world goes silent for --idle-timeout).
         #[arg(long)]
         once: bool,
+        /// With --once: give up when the episode's world sends nothing for this many seconds.
+        #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
+        idle_timeout: f64,
         /// Print the counters as JSON at exit.
         #[arg(long)]
         json: bool,
@@ -233,8 +237,11 @@ enum NodeCommand {
         out: Option<PathBuf>,
         /// Give up when nothing arrives for this many seconds during an episode (before one
         /// starts, wait as long as it takes).
-        #[arg(long, default_value_t = 60.0)]
+        #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
         idle_timeout: f64,
+        /// Print the outcome (bag, messages per topic, counters, complete) as JSON.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -263,10 +270,10 @@ struct DemandGeneratorArgs {
     #[arg(long, default_value_t = 0)]
     extra_readers: usize,
     /// Seconds to wait for the other nodes at start.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = parse_timeout)]
     startup_timeout: f64,
     /// Seconds to wait for one tick's decision.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = parse_timeout)]
     decision_timeout: f64,
     /// Print the outcome (metrics, counters, applied assignments) as JSON.
     #[arg(long)]
@@ -286,11 +293,15 @@ struct MatchMakerArgs {
     sample: bool,
     /// Give up when nothing arrives for this many seconds during an episode (before one starts,
     /// wait as long as it takes).
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
     idle_timeout: f64,
     /// Seconds to wait for the matcher at start.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = parse_timeout)]
     startup_timeout: f64,
+    /// Seconds one MatchBatch call may take before it is sent again; after 2 tries the matcher
+    /// counts as gone and the node exits with an error.
+    #[arg(long, default_value_t = 30.0, value_parser = parse_timeout)]
+    match_timeout: f64,
     /// Print decisions, matches and counters as JSON at exit.
     #[arg(long)]
     json: bool,
@@ -903,6 +914,23 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
 }
 
 #[cfg(feature = "ros")]
+/// Longest timeout a flag accepts, seconds (a day: longer is a typo, and `Duration` must hold it).
+const MAX_TIMEOUT_S: f64 = 86_400.0;
+
+/// A timeout in seconds: finite, positive, at most a day.
+fn parse_timeout(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number of seconds"))?;
+    if !(v.is_finite() && v > 0.0 && v <= MAX_TIMEOUT_S) {
+        return Err(format!(
+            "a timeout must be more than 0 and at most {MAX_TIMEOUT_S} seconds, not {s}"
+        ));
+    }
+    Ok(v)
+}
+
 fn parse_run_id(s: &str) -> Result<String, String> {
     ridematch::wire::check_run_id(s)
         .map(|()| s.to_string())
@@ -964,6 +992,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 data_dir: a.data.clone(),
                 idle_timeout: Duration::from_secs_f64(a.idle_timeout),
                 startup_timeout: Duration::from_secs_f64(a.startup_timeout),
+                match_timeout: Duration::from_secs_f64(a.match_timeout),
             };
             let out = ros::match_maker::run(&a.ros, &opts)?;
             if a.json {
@@ -979,6 +1008,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
         NodeCommand::Matcher {
             ros: r,
             once,
+            idle_timeout,
             json,
             data,
         } => {
@@ -986,7 +1016,11 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 &data::RoadData::load(&data)?,
                 &data::cache_dir(),
             )?;
-            let counters = ros::matcher::run(&r, &net, once)?;
+            let counters = ros::matcher::run(
+                &r,
+                &net,
+                once.then(|| Duration::from_secs_f64(idle_timeout)),
+            )?;
             if json {
                 println!("{}", serde_json::to_string(&counters)?);
             }
@@ -1009,6 +1043,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
             bags_dir,
             out,
             idle_timeout,
+            json,
         } => {
             let o = ros::recorder::run(
                 &r,
@@ -1016,10 +1051,14 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 out.as_deref(),
                 Duration::from_secs_f64(idle_timeout),
             )?;
+            if json {
+                println!("{}", serde_json::to_string(&o)?);
+            }
             eprintln!(
-                "[recorder] wrote {} ({} messages)",
+                "[recorder] wrote {} ({} messages), counters {}",
                 o.bag.display(),
-                o.messages.iter().map(|m| m.1).sum::<u64>()
+                o.messages.iter().map(|m| m.1).sum::<u64>(),
+                serde_json::to_string(&o.counters)?
             );
         }
     }

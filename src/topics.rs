@@ -147,9 +147,9 @@ topic!(
     "/ridematch/progress",
     rm::Progress,
     RELIABLE_STREAM,
-    "recorder",
-    "demand_generator",
-    "last tick the recorder holds in full (bounds how far the world runs ahead)"
+    "match_maker, recorder",
+    "demand_generator, recorder",
+    "JOINED: the node takes part in the episode (the world listens only to participants that joined); HOLDS: last tick the recorder holds in full (bounds how far the world runs ahead); DONE"
 );
 
 topic!(

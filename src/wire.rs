@@ -40,6 +40,13 @@ pub enum Reject {
     DriverNotIdle(u64),
     #[error("message for tick {got} arrived while at tick {now} (time went backwards)")]
     TimeBackwards { got: u32, now: u32 },
+    #[error("message for tick {got} arrived while at tick {now} (no tick is skipped and none comes early)")]
+    FutureTick { got: u32, now: u32 },
+    #[error("{what} from a DDS participant that is not {owner} of this episode")]
+    ForeignParticipant {
+        what: &'static str,
+        owner: &'static str,
+    },
     #[error("{0}")]
     BadField(String),
 }
@@ -61,6 +68,156 @@ pub fn check_run_id(id: &str) -> Result<(), Reject> {
     Ok(())
 }
 
+/// A DDS participant: the 12-byte GUID prefix that every reader and writer of one participant
+/// shares, i.e. which process a sample came from. An episode is locked to participants (see
+/// [`Owners`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize)]
+pub struct Participant(pub [u8; 12]);
+
+impl std::fmt::Display for Participant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for b in self.0 {
+            write!(f, "{b:02x}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Who owns an episode, as a consumer (match_maker, matcher, recorder) learns it: the world is
+/// the participant whose `Episode` came first; the match_maker and recorder are the participants
+/// whose `Progress` JOINED that episode (by its nonce) first. Samples from anybody else are
+/// refused ([`Reject::ForeignParticipant`]) and never obeyed: a second world on the domain, a
+/// stray or forged `done` tick, pre-published decisions.
+///
+/// It does not authenticate anybody (a participant that reads the nonce can join first; DDS
+/// Security is what stops that): it keeps one episode's messages apart from everything else on
+/// the domain.
+#[derive(Debug, Clone, Default)]
+pub struct Owners {
+    world: Option<(Participant, u64)>,
+    match_maker: Option<Participant>,
+    recorder: Option<Participant>,
+}
+
+/// Whether a sample's sender is the owner a topic needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ownership {
+    /// The owner: take it.
+    Owner,
+    /// Nobody holds that role yet: keep it until somebody does, or refuse it.
+    Unknown,
+    /// Somebody else holds the role.
+    Foreign,
+}
+
+impl Owners {
+    /// The world's own view of its episode: it is the world, others join.
+    pub fn of_world(nonce: u64) -> Self {
+        Owners {
+            world: Some((Participant::default(), nonce)),
+            ..Owners::default()
+        }
+    }
+
+    /// An `Episode` from `from`: `Ok(true)` the first (the episode is now this one), `Ok(false)`
+    /// the same episode again (a transient-local copy), an error for any other episode.
+    pub fn episode(&mut self, from: Participant, nonce: u64) -> Result<bool, Reject> {
+        match self.world {
+            None => {
+                self.world = Some((from, nonce));
+                Ok(true)
+            }
+            Some(w) if w == (from, nonce) => Ok(false),
+            Some(_) => Err(Reject::ForeignParticipant {
+                what: "episode",
+                owner: "the world",
+            }),
+        }
+    }
+
+    /// The nonce of the episode, once there is one.
+    pub fn nonce(&self) -> Option<u64> {
+        self.world.map(|w| w.1)
+    }
+
+    /// Whether a match_maker joined.
+    pub fn has_match_maker(&self) -> bool {
+        self.match_maker.is_some()
+    }
+
+    /// Whether a recorder joined.
+    pub fn has_recorder(&self) -> bool {
+        self.recorder.is_some()
+    }
+
+    /// Whether `from` is the world.
+    pub fn world(&self, from: Participant) -> Ownership {
+        Self::is(self.world.map(|w| w.0), from)
+    }
+
+    /// Whether `from` is the match_maker that joined.
+    pub fn match_maker(&self, from: Participant) -> Ownership {
+        Self::is(self.match_maker, from)
+    }
+
+    /// Whether `from` is the recorder that joined.
+    pub fn recorder(&self, from: Participant) -> Ownership {
+        Self::is(self.recorder, from)
+    }
+
+    fn is(owner: Option<Participant>, from: Participant) -> Ownership {
+        match owner {
+            None => Ownership::Unknown,
+            Some(o) if o == from => Ownership::Owner,
+            Some(_) => Ownership::Foreign,
+        }
+    }
+
+    /// A `Progress` from `from`: checked against the episode and the role's owner; a JOINED
+    /// makes its sender the owner of the role when nobody is. `Ok(true)` when it joined now.
+    pub fn progress(&mut self, from: Participant, p: &rm::Progress) -> Result<bool, Reject> {
+        let foreign = |owner| Reject::ForeignParticipant {
+            what: "progress",
+            owner,
+        };
+        if self.nonce() != Some(p.episode) {
+            return Err(Reject::BadField(format!(
+                "progress of episode {:#018x}, not of this one",
+                p.episode
+            )));
+        }
+        let (slot, owner) = match p.role {
+            rm::Progress::ROLE_MATCH_MAKER => (&mut self.match_maker, "the match_maker"),
+            rm::Progress::ROLE_RECORDER => (&mut self.recorder, "the recorder"),
+            r => {
+                return Err(Reject::BadField(format!(
+                    "progress role {r} is not MATCH_MAKER or RECORDER"
+                )))
+            }
+        };
+        if p.kind > rm::Progress::DONE {
+            return Err(Reject::BadField(format!(
+                "progress kind {} is not JOINED, HOLDS or DONE",
+                p.kind
+            )));
+        }
+        match *slot {
+            Some(o) if o == from => Ok(false),
+            Some(_) => Err(foreign(owner)),
+            None if p.kind == rm::Progress::JOINED => {
+                *slot = Some(from);
+                Ok(true)
+            }
+            None => Err(foreign(owner)),
+        }
+    }
+}
+
+/// A fresh episode nonce: random, never 0 (0 is "no episode" in a `Progress`).
+pub fn new_nonce() -> u64 {
+    rand::random::<u64>().max(1)
+}
+
 impl Reject {
     /// Counter name of the reason.
     pub fn counter(&self) -> &'static str {
@@ -75,6 +232,8 @@ impl Reject {
             Reject::UnknownId { .. } => "unknown_id",
             Reject::DriverNotIdle(_) => "driver_not_idle",
             Reject::TimeBackwards { .. } => "time_backwards",
+            Reject::FutureTick { .. } => "future_tick",
+            Reject::ForeignParticipant { .. } => "foreign_participant",
             Reject::BadField(_) => "bad_field",
         }
     }

@@ -75,17 +75,23 @@ fn cdr_bytes_are_the_ros2_wire_format() {
     let m = rm::Progress {
         stamp: Time { sec: 7, nanosec: 0 },
         node: "/r".into(),
+        role: rm::Progress::ROLE_RECORDER,
+        kind: rm::Progress::HOLDS,
+        episode: 0x0102_0304_0506_0708,
         tick: 7,
     };
     let bytes = cdr_encode(&m).unwrap();
-    // header, sec i32, nanosec u32, string (u32 length incl. NUL, bytes, NUL), pad to 4, tick u32
+    // header, sec i32, nanosec u32, string (u32 length incl. NUL, bytes, NUL), role u8, kind u8,
+    // pad to 8 (alignment counts from after the header), episode u64, tick u32
     let expected: Vec<u8> = [
         vec![0, 1, 0, 0],
         7i32.to_le_bytes().to_vec(),
         0u32.to_le_bytes().to_vec(),
         3u32.to_le_bytes().to_vec(),
         b"/r\0".to_vec(),
-        vec![0],
+        vec![1, 1],
+        vec![0; 7],
+        0x0102_0304_0506_0708u64.to_le_bytes().to_vec(),
         7u32.to_le_bytes().to_vec(),
     ]
     .concat();

@@ -653,6 +653,245 @@ fn demand_generator_refuses_bad_assignments_and_stale_decisions_and_finishes_the
     assert_eq!(out["metrics"]["served"].as_u64(), Some(2));
 }
 
+/// Reads `<dir>/<name>.json` written by a node (`--json`) or a peer.
+fn json_file(dir: &Path, name: &str, log: &str) -> serde_json::Value {
+    let p = dir.join(format!("{name}.json"));
+    let text = std::fs::read_to_string(&p).unwrap_or_default();
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}\n{text}\n{log}", p.display()))
+}
+
+fn rejected(v: &serde_json::Value, reason: &str) -> u64 {
+    v["rejected"][reason].as_u64().unwrap_or(0)
+}
+
+#[test]
+fn an_intruder_on_the_domain_is_refused_and_the_episode_stays_exact() {
+    // A foreign participant pre-publishes decisions, joins as a second match_maker, assigns a real
+    // idle driver to a real waiting request, forges `done` at tick 300 and a tick 1,000,000, and
+    // offers an episode named "../../intruder". None of it may change the episode or the bag.
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let script = format!(
+        "O={o}\ntimeout 120 {py} tests/python/dds_peer.py intruder > $O/peer.json & I=$!\n\
+         $B node matcher --once --json > $O/matcher.json & M=$!\n\
+         $B node match-maker --policy fixed:30 --json > $O/match_maker.json & P=$!\n\
+         $B node recorder --out $O/bag --bags-dir $O/bags --json > $O/recorder.json & R=$!\n\
+         $B node demand-generator --duration 400 --seed 1 --episode 0 --run-id intruded --with-recorder --json > $O/world.json\n\
+         wait $M $P $R $I",
+        o = o.display(),
+        py = venv_python().display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "a node failed:\n{err}");
+    let peer = json_file(o, "peer", &err);
+    let sent = &peer["sent"];
+    assert_eq!(
+        (sent["decisions"].as_u64(), sent["assignments"].as_u64()),
+        (Some(21), Some(21)),
+        "the intruder did its part: {peer}"
+    );
+    assert_eq!(peer["done"].as_bool(), Some(true), "{peer}");
+
+    // The episode is exactly the in-process one: nothing of the intruder's was applied.
+    let world = json_file(o, "world", &err);
+    let (expected, _) = in_process(Mode::Hailing, 400, 0, false, "fixed:30");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(world["outcome"]["metrics"], expected_json, "{err}");
+    // The world refused every decision and batch the intruder sent, and its attempt to join.
+    let wc = &world["outcome"]["counters"];
+    assert_eq!(rejected(wc, "foreign_participant"), 21 + 21 + 1, "{wc}");
+    // The match_maker and matcher ignored the forged ticks and the second episode and ran to the
+    // real end (the matcher was started with --once: a forged `done` would have ended it early).
+    let mm = json_file(o, "match_maker", &err);
+    assert_eq!(
+        rejected(&mm["counters"], "foreign_participant"),
+        2 + 1,
+        "{mm}"
+    );
+    assert_eq!(mm["matches"].as_u64(), Some(expected.decisions as u64));
+    assert_eq!(mm["decisions"].as_u64(), Some(expected.ticks as u64));
+    let matcher = json_file(o, "matcher", &err);
+    assert_eq!(
+        rejected(&matcher, "foreign_participant"),
+        2 + 1,
+        "{matcher}"
+    );
+    // The recorder refused the path-like run id before anything else, recorded nothing of the
+    // intruder's, and its bag holds the whole episode.
+    let rc = json_file(o, "recorder", &err);
+    assert_eq!(rc["complete"].as_bool(), Some(true));
+    assert_eq!(rejected(&rc["counters"], "bad_field"), 1, "{rc}");
+    assert_eq!(
+        rejected(&rc["counters"], "foreign_participant"),
+        21 + 21 + 2 + 1,
+        "{rc}"
+    );
+    assert!(!o.parent().unwrap().join("intruder").exists() && !o.join("bags").exists());
+    let rec = Recording::from_bag(&o.join("bag")).unwrap();
+    assert!(rec.complete() && rec.truncated.is_none());
+    assert_eq!(rec.metrics().unwrap(), expected);
+    assert_eq!(rec.decisions.len(), expected.ticks as usize);
+    assert_eq!(rec.ticks.len(), expected.ticks as usize + 1);
+    assert!(rec.decisions.iter().all(|d| d.policy != "intruder"));
+}
+
+#[test]
+fn a_second_world_on_the_domain_fails_loudly_and_the_first_stays_exact() {
+    // Two demand_generators with the same domain and namespace, one match_maker: the episode the
+    // match_maker joins runs exactly; the other world says why it cannot start and exits non-zero.
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let script = format!(
+        "O={o}\n\
+         (set +e; $B node matcher --once 2> $O/m.err; echo $? > $O/m.rc) &\n\
+         $B node match-maker --policy fixed:30 & P=$!\n\
+         (set +e; $B node demand-generator --duration 200 --seed 1 --episode 0 --run-id a --startup-timeout 15 --json > $O/a.json 2> $O/a.err; echo $? > $O/a.rc) &\n\
+         (set +e; $B node demand-generator --duration 200 --seed 1 --episode 0 --run-id b --startup-timeout 15 --json > $O/b.json 2> $O/b.err; echo $? > $O/b.rc) &\n\
+         wait",
+        o = o.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "{err}");
+    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    let (rc_a, rc_b) = (
+        read("a.rc").trim().to_string(),
+        read("b.rc").trim().to_string(),
+    );
+    let (won, lost) = match (rc_a.as_str(), rc_b.as_str()) {
+        ("0", "1") => ("a", "b"),
+        ("1", "0") => ("b", "a"),
+        _ => panic!(
+            "exactly one world must run: exit codes {rc_a}, {rc_b}\n{}\n{}",
+            read("a.err"),
+            read("b.err")
+        ),
+    };
+    let (expected, _) = in_process(Mode::Hailing, 200, 0, false, "fixed:30");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    let winner: serde_json::Value = serde_json::from_str(&read(&format!("{won}.json"))).unwrap();
+    assert_eq!(winner["outcome"]["metrics"], expected_json);
+    // The matcher served the episode its match_maker joined and ended with it.
+    assert_eq!(read("m.rc").trim(), "0", "{}", read("m.err"));
+    let why = read(&format!("{lost}.err"));
+    assert!(
+        why.contains(&format!("no match_maker joined episode {lost}"))
+            && why.contains("another world")
+            || why.contains("a second world is running"),
+        "{why}"
+    );
+}
+
+/// Runs an episode's nodes, `kill -9`s `victim` after a few seconds, and returns for each
+/// survivor (name → (exit code, seconds from the kill to its exit, stderr)).
+fn kill_one(victim: &str) -> std::collections::HashMap<String, (String, f64, String)> {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let nodes = [
+        ("matcher", "matcher --once --idle-timeout 3"),
+        (
+            "match_maker",
+            "match-maker --policy fixed:10 --match-timeout 2 --idle-timeout 3",
+        ),
+        (
+            "world",
+            "demand-generator --duration 30000 --decision-timeout 6",
+        ),
+    ];
+    let mut script = format!("O={}\n", o.display());
+    for (name, cmd) in nodes {
+        if name == victim {
+            script += &format!("$B node {cmd} > /dev/null 2> $O/{name}.err & V=$!\n");
+        } else {
+            script += &format!(
+                "(set +e; $B node {cmd} > /dev/null 2> $O/{name}.err; echo $? > $O/{name}.rc; date +%s.%N > $O/{name}.end) &\n"
+            );
+        }
+    }
+    // Kill it a second into the episode (a whole hour runs in a few seconds without a recorder).
+    script += "for i in $(seq 1 300); do grep -q 'joined by its match_maker' $O/world.err 2>/dev/null && break; sleep 0.1; done\n\
+               sleep 1\ndate +%s.%N > $O/kill\nkill -9 $V\nwait\n";
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "{err}");
+    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    let killed: f64 = read("kill").trim().parse().unwrap();
+    nodes
+        .iter()
+        .filter(|(n, _)| *n != victim)
+        .map(|(n, _)| {
+            let end: f64 = read(&format!("{n}.end"))
+                .trim()
+                .parse()
+                .unwrap_or_else(|_| {
+                    panic!(
+                        "{n} did not exit after kill -9 of {victim}:\n{}\n{err}",
+                        read(&format!("{n}.err"))
+                    )
+                });
+            (
+                n.to_string(),
+                (
+                    read(&format!("{n}.rc")).trim().to_string(),
+                    end - killed,
+                    read(&format!("{n}.err")),
+                ),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn kill_9_of_any_node_ends_the_others_within_a_bound_and_names_the_cause() {
+    // (victim, survivor, bound in seconds, what the survivor's last words must say). Bounds: the
+    // survivor's timeout plus scheduling slack; the world outlives the match_maker by its
+    // decision timeout when the matcher dies (it reports what it saw: no decision).
+    let cases = [
+        (
+            "matcher",
+            "match_maker",
+            2.0 * 2.0 + 4.0,
+            "the matcher did not answer",
+        ),
+        ("matcher", "world", 4.0 + 6.0 + 4.0, "no decision for tick"),
+        ("world", "match_maker", 3.0 + 4.0, "nothing arrived for"),
+        (
+            "world",
+            "matcher",
+            3.0 + 4.0,
+            "the episode's world sent nothing",
+        ),
+        ("match_maker", "world", 6.0 + 4.0, "no decision for tick"),
+        (
+            "match_maker",
+            "matcher",
+            6.0 + 3.0 + 4.0,
+            "the episode's world sent nothing",
+        ),
+    ];
+    for victim in ["matcher", "world", "match_maker"] {
+        let survivors = kill_one(victim);
+        for (v, survivor, bound, words) in cases {
+            if v != victim {
+                continue;
+            }
+            let (rc, after_s, err) = &survivors[survivor];
+            assert_ne!(
+                rc, "0",
+                "{survivor} exited 0 after kill -9 of {victim}:\n{err}"
+            );
+            assert!(
+                *after_s < bound,
+                "{survivor} took {after_s:.1} s (bound {bound} s) after kill -9 of {victim}:\n{err}"
+            );
+            assert!(
+                err.contains(words),
+                "{survivor} after kill -9 of {victim} did not say {words:?}:\n{err}"
+            );
+        }
+    }
+}
+
 #[test]
 fn matcher_refuses_malformed_pools_without_panicking() {
     use ridematch::msgs::ridematch_msgs as rm;

@@ -1,6 +1,9 @@
 # The episode a world runs, published once by demand_generator on /ride/episode (transient local,
 # so late joiners still get it). Everything a reader needs to interpret the other topics.
 string run_id
+# Drawn at random when the world starts: with run_id it names this episode. Two worlds with the
+# same run id differ in it, and every node's Progress carries it.
+uint64 nonce
 # "hailing" (one request per vehicle) or "pooling" (up to two).
 string mode
 # The episode seed: with the scenario below it fixes every request and driver of the episode.

@@ -1,6 +1,22 @@
-# How far a consumer has got: published by the recorder after it holds everything of a tick, so the
-# world can bound how far it runs ahead of it (and no sample is ever overwritten unread).
+# How far a node has got in an episode, on /ridematch/progress. Each node announces itself with
+# JOINED once it has the episode; the world starts tick 0 only after the match_maker (and, when it
+# records, the recorder) joined, and from then on takes decisions, batches and progress only from
+# the DDS participants that joined. Then the recorder reports HOLDS after it holds everything of a
+# tick (so the world can bound how far it runs ahead of it and no sample is ever overwritten
+# unread), and the match_maker DONE after the final tick.
+uint8 JOINED=0
+uint8 HOLDS=1
+uint8 DONE=2
+uint8 ROLE_MATCH_MAKER=0
+uint8 ROLE_RECORDER=1
+
 builtin_interfaces/Time stamp
+# Fully qualified node name (informational: the role says what the node is).
 string node
-# Last tick whose messages (world data, decision, assignments) the node holds in full.
+uint8 role
+uint8 kind
+# The episode's nonce (Episode.nonce): progress of another episode is ignored.
+uint64 episode
+# HOLDS: last tick whose messages (world data, decision, assignments) the node holds in full;
+# DONE: the final tick; JOINED: 0.
 uint32 tick

@@ -109,9 +109,13 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     let requests_by_id: HashMap<u64, crate::demand::RequestSpec> =
         scenario.requests.iter().map(|r| (r.id, *r)).collect();
     let net = setup.net.clone();
+    let nonce = wire::new_nonce();
+    let mut owners = wire::Owners::of_world(nonce);
+    let mut counters = Counters::default();
     pub_episode
         .publish(rm::Episode {
             run_id: opts.run_id.clone(),
+            nonce,
             mode: cfg.params.mode.as_str().into(),
             seed: opts.seed,
             weekday: sc.weekday,
@@ -148,9 +152,56 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
         })
         .map_err(|e| anyhow::anyhow!("publish /ride/episode: {e:?}"))?;
 
+    let mut decisions = samples(&sub_decisions).fuse();
+    let mut assignment_msgs = samples(&sub_assignments).fuse();
+    let mut progress = samples(&sub_progress).fuse();
+    let mut recorder_tick: Option<u32> = None;
+    let mut match_maker_done = false;
+    // Tick 0 waits until the match_maker (and the recorder) joined this episode: from then on
+    // only they are listened to.
+    smol::block_on(async {
+        let mut others = 0u32;
+        loop {
+            let joined = owners.has_match_maker() && (!opts.with_recorder || owners.has_recorder());
+            if joined {
+                return Ok(());
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            futures::select! {
+                p = progress.next() => {
+                    if let Some(Ok((p, _))) = &p {
+                        if p.kind == rm::Progress::JOINED && p.episode != nonce {
+                            others += 1;
+                        }
+                    }
+                    handle_progress(p, &mut owners, &mut recorder_tick, &mut match_maker_done, &mut counters, &log);
+                }
+                _ = after(left).fuse() => bail!(
+                    "no match_maker{} joined episode {} within {:?}{}",
+                    if opts.with_recorder { " and recorder" } else { "" },
+                    opts.run_id,
+                    opts.startup_timeout,
+                    if others > 0 {
+                        format!(" ({others} node(s) joined another episode: a second world is running on this domain and namespace)")
+                    } else {
+                        " (is a match_maker running, and not already serving another world on this domain and namespace?)".into()
+                    }
+                ),
+            }
+        }
+    })?;
+    log.info(&format!(
+        "episode {} ({nonce:#018x}) joined by its match_maker{}",
+        opts.run_id,
+        if opts.with_recorder {
+            " and recorder"
+        } else {
+            ""
+        }
+    ));
+
     let mut world = setup.world(scenario);
     world.record_events(true);
-    let mut counters = Counters::default();
     let mut totals = (0u64, 0u64, 0u64);
     let mut driver_node: HashMap<u64, u32> = HashMap::new();
     let mut driver_status: HashMap<u64, u8> = HashMap::new();
@@ -212,11 +263,6 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
             Ok(())
         };
 
-    let mut decisions = samples(&sub_decisions).fuse();
-    let mut assignment_msgs = samples(&sub_assignments).fuse();
-    let mut progress = samples(&sub_progress).fuse();
-    let mut recorder_tick: Option<u32> = None;
-    let mut match_maker_done = false;
     // The tick that says `done` (the window's length, or later with drain).
     let mut final_tick = sc.duration_s;
     smol::block_on(async {
@@ -231,7 +277,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                 && recorder_tick.is_none_or(|r| r + topics::RECORDER_MAX_LAG_TICKS < t)
             {
                 futures::select! {
-                    p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
+                    p = progress.next() => handle_progress(p, &mut owners, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
                     _ = after(opts.decision_timeout).fuse() => bail!("the recorder stopped at tick {recorder_tick:?} (world at {t})"),
                 }
             }
@@ -277,17 +323,17 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                     pending_decisions.insert(t, d);
                 }
                 futures::select! {
-                    d = decisions.next() => match d {
+                    d = decisions.next() => match d.map(|d| d.and_then(|(d, from)| from_match_maker(&owners, from, "decision").map(|()| d))) {
                         Some(Ok(d)) => buffer_for_tick(&mut pending_decisions, d.tick, t, d, "decision", &mut counters, &log),
                         Some(Err(r)) => reject(&mut counters, &log, "decision", r),
                         None => bail!("decision stream closed"),
                     },
-                    a = assignment_msgs.next() => match a {
+                    a = assignment_msgs.next() => match a.map(|a| a.and_then(|(a, from)| from_match_maker(&owners, from, "assignments").map(|()| a))) {
                         Some(Ok(a)) => buffer_for_tick(&mut pending_batches, a.tick, t, a, "assignments", &mut counters, &log),
                         Some(Err(r)) => reject(&mut counters, &log, "assignments", r),
                         None => bail!("assignment stream closed"),
                     },
-                    p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
+                    p = progress.next() => handle_progress(p, &mut owners, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
                     _ = after(opts.decision_timeout).fuse() => bail!("no decision for tick {t} within {:?}: is match_maker running?", opts.decision_timeout),
                 }
             };
@@ -356,7 +402,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
             || (opts.with_recorder && recorder_tick.is_none_or(|r| r < final_tick))
         {
             futures::select! {
-                p = progress.next() => handle_progress(p, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
+                p = progress.next() => handle_progress(p, &mut owners, &mut recorder_tick, &mut match_maker_done, &mut counters, &log),
                 _ = after(Duration::from_millis(100)).fuse() => {
                     if Instant::now() > deadline {
                         log.warn(&format!("consumers did not confirm the end (match_maker: {match_maker_done}, recorder at {recorder_tick:?})"));
@@ -377,8 +423,25 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     })
 }
 
-/// Keeps a message stamped for the tick being decided (or a later one) until its tick comes;
-/// refuses older ones (time going backwards) and a second one for the same tick.
+/// Decisions and batches are taken only from the match_maker that joined the episode.
+fn from_match_maker(
+    owners: &wire::Owners,
+    from: wire::Participant,
+    what: &'static str,
+) -> Result<(), Reject> {
+    match owners.match_maker(from) {
+        wire::Ownership::Owner => Ok(()),
+        _ => Err(Reject::ForeignParticipant {
+            what,
+            owner: "the match_maker",
+        }),
+    }
+}
+
+/// Keeps a message for the tick being decided until both of the tick's messages are here;
+/// refuses older ones (time going backwards), later ones (the match_maker decides tick t only
+/// after the world published it, so a later tick is forged or broken: never stored) and a second
+/// one for the same tick.
 fn buffer_for_tick<T>(
     pending: &mut BTreeMap<u32, T>,
     tick: u32,
@@ -390,6 +453,8 @@ fn buffer_for_tick<T>(
 ) {
     let refused = if tick < now {
         Some(Reject::TimeBackwards { got: tick, now })
+    } else if tick > now {
+        Some(Reject::FutureTick { got: tick, now })
     } else if let std::collections::btree_map::Entry::Vacant(e) = pending.entry(tick) {
         e.insert(msg);
         None
@@ -404,20 +469,26 @@ fn buffer_for_tick<T>(
     }
 }
 
+/// A `Progress` sample: JOINED makes its sender the role's owner (see [`wire::Owners`]); HOLDS
+/// of the recorder advances its tick, DONE of the match_maker ends its part. Anything from
+/// another participant or episode is refused.
 fn handle_progress(
-    p: Option<Result<rm::Progress, Reject>>,
+    p: Option<Result<(rm::Progress, wire::Participant), Reject>>,
+    owners: &mut wire::Owners,
     recorder: &mut Option<u32>,
     match_maker_done: &mut bool,
     counters: &mut Counters,
     log: &super::NodeLog,
 ) {
-    match p {
-        Some(Ok(p)) if p.node.ends_with(super::recorder::NODE) => {
-            *recorder = Some(recorder.map_or(p.tick, |r| r.max(p.tick)))
-        }
-        Some(Ok(p)) if p.node.ends_with(super::match_maker::NODE) => *match_maker_done = true,
-        Some(Ok(_)) => {}
-        Some(Err(r)) => reject(counters, log, "progress", r),
-        None => {}
+    let Some(p) = p else { return };
+    match p.and_then(|(p, from)| owners.progress(from, &p).map(|_| p)) {
+        Ok(p) => match (p.role, p.kind) {
+            (rm::Progress::ROLE_RECORDER, rm::Progress::HOLDS) => {
+                *recorder = Some(recorder.map_or(p.tick, |r| r.max(p.tick)))
+            }
+            (rm::Progress::ROLE_MATCH_MAKER, rm::Progress::DONE) => *match_maker_done = true,
+            _ => {}
+        },
+        Err(r) => reject(counters, log, "progress", r),
     }
 }

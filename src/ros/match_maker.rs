@@ -30,6 +30,9 @@ pub struct Options {
     pub idle_timeout: Duration,
     /// How long to wait for the matcher service at start.
     pub startup_timeout: Duration,
+    /// How long one `MatchBatch` call may take before it is sent again (twice in all; then the
+    /// matcher counts as gone).
+    pub match_timeout: Duration,
 }
 
 /// The match-maker's view of the world, rebuilt from messages only.
@@ -99,6 +102,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
     let me = node.fully_qualified_name();
 
     let mut counters = Counters::default();
+    let mut owners = wire::Owners::default();
     let mut pool = Pool::default();
     let mut episode: Option<(rm::Episode, Mode, Box<dyn TimingPolicy>)> = None;
     let mut ticks: VecDeque<rm::WorldTick> = VecDeque::new();
@@ -114,8 +118,10 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
     smol::block_on(async {
         loop {
             futures::select! {
-                m = s_episode.next() => match m {
-                    Some(Ok(e)) => {
+                m = s_episode.next() => match m.map(|m| m.and_then(|(e, from)| owners.episode(from, e.nonce).map(|first| (e, first)))) {
+                    // The same episode again (a transient-local copy): nothing to do.
+                    Some(Ok((_, false))) => {}
+                    Some(Ok((e, true))) => {
                         let mode = match e.mode.as_str() {
                             "hailing" => Mode::Hailing,
                             "pooling" => Mode::Pooling,
@@ -129,14 +135,24 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         let mut policy = spec.build();
                         policy.reset(e.seed);
                         log.info(&format!("episode {} ({}, seed {}) with policy {}", e.run_id, e.mode, e.seed, policy.name()));
+                        // Join it: the world starts once it sees this, and listens to us only.
+                        pub_progress
+                            .publish(rm::Progress {
+                                stamp: stamp(0),
+                                node: me.clone(),
+                                role: rm::Progress::ROLE_MATCH_MAKER,
+                                kind: rm::Progress::JOINED,
+                                episode: e.nonce,
+                                tick: 0,
+                            })
+                            .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
                         episode = Some((e, mode, policy));
                     }
                     Some(Err(r)) => reject(&mut counters, &log, "episode", r),
                     None => bail!("episode stream closed"),
                 },
                 m = s_requests.next() => {
-                    pool.received.0 += 1;
-                    match m.map(|m| m.and_then(|r| wire::parse_request(&data, &r).map(|s| (s, r)))) {
+                    match world_sample(m, &owners, &mut pool.received.0, "request").map(|m| m.and_then(|r| wire::parse_request(&data, &r).map(|s| (s, r)))) {
                         Some(Ok((spec, msg))) => {
                             if decisions > 0 && spec.t < next_tick {
                                 reject(&mut counters, &log, "request", Reject::TimeBackwards { got: spec.t, now: next_tick });
@@ -155,8 +171,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     }
                 },
                 m = s_drivers.next() => {
-                    pool.received.1 += 1;
-                    match m.map(|m| m.and_then(|d| wire::parse_driver(&data, &d).map(|p| (p, d)))) {
+                    match world_sample(m, &owners, &mut pool.received.1, "driver state").map(|m| m.and_then(|d| wire::parse_driver(&data, &d).map(|p| (p, d)))) {
                         Some(Ok(((_, id, status, _), msg))) => {
                             if status == rm::DriverState::IDLE {
                                 if pool.idle.insert(id, msg).is_some() {
@@ -174,8 +189,7 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     }
                 },
                 m = s_events.next() => {
-                    pool.received.2 += 1;
-                    match m {
+                    match world_sample(m, &owners, &mut pool.received.2, "event") {
                         Some(Ok(e)) => {
                             if (e.kind == rm::RideEvent::MATCHED || e.kind == rm::RideEvent::CANCELLED)
                                 && pool.waiting.remove(&e.request).is_none()
@@ -189,10 +203,15 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         None => bail!("event stream closed"),
                     }
                 },
-                m = s_tick.next() => match m {
+                m = s_tick.next() => match world_sample(m, &owners, &mut 0, "tick") {
                     Some(Ok(t)) => {
-                        if t.tick < next_tick || ticks.back().is_some_and(|b| t.tick <= b.tick) {
-                            reject(&mut counters, &log, "tick", Reject::TimeBackwards { got: t.tick, now: next_tick });
+                        // The world publishes every tick once, in order: the next one is the only
+                        // one that can come.
+                        let expected = ticks.back().map_or(next_tick, |b| b.tick + 1);
+                        if t.tick < expected {
+                            reject(&mut counters, &log, "tick", Reject::TimeBackwards { got: t.tick, now: expected });
+                        } else if t.tick > expected {
+                            reject(&mut counters, &log, "tick", Reject::FutureTick { got: t.tick, now: expected });
                         } else {
                             ticks.push_back(t);
                         }
@@ -219,6 +238,9 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         .publish(rm::Progress {
                             stamp: stamp(tick.tick),
                             node: me.clone(),
+                            role: rm::Progress::ROLE_MATCH_MAKER,
+                            kind: rm::Progress::DONE,
+                            episode: episode.as_ref().map_or(0, |e| e.0.nonce),
                             tick: tick.tick,
                         })
                         .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
@@ -252,8 +274,15 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                 let mut batch = None;
                 if policy.wants_preview() {
                     let request = pool.batch_request(ep, *mode);
-                    let response =
-                        call_match_batch(&client, request, t, &log, &mut counters).await?;
+                    let response = call_match_batch(
+                        &client,
+                        request,
+                        t,
+                        opts.match_timeout,
+                        &log,
+                        &mut counters,
+                    )
+                    .await?;
                     obs.preview = Some(MatchPreview {
                         riders: response
                             .assignments
@@ -273,7 +302,15 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         Some(b) => b,
                         None => {
                             let request = pool.batch_request(ep, *mode);
-                            call_match_batch(&client, request, t, &log, &mut counters).await?
+                            call_match_batch(
+                                &client,
+                                request,
+                                t,
+                                opts.match_timeout,
+                                &log,
+                                &mut counters,
+                            )
+                            .await?
                         }
                     };
                     if !response.assignments.is_empty() {
@@ -331,24 +368,68 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
     })
 }
 
-/// One `MatchBatch` call; a refused batch is logged, counted and matches nobody.
+/// World samples are taken only from the participant whose episode this is (none before it);
+/// `received` counts those (what the world's totals count: its own samples, never anybody
+/// else's nor undecodable ones, which have no known sender).
+fn world_sample<T>(
+    m: Option<Result<(T, wire::Participant), Reject>>,
+    owners: &wire::Owners,
+    received: &mut u64,
+    what: &'static str,
+) -> Option<Result<T, Reject>> {
+    m.map(|m| {
+        m.and_then(|(x, from)| match owners.world(from) {
+            wire::Ownership::Owner => {
+                *received += 1;
+                Ok(x)
+            }
+            _ => Err(Reject::ForeignParticipant {
+                what,
+                owner: "the world",
+            }),
+        })
+    })
+}
+
+/// Tries of one `MatchBatch` call before the matcher counts as gone.
+pub const MATCH_TRIES: u32 = 2;
+
+/// One `MatchBatch` call, sent again when no answer comes within `timeout` (a lost request or a
+/// restarted matcher), an error naming the matcher after [`MATCH_TRIES`]; a refused batch is
+/// logged, counted and matches nobody.
 async fn call_match_batch(
     client: &super::MatchBatchClient,
     request: rm::MatchBatchRequest,
     t: u32,
+    timeout: Duration,
     log: &super::NodeLog,
     counters: &mut Counters,
 ) -> Result<rm::MatchBatchResponse> {
-    match client.async_call_service(request).await {
-        Ok(r) if r.ok => Ok(r),
-        Ok(r) => {
-            log.warn(&format!(
-                "matcher refused the batch of tick {t}: {}",
-                r.error
-            ));
-            counters.handled("matcher_errors");
-            Ok(rm::MatchBatchResponse::default())
+    for attempt in 1..=MATCH_TRIES {
+        let answer = futures::select! {
+            r = client.async_call_service(request.clone()).fuse() => Some(r),
+            _ = after(timeout).fuse() => None,
+        };
+        match answer {
+            Some(Ok(r)) if r.ok => return Ok(r),
+            Some(Ok(r)) => {
+                log.warn(&format!(
+                    "matcher refused the batch of tick {t}: {}",
+                    r.error
+                ));
+                counters.handled("matcher_errors");
+                return Ok(rm::MatchBatchResponse::default());
+            }
+            Some(Err(e)) => bail!("MatchBatch call for tick {t} failed: {e:?}"),
+            None => {
+                counters.handled("matcher_timeouts");
+                log.warn(&format!(
+                    "no MatchBatch answer for tick {t} within {timeout:?} (try {attempt} of {MATCH_TRIES})"
+                ));
+            }
         }
-        Err(e) => bail!("MatchBatch call for tick {t} failed: {e:?}"),
     }
+    bail!(
+        "the matcher did not answer the MatchBatch of tick {t} within {timeout:?}, {MATCH_TRIES} times: it died or lost contact (is `ridematch node matcher` running?)"
+    )
 }

@@ -1,7 +1,7 @@
 //! `matcher`: the `MatchBatch` service — one exact batched matching ([`crate::matching::solve_batch`])
 //! over the pool it is given, on the road network's shortest distances.
 
-use super::{reject, samples, spin, subscription, RosArgs};
+use super::{after, reject, samples, spin, subscription, RosArgs};
 
 use crate::city::RoadNetwork;
 use crate::matching::{solve_batch, MatchParams, Mode, PickupCost};
@@ -12,7 +12,7 @@ use anyhow::Result;
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
 use std::collections::HashSet;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 pub const NODE: &str = "matcher";
 
@@ -121,24 +121,49 @@ pub fn solve(
     })
 }
 
-/// Serves `MatchBatch` until an episode's final tick is seen (`once`) or forever.
-pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
+/// Episodes remembered while none is joined (a flood of episodes is refused beyond this).
+pub const MAX_CANDIDATE_EPISODES: usize = 64;
+
+/// Serves `MatchBatch` forever, or with `once = Some(idle)` until the final tick of the episode
+/// that a match_maker joined first (an error when that episode's world sends nothing for
+/// `idle`). Ticks count only from the participant that published that episode: a stray `done`
+/// or a second world on the domain ends nothing.
+pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<Counters> {
     let ctx = ros.context()?;
     let mut node = ros.node(
         &ctx,
         NODE,
-        &[("exit_after_episode", ParameterValue::Boolean(once))],
+        &[(
+            "exit_after_episode",
+            ParameterValue::Boolean(once.is_some()),
+        )],
     )?;
     let server = super::match_batch_server(&mut node, ros)?;
+    let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
+    let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
     let mut counters = Counters::default();
+    let mut owners = crate::wire::Owners::default();
+    // Episodes seen, by nonce, until a match_maker joins one of them.
+    let mut candidates: std::collections::HashMap<u64, (wire::Participant, String)> =
+        Default::default();
+    // Episodes a match_maker joined before their Episode message arrived here.
+    let mut joined: std::collections::HashSet<u64> = Default::default();
+    let mut last_tick: Option<u32> = None;
     let mut requests = server.receive_request_stream().fuse();
+    let mut episodes = samples(&sub_episode).fuse();
     let mut ticks = samples(&sub_tick).fuse();
+    let mut progress = samples(&sub_progress).fuse();
     smol::block_on(async {
         loop {
+            // Only an episode that started can go silent.
+            let silence = match once {
+                Some(idle) if owners.nonce().is_some() => idle,
+                _ => super::FOREVER,
+            };
             futures::select! {
                 r = requests.next() => match r {
                     Some(Ok((id, req))) => {
@@ -160,13 +185,56 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: bool) -> Result<Counters> {
                     Some(Err(e)) => reject(&mut counters, &log, "batch", Reject::Undecodable(e.to_string())),
                     None => anyhow::bail!("service request stream closed"),
                 },
-                t = ticks.next().fuse() => {
-                    if let Some(Ok(t)) = t {
-                        if once && t.done {
+                e = episodes.next() => match e {
+                    Some(Ok((e, from))) if owners.nonce().is_some() => {
+                        if let Err(r) = owners.episode(from, e.nonce) {
+                            reject(&mut counters, &log, "episode", r);
+                        }
+                    }
+                    Some(Ok((e, from))) if joined.contains(&e.nonce) => {
+                        owners.episode(from, e.nonce).expect("no episode yet");
+                        log.info(&format!("serving episode {}", e.run_id));
+                        candidates.clear();
+                    }
+                    Some(Ok((e, from))) => {
+                        if candidates.len() < MAX_CANDIDATE_EPISODES {
+                            candidates.insert(e.nonce, (from, e.run_id));
+                        } else {
+                            reject(&mut counters, &log, "episode", Reject::BadField(format!("more than {MAX_CANDIDATE_EPISODES} episodes without a match_maker")));
+                        }
+                    }
+                    Some(Err(r)) => reject(&mut counters, &log, "episode", r),
+                    None => {}
+                },
+                // The episode to serve is the one a match_maker joined.
+                p = progress.next() => {
+                    if let Some(Ok((p, _))) = p {
+                        if owners.nonce().is_none() && p.role == rm::Progress::ROLE_MATCH_MAKER && p.kind == rm::Progress::JOINED {
+                            if let Some((world, run_id)) = candidates.remove(&p.episode) {
+                                owners.episode(world, p.episode).expect("no episode yet");
+                                log.info(&format!("serving episode {run_id}"));
+                                candidates.clear();
+                            } else if joined.len() < MAX_CANDIDATE_EPISODES {
+                                // DDS does not order across writers: the episode may come later.
+                                joined.insert(p.episode);
+                            }
+                        }
+                    }
+                },
+                t = ticks.next() => match t {
+                    Some(Ok((t, from))) if owners.world(from) == crate::wire::Ownership::Owner => {
+                        last_tick = Some(t.tick);
+                        if once.is_some() && t.done {
                             return Ok(());
                         }
                     }
-                }
+                    Some(Ok(_)) => reject(&mut counters, &log, "tick", Reject::ForeignParticipant { what: "tick", owner: "the world" }),
+                    Some(Err(r)) => reject(&mut counters, &log, "tick", r),
+                    None => {}
+                },
+                _ = after(silence).fuse() => anyhow::bail!(
+                    "the episode's world sent nothing for {silence:?} (last tick {last_tick:?}): it died or lost contact; exiting"
+                ),
             }
         }
     })?;

@@ -30,7 +30,7 @@ pub mod recorder;
 
 use crate::msgs::{ridematch_msgs as rm, RosMessage};
 use crate::topics::{Qos, Topic};
-use crate::wire::{Counters, Reject};
+use crate::wire::{Counters, Participant, Reject};
 use anyhow::{Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::{
@@ -196,17 +196,25 @@ pub fn subscription<T: RosMessage + ros2_client::Message + 'static>(
         .with_context(|| format!("cannot subscribe to {}", t.name))
 }
 
-/// A subscription's samples as `Result<T, Reject>`: undecodable samples become
+/// A subscription's samples as `Result<(T, sender), Reject>`: undecodable samples become
 /// [`Reject::Undecodable`] instead of ending the stream.
 pub fn samples<T: serde::de::DeserializeOwned + 'static>(
     sub: &ros2_client::Subscription<T>,
-) -> futures::stream::LocalBoxStream<'_, Result<T, Reject>> {
+) -> futures::stream::LocalBoxStream<'_, Result<(T, Participant), Reject>> {
     sub.async_stream()
         .map(|r| {
-            r.map(|(m, _info)| m)
+            r.map(|(m, info)| (m, participant_of(&info)))
                 .map_err(|e| Reject::Undecodable(e.to_string()))
         })
         .boxed_local()
+}
+
+/// The participant (GUID prefix: the first 12 bytes of the writer's GID) that sent a sample.
+pub fn participant_of(info: &ros2_client::MessageInfo) -> Participant {
+    let gid = info.publisher_gid();
+    let mut prefix = [0u8; 12];
+    prefix.copy_from_slice(&gid.as_bytes()[..12]);
+    Participant(prefix)
 }
 
 /// The request/reply QoS of `MatchBatch`.

@@ -7,7 +7,7 @@ use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
 use crate::bag::BagWriter;
 use crate::msgs::{cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, stamp};
 use crate::topics;
-use crate::wire::Counters;
+use crate::wire::{Counters, Participant};
 use anyhow::{bail, Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
@@ -31,13 +31,28 @@ fn now_ns() -> u64 {
         .map_or(0, |d| d.as_nanos() as u64)
 }
 
-/// Messages that arrive before the episode message names the bag.
-struct Pending {
-    channel: usize,
-    sim_ns: u64,
-    wall_ns: u64,
-    data: Vec<u8>,
+/// A sample of a recorded topic, decoded.
+enum Sample {
+    Requests(rm::RideRequest),
+    Drivers(rm::DriverState),
+    Events(rm::RideEvent),
+    Tick(rm::WorldTick),
+    Clock(rosgraph_msgs::Clock),
+    Decisions(rm::MatchDecision),
+    Assignments(rm::Assignments),
 }
+
+impl Sample {
+    /// Whether the match_maker (not the world) is the topic's writer.
+    fn from_match_maker(&self) -> bool {
+        matches!(self, Sample::Decisions(_) | Sample::Assignments(_))
+    }
+}
+
+/// Samples whose writer's role nobody holds yet (DDS does not order across writers: a decision
+/// may overtake its match_maker's JOINED), kept until it is known. At most this many; more are
+/// refused.
+pub const MAX_PENDING: usize = 10_000;
 
 /// Nanoseconds of a stamp (negative stamps, refused elsewhere, count as 0).
 fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
@@ -69,14 +84,16 @@ pub fn run(
     let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
     let me = node.fully_qualified_name();
 
     let mut counters = Counters::default();
+    let mut owners = crate::wire::Owners::default();
     let mut sink: Option<BagWriter> = None;
-    let mut pending: Vec<Pending> = Vec::new();
+    let mut pending: Vec<(Sample, Participant, u64)> = Vec::new();
     // Per-tick completeness: (requests, driver states, events) received, world ticks, decisions, batches.
     let mut received = (0u64, 0u64, 0u64);
     let mut world_ticks: BTreeMap<u32, rm::WorldTick> = BTreeMap::new();
@@ -93,6 +110,7 @@ pub fn run(
     let mut s_clock = samples(&sub_clock).fuse();
     let mut s_decisions = samples(&sub_decisions).fuse();
     let mut s_assignments = samples(&sub_assignments).fuse();
+    let mut s_progress = samples(&sub_progress).fuse();
 
     fn open(dir: &Path) -> Result<BagWriter> {
         let mut writer = BagWriter::create(dir)?;
@@ -108,6 +126,8 @@ pub fn run(
     // Ticks before this are the world's warm-up: no decision is expected for them.
     let mut warmup_s = 0u32;
     let mut sim_now_ns = 0u64;
+    let mut episode_nonce = 0u64;
+    let mut owners_changed = false;
     let mut map = crate::mapview::MapView::new();
     let mut signals =
         async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
@@ -117,58 +137,57 @@ pub fn run(
     let map_channel = topics::RECORDED.len();
     let result: Result<()> = smol::block_on(async {
         loop {
-            let got: Option<Received> = futures::select! {
+            let got: Option<(Sample, Participant)> = futures::select! {
                 // Never a path from the network: the run id names a directory under --bags.
-                m = s_episode.next() => match m.map(|m| m.and_then(|e| if out.is_none() { crate::wire::check_run_id(&e.run_id).map(|()| e) } else { Ok(e) })) {
-                    Some(Ok(e)) => {
-                        if sink.is_none() {
+                m = s_episode.next() => {
+                    let m = m.map(|m| m.and_then(|(e, from)| {
+                        crate::wire::check_run_id(&e.run_id)?;
+                        owners.episode(from, e.nonce).map(|first| (e, first))
+                    }));
+                    match m {
+                        Some(Ok((e, true))) => {
                             warmup_s = e.warmup_s;
                             let dir = out.map(Path::to_path_buf).unwrap_or_else(|| bags_dir.join(&e.run_id));
                             log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
                             let mut s = open(&dir)?;
-                            for p in pending.drain(..) {
-                                s.write(p.channel, p.sim_ns, p.wall_ns, &p.data)?;
-                            }
+                            s.write(ch(&topics::EPISODE), sim_now_ns, now_ns(), &cdr_encode(&e)?)?;
                             sink = Some(s);
+                            counters.handled("messages");
+                            pub_progress
+                                .publish(progress(&me, rm::Progress::JOINED, e.nonce, 0))
+                                .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+                            episode_nonce = e.nonce;
+                            owners_changed = true;
                         }
-                        Some((ch(&topics::EPISODE), None, cdr_encode(&e)?))
+                        // The same episode again (a transient-local copy).
+                        Some(Ok((_, false))) => {}
+                        Some(Err(r)) => reject(&mut counters, &log, "episode", r),
+                        None => bail!("episode stream closed"),
                     }
-                    Some(Err(r)) => { reject(&mut counters, &log, "episode", r); None }
-                    None => bail!("episode stream closed"),
+                    None
                 },
-                m = s_requests.next() => {
-                    received.0 += 1;
-                    if let Some(Ok(r)) = &m { map.request(r) }
-                    encode(ch(&topics::REQUESTS), m, &mut counters, &log)?
-                },
-                m = s_drivers.next() => {
-                    received.1 += 1;
-                    if let Some(Ok(d)) = &m { map.driver(d) }
-                    encode(ch(&topics::DRIVER_STATES), m, &mut counters, &log)?
-                },
-                m = s_events.next() => {
-                    received.2 += 1;
-                    if let Some(Ok(e)) = &m { map.event(e) }
-                    encode(ch(&topics::EVENTS), m, &mut counters, &log)?
-                },
-                m = s_tick.next() => {
-                    if let Some(Ok(t)) = &m {
-                        world_ticks.insert(t.tick, t.clone());
+                m = s_requests.next() => sample(m, Sample::Requests, &mut counters, &log)?,
+                m = s_drivers.next() => sample(m, Sample::Drivers, &mut counters, &log)?,
+                m = s_events.next() => sample(m, Sample::Events, &mut counters, &log)?,
+                m = s_tick.next() => sample(m, Sample::Tick, &mut counters, &log)?,
+                m = s_clock.next() => sample(m, Sample::Clock, &mut counters, &log)?,
+                m = s_decisions.next() => sample(m, Sample::Decisions, &mut counters, &log)?,
+                m = s_assignments.next() => sample(m, Sample::Assignments, &mut counters, &log)?,
+                // Who the episode's match_maker is: the participant that joined it.
+                m = s_progress.next() => {
+                    match m {
+                        Some(Ok((p, from))) if owners.nonce() == Some(p.episode) && p.role == rm::Progress::ROLE_MATCH_MAKER => {
+                            match owners.progress(from, &p) {
+                                Ok(joined) => owners_changed |= joined,
+                                Err(r) => reject(&mut counters, &log, "progress", r),
+                            }
+                        }
+                        // Our own reports, and other episodes' (not ours to judge).
+                        Some(Ok(_)) => {}
+                        Some(Err(r)) => reject(&mut counters, &log, "progress", r),
+                        None => bail!("progress stream closed"),
                     }
-                    encode(ch(&topics::TICK), m, &mut counters, &log)?
-                },
-                m = s_clock.next() => encode(ch(&topics::CLOCK), m, &mut counters, &log)?,
-                m = s_decisions.next() => {
-                    if let Some(Ok(d)) = &m {
-                        decided.insert(d.tick, d.r#match);
-                    }
-                    encode(ch(&topics::DECISIONS), m, &mut counters, &log)?
-                },
-                m = s_assignments.next() => {
-                    if let Some(Ok(a)) = &m {
-                        batches.insert(a.tick);
-                    }
-                    encode(ch(&topics::ASSIGNMENTS), m, &mut counters, &log)?
+                    None
                 },
                 // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
                 _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
@@ -179,22 +198,87 @@ pub fn run(
                     return Ok(());
                 },
             };
-            if let Some((channel, sim_ns, data)) = got {
-                // The bag's timeline is simulated time: the message's own stamp, else (the
-                // episode message) the latest simulated time seen. Wall receive time is kept too.
-                let sim_ns = sim_ns.unwrap_or(sim_now_ns);
-                sim_now_ns = sim_now_ns.max(sim_ns);
-                let wall_ns = now_ns();
-                match sink.as_mut() {
-                    Some(s) => s.write(channel, sim_ns, wall_ns, &data)?,
-                    None => pending.push(Pending {
-                        channel,
-                        sim_ns,
-                        wall_ns,
-                        data,
-                    }),
+            // Take a sample from its topic's owner, keep one whose owner is not known yet, refuse the rest.
+            let wall_ns = now_ns();
+            if let Some((sample, from)) = got {
+                pending.push((sample, from, wall_ns));
+            }
+            // Only a change of owners can settle the older kept samples.
+            let mut i = if std::mem::take(&mut owners_changed) {
+                0
+            } else {
+                pending.len().saturating_sub(1)
+            };
+            while i < pending.len() {
+                let (sample, from, _) = &pending[i];
+                let ownership = if sample.from_match_maker() {
+                    owners.match_maker(*from)
+                } else {
+                    owners.world(*from)
+                };
+                match ownership {
+                    crate::wire::Ownership::Unknown if pending.len() <= MAX_PENDING => i += 1,
+                    crate::wire::Ownership::Unknown | crate::wire::Ownership::Foreign => {
+                        let (sample, _, _) = pending.remove(i);
+                        let what = if sample.from_match_maker() {
+                            ("sample", "the match_maker")
+                        } else {
+                            ("sample", "the world")
+                        };
+                        reject(
+                            &mut counters,
+                            &log,
+                            "sample",
+                            crate::wire::Reject::ForeignParticipant {
+                                what: what.0,
+                                owner: what.1,
+                            },
+                        );
+                    }
+                    crate::wire::Ownership::Owner => {
+                        // In arrival order among the kept ones.
+                        let (sample, _, wall_ns) = pending.remove(i);
+                        let (channel, data) = match &sample {
+                            Sample::Requests(r) => {
+                                received.0 += 1;
+                                map.request(r);
+                                (ch(&topics::REQUESTS), encoded(r)?)
+                            }
+                            Sample::Drivers(d) => {
+                                received.1 += 1;
+                                map.driver(d);
+                                (ch(&topics::DRIVER_STATES), encoded(d)?)
+                            }
+                            Sample::Events(e) => {
+                                received.2 += 1;
+                                map.event(e);
+                                (ch(&topics::EVENTS), encoded(e)?)
+                            }
+                            Sample::Tick(t) => {
+                                world_ticks.insert(t.tick, t.clone());
+                                (ch(&topics::TICK), encoded(t)?)
+                            }
+                            Sample::Clock(c) => (ch(&topics::CLOCK), encoded(c)?),
+                            Sample::Decisions(d) => {
+                                decided.insert(d.tick, d.r#match);
+                                (ch(&topics::DECISIONS), encoded(d)?)
+                            }
+                            Sample::Assignments(a) => {
+                                batches.insert(a.tick);
+                                (ch(&topics::ASSIGNMENTS), encoded(a)?)
+                            }
+                        };
+                        // The bag's timeline is simulated time: the message's own stamp, else the
+                        // latest simulated time seen. Wall receive time is kept too.
+                        let (bytes, sim_ns) = data;
+                        let sim_ns = sim_ns.unwrap_or(sim_now_ns);
+                        sim_now_ns = sim_now_ns.max(sim_ns);
+                        sink.as_mut()
+                            .expect("owners are known only once the bag is open")
+                            .write(channel, sim_ns, wall_ns, &bytes)?;
+                        counters.handled("messages");
+                    }
                 }
-                counters.handled("messages");
             }
             // Advance the confirmed tick: world data of t complete, and t decided (with its batch).
             loop {
@@ -245,11 +329,7 @@ pub fn run(
                         s.flush()?;
                     }
                     pub_progress
-                        .publish(rm::Progress {
-                            stamp: stamp(next),
-                            node: me.clone(),
-                            tick: next,
-                        })
+                        .publish(progress(&me, rm::Progress::HOLDS, episode_nonce, next))
                         .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
                 }
             }
@@ -284,11 +364,7 @@ pub fn run(
     })?;
     let last = confirmed.expect("complete");
     pub_progress
-        .publish(rm::Progress {
-            stamp: stamp(last),
-            node: me,
-            tick: last,
-        })
+        .publish(progress(&me, rm::Progress::HOLDS, episode_nonce, last))
         .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
     std::thread::sleep(Duration::from_millis(300));
     Ok(Outcome {
@@ -299,25 +375,36 @@ pub fn run(
     })
 }
 
-/// (channel, the message's simulated time if it carries one, CDR bytes) of a received sample.
-type Received = (usize, Option<u64>, Vec<u8>);
+/// A recorder's `Progress`.
+fn progress(me: &str, kind: u8, episode: u64, tick: u32) -> rm::Progress {
+    rm::Progress {
+        stamp: stamp(tick),
+        node: me.into(),
+        role: rm::Progress::ROLE_RECORDER,
+        kind,
+        episode,
+        tick,
+    }
+}
 
-fn encode<T: crate::msgs::RosMessage>(
-    channel: usize,
-    m: Option<Result<T, crate::wire::Reject>>,
+/// A received sample as a [`Sample`] with its sender; a refused one is counted and gives `None`.
+fn sample<T>(
+    m: Option<Result<(T, Participant), crate::wire::Reject>>,
+    wrap: fn(T) -> Sample,
     counters: &mut Counters,
     log: &super::NodeLog,
-) -> Result<Option<Received>> {
+) -> Result<Option<(Sample, Participant)>> {
     match m {
-        Some(Ok(msg)) => Ok(Some((
-            channel,
-            msg.sim_stamp().map(stamp_ns),
-            cdr_encode(&msg)?,
-        ))),
+        Some(Ok((msg, from))) => Ok(Some((wrap(msg), from))),
         Some(Err(r)) => {
             reject(counters, log, "sample", r);
             Ok(None)
         }
         None => bail!("a subscription stream closed"),
     }
+}
+
+/// CDR bytes of a message and its simulated time, if it carries one.
+fn encoded<T: crate::msgs::RosMessage>(msg: &T) -> Result<(Vec<u8>, Option<u64>)> {
+    Ok((cdr_encode(msg)?, msg.sim_stamp().map(stamp_ns)))
 }

@@ -13,6 +13,11 @@ Scenarios (each prints one JSON object on stdout; the Rust test asserts on it):
                        decodes everything, and calls MatchBatch with a pool taken from them.
   crafted-match-maker  plays the match_maker towards a running demand_generator, sending it bad
                        decisions and assignments among good ones.
+  intruder             a foreign participant next to a real episode (all four nodes): it
+                       pre-publishes decisions and batches, tries to join as a second
+                       match_maker, assigns a real idle driver to a real waiting request, forges
+                       a `done` tick at tick 300 and a tick stamped 1,000,000, and publishes an
+                       episode whose run id is a path. Prints what it sent.
 
 Run inside the test's network namespace; discovery is configured for loopback unicast.
 """
@@ -209,7 +214,7 @@ def asdict(x):
 
 
 def episode(net, **kw):
-    e = dict(run_id="peer", mode="hailing", seed=1, weekday=2, start_s=30600, duration_s=3, demand_scale=1.0,
+    e = dict(run_id="peer", nonce=0x5EED0F0DD5EED, mode="hailing", seed=1, weekday=2, start_s=30600, duration_s=3, demand_scale=1.0,
              supply_scale=1.0, fleet="exogenous", cancel_after_s=300, driver_patience_s=600,
              speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider", scenario="custom", warmup_s=0, warmup_policy="fixed:30",
              drain=False, rates="step", cancel_penalty_s=0.0, shocks=[], road_nodes=len(net))
@@ -231,8 +236,12 @@ def crafted_world(peer):
     r_asg = peer.reader("rt/match/assignments", Msg.Assignments)
     r_log = DataReader(peer.dp, Topic(peer.dp, "rt/rosout", Msg.Log), qos=Qos(
         Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(1000), Policy.Durability.TransientLocal))
-    wait_matched([w_req, w_drv, w_ev, w_tick, r_dec, r_asg, w_bogus])
-    w_ep.write(episode(net))
+    r_prog = peer.reader("rt/ridematch/progress", Msg.Progress)
+    wait_matched([w_req, w_drv, w_ev, w_tick, r_dec, r_asg, w_bogus, r_prog])
+    ep = episode(net)
+    w_ep.write(ep)
+    # As the world does: start only once the match_maker joined this episode.
+    joined = take_until(r_prog, lambda p: p.kind == Msg.Progress.JOINED and p.episode == ep.nonce)
     sent = [0, 0, 0]
 
     def req(m):
@@ -254,8 +263,7 @@ def crafted_world(peer):
     req(request(net, 1, 0, 100, 2000))                         # duplicate_id
     drv(driver(net, 13, 0, 100, status=9))                     # bad_field
     req(request(net, 6, 0, 100, 2000, stamp=Msg.Time(sec=0, nanosec=5)))  # bad_stamp
-    w_bogus.write(Bogus(stamp=stamp(0)))                       # undecodable
-    sent[0] += 1
+    w_bogus.write(Bogus(stamp=stamp(0)))                       # undecodable (no known sender: not in the totals)
     w_tick.write(Msg.WorldTick(stamp=stamp(0), tick=0, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=False, last_match_tick=-1, last_dispatch_tick=-1))
     asg = take_until(r_asg, lambda s: s.tick == 0)
     dec = take_until(r_dec, lambda s: s.tick == 0)
@@ -273,10 +281,11 @@ def crafted_world(peer):
     bad = client.call(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider",
                       requests=[request(net, 21, 0, 100, 2000, destination_lon=math.inf)], drivers=[driver(net, 31, 0, 3000)])
     nomode = client.call(mode="teleport", speed_mps=1.0, min_ddr=0.5, pickup_cost="per-rider", requests=[], drivers=[])
-    w_tick.write(Msg.WorldTick(stamp=stamp(3), tick=3, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True, last_match_tick=-1, last_dispatch_tick=-1))
+    w_tick.write(Msg.WorldTick(stamp=stamp(2), tick=2, requests_total=sent[0], driver_states_total=sent[1], events_total=0, done=True, last_match_tick=-1, last_dispatch_tick=-1))
     time.sleep(0.2)
     logs = [f"{m.name}: {m.msg}" for m in take(r_log) if m.level == 30]
     print(json.dumps({
+        "joined": asdict(joined[-1]),
         "rosout_warnings": logs,
         "assignments": [asdict(a) for a in asg[-1].assignments],
         "decisions": [asdict(d) for d in dec],
@@ -331,7 +340,13 @@ def crafted_match_maker(peer):
     w_dec = peer.writer("rt/match/decisions", Msg.MatchDecision)
     w_asg = peer.writer("rt/match/assignments", Msg.Assignments)
     w_prog = peer.writer("rt/ridematch/progress", Msg.Progress)
+    r_ep = peer.reader("rt/ride/episode", Msg.Episode, latched=True)
     wait_matched([r_tick, r_req, r_drv, r_ev, w_dec, w_asg])
+    # Join the episode as a match_maker does (the world starts tick 0 once it sees this).
+    ep = take_until(r_ep, lambda e: True)[-1]
+    progress = lambda kind, t: Msg.Progress(stamp=stamp(t), node="/match_maker", role=Msg.Progress.ROLE_MATCH_MAKER,
+                                            kind=kind, episode=ep.nonce, tick=t)
+    w_prog.write(progress(Msg.Progress.JOINED, 0))
     waiting, idle, busy = {}, {}, set()
     sent_bad, t_done = [], None
     while t_done is None:
@@ -375,18 +390,96 @@ def crafted_match_maker(peer):
                 old.tick, old.stamp = t - 1, stamp(t - 1)
                 w_dec.write(old)  # a decision for a past tick: time going backwards
         time.sleep(0.001)
-    w_prog.write(Msg.Progress(stamp=stamp(t_done), node="/match_maker", tick=t_done))
+    w_prog.write(progress(Msg.Progress.DONE, t_done))
     time.sleep(0.5)
     print(json.dumps({"bad_assignments_sent": sent_bad, "end": t_done}))
 
 
+def wait_count(endpoint, n, timeout=30.0):
+    end = time.time() + timeout
+    get = endpoint.get_matched_subscriptions if isinstance(endpoint, DataWriter) else endpoint.get_matched_publications
+    while time.time() < end:
+        if len(get()) >= n:
+            return
+        time.sleep(0.02)
+    raise SystemExit(f"peer: {endpoint.topic.name} matched only {len(get())} of {n}")
+
+
+def intruder(peer):
+    r_ep = peer.reader("rt/ride/episode", Msg.Episode, latched=True)
+    r_tick = peer.reader("rt/ride/tick", Msg.WorldTick)
+    r_req = peer.reader("rt/ride/requests", Msg.RideRequest)
+    r_drv = peer.reader("rt/ride/driver_states", Msg.DriverState)
+    w_ep = peer.writer("rt/ride/episode", Msg.Episode, latched=True)
+    w_tick = peer.writer("rt/ride/tick", Msg.WorldTick)
+    w_dec = peer.writer("rt/match/decisions", Msg.MatchDecision)
+    w_asg = peer.writer("rt/match/assignments", Msg.Assignments)
+    w_prog = peer.writer("rt/ridematch/progress", Msg.Progress)
+    sent = {"decisions": 0, "assignments": 0, "ticks": 0, "episodes": 0, "joins": 0}
+
+    def decision(t, match=True):
+        w_dec.write(Msg.MatchDecision(stamp=stamp(t), tick=t, match=match, policy="intruder", since_last_match_s=0,
+                                      unmatched=0, idle_drivers=0, mean_wait_s=0.0, max_wait_s=0.0, clock_s=0,
+                                      arrivals_recent=0, idle_trend=0, since_dispatch_s=0, preview_riders=0,
+                                      preview_f_pick_s=0.0, preview_f_detour_s=0.0))
+        sent["decisions"] += 1
+
+    def batch(t, pairs):
+        w_asg.write(Msg.Assignments(stamp=stamp(t), tick=t, f_pick_s=0.0, f_detour_s=0.0, solve_time_s=0.0, assignments=[
+            Msg.Assignment(driver=d, requests=[r], sequence=0, pickup_s=0.0, detour_s=0.0) for d, r in pairs]))
+        sent["assignments"] += 1
+
+    # The world's and the recorder's readers: publish "decisions" before the episode has begun.
+    wait_count(w_dec, 2)
+    wait_count(w_asg, 2)
+    for t in range(20):
+        batch(t, [(1, 1)])
+        decision(t)
+    ep = take_until(r_ep, lambda e: True)[-1]
+    waiting, idle, forged, last = {}, {}, False, None
+    end = time.time() + 120
+    while time.time() < end and not (last and last.done):
+        for r in take(r_req):
+            waiting[r.id] = r
+        for d in take(r_drv):
+            if d.status == 0:
+                idle[d.id] = d
+            else:
+                idle.pop(d.id, None)
+        for tk in take(r_tick, 100):
+            if forged and (tk.tick == 1_000_000 or (tk.tick == 300 and tk.done)):
+                continue  # our own forgeries, delivered locally
+            last = tk
+            if tk.tick == 0:
+                # Join as a second match_maker, and offer an episode whose run id is a path.
+                w_prog.write(Msg.Progress(stamp=stamp(0), node="/match_maker", role=Msg.Progress.ROLE_MATCH_MAKER,
+                                          kind=Msg.Progress.JOINED, episode=ep.nonce, tick=0))
+                sent["joins"] += 1
+                bad = dataclasses.replace(ep, run_id="../../intruder", nonce=ep.nonce + 1)
+                w_ep.write(bad)
+                sent["episodes"] += 1
+            if tk.tick == 100 and waiting and idle:
+                # A real idle driver for a real waiting request, decided for the current tick.
+                batch(100, [(min(idle), min(waiting))])
+                decision(100)
+            if tk.tick == 300 and not forged:
+                forged = True
+                w_tick.write(dataclasses.replace(tk, done=True, requests_total=tk.requests_total))
+                w_tick.write(dataclasses.replace(tk, tick=1_000_000, stamp=stamp(1_000_000)))
+                sent["ticks"] += 2
+        time.sleep(0.001)
+    time.sleep(0.3)
+    print(json.dumps({"sent": sent, "last_tick": last.tick if last else None, "done": bool(last and last.done)}))
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker"])
+    ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker", "intruder"])
     ap.add_argument("--domain", type=int, default=0)
     a = ap.parse_args()
     peer = Peer(a.domain)
-    {"crafted-world": crafted_world, "observer": observer, "crafted-match-maker": crafted_match_maker}[a.scenario](peer)
+    {"crafted-world": crafted_world, "observer": observer, "crafted-match-maker": crafted_match_maker,
+     "intruder": intruder}[a.scenario](peer)
 
 
 if __name__ == "__main__":
