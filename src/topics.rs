@@ -26,6 +26,13 @@ pub const RELIABLE_STREAM: Qos = Qos {
     transient_local: false,
     depth: STREAM_DEPTH,
 };
+/// A stream whose history late readers also get: a node's JOINED reaches every reader of
+/// /ridematch/progress, whenever discovery matched it.
+pub const RELIABLE_HISTORY: Qos = Qos {
+    reliable: true,
+    transient_local: true,
+    depth: STREAM_DEPTH,
+};
 pub const LATCHED: Qos = Qos {
     reliable: true,
     transient_local: true,
@@ -70,8 +77,8 @@ topic!(
     rm::Episode,
     LATCHED,
     "demand_generator",
-    "match_maker, recorder",
-    "the episode's mode, seed, scenario and world rules (once, latched)"
+    "match_maker, matcher, recorder",
+    "the episode's nonce, mode, seed, scenario and world rules (once, latched)"
 );
 topic!(
     REQUESTS,
@@ -146,9 +153,9 @@ topic!(
     PROGRESS,
     "/ridematch/progress",
     rm::Progress,
-    RELIABLE_STREAM,
+    RELIABLE_HISTORY,
     "match_maker, recorder",
-    "demand_generator, recorder",
+    "demand_generator, matcher, recorder",
     "JOINED: the node takes part in the episode (the world listens only to participants that joined); HOLDS: last tick the recorder holds in full (bounds how far the world runs ahead); DONE"
 );
 

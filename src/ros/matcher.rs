@@ -222,12 +222,14 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                     }
                 },
                 t = ticks.next() => match t {
-                    Some(Ok((t, from))) if owners.world(from) == crate::wire::Ownership::Owner => {
+                    Some(Ok((t, from))) if owners.world(from) == wire::Ownership::Owner => {
                         last_tick = Some(t.tick);
                         if once.is_some() && t.done {
                             return Ok(());
                         }
                     }
+                    // Before this node knows its episode, ticks are not its business yet.
+                    Some(Ok((_, from))) if owners.world(from) == wire::Ownership::Unknown => {}
                     Some(Ok(_)) => reject(&mut counters, &log, "tick", Reject::ForeignParticipant { what: "tick", owner: "the world" }),
                     Some(Err(r)) => reject(&mut counters, &log, "tick", r),
                     None => {}

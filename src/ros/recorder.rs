@@ -54,6 +54,9 @@ impl Sample {
 /// refused.
 pub const MAX_PENDING: usize = 10_000;
 
+/// JOINED messages kept while the recorder waits for the episode they name.
+const MAX_EARLY_JOINS: usize = 64;
+
 /// Nanoseconds of a stamp (negative stamps, refused elsewhere, count as 0).
 fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
     (t.sec.max(0) as u64) * 1_000_000_000 + t.nanosec as u64
@@ -128,6 +131,7 @@ pub fn run(
     let mut sim_now_ns = 0u64;
     let mut episode_nonce = 0u64;
     let mut owners_changed = false;
+    let mut early_joins: Vec<(rm::Progress, Participant)> = Vec::new();
     let mut map = crate::mapview::MapView::new();
     let mut signals =
         async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
@@ -158,6 +162,11 @@ pub fn run(
                                 .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
                             episode_nonce = e.nonce;
                             owners_changed = true;
+                            for (p, from) in early_joins.drain(..).filter(|(p, _)| p.episode == e.nonce) {
+                                if let Err(r) = owners.progress(from, &p) {
+                                    reject(&mut counters, &log, "progress", r);
+                                }
+                            }
                         }
                         // The same episode again (a transient-local copy).
                         Some(Ok((_, false))) => {}
@@ -180,6 +189,13 @@ pub fn run(
                             match owners.progress(from, &p) {
                                 Ok(joined) => owners_changed |= joined,
                                 Err(r) => reject(&mut counters, &log, "progress", r),
+                            }
+                        }
+                        // A JOINED may overtake the episode it joins (DDS orders per writer only):
+                        // keep it (a few) until the episode is here.
+                        Some(Ok((p, from))) if owners.nonce().is_none() && p.role == rm::Progress::ROLE_MATCH_MAKER && p.kind == rm::Progress::JOINED => {
+                            if early_joins.len() < MAX_EARLY_JOINS {
+                                early_joins.push((p, from));
                             }
                         }
                         // Our own reports, and other episodes' (not ours to judge).

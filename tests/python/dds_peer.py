@@ -128,12 +128,17 @@ class Peer:
         self.dp = DomainParticipant(domain)
         self.stream = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(16384), Policy.Durability.Volatile)
         self.latched = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(1), Policy.Durability.TransientLocal)
+        # /ridematch/progress: a stream with history for late readers (the nodes' JOINED).
+        self.history = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(16384), Policy.Durability.TransientLocal)
+
+    def qos(self, topic, latched):
+        return self.history if topic == "rt/ridematch/progress" else self.latched if latched else self.stream
 
     def writer(self, topic, cls, latched=False):
-        return DataWriter(self.dp, Topic(self.dp, topic, cls), qos=self.latched if latched else self.stream)
+        return DataWriter(self.dp, Topic(self.dp, topic, cls), qos=self.qos(topic, latched))
 
     def reader(self, topic, cls, latched=False):
-        return DataReader(self.dp, Topic(self.dp, topic, cls), qos=self.latched if latched else self.stream)
+        return DataReader(self.dp, Topic(self.dp, topic, cls), qos=self.qos(topic, latched))
 
 
 def wait_matched(endpoints, timeout=20.0):
@@ -450,7 +455,7 @@ def intruder(peer):
             if forged and (tk.tick == 1_000_000 or (tk.tick == 300 and tk.done)):
                 continue  # our own forgeries, delivered locally
             last = tk
-            if tk.tick == 0:
+            if tk.tick == 50:
                 # Join as a second match_maker, and offer an episode whose run id is a path.
                 w_prog.write(Msg.Progress(stamp=stamp(0), node="/match_maker", role=Msg.Progress.ROLE_MATCH_MAKER,
                                           kind=Msg.Progress.JOINED, episode=ep.nonce, tick=0))
