@@ -969,19 +969,20 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 println!(
                     "{}",
                     serde_json::to_string_pretty(
-                        &serde_json::json!({ "run_id": run_id, "seed": seed, "outcome": out })
+                        &serde_json::json!({ "run_id": run_id, "seed": seed, "outcome": out, "peak_rss_mb": ros::peak_rss_mb() })
                     )?
                 );
             } else {
                 let m = &out.metrics;
                 println!(
-                    "run {run_id}: {} ticks in {:.2} s wall · served {} · avg total waiting {:.3} s · decisions {} · rejected inputs {}",
+                    "run {run_id}: {} ticks in {:.2} s wall · served {} · avg total waiting {:.3} s · decisions {} · rejected inputs {} · peak RSS {:.0} MB",
                     m.ticks,
                     out.wall_s,
                     m.served,
                     m.avg_total_waiting_s(),
                     m.decisions,
-                    out.counters.rejected_total()
+                    out.counters.rejected_total(),
+                    ros::peak_rss_mb().unwrap_or(f64::NAN)
                 );
             }
         }
@@ -995,14 +996,18 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 match_timeout: Duration::from_secs_f64(a.match_timeout),
             };
             let out = ros::match_maker::run(&a.ros, &opts)?;
+            let peak = ros::peak_rss_mb();
             if a.json {
-                println!("{}", serde_json::to_string(&out)?);
+                let mut v = serde_json::to_value(&out)?;
+                v["peak_rss_mb"] = serde_json::json!(peak);
+                println!("{}", serde_json::to_string(&v)?);
             }
             eprintln!(
-                "[match_maker] {} decisions, {} matches, counters {}",
+                "[match_maker] {} decisions, {} matches, counters {}, peak RSS {:.0} MB",
                 out.decisions,
                 out.matches,
-                serde_json::to_string(&out.counters)?
+                serde_json::to_string(&out.counters)?,
+                peak.unwrap_or(f64::NAN)
             );
         }
         NodeCommand::Matcher {
@@ -1024,7 +1029,11 @@ fn node(cmd: NodeCommand) -> Result<()> {
             if json {
                 println!("{}", serde_json::to_string(&counters)?);
             }
-            eprintln!("[matcher] counters {}", serde_json::to_string(&counters)?);
+            eprintln!(
+                "[matcher] counters {}, peak RSS {:.0} MB",
+                serde_json::to_string(&counters)?,
+                ros::peak_rss_mb().unwrap_or(f64::NAN)
+            );
         }
         NodeCommand::BenchMatcher {
             ros: r,
@@ -1051,14 +1060,18 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 out.as_deref(),
                 Duration::from_secs_f64(idle_timeout),
             )?;
+            let peak = ros::peak_rss_mb();
             if json {
-                println!("{}", serde_json::to_string(&o)?);
+                let mut v = serde_json::to_value(&o)?;
+                v["peak_rss_mb"] = serde_json::json!(peak);
+                println!("{}", serde_json::to_string(&v)?);
             }
             eprintln!(
-                "[recorder] wrote {} ({} messages), counters {}",
+                "[recorder] wrote {} ({} messages), counters {}, peak RSS {:.0} MB",
                 o.bag.display(),
                 o.messages.iter().map(|m| m.1).sum::<u64>(),
-                serde_json::to_string(&o.counters)?
+                serde_json::to_string(&o.counters)?,
+                peak.unwrap_or(f64::NAN)
             );
         }
     }

@@ -783,6 +783,81 @@ fn a_second_world_on_the_domain_fails_loudly_and_the_first_stays_exact() {
     );
 }
 
+/// One recorded hailing episode (fixed:30, 300 s) with `peer` (a dds_peer.py scenario, or
+/// nothing) beside it; returns the JSON each node and the peer printed.
+fn episode_beside(
+    peer: Option<&str>,
+) -> std::collections::HashMap<&'static str, serde_json::Value> {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let peer_line = peer.map_or(String::new(), |p| {
+        format!(
+            "timeout 200 {} tests/python/dds_peer.py {p} > $O/peer.json & I=$!\n",
+            venv_python().display()
+        )
+    });
+    let script = format!(
+        "O={o}\n{peer_line}\
+         $B node matcher --once --json > $O/matcher.json & M=$!\n\
+         $B node match-maker --policy fixed:30 --json > $O/match_maker.json & P=$!\n\
+         $B node recorder --out $O/bag --json > $O/recorder.json & R=$!\n\
+         $B node demand-generator --duration 300 --seed 1 --episode 0 --run-id flood --with-recorder --decision-timeout 60 --json > $O/world.json\n\
+         wait",
+        o = o.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "a node failed:\n{err}");
+    let mut out = std::collections::HashMap::new();
+    for name in ["world", "match_maker", "recorder"] {
+        out.insert(name, json_file(o, name, &err));
+    }
+    if peer.is_some() {
+        out.insert("peer", json_file(o, "peer", &err));
+    }
+    let rec = Recording::from_bag(&o.join("bag")).unwrap();
+    assert!(rec.complete() && rec.decisions.iter().all(|d| d.policy == "fixed:30"));
+    out
+}
+
+#[test]
+fn a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded() {
+    let clean = episode_beside(None);
+    let flooded = episode_beside(Some("flood"));
+    let peer = &flooded["peer"];
+    assert_eq!(peer["sent"]["requests"].as_u64(), Some(200_000), "{peer}");
+    // The flooded episode is the clean one.
+    let metrics = |v: &serde_json::Value| v["outcome"]["metrics"].clone();
+    assert_eq!(metrics(&flooded["world"]), metrics(&clean["world"]));
+    let (expected, _) = in_process(Mode::Hailing, 300, 0, false, "fixed:30");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(metrics(&clean["world"]), expected_json);
+    // Refused, not stored. DDS itself sheds most of a flood (both sides keep KeepLast(16384), and
+    // the flooding writer overwrites what is not yet acknowledged): thousands still arrive, and
+    // each one taken is counted.
+    let refused = |v: &serde_json::Value| rejected(v, "foreign_participant");
+    let (w, mm) = (
+        refused(&flooded["world"]["outcome"]["counters"]),
+        refused(&flooded["match_maker"]["counters"]),
+    );
+    eprintln!("refused: world {w}, match_maker {mm}; peer {peer}");
+    assert!(w > 1_000 && mm > 1_000, "world {w}, match_maker {mm}");
+    assert_eq!(refused(&clean["match_maker"]["counters"]), 0);
+    // Peak memory of each node under the flood stays within a bounded margin of the clean run's
+    // (the readers' queues are KeepLast(16384); nothing refused is kept).
+    for node in ["world", "match_maker", "recorder"] {
+        let (c, f) = (
+            clean[node]["peak_rss_mb"].as_f64().unwrap(),
+            flooded[node]["peak_rss_mb"].as_f64().unwrap(),
+        );
+        eprintln!("{node}: peak RSS {c:.0} MB clean, {f:.0} MB flooded");
+        assert!(
+            f < c + 150.0,
+            "{node}: {f:.0} MB flooded vs {c:.0} MB clean"
+        );
+    }
+}
+
 /// Runs an episode's nodes, `kill -9`s `victim` after a few seconds, and returns for each
 /// survivor (name → (exit code, seconds from the kill to its exit, stderr)).
 fn kill_one(victim: &str) -> std::collections::HashMap<String, (String, f64, String)> {

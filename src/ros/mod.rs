@@ -328,6 +328,21 @@ pub fn reject(counters: &mut Counters, log: &NodeLog, what: &str, r: Reject) {
     counters.reject(&r);
 }
 
+/// This process's peak resident memory (VmHWM), MB; `None` where `/proc` has no such line.
+/// Every node reports it at exit, so memory under load is visible without external tools.
+pub fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
+}
+
 /// "No timeout" for [`after`].
 pub const FOREVER: Duration = Duration::from_secs(100 * 365 * 86_400);
 

@@ -18,6 +18,9 @@ Scenarios (each prints one JSON object on stdout; the Rust test asserts on it):
                        match_maker, assigns a real idle driver to a real waiting request, forges
                        a `done` tick at tick 300 and a tick stamped 1,000,000, and publishes an
                        episode whose run id is a path. Prints what it sent.
+  flood                a foreign participant that floods a real episode: 100,000 valid-looking
+                       requests and 100,000 decisions for far-future ticks before it starts, as
+                       many again at tick 100. Prints what it sent.
 
 Run inside the test's network namespace; discovery is configured for loopback unicast.
 """
@@ -477,14 +480,47 @@ def intruder(peer):
     print(json.dumps({"sent": sent, "last_tick": last.tick if last else None, "done": bool(last and last.done)}))
 
 
+def flood(peer, n=100_000):
+    net = nodes()
+    w_req = peer.writer("rt/ride/requests", Msg.RideRequest)
+    w_dec = peer.writer("rt/match/decisions", Msg.MatchDecision)
+    r_tick = peer.reader("rt/ride/tick", Msg.WorldTick)
+    sent = {"requests": 0, "decisions": 0}
+
+    def burst(base):
+        for i in range(n):
+            w_req.write(request(net, base + i, 0, 100 + i % 1000, 2000))
+            w_dec.write(Msg.MatchDecision(stamp=stamp(1_000_000 + i), tick=1_000_000 + i, match=True, policy="flood",
+                                          since_last_match_s=0, unmatched=0, idle_drivers=0, mean_wait_s=0.0, max_wait_s=0.0,
+                                          clock_s=0, arrivals_recent=0, idle_trend=0, since_dispatch_s=0, preview_riders=0,
+                                          preview_f_pick_s=0.0, preview_f_detour_s=0.0))
+        sent["requests"] += n
+        sent["decisions"] += n
+
+    # match_maker and recorder read requests; demand_generator and recorder read decisions.
+    wait_count(w_req, 2)
+    wait_count(w_dec, 2)
+    burst(10**12)
+    last, flooded = None, False
+    end = time.time() + 150
+    while time.time() < end and not (last and last.done):
+        for tk in take(r_tick, 1000):
+            last = tk
+            if tk.tick >= 100 and not flooded:
+                flooded = True
+                burst(2 * 10**12)
+        time.sleep(0.001)
+    print(json.dumps({"sent": sent, "last_tick": last.tick if last else None, "done": bool(last and last.done)}))
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker", "intruder"])
+    ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker", "intruder", "flood"])
     ap.add_argument("--domain", type=int, default=0)
     a = ap.parse_args()
     peer = Peer(a.domain)
     {"crafted-world": crafted_world, "observer": observer, "crafted-match-maker": crafted_match_maker,
-     "intruder": intruder}[a.scenario](peer)
+     "intruder": intruder, "flood": flood}[a.scenario](peer)
 
 
 if __name__ == "__main__":
