@@ -968,6 +968,37 @@ fn kill_9_of_any_node_ends_the_others_within_a_bound_and_names_the_cause() {
 }
 
 #[test]
+fn a_restarted_matcher_is_picked_up_and_the_episode_equals_the_uninterrupted_one() {
+    // kill -9 of the matcher a second into the episode, the same command again half a second
+    // later: the match_maker's next try reaches the new matcher and the lockstep episode ends
+    // exactly as without the restart.
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let script = format!(
+        "O={o}\n\
+         $B node matcher > /dev/null 2> $O/m1.err & M=$!\n\
+         $B node match-maker --policy fixed:10 --match-timeout 3 2> $O/mm.err &\n\
+         $B node demand-generator --duration 3600 --decision-timeout 20 --json > $O/world.json 2> $O/w.err & W=$!\n\
+         for i in $(seq 1 300); do grep -q 'joined by its match_maker' $O/w.err 2>/dev/null && break; sleep 0.1; done\n\
+         sleep 1\nkill -9 $M\nsleep 0.5\n\
+         $B node matcher --once > /dev/null 2> $O/m2.err &\n\
+         wait $W\nwait",
+        o = o.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    assert!(ok, "{err}\n{}\n{}", read("w.err"), read("mm.err"));
+    let world = json_file(o, "world", &err);
+    let (expected, _) = in_process(Mode::Hailing, 3600, 0, false, "fixed:10");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(world["outcome"]["metrics"], expected_json);
+    // The restart happened mid-episode: one call went unanswered and was sent again.
+    let mm = read("mm.err");
+    assert!(mm.contains("no MatchBatch answer for tick"), "{mm}");
+}
+
+#[test]
 fn matcher_refuses_malformed_pools_without_panicking() {
     use ridematch::msgs::ridematch_msgs as rm;
     use ridematch::ros::matcher::{solve, MAX_POOL};
