@@ -999,6 +999,54 @@ fn a_restarted_matcher_is_picked_up_and_the_episode_equals_the_uninterrupted_one
 }
 
 #[test]
+fn random_field_values_from_the_episodes_own_world_are_refused_or_handled_without_a_panic() {
+    let (peer, files, _tmp) = with_cyclone_peer(
+        "fuzz-world",
+        "$B node matcher --once --json --service-mapping cyclone > $O/matcher.json &\n\
+         $B node match-maker --policy first-dispatch --json --service-mapping cyclone > $O/match_maker.json &",
+    );
+    let n = peer["sent_per_topic"].as_u64().unwrap();
+    let c = &files["match_maker"]["counters"];
+    let handled = |k: &str| c["handled"][k].as_u64().unwrap_or(0);
+    let rejected: u64 = c["rejected"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    // Every sample was taken and accounted for: handled, or refused with a reason (every tick
+    // came from the future); the node then ended the episode at the real `done`.
+    assert_eq!(
+        handled("requests") + handled("driver_states") + handled("events") + rejected,
+        4 * n,
+        "{c}"
+    );
+    assert_eq!(c["rejected"]["future_tick"].as_u64(), Some(n), "{c}");
+    assert!(rejected > n, "{c}");
+}
+
+#[test]
+fn random_decisions_and_batches_from_the_joined_match_maker_never_break_the_world() {
+    let (peer, files, _tmp) = with_cyclone_peer(
+        "fuzz-match-maker",
+        "$B node demand-generator --duration 120 --json --decision-timeout 20 > $O/world.json &",
+    );
+    let out = &files["world"]["outcome"];
+    assert_eq!(out["metrics"]["ticks"].as_u64(), Some(120), "{out}");
+    let r = &out["counters"]["rejected"];
+    let stray = peer["stray_decisions"].as_u64().unwrap();
+    // Stray decisions for other ticks are refused (future or past), never stored or obeyed.
+    let tick_refusals = ["future_tick", "time_backwards", "duplicate_id"]
+        .iter()
+        .map(|k| r[k].as_u64().unwrap_or(0))
+        .sum::<u64>();
+    assert!(
+        tick_refusals >= stray,
+        "{stray} stray decisions, refusals {r}"
+    );
+}
+
+#[test]
 fn matcher_refuses_malformed_pools_without_panicking() {
     use ridematch::msgs::ridematch_msgs as rm;
     use ridematch::ros::matcher::{solve, MAX_POOL};

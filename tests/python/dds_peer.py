@@ -18,6 +18,11 @@ Scenarios (each prints one JSON object on stdout; the Rust test asserts on it):
                        match_maker, assigns a real idle driver to a real waiting request, forges
                        a `done` tick at tick 300 and a tick stamped 1,000,000, and publishes an
                        episode whose run id is a path. Prints what it sent.
+  fuzz-world           plays the world towards match_maker + matcher: joins properly, then 2,000
+                       samples of random field values on each of requests, driver states,
+                       events and ticks (ticks all from the future), then `done`. Seeded.
+  fuzz-match-maker     joins a running demand_generator as its match_maker and sends, every
+                       tick, random decisions and batches before the valid decision. Seeded.
   flood                a foreign participant that floods a real episode: 100,000 valid-looking
                        requests and 100,000 decisions for far-future ticks before it starts, as
                        many again at tick 100. Prints what it sent.
@@ -167,7 +172,7 @@ def take_until(reader, pred, timeout=20.0):
             if pred(s):
                 return got
         time.sleep(0.002)
-    raise SystemExit(f"peer: timed out on {reader.topicdescription.name} after {len(got)} samples")
+    raise SystemExit(f"peer: timed out on {reader.topic.name} after {len(got)} samples")
 
 
 class MatchBatchClient:
@@ -513,14 +518,111 @@ def flood(peer, n=100_000):
     print(json.dumps({"sent": sent, "last_tick": last.tick if last else None, "done": bool(last and last.done)}))
 
 
+def rand_stamp(rng):
+    return Msg.Time(sec=rng.choice([0, 1, -1, 2**31 - 1, rng.randrange(-10, 10**6)]), nanosec=rng.choice([0, 0, 1, 999_999_999, 2**32 - 1]))
+
+
+def rand_f64(rng):
+    return rng.choice([0.0, -1.0, math.nan, math.inf, -math.inf, 1e308, rng.uniform(-1e6, 1e6), 40.75, -73.98])
+
+
+def rand_u(rng, bits):
+    return rng.choice([0, 1, 2**bits - 1, rng.randrange(2**bits), rng.randrange(100), rng.randrange(5000)]) % 2**bits
+
+
+def fuzz_world(peer, n=2000, seed=7):
+    import random
+    rng = random.Random(seed)
+    net = nodes()
+    w_ep = peer.writer("rt/ride/episode", Msg.Episode, latched=True)
+    w_req = peer.writer("rt/ride/requests", Msg.RideRequest)
+    w_drv = peer.writer("rt/ride/driver_states", Msg.DriverState)
+    w_ev = peer.writer("rt/ride/events", Msg.RideEvent)
+    w_tick = peer.writer("rt/ride/tick", Msg.WorldTick)
+    r_prog = peer.reader("rt/ridematch/progress", Msg.Progress)
+    wait_matched([w_req, w_drv, w_ev, w_tick, r_prog])
+    ep = episode(net)
+    w_ep.write(ep)
+    take_until(r_prog, lambda p: p.kind == Msg.Progress.JOINED and p.episode == ep.nonce)
+    for _ in range(n):
+        w_req.write(Msg.RideRequest(stamp=rand_stamp(rng), id=rand_u(rng, 64), origin_node=rand_u(rng, 32),
+                                    destination_node=rand_u(rng, 32), origin_zone=rand_u(rng, 16),
+                                    destination_zone=rand_u(rng, 16), origin_lat=rand_f64(rng), origin_lon=rand_f64(rng),
+                                    destination_lat=rand_f64(rng), destination_lon=rand_f64(rng)))
+        w_drv.write(Msg.DriverState(stamp=rand_stamp(rng), id=rand_u(rng, 64), status=rand_u(rng, 8), node=rand_u(rng, 32),
+                                    zone=rand_u(rng, 16), lat=rand_f64(rng), lon=rand_f64(rng)))
+        w_ev.write(Msg.RideEvent(stamp=rand_stamp(rng), kind=rand_u(rng, 8), request=rand_u(rng, 64), driver=rand_u(rng, 64),
+                                 pickup_s=rand_f64(rng), detour_s=rand_f64(rng)))
+        t = rng.randrange(1000, 2**32)
+        w_tick.write(Msg.WorldTick(stamp=stamp(t % 2**31), tick=t, requests_total=rand_u(rng, 64), driver_states_total=rand_u(rng, 64),
+                                   events_total=rand_u(rng, 64), done=rng.random() < 0.5, last_match_tick=rand_u(rng, 32),
+                                   last_dispatch_tick=rand_u(rng, 32)))
+    w_tick.write(Msg.WorldTick(stamp=stamp(0), tick=0, requests_total=n, driver_states_total=n, events_total=n, done=True,
+                               last_match_tick=-1, last_dispatch_tick=-1))
+    time.sleep(1.0)
+    print(json.dumps({"sent_per_topic": n}))
+
+
+def fuzz_match_maker(peer, seed=11):
+    import random
+    rng = random.Random(seed)
+    r_tick = peer.reader("rt/ride/tick", Msg.WorldTick)
+    # The world waits for readers of all its streams.
+    others = [peer.reader(t, c) for t, c in [("rt/ride/requests", Msg.RideRequest), ("rt/ride/driver_states", Msg.DriverState),
+                                              ("rt/ride/events", Msg.RideEvent)]]
+    r_ep = peer.reader("rt/ride/episode", Msg.Episode, latched=True)
+    w_dec = peer.writer("rt/match/decisions", Msg.MatchDecision)
+    w_asg = peer.writer("rt/match/assignments", Msg.Assignments)
+    w_prog = peer.writer("rt/ridematch/progress", Msg.Progress)
+    wait_matched([r_tick, w_dec, w_asg] + others)
+    ep = take_until(r_ep, lambda e: True)[-1]
+    w_prog.write(Msg.Progress(stamp=stamp(0), node="/match_maker", role=Msg.Progress.ROLE_MATCH_MAKER,
+                              kind=Msg.Progress.JOINED, episode=ep.nonce, tick=0))
+
+    def decision(t, match):
+        return Msg.MatchDecision(stamp=stamp(t % 2**31), tick=t, match=match, policy="fuzz", since_last_match_s=rand_u(rng, 32),
+                                 unmatched=rand_u(rng, 32), idle_drivers=rand_u(rng, 32), mean_wait_s=rand_f64(rng),
+                                 max_wait_s=rand_f64(rng), clock_s=rand_u(rng, 32), arrivals_recent=rand_u(rng, 32),
+                                 idle_trend=rng.randrange(-2**31, 2**31), since_dispatch_s=rand_u(rng, 32),
+                                 preview_riders=rand_u(rng, 32), preview_f_pick_s=rand_f64(rng), preview_f_detour_s=rand_f64(rng))
+
+    sent, done = 0, None
+    while done is None:
+        for r in others:
+            take(r)
+        for tk in take(r_tick, 100):
+            if tk.done:
+                done = tk.tick
+                break
+            t = tk.tick
+            # Random stray decisions and batches for other ticks, and a random batch for this one.
+            for _ in range(3):
+                w_dec.write(decision(rng.choice([t + 1, t + 1000, 2**32 - 1] + ([t - 1] if t > 0 else [])), rng.random() < 0.5))
+                sent += 1
+            asg = [Msg.Assignment(driver=rand_u(rng, 64), requests=[rand_u(rng, 64) for _ in range(rng.randrange(0, 4))],
+                                  sequence=rand_u(rng, 8), pickup_s=rand_f64(rng), detour_s=rand_f64(rng))
+                   for _ in range(rng.randrange(0, 6))]
+            match = rng.random() < 0.3
+            if match:
+                w_asg.write(Msg.Assignments(stamp=stamp(t), tick=t, assignments=asg, f_pick_s=rand_f64(rng), f_detour_s=rand_f64(rng),
+                                            solve_time_s=rand_f64(rng)))
+            w_dec.write(decision(t, match))
+        time.sleep(0.001)
+    w_prog.write(Msg.Progress(stamp=stamp(done), node="/match_maker", role=Msg.Progress.ROLE_MATCH_MAKER,
+                              kind=Msg.Progress.DONE, episode=ep.nonce, tick=done))
+    time.sleep(0.5)
+    print(json.dumps({"stray_decisions": sent, "end": done}))
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker", "intruder", "flood"])
+    ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker", "intruder", "flood",
+                                         "fuzz-world", "fuzz-match-maker"])
     ap.add_argument("--domain", type=int, default=0)
     a = ap.parse_args()
     peer = Peer(a.domain)
     {"crafted-world": crafted_world, "observer": observer, "crafted-match-maker": crafted_match_maker,
-     "intruder": intruder, "flood": flood}[a.scenario](peer)
+     "intruder": intruder, "flood": flood, "fuzz-world": fuzz_world, "fuzz-match-maker": fuzz_match_maker}[a.scenario](peer)
 
 
 if __name__ == "__main__":
