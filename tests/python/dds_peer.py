@@ -235,13 +235,16 @@ def episode(net, **kw):
     return Msg.Episode(**e)
 
 
+def world_writers(peer):
+    """The writers of a world: episode, requests, driver states, events, ticks."""
+    return (peer.writer("rt/ride/episode", Msg.Episode, latched=True), peer.writer("rt/ride/requests", Msg.RideRequest),
+            peer.writer("rt/ride/driver_states", Msg.DriverState), peer.writer("rt/ride/events", Msg.RideEvent),
+            peer.writer("rt/ride/tick", Msg.WorldTick))
+
+
 def crafted_world(peer):
     net = nodes()
-    w_ep = peer.writer("rt/ride/episode", Msg.Episode, latched=True)
-    w_req = peer.writer("rt/ride/requests", Msg.RideRequest)
-    w_drv = peer.writer("rt/ride/driver_states", Msg.DriverState)
-    w_ev = peer.writer("rt/ride/events", Msg.RideEvent)
-    w_tick = peer.writer("rt/ride/tick", Msg.WorldTick)
+    w_ep, w_req, w_drv, w_ev, w_tick = world_writers(peer)
     # A writer of a different layout under the request type's name: its samples cannot decode.
     Bogus = define("ridematch_msgs", "msg", "RideRequest", [("stamp", Msg.Time)], {})
     w_bogus = DataWriter(peer.dp, Topic(peer.dp, "rt/ride/requests", Bogus), qos=peer.stream)
@@ -534,11 +537,7 @@ def fuzz_world(peer, n=2000, seed=7):
     import random
     rng = random.Random(seed)
     net = nodes()
-    w_ep = peer.writer("rt/ride/episode", Msg.Episode, latched=True)
-    w_req = peer.writer("rt/ride/requests", Msg.RideRequest)
-    w_drv = peer.writer("rt/ride/driver_states", Msg.DriverState)
-    w_ev = peer.writer("rt/ride/events", Msg.RideEvent)
-    w_tick = peer.writer("rt/ride/tick", Msg.WorldTick)
+    w_ep, w_req, w_drv, w_ev, w_tick = world_writers(peer)
     r_prog = peer.reader("rt/ridematch/progress", Msg.Progress)
     wait_matched([w_req, w_drv, w_ev, w_tick, r_prog])
     ep = episode(net)
