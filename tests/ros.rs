@@ -709,7 +709,7 @@ fn an_intruder_on_the_domain_is_refused_and_the_episode_stays_exact() {
         2 + 1,
         "{mm}"
     );
-    assert_eq!(mm["matches"].as_u64(), Some(expected.decisions as u64));
+    assert_eq!(mm["matches"].as_u64(), Some(expected.decisions));
     assert_eq!(mm["decisions"].as_u64(), Some(expected.ticks as u64));
     let matcher = json_file(o, "matcher", &err);
     assert_eq!(

@@ -44,7 +44,7 @@ enum Sample {
 
 impl Sample {
     /// Whether the match_maker (not the world) is the topic's writer.
-    fn from_match_maker(&self) -> bool {
+    fn is_match_makers(&self) -> bool {
         matches!(self, Sample::Decisions(_) | Sample::Assignments(_))
     }
 }
@@ -227,7 +227,7 @@ pub fn run(
             };
             while i < pending.len() {
                 let (sample, from, _) = &pending[i];
-                let ownership = if sample.from_match_maker() {
+                let ownership = if sample.is_match_makers() {
                     owners.match_maker(*from)
                 } else {
                     owners.world(*from)
@@ -236,7 +236,7 @@ pub fn run(
                     crate::wire::Ownership::Unknown if pending.len() <= MAX_PENDING => i += 1,
                     crate::wire::Ownership::Unknown | crate::wire::Ownership::Foreign => {
                         let (sample, _, _) = pending.remove(i);
-                        let what = if sample.from_match_maker() {
+                        let what = if sample.is_match_makers() {
                             ("sample", "the match_maker")
                         } else {
                             ("sample", "the world")
