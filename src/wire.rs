@@ -22,6 +22,8 @@ pub const MAX_COORDINATE_OFFSET_M: f64 = 250.0;
 pub enum Reject {
     #[error("undecodable sample: {0}")]
     Undecodable(String),
+    #[error("over its bound: {0}")]
+    OverBound(String),
     #[error("stamp {sec}.{nanosec:09} is not a whole non-negative second")]
     BadStamp { sec: i32, nanosec: u32 },
     #[error("road node {0} is not in the network")]
@@ -223,6 +225,7 @@ impl Reject {
     pub fn counter(&self) -> &'static str {
         match self {
             Reject::Undecodable(_) => "undecodable",
+            Reject::OverBound(_) => "over_bound",
             Reject::BadStamp { .. } => "bad_stamp",
             Reject::UnknownNode(_) => "unknown_node",
             Reject::ZoneMismatch { .. } => "zone_mismatch",

@@ -165,3 +165,65 @@ fn the_foxglove_layout_names_real_topics_and_fields() {
     assert_eq!((map.ros_type)(), "foxglove_msgs/msg/GeoJSON");
     assert_eq!(map.fields, ["geojson"]);
 }
+
+#[test]
+fn msg_bounds_are_the_limits_the_code_enforces_and_over_long_fields_are_caught() {
+    use ridematch::msgs::RosMessage;
+    // One source of truth per limit: the .msg bound is the constant the code checks.
+    let side = ridematch::batch::MAX_BATCH_SIDE;
+    let srv = rm::MatchBatchRequest::DEFINITION;
+    assert!(
+        srv.contains(&format!("RideRequest[<={side}] requests")),
+        "{srv}"
+    );
+    assert!(
+        srv.contains(&format!("DriverState[<={side}] drivers")),
+        "{srv}"
+    );
+    assert!(
+        rm::MatchBatchResponse::DEFINITION.contains(&format!("Assignment[<={side}] assignments"))
+    );
+    assert!(rm::Assignments::DEFINITION.contains(&format!("Assignment[<={side}] assignments")));
+    assert!(rm::Episode::DEFINITION.contains(&format!(
+        "string<={} run_id",
+        ridematch::wire::MAX_RUN_ID_LEN
+    )));
+    #[cfg(feature = "ros")]
+    assert!(rm::MatchBatchResponse::DEFINITION.contains(&format!(
+        "string<={} error",
+        ridematch::ros::matcher::MAX_ERROR_LEN
+    )));
+    // The generated checks catch each kind: a long string, a long sequence, one nested inside.
+    let ok = rm::Episode {
+        run_id: "a".repeat(64),
+        ..Default::default()
+    };
+    assert_eq!(ok.check_bounds(), Ok(()));
+    let long_id = rm::Episode {
+        run_id: "a".repeat(65),
+        ..Default::default()
+    };
+    assert!(long_id.check_bounds().unwrap_err().contains("run_id"));
+    let shock = rm::DemandShock {
+        zones: vec![1; 264],
+        ..Default::default()
+    };
+    let nested = rm::Episode {
+        shocks: vec![shock],
+        ..Default::default()
+    };
+    assert!(nested
+        .check_bounds()
+        .unwrap_err()
+        .contains("shocks: zones has 264"));
+    let big = rm::Assignments {
+        assignments: vec![rm::Assignment::default(); ridematch::batch::MAX_BATCH_SIDE + 1],
+        ..Default::default()
+    };
+    assert!(big.check_bounds().is_err());
+    let names = rm::NodeCounters {
+        names: vec!["x".repeat(65)],
+        ..Default::default()
+    };
+    assert!(names.check_bounds().unwrap_err().contains("names"));
+}

@@ -1102,7 +1102,10 @@ fn matcher_refuses_malformed_pools_without_panicking() {
     huge.drivers = (0..MAX_POOL as u64 + 1)
         .map(|i| driver_msg(net, 0, i + 1, rm::DriverState::IDLE, 30))
         .collect();
-    assert!(matches!(solve(net, &huge).unwrap_err(), Reject::BadField(m) if m.contains("limit")));
+    // The pool limit is the .msg bound (`DriverState[<=5000] drivers`).
+    assert!(
+        matches!(solve(net, &huge).unwrap_err(), Reject::OverBound(m) if m.contains(&format!("drivers has {} elements (at most {MAX_POOL})", MAX_POOL + 1)))
+    );
 }
 
 /// Two episodes side by side on one domain, told apart only by their namespace (one by

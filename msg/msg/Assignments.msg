@@ -1,7 +1,7 @@
 # The batch matched in one tick, published by match_maker when its decision is to match.
 builtin_interfaces/Time stamp
 uint32 tick
-Assignment[] assignments
+Assignment[<=5000] assignments
 # Batch objective terms (paper): total pickup time and total detour delay, seconds.
 float64 f_pick_s
 float64 f_detour_s

@@ -1,11 +1,11 @@
 # The episode a world runs, published once by demand_generator on /ride/episode (transient local,
 # so late joiners still get it). Everything a reader needs to interpret the other topics.
-string run_id
+string<=64 run_id
 # Drawn at random when the world starts: with run_id it names this episode. Two worlds with the
 # same run id differ in it, and every node's Progress carries it.
 uint64 nonce
 # "hailing" (one request per vehicle) or "pooling" (up to two).
-string mode
+string<=16 mode
 # The episode seed: with the scenario below it fixes every request and driver of the episode.
 uint64 seed
 # 0 = Monday ... 4 = Friday.
@@ -17,7 +17,7 @@ uint32 duration_s
 float64 demand_scale
 float64 supply_scale
 # "exogenous" (drivers leave after their trip, the paper's model) or "persistent".
-string fleet
+string<=16 fleet
 # A request still unmatched this many seconds after its request is cancelled.
 uint32 cancel_after_s
 # An idle driver unmatched this many seconds leaves.
@@ -28,20 +28,20 @@ float64 speed_mps
 float64 min_ddr
 # Pooling: how a pair's wait for pickup counts in f_pick: "per-rider" (the paper's: every matched
 # passenger's wait) or "per-vehicle" (the drive to the first pickup only).
-string pickup_cost
+string<=16 pickup_cost
 # Name of the scenario the episode was drawn from (a file under data/scenarios/, or "custom").
-string scenario
+string<=64 scenario
 # World ticks before the scored window (unscored warm-up); the window is warmup_s .. warmup_s + duration_s.
 uint32 warmup_s
 # The baseline that decides during the warm-up (first-dispatch, fixed:<k> or rule:<n>,<k>).
-string warmup_policy
+string<=64 warmup_policy
 # true: the window's requests are followed after it until each is served or cancelled.
 bool drain
 # "step" (rates constant within each 15-minute bin) or "interpolated".
-string rates
+string<=16 rates
 # Seconds added to each cancelled request in the drained metric.
 float64 cancel_penalty_s
 # Demand shocks of the episode.
-DemandShock[] shocks
+DemandShock[<=64] shocks
 # Number of road nodes of the network the world routes on (node ids are 0 .. road_nodes-1).
 uint32 road_nodes

@@ -4,7 +4,7 @@ uint32 tick
 # true: a batch is matched in this tick (its Assignments follow on /match/assignments).
 bool match
 # The policy spec, e.g. "fixed:30", "rule:96,40", "ppo:data/policies/ppo-hailing.safetensors".
-string policy
+string<=1024 policy
 # Seconds since the last match decision (the episode starts as if one was taken at t = -1).
 uint32 since_last_match_s
 # Unmatched requests and idle drivers in the pool.

@@ -1,6 +1,6 @@
 # Counters a node keeps (inputs rejected by reason, messages handled), published when they change.
 builtin_interfaces/Time stamp
 # Fully qualified node name.
-string node
-string[] names
-uint64[] counts
+string<=256 node
+string<=64[<=64] names
+uint64[<=64] counts

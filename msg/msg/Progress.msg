@@ -12,7 +12,7 @@ uint8 ROLE_RECORDER=1
 
 builtin_interfaces/Time stamp
 # Fully qualified node name (informational: the role says what the node is).
-string node
+string<=256 node
 uint8 role
 uint8 kind
 # The episode's nonce (Episode.nonce): progress of another episode is ignored.

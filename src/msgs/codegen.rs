@@ -4,10 +4,11 @@
 //! uses, vendored under `src/msgs/std/<package>/msg/`.
 //!
 //! Supported subset of the ROS 2 interface language (everything the project's files use; anything
-//! else is a build error, never a silent mistranslation): primitive types, `string`, unbounded
-//! `T[]` and fixed `T[N]` arrays, nested types (`pkg/Type`, or `Type` of the same package),
-//! constants of primitive types (`uint8 IDLE=0`), `#` comments. Field default values and bounded
-//! strings or sequences (`string<=N`, `T[<=N]`) are refused.
+//! else is a build error, never a silent mistranslation): primitive types, `string` and bounded
+//! `string<=N`, unbounded `T[]`, bounded `T[<=N]` and fixed `T[N]` arrays, nested types
+//! (`pkg/Type`, or `Type` of the same package), constants of primitive types (`uint8 IDLE=0`), `#`
+//! comments. Field default values are refused. Bounded fields become `String`/`Vec` (CDR carries
+//! them like unbounded ones) plus a generated `RosMessage::check_bounds`.
 //!
 //! Each type also gets its RIHS01 type hash, as rosidl computes it for Jazzy and later (REP 2011):
 //! SHA-256 of the JSON of its type description (fields as type ids, capacities and nested type
@@ -44,15 +45,26 @@ pub struct Constant {
 pub enum Base {
     /// (ROS type name, Rust type)
     Primitive(&'static str, &'static str),
-    String,
+    /// `string`, or `string<=N` with its bound.
+    String(Option<usize>),
     /// (package, type name)
     Nested(String, String),
 }
 
 pub struct FieldType {
     pub base: Base,
-    /// None: scalar; Some(None): unbounded sequence; Some(Some(n)): fixed array.
-    pub array: Option<Option<usize>>,
+    pub array: Option<Array>,
+}
+
+/// How a field repeats.
+#[derive(Clone, Copy)]
+pub enum Array {
+    /// `T[]`
+    Unbounded,
+    /// `T[<=N]`
+    Bounded(usize),
+    /// `T[N]`
+    Fixed(usize),
 }
 
 /// (ROS name, Rust type, rosidl type id) of each primitive type.
@@ -71,11 +83,13 @@ const PRIMITIVES: &[(&str, &str, u8)] = &[
     ("bool", "bool", 15),
     ("byte", "u8", 16),
 ];
-/// rosidl type id of `string`, of a nested type, and the offsets of fixed arrays and unbounded
-/// sequences (rosidl `FIELD_TYPE_*`; bounded sequences, +96, are not supported here).
+/// rosidl type ids (`type_description_interfaces/msg/FieldType`) of `string`, `string<=N`, a
+/// nested type, and the offsets of fixed arrays, bounded and unbounded sequences.
 const TYPE_ID_STRING: u8 = 17;
+const TYPE_ID_BOUNDED_STRING: u8 = 21;
 const TYPE_ID_NESTED: u8 = 1;
 const TYPE_ID_ARRAY_OFFSET: u8 = 48;
+const TYPE_ID_BOUNDED_SEQUENCE_OFFSET: u8 = 96;
 const TYPE_ID_SEQUENCE_OFFSET: u8 = 144;
 
 fn primitive(name: &str) -> Option<(&'static str, &'static str)> {
@@ -120,16 +134,18 @@ fn parse_body(
                 let dims = dims
                     .strip_suffix(']')
                     .ok_or_else(|| format!("{}: bad array type {ty}", at()))?;
-                let array = if dims.is_empty() {
-                    Some(None)
-                } else if dims.starts_with("<=") {
-                    return Err(format!("{}: bounded sequences are not supported", at()));
-                } else {
-                    Some(Some(
-                        dims.parse::<usize>()
-                            .map_err(|_| format!("{}: bad array size {dims}", at()))?,
-                    ))
+                let size = |d: &str| {
+                    d.parse::<usize>()
+                        .map_err(|_| format!("{}: bad array size {dims}", at()))
                 };
+                let array = if dims.is_empty() {
+                    Array::Unbounded
+                } else if let Some(n) = dims.strip_prefix("<=") {
+                    Array::Bounded(size(n)?)
+                } else {
+                    Array::Fixed(size(dims)?)
+                };
+                let array = Some(array);
                 (b, array)
             }
             None => (ty, None),
@@ -137,9 +153,12 @@ fn parse_body(
         let base = if let Some((ros, rust)) = primitive(base_name) {
             Base::Primitive(ros, rust)
         } else if base_name == "string" {
-            Base::String
-        } else if base_name.starts_with("string<=") {
-            return Err(format!("{}: bounded strings are not supported", at()));
+            Base::String(None)
+        } else if let Some(n) = base_name.strip_prefix("string<=") {
+            Base::String(Some(
+                n.parse::<usize>()
+                    .map_err(|_| format!("{}: bad string bound {n}", at()))?,
+            ))
         } else if let Some((pkg, name)) = base_name.split_once('/') {
             Base::Nested(pkg.to_string(), name.trim_start_matches("msg/").to_string())
         } else if base_name
@@ -239,14 +258,50 @@ fn rust_name(name: &str) -> String {
 fn rust_type(ty: &FieldType) -> String {
     let base = match &ty.base {
         Base::Primitive(_, rust) => rust.to_string(),
-        Base::String => "String".into(),
+        Base::String(_) => "String".into(),
         Base::Nested(pkg, name) => format!("crate::msgs::{pkg}::{}", rust_name(name)),
     };
     match ty.array {
         None => base,
-        Some(None) => format!("Vec<{base}>"),
-        Some(Some(n)) => format!("[{base}; {n}]"),
+        Some(Array::Unbounded | Array::Bounded(_)) => format!("Vec<{base}>"),
+        Some(Array::Fixed(n)) => format!("[{base}; {n}]"),
     }
+}
+
+/// The body of a type's `check_bounds`: every `string<=N` and `T[<=N]` of its fields, and of the
+/// nested types it holds, within its bound (empty when the type has none to check).
+fn bound_checks(ty: &Interface) -> String {
+    let mut out = String::new();
+    for f in &ty.fields {
+        let id = field_ident(&f.name);
+        let name = &f.name;
+        if let Some(Array::Bounded(n)) = f.ty.array {
+            writeln!(
+                out,
+                "            if self.{id}.len() > {n} {{ return Err(format!(\"{name} has {{}} elements (at most {n})\", self.{id}.len())); }}"
+            )
+            .unwrap();
+        }
+        let element = match &f.ty.base {
+            Base::String(Some(n)) => format!(
+                "if x.len() > {n} {{ return Err(format!(\"{name} is {{}} bytes long (at most {n})\", x.len())); }}"
+            ),
+            Base::Nested(..) => format!(
+                "x.check_bounds().map_err(|e| format!(\"{name}: {{e}}\"))?;"
+            ),
+            _ => continue,
+        };
+        if matches!(&f.ty.base, Base::Nested(p, _) if p == "builtin_interfaces") {
+            continue;
+        }
+        match f.ty.array {
+            None => writeln!(out, "            {{ let x = &self.{id}; {element} }}").unwrap(),
+            Some(_) => {
+                writeln!(out, "            for x in self.{id}.iter() {{ {element} }}").unwrap()
+            }
+        }
+    }
+    out
 }
 
 /// The ros2msg schema text: the type's own definition, then every (transitive) dependency after a
@@ -306,7 +361,8 @@ fn description_json(
                     .expect("known primitive");
                 (id, String::new())
             }
-            Base::String => (TYPE_ID_STRING, String::new()),
+            Base::String(None) => (TYPE_ID_STRING, String::new()),
+            Base::String(Some(_)) => (TYPE_ID_BOUNDED_STRING, String::new()),
             Base::Nested(p, n) => {
                 let d = all
                     .get(&(p.clone(), n.clone()))
@@ -316,11 +372,16 @@ fn description_json(
         };
         let (type_id, capacity) = match f.ty.array {
             None => (base_id, 0),
-            Some(Some(n)) => (base_id + TYPE_ID_ARRAY_OFFSET, n),
-            Some(None) => (base_id + TYPE_ID_SEQUENCE_OFFSET, 0),
+            Some(Array::Fixed(n)) => (base_id + TYPE_ID_ARRAY_OFFSET, n),
+            Some(Array::Bounded(n)) => (base_id + TYPE_ID_BOUNDED_SEQUENCE_OFFSET, n),
+            Some(Array::Unbounded) => (base_id + TYPE_ID_SEQUENCE_OFFSET, 0),
+        };
+        let string_capacity = match f.ty.base {
+            Base::String(Some(n)) => n,
+            _ => 0,
         };
         fields.push(format!(
-            "{{\"name\": \"{}\", \"type\": {{\"type_id\": {type_id}, \"capacity\": {capacity}, \"string_capacity\": 0, \"nested_type_name\": \"{nested}\"}}}}",
+            "{{\"name\": \"{}\", \"type\": {{\"type_id\": {type_id}, \"capacity\": {capacity}, \"string_capacity\": {string_capacity}, \"nested_type_name\": \"{nested}\"}}}}",
             f.name
         ));
     }
@@ -465,6 +526,14 @@ pub fn generate(interfaces: &[Interface]) -> Result<String, String> {
                     out,
                     "        fn sim_stamp(&self) -> Option<&crate::msgs::builtin_interfaces::Time> {{ Some(&self.{}) }}",
                     field_ident(&f.name)
+                )
+                .unwrap();
+            }
+            let checks = bound_checks(ty);
+            if !checks.is_empty() {
+                writeln!(
+                    out,
+                    "        fn check_bounds(&self) -> Result<(), String> {{\n{checks}            Ok(())\n        }}"
                 )
                 .unwrap();
             }

@@ -27,6 +27,13 @@ pub trait RosMessage: Serialize + DeserializeOwned {
     /// RIHS01 type hash (REP 2011), as rosidl computes it from the same definition.
     const TYPE_HASH: &'static str;
 
+    /// Every bounded string and sequence (`string<=N`, `T[<=N]` in the `.msg` file) within its
+    /// bound, nested messages included. CDR carries bounded fields like unbounded ones, so a
+    /// decoder accepts any length: a node checks this on everything it receives.
+    fn check_bounds(&self) -> Result<(), String> {
+        Ok(())
+    }
+
     /// The simulated time the message belongs to (its `stamp`; a Clock's `clock`), if it has one.
     fn sim_stamp(&self) -> Option<&builtin_interfaces::Time> {
         None

@@ -25,6 +25,8 @@ pub fn solve(
     net: &RoadNetwork,
     req: &rm::MatchBatchRequest,
 ) -> Result<rm::MatchBatchResponse, Reject> {
+    use crate::msgs::RosMessage;
+    req.check_bounds().map_err(Reject::OverBound)?;
     let started = Instant::now();
     let mode = match req.mode.as_str() {
         "hailing" => Mode::Hailing,
@@ -121,6 +123,22 @@ pub fn solve(
     })
 }
 
+/// Longest `MatchBatch` error text (`string<=1024 error` in MatchBatch.srv).
+pub const MAX_ERROR_LEN: usize = 1024;
+
+/// An error text cut to [`MAX_ERROR_LEN`] bytes at a character boundary.
+fn bounded_error(mut e: String) -> String {
+    if e.len() > MAX_ERROR_LEN {
+        let mut end = MAX_ERROR_LEN - 3;
+        while !e.is_char_boundary(end) {
+            end -= 1;
+        }
+        e.truncate(end);
+        e.push_str("...");
+    }
+    e
+}
+
 /// Episodes remembered while none is joined (a flood of episodes is refused beyond this).
 pub const MAX_CANDIDATE_EPISODES: usize = 64;
 
@@ -173,7 +191,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                                 resp
                             }
                             Err(r) => {
-                                let error = r.to_string();
+                                let error = bounded_error(r.to_string());
                                 reject(&mut counters, &log, "batch", r);
                                 rm::MatchBatchResponse { ok: false, error, ..Default::default() }
                             }

@@ -197,14 +197,16 @@ pub fn subscription<T: RosMessage + ros2_client::Message + 'static>(
 }
 
 /// A subscription's samples as `Result<(T, sender), Reject>`: undecodable samples become
-/// [`Reject::Undecodable`] instead of ending the stream.
-pub fn samples<T: serde::de::DeserializeOwned + 'static>(
+/// [`Reject::Undecodable`] instead of ending the stream, and samples with a string or sequence
+/// longer than its `.msg` bound [`Reject::OverBound`].
+pub fn samples<T: RosMessage + 'static>(
     sub: &ros2_client::Subscription<T>,
 ) -> futures::stream::LocalBoxStream<'_, Result<(T, Participant), Reject>> {
     sub.async_stream()
         .map(|r| {
-            r.map(|(m, info)| (m, participant_of(&info)))
-                .map_err(|e| Reject::Undecodable(e.to_string()))
+            let (m, info) = r.map_err(|e| Reject::Undecodable(e.to_string()))?;
+            m.check_bounds().map_err(Reject::OverBound)?;
+            Ok((m, participant_of(&info)))
         })
         .boxed_local()
 }

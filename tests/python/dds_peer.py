@@ -78,8 +78,10 @@ def make_class(pkg, kind, name, text):
             k, v = rest.split("=")
             consts[k.strip()] = int(v)
             continue
-        seq = ty.endswith("[]")
-        base = ty[:-2] if seq else ty
+        # T[], T[<=N]: sequences (bounds are checked by the nodes, not here); string<=N: a string.
+        seq = "[" in ty
+        base = ty.split("[")[0] if seq else ty
+        base = base.split("<=")[0]
         if base in PRIMITIVES:
             py = PRIMITIVES[base]
         else:
