@@ -33,9 +33,8 @@ fn paper_toml_reproduces_the_previous_tables_bit_for_bit() {
             PickupCost::PerVehicle,
         ),
     ] {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/fixtures")
-            .join(fixture);
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let path = root.join("tests/fixtures").join(fixture);
         let old: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
         let mut spec = shipped("paper");
@@ -52,7 +51,18 @@ fn paper_toml_reproduces_the_previous_tables_bit_for_bit() {
             .map(|n| {
                 let spec = match n.as_str() {
                     n if n.starts_with("rule:") => n.to_string(),
-                    n if n.starts_with("ppo:") => "ppo".to_string(),
+                    // The policies shipped when the fixtures were written (since replaced by the
+                    // day-trained ones), committed with their runs.
+                    n if n.starts_with("ppo:") => format!(
+                        "ppo:{}",
+                        root.join(match mode {
+                            Mode::Hailing =>
+                                "runs/hailing-nopbrs-r1e5-s10/checkpoints/final.safetensors",
+                            Mode::Pooling =>
+                                "runs/pooling-pbrs-tc-r1e5-s10/checkpoints/final.safetensors",
+                        })
+                        .display()
+                    ),
                     n => n.to_string(),
                 };
                 PolicySpec::parse(&spec, mode, &common::data_dir()).unwrap()
