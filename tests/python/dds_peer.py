@@ -330,11 +330,19 @@ def observer(peer):
         ticks += take(r_tick, 10000)
         clock += take(r_clock, 10000)
         time.sleep(0.002)
-    time.sleep(0.2)  # the world publishes /clock right after its last tick: collect the stragglers
-    reqs += take(r_req, 10000)
-    drvs += take(r_drv, 10000)
-    evs += take(r_ev, 10000)
-    clock += take(r_clock, 10000)
+    # DDS orders samples per writer, not across topics: like the match-maker, keep reading until
+    # the last tick's totals are in (and /clock, published right after that tick), or 10 s.
+    end = time.time() + 10
+    while time.time() < end:
+        reqs += take(r_req, 10000)
+        drvs += take(r_drv, 10000)
+        evs += take(r_ev, 10000)
+        clock += take(r_clock, 10000)
+        last = ticks[-1] if ticks else None
+        if last and len(reqs) >= last.requests_total and len(drvs) >= last.driver_states_total and len(evs) >= last.events_total \
+                and len(clock) >= len(ticks):
+            break
+        time.sleep(0.01)
     ep = take(r_ep, 1)
     # A pool from what was seen: the first 20 requests and the first 20 idle drivers.
     idle = [d for d in drvs if d.status == 0][:20]
