@@ -152,6 +152,23 @@ impl Owners {
         self.recorder.is_some()
     }
 
+    /// `Ok` when `from` is the world, else [`Reject::ForeignParticipant`] for `what`.
+    pub fn require_world(&self, from: Participant, what: &'static str) -> Result<(), Reject> {
+        Self::require(self.world(from), what, "the world")
+    }
+
+    /// `Ok` when `from` is the match_maker that joined, else [`Reject::ForeignParticipant`].
+    pub fn require_match_maker(&self, from: Participant, what: &'static str) -> Result<(), Reject> {
+        Self::require(self.match_maker(from), what, "the match_maker")
+    }
+
+    fn require(o: Ownership, what: &'static str, owner: &'static str) -> Result<(), Reject> {
+        match o {
+            Ownership::Owner => Ok(()),
+            _ => Err(Reject::ForeignParticipant { what, owner }),
+        }
+    }
+
     /// Whether `from` is the world.
     pub fn world(&self, from: Participant) -> Ownership {
         Self::is(self.world.map(|w| w.0), from)

@@ -323,12 +323,12 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                     pending_decisions.insert(t, d);
                 }
                 futures::select! {
-                    d = decisions.next() => match d.map(|d| d.and_then(|(d, from)| from_match_maker(&owners, from, "decision").map(|()| d))) {
+                    d = decisions.next() => match d.map(|d| d.and_then(|(d, from)| owners.require_match_maker(from, "decision").map(|()| d))) {
                         Some(Ok(d)) => buffer_for_tick(&mut pending_decisions, d.tick, t, d, "decision", &mut counters, &log),
                         Some(Err(r)) => reject(&mut counters, &log, "decision", r),
                         None => bail!("decision stream closed"),
                     },
-                    a = assignment_msgs.next() => match a.map(|a| a.and_then(|(a, from)| from_match_maker(&owners, from, "assignments").map(|()| a))) {
+                    a = assignment_msgs.next() => match a.map(|a| a.and_then(|(a, from)| owners.require_match_maker(from, "assignments").map(|()| a))) {
                         Some(Ok(a)) => buffer_for_tick(&mut pending_batches, a.tick, t, a, "assignments", &mut counters, &log),
                         Some(Err(r)) => reject(&mut counters, &log, "assignments", r),
                         None => bail!("assignment stream closed"),
@@ -421,21 +421,6 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
         wall_s: started.elapsed().as_secs_f64(),
         applied,
     })
-}
-
-/// Decisions and batches are taken only from the match_maker that joined the episode.
-fn from_match_maker(
-    owners: &wire::Owners,
-    from: wire::Participant,
-    what: &'static str,
-) -> Result<(), Reject> {
-    match owners.match_maker(from) {
-        wire::Ownership::Owner => Ok(()),
-        _ => Err(Reject::ForeignParticipant {
-            what,
-            owner: "the match_maker",
-        }),
-    }
 }
 
 /// Keeps a message for the tick being decided until both of the tick's messages are here;

@@ -378,15 +378,10 @@ fn world_sample<T>(
     what: &'static str,
 ) -> Option<Result<T, Reject>> {
     m.map(|m| {
-        m.and_then(|(x, from)| match owners.world(from) {
-            wire::Ownership::Owner => {
-                *received += 1;
-                Ok(x)
-            }
-            _ => Err(Reject::ForeignParticipant {
-                what,
-                owner: "the world",
-            }),
+        m.and_then(|(x, from)| {
+            owners.require_world(from, what)?;
+            *received += 1;
+            Ok(x)
         })
     })
 }
