@@ -97,9 +97,14 @@ pub struct BatchOutput {
     pub unassigned_drivers: Vec<u64>,
 }
 
-/// Largest pool per side a batch may have (the matcher node's limit too): the assignment is
-/// cubic, and 5,000 × 5,000 already takes seconds.
-pub const MAX_BATCH_SIDE: usize = 5_000;
+/// Largest pool per side a batch may have (the matcher node's limit too, and the `.msg` bound):
+/// the assignment holds rows × columns costs (10,000 × 10,000: 0.8 GB) and is cubic at worst
+/// (measured on 2 cores: 5,000 × 5,000 random hailing in 8 s, 10,000 × 10,000 in about a minute).
+pub const MAX_BATCH_SIDE: usize = 10_000;
+/// Largest pooling pool, in requests: pairing checks every pair of requests (measured on 2 cores:
+/// 2,000 requests × 100 drivers in 64 s), so a pooling batch is bounded far below a hailing one
+/// (1,000 requests: about 16 s at worst).
+pub const MAX_POOLING_REQUESTS: usize = 1_000;
 /// Speeds a batch may assume, km/h: anything else is a unit mistake, not a vehicle.
 pub const SPEED_RANGE_KMH: std::ops::RangeInclusive<f64> = 1.0..=200.0;
 /// How far a point may lie from the nearest road node for `road` distances, metres: farther is
@@ -129,6 +134,11 @@ impl BatchInput {
             "a batch holds at most {MAX_BATCH_SIDE} requests and {MAX_BATCH_SIDE} drivers, got {} and {}",
             self.requests.len(),
             self.drivers.len()
+        );
+        ensure!(
+            self.mode != Mode::Pooling || self.requests.len() <= MAX_POOLING_REQUESTS,
+            "a pooling batch holds at most {MAX_POOLING_REQUESTS} requests (pairing checks every pair), got {}",
+            self.requests.len()
         );
         ensure!(
             (0.0..=1.0).contains(&self.min_ddr),

@@ -50,6 +50,7 @@ pub mod mapview;
 pub mod matching;
 pub mod metrics;
 pub mod msgs;
+pub mod parts;
 pub mod policy;
 pub mod replay;
 pub mod report;

@@ -49,6 +49,10 @@ pub enum Reject {
         what: &'static str,
         owner: &'static str,
     },
+    #[error("parts: {0}")]
+    BadParts(String),
+    #[error("batch {batch:#x}: part {part} arrived without the parts before it (the matcher restarted or dropped the batch): send the whole batch again")]
+    MissingParts { batch: u64, part: u32 },
     #[error("{0}")]
     BadField(String),
 }
@@ -254,6 +258,8 @@ impl Reject {
             Reject::TimeBackwards { .. } => "time_backwards",
             Reject::FutureTick { .. } => "future_tick",
             Reject::ForeignParticipant { .. } => "foreign_participant",
+            Reject::BadParts(_) => "bad_parts",
+            Reject::MissingParts { .. } => "missing_parts",
             Reject::BadField(_) => "bad_field",
         }
     }

@@ -325,12 +325,22 @@ fn match_rejects_bad_input_with_a_clear_error() {
         (
             format!(
                 r#"{{"mode":"hailing","distance":"haversine","requests":[],"drivers":[{}]}}"#,
-                (0..5_001)
+                (0..10_001)
                     .map(|i| format!(r#"{{"id":{i},"position":{{"lon":-73.99,"lat":40.74}}}}"#))
                     .collect::<Vec<_>>()
                     .join(",")
             ),
-            "at most 5000 requests and 5000 drivers",
+            "at most 10000 requests and 10000 drivers",
+        ),
+        (
+            format!(
+                r#"{{"mode":"pooling","distance":"haversine","drivers":[],"requests":[{}]}}"#,
+                (0..1_001)
+                    .map(|i| format!(r#"{{"id":{i},"origin":{{"lon":-73.99,"lat":40.74}},"destination":{{"lon":-73.98,"lat":40.75}}}}"#))
+                    .collect::<Vec<_>>()
+                    .join(",")
+            ),
+            "a pooling batch holds at most 1000 requests",
         ),
     ] {
         let o = match_stdin(&input);

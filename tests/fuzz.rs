@@ -222,10 +222,19 @@ fn mutated_samples_of_every_type_are_decoded_or_refused_never_a_panic() {
         f_pick_s: 70.0,
         f_detour_s: 12.0,
         solve_time_s: 0.001,
+        part: 1,
+        parts: 3,
     };
+    // One assembler across all mutants, as the world keeps one: part numbers, counts and
+    // totals of every kind reach it (the unmutated sample is part 1 of 3 after a part 0).
+    let mut tick_parts = ridematch::parts::Assembler::new(1, ridematch::batch::MAX_BATCH_SIDE);
     results.push((
         "Assignments",
         fuzz(6, &assignments, |m| {
+            let mut first = m.clone();
+            first.part = 0;
+            let _ = tick_parts.push(first);
+            let _ = tick_parts.push(m.clone());
             for a in &m.assignments {
                 let _ = wire::parse_assignment(Mode::Hailing, a);
                 let _ = wire::parse_assignment(Mode::Pooling, a);
@@ -273,10 +282,21 @@ fn mutated_samples_of_every_type_are_decoded_or_refused_never_a_panic() {
                 wire::request_msg(net, &ridematch::demand::RequestSpec { id: 8, ..spec }),
             ],
             drivers: vec![driver.clone()],
+            ..Default::default()
         };
+        // Through the parts protocol first, as the matcher node takes a call.
+        let mut server = ridematch::parts::BatchServer::new(
+            ridematch::ros::matcher::MAX_POOL,
+            ridematch::parts::NETWORK_SAMPLE_BYTES,
+        );
         results.push((
             "MatchBatchRequest",
             fuzz(9, &batch, |m| {
+                if let Ok(ridematch::parts::Serve::Solve(pool)) = server.receive(m.clone()) {
+                    if let Ok(answer) = ridematch::ros::matcher::solve(net, &pool) {
+                        let _ = server.answer(pool.batch, answer);
+                    }
+                }
                 let _ = ridematch::ros::matcher::solve(net, &m);
             }),
         ));

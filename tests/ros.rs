@@ -1065,6 +1065,7 @@ fn matcher_refuses_malformed_pools_without_panicking() {
         pickup_cost: String::new(),
         requests: vec![request_msg(net, &spec)],
         drivers: vec![driver_msg(net, 0, 7, rm::DriverState::IDLE, 30)],
+        ..Default::default()
     };
     let ok = solve(net, &base).unwrap();
     assert_eq!(

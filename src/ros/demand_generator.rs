@@ -4,6 +4,7 @@
 use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
 use crate::metrics::EpisodeMetrics;
 use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs, stamp};
+use crate::parts::{Assembler, Pushed};
 use crate::scenario::Setup;
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
@@ -268,6 +269,8 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     smol::block_on(async {
         let mut pending_decisions: BTreeMap<u32, rm::MatchDecision> = BTreeMap::new();
         let mut pending_batches: BTreeMap<u32, rm::Assignments> = BTreeMap::new();
+        // Only the current tick's parts are taken, so one tick is open at a time.
+        let mut batch_parts = Assembler::new(1, crate::batch::MAX_BATCH_SIDE);
         // Tick by tick until the world is done: the window's end, or with drain the end of the
         // last scored request (the final /ride/tick says `done`).
         for t in 0.. {
@@ -329,6 +332,13 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
                         None => bail!("decision stream closed"),
                     },
                     a = assignment_msgs.next() => match a.map(|a| a.and_then(|(a, from)| owners.require_match_maker(from, "assignments").map(|()| a))) {
+                        // Parts of this tick's batch are joined first; other ticks are refused.
+                        Some(Ok(a)) if a.tick == t => match batch_parts.push(a) {
+                            Ok(Pushed::Complete(a)) => buffer_for_tick(&mut pending_batches, a.tick, t, a, "assignments", &mut counters, &log),
+                            Ok(Pushed::Stored { .. }) => counters.handled("assignment_parts"),
+                            Ok(Pushed::Repeat { part }) => reject(&mut counters, &log, "assignments", Reject::BadParts(format!("part {part} of tick {t} arrived twice"))),
+                            Err(r) => reject(&mut counters, &log, "assignments", r),
+                        },
                         Some(Ok(a)) => buffer_for_tick(&mut pending_batches, a.tick, t, a, "assignments", &mut counters, &log),
                         Some(Err(r)) => reject(&mut counters, &log, "assignments", r),
                         None => bail!("assignment stream closed"),

@@ -2,7 +2,9 @@
 //! timing policy once per simulated second, calls the matcher's `MatchBatch` when it matches, and
 //! publishes every decision (with its observation) and batch.
 
-use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
+use super::{
+    after, call_match_batch, publisher, reject, samples, spin, subscription, RosArgs,
+};
 use crate::data::RoadData;
 use crate::demand::RequestSpec;
 use crate::matching::Mode;
@@ -62,6 +64,7 @@ impl Pool {
             pickup_cost: ep.pickup_cost.clone(),
             requests: self.waiting.values().map(|(_, m)| m.clone()).collect(),
             drivers: self.idle.values().cloned().collect(),
+            ..Default::default()
         }
     }
 }
@@ -85,6 +88,10 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
         ],
     )?;
     let client = super::match_batch_client(&mut node, ros)?;
+    let call = super::MatchCall {
+        timeout: opts.match_timeout,
+        sample_budget: ros.sample_budget(),
+    };
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
@@ -277,12 +284,13 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                     let response = call_match_batch(
                         &client,
                         request,
-                        t,
-                        opts.match_timeout,
+                        &format!("tick {t}"),
+                        &call,
                         &log,
                         &mut counters,
                     )
-                    .await?;
+                    .await?
+                    .unwrap_or_default();
                     obs.preview = Some(MatchPreview {
                         riders: response
                             .assignments
@@ -305,12 +313,13 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                             call_match_batch(
                                 &client,
                                 request,
-                                t,
-                                opts.match_timeout,
+                                &format!("tick {t}"),
+                                &call,
                                 &log,
                                 &mut counters,
                             )
                             .await?
+                            .unwrap_or_default()
                         }
                     };
                     if !response.assignments.is_empty() {
@@ -322,16 +331,23 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                             pool.waiting.remove(r);
                         }
                     }
-                    pub_assignments
-                        .publish(rm::Assignments {
-                            stamp: stamp(t),
-                            tick: t,
-                            assignments: response.assignments,
-                            f_pick_s: response.f_pick_s,
-                            f_detour_s: response.f_detour_s,
-                            solve_time_s: response.solve_time_s,
-                        })
-                        .map_err(|e| anyhow::anyhow!("publish assignments: {e:?}"))?;
+                    let whole = rm::Assignments {
+                        stamp: stamp(t),
+                        tick: t,
+                        assignments: response.assignments,
+                        f_pick_s: response.f_pick_s,
+                        f_detour_s: response.f_detour_s,
+                        solve_time_s: response.solve_time_s,
+                        ..Default::default()
+                    };
+                    // In parts when larger than one sample; the world joins them.
+                    for part in crate::parts::assignments_parts(whole, call.sample_budget)
+                        .map_err(|r| anyhow::anyhow!("assignments of tick {t}: {r}"))?
+                    {
+                        pub_assignments
+                            .publish(part)
+                            .map_err(|e| anyhow::anyhow!("publish assignments: {e:?}"))?;
+                    }
                     last_match = t as i64;
                 }
                 pub_decisions
@@ -386,45 +402,3 @@ fn world_sample<T>(
     })
 }
 
-/// Tries of one `MatchBatch` call before the matcher counts as gone.
-pub const MATCH_TRIES: u32 = 2;
-
-/// One `MatchBatch` call, sent again when no answer comes within `timeout` (a lost request or a
-/// restarted matcher), an error naming the matcher after [`MATCH_TRIES`]; a refused batch is
-/// logged, counted and matches nobody.
-async fn call_match_batch(
-    client: &super::MatchBatchClient,
-    request: rm::MatchBatchRequest,
-    t: u32,
-    timeout: Duration,
-    log: &super::NodeLog,
-    counters: &mut Counters,
-) -> Result<rm::MatchBatchResponse> {
-    for attempt in 1..=MATCH_TRIES {
-        let answer = futures::select! {
-            r = client.async_call_service(request.clone()).fuse() => Some(r),
-            _ = after(timeout).fuse() => None,
-        };
-        match answer {
-            Some(Ok(r)) if r.ok => return Ok(r),
-            Some(Ok(r)) => {
-                log.warn(&format!(
-                    "matcher refused the batch of tick {t}: {}",
-                    r.error
-                ));
-                counters.handled("matcher_errors");
-                return Ok(rm::MatchBatchResponse::default());
-            }
-            Some(Err(e)) => bail!("MatchBatch call for tick {t} failed: {e:?}"),
-            None => {
-                counters.handled("matcher_timeouts");
-                log.warn(&format!(
-                    "no MatchBatch answer for tick {t} within {timeout:?} (try {attempt} of {MATCH_TRIES})"
-                ));
-            }
-        }
-    }
-    bail!(
-        "the matcher did not answer the MatchBatch of tick {t} within {timeout:?}, {MATCH_TRIES} times: it died or lost contact (is `ridematch node matcher` running?)"
-    )
-}

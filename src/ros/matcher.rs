@@ -6,6 +6,7 @@ use super::{after, reject, samples, spin, subscription, RosArgs};
 use crate::city::RoadNetwork;
 use crate::matching::{solve_batch, MatchParams, Mode, PickupCost};
 use crate::msgs::ridematch_msgs as rm;
+use crate::parts::{BatchServer, Serve};
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
 use anyhow::Result;
@@ -54,6 +55,13 @@ pub fn solve(
             "pool of {} requests × {} drivers exceeds the matcher's limit of {MAX_POOL} per side",
             req.requests.len(),
             req.drivers.len()
+        )));
+    }
+    if mode == Mode::Pooling && req.requests.len() > crate::batch::MAX_POOLING_REQUESTS {
+        return Err(Reject::BadField(format!(
+            "a pooling pool of {} requests exceeds the matcher's limit of {} (pairing checks every pair)",
+            req.requests.len(),
+            crate::batch::MAX_POOLING_REQUESTS
         )));
     }
     let mut requests = Vec::with_capacity(req.requests.len());
@@ -120,6 +128,7 @@ pub fn solve(
         f_pick_s: out.f_pick_s,
         f_detour_s: out.f_detour_s,
         solve_time_s: started.elapsed().as_secs_f64(),
+        ..Default::default()
     })
 }
 
@@ -171,6 +180,8 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
     // Episodes a match_maker joined before their Episode message arrived here.
     let mut joined: std::collections::HashSet<u64> = Default::default();
     let mut last_tick: Option<u32> = None;
+    // Pools and answers larger than one datagram travel in parts.
+    let mut parts = BatchServer::new(MAX_POOL, ros.sample_budget());
     let mut requests = server.receive_request_stream().fuse();
     let mut episodes = samples(&sub_episode).fuse();
     let mut ticks = samples(&sub_tick).fuse();
@@ -185,15 +196,22 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
             futures::select! {
                 r = requests.next() => match r {
                     Some(Ok((id, req))) => {
-                        let resp = match solve(net, &req) {
-                            Ok(resp) => {
-                                counters.handled("batches");
-                                resp
+                        let batch = req.batch;
+                        let resp = match parts.receive(req).and_then(|serve| match serve {
+                            Serve::Reply(resp) => {
+                                counters.handled("batch_parts");
+                                Ok(resp)
                             }
+                            Serve::Solve(pool) => solve(net, &pool).map(|resp| {
+                                counters.handled("batches");
+                                parts.answer(batch, resp)
+                            }),
+                        }) {
+                            Ok(resp) => resp,
                             Err(r) => {
-                                let error = bounded_error(r.to_string());
+                                let refusal = BatchServer::refusal(&r, bounded_error(r.to_string()));
                                 reject(&mut counters, &log, "batch", r);
-                                rm::MatchBatchResponse { ok: false, error, ..Default::default() }
+                                refusal
                             }
                         };
                         if let Err(e) = server.async_send_response(id, resp).await {
@@ -330,6 +348,7 @@ pub fn bench_latency(
                                     )
                                 })
                                 .collect(),
+                            ..Default::default()
                         });
                     }
                 }

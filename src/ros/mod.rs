@@ -59,6 +59,24 @@ pub struct RosArgs {
     /// alone = true; `--all-interfaces=false` as launch files pass it).
     #[arg(long, num_args = 0..=1, default_missing_value = "true", default_value_t = false, action = clap::ArgAction::Set)]
     pub all_interfaces: bool,
+    /// Largest sample this node sends, bytes: larger pools, answers and assignments travel in
+    /// parts, because rustdds cannot deliver a sample that needs fragmentation [default: 60000 on
+    /// loopback, 1200 with --all-interfaces]
+    #[arg(long, value_parser = parse_sample_bytes)]
+    pub max_sample_bytes: Option<usize>,
+}
+
+fn parse_sample_bytes(s: &str) -> Result<usize, String> {
+    use crate::parts::{LOOPBACK_SAMPLE_BYTES, MIN_SAMPLE_BYTES};
+    let n: usize = s
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number of bytes"))?;
+    if !(MIN_SAMPLE_BYTES..=LOOPBACK_SAMPLE_BYTES).contains(&n) {
+        return Err(format!(
+            "{n} is outside {MIN_SAMPLE_BYTES}..={LOOPBACK_SAMPLE_BYTES} bytes (a sample must fit one UDP datagram)"
+        ));
+    }
+    Ok(n)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -88,6 +106,15 @@ impl RosArgs {
                 .with_context(|| format!("ROS_DOMAIN_ID=`{s}` is not a domain id")),
             _ => Ok(0),
         }
+    }
+
+    /// Bytes per sample this node sends ([`crate::parts`]).
+    pub fn sample_budget(&self) -> usize {
+        self.max_sample_bytes.unwrap_or(if self.all_interfaces {
+            crate::parts::NETWORK_SAMPLE_BYTES
+        } else {
+            crate::parts::LOOPBACK_SAMPLE_BYTES
+        })
     }
 
     /// A DDS participant (loopback-only unless `--all-interfaces`) and its ROS context.
@@ -272,6 +299,125 @@ pub fn wait_for_matcher(client: &MatchBatchClient, node: &Node, timeout: Duratio
             _ = after(timeout).fuse() => Err(anyhow::anyhow!("no matcher serving {} within {timeout:?}", crate::topics::MATCH_BATCH_SERVICE)),
         }
     })
+}
+
+/// Tries of one `MatchBatch` call before the matcher counts as gone.
+pub const MATCH_TRIES: u32 = 2;
+
+/// How `MatchBatch` is called: the wait per call and the bytes per sample.
+#[derive(Debug, Clone, Copy)]
+pub struct MatchCall {
+    pub timeout: Duration,
+    pub sample_budget: usize,
+}
+
+/// One call, sent again when no answer comes within the timeout (a lost request or a restarted
+/// matcher); an error naming the matcher after [`MATCH_TRIES`].
+async fn call_with_retry(
+    client: &MatchBatchClient,
+    request: &rm::MatchBatchRequest,
+    label: &str,
+    timeout: Duration,
+    log: &NodeLog,
+    counters: &mut Counters,
+) -> Result<rm::MatchBatchResponse> {
+    for attempt in 1..=MATCH_TRIES {
+        let answer = futures::select! {
+            r = client.async_call_service(request.clone()).fuse() => Some(r),
+            _ = after(timeout).fuse() => None,
+        };
+        match answer {
+            Some(Ok(r)) => return Ok(r),
+            Some(Err(e)) => anyhow::bail!("MatchBatch call for {label} failed: {e:?}"),
+            None => {
+                counters.handled("matcher_timeouts");
+                log.warn(&format!(
+                    "no MatchBatch answer for {label} within {timeout:?} (try {attempt} of {MATCH_TRIES})"
+                ));
+            }
+        }
+    }
+    anyhow::bail!(
+        "the matcher did not answer the MatchBatch of {label} within {timeout:?}, {MATCH_TRIES} times: it died or lost contact (is `ridematch node matcher` running?)"
+    )
+}
+
+/// One `MatchBatch` of `request`, in parts when the pool or its answer exceeds one sample
+/// ([`crate::parts`]). `None`: the matcher refused the batch (logged and counted; it matches
+/// nobody). A matcher that lost the earlier parts (restarted) gets the whole batch once more.
+pub async fn call_match_batch(
+    client: &MatchBatchClient,
+    request: rm::MatchBatchRequest,
+    label: &str,
+    call: &MatchCall,
+    log: &NodeLog,
+    counters: &mut Counters,
+) -> Result<Option<rm::MatchBatchResponse>> {
+    use crate::parts;
+    let refused = |r: &rm::MatchBatchResponse, counters: &mut Counters| {
+        log.warn(&format!("matcher refused the batch of {label}: {}", r.error));
+        counters.handled("matcher_errors");
+    };
+    for _ in 0..2 {
+        let batch = crate::wire::new_nonce();
+        let calls = parts::pool_parts(request.clone(), batch, call.sample_budget)
+            .map_err(|r| anyhow::anyhow!("cannot send the pool of {label}: {r}"))?;
+        let mut answer = Vec::new();
+        let mut resend = false;
+        for c in &calls {
+            let r = call_with_retry(client, c, label, call.timeout, log, counters).await?;
+            if !r.ok {
+                if r.resend {
+                    resend = true;
+                    break;
+                }
+                refused(&r, counters);
+                return Ok(None);
+            }
+            answer = vec![r];
+        }
+        let parts_due = answer.first().map_or(0, |a| a.parts);
+        if !resend && !(1..=parts::MAX_PARTS).contains(&parts_due) {
+            anyhow::bail!(
+                "the matcher answered the last part of the batch of {label} with {parts_due} answer parts (1 to {} expected)",
+                parts::MAX_PARTS
+            );
+        }
+        for k in 1..if resend { 0 } else { parts_due } {
+            let r = call_with_retry(
+                client,
+                &parts::answer_request(batch, k),
+                label,
+                call.timeout,
+                log,
+                counters,
+            )
+            .await?;
+            if !r.ok {
+                if r.resend {
+                    resend = true;
+                    break;
+                }
+                refused(&r, counters);
+                return Ok(None);
+            }
+            answer.push(r);
+        }
+        if resend {
+            counters.handled("matcher_resends");
+            log.warn(&format!(
+                "the matcher lost the earlier parts of the batch of {label} (restarted?): sending it again"
+            ));
+            continue;
+        }
+        if calls.len() > 1 || parts_due > 1 {
+            counters.handled("batches_in_parts");
+        }
+        return parts::join_answer(answer.into_iter())
+            .map(Some)
+            .map_err(|r| anyhow::anyhow!("the matcher's answer to {label}: {r}"));
+    }
+    anyhow::bail!("the matcher lost the parts of the batch of {label} twice")
 }
 
 /// Starts the node's spinner (discovery, parameter services) on a background thread.

@@ -30,6 +30,7 @@ Scenarios (each prints one JSON object on stdout; the Rust test asserts on it):
 Run inside the test's network namespace; discovery is configured for loopback unicast.
 """
 import argparse
+import collections.abc
 import csv
 import dataclasses
 import json
@@ -39,6 +40,7 @@ import sys
 import tempfile
 import time
 import types
+import typing
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -91,9 +93,20 @@ def make_class(pkg, kind, name, text):
     return fields, consts
 
 
+def default_of(ty):
+    """A field's zero value, as rosidl gives every field one (so a new field is never an error)."""
+    if isinstance(ty, type) and issubclass(ty, IdlStruct):
+        return dataclasses.field(default_factory=ty)
+    base = typing.get_args(ty)[0] if typing.get_origin(ty) is typing.Annotated else ty
+    if typing.get_origin(base) in (list, collections.abc.Sequence):
+        return dataclasses.field(default_factory=list)
+    return {str: "", bool: False, float: 0.0, int: 0}[base]
+
+
 def define(pkg, kind, name, fields, consts):
     def body(ns):
         ns["__annotations__"] = dict(fields)
+        ns.update({f: default_of(ty) for f, ty in fields})
         ns.update(consts)
     cls = types.new_class(name, (IdlStruct,), {"typename": f"{pkg}::{kind}::dds_::{name}_"}, body)
     cls = dataclasses.dataclass(cls)

@@ -1,0 +1,707 @@
+//! Messages in parts. rustdds 0.15 cannot deliver a sample that needs DATAFRAG fragmentation (see
+//! the README, "Large samples"), so every sample a node sends must fit one UDP datagram. A
+//! `MatchBatch` pool, its answer and a tick's `Assignments` are therefore split into parts below a
+//! byte budget and put together again where they arrive:
+//!
+//! - **`Assignments`**: part 0 to `parts`-1 of a tick, published in order on one reliable topic
+//!   (DDS keeps one writer's order), joined by the world with an [`Assembler`].
+//! - **`MatchBatch`**: a ROS 2 service answers each call once, so a large pool is several calls
+//!   with one random `batch` id; the matcher ([`BatchServer`]) stores the parts, answers each but
+//!   the last with an acknowledgement and the last with part 0 of the answer; the client asks for
+//!   the answer's other parts with `result_part`. A call that fits one datagram is one call, as
+//!   any rclpy client makes it.
+//!
+//! Plain data in, data out: no DDS here, so the protocol is unit-tested; the nodes carry the parts.
+
+use crate::msgs::ridematch_msgs as rm;
+use crate::wire::Reject;
+use serde::Serialize;
+use std::collections::{BTreeMap, VecDeque};
+
+/// Sample budget on loopback (MTU 65,536): below rustdds's largest unfragmented sample.
+pub const LOOPBACK_SAMPLE_BYTES: usize = 60_000;
+/// Sample budget across a network (`--all-interfaces`): a 1,500-byte Ethernet MTU less the IP,
+/// UDP and RTPS headers (measured: 20 assignments arrive at MTU 1,500, 30 do not).
+pub const NETWORK_SAMPLE_BYTES: usize = 1_200;
+/// Smallest budget `--max-sample-bytes` accepts: a part holds the repeated fields plus at least
+/// one request, driver or assignment of ordinary size.
+pub const MIN_SAMPLE_BYTES: usize = 512;
+/// Most parts one batch, answer or tick may come in: what a receiver holds for one is bounded.
+pub const MAX_PARTS: u32 = 4_096;
+/// Pools (and answers) of different batches a matcher holds at once; an older one is dropped and
+/// its client told to send it again ([`Reject::MissingParts`]).
+pub const MAX_OPEN_BATCHES: usize = 8;
+/// Bytes kept free in each part for the fields that repeat in every part (mode, speeds, stamps,
+/// counters, an empty error text) and the CDR encapsulation header.
+const REPEATED_FIELDS_BYTES: usize = 160;
+/// CDR aligns every element to at most 8 bytes: what an element can cost beyond its own bytes.
+const ALIGNMENT_SLACK: usize = 8;
+
+fn cdr_len<T: Serialize>(x: &T) -> usize {
+    cdr_encoding::to_vec::<T, byteorder::LittleEndian>(x).map_or(usize::MAX / 4, |v| v.len())
+}
+
+/// Splits `items` into consecutive runs whose CDR size (with alignment) fits `budget` bytes. Each
+/// run holds at least one item (an item larger than the budget goes alone); no items: no runs.
+pub fn split_to_budget<T: Serialize>(items: Vec<T>, budget: usize) -> Vec<Vec<T>> {
+    let mut runs = Vec::new();
+    let mut run = Vec::new();
+    let mut used = 0;
+    for item in items {
+        let size = cdr_len(&item).saturating_add(ALIGNMENT_SLACK);
+        if !run.is_empty() && used + size > budget {
+            runs.push(std::mem::take(&mut run));
+            used = 0;
+        }
+        used += size;
+        run.push(item);
+    }
+    if !run.is_empty() {
+        runs.push(run);
+    }
+    runs
+}
+
+fn item_budget(budget: usize) -> usize {
+    budget.saturating_sub(REPEATED_FIELDS_BYTES).max(1)
+}
+
+fn too_many_parts(what: &str, parts: usize, budget: usize) -> Reject {
+    Reject::BadParts(format!(
+        "{what} needs {parts} parts of at most {budget} bytes (at most {MAX_PARTS}): raise --max-sample-bytes or send less"
+    ))
+}
+
+/// A message that travels in parts: its part number, part count, and how to join a later part.
+pub trait Parted: Sized {
+    /// What the parts of one message share (a tick, a batch id).
+    fn key(&self) -> u64;
+    /// (part, parts); `parts` 0 means 1.
+    fn part_of(&self) -> (u32, u32);
+    /// Elements held, on the longest side (the bound of a joined message).
+    fn elements(&self) -> usize;
+    /// Appends the elements of the next part; its repeated fields must equal this one's.
+    fn join(&mut self, next: Self) -> Result<(), Reject>;
+}
+
+impl Parted for rm::Assignments {
+    fn key(&self) -> u64 {
+        u64::from(self.tick)
+    }
+    fn part_of(&self) -> (u32, u32) {
+        (self.part, self.parts)
+    }
+    fn elements(&self) -> usize {
+        self.assignments.len()
+    }
+    fn join(&mut self, next: Self) -> Result<(), Reject> {
+        let same = (next.stamp.sec, next.stamp.nanosec) == (self.stamp.sec, self.stamp.nanosec)
+            && next.f_pick_s.to_bits() == self.f_pick_s.to_bits()
+            && next.f_detour_s.to_bits() == self.f_detour_s.to_bits()
+            && next.solve_time_s.to_bits() == self.solve_time_s.to_bits();
+        if !same {
+            return Err(Reject::BadParts(format!(
+                "part {} of the assignments of tick {} does not repeat part 0's stamp and totals",
+                next.part, self.tick
+            )));
+        }
+        self.assignments.extend(next.assignments);
+        self.part = next.part;
+        Ok(())
+    }
+}
+
+impl Parted for rm::MatchBatchRequest {
+    fn key(&self) -> u64 {
+        self.batch
+    }
+    fn part_of(&self) -> (u32, u32) {
+        (self.part, self.parts)
+    }
+    fn elements(&self) -> usize {
+        self.requests.len().max(self.drivers.len())
+    }
+    fn join(&mut self, next: Self) -> Result<(), Reject> {
+        let same = next.mode == self.mode
+            && next.speed_mps.to_bits() == self.speed_mps.to_bits()
+            && next.min_ddr.to_bits() == self.min_ddr.to_bits()
+            && next.pickup_cost == self.pickup_cost
+            && next.result_part == 0;
+        if !same {
+            return Err(Reject::BadParts(format!(
+                "part {} of batch {:#x} does not repeat part 0's mode, speed, min_ddr and pickup_cost",
+                next.part, self.batch
+            )));
+        }
+        self.requests.extend(next.requests);
+        self.drivers.extend(next.drivers);
+        self.part = next.part;
+        Ok(())
+    }
+}
+
+impl Parted for rm::MatchBatchResponse {
+    fn key(&self) -> u64 {
+        0
+    }
+    fn part_of(&self) -> (u32, u32) {
+        (self.part, self.parts)
+    }
+    fn elements(&self) -> usize {
+        self.assignments.len()
+    }
+    fn join(&mut self, next: Self) -> Result<(), Reject> {
+        let same = next.ok
+            && self.ok
+            && next.parts == self.parts
+            && next.f_pick_s.to_bits() == self.f_pick_s.to_bits()
+            && next.f_detour_s.to_bits() == self.f_detour_s.to_bits();
+        if !same {
+            return Err(Reject::BadParts(format!(
+                "answer part {} does not repeat part 0's totals",
+                next.part
+            )));
+        }
+        self.assignments.extend(next.assignments);
+        self.part = next.part;
+        Ok(())
+    }
+}
+
+/// The parts of one tick's assignments below `budget` bytes each (one part when they fit).
+pub fn assignments_parts(
+    mut msg: rm::Assignments,
+    budget: usize,
+) -> Result<Vec<rm::Assignments>, Reject> {
+    let items = std::mem::take(&mut msg.assignments);
+    let runs = split_to_budget(items, item_budget(budget));
+    if runs.len() > MAX_PARTS as usize {
+        return Err(too_many_parts("the assignments", runs.len(), budget));
+    }
+    let parts = runs.len().max(1) as u32;
+    if runs.is_empty() {
+        return Ok(vec![rm::Assignments {
+            part: 0,
+            parts: 1,
+            ..msg
+        }]);
+    }
+    Ok(runs
+        .into_iter()
+        .enumerate()
+        .map(|(i, assignments)| rm::Assignments {
+            part: i as u32,
+            parts,
+            assignments,
+            ..msg.clone()
+        })
+        .collect())
+}
+
+/// The calls that carry `request` as batch `batch`, each below `budget` bytes: one call when it
+/// fits, else runs of requests then runs of drivers.
+pub fn pool_parts(
+    mut request: rm::MatchBatchRequest,
+    batch: u64,
+    budget: usize,
+) -> Result<Vec<rm::MatchBatchRequest>, Reject> {
+    request.batch = batch;
+    request.result_part = 0;
+    if cdr_len(&request) + REPEATED_FIELDS_BYTES / 4 <= budget {
+        request.part = 0;
+        request.parts = 1;
+        return Ok(vec![request]);
+    }
+    let requests = split_to_budget(std::mem::take(&mut request.requests), item_budget(budget));
+    let drivers = split_to_budget(std::mem::take(&mut request.drivers), item_budget(budget));
+    let total = requests.len() + drivers.len();
+    if total > MAX_PARTS as usize {
+        return Err(too_many_parts("the pool", total, budget));
+    }
+    let parts = total as u32;
+    let with = |i: usize, requests, drivers| rm::MatchBatchRequest {
+        part: i as u32,
+        parts,
+        requests,
+        drivers,
+        ..request.clone()
+    };
+    let mut calls = Vec::with_capacity(total);
+    for r in requests {
+        calls.push(with(calls.len(), r, Vec::new()));
+    }
+    for d in drivers {
+        calls.push(with(calls.len(), Vec::new(), d));
+    }
+    Ok(calls)
+}
+
+/// The call that asks for part `part` of the answer of `batch`.
+pub fn answer_request(batch: u64, part: u32) -> rm::MatchBatchRequest {
+    rm::MatchBatchRequest {
+        batch,
+        result_part: part,
+        ..Default::default()
+    }
+}
+
+/// The parts of an answer below `budget` bytes each (a refusal or a small answer is one part).
+pub fn answer_parts(
+    mut answer: rm::MatchBatchResponse,
+    budget: usize,
+) -> Vec<rm::MatchBatchResponse> {
+    let items = std::mem::take(&mut answer.assignments);
+    let runs = split_to_budget(items, item_budget(budget));
+    if runs.len() <= 1 {
+        answer.assignments = runs.into_iter().next().unwrap_or_default();
+        answer.part = 0;
+        answer.parts = 1;
+        return vec![answer];
+    }
+    let parts = runs.len() as u32;
+    runs.into_iter()
+        .enumerate()
+        .map(|(i, assignments)| rm::MatchBatchResponse {
+            part: i as u32,
+            parts,
+            assignments,
+            ..answer.clone()
+        })
+        .collect()
+}
+
+/// What [`Assembler::push`] made of a part.
+#[derive(Debug, PartialEq)]
+pub enum Pushed<M> {
+    /// The last part arrived (or the message was whole): the joined message.
+    Complete(M),
+    /// Stored; more parts are due.
+    Stored { part: u32 },
+    /// This part had arrived already (a resent call): ignored.
+    Repeat { part: u32 },
+}
+
+/// Joins the parts of messages, several keys at a time (at most `max_open`; a new one beyond
+/// that drops the oldest), each at most `max_elements` when joined and at most [`MAX_PARTS`]
+/// parts. Parts of one key must come in order, part 0 first.
+pub struct Assembler<M> {
+    open: BTreeMap<u64, (u32, M)>,
+    order: VecDeque<u64>,
+    max_open: usize,
+    max_elements: usize,
+    /// Keys dropped for newer ones.
+    pub dropped: u64,
+}
+
+impl<M: Parted> Assembler<M> {
+    pub fn new(max_open: usize, max_elements: usize) -> Self {
+        Assembler {
+            open: BTreeMap::new(),
+            order: VecDeque::new(),
+            max_open: max_open.max(1),
+            max_elements,
+            dropped: 0,
+        }
+    }
+
+    /// Keys with parts held.
+    pub fn open(&self) -> usize {
+        self.open.len()
+    }
+
+    pub fn push(&mut self, msg: M) -> Result<Pushed<M>, Reject> {
+        let key = msg.key();
+        let (part, parts) = msg.part_of();
+        let parts = parts.max(1);
+        if parts > MAX_PARTS || part >= parts {
+            return Err(Reject::BadParts(format!(
+                "part {part} of {parts} (parts are numbered 0 to parts-1, at most {MAX_PARTS})"
+            )));
+        }
+        if msg.elements() > self.max_elements {
+            return Err(Reject::OverBound(format!(
+                "a part holds {} elements (at most {})",
+                msg.elements(),
+                self.max_elements
+            )));
+        }
+        if parts == 1 {
+            return Ok(Pushed::Complete(msg));
+        }
+        if part == 0 {
+            // A batch sent again from the start replaces what was held of it.
+            self.remove(key);
+            if self.open.len() >= self.max_open {
+                if let Some(oldest) = self.order.pop_front() {
+                    self.open.remove(&oldest);
+                    self.dropped += 1;
+                }
+            }
+            self.open.insert(key, (parts, msg));
+            self.order.push_back(key);
+            return Ok(Pushed::Stored { part });
+        }
+        let Some((expected_parts, held)) = self.open.get_mut(&key) else {
+            return Err(Reject::MissingParts { batch: key, part });
+        };
+        let (held_part, _) = held.part_of();
+        if parts != *expected_parts {
+            let e = *expected_parts;
+            self.remove(key);
+            return Err(Reject::BadParts(format!(
+                "part {part} says {parts} parts, part 0 said {e}"
+            )));
+        }
+        if part <= held_part {
+            return Ok(Pushed::Repeat { part });
+        }
+        if part != held_part + 1 {
+            self.remove(key);
+            return Err(Reject::MissingParts { batch: key, part });
+        }
+        if let Err(r) = held.join(msg) {
+            self.remove(key);
+            return Err(r);
+        }
+        // Checked once joined: beyond the bound by one part at most, and then dropped.
+        if held.elements() > self.max_elements {
+            let n = held.elements();
+            self.remove(key);
+            return Err(Reject::OverBound(format!(
+                "the parts hold {n} elements (at most {})",
+                self.max_elements
+            )));
+        }
+        if part + 1 < parts {
+            return Ok(Pushed::Stored { part });
+        }
+        let (_, whole) = self.remove(key).expect("held");
+        Ok(Pushed::Complete(whole))
+    }
+
+    fn remove(&mut self, key: u64) -> Option<(u32, M)> {
+        let held = self.open.remove(&key)?;
+        self.order.retain(|&k| k != key);
+        Some(held)
+    }
+}
+
+/// What the matcher does with one `MatchBatch` call.
+#[derive(Debug, PartialEq)]
+pub enum Serve {
+    /// Answer with this (an acknowledged part, or a part of a stored answer).
+    Reply(rm::MatchBatchResponse),
+    /// The pool is complete: solve it and give the answer to [`BatchServer::answer`].
+    Solve(rm::MatchBatchRequest),
+}
+
+/// The matcher's side of the protocol: pools arriving in parts, answers sent in parts.
+pub struct BatchServer {
+    pools: Assembler<rm::MatchBatchRequest>,
+    answers: VecDeque<(u64, Vec<rm::MatchBatchResponse>)>,
+    budget: usize,
+}
+
+impl BatchServer {
+    /// `max_side`: most requests (and drivers) of one pool; `budget`: bytes per answer part.
+    pub fn new(max_side: usize, budget: usize) -> Self {
+        BatchServer {
+            pools: Assembler::new(MAX_OPEN_BATCHES, max_side),
+            answers: VecDeque::new(),
+            budget,
+        }
+    }
+
+    pub fn receive(&mut self, call: rm::MatchBatchRequest) -> Result<Serve, Reject> {
+        if call.result_part > 0 {
+            let k = call.result_part;
+            let Some((_, parts)) = self.answers.iter().find(|(b, _)| *b == call.batch) else {
+                return Err(Reject::MissingParts {
+                    batch: call.batch,
+                    part: k,
+                });
+            };
+            return match parts.get(k as usize) {
+                Some(p) => Ok(Serve::Reply(p.clone())),
+                None => Err(Reject::BadParts(format!(
+                    "the answer of batch {:#x} has {} parts, part {k} was asked for",
+                    call.batch,
+                    parts.len()
+                ))),
+            };
+        }
+        let parts = call.parts.max(1);
+        // The last part sent again (its answer was lost): the same answer again.
+        if parts > 1 && call.part + 1 == parts {
+            if let Some((_, answer)) = self.answers.iter().find(|(b, _)| *b == call.batch) {
+                return Ok(Serve::Reply(answer[0].clone()));
+            }
+        }
+        match self.pools.push(call)? {
+            Pushed::Complete(pool) => Ok(Serve::Solve(pool)),
+            Pushed::Stored { part } | Pushed::Repeat { part } => {
+                Ok(Serve::Reply(rm::MatchBatchResponse {
+                    ok: true,
+                    part,
+                    parts: 0,
+                    ..Default::default()
+                }))
+            }
+        }
+    }
+
+    /// Part 0 of the answer to the pool of `batch`; the other parts are kept for `result_part`
+    /// calls (for the last [`MAX_OPEN_BATCHES`] batches).
+    pub fn answer(&mut self, batch: u64, answer: rm::MatchBatchResponse) -> rm::MatchBatchResponse {
+        let parts = answer_parts(answer, self.budget);
+        let first = parts[0].clone();
+        self.answers.retain(|(b, _)| *b != batch);
+        if self.answers.len() >= MAX_OPEN_BATCHES {
+            self.answers.pop_front();
+        }
+        self.answers.push_back((batch, parts));
+        first
+    }
+
+    /// The answer to a refused call (`resend` when the client must send the batch again).
+    pub fn refusal(r: &Reject, error: String) -> rm::MatchBatchResponse {
+        rm::MatchBatchResponse {
+            ok: false,
+            error,
+            resend: matches!(r, Reject::MissingParts { .. }),
+            parts: 1,
+            ..Default::default()
+        }
+    }
+}
+
+/// Joins the parts of an answer, fetched in order (part 0 first).
+pub fn join_answer(
+    mut parts: impl Iterator<Item = rm::MatchBatchResponse>,
+) -> Result<rm::MatchBatchResponse, Reject> {
+    let Some(mut whole) = parts.next() else {
+        return Err(Reject::BadParts("no answer".into()));
+    };
+    for (i, p) in parts.enumerate() {
+        if p.part as usize != i + 1 {
+            return Err(Reject::BadParts(format!(
+                "answer part {} arrived where part {} was due",
+                p.part,
+                i + 1
+            )));
+        }
+        whole.join(p)?;
+    }
+    whole.part = 0;
+    whole.parts = 1;
+    Ok(whole)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn assignment(driver: u64) -> rm::Assignment {
+        rm::Assignment {
+            driver,
+            requests: vec![driver + 100_000],
+            sequence: 0,
+            pickup_s: driver as f64,
+            detour_s: 0.0,
+        }
+    }
+
+    fn pool(n: u64) -> rm::MatchBatchRequest {
+        rm::MatchBatchRequest {
+            mode: "hailing".into(),
+            speed_mps: 11.1,
+            min_ddr: 0.5,
+            pickup_cost: "per-rider".into(),
+            requests: (1..=n)
+                .map(|id| rm::RideRequest {
+                    id,
+                    origin_node: id as u32,
+                    ..Default::default()
+                })
+                .collect(),
+            drivers: (1..=n)
+                .map(|id| rm::DriverState {
+                    id,
+                    node: id as u32,
+                    ..Default::default()
+                })
+                .collect(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn every_part_fits_the_budget_and_the_parts_join_to_the_original() {
+        let msg = rm::Assignments {
+            tick: 7,
+            assignments: (1..=10_000).map(assignment).collect(),
+            f_pick_s: 12.5,
+            ..Default::default()
+        };
+        for budget in [NETWORK_SAMPLE_BYTES, LOOPBACK_SAMPLE_BYTES] {
+            let parts = assignments_parts(msg.clone(), budget).unwrap();
+            assert!(parts.len() > 1);
+            let mut asm = Assembler::new(4, 10_000);
+            let mut whole = None;
+            for p in parts {
+                assert!(crate::msgs::cdr_encode(&p).unwrap().len() <= budget);
+                assert_eq!(whole, None, "complete before the last part");
+                if let Pushed::Complete(m) = asm.push(p).unwrap() {
+                    whole = Some(m);
+                }
+            }
+            let whole = whole.unwrap();
+            assert_eq!(whole.assignments, msg.assignments);
+            assert_eq!(asm.open(), 0);
+        }
+        // Small: one part, as an rclpy publisher sends it (parts = 0 counts as 1).
+        let small = rm::Assignments {
+            assignments: vec![assignment(1)],
+            ..Default::default()
+        };
+        assert_eq!(assignments_parts(small.clone(), 1_200).unwrap().len(), 1);
+        assert!(matches!(
+            Assembler::new(1, 10).push(small),
+            Ok(Pushed::Complete(_))
+        ));
+    }
+
+    #[test]
+    fn parts_out_of_order_inconsistent_or_too_many_are_refused() {
+        let msg = rm::Assignments {
+            tick: 3,
+            assignments: (1..=200).map(assignment).collect(),
+            ..Default::default()
+        };
+        let parts = assignments_parts(msg, 1_200).unwrap();
+        assert!(parts.len() >= 3);
+        let mut asm = Assembler::new(4, 10_000);
+        // A later part without its predecessors.
+        assert!(matches!(
+            asm.push(parts[1].clone()),
+            Err(Reject::MissingParts { part: 1, .. })
+        ));
+        asm.push(parts[0].clone()).unwrap();
+        assert!(matches!(
+            asm.push(parts[0].clone()),
+            Ok(Pushed::Stored { part: 0 })
+        ));
+        asm.push(parts[1].clone()).unwrap();
+        assert_eq!(
+            asm.push(parts[1].clone()).unwrap(),
+            Pushed::Repeat { part: 1 }
+        );
+        // A different part count, a changed total, a part beyond the count.
+        let mut other = parts[2].clone();
+        other.parts += 1;
+        assert!(matches!(asm.push(other), Err(Reject::BadParts(_))));
+        asm.push(parts[0].clone()).unwrap();
+        asm.push(parts[1].clone()).unwrap();
+        let mut changed = parts[2].clone();
+        changed.f_pick_s = 1.0;
+        assert!(matches!(asm.push(changed), Err(Reject::BadParts(_))));
+        let mut beyond = parts[0].clone();
+        beyond.part = beyond.parts;
+        assert!(matches!(asm.push(beyond), Err(Reject::BadParts(_))));
+        let mut huge = parts[0].clone();
+        huge.parts = MAX_PARTS + 1;
+        assert!(matches!(asm.push(huge), Err(Reject::BadParts(_))));
+        // More elements than the bound, across parts.
+        let mut small = Assembler::new(4, 30);
+        small.push(parts[0].clone()).unwrap();
+        assert!(matches!(
+            small.push(parts[1].clone()),
+            Err(Reject::OverBound(_))
+        ));
+        // More keys than `max_open`: the oldest is dropped.
+        let mut two = Assembler::new(2, 10_000);
+        for tick in 0..3 {
+            let mut p = parts[0].clone();
+            p.tick = tick;
+            two.push(p).unwrap();
+        }
+        assert_eq!((two.open(), two.dropped), (2, 1));
+    }
+
+    #[test]
+    fn the_batch_server_takes_a_pool_in_parts_and_answers_in_parts() {
+        let whole = pool(10_000);
+        let calls = pool_parts(whole.clone(), 42, NETWORK_SAMPLE_BYTES).unwrap();
+        assert!(calls.len() > 100, "{} calls", calls.len());
+        let mut server = BatchServer::new(10_000, NETWORK_SAMPLE_BYTES);
+        let mut solved = None;
+        for (i, c) in calls.iter().enumerate() {
+            assert!(crate::msgs::cdr_encode(c).unwrap().len() <= NETWORK_SAMPLE_BYTES);
+            match server.receive(c.clone()).unwrap() {
+                Serve::Reply(ack) => {
+                    assert!(ack.ok && ack.parts == 0 && ack.part == i as u32);
+                    // A resent part is acknowledged again, not stored twice.
+                    assert!(matches!(server.receive(c.clone()), Ok(Serve::Reply(_))));
+                }
+                Serve::Solve(p) => {
+                    assert_eq!(i + 1, calls.len());
+                    solved = Some(p);
+                }
+            }
+        }
+        let solved = solved.unwrap();
+        assert_eq!(solved.requests, whole.requests);
+        assert_eq!(solved.drivers, whole.drivers);
+        let answer = rm::MatchBatchResponse {
+            ok: true,
+            assignments: (1..=10_000).map(assignment).collect(),
+            f_pick_s: 3.0,
+            ..Default::default()
+        };
+        let first = server.answer(42, answer.clone());
+        assert!(first.parts > 1);
+        // The last part sent again gets the same first answer part.
+        assert_eq!(
+            server.receive(calls.last().unwrap().clone()).unwrap(),
+            Serve::Reply(first.clone())
+        );
+        let rest = (1..first.parts).map(|k| match server.receive(answer_request(42, k)) {
+            Ok(Serve::Reply(p)) => p,
+            other => panic!("{other:?}"),
+        });
+        let joined = join_answer(std::iter::once(first.clone()).chain(rest)).unwrap();
+        assert_eq!(joined.assignments, answer.assignments);
+        assert_eq!(joined.f_pick_s, 3.0);
+        // A part of an answer never made, or beyond the answer.
+        assert!(matches!(
+            server.receive(answer_request(7, 1)),
+            Err(Reject::MissingParts { .. })
+        ));
+        assert!(matches!(
+            server.receive(answer_request(42, first.parts)),
+            Err(Reject::BadParts(_))
+        ));
+        // A restarted server asked for a later part: the client must send the batch again.
+        let mut fresh = BatchServer::new(10_000, NETWORK_SAMPLE_BYTES);
+        let r = fresh.receive(calls[5].clone()).unwrap_err();
+        assert!(BatchServer::refusal(&r, r.to_string()).resend);
+    }
+
+    #[test]
+    fn a_pool_that_fits_is_one_call_and_a_pool_too_large_for_the_parts_is_refused() {
+        let calls = pool_parts(pool(20), 9, LOOPBACK_SAMPLE_BYTES).unwrap();
+        assert_eq!(calls.len(), 1);
+        assert_eq!((calls[0].part, calls[0].parts, calls[0].batch), (0, 1, 9));
+        let mut server = BatchServer::new(10_000, LOOPBACK_SAMPLE_BYTES);
+        assert!(matches!(
+            server.receive(calls[0].clone()),
+            Ok(Serve::Solve(_))
+        ));
+        assert!(matches!(
+            pool_parts(pool(10_000), 1, 64),
+            Err(Reject::BadParts(_))
+        ));
+        // An empty pool is one call too.
+        assert_eq!(pool_parts(pool(0), 1, 1_200).unwrap().len(), 1);
+    }
+}
