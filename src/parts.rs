@@ -78,8 +78,8 @@ pub trait Parted: Sized {
     fn key(&self) -> u64;
     /// (part, parts); `parts` 0 means 1.
     fn part_of(&self) -> (u32, u32);
-    /// Elements held, on the longest side (the bound of a joined message).
-    fn elements(&self) -> usize;
+    /// Elements held per side (requests and drivers; assignments and 0), bounded when joined.
+    fn sides(&self) -> (usize, usize);
     /// Appends the elements of the next part; its repeated fields must equal this one's.
     fn join(&mut self, next: Self) -> Result<(), Reject>;
 }
@@ -91,8 +91,8 @@ impl Parted for rm::Assignments {
     fn part_of(&self) -> (u32, u32) {
         (self.part, self.parts)
     }
-    fn elements(&self) -> usize {
-        self.assignments.len()
+    fn sides(&self) -> (usize, usize) {
+        (self.assignments.len(), 0)
     }
     fn join(&mut self, next: Self) -> Result<(), Reject> {
         let same = (next.stamp.sec, next.stamp.nanosec) == (self.stamp.sec, self.stamp.nanosec)
@@ -118,8 +118,8 @@ impl Parted for rm::MatchBatchRequest {
     fn part_of(&self) -> (u32, u32) {
         (self.part, self.parts)
     }
-    fn elements(&self) -> usize {
-        self.requests.len().max(self.drivers.len())
+    fn sides(&self) -> (usize, usize) {
+        (self.requests.len(), self.drivers.len())
     }
     fn join(&mut self, next: Self) -> Result<(), Reject> {
         let same = next.mode == self.mode
@@ -147,8 +147,8 @@ impl Parted for rm::MatchBatchResponse {
     fn part_of(&self) -> (u32, u32) {
         (self.part, self.parts)
     }
-    fn elements(&self) -> usize {
-        self.assignments.len()
+    fn sides(&self) -> (usize, usize) {
+        (self.assignments.len(), 0)
     }
     fn join(&mut self, next: Self) -> Result<(), Reject> {
         let same = next.ok
@@ -281,25 +281,44 @@ pub enum Pushed<M> {
     Repeat { part: u32 },
 }
 
+/// Whether the parts of one key must come in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Order {
+    /// Any order (a topic: DDS may hand a repaired sample over after later ones).
+    Any,
+    /// Part 0 first, then each next one (a service client sends one call at a time): a part that
+    /// skips ahead means the earlier ones are lost ([`Reject::MissingParts`]); part 0 again
+    /// starts the message anew.
+    Sequential,
+}
+
+struct Open<M> {
+    parts: u32,
+    got: BTreeMap<u32, M>,
+    sides: (usize, usize),
+}
+
 /// Joins the parts of messages, several keys at a time (at most `max_open`; a new one beyond
-/// that drops the oldest), each at most `max_elements` when joined and at most [`MAX_PARTS`]
-/// parts. Parts of one key must come in order, part 0 first.
+/// that drops the oldest), each at most `max_side` elements per side when joined and at most
+/// [`MAX_PARTS`] parts.
 pub struct Assembler<M> {
-    open: BTreeMap<u64, (u32, M)>,
-    order: VecDeque<u64>,
+    open: BTreeMap<u64, Open<M>>,
+    age: VecDeque<u64>,
     max_open: usize,
-    max_elements: usize,
+    max_side: usize,
+    order: Order,
     /// Keys dropped for newer ones.
     pub dropped: u64,
 }
 
 impl<M: Parted> Assembler<M> {
-    pub fn new(max_open: usize, max_elements: usize) -> Self {
+    pub fn new(max_open: usize, max_side: usize, order: Order) -> Self {
         Assembler {
             open: BTreeMap::new(),
-            order: VecDeque::new(),
+            age: VecDeque::new(),
             max_open: max_open.max(1),
-            max_elements,
+            max_side,
+            order,
             dropped: 0,
         }
     }
@@ -307,6 +326,16 @@ impl<M: Parted> Assembler<M> {
     /// Keys with parts held.
     pub fn open(&self) -> usize {
         self.open.len()
+    }
+
+    fn over(&self, (a, b): (usize, usize)) -> Option<Reject> {
+        (a.max(b) > self.max_side).then(|| {
+            Reject::OverBound(format!(
+                "{} elements on one side (at most {})",
+                a.max(b),
+                self.max_side
+            ))
+        })
     }
 
     pub fn push(&mut self, msg: M) -> Result<Pushed<M>, Reject> {
@@ -318,70 +347,74 @@ impl<M: Parted> Assembler<M> {
                 "part {part} of {parts} (parts are numbered 0 to parts-1, at most {MAX_PARTS})"
             )));
         }
-        if msg.elements() > self.max_elements {
-            return Err(Reject::OverBound(format!(
-                "a part holds {} elements (at most {})",
-                msg.elements(),
-                self.max_elements
-            )));
+        let sides = msg.sides();
+        if let Some(r) = self.over(sides) {
+            return Err(r);
         }
         if parts == 1 {
             return Ok(Pushed::Complete(msg));
         }
-        if part == 0 {
-            // A batch sent again from the start replaces what was held of it.
+        let sequential = self.order == Order::Sequential;
+        if sequential && part == 0 {
             self.remove(key);
+        }
+        if !self.open.contains_key(&key) {
+            if sequential && part != 0 {
+                return Err(Reject::MissingParts { batch: key, part });
+            }
             if self.open.len() >= self.max_open {
-                if let Some(oldest) = self.order.pop_front() {
+                if let Some(oldest) = self.age.pop_front() {
                     self.open.remove(&oldest);
                     self.dropped += 1;
                 }
             }
-            self.open.insert(key, (parts, msg));
-            self.order.push_back(key);
-            return Ok(Pushed::Stored { part });
+            self.open.insert(
+                key,
+                Open {
+                    parts,
+                    got: BTreeMap::new(),
+                    sides: (0, 0),
+                },
+            );
+            self.age.push_back(key);
         }
-        let Some((expected_parts, held)) = self.open.get_mut(&key) else {
-            return Err(Reject::MissingParts { batch: key, part });
-        };
-        let (held_part, _) = held.part_of();
-        if parts != *expected_parts {
-            let e = *expected_parts;
+        let held = self.open.get_mut(&key).expect("inserted");
+        if held.parts != parts {
+            let said = held.parts;
             self.remove(key);
             return Err(Reject::BadParts(format!(
-                "part {part} says {parts} parts, part 0 said {e}"
+                "part {part} says {parts} parts, an earlier part said {said}"
             )));
         }
-        if part <= held_part {
+        if held.got.contains_key(&part) {
             return Ok(Pushed::Repeat { part });
         }
-        if part != held_part + 1 {
+        if sequential && part as usize != held.got.len() {
             self.remove(key);
             return Err(Reject::MissingParts { batch: key, part });
         }
-        if let Err(r) = held.join(msg) {
+        held.sides = (held.sides.0 + sides.0, held.sides.1 + sides.1);
+        let total = held.sides;
+        held.got.insert(part, msg);
+        let complete = held.got.len() == parts as usize;
+        if let Some(r) = self.over(total) {
             self.remove(key);
             return Err(r);
         }
-        // Checked once joined: beyond the bound by one part at most, and then dropped.
-        if held.elements() > self.max_elements {
-            let n = held.elements();
-            self.remove(key);
-            return Err(Reject::OverBound(format!(
-                "the parts hold {n} elements (at most {})",
-                self.max_elements
-            )));
-        }
-        if part + 1 < parts {
+        if !complete {
             return Ok(Pushed::Stored { part });
         }
-        let (_, whole) = self.remove(key).expect("held");
+        let mut got = self.remove(key).expect("held").got.into_values();
+        let mut whole = got.next().expect("parts ≥ 2");
+        for next in got {
+            whole.join(next)?;
+        }
         Ok(Pushed::Complete(whole))
     }
 
-    fn remove(&mut self, key: u64) -> Option<(u32, M)> {
+    fn remove(&mut self, key: u64) -> Option<Open<M>> {
         let held = self.open.remove(&key)?;
-        self.order.retain(|&k| k != key);
+        self.age.retain(|&k| k != key);
         Some(held)
     }
 }
@@ -406,7 +439,7 @@ impl BatchServer {
     /// `max_side`: most requests (and drivers) of one pool; `budget`: bytes per answer part.
     pub fn new(max_side: usize, budget: usize) -> Self {
         BatchServer {
-            pools: Assembler::new(MAX_OPEN_BATCHES, max_side),
+            pools: Assembler::new(MAX_OPEN_BATCHES, max_side, Order::Sequential),
             answers: VecDeque::new(),
             budget,
         }
@@ -544,9 +577,12 @@ mod tests {
             ..Default::default()
         };
         for budget in [NETWORK_SAMPLE_BYTES, LOOPBACK_SAMPLE_BYTES] {
-            let parts = assignments_parts(msg.clone(), budget).unwrap();
+            let mut parts = assignments_parts(msg.clone(), budget).unwrap();
             assert!(parts.len() > 1);
-            let mut asm = Assembler::new(4, 10_000);
+            // A topic may hand parts over in any order: the last one pushed completes it.
+            parts.swap(0, 1);
+            parts.reverse();
+            let mut asm = Assembler::new(4, 10_000, Order::Any);
             let mut whole = None;
             for p in parts {
                 assert!(crate::msgs::cdr_encode(&p).unwrap().len() <= budget);
@@ -566,13 +602,13 @@ mod tests {
         };
         assert_eq!(assignments_parts(small.clone(), 1_200).unwrap().len(), 1);
         assert!(matches!(
-            Assembler::new(1, 10).push(small),
+            Assembler::new(1, 10, Order::Any).push(small),
             Ok(Pushed::Complete(_))
         ));
     }
 
     #[test]
-    fn parts_out_of_order_inconsistent_or_too_many_are_refused() {
+    fn parts_repeated_skipped_inconsistent_or_too_many_are_refused() {
         let msg = rm::Assignments {
             tick: 3,
             assignments: (1..=200).map(assignment).collect(),
@@ -580,17 +616,34 @@ mod tests {
         };
         let parts = assignments_parts(msg, 1_200).unwrap();
         assert!(parts.len() >= 3);
-        let mut asm = Assembler::new(4, 10_000);
-        // A later part without its predecessors.
+        // Sequential (a service): a later part without its predecessors means they are lost.
+        let mut seq = Assembler::new(4, 10_000, Order::Sequential);
         assert!(matches!(
-            asm.push(parts[1].clone()),
+            seq.push(parts[1].clone()),
             Err(Reject::MissingParts { part: 1, .. })
         ));
-        asm.push(parts[0].clone()).unwrap();
+        seq.push(parts[0].clone()).unwrap();
         assert!(matches!(
-            asm.push(parts[0].clone()),
-            Ok(Pushed::Stored { part: 0 })
+            seq.push(parts[2].clone()),
+            Err(Reject::MissingParts { part: 2, .. })
         ));
+        seq.push(parts[0].clone()).unwrap();
+        seq.push(parts[1].clone()).unwrap();
+        assert_eq!(
+            seq.push(parts[1].clone()).unwrap(),
+            Pushed::Repeat { part: 1 }
+        );
+        // Part 0 again starts anew.
+        assert_eq!(
+            seq.push(parts[0].clone()).unwrap(),
+            Pushed::Stored { part: 0 }
+        );
+        assert_eq!(
+            seq.push(parts[1].clone()).unwrap(),
+            Pushed::Stored { part: 1 }
+        );
+        // Any order (a topic): a repeat is ignored, a later part is held.
+        let mut asm = Assembler::new(4, 10_000, Order::Any);
         asm.push(parts[1].clone()).unwrap();
         assert_eq!(
             asm.push(parts[1].clone()).unwrap(),
@@ -600,11 +653,15 @@ mod tests {
         let mut other = parts[2].clone();
         other.parts += 1;
         assert!(matches!(asm.push(other), Err(Reject::BadParts(_))));
-        asm.push(parts[0].clone()).unwrap();
-        asm.push(parts[1].clone()).unwrap();
-        let mut changed = parts[2].clone();
+        assert_eq!(asm.open(), 0, "a contradicted message is dropped");
+        let mut changed = parts[0].clone();
         changed.f_pick_s = 1.0;
-        assert!(matches!(asm.push(changed), Err(Reject::BadParts(_))));
+        asm.push(changed).unwrap();
+        let mut last = None;
+        for p in &parts[1..] {
+            last = Some(asm.push(p.clone()));
+        }
+        assert!(matches!(last, Some(Err(Reject::BadParts(_)))));
         let mut beyond = parts[0].clone();
         beyond.part = beyond.parts;
         assert!(matches!(asm.push(beyond), Err(Reject::BadParts(_))));
@@ -612,14 +669,14 @@ mod tests {
         huge.parts = MAX_PARTS + 1;
         assert!(matches!(asm.push(huge), Err(Reject::BadParts(_))));
         // More elements than the bound, across parts.
-        let mut small = Assembler::new(4, 30);
+        let mut small = Assembler::new(4, 30, Order::Any);
         small.push(parts[0].clone()).unwrap();
         assert!(matches!(
             small.push(parts[1].clone()),
             Err(Reject::OverBound(_))
         ));
         // More keys than `max_open`: the oldest is dropped.
-        let mut two = Assembler::new(2, 10_000);
+        let mut two = Assembler::new(2, 10_000, Order::Any);
         for tick in 0..3 {
             let mut p = parts[0].clone();
             p.tick = tick;

@@ -684,3 +684,18 @@ fn the_launch_file_yields_command_lines_the_nodes_accept() {
         }
     }
 }
+
+/// A sample must fit one UDP datagram: `--max-sample-bytes` outside 512..=60000 is refused.
+#[test]
+fn max_sample_bytes_is_bounded_by_one_datagram() {
+    if !cfg!(feature = "ros") {
+        return;
+    }
+    for bad in ["0", "511", "60001", "1e9", "lots"] {
+        let o = ridematch(&["node", "matcher", "--max-sample-bytes", bad, "--help"]);
+        assert!(!o.status.success(), "{bad} accepted");
+        assert!(stderr(&o).contains("bytes"), "{bad}: {}", stderr(&o));
+    }
+    let o = ridematch(&["node", "matcher", "--max-sample-bytes", "1200", "--help"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}

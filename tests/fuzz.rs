@@ -227,7 +227,11 @@ fn mutated_samples_of_every_type_are_decoded_or_refused_never_a_panic() {
     };
     // One assembler across all mutants, as the world keeps one: part numbers, counts and
     // totals of every kind reach it (the unmutated sample is part 1 of 3 after a part 0).
-    let mut tick_parts = ridematch::parts::Assembler::new(1, ridematch::batch::MAX_BATCH_SIDE);
+    let mut tick_parts = ridematch::parts::Assembler::new(
+        1,
+        ridematch::batch::MAX_BATCH_SIDE,
+        ridematch::parts::Order::Any,
+    );
     results.push((
         "Assignments",
         fuzz(6, &assignments, |m| {

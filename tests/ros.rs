@@ -40,12 +40,29 @@ fn in_netns(script: &str) -> (bool, String, String) {
     )
 }
 
+/// How the nodes of a distributed episode talk: flags every node gets, and the netns set-up.
+#[derive(Default, Clone, Copy)]
+struct Link {
+    /// e.g. `--max-sample-bytes 1200`
+    node_flags: &'static str,
+    /// Loopback MTU (Ethernet: 1,500); the kernel's 65,536 when `None`.
+    mtu: Option<u32>,
+}
+
 /// One distributed episode: matcher, match_maker, recorder, demand_generator.
-fn distributed_episode(bag: &Path, world_flags: &str, policy: &str) -> serde_json::Value {
+fn distributed_episode(
+    bag: &Path,
+    world_flags: &str,
+    policy: &str,
+    link: Link,
+) -> serde_json::Value {
     let script = format!(
-        "$B node matcher --once & M=$!\n$B node match-maker --policy {policy} & P=$!\n$B node recorder --out {bag} & R=$!\n\
-         $B node demand-generator {world_flags} --seed 1 --episode 0 --run-id test --with-recorder --json\nwait $M $P $R",
-        bag = bag.display()
+        "{mtu}F='{flags}'\n\
+         $B node matcher --once $F & M=$!\n$B node match-maker --policy {policy} $F & P=$!\n$B node recorder --out {bag} $F & R=$!\n\
+         $B node demand-generator {world_flags} $F --seed 1 --episode 0 --run-id test --with-recorder --json\nwait $M $P $R",
+        bag = bag.display(),
+        flags = link.node_flags,
+        mtu = link.mtu.map_or(String::new(), |m| format!("ip link set lo mtu {m}\n"))
     );
     let (ok, out, err) = in_netns(&script);
     assert!(ok, "distributed episode failed:\n{err}");
@@ -117,6 +134,24 @@ fn check_distributed_equals_in_process(
     drain: bool,
     policy: &str,
 ) {
+    check_distributed_equals_in_process_over(
+        mode,
+        duration_s,
+        warmup_s,
+        drain,
+        policy,
+        Link::default(),
+    );
+}
+
+fn check_distributed_equals_in_process_over(
+    mode: Mode,
+    duration_s: u32,
+    warmup_s: u32,
+    drain: bool,
+    policy: &str,
+    link: Link,
+) -> serde_json::Value {
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("bag");
     let live = distributed_episode(
@@ -127,6 +162,7 @@ fn check_distributed_equals_in_process(
             if drain { "on" } else { "off" }
         ),
         policy,
+        link,
     );
     let (expected, expected_matches) = in_process(mode, duration_s, warmup_s, drain, policy);
     // The same assignments, tick by tick, in the same order.
@@ -308,11 +344,32 @@ fn check_distributed_equals_in_process(
         jazzy["log_time_ns"],
         serde_json::json!([0, (warmup_s + expected.ticks) as u64 * 1_000_000_000])
     );
+    live
 }
 
 #[test]
 fn hailing_with_the_shipped_learned_policy_over_dds_equals_in_process() {
     check_distributed_equals_in_process(Mode::Hailing, 600, 0, false, "ppo");
+}
+
+/// Every batch in parts below 1,200 bytes on a 1,500-byte MTU (as across Ethernet): pools of
+/// hundreds of requests go to the matcher in dozens of calls, answers and `Assignments` come back
+/// in dozens of samples, and the episode and its bag are still exactly the in-process run.
+#[test]
+fn batches_in_parts_over_a_1500_byte_mtu_equal_in_process() {
+    let live = check_distributed_equals_in_process_over(
+        Mode::Hailing,
+        600,
+        0,
+        false,
+        "fixed:300",
+        Link {
+            node_flags: "--max-sample-bytes 1200",
+            mtu: Some(1500),
+        },
+    );
+    let parts = live["outcome"]["counters"]["handled"]["assignment_parts"].as_u64();
+    assert!(parts.unwrap_or(0) > 20, "the world joined {parts:?} parts");
 }
 
 #[test]
@@ -497,6 +554,75 @@ fn with_cyclone_peer(
         files.insert(p.file_stem().unwrap().to_string_lossy().to_string(), v);
     }
     (files["peer"].clone(), files, tmp)
+}
+
+/// A 10,000-assignment batch over DDS on a link with a 1,500-byte MTU (loopback set to it, as on
+/// Ethernet): the match_maker's `MatchBatch` to the matcher (rustdds to rustdds) and its
+/// `Assignments` to a Cyclone DDS world travel in parts below 1,200 bytes and arrive whole and
+/// optimal (every request waits where one driver is); a Cyclone client calling `MatchBatch` in
+/// parts gets the same 10,000. A single ≈ 1 MB sample, which Cyclone fragments, is also sent.
+#[test]
+fn a_10000_assignment_batch_travels_in_parts_over_a_1500_byte_mtu_and_arrives_whole() {
+    let (peer, files, _tmp) = with_cyclone_peer(
+        "big-batch",
+        "ip link set lo mtu 1500
+\
+         F='--json --service-mapping cyclone --max-sample-bytes 1200'
+\
+         $B node matcher --once $F > $O/matcher.json &
+\
+         $B node match-maker --policy first-dispatch --match-timeout 60 $F > $O/match_maker.json &",
+    );
+    eprintln!("{peer:#}");
+    let whole_batch = |v: &serde_json::Value, what: &str| {
+        for k in ["assignments", "drivers", "requests", "at_the_driver"] {
+            assert_eq!(v[k].as_u64(), Some(10_000), "{what}: {k} in {v}");
+        }
+        assert_eq!(v["f_pick_s"].as_f64(), Some(0.0), "{what}: {v}");
+    };
+    let topic = &peer["topic"];
+    assert_eq!(
+        topic["first_batch"],
+        serde_json::json!([[50_000, [50_001]]])
+    );
+    whole_batch(topic, "Assignments");
+    let parts: Vec<u64> = serde_json::from_value(topic["parts"].clone()).unwrap();
+    assert!(parts.len() > 100, "{topic}");
+    assert_eq!(
+        parts,
+        (0..parts.len() as u64).collect::<Vec<_>>(),
+        "parts in order, each once"
+    );
+    assert_eq!(topic["parts_said"], serde_json::json!([parts.len()]));
+    assert_eq!(topic["decision_match"].as_bool(), Some(true));
+    let in_parts = &peer["service_in_parts"];
+    whole_batch(in_parts, "MatchBatch in parts");
+    assert_eq!(in_parts["answer_ok"].as_bool(), Some(true));
+    assert_eq!(
+        in_parts["acks_ok"].as_u64(),
+        Some(in_parts["calls"].as_u64().unwrap() - 1)
+    );
+    // rustdds readers do reassemble a sample that Cyclone DDS sent in fragments (only rustdds's
+    // own fragments are broken), so even a single ≈ 1 MB call is answered.
+    let whole = &peer["service_whole_sample"];
+    assert_eq!(whole["answered"].as_bool(), Some(true), "{whole}");
+    for k in ["assignments", "at_the_driver"] {
+        assert_eq!(whole[k].as_u64(), Some(10_000), "{k} in {whole}");
+    }
+    let matcher = &files["matcher"]["handled"];
+    // Tick 0's batch of one, tick 1's of 10,000, the peer's in parts and (when it arrives) whole.
+    let whole_answered = peer["service_whole_sample"]["answered"] == true;
+    assert_eq!(
+        matcher["batches"].as_u64(),
+        Some(3 + u64::from(whole_answered)),
+        "{matcher}"
+    );
+    assert!(
+        matcher["batch_parts"].as_u64().unwrap() > 1_000,
+        "{matcher}"
+    );
+    let mm = &files["match_maker"]["counters"]["handled"];
+    assert_eq!(mm["batches_in_parts"].as_u64(), Some(1), "{mm}");
 }
 
 #[test]

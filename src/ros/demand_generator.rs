@@ -4,7 +4,7 @@
 use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
 use crate::metrics::EpisodeMetrics;
 use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs, stamp};
-use crate::parts::{Assembler, Pushed};
+use crate::parts::{Assembler, Order, Pushed};
 use crate::scenario::Setup;
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
@@ -270,7 +270,7 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
         let mut pending_decisions: BTreeMap<u32, rm::MatchDecision> = BTreeMap::new();
         let mut pending_batches: BTreeMap<u32, rm::Assignments> = BTreeMap::new();
         // Only the current tick's parts are taken, so one tick is open at a time.
-        let mut batch_parts = Assembler::new(1, crate::batch::MAX_BATCH_SIDE);
+        let mut batch_parts = Assembler::new(1, crate::batch::MAX_BATCH_SIDE, Order::Any);
         // Tick by tick until the world is done: the window's end, or with drain the end of the
         // last scored request (the final /ride/tick says `done`).
         for t in 0.. {

@@ -2,9 +2,7 @@
 //! timing policy once per simulated second, calls the matcher's `MatchBatch` when it matches, and
 //! publishes every decision (with its observation) and batch.
 
-use super::{
-    after, call_match_batch, publisher, reject, samples, spin, subscription, RosArgs,
-};
+use super::{after, call_match_batch, publisher, reject, samples, spin, subscription, RosArgs};
 use crate::data::RoadData;
 use crate::demand::RequestSpec;
 use crate::matching::Mode;
@@ -401,4 +399,3 @@ fn world_sample<T>(
         })
     })
 }
-

@@ -355,7 +355,10 @@ pub async fn call_match_batch(
 ) -> Result<Option<rm::MatchBatchResponse>> {
     use crate::parts;
     let refused = |r: &rm::MatchBatchResponse, counters: &mut Counters| {
-        log.warn(&format!("matcher refused the batch of {label}: {}", r.error));
+        log.warn(&format!(
+            "matcher refused the batch of {label}: {}",
+            r.error
+        ));
         counters.handled("matcher_errors");
     };
     for _ in 0..2 {

@@ -23,6 +23,9 @@ Scenarios (each prints one JSON object on stdout; the Rust test asserts on it):
                        events and ticks (ticks all from the future), then `done`. Seeded.
   fuzz-match-maker     joins a running demand_generator as its match_maker and sends, every
                        tick, random decisions and batches before the valid decision. Seeded.
+  big-batch            a world of 10,000 idle drivers and 10,000 requests towards match_maker +
+                       matcher: their MatchBatch and Assignments carry 10,000 assignments in
+                       parts; then MatchBatch called in parts and as one fragmented sample.
   flood                a foreign participant that floods a real episode: 100,000 valid-looking
                        requests and 100,000 decisions for far-future ticks before it starts, as
                        many again at tick 100. Prints what it sent.
@@ -635,16 +638,119 @@ def fuzz_match_maker(peer, seed=11):
     time.sleep(0.5)
     print(json.dumps({"stray_decisions": sent, "end": done}))
 
+BIG = 10_000
+
+
+def call_parts(client, runs, batch, fields):
+    """MatchBatch in parts (msg/srv/MatchBatch.srv): part k of len(runs) per call, then the answer's parts."""
+    acks = [client.call(**fields, requests=rq, drivers=dv, batch=batch, part=k, parts=len(runs))
+            for k, (rq, dv) in enumerate(runs)]
+    first = acks[-1]
+    answer = [first] + [client.call(batch=batch, result_part=k) for k in range(1, first.parts)]
+    return acks, answer
+
+
+def big_batch(peer):
+    """Tick 1 of a world with 10,000 idle drivers and 10,000 requests, each request waiting where
+    one driver is: the match_maker's MatchBatch and its Assignments (both in parts) must carry
+    10,000 assignments. Then the peer calls MatchBatch itself with the same pool, in parts below
+    1,200 bytes, and once as one sample of about 1 MB (which Cyclone DDS fragments)."""
+    import random
+    net = nodes()
+    ids = sorted(net)
+    w_ep, w_req, w_drv, w_ev, w_tick = world_writers(peer)
+    r_asg = peer.reader("rt/match/assignments", Msg.Assignments)
+    r_dec = peer.reader("rt/match/decisions", Msg.MatchDecision)
+    r_prog = peer.reader("rt/ridematch/progress", Msg.Progress)
+    wait_matched([w_req, w_drv, w_tick, r_asg, r_dec, r_prog])
+    ep = episode(net, run_id="big")
+    w_ep.write(ep)
+    take_until(r_prog, lambda p: p.kind == Msg.Progress.JOINED and p.episode == ep.nonce)
+    # Tick 0: one rider and one driver, so the match_maker's writers have spoken to this reader
+    # before the burst. (A Cyclone DDS volatile reader syncs on the first HEARTBEAT it gets from a
+    # writer: if that one comes with a burst, it takes the burst's earlier samples for history and
+    # drops them. Measured: 1 to 21 of 556 first parts lost in 2 of 5 runs without this.)
+    at0, to0 = ids[0], ids[1]
+    w_drv.write(driver(net, 50_000, 0, at0))
+    w_req.write(request(net, 50_001, 0, at0, to0))
+    w_tick.write(Msg.WorldTick(stamp=stamp(0), tick=0, requests_total=1, driver_states_total=1, events_total=0,
+                               done=False, last_match_tick=-1, last_dispatch_tick=-1))
+    first = take_until(r_asg, lambda s: s.tick == 0, timeout=30)[-1]
+    take_until(r_dec, lambda s: s.tick == 0, timeout=30)
+    rng = random.Random(7)
+    reqs, drvs = [], []
+    for i in range(1, BIG + 1):
+        at, to = rng.sample(ids, 2)
+        drvs.append(driver(net, i, 1, at))
+        reqs.append(request(net, 100_000 + i, 1, at, to))
+    for m in drvs:
+        w_drv.write(m)
+    for m in reqs:
+        w_req.write(m)
+    w_tick.write(Msg.WorldTick(stamp=stamp(1), tick=1, requests_total=BIG + 1, driver_states_total=BIG + 1, events_total=0,
+                               done=False, last_match_tick=0, last_dispatch_tick=0))
+    seen = set()
+
+    def all_parts(s):  # a repaired sample may come after later ones: wait for every part
+        if s.tick == 1:
+            seen.add(s.part)
+        return s.tick == 1 and len(seen) >= max(s.parts, 1)
+    try:
+        got = take_until(r_asg, all_parts, timeout=60)
+    except SystemExit:
+        raise SystemExit(f"peer: {len(seen)} assignment parts of tick 1 arrived; missing "
+                         f"{sorted(set(range(max(seen, default=0) + 1)) - seen)[:50]}")
+    parts = sorted((p for p in got if p.tick == 1), key=lambda p: p.part)
+    dec = take_until(r_dec, lambda s: s.tick == 1, timeout=30)[-1]
+    origin = {r.id: r.origin_node for r in reqs}
+    node = {d.id: d.node for d in drvs}
+
+    def summary(assignments):
+        return {"assignments": len(assignments),
+                "drivers": len({a.driver for a in assignments}),
+                "requests": len({q for a in assignments for q in a.requests}),
+                "at_the_driver": sum(len(a.requests) == 1 and origin.get(a.requests[0]) == node.get(a.driver) for a in assignments)}
+
+    topic = {"first_batch": [(a.driver, list(a.requests)) for a in first.assignments],
+             "parts": [p.part for p in parts], "parts_said": sorted({p.parts for p in parts}),
+             "largest_part": max(len(p.assignments) for p in parts), "f_pick_s": parts[0].f_pick_s,
+             **summary([a for p in parts for a in p.assignments]), "decision_match": dec.match}
+
+    client = MatchBatchClient(peer)
+    fields = dict(mode="hailing", speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider")
+    # Below 1,200 bytes a call: 18 requests (≈ 64 B each) or 24 drivers (≈ 48 B each) per part.
+    runs = [(reqs[i:i + 18], []) for i in range(0, BIG, 18)] + [([], drvs[i:i + 24]) for i in range(0, BIG, 24)]
+    t0 = time.time()
+    acks, answer = call_parts(client, runs, 0xB16B16, fields)
+    in_parts = {"calls": len(runs), "acks_ok": sum(a.ok and a.parts == 0 for a in acks[:-1]), "answer_parts": len(answer),
+                "answer_ok": all(a.ok for a in answer), "seconds": round(time.time() - t0, 2),
+                "f_pick_s": answer[0].f_pick_s, **summary([a for p in answer for a in p.assignments])}
+    # One sample of ≈ 1 MB: Cyclone sends it as DATAFRAG fragments; does the rustdds matcher take it?
+    try:
+        client.seq += 1
+        client.w.write(Msg.MatchBatch_Request(client_guid=client.guid, sequence_number=client.seq, **fields,
+                                              requests=reqs, drivers=drvs, batch=0xFA7, part=0, parts=1))
+        first = take_until(client.r, lambda s: s.sequence_number == client.seq, timeout=30)[-1]
+        rest = [client.call(batch=0xFA7, result_part=k) for k in range(1, first.parts)]
+        whole = {"answered": True, **summary([a for p in [first] + rest for a in p.assignments])}
+    except SystemExit as e:
+        whole = {"answered": False, "why": str(e)}
+    w_tick.write(Msg.WorldTick(stamp=stamp(2), tick=2, requests_total=BIG + 1, driver_states_total=BIG + 1, events_total=0,
+                               done=True, last_match_tick=1, last_dispatch_tick=1))
+    time.sleep(0.3)
+    print(json.dumps({"topic": topic, "service_in_parts": in_parts, "service_whole_sample": whole}))
+
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker", "intruder", "flood",
-                                         "fuzz-world", "fuzz-match-maker"])
+                                         "fuzz-world", "fuzz-match-maker", "big-batch"])
     ap.add_argument("--domain", type=int, default=0)
     a = ap.parse_args()
     peer = Peer(a.domain)
     {"crafted-world": crafted_world, "observer": observer, "crafted-match-maker": crafted_match_maker,
-     "intruder": intruder, "flood": flood, "fuzz-world": fuzz_world, "fuzz-match-maker": fuzz_match_maker}[a.scenario](peer)
+     "intruder": intruder, "flood": flood, "fuzz-world": fuzz_world, "fuzz-match-maker": fuzz_match_maker,
+     "big-batch": big_batch}[a.scenario](peer)
 
 
 if __name__ == "__main__":
