@@ -17,6 +17,8 @@
 //! | [`experiment`] | running several policies on the same episodes; grid-search tuning |
 //! | [`headroom`] | yardsticks of what timing can gain: best and hindsight fixed interval, clairvoyant lookahead |
 //! | [`msgs`] | ROS 2 message types generated from the interface package `msg/` |
+//! | [`parts`] | samples below one datagram: batches and assignments split and joined |
+//! | [`keystore`] | DDS Security governance and per-node permissions from the topic table |
 //! | [`batch`] | the JSON batch format of `ridematch match` |
 //! | [`mapview`] | a map-ready view of each tick (GeoJSON for Foxglove's Map panel) |
 //! | [`results`] | `docs/RESULTS.md` and training plots regenerated from runs |
@@ -46,6 +48,7 @@ pub mod data;
 pub mod demand;
 pub mod experiment;
 pub mod headroom;
+pub mod keystore;
 pub mod mapview;
 pub mod matching;
 pub mod metrics;

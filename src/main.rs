@@ -1,6 +1,6 @@
 //! `ridematch` command line. Each subcommand is a thin layer over the library.
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use clap::{Args, CommandFactory, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use ridematch::data::{self, CityData};
@@ -19,7 +19,7 @@ mod figures;
 mod mapfig;
 #[path = "cli/training_plot.rs"]
 mod training_plot;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
 #[command(
@@ -159,6 +159,23 @@ enum Command {
     Evaluate(EvaluateArgs),
     /// Print the table of ROS 2 topics, types and QoS (as in the README).
     Topics,
+    /// Write the DDS Security governance and per-node permissions (XML, unsigned) from the topic
+    /// table; launch_scripts/keystore.sh signs them and makes the identities.
+    SecurityDocuments {
+        /// Directory for governance.xml, <node>.permissions.xml and <node>.subject.
+        #[arg(long)]
+        out: PathBuf,
+        /// Leave a DDS topic out of a node's permissions, as NODE:TOPIC (e.g.
+        /// match_maker:rt/match/assignments); repeatable.
+        #[arg(long, value_name = "NODE:TOPIC")]
+        deny: Vec<String>,
+        /// Permissions valid from (UTC, YYYY-MM-DDThh:mm:ss).
+        #[arg(long, default_value = "2026-01-01T00:00:00")]
+        not_before: String,
+        /// Permissions valid until (UTC, YYYY-MM-DDThh:mm:ss).
+        #[arg(long, default_value = "2036-01-01T00:00:00")]
+        not_after: String,
+    },
     /// Run one ROS 2 node (needs the `ros` feature).
     #[cfg(feature = "ros")]
     #[command(subcommand)]
@@ -812,8 +829,56 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => train(args)?,
         Command::Evaluate(args) => evaluate(args)?,
         Command::Topics => print!("{}", ridematch::topics::markdown_table()),
+        Command::SecurityDocuments {
+            out,
+            deny,
+            not_before,
+            not_after,
+        } => security_documents(&out, &deny, &not_before, &not_after)?,
         #[cfg(feature = "ros")]
         Command::Node(cmd) => node(cmd)?,
+    }
+    Ok(())
+}
+
+fn security_documents(
+    out: &Path,
+    deny: &[String],
+    not_before: &str,
+    not_after: &str,
+) -> Result<()> {
+    use ridematch::keystore;
+    let mut denied: std::collections::HashMap<&str, Vec<String>> = Default::default();
+    for d in deny {
+        let Some((node, topic)) = d.split_once(':') else {
+            bail!("--deny {d}: expected NODE:TOPIC, e.g. match_maker:rt/match/assignments");
+        };
+        ensure!(
+            keystore::NODES.contains(&node),
+            "--deny {d}: {node} is not a node ({})",
+            keystore::NODES.join(", ")
+        );
+        denied.entry(node).or_default().push(topic.to_string());
+    }
+    for stamp in [not_before, not_after] {
+        ensure!(
+            stamp.len() == 19 && stamp.as_bytes()[10] == b'T',
+            "`{stamp}` is not a UTC time YYYY-MM-DDThh:mm:ss"
+        );
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let write = |name: String, text: String| {
+        let p = out.join(name);
+        std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))
+    };
+    write("governance.xml".into(), keystore::governance_xml())?;
+    for node in keystore::NODES {
+        let deny = denied.get(node).cloned().unwrap_or_default();
+        write(
+            format!("{node}.permissions.xml"),
+            keystore::permissions_xml(node, &deny, not_before, not_after),
+        )?;
+        write(format!("{node}.subject"), keystore::subject(node) + "\n")?;
     }
     Ok(())
 }

@@ -44,7 +44,7 @@ pub struct Outcome {
 }
 
 pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
-    let ctx = ros.context()?;
+    let ctx = ros.context(NODE)?;
     let cfg = setup.world;
     let sc = setup.conditions(opts.seed);
     let mut node = ros.node(

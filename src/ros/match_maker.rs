@@ -76,7 +76,7 @@ pub struct Outcome {
 
 pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
     let data = RoadData::load(&opts.data_dir)?;
-    let ctx = ros.context()?;
+    let ctx = ros.context(NODE)?;
     let mut node = ros.node(
         &ctx,
         NODE,

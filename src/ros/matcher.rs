@@ -156,7 +156,7 @@ pub const MAX_CANDIDATE_EPISODES: usize = 64;
 /// `idle`). Ticks count only from the participant that published that episode: a stray `done`
 /// or a second world on the domain ends nothing.
 pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<Counters> {
-    let ctx = ros.context()?;
+    let ctx = ros.context(NODE)?;
     let mut node = ros.node(
         &ctx,
         NODE,
@@ -289,7 +289,7 @@ pub fn bench_latency(
     calls: usize,
 ) -> Result<()> {
     use crate::policy::{Baseline, TimingPolicy};
-    let ctx = ros.context()?;
+    let ctx = ros.context("matcher_bench")?;
     let mut node = ros.node(&ctx, "matcher_bench", &[])?;
     let client = super::match_batch_client(&mut node, ros)?;
     spin(&mut node)?;

@@ -64,6 +64,50 @@ pub struct RosArgs {
     /// loopback, 1200 with --all-interfaces]
     #[arg(long, value_parser = parse_sample_bytes)]
     pub max_sample_bytes: Option<usize>,
+    /// DDS Security: an SROS2-style keystore (made by launch_scripts/keystore.sh); the node
+    /// authenticates with its enclave's identity, and talks only to participants of the same
+    /// CA, on the topics its permissions allow, encrypted. Needs the `security` build feature
+    #[arg(long, env = "ROS_SECURITY_KEYSTORE", value_name = "DIR")]
+    pub keystore: Option<std::path::PathBuf>,
+    /// The enclave within --keystore [default: /ridematch/<node>]
+    #[arg(long, env = "ROS_SECURITY_ENCLAVE", requires = "keystore")]
+    pub enclave: Option<String>,
+}
+
+/// The participant builder with DDS Security from `keystore/enclaves/<enclave>` (SROS2 file
+/// names: identity_ca.cert.pem, cert.pem, key.pem, permissions_ca.cert.pem, governance.p7s,
+/// permissions.p7s).
+#[cfg(feature = "security")]
+fn secured(
+    builder: rustdds::DomainParticipantBuilder,
+    keystore: &std::path::Path,
+    enclave: &str,
+) -> Result<rustdds::DomainParticipantBuilder> {
+    let dir = keystore
+        .join("enclaves")
+        .join(enclave.trim_start_matches('/'));
+    for f in crate::keystore::ENCLAVE_FILES {
+        anyhow::ensure!(
+            dir.join(f).is_file(),
+            "the keystore enclave {} has no {f} (make it with launch_scripts/keystore.sh {})",
+            dir.display(),
+            keystore.display()
+        );
+    }
+    Ok(builder.builtin_security(
+        rustdds::DomainParticipantSecurityConfigFiles::with_ros_default_names(dir, String::new()),
+    ))
+}
+
+#[cfg(not(feature = "security"))]
+fn secured(
+    _: rustdds::DomainParticipantBuilder,
+    _: &std::path::Path,
+    _: &str,
+) -> Result<rustdds::DomainParticipantBuilder> {
+    anyhow::bail!(
+        "--keystore needs DDS Security, which this binary was built without (cargo feature `security`)"
+    )
 }
 
 fn parse_sample_bytes(s: &str) -> Result<usize, String> {
@@ -118,15 +162,25 @@ impl RosArgs {
     }
 
     /// A DDS participant (loopback-only unless `--all-interfaces`) and its ROS context.
-    pub fn context(&self) -> Result<Context> {
+    pub fn context(&self, node: &str) -> Result<Context> {
         let mut builder = rustdds::DomainParticipantBuilder::new(self.domain()?);
         if !self.all_interfaces {
             builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
+        }
+        if let Some(keystore) = &self.keystore {
+            builder = secured(builder, keystore, &self.enclave(node))?;
         }
         let dp = builder
             .build()
             .context("cannot create the DDS participant")?;
         Context::from_domain_participant(dp).context("cannot create the ROS 2 context")
+    }
+
+    /// The keystore enclave a node's identity and permissions come from.
+    pub fn enclave(&self, node: &str) -> String {
+        self.enclave
+            .clone()
+            .unwrap_or_else(|| format!("/ridematch/{node}"))
     }
 
     /// A node named `name` in the namespace, with read-only parameters describing its settings

@@ -69,7 +69,7 @@ pub fn run(
     out: Option<&Path>,
     idle_timeout: Duration,
 ) -> Result<Outcome> {
-    let ctx = ros.context()?;
+    let ctx = ros.context(NODE)?;
     let mut node = ros.node(
         &ctx,
         NODE,
