@@ -85,16 +85,19 @@ ensure_ros_peer() {
 }
 
 # Two feature sets share one target dir (dependencies are built once for both):
-#   lean  `ros`    the nodes, simulation, evaluation, learned policies (inference is pure Rust);
-#                  what the main job and most scripts need, no torch anywhere.
-#   full  `rl,ros` adds the PPO trainer on libtorch (PyTorch 2.15.0 from the venv).
+#   lean  `ros,security`     the nodes (DDS Security available with --keystore), simulation,
+#                            evaluation, learned policies (inference is pure Rust); what the main
+#                            job and most scripts need, no torch anywhere.
+#   full  `rl,ros,security`  adds the PPO trainer on libtorch (PyTorch 2.15.0 from the venv).
 # Switching between them relinks only ridematch itself.
-LEAN_FEATURES="ros"
-FULL_FEATURES="rl,ros"
+LEAN_FEATURES="ros,security"
+FULL_FEATURES="rl,ros,security"
 
 # build_release [lean|full]
 build_release() {
   local features="$LEAN_FEATURES"
+  # DDS Security links OpenSSL; keystore.sh runs the openssl command.
+  ensure_apt build-essential pkg-config libssl-dev openssl
   if [ "${1:-lean}" = full ]; then
     ensure_torch
     features="$FULL_FEATURES"

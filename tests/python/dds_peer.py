@@ -26,6 +26,9 @@ Scenarios (each prints one JSON object on stdout; the Rust test asserts on it):
   big-batch            a world of 10,000 idle drivers and 10,000 requests towards match_maker +
                        matcher: their MatchBatch and Assignments carry 10,000 assignments in
                        parts; then MatchBatch called in parts and as one fragmented sample.
+  outsider             an unauthenticated participant next to a secured episode: reads every
+                       world topic, sends decisions, assignments and a JOINED; prints what
+                       it received.
   flood                a foreign participant that floods a real episode: 100,000 valid-looking
                        requests and 100,000 decisions for far-future ticks before it starts, as
                        many again at tick 100. Prints what it sent.
@@ -741,16 +744,45 @@ def big_batch(peer):
     print(json.dumps({"topic": topic, "service_in_parts": in_parts, "service_whole_sample": whole}))
 
 
+def outsider(peer, seconds=12.0):
+    """An unauthenticated participant next to a secured episode: for `seconds` it reads every
+    world topic and keeps sending decisions, assignments (drivers 1-50 to requests 1-50, ticks
+    0-600) and a JOINED. Prints what it received (nothing, if security holds) and sent."""
+    # (Not the topics it writes itself: its own writers would match its readers.)
+    readers = {t: peer.reader(f"rt/{t}", cls, latched=(t == "ride/episode")) for t, cls in [
+        ("ride/episode", Msg.Episode), ("ride/requests", Msg.RideRequest), ("ride/driver_states", Msg.DriverState),
+        ("ride/events", Msg.RideEvent), ("ride/tick", Msg.WorldTick), ("clock", Msg.Clock)]}
+    w_dec = peer.writer("rt/match/decisions", Msg.MatchDecision)
+    w_asg = peer.writer("rt/match/assignments", Msg.Assignments)
+    w_prog = peer.writer("rt/ridematch/progress", Msg.Progress)
+    got = {t: 0 for t in readers}
+    sent = 0
+    end = time.time() + seconds
+    while time.time() < end:
+        for t, r in readers.items():
+            got[t] += len(take(r))
+        for tick in range(0, 601, 20):
+            w_asg.write(Msg.Assignments(stamp=stamp(tick), tick=tick, assignments=[
+                Msg.Assignment(driver=d, requests=[d], sequence=0, pickup_s=1.0, detour_s=0.0) for d in range(1, 51)]))
+            w_dec.write(Msg.MatchDecision(stamp=stamp(tick), tick=tick, match=True, policy="outsider"))
+            sent += 2
+        w_prog.write(Msg.Progress(stamp=stamp(0), node="/match_maker", role=Msg.Progress.ROLE_MATCH_MAKER,
+                                  kind=Msg.Progress.JOINED, episode=0, tick=0))
+        time.sleep(0.2)
+    matched = {t: len(r.get_matched_publications()) for t, r in readers.items()}
+    print(json.dumps({"received": got, "matched_writers": matched, "sent": sent}))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker", "intruder", "flood",
-                                         "fuzz-world", "fuzz-match-maker", "big-batch"])
+                                         "fuzz-world", "fuzz-match-maker", "big-batch", "outsider"])
     ap.add_argument("--domain", type=int, default=0)
     a = ap.parse_args()
     peer = Peer(a.domain)
     {"crafted-world": crafted_world, "observer": observer, "crafted-match-maker": crafted_match_maker,
      "intruder": intruder, "flood": flood, "fuzz-world": fuzz_world, "fuzz-match-maker": fuzz_match_maker,
-     "big-batch": big_batch}[a.scenario](peer)
+     "big-batch": big_batch, "outsider": outsider}[a.scenario](peer)
 
 
 if __name__ == "__main__":
