@@ -159,6 +159,22 @@ topic!(
     "JOINED: the node takes part in the episode (the world listens only to participants that joined); HOLDS: last tick the recorder holds in full (bounds how far the world runs ahead); DONE"
 );
 
+/// Heartbeats are not history: a late reader needs none, and a lost one is replaced in 0.5 s.
+pub const HEARTBEATS: Qos = Qos {
+    reliable: false,
+    transient_local: false,
+    depth: 64,
+};
+topic!(
+    HEARTBEAT,
+    "/ridematch/heartbeat",
+    rm::Progress,
+    HEARTBEATS,
+    "every node",
+    "every node",
+    "ALIVE, twice a second, with the node's role: a peer silent for 1.5 s is reported as gone (rustdds tracks liveliness per participant only, with a 50-s lease)"
+);
+
 topic!(
     MAP,
     "/ride/map",
@@ -190,7 +206,7 @@ pub fn recorded_channel(topic: &Topic) -> Option<usize> {
 }
 
 /// All topics.
-pub const ALL: [&Topic; 11] = [
+pub const ALL: [&Topic; 12] = [
     &EPISODE,
     &REQUESTS,
     &DRIVER_STATES,
@@ -201,6 +217,7 @@ pub const ALL: [&Topic; 11] = [
     &ASSIGNMENTS,
     &COUNTERS,
     &PROGRESS,
+    &HEARTBEAT,
     &MAP,
 ];
 

@@ -10,7 +10,7 @@ use crate::demand::RequestSpec;
 use crate::matching::{Mode, Sequence};
 use crate::msgs::{ridematch_msgs as rm, stamp, tick_of};
 use crate::world;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use thiserror::Error;
 
 /// Coordinates may differ from their road node's by at most this (they are informational; the
@@ -531,4 +531,180 @@ pub fn event_msg(e: &world::Event) -> Option<rm::RideEvent> {
         pickup_s,
         detour_s,
     })
+}
+
+/// A role's name, as logs say it.
+pub fn role_name(role: u8) -> &'static str {
+    match role {
+        rm::Progress::ROLE_WORLD => "world",
+        rm::Progress::ROLE_MATCH_MAKER => "match_maker",
+        rm::Progress::ROLE_MATCHER => "matcher",
+        rm::Progress::ROLE_RECORDER => "recorder",
+        _ => "unknown role",
+    }
+}
+
+/// Most peers a [`Liveness`] tracks (a flood of forged heartbeats cannot grow it beyond this).
+pub const MAX_PEERS: usize = 64;
+
+/// A change in a peer's liveliness.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Liveliness {
+    /// No heartbeat for the lease: it died or lost contact.
+    Silent {
+        participant: Participant,
+        role: u8,
+        node: String,
+        for_: std::time::Duration,
+    },
+    /// Beating again after it was silent.
+    Back {
+        participant: Participant,
+        role: u8,
+        node: String,
+    },
+}
+
+impl std::fmt::Display for Liveliness {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Liveliness::Silent {
+                participant,
+                role,
+                node,
+                for_,
+            } => write!(
+                f,
+                "no heartbeat from the {} {node} (participant {participant}) for {:.1} s: it died or lost contact",
+                role_name(*role),
+                for_.as_secs_f64()
+            ),
+            Liveliness::Back {
+                participant,
+                role,
+                node,
+            } => write!(
+                f,
+                "the {} {node} (participant {participant}) is beating again",
+                role_name(*role)
+            ),
+        }
+    }
+}
+
+/// The heartbeats of the peers one node watches: each peer seen is reported once when it has
+/// been silent for the lease, and once when it beats again.
+pub struct Liveness {
+    lease: std::time::Duration,
+    peers: HashMap<Participant, (u8, String, std::time::Instant, bool)>,
+}
+
+impl Liveness {
+    pub fn new(lease: std::time::Duration) -> Self {
+        Liveness {
+            lease,
+            peers: HashMap::new(),
+        }
+    }
+
+    /// A heartbeat of `role` from `from` at `now`; `Back` when that peer had been reported silent.
+    pub fn beat(
+        &mut self,
+        from: Participant,
+        role: u8,
+        node: &str,
+        now: std::time::Instant,
+    ) -> Option<Liveliness> {
+        if !self.peers.contains_key(&from) && self.peers.len() >= MAX_PEERS {
+            return None;
+        }
+        let node: String = node.chars().take(256).collect();
+        let peer = self
+            .peers
+            .entry(from)
+            .or_insert_with(|| (role, node.clone(), now, false));
+        let was_silent = std::mem::replace(&mut peer.3, false);
+        *peer = (role, node, now, false);
+        was_silent.then(|| Liveliness::Back {
+            participant: from,
+            role,
+            node: peer.1.clone(),
+        })
+    }
+
+    /// Peers silent for the lease at `now` that were not reported yet.
+    pub fn check(&mut self, now: std::time::Instant) -> Vec<Liveliness> {
+        let mut out = Vec::new();
+        for (p, (role, node, last, silent)) in self.peers.iter_mut() {
+            let quiet = now.saturating_duration_since(*last);
+            if !*silent && quiet >= self.lease {
+                *silent = true;
+                out.push(Liveliness::Silent {
+                    participant: *p,
+                    role: *role,
+                    node: node.clone(),
+                    for_: quiet,
+                });
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod liveness_tests {
+    use super::*;
+    use std::time::{Duration, Instant};
+
+    #[test]
+    fn a_peer_is_reported_once_when_silent_for_the_lease_and_once_when_back() {
+        let mut live = Liveness::new(Duration::from_millis(1500));
+        let t0 = Instant::now();
+        let p = Participant([1; 12]);
+        assert_eq!(
+            live.beat(p, rm::Progress::ROLE_MATCHER, "/matcher", t0),
+            None
+        );
+        assert!(live.check(t0 + Duration::from_millis(1400)).is_empty());
+        let silent = live.check(t0 + Duration::from_millis(1600));
+        assert_eq!(silent.len(), 1);
+        assert!(silent[0]
+            .to_string()
+            .contains("no heartbeat from the matcher /matcher"));
+        assert!(
+            live.check(t0 + Duration::from_secs(5)).is_empty(),
+            "reported once"
+        );
+        let back = live.beat(
+            p,
+            rm::Progress::ROLE_MATCHER,
+            "/matcher",
+            t0 + Duration::from_secs(6),
+        );
+        assert!(matches!(back, Some(Liveliness::Back { .. })));
+        // Beating on time: never silent.
+        let q = Participant([2; 12]);
+        for i in 0..10 {
+            live.beat(
+                q,
+                rm::Progress::ROLE_WORLD,
+                "/w",
+                t0 + Duration::from_millis(500 * i),
+            );
+            assert!(live
+                .check(t0 + Duration::from_millis(500 * i + 100))
+                .iter()
+                .all(
+                    |c| !matches!(c, Liveliness::Silent { participant, .. } if *participant == q)
+                ));
+        }
+        // A flood of participants is bounded.
+        for i in 0..1_000u32 {
+            let mut id = [0u8; 12];
+            id[..4].copy_from_slice(&i.to_le_bytes());
+            id[11] = 9;
+            live.beat(Participant(id), 0, "x", t0);
+        }
+        assert_eq!(live.peers.len(), MAX_PEERS);
+    }
 }

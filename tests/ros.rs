@@ -1092,7 +1092,11 @@ fn a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded() {
 
 /// Runs an episode's nodes, `kill -9`s `victim` after a few seconds, and returns for each
 /// survivor (name → (exit code, seconds from the kill to its exit, stderr)).
-fn kill_one(victim: &str) -> std::collections::HashMap<String, (String, f64, String)> {
+/// Per survivor: exit code, seconds from the kill to its exit, its stderr, and its stderr as it
+/// was 2 s after the kill.
+type Survivors = std::collections::HashMap<String, (String, f64, String, String)>;
+
+fn kill_one(victim: &str) -> Survivors {
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path();
     let nodes = [
@@ -1118,7 +1122,8 @@ fn kill_one(victim: &str) -> std::collections::HashMap<String, (String, f64, Str
     }
     // Kill it a second into the episode (a whole hour runs in a few seconds without a recorder).
     script += "for i in $(seq 1 300); do grep -q 'joined by its match_maker' $O/world.err 2>/dev/null && break; sleep 0.1; done\n\
-               sleep 1\ndate +%s.%N > $O/kill\nkill -9 $V\nwait\n";
+               sleep 1\ndate +%s.%N > $O/kill\nkill -9 $V\n\
+               sleep 2\nfor f in $O/*.err; do cp $f $f.at2s; done\nwait\n";
     let (ok, _out, err) = in_netns(&script);
     assert!(ok, "{err}");
     let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
@@ -1142,6 +1147,7 @@ fn kill_one(victim: &str) -> std::collections::HashMap<String, (String, f64, Str
                     read(&format!("{n}.rc")).trim().to_string(),
                     end - killed,
                     read(&format!("{n}.err")),
+                    read(&format!("{n}.err.at2s")),
                 ),
             )
         })
@@ -1182,7 +1188,13 @@ fn kill_9_of_any_node_ends_the_others_within_a_bound_and_names_the_cause() {
             if v != victim {
                 continue;
             }
-            let (rc, after_s, err) = &survivors[survivor];
+            let (rc, after_s, err, at_2s) = &survivors[survivor];
+            // Heartbeats: the survivor noticed the dead peer within 2 s, by name.
+            let gone = format!("no heartbeat from the {victim}");
+            assert!(
+                at_2s.contains(&gone),
+                "{survivor} had not noticed within 2 s that the {victim} is gone:\n{at_2s}"
+            );
             assert_ne!(
                 rc, "0",
                 "{survivor} exited 0 after kill -9 of {victim}:\n{err}"

@@ -4,11 +4,16 @@
 # the DDS participants that joined. Then the recorder reports HOLDS after it holds everything of a
 # tick (so the world can bound how far it runs ahead of it and no sample is ever overwritten
 # unread), and the match_maker DONE after the final tick.
+# On /ridematch/heartbeat every node sends kind ALIVE twice a second (episode 0, tick 0), so its
+# peers notice within 2 s when it is gone.
 uint8 JOINED=0
 uint8 HOLDS=1
 uint8 DONE=2
+uint8 ALIVE=3
 uint8 ROLE_MATCH_MAKER=0
 uint8 ROLE_RECORDER=1
+uint8 ROLE_WORLD=2
+uint8 ROLE_MATCHER=3
 
 builtin_interfaces/Time stamp
 # Fully qualified node name (informational: the role says what the node is).

@@ -71,6 +71,16 @@ pub fn run(ros: &RosArgs, setup: &Setup, opts: &Options) -> Result<Outcome> {
     let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    super::start_liveliness(
+        &mut node,
+        NODE,
+        rm::Progress::ROLE_WORLD,
+        &[
+            rm::Progress::ROLE_MATCH_MAKER,
+            rm::Progress::ROLE_RECORDER,
+            rm::Progress::ROLE_MATCHER,
+        ],
+    )?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));

@@ -90,6 +90,12 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
         timeout: opts.match_timeout,
         sample_budget: ros.sample_budget(),
     };
+    super::start_liveliness(
+        &mut node,
+        NODE,
+        rm::Progress::ROLE_MATCH_MAKER,
+        &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCHER],
+    )?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));

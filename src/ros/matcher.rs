@@ -169,6 +169,12 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    super::start_liveliness(
+        &mut node,
+        NODE,
+        rm::Progress::ROLE_MATCHER,
+        &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
+    )?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));

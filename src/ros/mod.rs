@@ -300,6 +300,61 @@ pub fn participant_of(info: &ros2_client::MessageInfo) -> Participant {
     Participant(prefix)
 }
 
+/// How often a node beats on `/ridematch/heartbeat`.
+pub const HEARTBEAT_PERIOD: Duration = Duration::from_millis(500);
+/// Silence after which a watched peer counts as gone (3 missed beats; with the 100-ms check, a
+/// dead peer is reported within 1.6 s of its last beat, i.e. within 2 s of its death).
+pub const PEER_LEASE: Duration = Duration::from_millis(1500);
+
+/// This node's heartbeat and its watch over the peers whose roles are in `watch`, on a thread of
+/// their own (so no wait of the node delays them): beats every [`HEARTBEAT_PERIOD`], and logs
+/// (stderr and `/rosout`) a watched peer silent for [`PEER_LEASE`] and its return. DDS liveliness
+/// QoS would be the standard tool, but rustdds tracks it per participant only, with a fixed 50-s
+/// lease.
+pub fn start_liveliness(
+    node: &mut Node,
+    name: &'static str,
+    me: u8,
+    watch: &'static [u8],
+) -> Result<()> {
+    let publisher = publisher::<rm::Progress>(node, &crate::topics::HEARTBEAT)?;
+    let subscription = subscription::<rm::Progress>(node, &crate::topics::HEARTBEAT)?;
+    let log = NodeLog::new(name, node);
+    let me_name = node.fully_qualified_name();
+    std::thread::Builder::new()
+        .name("heartbeat".into())
+        .spawn(move || {
+            let mut live = crate::wire::Liveness::new(PEER_LEASE);
+            let mut next_beat = std::time::Instant::now();
+            loop {
+                let now = std::time::Instant::now();
+                if now >= next_beat {
+                    let _ = publisher.publish(rm::Progress {
+                        node: me_name.clone(),
+                        role: me,
+                        kind: rm::Progress::ALIVE,
+                        ..Default::default()
+                    });
+                    next_beat = now + HEARTBEAT_PERIOD;
+                }
+                // Undecodable or stray samples are not this thread's business: skip them.
+                while let Ok(Some((h, info))) = subscription.take() {
+                    if h.kind == rm::Progress::ALIVE && h.role != me && watch.contains(&h.role) {
+                        if let Some(back) = live.beat(participant_of(&info), h.role, &h.node, now) {
+                            log.info(&back.to_string());
+                        }
+                    }
+                }
+                for gone in live.check(now) {
+                    log.warn(&gone.to_string());
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+        .context("cannot spawn the heartbeat thread")?;
+    Ok(())
+}
+
 /// The request/reply QoS of `MatchBatch`.
 fn service_qos() -> QosProfile {
     qos(Qos {

@@ -88,6 +88,12 @@ pub fn run(
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    super::start_liveliness(
+        &mut node,
+        NODE,
+        rm::Progress::ROLE_RECORDER,
+        &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
+    )?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
