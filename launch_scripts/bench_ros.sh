@@ -23,7 +23,12 @@ episode() { # $1 = mode, $2 = with recorder (0/1), $3 = run index, $4 = secured 
   "$B" node match-maker --policy fixed:30 "${sec[@]}" >/dev/null 2>&1 & pids+=($!)
   local rec=()
   if [ "$2" = 1 ]; then "$B" node recorder --out "$TMP/bag-$1-$3-$4" "${sec[@]}" >/dev/null 2>&1 & pids+=($!); rec=(--with-recorder); fi
-  "$B" node demand-generator --mode "$1" "${rec[@]}" "${sec[@]}" --json 2>/dev/null | python3 -c 'import json,sys; print(json.load(sys.stdin)["outcome"]["wall_s"])'
+  if ! "$B" node demand-generator --mode "$1" "${rec[@]}" "${sec[@]}" --json > "$TMP/world.json" 2> "$TMP/world.err"; then
+    log "the episode failed: $(tail -n 3 "$TMP/world.err")"
+    kill "${pids[@]}" 2> /dev/null || true
+    return 1
+  fi
+  python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["outcome"]["wall_s"])' "$TMP/world.json"
   wait "${pids[@]}"
 }
 log "600-s episodes over DDS (fixed:30), $REPEAT runs each; wall time from the first tick to the confirmed end"
