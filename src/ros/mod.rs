@@ -300,6 +300,26 @@ pub fn participant_of(info: &ros2_client::MessageInfo) -> Participant {
     Participant(prefix)
 }
 
+/// Longest a node waits, once it has an episode, for a writer on each topic it reads before it
+/// joins anyway (with a warning).
+pub const JOIN_WAIT: Duration = Duration::from_secs(10);
+
+/// Waits until `matched()` holds (every reader the node needs has a matched writer), at most
+/// [`JOIN_WAIT`]; whether it did. A node joins an episode only once it can hear every peer it
+/// needs: the world starts at the JOINEDs, and a volatile sample sent before a reader matched is
+/// lost. Under DDS Security a pair of participants matches only after its handshake, so seconds
+/// later than plain discovery.
+pub fn await_writers(matched: impl Fn() -> bool) -> bool {
+    let deadline = std::time::Instant::now() + JOIN_WAIT;
+    while !matched() {
+        if std::time::Instant::now() > deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    true
+}
+
 /// How often a node beats on `/ridematch/heartbeat`.
 pub const HEARTBEAT_PERIOD: Duration = Duration::from_millis(500);
 /// Silence after which a watched peer counts as gone (3 missed beats; with the 100-ms check, a
