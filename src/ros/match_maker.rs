@@ -147,19 +147,14 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
                         policy.reset(e.seed);
                         log.info(&format!("episode {} ({}, seed {}) with policy {}", e.run_id, e.mode, e.seed, policy.name()));
                         // Join it: the world starts once it sees this, and listens to us only.
-                        let heard = super::await_writers(|| {
-                            [
+                        super::await_writers(&log, &e.run_id, || {
+                            vec![
                                 sub_requests.get_publisher_count(&node),
                                 sub_drivers.get_publisher_count(&node),
                                 sub_events.get_publisher_count(&node),
                                 sub_tick.get_publisher_count(&node),
                             ]
-                            .iter()
-                            .all(|&n| n >= 1)
                         });
-                        if !heard {
-                            log.warn(&format!("joining episode {} before a writer matched each world topic within {:?}", e.run_id, super::JOIN_WAIT));
-                        }
                         pub_progress
                             .publish(rm::Progress {
                                 stamp: stamp(0),

@@ -184,7 +184,10 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
     let mut candidates: std::collections::HashMap<u64, (wire::Participant, String)> =
         Default::default();
     // Episodes a match_maker joined before their Episode message arrived here.
-    let mut joined: std::collections::HashSet<u64> = Default::default();
+    let mut joined: std::collections::HashMap<u64, wire::Participant> = Default::default();
+    // The match_maker whose episode this matcher serves: its DONE (transient local, so it
+    // arrives however late this matcher matched the world's ticks) also ends `--once`.
+    let mut served_by: Option<wire::Participant> = None;
     let mut last_tick: Option<u32> = None;
     // Pools and answers larger than one datagram travel in parts.
     let mut parts = BatchServer::new(MAX_POOL, ros.sample_budget());
@@ -233,7 +236,8 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                             reject(&mut counters, &log, "episode", r);
                         }
                     }
-                    Some(Ok((e, from))) if joined.contains(&e.nonce) => {
+                    Some(Ok((e, from))) if joined.contains_key(&e.nonce) => {
+                        served_by = joined.get(&e.nonce).copied();
                         owners.episode(from, e.nonce).expect("no episode yet");
                         log.info(&format!("serving episode {}", e.run_id));
                         candidates.clear();
@@ -250,16 +254,25 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                 },
                 // The episode to serve is the one a match_maker joined.
                 p = progress.next() => {
-                    if let Some(Ok((p, _))) = p {
+                    if let Some(Ok((p, from))) = p {
                         if owners.nonce().is_none() && p.role == rm::Progress::ROLE_MATCH_MAKER && p.kind == rm::Progress::JOINED {
                             if let Some((world, run_id)) = candidates.remove(&p.episode) {
                                 owners.episode(world, p.episode).expect("no episode yet");
+                                served_by = Some(from);
                                 log.info(&format!("serving episode {run_id}"));
                                 candidates.clear();
                             } else if joined.len() < MAX_CANDIDATE_EPISODES {
                                 // DDS does not order across writers: the episode may come later.
-                                joined.insert(p.episode);
+                                joined.insert(p.episode, from);
                             }
+                        } else if once.is_some()
+                            && p.role == rm::Progress::ROLE_MATCH_MAKER
+                            && p.kind == rm::Progress::DONE
+                            && owners.nonce() == Some(p.episode)
+                            && served_by == Some(from)
+                        {
+                            log.info("the episode's match_maker is done");
+                            return Ok(());
                         }
                     }
                 },

@@ -304,20 +304,23 @@ pub fn participant_of(info: &ros2_client::MessageInfo) -> Participant {
 /// joins anyway (with a warning).
 pub const JOIN_WAIT: Duration = Duration::from_secs(10);
 
-/// Waits until `matched()` holds (every reader the node needs has a matched writer), at most
-/// [`JOIN_WAIT`]; whether it did. A node joins an episode only once it can hear every peer it
-/// needs: the world starts at the JOINEDs, and a volatile sample sent before a reader matched is
-/// lost. Under DDS Security a pair of participants matches only after its handshake, so seconds
-/// later than plain discovery.
-pub fn await_writers(matched: impl Fn() -> bool) -> bool {
+/// Waits until every count of `writers()` (matched writers per topic the node reads) is at least
+/// 1, at most [`JOIN_WAIT`], then returns; warns when it gave up. A node joins an episode only once
+/// it can hear every peer it needs: the world starts at the JOINEDs, and a volatile sample sent
+/// before a reader matched is lost. Under DDS Security a pair of participants matches only after
+/// its handshake, so seconds later than plain discovery.
+pub fn await_writers(log: &NodeLog, run_id: &str, writers: impl Fn() -> Vec<usize>) {
     let deadline = std::time::Instant::now() + JOIN_WAIT;
-    while !matched() {
+    while writers().contains(&0) {
         if std::time::Instant::now() > deadline {
-            return false;
+            log.warn(&format!(
+                "joining episode {run_id} although a topic it reads has no matched writer after {JOIN_WAIT:?} (matched writers per topic: {:?})",
+                writers()
+            ));
+            return;
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    true
 }
 
 /// How often a node beats on `/ridematch/heartbeat`.
@@ -471,6 +474,30 @@ async fn call_with_retry(
     )
 }
 
+/// What one answer of the matcher means for a batch in parts.
+enum Judged {
+    Take(rm::MatchBatchResponse),
+    /// The matcher lost the earlier parts: send the whole batch again.
+    Resend,
+    /// Refused (logged and counted): the batch matches nobody.
+    Refused,
+}
+
+fn judge(
+    r: rm::MatchBatchResponse,
+    refused: &dyn Fn(&rm::MatchBatchResponse, &mut Counters),
+    counters: &mut Counters,
+) -> Judged {
+    match (r.ok, r.resend) {
+        (true, _) => Judged::Take(r),
+        (false, true) => Judged::Resend,
+        (false, false) => {
+            refused(&r, counters);
+            Judged::Refused
+        }
+    }
+}
+
 /// One `MatchBatch` of `request`, in parts when the pool or its answer exceeds one sample
 /// ([`crate::parts`]). `None`: the matcher refused the batch (logged and counted; it matches
 /// nobody). A matcher that lost the earlier parts (restarted) gets the whole batch once more.
@@ -497,16 +524,18 @@ pub async fn call_match_batch(
         let mut answer = Vec::new();
         let mut resend = false;
         for c in &calls {
-            let r = call_with_retry(client, c, label, call.timeout, log, counters).await?;
-            if !r.ok {
-                if r.resend {
+            match judge(
+                call_with_retry(client, c, label, call.timeout, log, counters).await?,
+                &refused,
+                counters,
+            ) {
+                Judged::Take(r) => answer = vec![r],
+                Judged::Resend => {
                     resend = true;
                     break;
                 }
-                refused(&r, counters);
-                return Ok(None);
+                Judged::Refused => return Ok(None),
             }
-            answer = vec![r];
         }
         let parts_due = answer.first().map_or(0, |a| a.parts);
         if !resend && !(1..=parts::MAX_PARTS).contains(&parts_due) {
@@ -525,15 +554,14 @@ pub async fn call_match_batch(
                 counters,
             )
             .await?;
-            if !r.ok {
-                if r.resend {
+            match judge(r, &refused, counters) {
+                Judged::Take(r) => answer.push(r),
+                Judged::Resend => {
                     resend = true;
                     break;
                 }
-                refused(&r, counters);
-                return Ok(None);
+                Judged::Refused => return Ok(None),
             }
-            answer.push(r);
         }
         if resend {
             counters.handled("matcher_resends");

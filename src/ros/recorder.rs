@@ -163,8 +163,8 @@ pub fn run(
                             s.write(ch(&topics::EPISODE), sim_now_ns, now_ns(), &cdr_encode(&e)?)?;
                             sink = Some(s);
                             counters.handled("messages");
-                            let heard = super::await_writers(|| {
-                                [
+                            super::await_writers(&log, &e.run_id, || {
+                                vec![
                                     sub_requests.get_publisher_count(&node),
                                     sub_drivers.get_publisher_count(&node),
                                     sub_events.get_publisher_count(&node),
@@ -173,12 +173,7 @@ pub fn run(
                                     sub_decisions.get_publisher_count(&node),
                                     sub_assignments.get_publisher_count(&node),
                                 ]
-                                .iter()
-                                .all(|&n| n >= 1)
                             });
-                            if !heard {
-                                log.warn(&format!("joining episode {} before a writer matched each recorded topic within {:?}", e.run_id, super::JOIN_WAIT));
-                            }
                             pub_progress
                                 .publish(progress(&me, rm::Progress::JOINED, e.nonce, 0))
                                 .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
