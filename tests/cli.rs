@@ -699,3 +699,24 @@ fn max_sample_bytes_is_bounded_by_one_datagram() {
     let o = ridematch(&["node", "matcher", "--max-sample-bytes", "1200", "--help"]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+/// As with SROS2, `ROS_SECURITY_ENABLE=true` turns security on: without a keystore that is a
+/// clear error before any DDS traffic, never a silent plain run.
+#[test]
+fn ros_security_enable_without_a_keystore_is_a_clear_error() {
+    if !cfg!(feature = "ros") {
+        return;
+    }
+    let o = Command::new(common::ridematch_bin())
+        .args(["node", "matcher", "--once"])
+        .env("ROS_SECURITY_ENABLE", "true")
+        .env_remove("ROS_SECURITY_KEYSTORE")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("ROS_SECURITY_KEYSTORE is not set"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -454,7 +454,8 @@ fn a_node_whose_permissions_lack_a_topic_cannot_publish_there() {
     let ks = tmp.path().join("keystore");
     keystore(&ks, &["match_maker:rt/match/assignments"]);
     let script = format!(
-        "F='--keystore {ks}'\nO={t}\n\
+        // The keystore as SROS2 users give it: through the environment.
+        "export ROS_SECURITY_ENABLE=true ROS_SECURITY_KEYSTORE={ks}\nF=''\nO={t}\n\
          (timeout 30 $B node matcher --once --idle-timeout 5 $F 2> $O/matcher.err || true) &\n\
          (set +e; timeout 30 $B node match-maker --policy fixed:10 $F 2> $O/mm.err; echo $? > $O/mm.rc) &\n\
          (set +e; timeout 30 $B node demand-generator --mode hailing --duration 60 --startup-timeout 8 $F > $O/world.json 2> $O/world.err; echo $? > $O/world.rc)\nwait",

@@ -66,11 +66,12 @@ pub struct RosArgs {
     pub max_sample_bytes: Option<usize>,
     /// DDS Security: an SROS2-style keystore (made by launch_scripts/keystore.sh); the node
     /// authenticates with its enclave's identity, and talks only to participants of the same
-    /// CA, on the topics its permissions allow, encrypted. Needs the `security` build feature
-    #[arg(long, env = "ROS_SECURITY_KEYSTORE", value_name = "DIR")]
+    /// CA, on the topics its permissions allow, encrypted. Needs the `security` build feature.
+    /// As with SROS2, ROS_SECURITY_ENABLE=true with ROS_SECURITY_KEYSTORE does the same
+    #[arg(long, value_name = "DIR")]
     pub keystore: Option<std::path::PathBuf>,
-    /// The enclave within --keystore [default: /ridematch/<node>]
-    #[arg(long, env = "ROS_SECURITY_ENCLAVE", requires = "keystore")]
+    /// The enclave within the keystore (else ROS_SECURITY_ENCLAVE) [default: /ridematch/<node>]
+    #[arg(long)]
     pub enclave: Option<String>,
 }
 
@@ -167,8 +168,8 @@ impl RosArgs {
         if !self.all_interfaces {
             builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
         }
-        if let Some(keystore) = &self.keystore {
-            builder = secured(builder, keystore, &self.enclave(node))?;
+        if let Some(keystore) = self.keystore()? {
+            builder = secured(builder, &keystore, &self.enclave(node))?;
         }
         let dp = builder
             .build()
@@ -176,10 +177,32 @@ impl RosArgs {
         Context::from_domain_participant(dp).context("cannot create the ROS 2 context")
     }
 
+    /// The keystore: `--keystore`, else (as SROS2 reads them) ROS_SECURITY_KEYSTORE when
+    /// ROS_SECURITY_ENABLE is `true`; none means plain DDS.
+    pub fn keystore(&self) -> Result<Option<std::path::PathBuf>> {
+        if let Some(k) = &self.keystore {
+            return Ok(Some(k.clone()));
+        }
+        if std::env::var("ROS_SECURITY_ENABLE").is_ok_and(|v| v.eq_ignore_ascii_case("true")) {
+            return match std::env::var_os("ROS_SECURITY_KEYSTORE") {
+                Some(k) if !k.is_empty() => Ok(Some(k.into())),
+                _ => anyhow::bail!(
+                    "ROS_SECURITY_ENABLE=true but ROS_SECURITY_KEYSTORE is not set (or give --keystore)"
+                ),
+            };
+        }
+        Ok(None)
+    }
+
     /// The keystore enclave a node's identity and permissions come from.
     pub fn enclave(&self, node: &str) -> String {
         self.enclave
             .clone()
+            .or_else(|| {
+                std::env::var("ROS_SECURITY_ENCLAVE")
+                    .ok()
+                    .filter(|e| !e.is_empty())
+            })
             .unwrap_or_else(|| format!("/ridematch/{node}"))
     }
 
