@@ -99,11 +99,11 @@ pub struct BatchOutput {
 
 /// Largest pool per side a batch may have (the matcher node's limit too, and the `.msg` bound):
 /// the assignment holds rows × columns costs (10,000 × 10,000: 0.8 GB) and is cubic at worst
-/// (measured on 2 cores: 5,000 × 5,000 random hailing in 8 s, 10,000 × 10,000 in about a minute).
+/// (`ridematch match`, random points, on 2 cores: 5,000 × 5,000 in 8.3 s, 10,000 × 10,000 in 34 s and 0.9 GB).
 pub const MAX_BATCH_SIDE: usize = 10_000;
 /// Largest pooling pool, in requests: pairing checks every pair of requests (measured on 2 cores:
 /// 2,000 requests × 100 drivers in 64 s), so a pooling batch is bounded far below a hailing one
-/// (1,000 requests: about 16 s at worst).
+/// (1,000 requests × 100 drivers: 6.5 s).
 pub const MAX_POOLING_REQUESTS: usize = 1_000;
 /// Speeds a batch may assume, km/h: anything else is a unit mistake, not a vehicle.
 pub const SPEED_RANGE_KMH: std::ops::RangeInclusive<f64> = 1.0..=200.0;

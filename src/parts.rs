@@ -168,34 +168,47 @@ impl Parted for rm::MatchBatchResponse {
     }
 }
 
+/// `msg` split into parts whose `assignments` fit `budget` bytes each, numbered with `number`
+/// (one part when they fit or there are none): the one splitter of `Assignments` and of
+/// `MatchBatch` answers.
+fn assignment_parts<M: Clone>(
+    mut msg: M,
+    budget: usize,
+    field: fn(&mut M) -> &mut Vec<rm::Assignment>,
+    number: fn(&mut M, u32, u32),
+) -> Vec<M> {
+    let runs = split_to_budget(std::mem::take(field(&mut msg)), item_budget(budget));
+    if runs.is_empty() {
+        number(&mut msg, 0, 1);
+        return vec![msg];
+    }
+    let parts = runs.len() as u32;
+    runs.into_iter()
+        .enumerate()
+        .map(|(i, run)| {
+            let mut part = msg.clone();
+            *field(&mut part) = run;
+            number(&mut part, i as u32, parts);
+            part
+        })
+        .collect()
+}
+
 /// The parts of one tick's assignments below `budget` bytes each (one part when they fit).
 pub fn assignments_parts(
-    mut msg: rm::Assignments,
+    msg: rm::Assignments,
     budget: usize,
 ) -> Result<Vec<rm::Assignments>, Reject> {
-    let items = std::mem::take(&mut msg.assignments);
-    let runs = split_to_budget(items, item_budget(budget));
-    if runs.len() > MAX_PARTS as usize {
-        return Err(too_many_parts("the assignments", runs.len(), budget));
+    let parts = assignment_parts(
+        msg,
+        budget,
+        |m| &mut m.assignments,
+        |m, part, parts| (m.part, m.parts) = (part, parts),
+    );
+    if parts.len() > MAX_PARTS as usize {
+        return Err(too_many_parts("the assignments", parts.len(), budget));
     }
-    let parts = runs.len().max(1) as u32;
-    if runs.is_empty() {
-        return Ok(vec![rm::Assignments {
-            part: 0,
-            parts: 1,
-            ..msg
-        }]);
-    }
-    Ok(runs
-        .into_iter()
-        .enumerate()
-        .map(|(i, assignments)| rm::Assignments {
-            part: i as u32,
-            parts,
-            assignments,
-            ..msg.clone()
-        })
-        .collect())
+    Ok(parts)
 }
 
 /// The calls that carry `request` as batch `batch`, each below `budget` bytes: one call when it
@@ -207,7 +220,9 @@ pub fn pool_parts(
 ) -> Result<Vec<rm::MatchBatchRequest>, Reject> {
     request.batch = batch;
     request.result_part = 0;
-    if cdr_len(&request) + REPEATED_FIELDS_BYTES / 4 <= budget {
+    // + 20: the CDR encapsulation header `cdr_len` leaves out, and the 16-byte request header
+    // of the rmw_cyclonedds service mapping.
+    if cdr_len(&request) + 20 <= budget {
         request.part = 0;
         request.parts = 1;
         return Ok(vec![request]);
@@ -246,28 +261,13 @@ pub fn answer_request(batch: u64, part: u32) -> rm::MatchBatchRequest {
 }
 
 /// The parts of an answer below `budget` bytes each (a refusal or a small answer is one part).
-pub fn answer_parts(
-    mut answer: rm::MatchBatchResponse,
-    budget: usize,
-) -> Vec<rm::MatchBatchResponse> {
-    let items = std::mem::take(&mut answer.assignments);
-    let runs = split_to_budget(items, item_budget(budget));
-    if runs.len() <= 1 {
-        answer.assignments = runs.into_iter().next().unwrap_or_default();
-        answer.part = 0;
-        answer.parts = 1;
-        return vec![answer];
-    }
-    let parts = runs.len() as u32;
-    runs.into_iter()
-        .enumerate()
-        .map(|(i, assignments)| rm::MatchBatchResponse {
-            part: i as u32,
-            parts,
-            assignments,
-            ..answer.clone()
-        })
-        .collect()
+pub fn answer_parts(answer: rm::MatchBatchResponse, budget: usize) -> Vec<rm::MatchBatchResponse> {
+    assignment_parts(
+        answer,
+        budget,
+        |m| &mut m.assignments,
+        |m, part, parts| (m.part, m.parts) = (part, parts),
+    )
 }
 
 /// What [`Assembler::push`] made of a part.

@@ -619,16 +619,12 @@ impl Liveness {
             return None;
         }
         let node: String = node.chars().take(256).collect();
-        let peer = self
-            .peers
-            .entry(from)
-            .or_insert_with(|| (role, node.clone(), now, false));
-        let was_silent = std::mem::replace(&mut peer.3, false);
-        *peer = (role, node, now, false);
-        was_silent.then(|| Liveliness::Back {
+        let was_silent = self.peers.get(&from).is_some_and(|p| p.3);
+        self.peers.insert(from, (role, node.clone(), now, false));
+        was_silent.then_some(Liveliness::Back {
             participant: from,
             role,
-            node: peer.1.clone(),
+            node,
         })
     }
 
