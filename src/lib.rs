@@ -18,6 +18,7 @@
 //! | [`headroom`] | yardsticks of what timing can gain: best and hindsight fixed interval, clairvoyant lookahead |
 //! | [`msgs`] | ROS 2 message types generated from the interface package `msg/` |
 //! | [`parts`] | samples below one datagram: batches and assignments split and joined |
+//! | [`machine`] | the nodes as plain state machines (world, match-maker), driven by the `ros` shells and by tests |
 //! | [`keystore`] | DDS Security governance and per-node permissions from the topic table |
 //! | [`batch`] | the JSON batch format of `ridematch match` |
 //! | [`mapview`] | a map-ready view of each tick (GeoJSON for Foxglove's Map panel) |
@@ -49,6 +50,7 @@ pub mod demand;
 pub mod experiment;
 pub mod headroom;
 pub mod keystore;
+pub mod machine;
 pub mod mapview;
 pub mod matching;
 pub mod metrics;

@@ -242,7 +242,7 @@ enum NodeCommand {
         #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
         data: PathBuf,
     },
-    /// Records the episode's topics to bags/<run-id>/ (rosbag2 MCAP) and exits at its end.
+    /// Records each episode's topics to bags/<run-id>/ (rosbag2 MCAP), --episodes of them.
     Recorder {
         #[command(flatten)]
         ros: ridematch::ros::RosArgs,
@@ -256,7 +256,11 @@ enum NodeCommand {
         /// starts, wait as long as it takes).
         #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
         idle_timeout: f64,
-        /// Print the outcome (bag, messages per topic, counters, complete) as JSON.
+        /// Episodes to record before exiting, one bag each: a number, or `forever` (until
+        /// SIGINT/SIGTERM, which finishes the bag being written).
+        #[arg(long, default_value = "1", value_parser = parse_episode_count)]
+        episodes: EpisodeCount,
+        /// Print each bag's outcome (bag, messages per topic, counters, complete) as a JSON line.
         #[arg(long)]
         json: bool,
     },
@@ -272,13 +276,21 @@ struct DemandGeneratorArgs {
     /// Base seed: the episode is episode --episode of `simulate --seed` (same scenario, same result).
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Episode index under the base seed.
+    /// Episode index under the base seed (of the first episode).
     #[arg(long, default_value_t = 0)]
     episode: u64,
-    /// Run id (names the bag directory: 1–64 of A–Z a–z 0–9 . _ -, not starting with a dot);
-    /// default: <mode>-s<seed>-e<episode>-<unix time>.
+    /// Episodes to run back to back: --episode, --episode + 1, ... (one bag each).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    episodes: u64,
+    /// Run id (names the bag directory: 1–64 of A–Z a–z 0–9 . _ -, not starting with a dot; with
+    /// --episodes N > 1, episode k is <run-id>-e<k>); default: <mode>-s<seed>-e<episode>-<unix time>.
     #[arg(long, value_parser = parse_run_id)]
     run_id: Option<String>,
+    /// Pacing: `lockstep` (each tick waits for its decision: distributed = in-process), or
+    /// `wall[:FACTOR]` (FACTOR simulated seconds per wall second, default 1; the world never
+    /// waits: a decision that misses its tick is counted and applied at the next).
+    #[arg(long, default_value = "lockstep", value_parser = ridematch::machine::world::Clock::parse)]
+    clock: ridematch::machine::world::Clock,
     /// Also wait for a recorder (start, and at most a few ticks ahead of it).
     #[arg(long)]
     with_recorder: bool,
@@ -308,6 +320,9 @@ struct MatchMakerArgs {
     /// Learned policies sample their actions instead of taking the most likely one.
     #[arg(long)]
     sample: bool,
+    /// Episodes to serve before exiting: a number, or `forever` (until SIGINT/SIGTERM).
+    #[arg(long, default_value = "1", value_parser = parse_episode_count)]
+    episodes: EpisodeCount,
     /// Give up when nothing arrives for this many seconds during an episode (before one starts,
     /// wait as long as it takes).
     #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
@@ -996,6 +1011,24 @@ fn parse_timeout(s: &str) -> Result<f64, String> {
     Ok(v)
 }
 
+/// How many episodes a long-running node serves: `Some(n)`, or `None` for `forever`.
+#[cfg(feature = "ros")]
+#[derive(Debug, Clone, Copy)]
+struct EpisodeCount(Option<u64>);
+
+#[cfg(feature = "ros")]
+fn parse_episode_count(s: &str) -> Result<EpisodeCount, String> {
+    if s == "forever" {
+        return Ok(EpisodeCount(None));
+    }
+    match s.parse::<u64>() {
+        Ok(n) if n >= 1 => Ok(EpisodeCount(Some(n))),
+        _ => Err(format!(
+            "`{s}` is not a number of episodes (1 or more) nor `forever`"
+        )),
+    }
+}
+
 fn parse_run_id(s: &str) -> Result<String, String> {
     ridematch::wire::check_run_id(s)
         .map(|()| s.to_string())
@@ -1009,58 +1042,85 @@ fn node(cmd: NodeCommand) -> Result<()> {
     match cmd {
         NodeCommand::DemandGenerator(a) => {
             let setup = a.world.setup()?;
-            let seed = scenario::episode_seed(SeedPurpose::Evaluation, a.seed, a.episode);
-            let run_id = a.run_id.clone().unwrap_or_else(|| {
-                let now = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_secs());
-                format!(
-                    "{}-s{}-e{}-{now}",
-                    setup.world.params.mode.as_str(),
-                    a.seed,
-                    a.episode
-                )
-            });
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            let mode = setup.world.params.mode.as_str();
+            let episodes: Vec<(String, u64)> = (a.episode..a.episode + a.episodes)
+                .map(|k| {
+                    let run_id = match (&a.run_id, a.episodes) {
+                        (Some(id), 1) => id.clone(),
+                        (Some(id), _) => format!("{id}-e{k}"),
+                        (None, _) => format!("{mode}-s{}-e{k}-{now}", a.seed),
+                    };
+                    (
+                        run_id,
+                        scenario::episode_seed(SeedPurpose::Evaluation, a.seed, k),
+                    )
+                })
+                .collect();
+            for (id, _) in &episodes {
+                parse_run_id(id).map_err(|e| anyhow::anyhow!("--run-id: {e}"))?;
+            }
             let opts = ros::demand_generator::Options {
-                run_id: run_id.clone(),
-                seed,
+                episodes,
                 with_recorder: a.with_recorder,
                 extra_readers: a.extra_readers,
                 startup_timeout: Duration::from_secs_f64(a.startup_timeout),
                 decision_timeout: Duration::from_secs_f64(a.decision_timeout),
+                clock: a.clock,
             };
-            let out = ros::demand_generator::run(&a.ros, &setup, &opts)?;
-            if a.json {
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(
-                        &serde_json::json!({ "run_id": run_id, "seed": seed, "outcome": out, "peak_rss_mb": ros::peak_rss_mb() })
-                    )?
-                );
-            } else {
-                let m = &out.metrics;
-                println!(
-                    "run {run_id}: {} ticks in {:.2} s wall · served {} · avg total waiting {:.3} s · decisions {} · rejected inputs {} · peak RSS {:.0} MB",
-                    m.ticks,
-                    out.wall_s,
-                    m.served,
-                    m.avg_total_waiting_s(),
-                    m.decisions,
-                    out.counters.rejected_total(),
-                    ros::peak_rss_mb().unwrap_or(f64::NAN)
-                );
-            }
+            ros::demand_generator::run(&a.ros, &setup, &opts, |out| {
+                let rss = ros::rss_mb();
+                if a.json {
+                    println!(
+                        "{}",
+                        serde_json::to_string(&serde_json::json!({
+                            "run_id": out.run_id,
+                            "seed": out.seed,
+                            "outcome": out,
+                            "rss_mb": rss,
+                            "peak_rss_mb": ros::peak_rss_mb(),
+                        }))?
+                    );
+                } else {
+                    let m = &out.metrics;
+                    println!(
+                        "run {}: {} ticks in {:.2} s wall · served {} · avg total waiting {:.3} s · decisions {} · rejected inputs {} · RSS {:.0} MB",
+                        out.run_id,
+                        m.ticks,
+                        out.wall_s,
+                        m.served,
+                        m.avg_total_waiting_s(),
+                        m.decisions,
+                        out.counters.rejected_total(),
+                        rss.unwrap_or(f64::NAN)
+                    );
+                }
+                Ok(())
+            })?;
         }
         NodeCommand::MatchMaker(a) => {
             let opts = ros::match_maker::Options {
                 policy: a.policy.clone(),
                 sample: a.sample,
                 data_dir: a.data.clone(),
+                episodes: a.episodes.0,
                 idle_timeout: Duration::from_secs_f64(a.idle_timeout),
                 startup_timeout: Duration::from_secs_f64(a.startup_timeout),
                 match_timeout: Duration::from_secs_f64(a.match_timeout),
             };
-            let out = ros::match_maker::run(&a.ros, &opts)?;
+            let out = ros::match_maker::run(&a.ros, &opts, |e| {
+                eprintln!(
+                    "[match_maker] episode {} (seed {}): {} decisions, {} matches, {} ticks skipped, RSS {:.0} MB",
+                    e.run_id,
+                    e.seed,
+                    e.decisions,
+                    e.matches,
+                    e.ticks_skipped,
+                    ros::rss_mb().unwrap_or(f64::NAN)
+                );
+            })?;
             let peak = ros::peak_rss_mb();
             if a.json {
                 let mut v = serde_json::to_value(&out)?;
@@ -1068,7 +1128,8 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 println!("{}", serde_json::to_string(&v)?);
             }
             eprintln!(
-                "[match_maker] {} decisions, {} matches, counters {}, peak RSS {:.0} MB",
+                "[match_maker] {} episodes, {} decisions, {} matches, counters {}, peak RSS {:.0} MB",
+                out.episodes,
                 out.decisions,
                 out.matches,
                 serde_json::to_string(&out.counters)?,
@@ -1117,26 +1178,37 @@ fn node(cmd: NodeCommand) -> Result<()> {
             bags_dir,
             out,
             idle_timeout,
+            episodes,
             json,
         } => {
-            let o = ros::recorder::run(
+            ros::recorder::run(
                 &r,
                 &bags_dir,
                 out.as_deref(),
                 Duration::from_secs_f64(idle_timeout),
+                episodes.0,
+                |o| {
+                    let rss = ros::rss_mb();
+                    if json {
+                        if let Ok(mut v) = serde_json::to_value(o) {
+                            v["rss_mb"] = serde_json::json!(rss);
+                            v["peak_rss_mb"] = serde_json::json!(ros::peak_rss_mb());
+                            println!("{v}");
+                        }
+                    }
+                    eprintln!(
+                        "[recorder] wrote {} ({} messages{}), counters {}, RSS {:.0} MB",
+                        o.bag.display(),
+                        o.messages.iter().map(|m| m.1).sum::<u64>(),
+                        if o.complete { "" } else { ", incomplete" },
+                        serde_json::to_string(&o.counters).unwrap_or_default(),
+                        rss.unwrap_or(f64::NAN)
+                    );
+                },
             )?;
-            let peak = ros::peak_rss_mb();
-            if json {
-                let mut v = serde_json::to_value(&o)?;
-                v["peak_rss_mb"] = serde_json::json!(peak);
-                println!("{}", serde_json::to_string(&v)?);
-            }
             eprintln!(
-                "[recorder] wrote {} ({} messages), counters {}, peak RSS {:.0} MB",
-                o.bag.display(),
-                o.messages.iter().map(|m| m.1).sum::<u64>(),
-                serde_json::to_string(&o.counters)?,
-                peak.unwrap_or(f64::NAN)
+                "[recorder] peak RSS {:.0} MB",
+                ros::peak_rss_mb().unwrap_or(f64::NAN)
             );
         }
     }

@@ -45,3 +45,6 @@ float64 cancel_penalty_s
 DemandShock[<=64] shocks
 # Number of road nodes of the network the world routes on (node ids are 0 .. road_nodes-1).
 uint32 road_nodes
+# How the world paces its ticks: 0 = lockstep (tick t+1 starts once tick t is decided); F > 0 =
+# wall clock, F simulated seconds per wall second, and the world never waits for a decision.
+float64 clock_factor

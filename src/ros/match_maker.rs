@@ -1,20 +1,18 @@
-//! `match_maker`: keeps the pool of unmatched requests and idle drivers from the topics, runs the
-//! timing policy once per simulated second, calls the matcher's `MatchBatch` when it matches, and
-//! publishes every decision (with its observation) and batch.
+//! `match_maker`: a thin DDS shell over [`crate::machine::match_maker::MatchMaker`]: keeps the
+//! pool of unmatched requests and idle drivers from the topics, runs the timing policy once per
+//! simulated second, calls the matcher's `MatchBatch` when it matches, and publishes every
+//! decision (with its observation) and batch; episode after episode.
 
-use super::{after, call_match_batch, publisher, reject, samples, spin, subscription, RosArgs};
+use super::{after, call_match_batch, publisher, samples, spin, subscription, RosArgs};
 use crate::data::RoadData;
-use crate::demand::RequestSpec;
-use crate::matching::Mode;
-use crate::msgs::{ridematch_msgs as rm, stamp};
-use crate::policy::{PolicySpec, TimingPolicy};
+pub use crate::machine::match_maker::EpisodeSummary;
+use crate::machine::match_maker::{Config, MatchMaker, Output};
+use crate::msgs::ridematch_msgs as rm;
 use crate::topics;
-use crate::wire::{self, Counters, Reject};
-use crate::world::{MatchPreview, Observation, RecentActivity};
-use anyhow::{bail, Result};
+use crate::wire::Counters;
+use anyhow::{bail, Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
-use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -26,7 +24,9 @@ pub struct Options {
     pub policy: String,
     pub sample: bool,
     pub data_dir: PathBuf,
-    /// Give up when nothing arrives for this long.
+    /// Episodes to serve before exiting; `None`: until stopped (SIGINT/SIGTERM).
+    pub episodes: Option<u64>,
+    /// Give up when nothing arrives for this long during an episode.
     pub idle_timeout: Duration,
     /// How long to wait for the matcher service at start.
     pub startup_timeout: Duration,
@@ -35,46 +35,35 @@ pub struct Options {
     pub match_timeout: Duration,
 }
 
-/// The match-maker's view of the world, rebuilt from messages only.
-#[derive(Default)]
-struct Pool {
-    /// Unmatched requests by id, with the message they came in.
-    waiting: BTreeMap<u64, (RequestSpec, rm::RideRequest)>,
-    /// Idle drivers by id.
-    idle: BTreeMap<u64, rm::DriverState>,
-    /// Every id seen, to refuse duplicates.
-    seen_requests: std::collections::HashSet<u64>,
-    /// Requests whose MATCHED or CANCELLED event came before the request itself: DDS does not
-    /// order across topics, and during the warm-up the world matches without waiting for us.
-    ended_early: std::collections::HashSet<u64>,
-    received: (u64, u64, u64),
-    /// The history behind the extended observation, fed as the world feeds its own.
-    activity: RecentActivity,
+/// Samples taken in before each decision step at most.
+const MAX_SAMPLES_PER_STEP: usize = 100_000;
+
+/// One sample of any topic the match-maker reads.
+enum Input {
+    Episode(Sample<rm::Episode>),
+    Request(Sample<rm::RideRequest>),
+    Driver(Sample<rm::DriverState>),
+    Event(Sample<rm::RideEvent>),
+    Tick(Sample<rm::WorldTick>),
 }
 
-impl Pool {
-    /// The `MatchBatch` request of the current pool (by id: the world's canonical batch order).
-    fn batch_request(&self, ep: &rm::Episode, mode: Mode) -> rm::MatchBatchRequest {
-        rm::MatchBatchRequest {
-            mode: mode.as_str().into(),
-            speed_mps: ep.speed_mps,
-            min_ddr: ep.min_ddr,
-            pickup_cost: ep.pickup_cost.clone(),
-            requests: self.waiting.values().map(|(_, m)| m.clone()).collect(),
-            drivers: self.idle.values().cloned().collect(),
-            ..Default::default()
-        }
-    }
-}
+type Sample<T> = Result<(T, crate::wire::Participant), crate::wire::Reject>;
 
 #[derive(Debug, serde::Serialize)]
 pub struct Outcome {
     pub counters: Counters,
+    pub episodes: u64,
     pub decisions: u64,
     pub matches: u64,
 }
 
-pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
+/// Serves episodes until `opts.episodes` are done or a signal stops it between episodes;
+/// `report` gets each episode's summary as it ends.
+pub fn run(
+    ros: &RosArgs,
+    opts: &Options,
+    mut report: impl FnMut(&EpisodeSummary),
+) -> Result<Outcome> {
     let data = RoadData::load(&opts.data_dir)?;
     let ctx = ros.context(NODE)?;
     let mut node = ros.node(
@@ -83,6 +72,10 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
         &[
             ("policy", ParameterValue::String(opts.policy.clone())),
             ("sample", ParameterValue::Boolean(opts.sample)),
+            (
+                "episodes",
+                ParameterValue::Integer(opts.episodes.map_or(0, |n| n as i64)),
+            ),
         ],
     )?;
     let client = super::match_batch_client(&mut node, ros)?;
@@ -112,304 +105,159 @@ pub fn run(ros: &RosArgs, opts: &Options) -> Result<Outcome> {
     let pub_counters = publisher::<rm::NodeCounters>(&mut node, &topics::COUNTERS)?;
     let me = node.fully_qualified_name();
 
-    let mut counters = Counters::default();
-    let mut owners = wire::Owners::default();
-    let mut pool = Pool::default();
-    let mut episode: Option<(rm::Episode, Mode, Box<dyn TimingPolicy>)> = None;
-    let mut ticks: VecDeque<rm::WorldTick> = VecDeque::new();
-    let mut last_match: i64 = -1;
-    let mut next_tick: u32 = 0;
-    let (mut decisions, mut matches) = (0u64, 0u64);
-
+    let mut mm = MatchMaker::new(
+        Config {
+            policy: opts.policy.clone(),
+            sample: opts.sample,
+            data_dir: opts.data_dir.clone(),
+            node: me.clone(),
+        },
+        data,
+    );
+    let mut outcome = Outcome {
+        counters: Counters::default(),
+        episodes: 0,
+        decisions: 0,
+        matches: 0,
+    };
     let mut s_episode = samples(&sub_episode).fuse();
     let mut s_requests = samples(&sub_requests).fuse();
     let mut s_drivers = samples(&sub_drivers).fuse();
     let mut s_events = samples(&sub_events).fuse();
     let mut s_tick = samples(&sub_tick).fuse();
+    let mut signals =
+        async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
+            .context("cannot listen for SIGINT/SIGTERM")?
+            .fuse();
+    let closed = |what: &str| anyhow::anyhow!("the {what} stream closed");
     smol::block_on(async {
         loop {
             futures::select! {
-                m = s_episode.next() => match m.map(|m| m.and_then(|(e, from)| owners.episode(from, e.nonce).map(|first| (e, first)))) {
-                    // The same episode again (a transient-local copy): nothing to do.
-                    Some(Ok((_, false))) => {}
-                    Some(Ok((e, true))) => {
-                        let mode = match e.mode.as_str() {
-                            "hailing" => Mode::Hailing,
-                            "pooling" => Mode::Pooling,
-                            other => { reject(&mut counters, &log, "episode", Reject::BadField(format!("unknown mode `{other}`"))); continue; }
-                        };
-                        if e.road_nodes as usize != data.nodes.len() {
-                            bail!("the world routes on {} road nodes, {} has {}", e.road_nodes, opts.data_dir.display(), data.nodes.len());
-                        }
-                        let spec = PolicySpec::parse(&opts.policy, mode, &opts.data_dir)?.sampling(opts.sample);
-                        pool.activity.set_clock_at_tick0(RecentActivity::clock_at_tick0(e.start_s, e.warmup_s));
-                        let mut policy = spec.build();
-                        policy.reset(e.seed);
-                        log.info(&format!("episode {} ({}, seed {}) with policy {}", e.run_id, e.mode, e.seed, policy.name()));
-                        // Join it: the world starts once it sees this, and listens to us only.
-                        super::await_writers(&log, &e.run_id, || {
-                            vec![
-                                sub_requests.get_publisher_count(&node),
-                                sub_drivers.get_publisher_count(&node),
-                                sub_events.get_publisher_count(&node),
-                                sub_tick.get_publisher_count(&node),
-                            ]
-                        });
-                        pub_progress
-                            .publish(rm::Progress {
-                                stamp: stamp(0),
-                                node: me.clone(),
-                                role: rm::Progress::ROLE_MATCH_MAKER,
-                                kind: rm::Progress::JOINED,
-                                episode: e.nonce,
-                                tick: 0,
-                            })
-                            .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
-                        episode = Some((e, mode, policy));
+                m = s_episode.next() => mm.on_episode(m.ok_or_else(|| closed("episode"))?)?,
+                m = s_requests.next() => mm.on_request(m.ok_or_else(|| closed("request"))?)?,
+                m = s_drivers.next() => mm.on_driver(m.ok_or_else(|| closed("driver-state"))?)?,
+                m = s_events.next() => mm.on_event(m.ok_or_else(|| closed("event"))?)?,
+                m = s_tick.next() => mm.on_tick(m.ok_or_else(|| closed("tick"))?)?,
+                // Between episodes the node waits as long as it takes; during one, silence means the world died.
+                _ = after(if mm.in_episode() { opts.idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {:?} (waiting for tick {})", opts.idle_timeout, mm.next_tick()),
+                sig = signals.next() => {
+                    if mm.in_episode() {
+                        log.warn(&format!("stopping on {sig:?} in the middle of an episode (at tick {})", mm.next_tick()));
+                    } else {
+                        log.info(&format!("stopping on {sig:?}"));
                     }
-                    Some(Err(r)) => reject(&mut counters, &log, "episode", r),
-                    None => bail!("episode stream closed"),
+                    break;
                 },
-                m = s_requests.next() => {
-                    match world_sample(m, &owners, &mut pool.received.0, "request").map(|m| m.and_then(|r| wire::parse_request(&data, &r).map(|s| (s, r)))) {
-                        Some(Ok((spec, msg))) => {
-                            if decisions > 0 && spec.t < next_tick {
-                                reject(&mut counters, &log, "request", Reject::TimeBackwards { got: spec.t, now: next_tick });
-                            } else if !pool.seen_requests.insert(spec.id) {
-                                reject(&mut counters, &log, "request", Reject::DuplicateId { what: "request", id: spec.id });
-                            } else {
-                                pool.activity.request_arrived(spec.t);
-                                if !pool.ended_early.remove(&spec.id) {
-                                    pool.waiting.insert(spec.id, (spec, msg));
-                                }
-                                counters.handled("requests");
-                            }
-                        }
-                        Some(Err(r)) => reject(&mut counters, &log, "request", r),
-                        None => bail!("request stream closed"),
-                    }
-                },
-                m = s_drivers.next() => {
-                    match world_sample(m, &owners, &mut pool.received.1, "driver state").map(|m| m.and_then(|d| wire::parse_driver(&data, &d).map(|p| (p, d)))) {
-                        Some(Ok(((_, id, status, _), msg))) => {
-                            if status == rm::DriverState::IDLE {
-                                if pool.idle.insert(id, msg).is_some() {
-                                    reject(&mut counters, &log, "driver state", Reject::DuplicateId { what: "idle driver", id });
-                                } else {
-                                    counters.handled("driver_states");
-                                }
-                            } else {
-                                pool.idle.remove(&id);
-                                counters.handled("driver_states");
-                            }
-                        }
-                        Some(Err(r)) => reject(&mut counters, &log, "driver state", r),
-                        None => bail!("driver-state stream closed"),
-                    }
-                },
-                m = s_events.next() => {
-                    match world_sample(m, &owners, &mut pool.received.2, "event") {
-                        Some(Ok(e)) => {
-                            if (e.kind == rm::RideEvent::MATCHED || e.kind == rm::RideEvent::CANCELLED)
-                                && pool.waiting.remove(&e.request).is_none()
-                                && !pool.seen_requests.contains(&e.request)
-                            {
-                                pool.ended_early.insert(e.request);
-                            }
-                            counters.handled("events");
-                        }
-                        Some(Err(r)) => reject(&mut counters, &log, "event", r),
-                        None => bail!("event stream closed"),
-                    }
-                },
-                m = s_tick.next() => match world_sample(m, &owners, &mut 0, "tick") {
-                    Some(Ok(t)) => {
-                        // The world publishes every tick once, in order: the next one is the only
-                        // one that can come.
-                        let expected = ticks.back().map_or(next_tick, |b| b.tick + 1);
-                        if t.tick < expected {
-                            reject(&mut counters, &log, "tick", Reject::TimeBackwards { got: t.tick, now: expected });
-                        } else if t.tick > expected {
-                            reject(&mut counters, &log, "tick", Reject::FutureTick { got: t.tick, now: expected });
-                        } else {
-                            ticks.push_back(t);
-                        }
-                    }
-                    Some(Err(r)) => reject(&mut counters, &log, "tick", r),
-                    None => bail!("tick stream closed"),
-                },
-                // Before an episode starts the node waits as long as it takes; during one, silence means the world died.
-                _ = after(if episode.is_some() { opts.idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {:?} (waiting for tick {next_tick})", opts.idle_timeout),
             }
-            // Decide every tick whose messages are all here.
-            while let Some(tick) = ticks.front() {
-                let complete = pool.received.0 >= tick.requests_total
-                    && pool.received.1 >= tick.driver_states_total
-                    && pool.received.2 >= tick.events_total
-                    && episode.is_some();
-                if !complete {
+            // Take every sample at hand (at most a bounded number: a flood must not stall the
+            // decisions), then decide.
+            for _ in 0..MAX_SAMPLES_PER_STEP {
+                let took = match futures::future::select_all([
+                    s_episode
+                        .next()
+                        .map(|m| m.map(Input::Episode))
+                        .boxed_local(),
+                    s_requests
+                        .next()
+                        .map(|m| m.map(Input::Request))
+                        .boxed_local(),
+                    s_drivers.next().map(|m| m.map(Input::Driver)).boxed_local(),
+                    s_events.next().map(|m| m.map(Input::Event)).boxed_local(),
+                    s_tick.next().map(|m| m.map(Input::Tick)).boxed_local(),
+                ])
+                .now_or_never()
+                {
+                    Some((Some(input), _, _)) => input,
+                    Some((None, _, _)) => bail!("a subscription stream closed"),
+                    None => break,
+                };
+                match took {
+                    Input::Episode(m) => mm.on_episode(m)?,
+                    Input::Request(m) => mm.on_request(m)?,
+                    Input::Driver(m) => mm.on_driver(m)?,
+                    Input::Event(m) => mm.on_event(m)?,
+                    Input::Tick(m) => mm.on_tick(m)?,
+                }
+            }
+            mm.step()?;
+            // Carry out what the machine asked for; a call's answer may ask for more.
+            loop {
+                let todo = mm.take_output();
+                log.lines(mm.journal().take_lines());
+                if todo.is_empty() {
                     break;
                 }
-                let tick = ticks.pop_front().expect("checked");
-                if tick.done {
-                    let _ = pub_counters.publish(counters.to_msg(&me, tick.tick));
-                    pub_progress
-                        .publish(rm::Progress {
-                            stamp: stamp(tick.tick),
-                            node: me.clone(),
-                            role: rm::Progress::ROLE_MATCH_MAKER,
-                            kind: rm::Progress::DONE,
-                            episode: episode.as_ref().map_or(0, |e| e.0.nonce),
-                            tick: tick.tick,
-                        })
-                        .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
-                    // Let the last samples be acknowledged before the writers go away.
-                    smol::Timer::after(Duration::from_millis(300)).await;
-                    return Ok(());
-                }
-                let t = tick.tick;
-                let (ep, mode, policy) = episode.as_mut().expect("checked");
-                if t <= ep.warmup_s {
-                    // The world decided the warm-up itself; take over from its last match.
-                    last_match = tick.last_match_tick;
-                    pool.activity.set_last_dispatch(tick.last_dispatch_tick);
-                }
-                if t < ep.warmup_s {
-                    next_tick = t + 1;
-                    continue;
-                }
-                let mut obs = Observation::of_pool(
-                    t,
-                    last_match,
-                    pool.waiting.values().map(|(s, _)| s.t),
-                    pool.idle.len(),
-                );
-                pool.activity.decision_tick(t, obs.idle_drivers);
-                pool.activity.fill(&mut obs, t);
-                // T_t counts from the scored window's start, as in the world.
-                obs.t = t - ep.warmup_s;
-                // A policy that looks at the batch a match would make gets it before deciding;
-                // a match then dispatches exactly that batch (as in the world).
-                let mut batch = None;
-                if policy.wants_preview() {
-                    let request = pool.batch_request(ep, *mode);
-                    let response = call_match_batch(
-                        &client,
-                        request,
-                        &format!("tick {t}"),
-                        &call,
-                        &log,
-                        &mut counters,
-                    )
-                    .await?
-                    .unwrap_or_default();
-                    obs.preview = Some(MatchPreview {
-                        riders: response
-                            .assignments
-                            .iter()
-                            .map(|a| a.requests.len() as u32)
-                            .sum(),
-                        f_pick_s: response.f_pick_s,
-                        f_detour_s: response.f_detour_s,
-                    });
-                    batch = Some(response);
-                }
-                let do_match = policy.decide(&obs);
-                decisions += 1;
-                if do_match {
-                    matches += 1;
-                    let response = match batch {
-                        Some(b) => b,
-                        None => {
-                            let request = pool.batch_request(ep, *mode);
-                            call_match_batch(
+                for o in todo {
+                    let failed = |topic: &str, e: &dyn std::fmt::Debug| {
+                        anyhow::anyhow!("cannot publish on {topic}: {e:?}")
+                    };
+                    match o {
+                        Output::Join {
+                            progress: p,
+                            run_id,
+                        } => {
+                            super::await_writers(&log, &run_id, || {
+                                vec![
+                                    sub_requests.get_publisher_count(&node),
+                                    sub_drivers.get_publisher_count(&node),
+                                    sub_events.get_publisher_count(&node),
+                                    sub_tick.get_publisher_count(&node),
+                                ]
+                            });
+                            pub_progress
+                                .publish(p)
+                                .map_err(|e| failed(topics::PROGRESS.name, &e))?;
+                        }
+                        Output::Call { tick, pool } => {
+                            let answer = call_match_batch(
                                 &client,
-                                request,
-                                &format!("tick {t}"),
+                                pool,
+                                &format!("tick {tick}"),
                                 &call,
                                 &log,
-                                &mut counters,
+                                &mut mm.journal().counters,
                             )
-                            .await?
-                            .unwrap_or_default()
+                            .await?;
+                            mm.on_answer(answer)?;
                         }
-                    };
-                    if !response.assignments.is_empty() {
-                        pool.activity.dispatched(t);
-                    }
-                    for a in &response.assignments {
-                        pool.idle.remove(&a.driver);
-                        for r in &a.requests {
-                            pool.waiting.remove(r);
+                        Output::Assignments(whole) => {
+                            let t = whole.tick;
+                            // In parts when larger than one sample; the world joins them.
+                            for part in
+                                crate::parts::assignments_parts(whole, call.sample_budget)
+                                    .map_err(|r| anyhow::anyhow!("assignments of tick {t}: {r}"))?
+                            {
+                                pub_assignments
+                                    .publish(part)
+                                    .map_err(|e| failed(topics::ASSIGNMENTS.name, &e))?;
+                            }
+                        }
+                        Output::Decision(d) => pub_decisions
+                            .publish(d)
+                            .map_err(|e| failed(topics::DECISIONS.name, &e))?,
+                        Output::Done(p) => pub_progress
+                            .publish(p)
+                            .map_err(|e| failed(topics::PROGRESS.name, &e))?,
+                        Output::Counters(t) => {
+                            let _ = pub_counters.publish(mm.journal().counters.to_msg(&me, t));
+                        }
+                        Output::Ended(summary) => {
+                            outcome.episodes += 1;
+                            outcome.decisions += summary.decisions;
+                            outcome.matches += summary.matches;
+                            report(&summary);
                         }
                     }
-                    let whole = rm::Assignments {
-                        stamp: stamp(t),
-                        tick: t,
-                        assignments: response.assignments,
-                        f_pick_s: response.f_pick_s,
-                        f_detour_s: response.f_detour_s,
-                        solve_time_s: response.solve_time_s,
-                        ..Default::default()
-                    };
-                    // In parts when larger than one sample; the world joins them.
-                    for part in crate::parts::assignments_parts(whole, call.sample_budget)
-                        .map_err(|r| anyhow::anyhow!("assignments of tick {t}: {r}"))?
-                    {
-                        pub_assignments
-                            .publish(part)
-                            .map_err(|e| anyhow::anyhow!("publish assignments: {e:?}"))?;
-                    }
-                    last_match = t as i64;
-                }
-                pub_decisions
-                    .publish(rm::MatchDecision {
-                        stamp: stamp(t),
-                        tick: t,
-                        r#match: do_match,
-                        policy: policy.name(),
-                        since_last_match_s: obs.since_last_match_s,
-                        unmatched: obs.unmatched,
-                        idle_drivers: obs.idle_drivers,
-                        mean_wait_s: obs.mean_wait_s,
-                        max_wait_s: obs.max_wait_s,
-                        clock_s: obs.clock_s,
-                        arrivals_recent: obs.arrivals_recent,
-                        idle_trend: obs.idle_trend,
-                        since_dispatch_s: obs.since_dispatch_s,
-                        preview_riders: obs.preview.map_or(0, |p| p.riders),
-                        preview_f_pick_s: obs.preview.map_or(0.0, |p| p.f_pick_s),
-                        preview_f_detour_s: obs.preview.map_or(0.0, |p| p.f_detour_s),
-                    })
-                    .map_err(|e| anyhow::anyhow!("publish decision: {e:?}"))?;
-                next_tick = t + 1;
-                if t.is_multiple_of(50) {
-                    let _ = pub_counters.publish(counters.to_msg(&me, t));
                 }
             }
+            if opts.episodes.is_some_and(|n| outcome.episodes >= n) {
+                break;
+            }
         }
+        Ok::<(), anyhow::Error>(())
     })?;
-    Ok(Outcome {
-        counters,
-        decisions,
-        matches,
-    })
-}
-
-/// World samples are taken only from the participant whose episode this is (none before it);
-/// `received` counts those (what the world's totals count: its own samples, never anybody
-/// else's nor undecodable ones, which have no known sender).
-fn world_sample<T>(
-    m: Option<Result<(T, wire::Participant), Reject>>,
-    owners: &wire::Owners,
-    received: &mut u64,
-    what: &'static str,
-) -> Option<Result<T, Reject>> {
-    m.map(|m| {
-        m.and_then(|(x, from)| {
-            owners.require_world(from, what)?;
-            *received += 1;
-            Ok(x)
-        })
-    })
+    // Let the last samples be acknowledged before the writers go away.
+    std::thread::sleep(Duration::from_millis(300));
+    outcome.counters = mm.journal().counters.clone();
+    Ok(outcome)
 }

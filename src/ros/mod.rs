@@ -651,6 +651,16 @@ impl NodeLog {
     pub fn warn(&self, msg: &str) {
         self.log(ros2_client::log::LogLevel::Warn, msg);
     }
+
+    /// Logs what a state machine ([`crate::machine`]) wrote.
+    pub fn lines(&self, lines: Vec<crate::machine::LogLine>) {
+        for l in lines {
+            match l.level {
+                crate::machine::Level::Info => self.info(&l.text),
+                crate::machine::Level::Warn => self.warn(&l.text),
+            }
+        }
+    }
 }
 
 /// Logs a rejected input (stderr and `/rosout`) and counts it.
@@ -662,10 +672,20 @@ pub fn reject(counters: &mut Counters, log: &NodeLog, what: &str, r: Reject) {
 /// This process's peak resident memory (VmHWM), MB; `None` where `/proc` has no such line.
 /// Every node reports it at exit, so memory under load is visible without external tools.
 pub fn peak_rss_mb() -> Option<f64> {
+    proc_status_mb("VmHWM:")
+}
+
+/// This process's resident memory now (VmRSS), MB: the long-running nodes report it after each
+/// episode, so a leak shows as growth from one episode to the next.
+pub fn rss_mb() -> Option<f64> {
+    proc_status_mb("VmRSS:")
+}
+
+fn proc_status_mb(key: &str) -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let kb: f64 = status
         .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .find_map(|l| l.strip_prefix(key))?
         .trim()
         .trim_end_matches("kB")
         .trim()

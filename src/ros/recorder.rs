@@ -62,13 +62,21 @@ fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
     (t.sec.max(0) as u64) * 1_000_000_000 + t.nanosec as u64
 }
 
-/// Records one episode into `<bags_dir>/<run_id>/` (or exactly `out` when given).
+/// Records episode after episode, each into `<bags_dir>/<run_id>/` (or exactly `out` when
+/// given, for one episode), until `episodes` are recorded (`None`: until SIGINT/SIGTERM, which
+/// also finishes the bag being written); `report` gets each bag's outcome.
 pub fn run(
     ros: &RosArgs,
     bags_dir: &Path,
     out: Option<&Path>,
     idle_timeout: Duration,
-) -> Result<Outcome> {
+    episodes: Option<u64>,
+    mut report: impl FnMut(&Outcome),
+) -> Result<()> {
+    anyhow::ensure!(
+        out.is_none() || episodes == Some(1),
+        "--out names one bag: record one episode (--episodes 1), or use --bags-dir"
+    );
     let ctx = ros.context(NODE)?;
     let mut node = ros.node(
         &ctx,
@@ -99,28 +107,6 @@ pub fn run(
     log.info(&format!("ready as {}", node.fully_qualified_name()));
     let me = node.fully_qualified_name();
 
-    let mut counters = Counters::default();
-    let mut owners = crate::wire::Owners::default();
-    let mut sink: Option<BagWriter> = None;
-    let mut pending: Vec<(Sample, Participant, u64)> = Vec::new();
-    // Per-tick completeness: (requests, driver states, events) received, world ticks, decisions, batches.
-    let mut received = (0u64, 0u64, 0u64);
-    let mut world_ticks: BTreeMap<u32, rm::WorldTick> = BTreeMap::new();
-    let mut decided: BTreeMap<u32, bool> = BTreeMap::new();
-    let mut batches: HashSet<u32> = HashSet::new();
-    let mut confirmed: Option<u32> = None;
-    let mut complete = false;
-
-    let mut s_episode = samples(&sub_episode).fuse();
-    let mut s_requests = samples(&sub_requests).fuse();
-    let mut s_drivers = samples(&sub_drivers).fuse();
-    let mut s_events = samples(&sub_events).fuse();
-    let mut s_tick = samples(&sub_tick).fuse();
-    let mut s_clock = samples(&sub_clock).fuse();
-    let mut s_decisions = samples(&sub_decisions).fuse();
-    let mut s_assignments = samples(&sub_assignments).fuse();
-    let mut s_progress = samples(&sub_progress).fuse();
-
     fn open(dir: &Path) -> Result<BagWriter> {
         let mut writer = BagWriter::create(dir)?;
         for t in topics::RECORDED {
@@ -132,280 +118,315 @@ pub fn run(
     let ch =
         |t: &topics::Topic| topics::recorded_channel(t).expect("the recorder records this topic");
 
-    // Ticks before this are the world's warm-up: no decision is expected for them.
-    let mut warmup_s = 0u32;
-    let mut sim_now_ns = 0u64;
-    let mut episode_nonce = 0u64;
-    let mut owners_changed = false;
-    let mut early_joins: Vec<(rm::Progress, Participant)> = Vec::new();
-    let mut map = crate::mapview::MapView::new();
+    let mut s_episode = samples(&sub_episode).fuse();
+    let mut s_requests = samples(&sub_requests).fuse();
+    let mut s_drivers = samples(&sub_drivers).fuse();
+    let mut s_events = samples(&sub_events).fuse();
+    let mut s_tick = samples(&sub_tick).fuse();
+    let mut s_clock = samples(&sub_clock).fuse();
+    let mut s_decisions = samples(&sub_decisions).fuse();
+    let mut s_assignments = samples(&sub_assignments).fuse();
+    let mut s_progress = samples(&sub_progress).fuse();
+
     let mut signals =
         async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
             .context("cannot listen for SIGINT/SIGTERM")?
             .fuse();
-    let mut interrupted = false;
-    let map_channel = topics::RECORDED.len();
-    let result: Result<()> = smol::block_on(async {
-        loop {
-            let got: Option<(Sample, Participant)> = futures::select! {
-                // Never a path from the network: the run id names a directory under --bags.
-                m = s_episode.next() => {
-                    let m = m.map(|m| m.and_then(|(e, from)| {
-                        crate::wire::check_run_id(&e.run_id)?;
-                        owners.episode(from, e.nonce).map(|first| (e, first))
-                    }));
-                    match m {
-                        Some(Ok((e, true))) => {
-                            warmup_s = e.warmup_s;
-                            let dir = out.map(Path::to_path_buf).unwrap_or_else(|| bags_dir.join(&e.run_id));
-                            log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
-                            let mut s = open(&dir)?;
-                            s.write(ch(&topics::EPISODE), sim_now_ns, now_ns(), &cdr_encode(&e)?)?;
-                            sink = Some(s);
-                            counters.handled("messages");
-                            super::await_writers(&log, &e.run_id, || {
-                                vec![
-                                    sub_requests.get_publisher_count(&node),
-                                    sub_drivers.get_publisher_count(&node),
-                                    sub_events.get_publisher_count(&node),
-                                    sub_tick.get_publisher_count(&node),
-                                    sub_clock.get_publisher_count(&node),
-                                    sub_decisions.get_publisher_count(&node),
-                                    sub_assignments.get_publisher_count(&node),
-                                ]
-                            });
-                            pub_progress
-                                .publish(progress(&me, rm::Progress::JOINED, e.nonce, 0))
-                                .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
-                            episode_nonce = e.nonce;
-                            owners_changed = true;
-                            for (p, from) in early_joins.drain(..).filter(|(p, _)| p.episode == e.nonce) {
-                                if let Err(r) = owners.progress(from, &p) {
-                                    reject(&mut counters, &log, "progress", r);
+    let mut recorded = 0u64;
+    // One bag per episode; the subscriptions stay.
+    loop {
+        let mut counters = Counters::default();
+        let mut owners = crate::wire::Owners::default();
+        let mut sink: Option<BagWriter> = None;
+        let mut pending: Vec<(Sample, Participant, u64)> = Vec::new();
+        // Per-tick completeness: (requests, driver states, events) received, world ticks, decisions, batches.
+        let mut received = (0u64, 0u64, 0u64);
+        let mut world_ticks: BTreeMap<u32, rm::WorldTick> = BTreeMap::new();
+        let mut decided: BTreeMap<u32, bool> = BTreeMap::new();
+        let mut batches: HashSet<u32> = HashSet::new();
+        let mut confirmed: Option<u32> = None;
+        let mut complete = false;
+
+        // Ticks before this are the world's warm-up: no decision is expected for them.
+        let mut warmup_s = 0u32;
+        let mut sim_now_ns = 0u64;
+        let mut episode_nonce = 0u64;
+        let mut owners_changed = false;
+        let mut early_joins: Vec<(rm::Progress, Participant)> = Vec::new();
+        let mut map = crate::mapview::MapView::new();
+        let mut interrupted = false;
+        let map_channel = topics::RECORDED.len();
+        let result: Result<()> = smol::block_on(async {
+            loop {
+                let got: Option<(Sample, Participant)> = futures::select! {
+                    // Never a path from the network: the run id names a directory under --bags.
+                    m = s_episode.next() => {
+                        let m = m.map(|m| m.and_then(|(e, from)| {
+                            crate::wire::check_run_id(&e.run_id)?;
+                            owners.episode(from, e.nonce).map(|first| (e, first))
+                        }));
+                        match m {
+                            Some(Ok((e, true))) => {
+                                warmup_s = e.warmup_s;
+                                let dir = out.map(Path::to_path_buf).unwrap_or_else(|| bags_dir.join(&e.run_id));
+                                log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
+                                let mut s = open(&dir)?;
+                                s.write(ch(&topics::EPISODE), sim_now_ns, now_ns(), &cdr_encode(&e)?)?;
+                                sink = Some(s);
+                                counters.handled("messages");
+                                super::await_writers(&log, &e.run_id, || {
+                                    vec![
+                                        sub_requests.get_publisher_count(&node),
+                                        sub_drivers.get_publisher_count(&node),
+                                        sub_events.get_publisher_count(&node),
+                                        sub_tick.get_publisher_count(&node),
+                                        sub_clock.get_publisher_count(&node),
+                                        sub_decisions.get_publisher_count(&node),
+                                        sub_assignments.get_publisher_count(&node),
+                                    ]
+                                });
+                                pub_progress
+                                    .publish(progress(&me, rm::Progress::JOINED, e.nonce, 0))
+                                    .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+                                episode_nonce = e.nonce;
+                                owners_changed = true;
+                                for (p, from) in early_joins.drain(..).filter(|(p, _)| p.episode == e.nonce) {
+                                    if let Err(r) = owners.progress(from, &p) {
+                                        reject(&mut counters, &log, "progress", r);
+                                    }
                                 }
                             }
+                            // The same episode again (a transient-local copy).
+                            Some(Ok((_, false))) => {}
+                            Some(Err(r)) => reject(&mut counters, &log, "episode", r),
+                            None => bail!("episode stream closed"),
                         }
-                        // The same episode again (a transient-local copy).
-                        Some(Ok((_, false))) => {}
-                        Some(Err(r)) => reject(&mut counters, &log, "episode", r),
-                        None => bail!("episode stream closed"),
-                    }
-                    None
-                },
-                m = s_requests.next() => sample(m, Sample::Requests, &mut counters, &log)?,
-                m = s_drivers.next() => sample(m, Sample::Drivers, &mut counters, &log)?,
-                m = s_events.next() => sample(m, Sample::Events, &mut counters, &log)?,
-                m = s_tick.next() => sample(m, Sample::Tick, &mut counters, &log)?,
-                m = s_clock.next() => sample(m, Sample::Clock, &mut counters, &log)?,
-                m = s_decisions.next() => sample(m, Sample::Decisions, &mut counters, &log)?,
-                m = s_assignments.next() => sample(m, Sample::Assignments, &mut counters, &log)?,
-                // Who the episode's match_maker is: the participant that joined it.
-                m = s_progress.next() => {
-                    match m {
-                        Some(Ok((p, from))) if owners.nonce() == Some(p.episode) && p.role == rm::Progress::ROLE_MATCH_MAKER => {
-                            match owners.progress(from, &p) {
-                                Ok(joined) => owners_changed |= joined,
-                                Err(r) => reject(&mut counters, &log, "progress", r),
+                        None
+                    },
+                    m = s_requests.next() => sample(m, Sample::Requests, &mut counters, &log)?,
+                    m = s_drivers.next() => sample(m, Sample::Drivers, &mut counters, &log)?,
+                    m = s_events.next() => sample(m, Sample::Events, &mut counters, &log)?,
+                    m = s_tick.next() => sample(m, Sample::Tick, &mut counters, &log)?,
+                    m = s_clock.next() => sample(m, Sample::Clock, &mut counters, &log)?,
+                    m = s_decisions.next() => sample(m, Sample::Decisions, &mut counters, &log)?,
+                    m = s_assignments.next() => sample(m, Sample::Assignments, &mut counters, &log)?,
+                    // Who the episode's match_maker is: the participant that joined it.
+                    m = s_progress.next() => {
+                        match m {
+                            Some(Ok((p, from))) if owners.nonce() == Some(p.episode) && p.role == rm::Progress::ROLE_MATCH_MAKER => {
+                                match owners.progress(from, &p) {
+                                    Ok(joined) => owners_changed |= joined,
+                                    Err(r) => reject(&mut counters, &log, "progress", r),
+                                }
                             }
-                        }
-                        // A JOINED may overtake the episode it joins (DDS orders per writer only):
-                        // keep it (a few) until the episode is here.
-                        Some(Ok((p, from))) if owners.nonce().is_none() && p.role == rm::Progress::ROLE_MATCH_MAKER && p.kind == rm::Progress::JOINED => {
-                            if early_joins.len() < MAX_EARLY_JOINS {
-                                early_joins.push((p, from));
+                            // A JOINED may overtake the episode it joins (DDS orders per writer only):
+                            // keep it (a few) until the episode is here.
+                            Some(Ok((p, from))) if owners.nonce().is_none() && p.role == rm::Progress::ROLE_MATCH_MAKER && p.kind == rm::Progress::JOINED => {
+                                if early_joins.len() < MAX_EARLY_JOINS {
+                                    early_joins.push((p, from));
+                                }
                             }
+                            // Our own reports, and other episodes' (not ours to judge).
+                            Some(Ok(_)) => {}
+                            Some(Err(r)) => reject(&mut counters, &log, "progress", r),
+                            None => bail!("progress stream closed"),
                         }
-                        // Our own reports, and other episodes' (not ours to judge).
-                        Some(Ok(_)) => {}
-                        Some(Err(r)) => reject(&mut counters, &log, "progress", r),
-                        None => bail!("progress stream closed"),
+                        None
+                    },
+                    // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
+                    _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
+                    // SIGINT / SIGTERM: stop recording and finish the bag (footer, summary, metadata).
+                    sig = signals.next() => {
+                        log.info(&format!("stopping on {sig:?}: finishing the bag"));
+                        interrupted = true;
+                        return Ok(());
+                    },
+                };
+                // Take a sample from its topic's owner, keep one whose owner is not known yet, refuse the rest.
+                let wall_ns = now_ns();
+                if let Some((sample, from)) = got {
+                    pending.push((sample, from, wall_ns));
+                }
+                // Only a change of owners can settle the older kept samples.
+                let mut i = if std::mem::take(&mut owners_changed) {
+                    0
+                } else {
+                    pending.len().saturating_sub(1)
+                };
+                while i < pending.len() {
+                    let (sample, from, _) = &pending[i];
+                    let ownership = if sample.is_match_makers() {
+                        owners.match_maker(*from)
+                    } else {
+                        owners.world(*from)
+                    };
+                    match ownership {
+                        crate::wire::Ownership::Unknown if pending.len() <= MAX_PENDING => i += 1,
+                        crate::wire::Ownership::Unknown | crate::wire::Ownership::Foreign => {
+                            let (sample, _, _) = pending.remove(i);
+                            let what = if sample.is_match_makers() {
+                                ("sample", "the match_maker")
+                            } else {
+                                ("sample", "the world")
+                            };
+                            reject(
+                                &mut counters,
+                                &log,
+                                "sample",
+                                crate::wire::Reject::ForeignParticipant {
+                                    what: what.0,
+                                    owner: what.1,
+                                },
+                            );
+                        }
+                        crate::wire::Ownership::Owner => {
+                            // In arrival order among the kept ones.
+                            let (sample, _, wall_ns) = pending.remove(i);
+                            let (channel, data) = match &sample {
+                                Sample::Requests(r) => {
+                                    received.0 += 1;
+                                    map.request(r);
+                                    (ch(&topics::REQUESTS), encoded(r)?)
+                                }
+                                Sample::Drivers(d) => {
+                                    received.1 += 1;
+                                    map.driver(d);
+                                    (ch(&topics::DRIVER_STATES), encoded(d)?)
+                                }
+                                Sample::Events(e) => {
+                                    received.2 += 1;
+                                    map.event(e);
+                                    (ch(&topics::EVENTS), encoded(e)?)
+                                }
+                                Sample::Tick(t) => {
+                                    world_ticks.insert(t.tick, t.clone());
+                                    (ch(&topics::TICK), encoded(t)?)
+                                }
+                                Sample::Clock(c) => (ch(&topics::CLOCK), encoded(c)?),
+                                Sample::Decisions(d) => {
+                                    decided.insert(d.tick, d.r#match);
+                                    (ch(&topics::DECISIONS), encoded(d)?)
+                                }
+                                Sample::Assignments(a) => {
+                                    batches.insert(a.tick);
+                                    (ch(&topics::ASSIGNMENTS), encoded(a)?)
+                                }
+                            };
+                            // The bag's timeline is simulated time: the message's own stamp, else the
+                            // latest simulated time seen. Wall receive time is kept too.
+                            let (bytes, sim_ns) = data;
+                            let sim_ns = sim_ns.unwrap_or(sim_now_ns);
+                            sim_now_ns = sim_now_ns.max(sim_ns);
+                            sink.as_mut()
+                                .expect("owners are known only once the bag is open")
+                                .write(channel, sim_ns, wall_ns, &bytes)?;
+                            counters.handled("messages");
+                        }
                     }
-                    None
-                },
-                // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
-                _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
-                // SIGINT / SIGTERM: stop recording and finish the bag (footer, summary, metadata).
-                sig = signals.next() => {
-                    log.info(&format!("stopping on {sig:?}: finishing the bag"));
-                    interrupted = true;
+                }
+                // Advance the confirmed tick: world data of t complete, and t decided (with its batch).
+                loop {
+                    let next = confirmed.map_or(0, |c| c + 1);
+                    let Some(wt) = world_ticks.get(&next) else {
+                        break;
+                    };
+                    let data_complete = received.0 >= wt.requests_total
+                        && received.1 >= wt.driver_states_total
+                        && received.2 >= wt.events_total;
+                    let decision_complete = wt.done
+                        || next < warmup_s
+                        || decided
+                            .get(&next)
+                            .is_some_and(|&m| !m || batches.contains(&next));
+                    if !(data_complete && decision_complete && sink.is_some()) {
+                        break;
+                    }
+                    confirmed = Some(next);
+                    // A tick's matches reach the world after its WorldTick, so the map of tick t is
+                    // complete once tick t + 1 is (or at the end).
+                    let drawable = if wt.done {
+                        Some(next)
+                    } else {
+                        next.checked_sub(1)
+                    };
+                    let from = map.next_tick();
+                    for t in drawable.into_iter().flat_map(|d| from..=d) {
+                        if let (Some(snap), Some(s)) = (map.render(t), sink.as_mut()) {
+                            let msg = foxglove_msgs::GeoJSON {
+                                geojson: snap.geojson(),
+                            };
+                            s.write(
+                                map_channel,
+                                t as u64 * 1_000_000_000,
+                                now_ns(),
+                                &cdr_encode(&msg)?,
+                            )?;
+                        }
+                    }
+                    if wt.done {
+                        complete = true;
+                        break;
+                    }
+                    if next.is_multiple_of(topics::RECORDER_MAX_LAG_TICKS) {
+                        // Progress promises what is on disk: close the chunk first.
+                        if let Some(s) = sink.as_mut() {
+                            s.flush()?;
+                        }
+                        pub_progress
+                            .publish(progress(&me, rm::Progress::HOLDS, episode_nonce, next))
+                            .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+                    }
+                }
+                if complete {
                     return Ok(());
-                },
-            };
-            // Take a sample from its topic's owner, keep one whose owner is not known yet, refuse the rest.
-            let wall_ns = now_ns();
-            if let Some((sample, from)) = got {
-                pending.push((sample, from, wall_ns));
-            }
-            // Only a change of owners can settle the older kept samples.
-            let mut i = if std::mem::take(&mut owners_changed) {
-                0
-            } else {
-                pending.len().saturating_sub(1)
-            };
-            while i < pending.len() {
-                let (sample, from, _) = &pending[i];
-                let ownership = if sample.is_match_makers() {
-                    owners.match_maker(*from)
-                } else {
-                    owners.world(*from)
-                };
-                match ownership {
-                    crate::wire::Ownership::Unknown if pending.len() <= MAX_PENDING => i += 1,
-                    crate::wire::Ownership::Unknown | crate::wire::Ownership::Foreign => {
-                        let (sample, _, _) = pending.remove(i);
-                        let what = if sample.is_match_makers() {
-                            ("sample", "the match_maker")
-                        } else {
-                            ("sample", "the world")
-                        };
-                        reject(
-                            &mut counters,
-                            &log,
-                            "sample",
-                            crate::wire::Reject::ForeignParticipant {
-                                what: what.0,
-                                owner: what.1,
-                            },
-                        );
-                    }
-                    crate::wire::Ownership::Owner => {
-                        // In arrival order among the kept ones.
-                        let (sample, _, wall_ns) = pending.remove(i);
-                        let (channel, data) = match &sample {
-                            Sample::Requests(r) => {
-                                received.0 += 1;
-                                map.request(r);
-                                (ch(&topics::REQUESTS), encoded(r)?)
-                            }
-                            Sample::Drivers(d) => {
-                                received.1 += 1;
-                                map.driver(d);
-                                (ch(&topics::DRIVER_STATES), encoded(d)?)
-                            }
-                            Sample::Events(e) => {
-                                received.2 += 1;
-                                map.event(e);
-                                (ch(&topics::EVENTS), encoded(e)?)
-                            }
-                            Sample::Tick(t) => {
-                                world_ticks.insert(t.tick, t.clone());
-                                (ch(&topics::TICK), encoded(t)?)
-                            }
-                            Sample::Clock(c) => (ch(&topics::CLOCK), encoded(c)?),
-                            Sample::Decisions(d) => {
-                                decided.insert(d.tick, d.r#match);
-                                (ch(&topics::DECISIONS), encoded(d)?)
-                            }
-                            Sample::Assignments(a) => {
-                                batches.insert(a.tick);
-                                (ch(&topics::ASSIGNMENTS), encoded(a)?)
-                            }
-                        };
-                        // The bag's timeline is simulated time: the message's own stamp, else the
-                        // latest simulated time seen. Wall receive time is kept too.
-                        let (bytes, sim_ns) = data;
-                        let sim_ns = sim_ns.unwrap_or(sim_now_ns);
-                        sim_now_ns = sim_now_ns.max(sim_ns);
-                        sink.as_mut()
-                            .expect("owners are known only once the bag is open")
-                            .write(channel, sim_ns, wall_ns, &bytes)?;
-                        counters.handled("messages");
-                    }
                 }
             }
-            // Advance the confirmed tick: world data of t complete, and t decided (with its batch).
-            loop {
-                let next = confirmed.map_or(0, |c| c + 1);
-                let Some(wt) = world_ticks.get(&next) else {
-                    break;
-                };
-                let data_complete = received.0 >= wt.requests_total
-                    && received.1 >= wt.driver_states_total
-                    && received.2 >= wt.events_total;
-                let decision_complete = wt.done
-                    || next < warmup_s
-                    || decided
-                        .get(&next)
-                        .is_some_and(|&m| !m || batches.contains(&next));
-                if !(data_complete && decision_complete && sink.is_some()) {
-                    break;
-                }
-                confirmed = Some(next);
-                // A tick's matches reach the world after its WorldTick, so the map of tick t is
-                // complete once tick t + 1 is (or at the end).
-                let drawable = if wt.done {
-                    Some(next)
-                } else {
-                    next.checked_sub(1)
-                };
-                let from = map.next_tick();
-                for t in drawable.into_iter().flat_map(|d| from..=d) {
-                    if let (Some(snap), Some(s)) = (map.render(t), sink.as_mut()) {
-                        let msg = foxglove_msgs::GeoJSON {
-                            geojson: snap.geojson(),
-                        };
-                        s.write(
-                            map_channel,
-                            t as u64 * 1_000_000_000,
-                            now_ns(),
-                            &cdr_encode(&msg)?,
-                        )?;
-                    }
-                }
-                if wt.done {
-                    complete = true;
-                    break;
-                }
-                if next.is_multiple_of(topics::RECORDER_MAX_LAG_TICKS) {
-                    // Progress promises what is on disk: close the chunk first.
-                    if let Some(s) = sink.as_mut() {
-                        s.flush()?;
-                    }
-                    pub_progress
-                        .publish(progress(&me, rm::Progress::HOLDS, episode_nonce, next))
-                        .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
-                }
-            }
-            if complete {
+        });
+        let Some(writer) = sink else {
+            result?;
+            if interrupted {
                 return Ok(());
             }
+            bail!("no episode was seen: nothing recorded");
+        };
+        let messages = writer.counts();
+        let bag = writer.finish()?;
+        if interrupted {
+            log.info(&format!(
+                "stopped before the episode's end; {} is finished and holds what arrived",
+                bag.display()
+            ));
+            report(&Outcome {
+                bag,
+                messages,
+                counters,
+                complete: false,
+            });
+            return Ok(());
         }
-    });
-    let Some(writer) = sink else {
-        result?;
-        bail!("no episode was seen: nothing recorded");
-    };
-    let messages = writer.counts();
-    let bag = writer.finish()?;
-    if interrupted {
-        log.info(&format!(
-            "stopped before the episode's end; {} is finished and holds what arrived",
-            bag.display()
-        ));
-        return Ok(Outcome {
+        result.with_context(|| {
+            format!(
+                "recording stopped early; {} holds what arrived",
+                bag.display()
+            )
+        })?;
+        let last = confirmed.expect("complete");
+        pub_progress
+            .publish(progress(&me, rm::Progress::HOLDS, episode_nonce, last))
+            .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+        report(&Outcome {
             bag,
             messages,
             counters,
-            complete: false,
+            complete,
         });
+        recorded += 1;
+        if episodes.is_some_and(|n| recorded >= n) {
+            // Let the last HOLDS be acknowledged before the writer goes away.
+            std::thread::sleep(Duration::from_millis(300));
+            return Ok(());
+        }
     }
-    result.with_context(|| {
-        format!(
-            "recording stopped early; {} holds what arrived",
-            bag.display()
-        )
-    })?;
-    let last = confirmed.expect("complete");
-    pub_progress
-        .publish(progress(&me, rm::Progress::HOLDS, episode_nonce, last))
-        .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
-    std::thread::sleep(Duration::from_millis(300));
-    Ok(Outcome {
-        bag,
-        messages,
-        counters,
-        complete,
-    })
 }
 
 /// A recorder's `Progress`.

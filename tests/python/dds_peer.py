@@ -251,7 +251,7 @@ def episode(net, **kw):
     e = dict(run_id="peer", nonce=0x5EED0F0DD5EED, mode="hailing", seed=1, weekday=2, start_s=30600, duration_s=3, demand_scale=1.0,
              supply_scale=1.0, fleet="exogenous", cancel_after_s=300, driver_patience_s=600,
              speed_mps=40 / 3.6, min_ddr=0.5, pickup_cost="per-rider", scenario="custom", warmup_s=0, warmup_policy="fixed:30",
-             drain=False, rates="step", cancel_penalty_s=0.0, shocks=[], road_nodes=len(net))
+             drain=False, rates="step", cancel_penalty_s=0.0, shocks=[], road_nodes=len(net), clock_factor=0.0)
     e.update(kw)
     return Msg.Episode(**e)
 

@@ -1,0 +1,648 @@
+//! The match-maker as a state machine (the `match_maker` node without DDS), episode after
+//! episode.
+//!
+//! It takes an `Episode`, asks the shell to join it ([`Output::Join`]), rebuilds the pool of
+//! unmatched requests and idle drivers from the world's samples, and decides every tick once it
+//! holds as many samples as the tick's totals say ([`MatchMaker::step`]). A match (or a policy that previews the batch)
+//! asks the shell for one `MatchBatch` call ([`Output::Call`]); the answer comes back through
+//! [`MatchMaker::on_answer`]. The final tick ends the episode ([`Output::Done`]) and the machine
+//! waits for the next one.
+//!
+//! The pool follows the world: a request or driver the match-maker dispatched is held out of the
+//! pool until the world confirms the match (the request's MATCHED event, the driver's EN_ROUTE
+//! state; in lockstep they come with the next tick) and goes back into it when no confirmation
+//! came within [`HOLD_TICKS`] decided ticks (the world refused that assignment, or with wall
+//! pacing dropped it as late), so the two never disagree for long. With wall pacing a match-maker that fell behind
+//! decides only the newest complete tick and skips the older ones (`ticks_skipped`): the world
+//! does not wait for them.
+
+use super::Journal;
+use crate::data::RoadData;
+use crate::demand::RequestSpec;
+use crate::matching::Mode;
+use crate::msgs::{ridematch_msgs as rm, stamp};
+use crate::policy::{PolicySpec, TimingPolicy};
+use crate::wire::{self, Participant, Reject};
+use crate::world::{MatchPreview, Observation, RecentActivity};
+use anyhow::{bail, Result};
+use std::collections::{BTreeMap, HashSet, VecDeque};
+use std::path::PathBuf;
+
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// Timing policy spec (see [`crate::policy`]); parsed once the episode's mode is known.
+    pub policy: String,
+    pub sample: bool,
+    pub data_dir: PathBuf,
+    /// This node's name, in its `Progress` messages.
+    pub node: String,
+}
+
+/// Something the match-maker does, in order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Output {
+    /// Join this episode: publish `progress` once the node hears every topic it reads.
+    Join {
+        progress: rm::Progress,
+        run_id: String,
+    },
+    /// Call `MatchBatch` with this pool and give the answer to [`MatchMaker::on_answer`] (no
+    /// output follows a call until then).
+    Call {
+        tick: u32,
+        pool: rm::MatchBatchRequest,
+    },
+    /// The batch of a tick (whole: the shell splits it into parts).
+    Assignments(rm::Assignments),
+    Decision(rm::MatchDecision),
+    /// The episode's end.
+    Done(rm::Progress),
+    /// Time to publish the counters (monitoring), at this tick.
+    Counters(u32),
+    /// An episode is over.
+    Ended(EpisodeSummary),
+}
+
+/// Decided ticks a dispatched request or driver stays out of the pool without the world's
+/// confirmation.
+pub const HOLD_TICKS: u32 = 10;
+
+/// One episode as the match-maker saw it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct EpisodeSummary {
+    pub run_id: String,
+    pub seed: u64,
+    pub decisions: u64,
+    pub matches: u64,
+    pub ticks_skipped: u64,
+}
+
+/// The match-maker's view of the world, rebuilt from messages only.
+#[derive(Default)]
+struct Pool {
+    /// Unmatched requests by id, with the message they came in.
+    waiting: BTreeMap<u64, (RequestSpec, rm::RideRequest)>,
+    /// Idle drivers by id.
+    idle: BTreeMap<u64, rm::DriverState>,
+    /// Every id seen, to refuse duplicates.
+    seen_requests: HashSet<u64>,
+    /// Requests whose MATCHED or CANCELLED event came before the request itself: DDS does not
+    /// order across topics, and during the warm-up the world matches without waiting for us.
+    ended_early: HashSet<u64>,
+    /// Dispatched, not yet confirmed by the world: by the tick of the dispatch.
+    held: VecDeque<Held>,
+    received: (u64, u64, u64),
+    /// The history behind the extended observation, fed as the world feeds its own.
+    activity: RecentActivity,
+}
+
+/// What one tick's batch took out of the pool, until the world confirms it.
+struct Held {
+    tick: u32,
+    requests: BTreeMap<u64, (RequestSpec, rm::RideRequest)>,
+    drivers: BTreeMap<u64, rm::DriverState>,
+}
+
+impl Pool {
+    /// The world confirmed (or ended) the request: it is no longer held.
+    fn confirm_request(&mut self, id: u64) -> bool {
+        self.held
+            .iter_mut()
+            .any(|h| h.requests.remove(&id).is_some())
+    }
+
+    fn confirm_driver(&mut self, id: u64) {
+        for h in &mut self.held {
+            h.drivers.remove(&id);
+        }
+    }
+
+    /// Takes a dispatched batch out of the pool until the world confirms it.
+    fn hold(&mut self, tick: u32, assignments: &[rm::Assignment]) {
+        let mut held = Held {
+            tick,
+            requests: BTreeMap::new(),
+            drivers: BTreeMap::new(),
+        };
+        for a in assignments {
+            if let Some(d) = self.idle.remove(&a.driver) {
+                held.drivers.insert(a.driver, d);
+            }
+            for r in &a.requests {
+                if let Some(q) = self.waiting.remove(r) {
+                    held.requests.insert(*r, q);
+                }
+            }
+        }
+        self.held.push_back(held);
+    }
+
+    /// What the world has not confirmed within [`HOLD_TICKS`] goes back into the pool.
+    fn release_unconfirmed(&mut self, now: u32) -> usize {
+        let mut released = 0;
+        while self.held.front().is_some_and(|h| h.tick + HOLD_TICKS < now) {
+            let h = self.held.pop_front().expect("checked");
+            released += h.requests.len() + h.drivers.len();
+            self.waiting.extend(h.requests);
+            self.idle.extend(h.drivers);
+        }
+        self.held
+            .retain(|h| !(h.requests.is_empty() && h.drivers.is_empty()));
+        released
+    }
+}
+
+/// The episode being served.
+struct Episode {
+    msg: rm::Episode,
+    mode: Mode,
+    policy: Box<dyn TimingPolicy>,
+    owners: wire::Owners,
+    pool: Pool,
+    /// World ticks received, not yet decided.
+    ticks: VecDeque<rm::WorldTick>,
+    last_match: i64,
+    next_tick: u32,
+    summary: EpisodeSummary,
+    /// The call whose answer is due.
+    awaiting: Option<Pending>,
+}
+
+/// A decision waiting for its `MatchBatch` answer.
+struct Pending {
+    t: u32,
+    obs: Observation,
+    /// The answer is the preview (the policy has not decided yet); else it is the batch.
+    preview: bool,
+}
+
+/// The match-maker (see the module doc).
+pub struct MatchMaker {
+    cfg: Config,
+    data: RoadData,
+    journal: Journal,
+    episode: Option<Episode>,
+    out: Vec<Output>,
+}
+
+impl MatchMaker {
+    pub fn new(cfg: Config, data: RoadData) -> Self {
+        MatchMaker {
+            cfg,
+            data,
+            journal: Journal::default(),
+            episode: None,
+            out: Vec::new(),
+        }
+    }
+
+    /// What to do, in order.
+    pub fn take_output(&mut self) -> Vec<Output> {
+        std::mem::take(&mut self.out)
+    }
+
+    pub fn journal(&mut self) -> &mut Journal {
+        &mut self.journal
+    }
+
+    /// Whether an episode is being served (silence then means the world died).
+    pub fn in_episode(&self) -> bool {
+        self.episode.is_some()
+    }
+
+    /// The next tick to decide (0 between episodes).
+    pub fn next_tick(&self) -> u32 {
+        self.episode.as_ref().map_or(0, |e| e.next_tick)
+    }
+
+    /// An `Episode` sample: the first one from a world starts serving it.
+    pub fn on_episode(&mut self, m: Result<(rm::Episode, Participant), Reject>) -> Result<()> {
+        let (e, from) = match m {
+            Ok(x) => x,
+            Err(r) => {
+                self.journal.reject("episode", r);
+                return Ok(());
+            }
+        };
+        if let Some(ep) = &mut self.episode {
+            // The same episode again (a transient-local copy) is nothing to do; another one is
+            // refused until this one ended.
+            if let Err(r) = ep.owners.episode(from, e.nonce) {
+                self.journal.reject("episode", r);
+            }
+            return Ok(());
+        }
+        let mode = match e.mode.as_str() {
+            "hailing" => Mode::Hailing,
+            "pooling" => Mode::Pooling,
+            other => {
+                self.journal.reject(
+                    "episode",
+                    Reject::BadField(format!("unknown mode `{other}`")),
+                );
+                return Ok(());
+            }
+        };
+        if e.road_nodes as usize != self.data.nodes.len() {
+            bail!(
+                "the world routes on {} road nodes, {} has {}",
+                e.road_nodes,
+                self.cfg.data_dir.display(),
+                self.data.nodes.len()
+            );
+        }
+        let spec = PolicySpec::parse(&self.cfg.policy, mode, &self.cfg.data_dir)?
+            .sampling(self.cfg.sample);
+        let mut pool = Pool::default();
+        pool.activity
+            .set_clock_at_tick0(RecentActivity::clock_at_tick0(e.start_s, e.warmup_s));
+        let mut policy = spec.build();
+        policy.reset(e.seed);
+        self.journal.info(format!(
+            "episode {} ({}, seed {}) with policy {}",
+            e.run_id,
+            e.mode,
+            e.seed,
+            policy.name()
+        ));
+        let mut owners = wire::Owners::default();
+        owners.episode(from, e.nonce).expect("no episode yet");
+        // Join it: the world starts once it sees this, and listens to us only.
+        self.out.push(Output::Join {
+            progress: progress(&self.cfg.node, rm::Progress::JOINED, e.nonce, 0),
+            run_id: e.run_id.clone(),
+        });
+        self.episode = Some(Episode {
+            summary: EpisodeSummary {
+                run_id: e.run_id.clone(),
+                seed: e.seed,
+                decisions: 0,
+                matches: 0,
+                ticks_skipped: 0,
+            },
+            msg: e,
+            mode,
+            policy,
+            owners,
+            pool,
+            ticks: VecDeque::new(),
+            last_match: -1,
+            next_tick: 0,
+            awaiting: None,
+        });
+        Ok(())
+    }
+
+    pub fn on_request(&mut self, m: Result<(rm::RideRequest, Participant), Reject>) -> Result<()> {
+        let Some((r, ep)) = world_sample(&mut self.journal, &mut self.episode, m, "request", |p| {
+            &mut p.received.0
+        }) else {
+            return Ok(());
+        };
+        let refused = match wire::parse_request(&self.data, &r) {
+            Err(r) => Some(r),
+            Ok(spec) if ep.summary.decisions > 0 && spec.t < ep.next_tick => {
+                Some(Reject::TimeBackwards {
+                    got: spec.t,
+                    now: ep.next_tick,
+                })
+            }
+            Ok(spec) if !ep.pool.seen_requests.insert(spec.id) => Some(Reject::DuplicateId {
+                what: "request",
+                id: spec.id,
+            }),
+            Ok(spec) => {
+                ep.pool.activity.request_arrived(spec.t);
+                if !ep.pool.ended_early.remove(&spec.id) {
+                    ep.pool.waiting.insert(spec.id, (spec, r));
+                }
+                None
+            }
+        };
+        match refused {
+            Some(r) => self.journal.reject("request", r),
+            None => self.journal.handled("requests"),
+        }
+        Ok(())
+    }
+
+    pub fn on_driver(&mut self, m: Result<(rm::DriverState, Participant), Reject>) -> Result<()> {
+        let Some((d, ep)) = world_sample(
+            &mut self.journal,
+            &mut self.episode,
+            m,
+            "driver state",
+            |p| &mut p.received.1,
+        ) else {
+            return Ok(());
+        };
+        let refused = match wire::parse_driver(&self.data, &d) {
+            Err(r) => Some(r),
+            Ok((_, id, status, _)) if status == rm::DriverState::IDLE => {
+                ep.pool.confirm_driver(id);
+                ep.pool.idle.insert(id, d).map(|_| Reject::DuplicateId {
+                    what: "idle driver",
+                    id,
+                })
+            }
+            Ok((_, id, _, _)) => {
+                ep.pool.confirm_driver(id);
+                ep.pool.idle.remove(&id);
+                None
+            }
+        };
+        match refused {
+            Some(r) => self.journal.reject("driver state", r),
+            None => self.journal.handled("driver_states"),
+        }
+        Ok(())
+    }
+
+    pub fn on_event(&mut self, m: Result<(rm::RideEvent, Participant), Reject>) -> Result<()> {
+        let Some((e, ep)) = world_sample(&mut self.journal, &mut self.episode, m, "event", |p| {
+            &mut p.received.2
+        }) else {
+            return Ok(());
+        };
+        let pool = &mut ep.pool;
+        if (e.kind == rm::RideEvent::MATCHED || e.kind == rm::RideEvent::CANCELLED)
+            && pool.waiting.remove(&e.request).is_none()
+            && !pool.confirm_request(e.request)
+            && !pool.seen_requests.contains(&e.request)
+        {
+            pool.ended_early.insert(e.request);
+        }
+        self.journal.handled("events");
+        Ok(())
+    }
+
+    pub fn on_tick(&mut self, m: Result<(rm::WorldTick, Participant), Reject>) -> Result<()> {
+        let Some(ep) = self.episode.as_mut() else {
+            self.journal.reject(
+                "tick",
+                m.err().unwrap_or(Reject::ForeignParticipant {
+                    what: "tick",
+                    owner: "the world",
+                }),
+            );
+            return Ok(());
+        };
+        match m.and_then(|(t, from)| ep.owners.require_world(from, "tick").map(|()| t)) {
+            Ok(t) => {
+                // The world publishes every tick once, in order: the next one is the only one
+                // that can come.
+                let expected = ep.ticks.back().map_or(ep.next_tick, |b| b.tick + 1);
+                if t.tick < expected {
+                    self.journal.reject(
+                        "tick",
+                        Reject::TimeBackwards {
+                            got: t.tick,
+                            now: expected,
+                        },
+                    );
+                } else if t.tick > expected {
+                    self.journal.reject(
+                        "tick",
+                        Reject::FutureTick {
+                            got: t.tick,
+                            now: expected,
+                        },
+                    );
+                } else {
+                    ep.ticks.push_back(t);
+                }
+            }
+            Err(r) => self.journal.reject("tick", r),
+        }
+        Ok(())
+    }
+
+    /// The answer to the last [`Output::Call`]; `None` when the matcher refused the batch (it
+    /// then matches nobody).
+    pub fn on_answer(&mut self, answer: Option<rm::MatchBatchResponse>) -> Result<()> {
+        let ep = self
+            .episode
+            .as_mut()
+            .filter(|e| e.awaiting.is_some())
+            .ok_or_else(|| anyhow::anyhow!("a MatchBatch answer without a call"))?;
+        let Pending {
+            t,
+            mut obs,
+            preview,
+        } = ep.awaiting.take().expect("checked");
+        let answer = answer.unwrap_or_default();
+        if preview {
+            obs.preview = Some(MatchPreview {
+                riders: answer
+                    .assignments
+                    .iter()
+                    .map(|a| a.requests.len() as u32)
+                    .sum(),
+                f_pick_s: answer.f_pick_s,
+                f_detour_s: answer.f_detour_s,
+            });
+            // A match dispatches exactly the previewed batch (as in the world).
+            self.decide(t, obs, Some(answer));
+        } else {
+            self.publish(t, obs, Some(answer));
+        }
+        self.decide_ready()
+    }
+
+    /// Decides every tick whose samples are all here, until a call is due. The `on_*` inputs
+    /// only take samples in; the shell steps once it has taken every sample at hand, so that
+    /// with wall pacing a match-maker that fell behind sees the newest tick and skips the stale
+    /// ones.
+    pub fn step(&mut self) -> Result<()> {
+        self.decide_ready()
+    }
+
+    fn decide_ready(&mut self) -> Result<()> {
+        loop {
+            let Some(ep) = self.episode.as_mut() else {
+                return Ok(());
+            };
+            if ep.awaiting.is_some() {
+                return Ok(());
+            }
+            let received = ep.pool.received;
+            let complete = |tick: &rm::WorldTick| {
+                received.0 >= tick.requests_total
+                    && received.1 >= tick.driver_states_total
+                    && received.2 >= tick.events_total
+            };
+            let Some(tick) = ep.ticks.front() else {
+                return Ok(());
+            };
+            if !complete(tick) {
+                return Ok(());
+            }
+            let tick = ep.ticks.pop_front().expect("checked");
+            let t = tick.tick;
+            if tick.done {
+                self.out.push(Output::Counters(t));
+                let done = progress(&self.cfg.node, rm::Progress::DONE, ep.msg.nonce, t);
+                self.out.push(Output::Done(done));
+                let ep = self.episode.take().expect("checked");
+                self.out.push(Output::Ended(ep.summary));
+                return Ok(());
+            }
+            if t <= ep.msg.warmup_s {
+                // The world decided the warm-up itself; take over from its last match.
+                ep.last_match = tick.last_match_tick;
+                ep.pool.activity.set_last_dispatch(tick.last_dispatch_tick);
+            }
+            ep.next_tick = t + 1;
+            if t < ep.msg.warmup_s {
+                continue;
+            }
+            // Wall pacing: the world does not wait, so a tick with a newer complete one behind
+            // it is stale: skip it.
+            if ep.msg.clock_factor > 0.0 && ep.ticks.front().is_some_and(|n| complete(n)) {
+                ep.summary.ticks_skipped += 1;
+                self.journal.handled("ticks_skipped");
+                continue;
+            }
+            let pool = &mut ep.pool;
+            let released = pool.release_unconfirmed(t);
+            if released > 0 {
+                self.journal.warn(format!(
+                    "the world did not confirm {released} dispatched request(s)/driver(s) within {HOLD_TICKS} ticks: back in the pool at tick {t}"
+                ));
+                self.journal.handled("unconfirmed_released");
+            }
+            let mut obs = Observation::of_pool(
+                t,
+                ep.last_match,
+                pool.waiting.values().map(|(s, _)| s.t),
+                pool.idle.len(),
+            );
+            pool.activity.decision_tick(t, obs.idle_drivers);
+            pool.activity.fill(&mut obs, t);
+            // T_t counts from the scored window's start, as in the world.
+            obs.t = t - ep.msg.warmup_s;
+            // A policy that looks at the batch a match would make gets it before deciding.
+            if ep.policy.wants_preview() {
+                self.call(t, obs, true);
+            } else {
+                self.decide(t, obs, None);
+            }
+        }
+    }
+
+    /// Asks the shell for a `MatchBatch` of the current pool.
+    fn call(&mut self, t: u32, obs: Observation, preview: bool) {
+        let ep = self.episode.as_mut().expect("in an episode");
+        let pool = rm::MatchBatchRequest {
+            mode: ep.mode.as_str().into(),
+            speed_mps: ep.msg.speed_mps,
+            min_ddr: ep.msg.min_ddr,
+            pickup_cost: ep.msg.pickup_cost.clone(),
+            // By id: the world's canonical batch order.
+            requests: ep.pool.waiting.values().map(|(_, m)| m.clone()).collect(),
+            drivers: ep.pool.idle.values().cloned().collect(),
+            ..Default::default()
+        };
+        ep.awaiting = Some(Pending { t, obs, preview });
+        self.out.push(Output::Call { tick: t, pool });
+    }
+
+    /// The policy's decision; a match without a batch in hand first calls for one.
+    fn decide(&mut self, t: u32, obs: Observation, batch: Option<rm::MatchBatchResponse>) {
+        let ep = self.episode.as_mut().expect("in an episode");
+        let do_match = ep.policy.decide(&obs);
+        match (do_match, batch) {
+            (true, None) => self.call(t, obs, false),
+            (true, Some(b)) => self.publish(t, obs, Some(b)),
+            (false, _) => self.publish(t, obs, None),
+        }
+    }
+
+    /// Publishes tick t's batch (when it matches) and decision.
+    fn publish(&mut self, t: u32, obs: Observation, batch: Option<rm::MatchBatchResponse>) {
+        let ep = self.episode.as_mut().expect("in an episode");
+        ep.summary.decisions += 1;
+        let do_match = batch.is_some();
+        if let Some(b) = batch {
+            ep.summary.matches += 1;
+            if !b.assignments.is_empty() {
+                ep.pool.activity.dispatched(t);
+            }
+            ep.pool.hold(t, &b.assignments);
+            ep.last_match = t as i64;
+            self.out.push(Output::Assignments(rm::Assignments {
+                stamp: stamp(t),
+                tick: t,
+                assignments: b.assignments,
+                f_pick_s: b.f_pick_s,
+                f_detour_s: b.f_detour_s,
+                solve_time_s: b.solve_time_s,
+                ..Default::default()
+            }));
+        }
+        self.out.push(Output::Decision(rm::MatchDecision {
+            stamp: stamp(t),
+            tick: t,
+            r#match: do_match,
+            policy: ep.policy.name(),
+            since_last_match_s: obs.since_last_match_s,
+            unmatched: obs.unmatched,
+            idle_drivers: obs.idle_drivers,
+            mean_wait_s: obs.mean_wait_s,
+            max_wait_s: obs.max_wait_s,
+            clock_s: obs.clock_s,
+            arrivals_recent: obs.arrivals_recent,
+            idle_trend: obs.idle_trend,
+            since_dispatch_s: obs.since_dispatch_s,
+            preview_riders: obs.preview.map_or(0, |p| p.riders),
+            preview_f_pick_s: obs.preview.map_or(0.0, |p| p.f_pick_s),
+            preview_f_detour_s: obs.preview.map_or(0.0, |p| p.f_detour_s),
+        }));
+        if t.is_multiple_of(50) {
+            self.out.push(Output::Counters(t));
+        }
+    }
+}
+
+/// A match-maker's `Progress`.
+fn progress(node: &str, kind: u8, episode: u64, tick: u32) -> rm::Progress {
+    rm::Progress {
+        stamp: stamp(tick),
+        node: node.into(),
+        role: rm::Progress::ROLE_MATCH_MAKER,
+        kind,
+        episode,
+        tick,
+    }
+}
+
+/// A world sample, taken only from the participant whose episode this is (none before it):
+/// `count` counts those (what the world's totals count: its own samples, never anybody else's
+/// nor undecodable ones, which have no known sender).
+fn world_sample<'a, T>(
+    journal: &mut Journal,
+    episode: &'a mut Option<Episode>,
+    m: Result<(T, Participant), Reject>,
+    what: &'static str,
+    count: fn(&mut Pool) -> &mut u64,
+) -> Option<(T, &'a mut Episode)> {
+    let checked = m.and_then(|(x, from)| match episode.as_ref() {
+        Some(ep) => ep.owners.require_world(from, what).map(|()| x),
+        // Before an episode, the world's samples are nobody's yet.
+        None => Err(Reject::ForeignParticipant {
+            what,
+            owner: "the world",
+        }),
+    });
+    match checked {
+        Ok(x) => {
+            let ep = episode.as_mut().expect("checked");
+            *count(&mut ep.pool) += 1;
+            Some((x, ep))
+        }
+        Err(r) => {
+            journal.reject(what, r);
+            None
+        }
+    }
+}

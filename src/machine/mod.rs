@@ -1,0 +1,71 @@
+//! The nodes as plain state machines: inputs (decoded messages with their sender, the time) →
+//! state → outputs (messages to publish, log lines). No DDS, no threads, no clock of their own:
+//! the `ros` feature's nodes are thin shells that feed these from their subscriptions and
+//! publish what comes out, and the tests drive them directly, with invented senders and times
+//! (pacing, late inputs, restarts and re-synchronisation are unit-tested here, without DDS).
+//!
+//! | machine | shell (feature `ros`) | job |
+//! |---|---|---|
+//! | [`world::WorldMachine`] | `ros::demand_generator` | one episode of the world: publishes what happens, applies decided batches |
+//! | [`match_maker::MatchMaker`] | `ros::match_maker` | episode after episode: the pool from the topics, the timing policy each tick |
+//! | [`matcher::solve`] | `ros::matcher` | one `MatchBatch` pool solved, or refused with the reason |
+//!
+//! The protocol both speak is docs/ARCHITECTURE.md, "Lockstep protocol".
+
+pub mod match_maker;
+pub mod matcher;
+pub mod world;
+
+use crate::wire::{Counters, Reject};
+
+/// Severity of a [`LogLine`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    Info,
+    Warn,
+}
+
+/// A line a machine wants logged (the shell prints it and sends it to `/rosout`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogLine {
+    pub level: Level,
+    pub text: String,
+}
+
+/// Log lines and counters, as every machine keeps them.
+#[derive(Debug, Default)]
+pub struct Journal {
+    pub counters: Counters,
+    lines: Vec<LogLine>,
+}
+
+impl Journal {
+    pub fn info(&mut self, text: impl Into<String>) {
+        self.lines.push(LogLine {
+            level: Level::Info,
+            text: text.into(),
+        });
+    }
+
+    pub fn warn(&mut self, text: impl Into<String>) {
+        self.lines.push(LogLine {
+            level: Level::Warn,
+            text: text.into(),
+        });
+    }
+
+    /// A refused input: logged with its reason and counted.
+    pub fn reject(&mut self, what: &str, r: Reject) {
+        self.warn(format!("rejected {what}: {r}"));
+        self.counters.reject(&r);
+    }
+
+    pub fn handled(&mut self, what: &'static str) {
+        self.counters.handled(what);
+    }
+
+    /// The lines logged since the last call.
+    pub fn take_lines(&mut self) -> Vec<LogLine> {
+        std::mem::take(&mut self.lines)
+    }
+}

@@ -1,0 +1,785 @@
+//! The world of one episode as a state machine (the `demand_generator` node without DDS).
+//!
+//! It publishes the [`rm::Episode`], waits until its match_maker (and recorder) joined, then runs
+//! tick after tick as docs/ARCHITECTURE.md ("Lockstep protocol") describes, and finally waits
+//! until the consumers confirm the end. Feed it the `Progress`, `MatchDecision` and
+//! `Assignments` samples with their senders, and [`WorldMachine::on_time`] whenever
+//! [`WorldMachine::wake_at`] has come; take what it publishes with [`WorldMachine::take_output`].
+//!
+//! Two clocks ([`Clock`]): in **lockstep** (the default) tick t+1 starts only once tick t is
+//! decided, so a distributed episode equals the in-process one. With **wall** pacing tick t starts
+//! `t / factor` wall seconds after tick 0 and the world never waits: a tick whose decision has not
+//! come by its end ends without a match (`decisions_missed`), and a decision or batch that comes
+//! later is counted (`late_decisions`, `late_batches`) and its batch applied at the tick then
+//! running, minus the assignments no longer valid (`late_assignments_dropped`).
+
+use super::Journal;
+use crate::city::RoadNetwork;
+use crate::demand::RequestSpec;
+use crate::metrics::EpisodeMetrics;
+use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs, stamp};
+use crate::parts::{Assembler, Order, Pushed};
+use crate::scenario::Setup;
+use crate::topics;
+use crate::wire::{self, Participant, Reject};
+use crate::world::{ApplyError, Assignment, Event, Fleet, World};
+use anyhow::{bail, Context as _, Result};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// How the world's ticks are paced.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Clock {
+    /// Tick t+1 starts once tick t is decided (and the recorder keeps up).
+    Lockstep,
+    /// Tick t starts `t / factor` wall seconds after tick 0 (factor 1 = real time).
+    Wall { factor: f64 },
+}
+
+impl Clock {
+    /// `lockstep`, `wall` (= `wall:1`) or `wall:<factor>` with a finite factor > 0.
+    pub fn parse(s: &str) -> Result<Clock, String> {
+        match s.split_once(':') {
+            None if s == "lockstep" => Ok(Clock::Lockstep),
+            None if s == "wall" => Ok(Clock::Wall { factor: 1.0 }),
+            Some(("wall", f)) => match f.parse::<f64>() {
+                Ok(factor) if factor.is_finite() && factor > 0.0 => Ok(Clock::Wall { factor }),
+                _ => Err(format!(
+                    "`{f}` is not a pace factor (a number > 0, e.g. wall:10 for ten times real time)"
+                )),
+            },
+            _ => Err(format!(
+                "`{s}` is not a clock: lockstep, wall or wall:<factor>"
+            )),
+        }
+    }
+
+    /// The factor published in `Episode.clock_factor`: 0 for lockstep.
+    pub fn factor(self) -> f64 {
+        match self {
+            Clock::Lockstep => 0.0,
+            Clock::Wall { factor } => factor,
+        }
+    }
+}
+
+/// How the episode is run.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub run_id: String,
+    /// The episode seed (the scenario is `setup.scenario(seed)`).
+    pub seed: u64,
+    /// Also wait for a recorder: to join, and (lockstep) never more than
+    /// [`topics::RECORDER_MAX_LAG_TICKS`] ahead of its `Progress`.
+    pub with_recorder: bool,
+    pub clock: Clock,
+    /// How long to wait for the joins.
+    pub join_timeout: Duration,
+    /// Lockstep: how long to wait for one tick's decision (or the recorder) before giving up;
+    /// both clocks: how long to wait for the consumers to confirm the end.
+    pub decision_timeout: Duration,
+}
+
+/// Something the world publishes, in order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Output {
+    Episode(rm::Episode),
+    Request(rm::RideRequest),
+    DriverState(rm::DriverState),
+    Event(rm::RideEvent),
+    Tick(rm::WorldTick),
+    Clock(rosgraph_msgs::Clock),
+    /// Time to publish the counters (monitoring), at this tick.
+    Counters(u32),
+}
+
+/// What an episode produced.
+#[derive(Debug, serde::Serialize)]
+pub struct Outcome {
+    pub run_id: String,
+    pub seed: u64,
+    pub metrics: EpisodeMetrics,
+    pub counters: wire::Counters,
+    /// Wall seconds from tick 0 to the end.
+    pub wall_s: f64,
+    /// The tick-by-tick assignments the world applied (for equality tests).
+    pub applied: Vec<(u32, Vec<Assignment>)>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    /// The episode is out; waiting for the JOINEDs until `deadline`.
+    Joining {
+        deadline: Instant,
+        others: u32,
+    },
+    /// Tick `t` begins once the recorder is close enough (lockstep, waiting since `since`) or
+    /// its time has come (wall).
+    Begin {
+        since: Instant,
+    },
+    /// Tick `t` is published; waiting for its decision (and batch) since `since`.
+    Deciding {
+        since: Instant,
+    },
+    /// The final tick is out; waiting for the consumers to confirm until `deadline`.
+    Ending {
+        deadline: Instant,
+    },
+    Finished,
+}
+
+/// One episode of the world (see the module doc).
+pub struct WorldMachine {
+    cfg: Config,
+    net: Arc<RoadNetwork>,
+    warmup_policy: crate::baseline::Baseline,
+    world: World,
+    requests_by_id: HashMap<u64, RequestSpec>,
+    nonce: u64,
+    owners: wire::Owners,
+    journal: Journal,
+    phase: Phase,
+    /// The tick being run.
+    t: u32,
+    /// When tick 0 began (wall pacing counts from it).
+    tick0: Option<Instant>,
+    ended: Option<Instant>,
+    /// Requests, driver states and events published so far (the WorldTick totals).
+    totals: (u64, u64, u64),
+    driver_node: HashMap<u64, u32>,
+    driver_status: HashMap<u64, u8>,
+    pending_decisions: BTreeMap<u32, rm::MatchDecision>,
+    pending_batches: BTreeMap<u32, rm::Assignments>,
+    batch_parts: Assembler<rm::Assignments>,
+    /// Ticks whose decision came (wall: to tell a late one from a duplicate).
+    decided: BTreeSet<u32>,
+    /// Wall: batches of ended ticks, applied at the next chance.
+    late: Vec<rm::Assignments>,
+    recorder_tick: Option<u32>,
+    match_maker_done: bool,
+    applied: Vec<(u32, Vec<Assignment>)>,
+    final_tick: Option<u32>,
+    out: Vec<Output>,
+}
+
+impl WorldMachine {
+    /// A new episode; nothing is published before [`WorldMachine::start`].
+    pub fn new(setup: &Setup, cfg: Config) -> Self {
+        let scenario = setup.scenario(cfg.seed);
+        let requests_by_id = scenario.requests.iter().map(|r| (r.id, *r)).collect();
+        let mut world = setup.world(scenario);
+        world.record_events(true);
+        let nonce = wire::new_nonce();
+        // Wall pacing keeps the parts of a few late batches apart; lockstep takes only the
+        // current tick's.
+        let open = if cfg.clock == Clock::Lockstep { 1 } else { 4 };
+        WorldMachine {
+            net: setup.net.clone(),
+            warmup_policy: setup.spec.warmup_policy,
+            world,
+            requests_by_id,
+            nonce,
+            owners: wire::Owners::of_world(nonce),
+            journal: Journal::default(),
+            phase: Phase::Finished,
+            t: 0,
+            tick0: None,
+            ended: None,
+            totals: (0, 0, 0),
+            driver_node: HashMap::new(),
+            driver_status: HashMap::new(),
+            pending_decisions: BTreeMap::new(),
+            pending_batches: BTreeMap::new(),
+            batch_parts: Assembler::new(open, crate::batch::MAX_BATCH_SIDE, Order::Any),
+            decided: BTreeSet::new(),
+            late: Vec::new(),
+            recorder_tick: None,
+            match_maker_done: false,
+            applied: Vec::new(),
+            final_tick: None,
+            out: Vec::new(),
+            cfg,
+        }
+    }
+
+    /// Publishes the episode (`Episode` of `setup`'s scenario) and starts waiting for the joins.
+    pub fn start(&mut self, setup: &Setup, now: Instant) {
+        let cfg = setup.world;
+        let sc = setup.conditions(self.cfg.seed);
+        self.out.push(Output::Episode(rm::Episode {
+            run_id: self.cfg.run_id.clone(),
+            nonce: self.nonce,
+            mode: cfg.params.mode.as_str().into(),
+            seed: self.cfg.seed,
+            weekday: sc.weekday,
+            start_s: sc.start_s,
+            duration_s: sc.duration_s,
+            demand_scale: sc.demand_scale,
+            supply_scale: sc.supply_scale,
+            fleet: match cfg.fleet {
+                Fleet::Exogenous => "exogenous".into(),
+                Fleet::Persistent => "persistent".into(),
+            },
+            cancel_after_s: cfg.cancel_after_s,
+            driver_patience_s: cfg.driver_patience_s,
+            speed_mps: cfg.params.speed_mps,
+            min_ddr: cfg.params.min_ddr,
+            pickup_cost: cfg.params.pickup_cost.as_str().into(),
+            scenario: setup.spec.name.clone(),
+            warmup_s: sc.warmup_s,
+            warmup_policy: setup.spec.warmup_policy.name(),
+            drain: sc.drain,
+            rates: sc.rates.as_str().into(),
+            cancel_penalty_s: sc.cancel_penalty_s,
+            shocks: sc
+                .shocks
+                .iter()
+                .map(|s| rm::DemandShock {
+                    zones: s.zones.clone(),
+                    start_s: s.start_s,
+                    length_s: s.length_s,
+                    multiplier: s.multiplier,
+                })
+                .collect(),
+            road_nodes: self.net.node_count() as u32,
+            clock_factor: self.cfg.clock.factor(),
+        }));
+        self.phase = Phase::Joining {
+            deadline: now + self.cfg.join_timeout,
+            others: 0,
+        };
+    }
+
+    /// This episode's nonce (in its `Episode` and every `Progress` about it).
+    pub fn nonce(&self) -> u64 {
+        self.nonce
+    }
+
+    /// Whether the episode is over (the consumers confirmed the end, or the wait for them ran
+    /// out).
+    pub fn is_finished(&self) -> bool {
+        self.phase == Phase::Finished && self.final_tick.is_some()
+    }
+
+    /// The tick being run.
+    pub fn tick(&self) -> u32 {
+        self.t
+    }
+
+    /// What to publish, in order.
+    pub fn take_output(&mut self) -> Vec<Output> {
+        std::mem::take(&mut self.out)
+    }
+
+    pub fn journal(&mut self) -> &mut Journal {
+        &mut self.journal
+    }
+
+    /// When [`WorldMachine::on_time`] must be called next at the latest (a timeout, or with wall
+    /// pacing the next tick's time); `None` once finished.
+    pub fn wake_at(&self) -> Option<Instant> {
+        match self.phase {
+            Phase::Joining { deadline, .. } | Phase::Ending { deadline } => Some(deadline),
+            Phase::Begin { since } => Some(match self.cfg.clock {
+                Clock::Lockstep => since + self.cfg.decision_timeout,
+                Clock::Wall { .. } => self.tick_time(self.t),
+            }),
+            Phase::Deciding { since } => Some(match self.cfg.clock {
+                Clock::Lockstep => since + self.cfg.decision_timeout,
+                Clock::Wall { .. } => self.tick_time(self.t + 1),
+            }),
+            Phase::Finished => None,
+        }
+    }
+
+    /// Wall pacing: when tick `t` begins.
+    fn tick_time(&self, t: u32) -> Instant {
+        let factor = self.cfg.clock.factor().max(f64::MIN_POSITIVE);
+        self.tick0.expect("ticking") + Duration::from_secs_f64(t as f64 / factor)
+    }
+
+    /// Time passes: timeouts and wall pacing. An error ends the episode (nobody joined, no
+    /// decision or recorder progress within the timeout in lockstep).
+    pub fn on_time(&mut self, now: Instant) -> Result<()> {
+        match self.phase {
+            Phase::Joining { deadline, others } if now >= deadline => bail!(
+                "no match_maker{} joined episode {} within {:?}{}",
+                if self.cfg.with_recorder {
+                    " and recorder"
+                } else {
+                    ""
+                },
+                self.cfg.run_id,
+                self.cfg.join_timeout,
+                if others > 0 {
+                    format!(" ({others} node(s) joined another episode: a second world is running on this domain and namespace)")
+                } else {
+                    " (is a match_maker running, and not already serving another world on this domain and namespace?)".into()
+                }
+            ),
+            Phase::Ending { deadline } if now >= deadline => {
+                self.journal.warn(format!(
+                    "consumers did not confirm the end (match_maker: {}, recorder at {:?})",
+                    self.match_maker_done, self.recorder_tick
+                ));
+                self.finish(now);
+            }
+            Phase::Begin { since }
+                if self.cfg.clock == Clock::Lockstep
+                    && now >= since + self.cfg.decision_timeout =>
+            {
+                bail!(
+                    "the recorder stopped at tick {:?} (world at {})",
+                    self.recorder_tick,
+                    self.t
+                )
+            }
+            Phase::Deciding { since }
+                if self.cfg.clock == Clock::Lockstep
+                    && now >= since + self.cfg.decision_timeout =>
+            {
+                bail!(
+                    "no decision for tick {} within {:?}: is match_maker running?",
+                    self.t,
+                    self.cfg.decision_timeout
+                )
+            }
+            Phase::Deciding { .. } if now >= self.wake_at().expect("deciding") => {
+                // Wall: the tick is over without its decision. Its batch, if here already,
+                // becomes a late one.
+                self.journal.handled("decisions_missed");
+                let t = self.t;
+                if let Some(b) = self.pending_batches.remove(&t) {
+                    self.late.push(b);
+                }
+                self.pending_decisions.remove(&t);
+                self.end_tick(now);
+            }
+            _ => {}
+        }
+        self.advance(now)
+    }
+
+    /// A `Progress` sample: JOINED makes its sender the role's owner (see [`wire::Owners`]);
+    /// HOLDS of the recorder advances its tick, DONE of the match_maker ends its part.
+    pub fn on_progress(
+        &mut self,
+        p: Result<(rm::Progress, Participant), Reject>,
+        now: Instant,
+    ) -> Result<()> {
+        if let (Ok((p, _)), Phase::Joining { others, deadline }) = (&p, self.phase) {
+            if p.kind == rm::Progress::JOINED && p.episode != self.nonce {
+                self.phase = Phase::Joining {
+                    deadline,
+                    others: others + 1,
+                };
+            }
+        }
+        match p.and_then(|(p, from)| self.owners.progress(from, &p).map(|_| p)) {
+            Ok(p) => match (p.role, p.kind) {
+                (rm::Progress::ROLE_RECORDER, rm::Progress::HOLDS) => {
+                    self.recorder_tick = Some(self.recorder_tick.map_or(p.tick, |r| r.max(p.tick)))
+                }
+                (rm::Progress::ROLE_MATCH_MAKER, rm::Progress::DONE) => {
+                    self.match_maker_done = true
+                }
+                _ => {}
+            },
+            Err(r) => self.journal.reject("progress", r),
+        }
+        self.advance(now)
+    }
+
+    /// A `MatchDecision` sample.
+    pub fn on_decision(
+        &mut self,
+        d: Result<(rm::MatchDecision, Participant), Reject>,
+        now: Instant,
+    ) -> Result<()> {
+        match d.and_then(|(d, from)| {
+            self.owners
+                .require_match_maker(from, "decision")
+                .map(|()| d)
+        }) {
+            Ok(d) if self.is_late(d.tick) => {
+                if self.decided.insert(d.tick) {
+                    self.journal.handled("late_decisions");
+                } else {
+                    self.journal.reject("decision", duplicate(d.tick));
+                }
+            }
+            Ok(d) => buffer_for_tick(
+                &mut self.pending_decisions,
+                d.tick,
+                self.t,
+                d,
+                "decision",
+                &mut self.journal,
+            ),
+            Err(r) => self.journal.reject("decision", r),
+        }
+        self.advance(now)
+    }
+
+    /// An `Assignments` sample (a whole batch or one of its parts).
+    pub fn on_assignments(
+        &mut self,
+        a: Result<(rm::Assignments, Participant), Reject>,
+        now: Instant,
+    ) -> Result<()> {
+        let t = self.t;
+        match a.and_then(|(a, from)| {
+            self.owners
+                .require_match_maker(from, "assignments")
+                .map(|()| a)
+        }) {
+            // Parts of this tick's batch (and with wall pacing of ended ticks') are joined
+            // first; other ticks are refused.
+            Ok(a) if a.tick == t || self.is_late(a.tick) => match self.batch_parts.push(a) {
+                Ok(Pushed::Complete(a)) if self.is_late(a.tick) => {
+                    self.journal.handled("late_batches");
+                    self.late.push(a);
+                }
+                Ok(Pushed::Complete(a)) => buffer_for_tick(
+                    &mut self.pending_batches,
+                    a.tick,
+                    t,
+                    a,
+                    "assignments",
+                    &mut self.journal,
+                ),
+                Ok(Pushed::Stored { .. }) => self.journal.handled("assignment_parts"),
+                Ok(Pushed::Repeat { part }) => self.journal.reject(
+                    "assignments",
+                    Reject::BadParts(format!("part {part} of tick {t} arrived twice")),
+                ),
+                Err(r) => self.journal.reject("assignments", r),
+            },
+            Ok(a) => buffer_for_tick(
+                &mut self.pending_batches,
+                a.tick,
+                t,
+                a,
+                "assignments",
+                &mut self.journal,
+            ),
+            Err(r) => self.journal.reject("assignments", r),
+        }
+        self.advance(now)
+    }
+
+    /// Wall pacing: a message for a tick that ended already (lockstep has none: such a message
+    /// is refused as time going backwards).
+    fn is_late(&self, tick: u32) -> bool {
+        matches!(self.cfg.clock, Clock::Wall { .. }) && tick < self.t
+    }
+
+    /// Runs the world as far as it can go now.
+    fn advance(&mut self, now: Instant) -> Result<()> {
+        loop {
+            match self.phase {
+                Phase::Joining { .. } => {
+                    let joined = self.owners.has_match_maker()
+                        && (!self.cfg.with_recorder || self.owners.has_recorder());
+                    if !joined {
+                        return Ok(());
+                    }
+                    self.journal.info(format!(
+                        "episode {} ({:#018x}) joined by its match_maker{}",
+                        self.cfg.run_id,
+                        self.nonce,
+                        if self.cfg.with_recorder {
+                            " and recorder"
+                        } else {
+                            ""
+                        }
+                    ));
+                    self.tick0 = Some(now);
+                    self.phase = Phase::Begin { since: now };
+                }
+                Phase::Begin { .. } => {
+                    let t = self.t;
+                    let ready = match self.cfg.clock {
+                        // Never run too far ahead of the recorder.
+                        Clock::Lockstep => {
+                            !self.cfg.with_recorder
+                                || t <= topics::RECORDER_MAX_LAG_TICKS
+                                || self
+                                    .recorder_tick
+                                    .is_some_and(|r| r + topics::RECORDER_MAX_LAG_TICKS >= t)
+                        }
+                        Clock::Wall { .. } => now >= self.tick_time(t),
+                    };
+                    if !ready {
+                        return Ok(());
+                    }
+                    self.begin_tick(now)?;
+                }
+                Phase::Deciding { .. } => {
+                    self.apply_late()?;
+                    let t = self.t;
+                    let Some(d) = self.pending_decisions.get(&t) else {
+                        return Ok(());
+                    };
+                    if d.r#match && !self.pending_batches.contains_key(&t) {
+                        return Ok(());
+                    }
+                    let d = self.pending_decisions.remove(&t).expect("checked");
+                    self.decided.insert(t);
+                    self.journal.handled("decisions");
+                    if d.r#match {
+                        let batch = self.pending_batches.remove(&t).expect("checked");
+                        self.apply(t, &batch)?;
+                    }
+                    self.end_tick(now);
+                }
+                Phase::Ending { .. } => {
+                    let recorder_done = !self.cfg.with_recorder
+                        || self
+                            .recorder_tick
+                            .is_some_and(|r| Some(r) >= self.final_tick);
+                    if !(self.match_maker_done && recorder_done) {
+                        return Ok(());
+                    }
+                    self.finish(now);
+                }
+                Phase::Finished => return Ok(()),
+            }
+        }
+    }
+
+    /// Begins tick t and publishes it; in the warm-up the world also decides and ends it.
+    fn begin_tick(&mut self, now: Instant) -> Result<()> {
+        let t = self.t;
+        let done = self.world.is_done();
+        let (last_match_tick, last_dispatch_tick) = (
+            self.world.last_match_tick(),
+            self.world.last_dispatch_tick(),
+        );
+        let obs = (!done).then(|| self.world.begin_tick());
+        self.publish_events()?;
+        self.out.push(Output::Tick(rm::WorldTick {
+            stamp: stamp(t),
+            tick: t,
+            requests_total: self.totals.0,
+            driver_states_total: self.totals.1,
+            events_total: self.totals.2,
+            done,
+            last_match_tick,
+            last_dispatch_tick,
+        }));
+        self.out
+            .push(Output::Clock(rosgraph_msgs::Clock { clock: stamp(t) }));
+        if done {
+            self.final_tick = Some(t);
+            self.ended = Some(now);
+            self.out.push(Output::Counters(t));
+            self.phase = Phase::Ending {
+                deadline: now + self.cfg.decision_timeout,
+            };
+            return Ok(());
+        }
+        // Warm-up: the world decides itself (no decision is expected from the match-maker).
+        if self.world.in_warmup() {
+            if self.warmup_policy.decide(&obs.expect("not done")) {
+                self.world.act(true)?;
+            }
+            self.end_tick(now);
+            return Ok(());
+        }
+        self.phase = Phase::Deciding { since: now };
+        Ok(())
+    }
+
+    fn end_tick(&mut self, now: Instant) {
+        let t = self.t;
+        self.world.end_tick();
+        let counters = &self.journal.counters;
+        if t.is_multiple_of(50) || counters.rejected_total() > 0 && t.is_multiple_of(10) {
+            self.out.push(Output::Counters(t));
+        }
+        self.t += 1;
+        self.phase = Phase::Begin { since: now };
+    }
+
+    fn finish(&mut self, now: Instant) {
+        self.phase = Phase::Finished;
+        self.ended.get_or_insert(now);
+    }
+
+    /// Wall pacing: applies the batches of ended ticks that are complete (during a tick only:
+    /// between `begin_tick` and `end_tick`).
+    fn apply_late(&mut self) -> Result<()> {
+        for batch in std::mem::take(&mut self.late) {
+            let before = self.journal.counters.rejected_total();
+            let t = self.t;
+            self.apply(t, &batch)?;
+            let dropped = self.journal.counters.rejected_total() - before;
+            for _ in 0..dropped {
+                self.journal.handled("late_assignments_dropped");
+            }
+        }
+        Ok(())
+    }
+
+    /// Applies what is valid of a batch at the current tick: each assignment the world refuses
+    /// is dropped with its reason.
+    fn apply(&mut self, t: u32, batch: &rm::Assignments) -> Result<()> {
+        let mode = self.world.config().params.mode;
+        let mut list = Vec::with_capacity(batch.assignments.len());
+        for a in &batch.assignments {
+            match wire::parse_assignment(mode, a) {
+                Ok(a) => list.push(a),
+                Err(r) => self.journal.reject("assignment", r),
+            }
+        }
+        loop {
+            let Err(e) = self.world.apply_assignments(&list) else {
+                break;
+            };
+            let (bad, r) = match &e {
+                ApplyError::DriverNotIdle(d) => (
+                    list.iter().position(|a| a.driver == *d),
+                    Reject::DriverNotIdle(*d),
+                ),
+                ApplyError::RequestNotWaiting(q) => (
+                    list.iter().position(|a| a.requests.contains(q)),
+                    Reject::UnknownId {
+                        what: "waiting request",
+                        id: *q,
+                    },
+                ),
+                ApplyError::Duplicate(q) => (
+                    list.iter().rposition(|a| a.requests.contains(q)),
+                    Reject::DuplicateId {
+                        what: "request",
+                        id: *q,
+                    },
+                ),
+                ApplyError::BadSize(d, _) => (
+                    list.iter().position(|a| a.driver == *d),
+                    Reject::BadField(e.to_string()),
+                ),
+                ApplyError::Matching(_) => (None, Reject::BadField(e.to_string())),
+            };
+            self.journal.reject("assignment", r);
+            match bad {
+                Some(i) => {
+                    list.remove(i);
+                }
+                None => bail!("cannot apply assignments: {e}"),
+            }
+        }
+        self.journal.handled("assignments");
+        self.applied.push((t, list));
+        Ok(())
+    }
+
+    /// Publishes everything the world did since the last call: requests, driver-state changes
+    /// (real status changes only) and lifecycle events.
+    fn publish_events(&mut self) -> Result<()> {
+        let exogenous = self.world.config().fleet == Fleet::Exogenous;
+        for e in self.world.drain_events() {
+            let mut state = |t: u32, id: u64, status: u8, node: u32| {
+                if self.driver_status.insert(id, status) != Some(status) {
+                    self.out.push(Output::DriverState(wire::driver_msg(
+                        &self.net, t, id, status, node,
+                    )));
+                    self.totals.1 += 1;
+                }
+            };
+            match e {
+                Event::Requested { request, .. } => {
+                    let spec = self
+                        .requests_by_id
+                        .get(&request)
+                        .context("world event for an unknown request")?;
+                    self.out
+                        .push(Output::Request(wire::request_msg(&self.net, spec)));
+                    self.totals.0 += 1;
+                }
+                Event::DriverIdle { t, driver, node } => {
+                    self.driver_node.insert(driver, node);
+                    state(t, driver, rm::DriverState::IDLE, node);
+                }
+                Event::DriverLeft { t, driver } => {
+                    let node = self.driver_node[&driver];
+                    state(t, driver, rm::DriverState::OFFLINE, node)
+                }
+                Event::VehicleFree { t, driver, node } => {
+                    self.driver_node.insert(driver, node);
+                    if exogenous {
+                        state(t, driver, rm::DriverState::OFFLINE, node);
+                    }
+                }
+                Event::Matched { t, driver, .. } => {
+                    let node = self.driver_node[&driver];
+                    state(t, driver, rm::DriverState::EN_ROUTE, node)
+                }
+                Event::PickedUp { t, request, driver } => {
+                    let origin = self.requests_by_id[&request].origin;
+                    self.driver_node.insert(driver, origin);
+                    state(t, driver, rm::DriverState::ON_TRIP, origin);
+                }
+                Event::DroppedOff { .. } | Event::Cancelled { .. } => {}
+            }
+            if let Some(m) = wire::event_msg(&e) {
+                self.out.push(Output::Event(m));
+                self.totals.2 += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// The episode's result (once finished).
+    pub fn outcome(self) -> Outcome {
+        let wall_s = match (self.tick0, self.ended) {
+            (Some(a), Some(b)) => (b - a).as_secs_f64(),
+            _ => 0.0,
+        };
+        Outcome {
+            run_id: self.cfg.run_id,
+            seed: self.cfg.seed,
+            metrics: self.world.metrics(),
+            counters: self.journal.counters,
+            wall_s,
+            applied: self.applied,
+        }
+    }
+}
+
+fn duplicate(tick: u32) -> Reject {
+    Reject::DuplicateId {
+        what: "message for tick",
+        id: tick as u64,
+    }
+}
+
+/// Keeps a message for the tick being decided until both of the tick's messages are here;
+/// refuses older ones (time going backwards), later ones (the match_maker decides tick t only
+/// after the world published it, so a later tick is forged or broken: never stored) and a second
+/// one for the same tick.
+fn buffer_for_tick<T>(
+    pending: &mut BTreeMap<u32, T>,
+    tick: u32,
+    now: u32,
+    msg: T,
+    what: &str,
+    journal: &mut Journal,
+) {
+    let refused = if tick < now {
+        Some(Reject::TimeBackwards { got: tick, now })
+    } else if tick > now {
+        Some(Reject::FutureTick { got: tick, now })
+    } else if let std::collections::btree_map::Entry::Vacant(e) = pending.entry(tick) {
+        e.insert(msg);
+        None
+    } else {
+        Some(duplicate(tick))
+    };
+    if let Some(r) = refused {
+        journal.reject(what, r);
+    }
+}

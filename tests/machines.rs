@@ -1,0 +1,339 @@
+//! The node state machines (`ridematch::machine`) wired together in memory, without DDS: the
+//! world's outputs go to the match-maker, its calls to the matcher's `solve`, its outputs back to
+//! the world, with invented senders and an invented clock. Lockstep must equal the in-process
+//! episode; wall pacing must count what comes late and never wait.
+
+mod common;
+
+use ridematch::data::RoadData;
+use ridematch::experiment::run_episode;
+use ridematch::machine::match_maker::{self, MatchMaker};
+use ridematch::machine::matcher::solve;
+use ridematch::machine::world::{self, Clock, WorldMachine};
+use ridematch::matching::Mode;
+use ridematch::msgs::ridematch_msgs as rm;
+use ridematch::policy::PolicySpec;
+use ridematch::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
+use ridematch::wire::Participant;
+use std::time::{Duration, Instant};
+
+const WORLD: Participant = Participant([1; 12]);
+const MATCH_MAKER: Participant = Participant([2; 12]);
+const STRANGER: Participant = Participant([9; 12]);
+
+/// The `paper` scenario, shortened as the ROS tests shorten it.
+fn setup(mode: Mode, duration_s: u32, warmup_s: u32) -> Setup {
+    let (data, _) = common::manhattan();
+    let mut scenario = ScenarioSpec::load("paper", &common::data_dir()).unwrap();
+    scenario.duration_s = duration_s;
+    scenario.warmup_s = warmup_s;
+    scenario.drain = true;
+    Setup::from_spec(data, scenario.clone(), scenario.world(Some(mode))).unwrap()
+}
+
+fn seed(k: u64) -> u64 {
+    episode_seed(SeedPurpose::Evaluation, 1, k)
+}
+
+fn in_process(setup: &Setup, seed: u64, policy: &str) -> ridematch::metrics::EpisodeMetrics {
+    let spec = PolicySpec::parse(policy, setup.world.params.mode, &common::data_dir()).unwrap();
+    run_episode(setup, setup.scenario(seed), seed, spec.build().as_mut()).unwrap()
+}
+
+fn match_maker(policy: &str) -> MatchMaker {
+    MatchMaker::new(
+        match_maker::Config {
+            policy: policy.into(),
+            sample: false,
+            data_dir: common::data_dir(),
+            node: "/match_maker".into(),
+        },
+        RoadData::load(&common::data_dir()).unwrap(),
+    )
+}
+
+fn world(setup: &Setup, seed: u64, clock: Clock) -> WorldMachine {
+    WorldMachine::new(
+        setup,
+        world::Config {
+            run_id: format!("test-{seed}"),
+            seed,
+            with_recorder: false,
+            clock,
+            join_timeout: Duration::from_secs(5),
+            decision_timeout: Duration::from_secs(5),
+        },
+    )
+}
+
+/// Everything the world published goes to the match-maker, as sent by `from`.
+fn to_match_maker(w: &mut WorldMachine, mm: &mut MatchMaker, from: Participant) {
+    for o in w.take_output() {
+        match o {
+            world::Output::Episode(e) => mm.on_episode(Ok((e, from))).unwrap(),
+            world::Output::Request(r) => mm.on_request(Ok((r, from))).unwrap(),
+            world::Output::DriverState(d) => mm.on_driver(Ok((d, from))).unwrap(),
+            world::Output::Event(e) => mm.on_event(Ok((e, from))).unwrap(),
+            world::Output::Tick(t) => mm.on_tick(Ok((t, from))).unwrap(),
+            world::Output::Clock(_) | world::Output::Counters(_) => {}
+        }
+    }
+    mm.step().unwrap();
+}
+
+/// What the match-maker sends the world, with its calls answered by the matcher on the way.
+fn match_maker_output(mm: &mut MatchMaker, setup: &Setup) -> Vec<match_maker::Output> {
+    let mut sent = Vec::new();
+    loop {
+        let out = mm.take_output();
+        if out.is_empty() {
+            return sent;
+        }
+        for o in out {
+            match o {
+                match_maker::Output::Call { pool, .. } => mm
+                    .on_answer(Some(solve(&setup.net, &pool).unwrap()))
+                    .unwrap(),
+                o => sent.push(o),
+            }
+        }
+    }
+}
+
+/// The match-maker's messages arrive at the world at `now`, as sent by `from`; the number of
+/// episodes that ended on the match-maker's side.
+fn to_world(
+    sent: Vec<match_maker::Output>,
+    w: &mut WorldMachine,
+    from: Participant,
+    now: Instant,
+) -> usize {
+    let mut ended = 0;
+    for o in sent {
+        match o {
+            match_maker::Output::Join { progress, .. } | match_maker::Output::Done(progress) => {
+                w.on_progress(Ok((progress, from)), now).unwrap()
+            }
+            match_maker::Output::Assignments(a) => w.on_assignments(Ok((a, from)), now).unwrap(),
+            match_maker::Output::Decision(d) => w.on_decision(Ok((d, from)), now).unwrap(),
+            match_maker::Output::Ended(_) => ended += 1,
+            match_maker::Output::Counters(_) | match_maker::Output::Call { .. } => {}
+        }
+    }
+    ended
+}
+
+/// One lockstep episode between `w` and `mm`, delivered at once.
+fn lockstep(setup: &Setup, w: &mut WorldMachine, mm: &mut MatchMaker) {
+    let now = Instant::now();
+    w.start(setup, now);
+    let mut idle_rounds = 0;
+    while !w.is_finished() {
+        to_match_maker(w, mm, WORLD);
+        let sent = match_maker_output(mm, setup);
+        let quiet = sent.is_empty();
+        to_world(sent, w, MATCH_MAKER, now);
+        idle_rounds = if quiet { idle_rounds + 1 } else { 0 };
+        assert!(idle_rounds < 3, "stuck at tick {}", w.tick());
+    }
+}
+
+#[test]
+fn lockstep_machines_in_memory_equal_in_process_in_both_modes() {
+    for (mode, policy) in [
+        (Mode::Hailing, "fixed:30"),
+        (Mode::Pooling, "first-dispatch"),
+    ] {
+        let setup = setup(mode, 300, 60);
+        let mut w = world(&setup, seed(0), Clock::Lockstep);
+        let mut mm = match_maker(policy);
+        lockstep(&setup, &mut w, &mut mm);
+        let out = w.outcome();
+        assert_eq!(out.metrics, in_process(&setup, seed(0), policy), "{mode:?}");
+        assert_eq!(out.counters.rejected_total(), 0, "{:?}", out.counters);
+        assert!(out.metrics.served > 0);
+    }
+}
+
+#[test]
+fn one_match_maker_serves_episode_after_episode_and_each_equals_in_process() {
+    let setup = setup(Mode::Hailing, 200, 30);
+    let mut mm = match_maker("fixed:20");
+    for k in 0..3 {
+        let mut w = world(&setup, seed(k), Clock::Lockstep);
+        lockstep(&setup, &mut w, &mut mm);
+        assert!(
+            !mm.in_episode(),
+            "episode {k} ended for the match-maker too"
+        );
+        assert_eq!(
+            w.outcome().metrics,
+            in_process(&setup, seed(k), "fixed:20"),
+            "episode {k}"
+        );
+    }
+    assert_eq!(mm.journal().counters.rejected_total(), 0);
+}
+
+#[test]
+fn wall_pacing_with_a_prompt_match_maker_equals_in_process_and_keeps_time() {
+    let setup = setup(Mode::Hailing, 120, 20);
+    let factor = 10.0;
+    let mut w = world(&setup, seed(0), Clock::Wall { factor });
+    let mut mm = match_maker("fixed:15");
+    let t0 = Instant::now();
+    w.start(&setup, t0);
+    to_match_maker(&mut w, &mut mm, WORLD);
+    let joins = match_maker_output(&mut mm, &setup);
+    to_world(joins, &mut w, MATCH_MAKER, t0);
+    // Time moves in steps of a tenth of a tick; the world must not run ahead of it.
+    let step = Duration::from_secs_f64(0.1 / factor);
+    let mut now = t0;
+    while !w.is_finished() {
+        to_match_maker(&mut w, &mut mm, WORLD);
+        let sent = match_maker_output(&mut mm, &setup);
+        to_world(sent, &mut w, MATCH_MAKER, now);
+        now += step;
+        w.on_time(now).unwrap();
+        let due = ((now - t0).as_secs_f64() * factor).floor() as u32;
+        assert!(w.tick() <= due + 1, "tick {} at {:?}", w.tick(), now - t0);
+    }
+    let out = w.outcome();
+    assert_eq!(out.metrics, in_process(&setup, seed(0), "fixed:15"));
+    assert!(!out.counters.handled.contains_key("decisions_missed"));
+    // The episode took its ticks' time: ticks / factor wall seconds.
+    let ticks = out.metrics.ticks as f64;
+    assert!((now - t0).as_secs_f64() >= (ticks - 1.0) / factor);
+}
+
+#[test]
+fn wall_pacing_never_waits_for_a_late_match_maker_and_counts_what_came_late() {
+    let setup = setup(Mode::Hailing, 200, 20);
+    let factor = 1.0;
+    let mut w = world(&setup, seed(0), Clock::Wall { factor });
+    let mut mm = match_maker("fixed:10");
+    let t0 = Instant::now();
+    w.start(&setup, t0);
+    to_match_maker(&mut w, &mut mm, WORLD);
+    let joins = match_maker_output(&mut mm, &setup);
+    to_world(joins, &mut w, MATCH_MAKER, t0);
+    // Everything the match-maker says reaches the world one whole tick later.
+    let mut in_flight: Vec<match_maker::Output> = Vec::new();
+    let mut now = t0;
+    while !w.is_finished() {
+        to_match_maker(&mut w, &mut mm, WORLD);
+        to_world(std::mem::take(&mut in_flight), &mut w, MATCH_MAKER, now);
+        in_flight = match_maker_output(&mut mm, &setup);
+        now += Duration::from_secs_f64(1.0 / factor);
+        w.on_time(now).unwrap();
+    }
+    let out = w.outcome();
+    let handled = |k: &str| out.counters.handled.get(k).copied().unwrap_or(0);
+    // Every decided tick missed its own end, and each decision then came late.
+    let window_ticks = out.metrics.ticks as u64;
+    assert!(
+        handled("decisions_missed") >= window_ticks - 1,
+        "{:?}",
+        out.counters
+    );
+    assert!(
+        handled("late_decisions") >= window_ticks - 2,
+        "{:?}",
+        out.counters
+    );
+    assert_eq!(handled("decisions"), 0, "{:?}", out.counters);
+    // The late batches were applied at the next tick: requests were served all the same.
+    assert!(handled("late_batches") > 0, "{:?}", out.counters);
+    assert!(out.metrics.served > 0);
+    assert!(out.applied.iter().any(|(_, list)| !list.is_empty()));
+}
+
+#[test]
+fn wall_pacing_runs_the_episode_to_its_end_without_any_decision() {
+    let setup = setup(Mode::Hailing, 60, 10);
+    let mut w = world(&setup, seed(0), Clock::Wall { factor: 100.0 });
+    let mut mm = match_maker("fixed:10");
+    let t0 = Instant::now();
+    w.start(&setup, t0);
+    to_match_maker(&mut w, &mut mm, WORLD);
+    let joins = match_maker_output(&mut mm, &setup);
+    to_world(joins, &mut w, MATCH_MAKER, t0);
+    // From here on the match-maker is silent (it died); the world keeps its pace.
+    let mut now = t0;
+    while !w.is_finished() {
+        w.take_output();
+        now += Duration::from_millis(10);
+        w.on_time(now).unwrap();
+    }
+    let out = w.outcome();
+    let window = out.metrics.ticks as u64;
+    assert_eq!(out.counters.handled["decisions_missed"], window);
+    assert_eq!(out.metrics.served, 0, "nobody matched the scored requests");
+}
+
+#[test]
+fn a_stale_tick_is_skipped_by_a_match_maker_behind_a_paced_world() {
+    let setup = setup(Mode::Hailing, 60, 5);
+    let mut w = world(&setup, seed(0), Clock::Wall { factor: 1.0 });
+    let mut mm = match_maker("fixed:10");
+    let t0 = Instant::now();
+    w.start(&setup, t0);
+    to_match_maker(&mut w, &mut mm, WORLD);
+    let joins = match_maker_output(&mut mm, &setup);
+    to_world(joins, &mut w, MATCH_MAKER, t0);
+    // Run the warm-up and two window ticks before the match-maker hears anything more.
+    for s in 1..=7 {
+        w.on_time(t0 + Duration::from_secs(s)).unwrap();
+    }
+    to_match_maker(&mut w, &mut mm, WORLD);
+    let sent = match_maker_output(&mut mm, &setup);
+    let decisions: Vec<u32> = sent
+        .iter()
+        .filter_map(|o| match o {
+            match_maker::Output::Decision(d) => Some(d.tick),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(decisions, vec![w.tick()], "only the newest tick is decided");
+    assert!(mm.journal().counters.handled["ticks_skipped"] >= 1);
+}
+
+#[test]
+fn the_world_obeys_only_its_match_maker_and_only_for_the_tick_it_runs() {
+    let setup = setup(Mode::Hailing, 60, 0);
+    let mut w = world(&setup, seed(0), Clock::Lockstep);
+    let mut mm = match_maker("fixed:10");
+    let now = Instant::now();
+    w.start(&setup, now);
+    to_match_maker(&mut w, &mut mm, WORLD);
+    let joins = match_maker_output(&mut mm, &setup);
+    to_world(joins, &mut w, MATCH_MAKER, now);
+    to_match_maker(&mut w, &mut mm, WORLD);
+    let sent = match_maker_output(&mut mm, &setup);
+    // A stranger's copy of the same decision, and a decision for a later tick: both refused.
+    for o in &sent {
+        if let match_maker::Output::Decision(d) = o {
+            w.on_decision(Ok((d.clone(), STRANGER)), now).unwrap();
+            let mut future = d.clone();
+            future.tick += 5;
+            w.on_decision(Ok((future, MATCH_MAKER)), now).unwrap();
+        }
+    }
+    assert_eq!(w.tick(), 0, "nothing a stranger sends moves the world");
+    let rejected = &w.journal().counters.rejected;
+    assert_eq!(rejected["foreign_participant"], 1, "{rejected:?}");
+    assert_eq!(rejected["future_tick"], 1, "{rejected:?}");
+    to_world(sent, &mut w, MATCH_MAKER, now);
+    assert_eq!(w.tick(), 1, "the match-maker's decision ends tick 0");
+    // And the match-maker takes world samples from the episode's world only.
+    mm.on_tick(Ok((
+        rm::WorldTick {
+            tick: 1,
+            done: true,
+            ..Default::default()
+        },
+        STRANGER,
+    )))
+    .unwrap();
+    assert!(mm.in_episode(), "a stranger's `done` ends nothing");
+}
