@@ -82,6 +82,18 @@ fn in_process(
     drain: bool,
     policy: &str,
 ) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
+    in_process_episode(mode, duration_s, warmup_s, drain, policy, 0)
+}
+
+/// Episode `k` of base seed 1 in-process (what `demand-generator --seed 1 --episode k` runs).
+fn in_process_episode(
+    mode: Mode,
+    duration_s: u32,
+    warmup_s: u32,
+    drain: bool,
+    policy: &str,
+    k: u64,
+) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
     let (data, _) = common::manhattan();
     // What the nodes run by default: the `paper` scenario, here shortened as on their command line.
     let mut scenario = ScenarioSpec::load("paper", &common::data_dir()).unwrap();
@@ -89,7 +101,7 @@ fn in_process(
     scenario.drain = drain;
     scenario.warmup_s = warmup_s;
     let setup = Setup::from_spec(data, scenario.clone(), scenario.world(Some(mode))).unwrap();
-    let seed = episode_seed(SeedPurpose::Evaluation, 1, 0);
+    let seed = episode_seed(SeedPurpose::Evaluation, 1, k);
     let spec = PolicySpec::parse(policy, mode, &common::data_dir()).unwrap();
     let metrics = run_episode(&setup, setup.scenario(seed), seed, spec.build().as_mut()).unwrap();
     // The evaluated policy's matches: from the end of the warm-up (the world's own) on.
@@ -1555,4 +1567,123 @@ fn type_hashes_equal_the_rosidl_generators() {
     check::<rm::WorldTick>(&share);
     check::<rm::MatchBatchRequest>(&share);
     check::<rm::MatchBatchResponse>(&share);
+}
+
+/// The four nodes as long-running processes: one matcher, match-maker and recorder serve three
+/// episodes the world runs back to back; each episode and each bag equal the in-process episode
+/// of the same seed, and a SIGTERM stops the match-maker between episodes cleanly.
+#[test]
+fn long_running_nodes_serve_episode_after_episode_and_every_bag_equals_in_process() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path().display();
+    let script = format!(
+        "$B node matcher & M=$!\n\
+         $B node match-maker --policy fixed:30 --episodes forever & P=$!\n\
+         $B node recorder --bags-dir {t}/bags --episodes 3 --json > {t}/recorder.json & R=$!\n\
+         $B node demand-generator --mode pooling --duration 300 --warmup 60 --drain on --seed 1 --episode 0 --episodes 3 --run-id multi --with-recorder --json > {t}/world.json\n\
+         wait $R\nkill -TERM $P\nwait $P\nkill $M\nwait $M || true"
+    );
+    let (ok, _, err) = in_netns(&script);
+    assert!(ok, "long-running episodes failed:\n{err}");
+    let lines = |f: &str| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(tmp.path().join(f))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let (world, bags) = (lines("world.json"), lines("recorder.json"));
+    assert_eq!((world.len(), bags.len()), (3, 3), "{err}");
+    for k in 0..3u64 {
+        let (expected, _) = in_process_episode(Mode::Pooling, 300, 60, true, "fixed:30", k);
+        let expected_json: serde_json::Value =
+            serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+        let w = &world[k as usize];
+        assert_eq!(w["run_id"], format!("multi-e{k}"));
+        assert_eq!(w["outcome"]["metrics"], expected_json, "episode {k}");
+        assert_eq!(w["outcome"]["counters"]["rejected"], serde_json::json!({}));
+        assert_eq!(bags[k as usize]["complete"], true);
+        let rec = Recording::from_bag(&tmp.path().join(format!("bags/multi-e{k}"))).unwrap();
+        assert!(rec.complete() && rec.truncated.is_none());
+        assert_eq!(rec.metrics().unwrap(), expected, "bag of episode {k}");
+    }
+    assert!(
+        err.contains("[match_maker] 3 episodes"),
+        "the match-maker served all three and stopped on SIGTERM:\n{err}"
+    );
+}
+
+/// `--clock wall:F`. At 20,000 ticks per second no match-maker keeps up: the world still keeps
+/// its pace (it never waits), counts every tick that ended without its decision, applies the
+/// batches that came late at the tick then running (dropping what is no longer valid), and the
+/// recorder's bag is complete and holds the same served/cancelled requests as the live run. At 10
+/// ticks per second the match-maker decides every tick in time and the episode equals the
+/// in-process one.
+#[test]
+fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in_process() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path().display();
+    let script = format!(
+        "for run in fast easy; do\n\
+         if [ $run = fast ]; then W='--duration 600 --warmup 0 --drain off --clock wall:20000'; else W='--duration 40 --warmup 10 --drain off --clock wall:10'; fi\n\
+         $B node matcher --once & M=$!\n\
+         $B node match-maker --policy fixed:5 & P=$!\n\
+         $B node recorder --out {t}/bag-$run --json > {t}/recorder-$run.json & R=$!\n\
+         $B node demand-generator --seed 1 --episode 0 $W --with-recorder --json > {t}/world-$run.json\n\
+         wait $M $P $R\ndone"
+    );
+    let (ok, _, err) = in_netns(&script);
+    assert!(ok, "paced episodes failed:\n{err}");
+    let world = |run: &str| -> serde_json::Value {
+        let f = tmp.path().join(format!("world-{run}.json"));
+        serde_json::from_str(&std::fs::read_to_string(f).unwrap()).unwrap()
+    };
+    let fast = world("fast");
+    let out = &fast["outcome"];
+    let handled = |k: &str| out["counters"]["handled"][k].as_u64().unwrap_or(0);
+    let ticks = out["metrics"]["ticks"].as_u64().unwrap();
+    assert_eq!(ticks, 600);
+    // Every tick ended decided in time or missed, and most were missed.
+    assert_eq!(
+        handled("decisions") + handled("decisions_missed"),
+        ticks,
+        "{out}"
+    );
+    assert!(
+        handled("decisions_missed") > ticks / 2,
+        "{}",
+        out["counters"]
+    );
+    // A late batch is applied all the same (minus what became invalid): requests were served.
+    assert!(handled("late_batches") > 0, "{}", out["counters"]);
+    assert!(out["metrics"]["served"].as_u64().unwrap() > 0);
+    // The world never waited: 600 ticks at 20,000 per second, plus the wait for the consumers'
+    // confirmations at the end.
+    let wall = out["wall_s"].as_f64().unwrap();
+    assert!(wall < 5.0, "{wall} s");
+    let rec = Recording::from_bag(&tmp.path().join("bag-fast")).unwrap();
+    assert!(
+        rec.complete(),
+        "the recorder does not wait for decisions of a paced world"
+    );
+    let live: ridematch::metrics::EpisodeMetrics =
+        serde_json::from_value(out["metrics"].clone()).unwrap();
+    let from_bag = rec.metrics().unwrap();
+    assert_eq!(
+        (from_bag.served, from_bag.cancelled, from_bag.requests),
+        (live.served, live.cancelled, live.requests)
+    );
+
+    let easy = world("easy");
+    let (expected, _) = in_process(Mode::Hailing, 40, 10, false, "fixed:5");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(
+        easy["outcome"]["metrics"], expected_json,
+        "{}",
+        easy["outcome"]["counters"]
+    );
+    assert!(easy["outcome"]["counters"]["handled"]["decisions_missed"].is_null());
+    // 50 ticks at 10 per second.
+    assert!(easy["outcome"]["wall_s"].as_f64().unwrap() >= 4.9);
 }

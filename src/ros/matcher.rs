@@ -155,7 +155,11 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                         }
                         // Serving on: the next episode is whichever a match_maker joins next.
                         if t.done {
-                            log.info("the episode ended; serving on");
+                            log.info(&format!(
+                                "the episode ended at tick {}; serving on (RSS {:.0} MB)",
+                                t.tick,
+                                super::rss_mb().unwrap_or(f64::NAN)
+                            ));
                             owners = crate::wire::Owners::default();
                             served_by = None;
                             last_tick = None;

@@ -149,6 +149,9 @@ pub fn run(
 
         // Ticks before this are the world's warm-up: no decision is expected for them.
         let mut warmup_s = 0u32;
+        // A world paced by the wall clock does not wait for decisions: a tick is whole with its
+        // world data, and a decision that comes (late or never) is recorded as it arrives.
+        let mut paced = false;
         let mut sim_now_ns = 0u64;
         let mut episode_nonce = 0u64;
         let mut owners_changed = false;
@@ -168,6 +171,7 @@ pub fn run(
                         match m {
                             Some(Ok((e, true))) => {
                                 warmup_s = e.warmup_s;
+                                paced = e.clock_factor > 0.0;
                                 let dir = out.map(Path::to_path_buf).unwrap_or_else(|| bags_dir.join(&e.run_id));
                                 log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
                                 let mut s = open(&dir)?;
@@ -335,6 +339,7 @@ pub fn run(
                         && received.2 >= wt.events_total;
                     let decision_complete = wt.done
                         || next < warmup_s
+                        || paced
                         || decided
                             .get(&next)
                             .is_some_and(|&m| !m || batches.contains(&next));

@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# The four nodes as long-running processes (a benchmark, not a test), in a private network
+# namespace: one matcher, match-maker and recorder serve EPISODES (default 100) episodes that the
+# demand generator runs back to back (default scenario, MODE default hailing, policy fixed:30).
+# Prints each node's resident memory after episodes 1, 10 and EPISODES, and checks that every
+# bag evaluates (`ridematch evaluate`) to the in-process metrics of the same seed (`simulate`).
+#   EPISODES=100 MODE=hailing bash launch_scripts/bench_service.sh
+source "$(dirname "$0")/setup.sh"
+ensure_apt build-essential pkg-config util-linux iproute2
+build_release
+EPISODES="${EPISODES:-100}"
+MODE="${MODE:-hailing}"
+if [ "${IN_NS:-0}" != 1 ]; then
+  if [ "$(id -u)" -eq 0 ]; then NS=(unshare -n); else NS=(unshare -rn); fi
+  IN_NS=1 EPISODES="$EPISODES" MODE="$MODE" exec "${NS[@]}" bash "$0" "$@"
+fi
+ip link set lo up
+B="$RIDEMATCH_BIN"
+TMP="$(mktemp -d)"
+trap 'rm -rf "$TMP"' EXIT
+log "$EPISODES $MODE episodes (default scenario, fixed:30) through four long-running nodes"
+"$B" node matcher 2> "$TMP/matcher.err" & M=$!
+"$B" node match-maker --policy fixed:30 --episodes "$EPISODES" 2> "$TMP/match_maker.err" & P=$!
+"$B" node recorder --bags-dir "$TMP/bags" --episodes "$EPISODES" --json > "$TMP/recorder.json" 2> "$TMP/recorder.err" & R=$!
+start=$(date +%s.%N)
+"$B" node demand-generator --mode "$MODE" --seed 1 --episode 0 --episodes "$EPISODES" --run-id svc \
+  --with-recorder --json > "$TMP/world.json" 2> "$TMP/world.err" || { tail -n 5 "$TMP"/*.err; exit 1; }
+wait "$P" "$R"
+kill "$M"; wait "$M" 2> /dev/null || true
+log "all episodes done in $(python3 -c "import sys,time; print(f'{time.time() - float(sys.argv[1]):.1f}')" "$start") s wall; evaluating $EPISODES bags and the in-process episodes"
+"$B" simulate --mode "$MODE" --policy fixed:30 --episodes "$EPISODES" --seed 1 --split evaluation --per-episode --json > "$TMP/in_process.json"
+for k in $(seq 0 $((EPISODES - 1))); do
+  "$B" evaluate --bag "$TMP/bags/svc-e$k" --json > "$TMP/eval-$k.json"
+done
+python3 - "$TMP" "$EPISODES" <<'PY'
+import json, re, sys
+from pathlib import Path
+tmp, n = Path(sys.argv[1]), int(sys.argv[2])
+world = [json.loads(l) for l in (tmp / "world.json").read_text().splitlines()]
+recorder = [json.loads(l) for l in (tmp / "recorder.json").read_text().splitlines()]
+expected = json.loads((tmp / "in_process.json").read_text())["results"][0]["episode_metrics"]
+def rss_lines(name, pattern):
+    return [float(m) for m in re.findall(pattern, (tmp / f"{name}.err").read_text())]
+rss = {
+    "demand_generator": [w["rss_mb"] for w in world],
+    "match_maker": rss_lines("match_maker", r"\[match_maker\] episode .*RSS (\S+) MB"),
+    "matcher": rss_lines("matcher", r"serving on \(RSS (\S+) MB\)"),
+    "recorder": [r["rss_mb"] for r in recorder],
+}
+bad = []
+for k in range(n):
+    ev = json.loads((tmp / f"eval-{k}.json").read_text())
+    got = ev["results"][0]["metrics"]
+    live = world[k]["outcome"]["metrics"]
+    if live != expected[k]:
+        bad.append(f"episode {k}: live metrics differ from in-process")
+    if got != expected[k]:
+        bad.append(f"episode {k}: the bag evaluates differently from in-process")
+    if not recorder[k]["complete"]:
+        bad.append(f"episode {k}: bag incomplete")
+marks = [i for i in (1, 10, n) if i <= n]
+print(f"{'node':<17}" + "".join(f"{'RSS after ep ' + str(i):>18}" for i in marks))
+for node, values in rss.items():
+    cells = "".join(f"{(f'{values[i - 1]:.0f} MB' if len(values) >= i else '-'):>18}" for i in marks)
+    print(f"{node:<17}{cells}")
+print(f"{n - len({b.split(':')[0] for b in bad})} of {n} episodes: live metrics = bag = in-process")
+for b in bad:
+    print("  " + b)
+sys.exit(1 if bad else 0)
+PY
