@@ -16,6 +16,6 @@ fi
 # Start-up: commands and nodes until ready (launch_scripts/bench_startup.py), in a private
 # network namespace so the nodes' discovery stays on this machine. STARTUP=0 skips it.
 if [ "${STARTUP:-1}" != 0 ]; then
-  if [ "$(id -u)" -eq 0 ]; then NS=(unshare -n); else NS=(unshare -rn); fi
+  netns_prefix
   "${NS[@]}" bash -c "ip link set lo up && python3 '$RIDEMATCH_ROOT/launch_scripts/bench_startup.py' '$RIDEMATCH_BIN'"
 fi

@@ -12,11 +12,7 @@ ensure_apt build-essential pkg-config util-linux iproute2
 build_release
 REPEAT="${REPEAT:-3}"
 FACTORS="${FACTORS:-5000 2000 1000 500 200 100 50 20 10}"
-if [ "${IN_NS:-0}" != 1 ]; then
-  if [ "$(id -u)" -eq 0 ]; then NS=(unshare -n); else NS=(unshare -rn); fi
-  IN_NS=1 REPEAT="$REPEAT" FACTORS="$FACTORS" exec "${NS[@]}" bash "$0" "$@"
-fi
-ip link set lo up
+in_private_netns "$0" "$@"
 B="$RIDEMATCH_BIN"
 TMP="$(mktemp -d)"
 trap 'rm -rf "$TMP"' EXIT

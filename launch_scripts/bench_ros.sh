@@ -7,11 +7,7 @@ source "$(dirname "$0")/setup.sh"
 ensure_apt build-essential pkg-config util-linux iproute2
 build_release
 REPEAT="${REPEAT:-5}"
-if [ "${IN_NS:-0}" != 1 ]; then
-  if [ "$(id -u)" -eq 0 ]; then NS=(unshare -n); else NS=(unshare -rn); fi
-  IN_NS=1 REPEAT="$REPEAT" exec "${NS[@]}" bash "$0" "$@"
-fi
-ip link set lo up
+in_private_netns "$0" "$@"
 B="$RIDEMATCH_BIN"
 TMP="$(mktemp -d)"
 trap 'rm -rf "$TMP"' EXIT

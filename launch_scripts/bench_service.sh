@@ -10,11 +10,7 @@ ensure_apt build-essential pkg-config util-linux iproute2
 build_release
 EPISODES="${EPISODES:-100}"
 MODE="${MODE:-hailing}"
-if [ "${IN_NS:-0}" != 1 ]; then
-  if [ "$(id -u)" -eq 0 ]; then NS=(unshare -n); else NS=(unshare -rn); fi
-  IN_NS=1 EPISODES="$EPISODES" MODE="$MODE" exec "${NS[@]}" bash "$0" "$@"
-fi
-ip link set lo up
+in_private_netns "$0" "$@"
 B="$RIDEMATCH_BIN"
 TMP="$(mktemp -d)"
 trap 'rm -rf "$TMP"' EXIT
@@ -58,7 +54,7 @@ for k in range(n):
         bad.append(f"episode {k}: the bag evaluates differently from in-process")
     if not recorder[k]["complete"]:
         bad.append(f"episode {k}: bag incomplete")
-marks = [i for i in (1, 10, n) if i <= n]
+marks = sorted({i for i in (1, 10, 100, n) if i <= n})
 print(f"{'node':<17}" + "".join(f"{'RSS after ep ' + str(i):>18}" for i in marks))
 for node, values in rss.items():
     cells = "".join(f"{(f'{values[i - 1]:.0f} MB' if len(values) >= i else '-'):>18}" for i in marks)

@@ -38,7 +38,7 @@ if [ "$ISOLATED" = 1 ] && [ "${IN_NS:-0}" != 1 ]; then
   # Re-run this script inside a new network namespace with only loopback up.
   args=(--mode "$MODE" --policy "$POLICY" --seed "$SEED" --episode "$EPISODE" --run-id "$RUN_ID" --bags-dir "$BAGS_DIR" "${REPLAY[@]}" --in-namespace)
   [ "$CHECK" = 1 ] && args+=(--check-in-process)
-  if [ "$(id -u)" -eq 0 ]; then NS=(unshare -n); else NS=(unshare -rn); fi
+  netns_prefix
   if "${NS[@]}" true 2>/dev/null; then
     exec "${NS[@]}" bash "$0" "${args[@]}"
   fi

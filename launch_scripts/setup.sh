@@ -111,3 +111,19 @@ build_release() {
 export RIDEMATCH_DATA="${RIDEMATCH_DATA:-$RIDEMATCH_ROOT/data}"
 
 RIDEMATCH_BIN="$CARGO_TARGET_DIR/release/ridematch"
+
+# The command prefix that runs something in a new private network namespace (as root, or as a
+# user through a user namespace): DDS traffic then stays on its loopback.
+netns_prefix() {
+  if [ "$(id -u)" -eq 0 ]; then NS=(unshare -n); else NS=(unshare -rn); fi
+}
+
+# in_private_netns "$0" "$@": re-runs the calling script once inside a private network namespace
+# (the environment passes through), then brings its loopback up.
+in_private_netns() {
+  if [ "${IN_NS:-0}" != 1 ]; then
+    netns_prefix
+    IN_NS=1 exec "${NS[@]}" bash "$@"
+  fi
+  ip link set lo up
+}

@@ -19,6 +19,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Assignments.msg"
   "msg/NodeCounters.msg"
   "msg/Progress.msg"
+  "msg/WorldSnapshot.msg"
   "srv/MatchBatch.srv"
   DEPENDENCIES builtin_interfaces
 )

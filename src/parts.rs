@@ -168,6 +168,107 @@ impl Parted for rm::MatchBatchResponse {
     }
 }
 
+impl Parted for rm::WorldSnapshot {
+    fn key(&self) -> u64 {
+        u64::from(self.tick)
+    }
+    fn part_of(&self) -> (u32, u32) {
+        (self.part, self.parts)
+    }
+    fn sides(&self) -> (usize, usize) {
+        (self.waiting.len(), self.idle.len())
+    }
+    fn join(&mut self, next: Self) -> Result<(), Reject> {
+        let same = next.episode == self.episode
+            && next.match_maker == self.match_maker
+            && (
+                next.requests_total,
+                next.driver_states_total,
+                next.events_total,
+            ) == (
+                self.requests_total,
+                self.driver_states_total,
+                self.events_total,
+            )
+            && (next.last_match_tick, next.last_dispatch_tick)
+                == (self.last_match_tick, self.last_dispatch_tick);
+        if !same {
+            return Err(Reject::BadParts(format!(
+                "part {} of the snapshot of tick {} does not repeat part 0's episode, totals and match-maker",
+                next.part, self.tick
+            )));
+        }
+        self.waiting.extend(next.waiting);
+        self.idle.extend(next.idle);
+        self.recent_request_ticks.extend(next.recent_request_ticks);
+        self.recent_decided_ticks.extend(next.recent_decided_ticks);
+        self.recent_idle_drivers.extend(next.recent_idle_drivers);
+        self.part = next.part;
+        Ok(())
+    }
+}
+
+/// A snapshot in parts below `budget` bytes each (one part when it fits): runs of waiting
+/// requests, of idle drivers, of recent request ticks and of recent decided ticks.
+pub fn snapshot_parts(
+    mut s: rm::WorldSnapshot,
+    budget: usize,
+) -> Result<Vec<rm::WorldSnapshot>, Reject> {
+    if cdr_len(&s) + 4 <= budget {
+        (s.part, s.parts) = (0, 1);
+        return Ok(vec![s]);
+    }
+    let items = item_budget(budget);
+    let waiting = split_to_budget(std::mem::take(&mut s.waiting), items);
+    let idle = split_to_budget(std::mem::take(&mut s.idle), items);
+    let ticks = split_to_budget(std::mem::take(&mut s.recent_request_ticks), items);
+    let decided: Vec<(u32, u32)> = std::mem::take(&mut s.recent_decided_ticks)
+        .into_iter()
+        .zip(std::mem::take(&mut s.recent_idle_drivers))
+        .collect();
+    let decided = split_to_budget(decided, items);
+    let total = waiting.len() + idle.len() + ticks.len() + decided.len();
+    if total > MAX_PARTS as usize {
+        return Err(too_many_parts("the snapshot", total, budget));
+    }
+    let mut parts: Vec<rm::WorldSnapshot> = Vec::with_capacity(total.max(1));
+    let empty = || rm::WorldSnapshot {
+        part: 0,
+        parts: total.max(1) as u32,
+        ..s.clone()
+    };
+    for w in waiting {
+        parts.push(rm::WorldSnapshot {
+            waiting: w,
+            ..empty()
+        });
+    }
+    for i in idle {
+        parts.push(rm::WorldSnapshot { idle: i, ..empty() });
+    }
+    for t in ticks {
+        parts.push(rm::WorldSnapshot {
+            recent_request_ticks: t,
+            ..empty()
+        });
+    }
+    for d in decided {
+        let (ticks, idle) = d.into_iter().unzip();
+        parts.push(rm::WorldSnapshot {
+            recent_decided_ticks: ticks,
+            recent_idle_drivers: idle,
+            ..empty()
+        });
+    }
+    if parts.is_empty() {
+        parts.push(empty());
+    }
+    for (i, p) in parts.iter_mut().enumerate() {
+        p.part = i as u32;
+    }
+    Ok(parts)
+}
+
 /// `msg` split into parts whose `assignments` fit `budget` bytes each, numbered with `number`
 /// (one part when they fit or there are none): the one splitter of `Assignments` and of
 /// `MatchBatch` answers.

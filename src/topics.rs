@@ -185,6 +185,16 @@ topic!(
     "per tick: idle drivers, en-route and on-trip vehicles, waiting passengers, the tick's matches (GeoJSON)"
 );
 
+topic!(
+    SNAPSHOT,
+    "/ride/snapshot",
+    rm::WorldSnapshot,
+    RELIABLE_STREAM,
+    "demand_generator",
+    "match_maker, recorder",
+    "the pool and history at the tick being decided, for a match-maker that rejoins a running episode (in parts when large); names the match-maker the world obeys from then on"
+);
+
 /// The service of the matcher.
 pub const MATCH_BATCH_SERVICE: &str = "/match/match_batch";
 
@@ -206,7 +216,7 @@ pub fn recorded_channel(topic: &Topic) -> Option<usize> {
 }
 
 /// All topics.
-pub const ALL: [&Topic; 12] = [
+pub const ALL: [&Topic; 13] = [
     &EPISODE,
     &REQUESTS,
     &DRIVER_STATES,
@@ -219,6 +229,7 @@ pub const ALL: [&Topic; 12] = [
     &PROGRESS,
     &HEARTBEAT,
     &MAP,
+    &SNAPSHOT,
 ];
 
 impl Qos {

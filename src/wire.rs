@@ -151,6 +151,17 @@ impl Owners {
         self.match_maker.is_some()
     }
 
+    /// Makes `from` the match_maker (a new one taking over a running episode from one that went
+    /// silent, as the world decided).
+    pub fn take_over_match_maker(&mut self, from: Participant) {
+        self.match_maker = Some(from);
+    }
+
+    /// The match_maker's participant, once one joined.
+    pub fn match_maker_participant(&self) -> Option<Participant> {
+        self.match_maker
+    }
+
     /// Whether a recorder joined.
     pub fn has_recorder(&self) -> bool {
         self.recorder.is_some()

@@ -186,6 +186,28 @@ impl RecentActivity {
         self.last_dispatch = tick;
     }
 
+    /// The history as plain lists: request ticks, and (decided tick, idle drivers) pairs.
+    pub fn history(&self) -> (Vec<u32>, Vec<(u32, u32)>) {
+        (
+            self.request_ticks.iter().copied().collect(),
+            self.idle.iter().copied().collect(),
+        )
+    }
+
+    /// Takes over a history sent by another copy (a world's, in a snapshot at tick `t`): the
+    /// decided ticks before `t` only, since tick `t` is recorded again when it is decided.
+    pub fn restore(
+        &mut self,
+        request_ticks: &[u32],
+        decided: &[(u32, u32)],
+        t: u32,
+        last_dispatch: i64,
+    ) {
+        self.request_ticks = request_ticks.iter().copied().collect();
+        self.idle = decided.iter().copied().filter(|&(d, _)| d < t).collect();
+        self.last_dispatch = last_dispatch;
+    }
+
     /// Records the idle drivers of decided tick `t`.
     pub fn decision_tick(&mut self, t: u32, idle_drivers: u32) {
         self.idle.push_back((t, idle_drivers));
@@ -601,6 +623,12 @@ impl World {
     /// Tick of the last match that dispatched at least one request (−1 before any).
     pub fn last_dispatch_tick(&self) -> i64 {
         self.activity.last_dispatch()
+    }
+
+    /// The history behind the extended observation (what a snapshot hands a rejoining
+    /// match-maker).
+    pub fn recent_activity(&self) -> &RecentActivity {
+        &self.activity
     }
 
     /// The batch a match now would make ([`Observation::preview`]); shares the PBRS cache.

@@ -75,6 +75,7 @@ fn to_match_maker(w: &mut WorldMachine, mm: &mut MatchMaker, from: Participant) 
             world::Output::DriverState(d) => mm.on_driver(Ok((d, from))).unwrap(),
             world::Output::Event(e) => mm.on_event(Ok((e, from))).unwrap(),
             world::Output::Tick(t) => mm.on_tick(Ok((t, from))).unwrap(),
+            world::Output::Snapshot(snap) => mm.on_snapshot(Ok((snap, from)), None).unwrap(),
             world::Output::Clock(_) | world::Output::Counters(_) => {}
         }
     }
@@ -121,6 +122,16 @@ fn to_world(
         }
     }
     ended
+}
+
+/// Starts the episode and lets the match-maker join it; the time it started.
+fn start_and_join(setup: &Setup, w: &mut WorldMachine, mm: &mut MatchMaker) -> Instant {
+    let t0 = Instant::now();
+    w.start(setup, t0);
+    to_match_maker(w, mm, WORLD);
+    let joins = match_maker_output(mm, setup);
+    to_world(joins, w, MATCH_MAKER, t0);
+    t0
 }
 
 /// One lockstep episode between `w` and `mm`, delivered at once.
@@ -181,11 +192,7 @@ fn wall_pacing_with_a_prompt_match_maker_equals_in_process_and_keeps_time() {
     let factor = 10.0;
     let mut w = world(&setup, seed(0), Clock::Wall { factor });
     let mut mm = match_maker("fixed:15");
-    let t0 = Instant::now();
-    w.start(&setup, t0);
-    to_match_maker(&mut w, &mut mm, WORLD);
-    let joins = match_maker_output(&mut mm, &setup);
-    to_world(joins, &mut w, MATCH_MAKER, t0);
+    let t0 = start_and_join(&setup, &mut w, &mut mm);
     // Time moves in steps of a tenth of a tick; the world must not run ahead of it.
     let step = Duration::from_secs_f64(0.1 / factor);
     let mut now = t0;
@@ -212,11 +219,7 @@ fn wall_pacing_never_waits_for_a_late_match_maker_and_counts_what_came_late() {
     let factor = 1.0;
     let mut w = world(&setup, seed(0), Clock::Wall { factor });
     let mut mm = match_maker("fixed:10");
-    let t0 = Instant::now();
-    w.start(&setup, t0);
-    to_match_maker(&mut w, &mut mm, WORLD);
-    let joins = match_maker_output(&mut mm, &setup);
-    to_world(joins, &mut w, MATCH_MAKER, t0);
+    let t0 = start_and_join(&setup, &mut w, &mut mm);
     // Everything the match-maker says reaches the world one whole tick later.
     let mut in_flight: Vec<match_maker::Output> = Vec::new();
     let mut now = t0;
@@ -253,11 +256,7 @@ fn wall_pacing_runs_the_episode_to_its_end_without_any_decision() {
     let setup = setup(Mode::Hailing, 60, 10);
     let mut w = world(&setup, seed(0), Clock::Wall { factor: 100.0 });
     let mut mm = match_maker("fixed:10");
-    let t0 = Instant::now();
-    w.start(&setup, t0);
-    to_match_maker(&mut w, &mut mm, WORLD);
-    let joins = match_maker_output(&mut mm, &setup);
-    to_world(joins, &mut w, MATCH_MAKER, t0);
+    let t0 = start_and_join(&setup, &mut w, &mut mm);
     // From here on the match-maker is silent (it died); the world keeps its pace.
     let mut now = t0;
     while !w.is_finished() {
@@ -276,11 +275,7 @@ fn a_stale_tick_is_skipped_by_a_match_maker_behind_a_paced_world() {
     let setup = setup(Mode::Hailing, 60, 5);
     let mut w = world(&setup, seed(0), Clock::Wall { factor: 1.0 });
     let mut mm = match_maker("fixed:10");
-    let t0 = Instant::now();
-    w.start(&setup, t0);
-    to_match_maker(&mut w, &mut mm, WORLD);
-    let joins = match_maker_output(&mut mm, &setup);
-    to_world(joins, &mut w, MATCH_MAKER, t0);
+    let t0 = start_and_join(&setup, &mut w, &mut mm);
     // Run the warm-up and two window ticks before the match-maker hears anything more.
     for s in 1..=7 {
         w.on_time(t0 + Duration::from_secs(s)).unwrap();
@@ -336,4 +331,73 @@ fn the_world_obeys_only_its_match_maker_and_only_for_the_tick_it_runs() {
     )))
     .unwrap();
     assert!(mm.in_episode(), "a stranger's `done` ends nothing");
+}
+
+/// kill -9 of the match-maker at tick `die_at` of a lockstep episode, and a new one started: it
+/// gets the episode (transient local), says JOINED until the world, once the old one has been
+/// silent for REJOIN_AFTER, takes it and sends it the snapshot of the tick being decided. The
+/// episode then equals the uninterrupted in-process one.
+fn restarted_match_maker_episode(mode: Mode, policy: &str, die_at: u32) {
+    const RESTARTED: Participant = Participant([3; 12]);
+    let setup = setup(mode, 300, 60);
+    let mut w = world(&setup, seed(0), Clock::Lockstep);
+    let mut mm = match_maker(policy);
+    let t0 = Instant::now();
+    w.start(&setup, t0);
+    let out = w.take_output();
+    let episode = out
+        .iter()
+        .find_map(|o| match o {
+            world::Output::Episode(e) => Some(e.clone()),
+            _ => None,
+        })
+        .unwrap();
+    mm.on_episode(Ok((episode.clone(), WORLD))).unwrap();
+    let sent = match_maker_output(&mut mm, &setup);
+    to_world(sent, &mut w, MATCH_MAKER, t0);
+    while w.tick() < die_at {
+        to_match_maker(&mut w, &mut mm, WORLD);
+        let sent = match_maker_output(&mut mm, &setup);
+        to_world(sent, &mut w, MATCH_MAKER, t0);
+    }
+    // The world published tick `die_at`; the match-maker dies before it decides.
+    drop(mm);
+    w.take_output();
+    let mut mm = match_maker(policy);
+    mm.on_episode(Ok((episode, WORLD))).unwrap();
+    let mut now = t0;
+    let mut rounds = 0;
+    while !w.is_finished() {
+        now += Duration::from_millis(250);
+        mm.on_time(now);
+        w.on_time(now).unwrap();
+        to_match_maker(&mut w, &mut mm, WORLD);
+        let sent = match_maker_output(&mut mm, &setup);
+        to_world(sent, &mut w, RESTARTED, now);
+        rounds += 1;
+        assert!(rounds < 100_000, "stuck at tick {}", w.tick());
+    }
+    let taken = now - t0;
+    let out = w.outcome();
+    assert_eq!(
+        out.counters.handled["match_maker_rejoined"], 1,
+        "{:?}",
+        out.counters
+    );
+    assert!(
+        taken >= Duration::from_millis(1500),
+        "took over only after the silence"
+    );
+    assert_eq!(
+        out.metrics,
+        in_process(&setup, seed(0), policy),
+        "{mode:?} {policy}: the restarted episode equals the uninterrupted one"
+    );
+    assert_eq!(mm.journal().counters.handled["snapshots"], 1);
+}
+
+#[test]
+fn a_restarted_match_maker_takes_over_from_the_snapshot_and_the_episode_equals_in_process() {
+    restarted_match_maker_episode(Mode::Hailing, "fixed:30", 150);
+    restarted_match_maker_episode(Mode::Pooling, "rule", 200);
 }

@@ -24,6 +24,12 @@ fn venv_python() -> PathBuf {
 
 /// Runs `script` with bash in a new network namespace with loopback up; returns (status ok, stdout, stderr).
 fn in_netns(script: &str) -> (bool, String, String) {
+    // One episode at a time: the nodes of two tests at once on 2 cores starve each other's
+    // timeouts (a secure handshake, a paced world, a rejoin), which is not what any test tests.
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _turn = ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let full = format!(
         "set -e\nip link set lo up\nB={}\ncd {}\n{script}",
         common::ridematch_bin().display(),
@@ -1614,8 +1620,8 @@ fn long_running_nodes_serve_episode_after_episode_and_every_bag_equals_in_proces
 }
 
 /// `--clock wall:F`. At 20,000 ticks per second no match-maker keeps up: the world still keeps
-/// its pace (it never waits), counts every tick that ended without its decision, applies the
-/// batches that came late at the tick then running (dropping what is no longer valid), and the
+/// its pace (it never waits) and counts every tick that ended without its decision (that late
+/// batches are applied at the next tick is tested in memory, tests/machines.rs), and the
 /// recorder's bag is complete and holds the same served/cancelled requests as the live run. At 10
 /// ticks per second the match-maker decides every tick in time and the episode equals the
 /// in-process one.
@@ -1654,9 +1660,6 @@ fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in
         "{}",
         out["counters"]
     );
-    // A late batch is applied all the same (minus what became invalid): requests were served.
-    assert!(handled("late_batches") > 0, "{}", out["counters"]);
-    assert!(out["metrics"]["served"].as_u64().unwrap() > 0);
     // The world never waited: 600 ticks at 20,000 per second, plus the wait for the consumers'
     // confirmations at the end.
     let wall = out["wall_s"].as_f64().unwrap();
@@ -1686,4 +1689,58 @@ fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in
     assert!(easy["outcome"]["counters"]["handled"]["decisions_missed"].is_null());
     // 50 ticks at 10 per second.
     assert!(easy["outcome"]["wall_s"].as_f64().unwrap() >= 4.9);
+}
+
+/// kill -9 of the match-maker a second into a recorded lockstep episode, the same command again
+/// half a second later: the world holds the tick, takes the new match-maker once the old one has
+/// been silent for 1.5 s, sends it the snapshot of that tick, and the episode and its bag equal
+/// the uninterrupted in-process run. (rustdds keeps the dead match-maker's readers matched until
+/// their participant's 50-s lease ends, and a reliable writer holds at most 8,192 unacknowledged
+/// samples: the world can pause until then, so the timeouts here outlast the lease.)
+#[test]
+fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let script = format!(
+        "O={o}\n\
+         $B node matcher > /dev/null 2> $O/m.err & M=$!\n\
+         $B node match-maker --policy fixed:10 2> $O/mm1.err & P=$!\n\
+         $B node recorder --out $O/bag --idle-timeout 90 2> $O/rec.err & R=$!\n\
+         $B node demand-generator --duration 7200 --with-recorder --decision-timeout 90 --json > $O/world.json 2> $O/w.err & W=$!\n\
+         for i in $(seq 1 300); do grep -q 'joined by its match_maker' $O/w.err 2>/dev/null && break; sleep 0.1; done\n\
+         sleep 1\nkill -9 $P\nsleep 0.5\n\
+         $B node match-maker --policy fixed:10 --idle-timeout 90 2> $O/mm2.err & P2=$!\n\
+         wait $W\nwait $R\nwait $P2\nkill $M\nwait $M || true",
+        o = o.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    assert!(
+        ok,
+        "{err}\n{}\n{}\n{}",
+        read("w.err"),
+        read("mm2.err"),
+        read("rec.err")
+    );
+    let world = json_file(o, "world", &err);
+    let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(world["outcome"]["metrics"], expected_json);
+    assert_eq!(
+        world["outcome"]["counters"]["handled"]["match_maker_rejoined"],
+        1,
+        "{}",
+        read("w.err")
+    );
+    let mm2 = read("mm2.err");
+    assert!(mm2.contains("took over episode"), "{mm2}");
+    let rec = Recording::from_bag(&o.join("bag")).unwrap();
+    assert!(rec.complete() && rec.truncated.is_none());
+    assert_eq!(
+        rec.metrics().unwrap(),
+        expected,
+        "the bag of the restarted episode"
+    );
+    assert_eq!(rec.decisions.len(), expected.ticks as usize);
 }

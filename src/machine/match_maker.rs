@@ -21,12 +21,14 @@ use crate::data::RoadData;
 use crate::demand::RequestSpec;
 use crate::matching::Mode;
 use crate::msgs::{ridematch_msgs as rm, stamp};
+use crate::parts::{Assembler, Order, Pushed};
 use crate::policy::{PolicySpec, TimingPolicy};
 use crate::wire::{self, Participant, Reject};
 use crate::world::{MatchPreview, Observation, RecentActivity};
 use anyhow::{bail, Result};
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::path::PathBuf;
+use std::time::{Duration, Instant};
 
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -166,7 +168,45 @@ struct Episode {
     summary: EpisodeSummary,
     /// The call whose answer is due.
     awaiting: Option<Pending>,
+    /// Whether the pool follows the world: from tick 0 of a fresh episode, or from the
+    /// snapshot of a running one this match-maker took over. Until then the world's samples
+    /// wait in `early`.
+    synced: bool,
+    early: Vec<(Early, Participant)>,
+    /// Ticks after tick 0 that came before the match-maker was synced (the newest few).
+    early_ticks: VecDeque<rm::WorldTick>,
+    /// Not synced: when to say JOINED again (the world takes over an episode only once its old
+    /// match-maker has been silent a while).
+    next_join: Option<Instant>,
+    snapshot_parts: Assembler<rm::WorldSnapshot>,
+    /// The last tick received (a copy of it, re-sent after a snapshot, is ignored).
+    last_tick: Option<rm::WorldTick>,
 }
+
+/// A world sample that came before the match-maker was synced.
+enum Early {
+    Request(rm::RideRequest),
+    Driver(rm::DriverState),
+    Event(rm::RideEvent),
+}
+
+impl Early {
+    fn tick(&self) -> Option<u32> {
+        let stamp = match self {
+            Early::Request(m) => &m.stamp,
+            Early::Driver(m) => &m.stamp,
+            Early::Event(m) => &m.stamp,
+        };
+        wire::tick_of_stamp(stamp).ok()
+    }
+}
+
+/// Samples held before the match-maker is synced, at most (more are refused).
+pub const MAX_EARLY: usize = 100_000;
+/// Ticks kept before the match-maker is synced (the newest).
+pub const MAX_EARLY_TICKS: usize = 64;
+/// How often a match-maker not yet synced says JOINED again.
+pub const REJOIN_EVERY: Duration = Duration::from_secs(1);
 
 /// A decision waiting for its `MatchBatch` answer.
 struct Pending {
@@ -289,11 +329,185 @@ impl MatchMaker {
             last_match: -1,
             next_tick: 0,
             awaiting: None,
+            synced: false,
+            early: Vec::new(),
+            early_ticks: VecDeque::new(),
+            next_join: None,
+            snapshot_parts: Assembler::new(1, crate::batch::MAX_BATCH_SIDE, Order::Any),
+            last_tick: None,
         });
         Ok(())
     }
 
+    /// Before the pool is synced, a world sample is also remembered: should a snapshot come
+    /// (this match-maker joined a running episode), the samples it does not cover are taken
+    /// again on top of it.
+    fn remember_early<T: Clone>(
+        &mut self,
+        m: &Result<(T, Participant), Reject>,
+        wrap: fn(T) -> Early,
+    ) {
+        let Some(ep) = self.episode.as_mut().filter(|e| !e.synced) else {
+            return;
+        };
+        if let Ok((x, from)) = m {
+            if ep.owners.world(*from) == wire::Ownership::Owner && ep.early.len() < MAX_EARLY {
+                ep.early.push((wrap(x.clone()), *from));
+            }
+        }
+    }
+
+    /// The pool follows the world from here. After a snapshot (`covered` = its tick) the
+    /// remembered samples stamped later are taken again on top of it; after tick 0 of a fresh
+    /// episode they were taken already.
+    fn sync(&mut self, covered: Option<u32>) -> Result<()> {
+        let Some(ep) = self.episode.as_mut() else {
+            return Ok(());
+        };
+        ep.synced = true;
+        ep.next_join = None;
+        let early = std::mem::take(&mut ep.early);
+        let Some(c) = covered else {
+            return Ok(());
+        };
+        for (sample, from) in early {
+            if sample.tick().is_none_or(|t| t <= c) {
+                continue;
+            }
+            match sample {
+                Early::Request(m) => self.on_request(Ok((m, from)))?,
+                Early::Driver(m) => self.on_driver(Ok((m, from)))?,
+                Early::Event(m) => self.on_event(Ok((m, from)))?,
+            }
+        }
+        // Ticks that came before the snapshot, from its tick on.
+        let ep = self.episode.as_mut().expect("in an episode");
+        for t in std::mem::take(&mut ep.early_ticks) {
+            let expected = ep.ticks.back().map_or(ep.next_tick, |b| b.tick + 1);
+            if t.tick == expected {
+                ep.last_tick = Some(t.clone());
+                ep.ticks.push_back(t);
+            }
+        }
+        Ok(())
+    }
+
+    /// A `WorldSnapshot` sample (or one of its parts): the world's state for a match-maker that
+    /// took over a running episode. Taken only from the episode's world, only while not synced,
+    /// and only when it names this match-maker (`me`, when known).
+    pub fn on_snapshot(
+        &mut self,
+        m: Result<(rm::WorldSnapshot, Participant), Reject>,
+        me: Option<Participant>,
+    ) -> Result<()> {
+        let Some(ep) = self.episode.as_mut() else {
+            if let Err(r) = m {
+                self.journal.reject("snapshot", r);
+            }
+            return Ok(());
+        };
+        let s = match m.and_then(|(s, from)| ep.owners.require_world(from, "snapshot").map(|()| s))
+        {
+            Ok(s) => s,
+            Err(r) => {
+                self.journal.reject("snapshot", r);
+                return Ok(());
+            }
+        };
+        if ep.synced || s.episode != ep.msg.nonce || me.is_some_and(|me| me.0 != s.match_maker) {
+            // Another match-maker's, or this one follows the world already.
+            self.journal.handled("snapshots_not_for_us");
+            return Ok(());
+        }
+        let s = match ep.snapshot_parts.push(s) {
+            Ok(Pushed::Complete(s)) => s,
+            Ok(_) => return Ok(()),
+            Err(r) => {
+                self.journal.reject("snapshot", r);
+                return Ok(());
+            }
+        };
+        let mut pool = Pool::default();
+        pool.activity
+            .set_clock_at_tick0(RecentActivity::clock_at_tick0(
+                ep.msg.start_s,
+                ep.msg.warmup_s,
+            ));
+        if s.recent_decided_ticks.len() != s.recent_idle_drivers.len() {
+            self.journal.reject(
+                "snapshot",
+                Reject::BadField("recent decided ticks and idle counts differ in length".into()),
+            );
+            return Ok(());
+        }
+        let decided: Vec<(u32, u32)> = s
+            .recent_decided_ticks
+            .iter()
+            .copied()
+            .zip(s.recent_idle_drivers.iter().copied())
+            .collect();
+        pool.activity.restore(
+            &s.recent_request_ticks,
+            &decided,
+            s.tick,
+            s.last_dispatch_tick,
+        );
+        for r in s.waiting {
+            match wire::parse_request(&self.data, &r) {
+                Ok(spec) => {
+                    pool.seen_requests.insert(spec.id);
+                    pool.waiting.insert(spec.id, (spec, r));
+                }
+                Err(e) => self.journal.reject("snapshot request", e),
+            }
+        }
+        for d in s.idle {
+            match wire::parse_driver(&self.data, &d) {
+                Ok((_, id, _, _)) => {
+                    pool.idle.insert(id, d);
+                }
+                Err(e) => self.journal.reject("snapshot driver", e),
+            }
+        }
+        pool.received = (s.requests_total, s.driver_states_total, s.events_total);
+        ep.pool = pool;
+        ep.last_match = s.last_match_tick;
+        ep.next_tick = s.tick;
+        ep.ticks.clear();
+        ep.last_tick = None;
+        self.journal.handled("snapshots");
+        self.journal.info(format!(
+            "took over episode {} at tick {} from the world's snapshot ({} waiting, {} idle)",
+            ep.msg.run_id,
+            s.tick,
+            ep.pool.waiting.len(),
+            ep.pool.idle.len()
+        ));
+        self.sync(Some(s.tick))
+    }
+
+    /// Time passes: a match-maker that joined but is not synced says JOINED again every
+    /// [`REJOIN_EVERY`] (the world takes over an episode from a silent match-maker only).
+    pub fn on_time(&mut self, now: Instant) {
+        let node = self.cfg.node.clone();
+        let Some(ep) = self.episode.as_mut().filter(|e| !e.synced) else {
+            return;
+        };
+        match ep.next_join {
+            None => ep.next_join = Some(now + REJOIN_EVERY),
+            Some(at) if now >= at => {
+                ep.next_join = Some(now + REJOIN_EVERY);
+                self.out.push(Output::Join {
+                    progress: progress(&node, rm::Progress::JOINED, ep.msg.nonce, 0),
+                    run_id: ep.msg.run_id.clone(),
+                });
+            }
+            Some(_) => {}
+        }
+    }
+
     pub fn on_request(&mut self, m: Result<(rm::RideRequest, Participant), Reject>) -> Result<()> {
+        self.remember_early(&m, Early::Request);
         let Some((r, ep)) = world_sample(&mut self.journal, &mut self.episode, m, "request", |p| {
             &mut p.received.0
         }) else {
@@ -327,6 +541,7 @@ impl MatchMaker {
     }
 
     pub fn on_driver(&mut self, m: Result<(rm::DriverState, Participant), Reject>) -> Result<()> {
+        self.remember_early(&m, Early::Driver);
         let Some((d, ep)) = world_sample(
             &mut self.journal,
             &mut self.episode,
@@ -359,6 +574,7 @@ impl MatchMaker {
     }
 
     pub fn on_event(&mut self, m: Result<(rm::RideEvent, Participant), Reject>) -> Result<()> {
+        self.remember_early(&m, Early::Event);
         let Some((e, ep)) = world_sample(&mut self.journal, &mut self.episode, m, "event", |p| {
             &mut p.received.2
         }) else {
@@ -388,6 +604,27 @@ impl MatchMaker {
             return Ok(());
         };
         match m.and_then(|(t, from)| ep.owners.require_world(from, "tick").map(|()| t)) {
+            // Not synced: tick 0 starts a fresh episode; a later tick is of an episode this
+            // match-maker joins while it runs (or forged), and waits for the world's snapshot.
+            // Refused (to a node that has not seen tick 0 it is from the future), but kept in
+            // case the world's snapshot makes it current.
+            Ok(t) if !ep.synced && t.tick > 0 => {
+                if ep.early_ticks.len() >= MAX_EARLY_TICKS {
+                    ep.early_ticks.pop_front();
+                }
+                let got = t.tick;
+                ep.early_ticks.push_back(t);
+                self.journal
+                    .reject("tick", Reject::FutureTick { got, now: 0 });
+            }
+            Ok(t) if !ep.synced => {
+                self.sync(None)?;
+                let ep = self.episode.as_mut().expect("in an episode");
+                ep.last_tick = Some(t.clone());
+                ep.ticks.push_back(t);
+            }
+            // The copy of a tick the world sends again after a snapshot.
+            Ok(t) if ep.last_tick.as_ref() == Some(&t) => self.journal.handled("tick_repeats"),
             Ok(t) => {
                 // The world publishes every tick once, in order: the next one is the only one
                 // that can come.
@@ -409,6 +646,7 @@ impl MatchMaker {
                         },
                     );
                 } else {
+                    ep.last_tick = Some(t.clone());
                     ep.ticks.push_back(t);
                 }
             }

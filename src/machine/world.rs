@@ -90,6 +90,9 @@ pub enum Output {
     Event(rm::RideEvent),
     Tick(rm::WorldTick),
     Clock(rosgraph_msgs::Clock),
+    /// The state at the tick being decided, for a match-maker that took over (whole: the shell
+    /// splits it into parts).
+    Snapshot(rm::WorldSnapshot),
     /// Time to publish the counters (monitoring), at this tick.
     Counters(u32),
 }
@@ -161,8 +164,19 @@ pub struct WorldMachine {
     match_maker_done: bool,
     applied: Vec<(u32, Vec<Assignment>)>,
     final_tick: Option<u32>,
+    /// When the match-maker was last heard from (a new one may take over after
+    /// [`REJOIN_AFTER`] of silence).
+    match_maker_heard: Option<Instant>,
+    /// A match-maker took over between ticks: send it the snapshot at the next tick.
+    snapshot_due: bool,
+    /// The last `WorldTick` published (sent again after a snapshot).
+    last_tick_msg: Option<rm::WorldTick>,
     out: Vec<Output>,
 }
+
+/// Silence of the match-maker after which the `JOINED` of another one takes over the episode
+/// (the heartbeats' lease: a live match-maker decides every tick, a dead one is silent).
+pub const REJOIN_AFTER: Duration = Duration::from_millis(1500);
 
 impl WorldMachine {
     /// A new episode; nothing is published before [`WorldMachine::start`].
@@ -172,9 +186,6 @@ impl WorldMachine {
         let mut world = setup.world(scenario);
         world.record_events(true);
         let nonce = wire::new_nonce();
-        // Wall pacing keeps the parts of a few late batches apart; lockstep takes only the
-        // current tick's.
-        let open = if cfg.clock == Clock::Lockstep { 1 } else { 4 };
         WorldMachine {
             net: setup.net.clone(),
             warmup_policy: setup.spec.warmup_policy,
@@ -192,13 +203,16 @@ impl WorldMachine {
             driver_status: HashMap::new(),
             pending_decisions: BTreeMap::new(),
             pending_batches: BTreeMap::new(),
-            batch_parts: Assembler::new(open, crate::batch::MAX_BATCH_SIDE, Order::Any),
+            batch_parts: batch_assembler(cfg.clock),
             decided: BTreeSet::new(),
             late: Vec::new(),
             recorder_tick: None,
             match_maker_done: false,
             applied: Vec::new(),
             final_tick: None,
+            match_maker_heard: None,
+            snapshot_due: false,
+            last_tick_msg: None,
             out: Vec::new(),
             cfg,
         }
@@ -377,7 +391,19 @@ impl WorldMachine {
                 };
             }
         }
-        match p.and_then(|(p, from)| self.owners.progress(from, &p).map(|_| p)) {
+        if let Ok((p, from)) = &p {
+            if self.may_take_over(p, *from, now) {
+                self.take_over(*from, now);
+                return self.advance(now);
+            }
+        }
+        match p.and_then(|(p, from)| {
+            self.owners.progress(from, &p)?;
+            if self.owners.match_maker(from) == wire::Ownership::Owner {
+                self.match_maker_heard = Some(now);
+            }
+            Ok(p)
+        }) {
             Ok(p) => match (p.role, p.kind) {
                 (rm::Progress::ROLE_RECORDER, rm::Progress::HOLDS) => {
                     self.recorder_tick = Some(self.recorder_tick.map_or(p.tick, |r| r.max(p.tick)))
@@ -392,17 +418,92 @@ impl WorldMachine {
         self.advance(now)
     }
 
+    /// Whether `p` is the `JOINED` of a new match-maker that may take over this episode: it is
+    /// running, and its match-maker has been silent for [`REJOIN_AFTER`].
+    fn may_take_over(&self, p: &rm::Progress, from: Participant, now: Instant) -> bool {
+        p.kind == rm::Progress::JOINED
+            && p.role == rm::Progress::ROLE_MATCH_MAKER
+            && p.episode == self.nonce
+            && self.owners.match_maker(from) == wire::Ownership::Foreign
+            && matches!(self.phase, Phase::Begin { .. } | Phase::Deciding { .. })
+            && self
+                .match_maker_heard
+                .is_some_and(|h| now.saturating_duration_since(h) >= REJOIN_AFTER)
+    }
+
+    /// A new match-maker takes over: what the old one left half-sent is dropped, and the new one
+    /// gets the state of the tick being decided.
+    fn take_over(&mut self, from: Participant, now: Instant) {
+        self.owners.take_over_match_maker(from);
+        self.match_maker_heard = Some(now);
+        self.pending_decisions.clear();
+        self.pending_batches.clear();
+        self.late.clear();
+        self.batch_parts = batch_assembler(self.cfg.clock);
+        self.journal.handled("match_maker_rejoined");
+        self.journal.info(format!(
+            "a new match_maker (participant {from}) took over episode {} at tick {}",
+            self.cfg.run_id, self.t
+        ));
+        match self.phase {
+            Phase::Deciding { .. } => {
+                self.out.push(Output::Snapshot(self.snapshot(from)));
+                if let Some(t) = self.last_tick_msg.clone() {
+                    self.out.push(Output::Tick(t));
+                }
+                // The wait for this tick's decision starts anew.
+                self.phase = Phase::Deciding { since: now };
+            }
+            _ => self.snapshot_due = true,
+        }
+    }
+
+    /// The state after `begin_tick` of the tick being decided.
+    fn snapshot(&self, match_maker: Participant) -> rm::WorldSnapshot {
+        let (requests, drivers) = self.world.pool_snapshot();
+        let (request_ticks, decided) = self.world.recent_activity().history();
+        let t = self.t;
+        rm::WorldSnapshot {
+            stamp: stamp(t),
+            episode: self.nonce,
+            match_maker: match_maker.0,
+            tick: t,
+            requests_total: self.totals.0,
+            driver_states_total: self.totals.1,
+            events_total: self.totals.2,
+            last_match_tick: self.world.last_match_tick(),
+            last_dispatch_tick: self.world.last_dispatch_tick(),
+            waiting: requests
+                .iter()
+                .map(|r| wire::request_msg(&self.net, r))
+                .collect(),
+            idle: drivers
+                .iter()
+                .map(|&(id, node)| wire::driver_msg(&self.net, t, id, rm::DriverState::IDLE, node))
+                .collect(),
+            recent_request_ticks: request_ticks,
+            recent_decided_ticks: decided.iter().map(|d| d.0).collect(),
+            recent_idle_drivers: decided.iter().map(|d| d.1).collect(),
+            part: 0,
+            parts: 1,
+        }
+    }
+
     /// A `MatchDecision` sample.
     pub fn on_decision(
         &mut self,
         d: Result<(rm::MatchDecision, Participant), Reject>,
         now: Instant,
     ) -> Result<()> {
-        match d.and_then(|(d, from)| {
+        let d = d.and_then(|(d, from)| {
             self.owners
                 .require_match_maker(from, "decision")
                 .map(|()| d)
-        }) {
+        });
+        if d.is_ok() {
+            self.match_maker_heard = Some(now);
+        }
+        match d {
             Ok(d) if self.is_late(d.tick) => {
                 if self.decided.insert(d.tick) {
                     self.journal.handled("late_decisions");
@@ -430,11 +531,15 @@ impl WorldMachine {
         now: Instant,
     ) -> Result<()> {
         let t = self.t;
-        match a.and_then(|(a, from)| {
+        let a = a.and_then(|(a, from)| {
             self.owners
                 .require_match_maker(from, "assignments")
                 .map(|()| a)
-        }) {
+        });
+        if a.is_ok() {
+            self.match_maker_heard = Some(now);
+        }
+        match a {
             // Parts of this tick's batch (and with wall pacing of ended ticks') are joined
             // first; other ticks are refused.
             Ok(a) if a.tick == t || self.is_late(a.tick) => match self.batch_parts.push(a) {
@@ -497,6 +602,7 @@ impl WorldMachine {
                         }
                     ));
                     self.tick0 = Some(now);
+                    self.match_maker_heard = Some(now);
                     self.phase = Phase::Begin { since: now };
                 }
                 Phase::Begin { .. } => {
@@ -560,7 +666,7 @@ impl WorldMachine {
         );
         let obs = (!done).then(|| self.world.begin_tick());
         self.publish_events()?;
-        self.out.push(Output::Tick(rm::WorldTick {
+        let tick = rm::WorldTick {
             stamp: stamp(t),
             tick: t,
             requests_total: self.totals.0,
@@ -569,9 +675,18 @@ impl WorldMachine {
             done,
             last_match_tick,
             last_dispatch_tick,
-        }));
+        };
+        self.out.push(Output::Tick(tick.clone()));
         self.out
             .push(Output::Clock(rosgraph_msgs::Clock { clock: stamp(t) }));
+        if std::mem::take(&mut self.snapshot_due) && !done {
+            // A match-maker took over since the last tick: its state, then this tick again
+            // (DDS does not order the two topics; it ignores a tick it already holds).
+            let owner = self.owners.match_maker_participant().unwrap_or_default();
+            self.out.push(Output::Snapshot(self.snapshot(owner)));
+            self.out.push(Output::Tick(tick.clone()));
+        }
+        self.last_tick_msg = Some(tick);
         if done {
             self.final_tick = Some(t);
             self.ended = Some(now);
@@ -748,6 +863,13 @@ impl WorldMachine {
             applied: self.applied,
         }
     }
+}
+
+/// Joins the parts of batches: wall pacing keeps a few late batches apart, lockstep takes only
+/// the current tick's.
+fn batch_assembler(clock: Clock) -> Assembler<rm::Assignments> {
+    let open = if clock == Clock::Lockstep { 1 } else { 4 };
+    Assembler::new(open, crate::batch::MAX_BATCH_SIDE, Order::Any)
 }
 
 fn duplicate(tick: u32) -> Reject {

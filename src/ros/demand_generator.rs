@@ -77,6 +77,8 @@ pub fn run(
     let pub_tick = publisher::<rm::WorldTick>(&mut node, &topics::TICK)?;
     let pub_clock = publisher::<rosgraph_msgs::Clock>(&mut node, &topics::CLOCK)?;
     let pub_counters = publisher::<rm::NodeCounters>(&mut node, &topics::COUNTERS)?;
+    let pub_snapshot = publisher::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
+    let budget = ros.sample_budget();
     let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
@@ -166,6 +168,16 @@ pub fn run(
                     Output::Clock(m) => pub_clock
                         .publish(m)
                         .map_err(|e| failed(topics::CLOCK.name, &e))?,
+                    Output::Snapshot(m) => {
+                        let tick = m.tick;
+                        for part in crate::parts::snapshot_parts(m, budget)
+                            .map_err(|r| anyhow::anyhow!("the snapshot of tick {tick}: {r}"))?
+                        {
+                            pub_snapshot
+                                .publish(part)
+                                .map_err(|e| failed(topics::SNAPSHOT.name, &e))?;
+                        }
+                    }
                     // Monitoring only: a failure to send is not the episode's.
                     Output::Counters(t) => {
                         let _ = pub_counters.publish(world.journal().counters.to_msg(&me, t));

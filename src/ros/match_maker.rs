@@ -35,6 +35,9 @@ pub struct Options {
     pub match_timeout: Duration,
 }
 
+/// How often the node looks at the time when nothing arrives (re-joins, the idle timeout).
+const TIME_STEP: Duration = Duration::from_millis(250);
+
 /// Samples taken in before each decision step at most.
 const MAX_SAMPLES_PER_STEP: usize = 100_000;
 
@@ -45,6 +48,7 @@ enum Input {
     Driver(Sample<rm::DriverState>),
     Event(Sample<rm::RideEvent>),
     Tick(Sample<rm::WorldTick>),
+    Snapshot(Sample<rm::WorldSnapshot>),
 }
 
 type Sample<T> = Result<(T, crate::wire::Participant), crate::wire::Reject>;
@@ -99,11 +103,19 @@ pub fn run(
     let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
     let sub_events = subscription::<rm::RideEvent>(&mut node, &topics::EVENTS)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
+    let sub_snapshot = subscription::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
     let pub_decisions = publisher::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
     let pub_assignments = publisher::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let pub_counters = publisher::<rm::NodeCounters>(&mut node, &topics::COUNTERS)?;
     let me = node.fully_qualified_name();
+    // This node's participant, as the world names it in a snapshot.
+    let my_participant = {
+        use rustdds::RTPSEntity;
+        let mut prefix = [0u8; 12];
+        prefix.copy_from_slice(&ctx.domain_participant().guid().to_bytes()[..12]);
+        crate::wire::Participant(prefix)
+    };
 
     let mut mm = MatchMaker::new(
         Config {
@@ -125,6 +137,8 @@ pub fn run(
     let mut s_drivers = samples(&sub_drivers).fuse();
     let mut s_events = samples(&sub_events).fuse();
     let mut s_tick = samples(&sub_tick).fuse();
+    let mut s_snapshot = samples(&sub_snapshot).fuse();
+    let mut last_input = std::time::Instant::now();
     let mut signals =
         async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
             .context("cannot listen for SIGINT/SIGTERM")?
@@ -132,14 +146,22 @@ pub fn run(
     let closed = |what: &str| anyhow::anyhow!("the {what} stream closed");
     smol::block_on(async {
         loop {
-            futures::select! {
-                m = s_episode.next() => mm.on_episode(m.ok_or_else(|| closed("episode"))?)?,
-                m = s_requests.next() => mm.on_request(m.ok_or_else(|| closed("request"))?)?,
-                m = s_drivers.next() => mm.on_driver(m.ok_or_else(|| closed("driver-state"))?)?,
-                m = s_events.next() => mm.on_event(m.ok_or_else(|| closed("event"))?)?,
-                m = s_tick.next() => mm.on_tick(m.ok_or_else(|| closed("tick"))?)?,
-                // Between episodes the node waits as long as it takes; during one, silence means the world died.
-                _ = after(if mm.in_episode() { opts.idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {:?} (waiting for tick {})", opts.idle_timeout, mm.next_tick()),
+            let got_input = futures::select! {
+                m = s_episode.next() => { mm.on_episode(m.ok_or_else(|| closed("episode"))?)?; true },
+                m = s_requests.next() => { mm.on_request(m.ok_or_else(|| closed("request"))?)?; true },
+                m = s_drivers.next() => { mm.on_driver(m.ok_or_else(|| closed("driver-state"))?)?; true },
+                m = s_events.next() => { mm.on_event(m.ok_or_else(|| closed("event"))?)?; true },
+                m = s_tick.next() => { mm.on_tick(m.ok_or_else(|| closed("tick"))?)?; true },
+                m = s_snapshot.next() => { mm.on_snapshot(m.ok_or_else(|| closed("snapshot"))?, Some(my_participant))?; true },
+                _ = after(TIME_STEP).fuse() => {
+                    // Between episodes the node waits as long as it takes; during one, silence
+                    // means the world died.
+                    if mm.in_episode() && last_input.elapsed() > opts.idle_timeout {
+                        bail!("nothing arrived for {:?} (waiting for tick {})", opts.idle_timeout, mm.next_tick());
+                    }
+                    mm.on_time(std::time::Instant::now());
+                    false
+                },
                 sig = signals.next() => {
                     if mm.in_episode() {
                         log.warn(&format!("stopping on {sig:?} in the middle of an episode (at tick {})", mm.next_tick()));
@@ -148,6 +170,9 @@ pub fn run(
                     }
                     break;
                 },
+            };
+            if got_input {
+                last_input = std::time::Instant::now();
             }
             // Take every sample at hand (at most a bounded number: a flood must not stall the
             // decisions), then decide.
@@ -164,6 +189,10 @@ pub fn run(
                     s_drivers.next().map(|m| m.map(Input::Driver)).boxed_local(),
                     s_events.next().map(|m| m.map(Input::Event)).boxed_local(),
                     s_tick.next().map(|m| m.map(Input::Tick)).boxed_local(),
+                    s_snapshot
+                        .next()
+                        .map(|m| m.map(Input::Snapshot))
+                        .boxed_local(),
                 ])
                 .now_or_never()
                 {
@@ -177,6 +206,7 @@ pub fn run(
                     Input::Driver(m) => mm.on_driver(m)?,
                     Input::Event(m) => mm.on_event(m)?,
                     Input::Tick(m) => mm.on_tick(m)?,
+                    Input::Snapshot(m) => mm.on_snapshot(m, Some(my_participant))?,
                 }
             }
             mm.step()?;

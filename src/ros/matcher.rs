@@ -52,7 +52,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
     let mut counters = Counters::default();
     let mut owners = crate::wire::Owners::default();
     // Episodes seen, by nonce, until a match_maker joins one of them.
-    let mut candidates: std::collections::HashMap<u64, (wire::Participant, String)> =
+    let mut candidates: std::collections::HashMap<u64, (wire::Participant, String, bool)> =
         Default::default();
     // Episodes a match_maker joined before their Episode message arrived here.
     let mut joined: std::collections::HashMap<u64, wire::Participant> = Default::default();
@@ -60,6 +60,8 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
     // arrives however late this matcher matched the world's ticks) also ends `--once`.
     let mut served_by: Option<wire::Participant> = None;
     let mut last_tick: Option<u32> = None;
+    // The served episode's world is paced by the wall clock.
+    let mut paced = false;
     // Pools and answers larger than one datagram travel in parts.
     let mut parts = BatchServer::new(MAX_POOL, ros.sample_budget());
     let mut requests = server.receive_request_stream().fuse();
@@ -109,13 +111,14 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                     }
                     Some(Ok((e, from))) if joined.contains_key(&e.nonce) => {
                         served_by = joined.get(&e.nonce).copied();
+                        paced = e.clock_factor > 0.0;
                         owners.episode(from, e.nonce).expect("no episode yet");
                         log.info(&format!("serving episode {}", e.run_id));
                         candidates.clear();
                     }
                     Some(Ok((e, from))) => {
                         if candidates.len() < MAX_CANDIDATE_EPISODES {
-                            candidates.insert(e.nonce, (from, e.run_id));
+                            candidates.insert(e.nonce, (from, e.run_id, e.clock_factor > 0.0));
                         } else {
                             reject(&mut counters, &log, "episode", Reject::BadField(format!("more than {MAX_CANDIDATE_EPISODES} episodes without a match_maker")));
                         }
@@ -127,9 +130,10 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                 p = progress.next() => {
                     if let Some(Ok((p, from))) = p {
                         if owners.nonce().is_none() && p.role == rm::Progress::ROLE_MATCH_MAKER && p.kind == rm::Progress::JOINED {
-                            if let Some((world, run_id)) = candidates.remove(&p.episode) {
+                            if let Some((world, run_id, is_paced)) = candidates.remove(&p.episode) {
                                 owners.episode(world, p.episode).expect("no episode yet");
                                 served_by = Some(from);
+                                paced = is_paced;
                                 log.info(&format!("serving episode {run_id}"));
                                 candidates.clear();
                             } else if joined.len() < MAX_CANDIDATE_EPISODES {
@@ -150,11 +154,13 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                 t = ticks.next() => match t {
                     Some(Ok((t, from))) if owners.world(from) == wire::Ownership::Owner => {
                         last_tick = Some(t.tick);
-                        if once.is_some() && t.done {
+                        // A paced world ends before its match_maker has caught up (its calls may be
+                        // due still): then only the match_maker's DONE ends `--once`.
+                        if once.is_some() && t.done && !paced {
                             return Ok(());
                         }
                         // Serving on: the next episode is whichever a match_maker joins next.
-                        if t.done {
+                        if t.done && once.is_none() {
                             log.info(&format!(
                                 "the episode ended at tick {}; serving on (RSS {:.0} MB)",
                                 t.tick,
@@ -163,6 +169,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                             owners = crate::wire::Owners::default();
                             served_by = None;
                             last_tick = None;
+                            paced = false;
                         }
                     }
                     // Before this node knows its episode, ticks are not its business yet.

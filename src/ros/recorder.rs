@@ -96,6 +96,7 @@ pub fn run(
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    let sub_snapshot = subscription::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
     super::start_liveliness(
         &mut node,
         NODE,
@@ -127,6 +128,7 @@ pub fn run(
     let mut s_decisions = samples(&sub_decisions).fuse();
     let mut s_assignments = samples(&sub_assignments).fuse();
     let mut s_progress = samples(&sub_progress).fuse();
+    let mut s_snapshot = samples(&sub_snapshot).fuse();
 
     let mut signals =
         async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
@@ -156,6 +158,8 @@ pub fn run(
         let mut episode_nonce = 0u64;
         let mut owners_changed = false;
         let mut early_joins: Vec<(rm::Progress, Participant)> = Vec::new();
+        // Participants that said JOINED as match_maker after the owner did.
+        let mut candidates: HashSet<Participant> = HashSet::new();
         let mut map = crate::mapview::MapView::new();
         let mut interrupted = false;
         let map_channel = topics::RECORDED.len();
@@ -220,7 +224,14 @@ pub fn run(
                             Some(Ok((p, from))) if owners.nonce() == Some(p.episode) && p.role == rm::Progress::ROLE_MATCH_MAKER => {
                                 match owners.progress(from, &p) {
                                     Ok(joined) => owners_changed |= joined,
-                                    Err(r) => reject(&mut counters, &log, "progress", r),
+                                    Err(r) => {
+                                        // Maybe a match_maker about to take over (the world's
+                                        // snapshot will say): its samples wait, not refused yet.
+                                        if p.kind == rm::Progress::JOINED && candidates.len() < MAX_EARLY_JOINS {
+                                            candidates.insert(from);
+                                        }
+                                        reject(&mut counters, &log, "progress", r)
+                                    }
                                 }
                             }
                             // A JOINED may overtake the episode it joins (DDS orders per writer only):
@@ -237,7 +248,26 @@ pub fn run(
                         }
                         None
                     },
-                    // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
+                    // A new match_maker took over the episode: the world's snapshot names it.
+                m = s_snapshot.next() => {
+                    match m {
+                        Some(Ok((s, from))) if owners.world(from) == crate::wire::Ownership::Owner && owners.nonce() == Some(s.episode) => {
+                            let new = crate::wire::Participant(s.match_maker);
+                            if owners.match_maker(new) != crate::wire::Ownership::Owner {
+                                log.info(&format!("a new match_maker (participant {new}) took over at tick {}", s.tick));
+                                owners.take_over_match_maker(new);
+                                owners_changed = true;
+                                counters.handled("match_maker_rejoined");
+                            }
+                        }
+                        // Other episodes' snapshots are not ours to judge.
+                        Some(Ok(_)) => {}
+                        Some(Err(r)) => reject(&mut counters, &log, "snapshot", r),
+                        None => bail!("snapshot stream closed"),
+                    }
+                    None
+                },
+                // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
                     _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
                     // SIGINT / SIGTERM: stop recording and finish the bag (footer, summary, metadata).
                     sig = signals.next() => {
@@ -266,6 +296,13 @@ pub fn run(
                     };
                     match ownership {
                         crate::wire::Ownership::Unknown if pending.len() <= MAX_PENDING => i += 1,
+                        crate::wire::Ownership::Foreign
+                            if sample.is_match_makers()
+                                && candidates.contains(from)
+                                && pending.len() <= MAX_PENDING =>
+                        {
+                            i += 1
+                        }
                         crate::wire::Ownership::Unknown | crate::wire::Ownership::Foreign => {
                             let (sample, _, _) = pending.remove(i);
                             let what = if sample.is_match_makers() {
@@ -394,6 +431,18 @@ pub fn run(
             }
             bail!("no episode was seen: nothing recorded");
         };
+        // What still waits for an owner is nobody's: refused now.
+        for _ in pending.drain(..) {
+            reject(
+                &mut counters,
+                &log,
+                "sample",
+                crate::wire::Reject::ForeignParticipant {
+                    what: "sample",
+                    owner: "the match_maker",
+                },
+            );
+        }
         let messages = writer.counts();
         let bag = writer.finish()?;
         if interrupted {
