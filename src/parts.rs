@@ -709,6 +709,57 @@ mod tests {
     }
 
     #[test]
+    fn a_snapshot_in_parts_fits_the_budget_and_joins_to_the_original_in_any_order() {
+        let p = pool(800);
+        let snap = rm::WorldSnapshot {
+            episode: 9,
+            match_maker: [3; 12],
+            tick: 1_234,
+            requests_total: 5_000,
+            driver_states_total: 9_000,
+            events_total: 7_000,
+            last_match_tick: 1_230,
+            last_dispatch_tick: 1_200,
+            waiting: p.requests,
+            idle: p.drivers,
+            recent_request_ticks: (1_175..=1_234).flat_map(|t| [t, t]).collect(),
+            recent_decided_ticks: (1_174..=1_234).collect(),
+            recent_idle_drivers: (0..61).collect(),
+            ..Default::default()
+        };
+        let mut parts = snapshot_parts(snap.clone(), NETWORK_SAMPLE_BYTES).unwrap();
+        assert!(parts.len() > 4);
+        parts.reverse();
+        let mut asm = Assembler::new(1, 10_000, Order::Any);
+        let mut whole = None;
+        for part in parts {
+            assert!(crate::msgs::cdr_encode(&part).unwrap().len() <= NETWORK_SAMPLE_BYTES);
+            if let Pushed::Complete(m) = asm.push(part).unwrap() {
+                whole = Some(m);
+            }
+        }
+        let mut whole = whole.expect("the last part completes it");
+        (whole.part, whole.parts) = (0, 1);
+        assert_eq!(
+            whole,
+            rm::WorldSnapshot {
+                parts: 1,
+                ..snap.clone()
+            }
+        );
+        // One that fits is one part.
+        let small = rm::WorldSnapshot {
+            waiting: Vec::new(),
+            idle: Vec::new(),
+            ..snap
+        };
+        assert_eq!(
+            snapshot_parts(small, LOOPBACK_SAMPLE_BYTES).unwrap().len(),
+            1
+        );
+    }
+
+    #[test]
     fn parts_repeated_skipped_inconsistent_or_too_many_are_refused() {
         let msg = rm::Assignments {
             tick: 3,

@@ -736,7 +736,7 @@ impl MatchMaker {
             }
             // Wall pacing: the world does not wait, so a tick with a newer complete one behind
             // it is stale: skip it.
-            if ep.msg.clock_factor > 0.0 && ep.ticks.front().is_some_and(|n| complete(n)) {
+            if ep.msg.clock_factor > 0.0 && ep.ticks.front().is_some_and(complete) {
                 ep.summary.ticks_skipped += 1;
                 self.journal.handled("ticks_skipped");
                 continue;

@@ -750,10 +750,7 @@ impl WorldMachine {
                 Err(r) => self.journal.reject("assignment", r),
             }
         }
-        loop {
-            let Err(e) = self.world.apply_assignments(&list) else {
-                break;
-            };
+        while let Err(e) = self.world.apply_assignments(&list) {
             let (bad, r) = match &e {
                 ApplyError::DriverNotIdle(d) => (
                     list.iter().position(|a| a.driver == *d),
