@@ -13,14 +13,15 @@ MODE="${MODE:-hailing}"
 in_private_netns "$0" "$@"
 B="$RIDEMATCH_BIN"
 TMP="$(mktemp -d)"
-trap 'rm -rf "$TMP"' EXIT
+# Kept when something fails, for its logs.
+trap 'if [ $? -eq 0 ]; then rm -rf "$TMP"; else log "logs and bags kept in $TMP"; fi' EXIT
 log "$EPISODES $MODE episodes (default scenario, fixed:30) through four long-running nodes"
 "$B" node matcher 2> "$TMP/matcher.err" & M=$!
 "$B" node match-maker --policy fixed:30 --episodes "$EPISODES" 2> "$TMP/match_maker.err" & P=$!
 "$B" node recorder --bags-dir "$TMP/bags" --episodes "$EPISODES" --json > "$TMP/recorder.json" 2> "$TMP/recorder.err" & R=$!
 start=$(date +%s.%N)
 "$B" node demand-generator --mode "$MODE" --seed 1 --episode 0 --episodes "$EPISODES" --run-id svc \
-  --with-recorder --json > "$TMP/world.json" 2> "$TMP/world.err" || { tail -n 5 "$TMP"/*.err; exit 1; }
+  --with-recorder --json > "$TMP/world.json" 2> "$TMP/world.err" || { tail -n 20 "$TMP"/*.err; exit 1; }
 wait "$P" "$R"
 kill "$M"; wait "$M" 2> /dev/null || true
 log "all episodes done in $(python3 -c "import sys,time; print(f'{time.time() - float(sys.argv[1]):.1f}')" "$start") s wall; evaluating $EPISODES bags and the in-process episodes"
