@@ -35,8 +35,18 @@ fn in_netns(script: &str) -> (bool, String, String) {
         common::ridematch_bin().display(),
         root().display()
     );
-    let out = Command::new("unshare")
-        .args(["-n", "bash", "-c", &full])
+    // A hard bound: a node waiting forever (e.g. a `matcher --once` whose episode never started
+    // because discovery failed) fails its test instead of hanging the suite.
+    let out = Command::new("timeout")
+        .args([
+            "--kill-after=10",
+            "600",
+            "unshare",
+            "-n",
+            "bash",
+            "-c",
+            &full,
+        ])
         .output()
         .expect("unshare runs (util-linux; needs root)");
     (
