@@ -633,7 +633,10 @@ impl WorldMachine {
                         return Ok(());
                     }
                     let d = self.pending_decisions.remove(&t).expect("checked");
-                    self.decided.insert(t);
+                    // Only wall pacing needs to tell a late decision from a duplicate.
+                    if self.cfg.clock != Clock::Lockstep {
+                        self.decided.insert(t);
+                    }
                     self.journal.handled("decisions");
                     if d.r#match {
                         let batch = self.pending_batches.remove(&t).expect("checked");
@@ -728,11 +731,8 @@ impl WorldMachine {
     /// between `begin_tick` and `end_tick`).
     fn apply_late(&mut self) -> Result<()> {
         for batch in std::mem::take(&mut self.late) {
-            let before = self.journal.counters.rejected_total();
             let t = self.t;
-            self.apply(t, &batch)?;
-            let dropped = self.journal.counters.rejected_total() - before;
-            for _ in 0..dropped {
+            for _ in 0..self.apply(t, &batch)? {
                 self.journal.handled("late_assignments_dropped");
             }
         }
@@ -740,14 +740,18 @@ impl WorldMachine {
     }
 
     /// Applies what is valid of a batch at the current tick: each assignment the world refuses
-    /// is dropped with its reason.
-    fn apply(&mut self, t: u32, batch: &rm::Assignments) -> Result<()> {
+    /// is dropped with its reason. Returns how many were dropped.
+    fn apply(&mut self, t: u32, batch: &rm::Assignments) -> Result<usize> {
+        let mut dropped = 0;
         let mode = self.world.config().params.mode;
         let mut list = Vec::with_capacity(batch.assignments.len());
         for a in &batch.assignments {
             match wire::parse_assignment(mode, a) {
                 Ok(a) => list.push(a),
-                Err(r) => self.journal.reject("assignment", r),
+                Err(r) => {
+                    dropped += 1;
+                    self.journal.reject("assignment", r)
+                }
             }
         }
         while let Err(e) = self.world.apply_assignments(&list) {
@@ -777,6 +781,7 @@ impl WorldMachine {
                 ApplyError::Matching(_) => (None, Reject::BadField(e.to_string())),
             };
             self.journal.reject("assignment", r);
+            dropped += 1;
             match bad {
                 Some(i) => {
                     list.remove(i);
@@ -786,7 +791,7 @@ impl WorldMachine {
         }
         self.journal.handled("assignments");
         self.applied.push((t, list));
-        Ok(())
+        Ok(dropped)
     }
 
     /// Publishes everything the world did since the last call: requests, driver-state changes
