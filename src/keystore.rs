@@ -10,7 +10,7 @@
 use crate::topics::{self, Topic};
 
 /// The nodes that get an identity (each its own enclave in the keystore).
-pub const NODES: [&str; 4] = ["demand_generator", "match_maker", "matcher", "recorder"];
+pub use crate::topics::NODES;
 
 /// The files of one enclave (SROS2's names, which rustdds reads).
 pub const ENCLAVE_FILES: [&str; 6] = [
@@ -35,14 +35,6 @@ pub fn dds_topic(ros_name: &str) -> String {
     format!("rt{ros_name}")
 }
 
-/// Whether `list` (a table cell such as "match_maker, recorder" or "every node") names `node`.
-fn names(list: &str, node: &str) -> bool {
-    list.contains("every node")
-        || list
-            .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
-            .any(|w| w == node)
-}
-
 /// DDS topics `node` may publish and subscribe (sorted), from the topic table, minus `deny`.
 pub fn node_topics(node: &str, deny: &[String]) -> (Vec<String>, Vec<String>) {
     let mut publish = vec![
@@ -60,10 +52,10 @@ pub fn node_topics(node: &str, deny: &[String]) -> (Vec<String>, Vec<String>) {
     ];
     for t in topics::ALL {
         let t: &Topic = t;
-        if names(t.publisher, node) {
+        if t.published_by(node) {
             publish.push(dds_topic(t.name));
         }
-        if names(t.subscribers, node) {
+        if t.read_by(node) {
             subscribe.push(dds_topic(t.name));
         }
     }

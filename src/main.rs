@@ -926,6 +926,12 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
     if rec.episode.is_some() && !rec.complete() {
         problems.push("the recording ends before the episode's last tick".into());
     }
+    for (first, last) in rec.gaps() {
+        problems.push(format!(
+            "ticks {first}–{last} are missing ({} ticks: the recorder was away and rejoined)",
+            last - first + 1
+        ));
+    }
     if !problems.is_empty() {
         if !args.allow_partial {
             anyhow::bail!(
@@ -967,6 +973,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
             "seed": e.seed,
             "complete": rec.complete(),
             "truncated": rec.truncated,
+            "gaps": rec.gaps(),
             "undecodable": rec.undecodable,
             "results": rows,
         });

@@ -181,6 +181,7 @@ impl Parted for rm::WorldSnapshot {
     fn join(&mut self, next: Self) -> Result<(), Reject> {
         let same = next.episode == self.episode
             && next.match_maker == self.match_maker
+            && next.recorder == self.recorder
             && (
                 next.requests_total,
                 next.driver_states_total,
@@ -714,6 +715,7 @@ mod tests {
         let snap = rm::WorldSnapshot {
             episode: 9,
             match_maker: [3; 12],
+            recorder: [4; 12],
             tick: 1_234,
             requests_total: 5_000,
             driver_states_total: 9_000,

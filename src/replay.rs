@@ -162,6 +162,23 @@ impl Recording {
         self.ticks.last().is_some_and(|t| t.done)
     }
 
+    /// Ticks the recording lacks, as (first, last) ranges: a recorder that restarted mid-episode
+    /// missed the ticks between its files (the WorldTick of every tick it holds is in the bag).
+    pub fn gaps(&self) -> Vec<(u32, u32)> {
+        let mut ticks: Vec<u32> = self.ticks.iter().map(|t| t.tick).collect();
+        ticks.sort_unstable();
+        ticks.dedup();
+        let mut gaps = Vec::new();
+        let mut expected = 0u32;
+        for t in ticks {
+            if t > expected {
+                gaps.push((expected, t - 1));
+            }
+            expected = t.saturating_add(1);
+        }
+        gaps
+    }
+
     /// The tick up to which the recording is evaluated: the episode's end, or for a cut-off bag the
     /// last tick the world announced.
     pub fn end_tick(&self) -> Result<u32> {
@@ -216,6 +233,8 @@ impl Recording {
         let cfg = self.world_config()?;
         let end = self.end_tick()?;
         let mut m = EpisodeMetrics::new(cfg.params.mode);
+        // Behind a gap, a ride may end whose request the bag never got: it is not counted.
+        let gapped = !self.gaps().is_empty();
         let mut request_tick: HashMap<u64, u32> = HashMap::new();
         for r in &self.requests {
             let t = tick_of(&r.stamp).context("fractional request stamp")?;
@@ -249,6 +268,7 @@ impl Recording {
         for e in &self.events {
             let t = tick_of(&e.stamp).context("fractional event stamp")?;
             match e.kind {
+                rm::RideEvent::MATCHED if gapped && !request_tick.contains_key(&e.request) => {}
                 rm::RideEvent::MATCHED => {
                     let rt = *request_tick
                         .get(&e.request)

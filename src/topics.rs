@@ -39,6 +39,17 @@ pub const LATCHED: Qos = Qos {
     depth: 1,
 };
 
+/// The nodes of ridematch, as the table's "published by" / "read by" cells name them.
+pub const NODES: [&str; 4] = ["demand_generator", "match_maker", "matcher", "recorder"];
+
+/// Whether `cell` (a table cell such as "match_maker, recorder" or "every node") names `node`.
+fn names(cell: &str, node: &str) -> bool {
+    cell.contains("every node")
+        || cell
+            .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .any(|w| w == node)
+}
+
 /// One topic of the system.
 pub struct Topic {
     pub name: &'static str,
@@ -154,9 +165,21 @@ topic!(
     "/ridematch/progress",
     rm::Progress,
     RELIABLE_HISTORY,
-    "match_maker, recorder",
+    "match_maker",
     "demand_generator, matcher, recorder",
-    "JOINED: the node takes part in the episode (the world listens only to participants that joined); HOLDS: last tick the recorder holds in full (bounds how far the world runs ahead); DONE"
+    "JOINED: the match-maker takes part in the episode (the world listens only to participants that joined); DONE: it saw the episode end"
+);
+// The recorder's progress has a topic of its own because the recorder also reads the
+// match-maker's: a node must never read a reliable topic it writes (see
+// `no_node_reads_a_reliable_topic_it_writes`).
+topic!(
+    RECORDER_PROGRESS,
+    "/ridematch/recorder_progress",
+    rm::Progress,
+    RELIABLE_HISTORY,
+    "recorder",
+    "demand_generator",
+    "JOINED: the recorder records the episode; HOLDS: last tick it holds in full, on disk (bounds how far the world runs ahead)"
 );
 
 /// Heartbeats are not history: a late reader needs none, and a lost one is replaced in 0.5 s.
@@ -216,7 +239,7 @@ pub fn recorded_channel(topic: &Topic) -> Option<usize> {
 }
 
 /// All topics.
-pub const ALL: [&Topic; 13] = [
+pub const ALL: [&Topic; 14] = [
     &EPISODE,
     &REQUESTS,
     &DRIVER_STATES,
@@ -227,6 +250,7 @@ pub const ALL: [&Topic; 13] = [
     &ASSIGNMENTS,
     &COUNTERS,
     &PROGRESS,
+    &RECORDER_PROGRESS,
     &HEARTBEAT,
     &MAP,
     &SNAPSHOT,
@@ -265,6 +289,18 @@ impl Qos {
     }
 }
 
+impl Topic {
+    /// Whether `node` writes this topic.
+    pub fn published_by(&self, node: &str) -> bool {
+        names(self.publisher, node)
+    }
+
+    /// Whether `node` reads this topic.
+    pub fn read_by(&self, node: &str) -> bool {
+        names(self.subscribers, node)
+    }
+}
+
 /// The README table of topics and the service.
 pub fn markdown_table() -> String {
     let mut s = String::from(
@@ -292,3 +328,25 @@ pub fn markdown_table() -> String {
 
 /// KeepLast depth of the service's request and reply topics.
 pub const SERVICE_DEPTH: i32 = 64;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// rustdds sends to a reader of its own participant only over a loopback locator it has seen
+    /// traffic on, and it never records its own traffic: with loopback-only participants (ours)
+    /// such a reader never acknowledges, and a reliable writer blocks for good once 8,192 samples
+    /// are unacknowledged (the recorder's HOLDS did, in episode 107 of a long run).
+    #[test]
+    fn no_node_reads_a_reliable_topic_it_writes() {
+        for t in ALL.iter().filter(|t| t.qos.reliable) {
+            for node in NODES {
+                assert!(
+                    !(t.published_by(node) && t.read_by(node)),
+                    "{node} both writes and reads {}",
+                    t.name
+                );
+            }
+        }
+    }
+}

@@ -157,6 +157,16 @@ impl Owners {
         self.match_maker = Some(from);
     }
 
+    /// A new recorder takes the role over (the world saw the old one go silent).
+    pub fn take_over_recorder(&mut self, from: Participant) {
+        self.recorder = Some(from);
+    }
+
+    /// The recorder's participant, once one joined.
+    pub fn recorder_participant(&self) -> Option<Participant> {
+        self.recorder
+    }
+
     /// The match_maker's participant, once one joined.
     pub fn match_maker_participant(&self) -> Option<Participant> {
         self.match_maker

@@ -53,12 +53,16 @@ fn match_maker(policy: &str) -> MatchMaker {
 }
 
 fn world(setup: &Setup, seed: u64, clock: Clock) -> WorldMachine {
+    world_with(setup, seed, clock, false)
+}
+
+fn world_with(setup: &Setup, seed: u64, clock: Clock, with_recorder: bool) -> WorldMachine {
     WorldMachine::new(
         setup,
         world::Config {
             run_id: format!("test-{seed}"),
             seed,
-            with_recorder: false,
+            with_recorder,
             clock,
             join_timeout: Duration::from_secs(5),
             decision_timeout: Duration::from_secs(5),
@@ -400,4 +404,116 @@ fn restarted_match_maker_episode(mode: Mode, policy: &str, die_at: u32) {
 fn a_restarted_match_maker_takes_over_from_the_snapshot_and_the_episode_equals_in_process() {
     restarted_match_maker_episode(Mode::Hailing, "fixed:30", 150);
     restarted_match_maker_episode(Mode::Pooling, "rule", 200);
+}
+
+/// A recorder's progress report.
+fn recorder_progress(kind: u8, episode: u64, tick: u32) -> rm::Progress {
+    rm::Progress {
+        stamp: ridematch::msgs::stamp(tick),
+        node: "/recorder".into(),
+        role: rm::Progress::ROLE_RECORDER,
+        kind,
+        episode,
+        tick,
+    }
+}
+
+#[test]
+fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where_it_held() {
+    const RECORDER: Participant = Participant([4; 12]);
+    const RESTARTED: Participant = Participant([5; 12]);
+    let setup = setup(Mode::Hailing, 300, 60);
+    let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
+    let mut mm = match_maker("fixed:30");
+    let t0 = start_and_join(&setup, &mut w, &mut mm);
+    let nonce = w.nonce();
+    let holds = |w: &mut WorldMachine, from, now| {
+        let t = w.tick();
+        w.on_progress(
+            Ok((recorder_progress(rm::Progress::HOLDS, nonce, t), from)),
+            now,
+        )
+        .unwrap()
+    };
+    w.on_progress(
+        Ok((recorder_progress(rm::Progress::JOINED, nonce, 0), RECORDER)),
+        t0,
+    )
+    .unwrap();
+    // The first recorder keeps up to tick 100, then dies: the world holds 8 ticks later.
+    let mut rounds = 0;
+    loop {
+        to_match_maker(&mut w, &mut mm, WORLD);
+        let sent = match_maker_output(&mut mm, &setup);
+        let quiet = sent.is_empty();
+        to_world(sent, &mut w, MATCH_MAKER, t0);
+        if w.tick() <= 100 {
+            holds(&mut w, RECORDER, t0);
+        } else if quiet {
+            break;
+        }
+        rounds += 1;
+        assert!(rounds < 10_000);
+    }
+    let held_at = w.tick();
+    assert!((101..=109).contains(&held_at), "held at {held_at}");
+    // A new recorder too soon is refused: the old one might only be slow.
+    let soon = t0 + Duration::from_millis(500);
+    w.on_progress(
+        Ok((recorder_progress(rm::Progress::JOINED, nonce, 0), RESTARTED)),
+        soon,
+    )
+    .unwrap();
+    assert_eq!(w.tick(), held_at);
+    assert!(!w.take_output().iter().any(|o| matches!(o, world::Output::Snapshot(_))));
+    // After the silence it takes over; the snapshot names it, at the tick the world went on from.
+    let later = t0 + Duration::from_millis(1600);
+    w.on_progress(
+        Ok((recorder_progress(rm::Progress::JOINED, nonce, 0), RESTARTED)),
+        later,
+    )
+    .unwrap();
+    let out = w.take_output();
+    let snapshot = out
+        .iter()
+        .find_map(|o| match o {
+            world::Output::Snapshot(s) => Some(s.clone()),
+            _ => None,
+        })
+        .expect("a snapshot for the new recorder");
+    assert_eq!(snapshot.recorder, RESTARTED.0);
+    assert_eq!(snapshot.match_maker, MATCH_MAKER.0);
+    assert!(snapshot.tick >= held_at - 1 && snapshot.tick <= held_at + 1, "{}", snapshot.tick);
+    let ticks_of_snapshot = out
+        .iter()
+        .filter(|o| matches!(o, world::Output::Tick(t) if t.tick == snapshot.tick))
+        .count();
+    assert!(ticks_of_snapshot <= 1, "no tick again for a recorder");
+    // Replay what the world published to the match-maker (it ignores the snapshot: it is synced).
+    for o in out {
+        match o {
+            world::Output::Request(r) => mm.on_request(Ok((r, WORLD))).unwrap(),
+            world::Output::DriverState(d) => mm.on_driver(Ok((d, WORLD))).unwrap(),
+            world::Output::Event(e) => mm.on_event(Ok((e, WORLD))).unwrap(),
+            world::Output::Tick(t) => mm.on_tick(Ok((t, WORLD))).unwrap(),
+            world::Output::Snapshot(s) => mm.on_snapshot(Ok((s, WORLD)), Some(MATCH_MAKER)).unwrap(),
+            _ => {}
+        }
+    }
+    mm.step().unwrap();
+    // The old recorder's late reports no longer count; the new one's do.
+    let mut rounds = 0;
+    while !w.is_finished() {
+        to_match_maker(&mut w, &mut mm, WORLD);
+        let sent = match_maker_output(&mut mm, &setup);
+        to_world(sent, &mut w, MATCH_MAKER, later);
+        holds(&mut w, RECORDER, later);
+        holds(&mut w, RESTARTED, later);
+        rounds += 1;
+        assert!(rounds < 10_000, "stuck at tick {}", w.tick());
+    }
+    let out = w.outcome();
+    assert_eq!(out.counters.handled["recorder_rejoined"], 1, "{:?}", out.counters);
+    assert!(out.counters.rejected_total() > 0, "the old recorder's reports are refused");
+    assert_eq!(out.metrics, in_process(&setup, seed(0), "fixed:30"));
 }

@@ -36,25 +36,44 @@ fn in_netns(script: &str) -> (bool, String, String) {
         root().display()
     );
     // A hard bound: a node waiting forever (e.g. a `matcher --once` whose episode never started
-    // because discovery failed) fails its test instead of hanging the suite.
-    let out = Command::new("timeout")
+    // because discovery failed) fails its test instead of hanging the suite. The script writes
+    // to files, not pipes: a process that left timeout's process group (another `timeout`
+    // inside the script makes its own group) would otherwise hold the pipe open and block the
+    // test long after timeout gave up.
+    let logs = tempfile::tempdir().unwrap();
+    let (out_path, err_path) = (logs.path().join("stdout"), logs.path().join("stderr"));
+    let started = std::time::Instant::now();
+    let status = Command::new("timeout")
         .args([
             "--kill-after=10",
-            "600",
+            &NETNS_SCRIPT_LIMIT_S.to_string(),
             "unshare",
-            "-n",
+            "--net",
+            // Its own PID namespace too, so that nothing the script started outlives it: when
+            // unshare dies (timeout's signal), the kernel kills every process in it.
+            "--pid",
+            "--kill-child",
             "bash",
             "-c",
             &full,
         ])
-        .output()
+        .stdout(std::fs::File::create(&out_path).unwrap())
+        .stderr(std::fs::File::create(&err_path).unwrap())
+        .status()
         .expect("unshare runs (util-linux; needs root)");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
+    let read = |p: &Path| String::from_utf8_lossy(&std::fs::read(p).unwrap_or_default()).into_owned();
+    let mut err = read(&err_path);
+    if status.code() == Some(124) || status.code() == Some(137) {
+        err.push_str(&format!(
+            "\n[in_netns] the script was killed after {:.0} s (limit {NETNS_SCRIPT_LIMIT_S} s)\n",
+            started.elapsed().as_secs_f64()
+        ));
+    }
+    (status.success(), read(&out_path), err)
 }
+
+/// Longest one netns script may run before `timeout` kills it (the longest test takes ≈ 60 s).
+const NETNS_SCRIPT_LIMIT_S: u32 = 600;
 
 /// How the nodes of a distributed episode talk: flags every node gets, and the netns set-up.
 #[derive(Default, Clone)]

@@ -1,13 +1,16 @@
-# The world's state for a match-maker that (re)joins an episode already running, published by
-# demand_generator on /ride/snapshot when it accepts the JOINED of a new match-maker (the old one
-# went silent). The match-maker takes it instead of the stream history it missed and decides
-# `tick` next; samples stamped at or before `tick` are in here already. Large pools travel in
+# The world's state for a match-maker or recorder that (re)joins an episode already running,
+# published by demand_generator on /ride/snapshot when it accepts the JOINED of a new one (the old
+# one went silent). The match-maker takes it instead of the stream history it missed and decides
+# `tick` next; samples stamped at or before `tick` are in here already. A recorder records from
+# tick + 1 on (the ticks it missed are a gap in its bag). Large pools travel in
 # parts, like Assignments (`part` 0 to `parts`-1; parts 0 counts as 1).
 builtin_interfaces/Time stamp
 # The nonce of the episode (Episode.nonce).
 uint64 episode
 # The GUID prefix of the match-maker's participant the world takes decisions from now on.
 uint8[12] match_maker
+# The GUID prefix of the recorder's participant the world takes HOLDS from now on (zeros: none).
+uint8[12] recorder
 # The tick the world waits to be decided (published again on /ride/tick right after).
 uint32 tick
 # WorldTick totals at `tick`.

@@ -1,5 +1,5 @@
-//! rosbag2-compatible bags (docs/ARCHITECTURE.md, "Bags"): a directory with `metadata.yaml` and one
-//! `.mcap` file, laid out as rosbag2 of ROS 2 Jazzy writes them: profile `ros2`, schemas in
+//! rosbag2-compatible bags (docs/ARCHITECTURE.md, "Bags"): a directory with `metadata.yaml` and
+//! `.mcap` files (`<name>_0.mcap`, and `<name>_1.mcap`… when a restarted recorder continued it), laid out as rosbag2 of ROS 2 Jazzy writes them: profile `ros2`, schemas in
 //! `ros2msg` with their dependencies, messages in `cdr`, each channel's offered QoS (YAML) and
 //! `topic_type_hash` (RIHS01) in its metadata, a `rosbag2` metadata record (`ROS_DISTRO`, and the
 //! bag metadata as `serialized_metadata`), zstd-compressed chunks with message indexes and a
@@ -14,7 +14,10 @@
 //! Crash safety: the writer closes a chunk at least every [`BagWriter::flush_interval`] and at
 //! every [`BagWriter::flush`]; `metadata.yaml` is written when the bag is opened and rewritten when
 //! it is finished. A recorder killed with SIGKILL therefore leaves a file whose complete chunks
-//! [`read_bag`] (and any linear MCAP reader) still reads; the summary is simply missing.
+//! [`read_bag`] (and any linear MCAP reader) still reads; the summary is simply missing. A recorder
+//! restarted on the same directory ([`BagWriter::resume`]) first repairs such a file (rewrites what
+//! it holds as a finished MCAP file), then continues in the next file; `metadata.yaml` lists them
+//! all, as rosbag2 does for a split bag, so every rosbag2 reader opens them as one bag.
 
 use crate::topics::Topic;
 use anyhow::{bail, ensure, Context, Result};
@@ -35,6 +38,26 @@ struct Channel {
     sequence: u32,
 }
 
+/// One storage file of a bag, as `metadata.yaml` lists it under `files`.
+#[derive(Debug, Clone)]
+struct FileInfo {
+    name: String,
+    first_ns: Option<u64>,
+    last_ns: u64,
+    count: u64,
+}
+
+impl FileInfo {
+    fn of(name: String, messages: &[BagMessage]) -> Self {
+        FileInfo {
+            name,
+            first_ns: messages.iter().map(|m| m.log_time_ns).min(),
+            last_ns: messages.iter().map(|m| m.log_time_ns).max().unwrap_or(0),
+            count: messages.len() as u64,
+        }
+    }
+}
+
 /// Writes one bag directory.
 pub struct BagWriter {
     dir: PathBuf,
@@ -46,6 +69,88 @@ pub struct BagWriter {
     last_flush: Instant,
     /// A chunk is closed (made durable) at least this often.
     pub flush_interval: Duration,
+    /// The files before the current one (written by an earlier recorder of this bag), and their
+    /// messages per topic.
+    earlier: Vec<FileInfo>,
+    earlier_counts: BTreeMap<String, u64>,
+    /// Ticks the bag does not hold (first, last), as the recorder reported them.
+    gaps: Vec<(u32, u32)>,
+}
+
+/// An MCAP writer with the layout of our bags (profile `ros2`, zstd chunks of 1 MiB).
+fn start_mcap(path: &Path) -> Result<mcap::Writer<BufWriter<File>>> {
+    let file = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    mcap::WriteOptions::new()
+        .profile("ros2")
+        .library(format!("ridematch {}", env!("CARGO_PKG_VERSION")))
+        .compression(Some(mcap::Compression::Zstd))
+        .chunk_size(Some(1 << 20))
+        .create(BufWriter::new(file))
+        .context("cannot start the MCAP file")
+}
+
+/// Adds `topic`'s schema and channel to `mcap`.
+fn add_channel(mcap: &mut mcap::Writer<BufWriter<File>>, topic: &Topic) -> Result<Channel> {
+    let ros_type = (topic.ros_type)();
+    let schema = mcap.add_schema(&ros_type, "ros2msg", topic.definition.as_bytes())?;
+    let qos_yaml = topic.qos.rosbag2_yaml();
+    let metadata = BTreeMap::from([
+        ("offered_qos_profiles".to_string(), qos_yaml.clone()),
+        ("topic_type_hash".to_string(), topic.type_hash.to_string()),
+    ]);
+    let id = mcap.add_channel(schema, topic.name, "cdr", &metadata)?;
+    Ok(Channel {
+        id,
+        topic: topic.name.into(),
+        ros_type,
+        type_hash: topic.type_hash,
+        qos_yaml,
+        count: 0,
+        sequence: 0,
+    })
+}
+
+/// The index of a bag's storage file `<name>_<index>.mcap` (`None` for other names).
+fn file_index(path: &Path) -> Option<u64> {
+    let stem = path.file_stem()?.to_str()?;
+    stem.rsplit_once('_')?.1.parse().ok()
+}
+
+/// Rewrites the messages of a cut-off MCAP file (`messages`, as read) as a finished one, in
+/// place: written next to it, then renamed over it.
+fn repair(path: &Path, messages: &[BagMessage]) -> Result<()> {
+    let tmp = path.with_extension("mcap.repair");
+    let mut mcap = start_mcap(&tmp)?;
+    let mut channels: Vec<Channel> = Vec::new();
+    for m in messages {
+        let c = match channels.iter().position(|c| c.topic == m.topic) {
+            Some(c) => c,
+            None => {
+                let topic = crate::topics::ALL
+                    .iter()
+                    .find(|t| t.name == m.topic)
+                    .with_context(|| {
+                        format!("{} holds topic {}, not ridematch's", path.display(), m.topic)
+                    })?;
+                channels.push(add_channel(&mut mcap, topic)?);
+                channels.len() - 1
+            }
+        };
+        let c = &mut channels[c];
+        c.sequence = c.sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader {
+            channel_id: c.id,
+            sequence: c.sequence,
+            log_time: m.log_time_ns,
+            publish_time: m.publish_time_ns,
+        };
+        mcap.write_to_known_channel(&header, &m.data)?;
+    }
+    mcap.finish()
+        .with_context(|| format!("cannot finish {}", tmp.display()))?;
+    drop(mcap);
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))?;
+    Ok(())
 }
 
 impl BagWriter {
@@ -62,21 +167,53 @@ impl BagWriter {
             );
         }
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        Self::open(dir, 0, Vec::new(), BTreeMap::new())
+    }
+
+    /// Continues the bag in `dir` (a recorder restarted mid-episode): repairs a file the
+    /// previous recorder left cut off, and opens the next file, `<name>_<n>.mcap`. The channels
+    /// are added again with [`Self::add_topic`]; [`Self::earlier_messages`] says what the earlier
+    /// files hold.
+    pub fn resume(dir: &Path) -> Result<Self> {
+        let files = storage_files(dir)?;
+        let mut earlier = Vec::new();
+        let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+        let mut next = 0;
+        for path in &files {
+            let index = file_index(path)
+                .filter(|_| path.extension().is_some_and(|e| e == "mcap"))
+                .with_context(|| {
+                    format!(
+                        "{} is not a file of a ridematch bag (<name>_<index>.mcap)",
+                        path.display()
+                    )
+                })?;
+            let contents = read_mcap(path)?;
+            if contents.truncated.is_some() {
+                repair(path, &contents.messages)?;
+            }
+            for m in &contents.messages {
+                *counts.entry(m.topic.clone()).or_default() += 1;
+            }
+            let name = path.file_name().expect("a file").to_string_lossy().into();
+            earlier.push(FileInfo::of(name, &contents.messages));
+            next = next.max(index + 1);
+        }
+        Self::open(dir, next, earlier, counts)
+    }
+
+    fn open(
+        dir: &Path,
+        index: u64,
+        earlier: Vec<FileInfo>,
+        earlier_counts: BTreeMap<String, u64>,
+    ) -> Result<Self> {
         let name = dir
             .file_name()
             .map(|n| n.to_string_lossy().to_string())
             .unwrap_or_else(|| "bag".into());
-        let file_name = format!("{name}_0.mcap");
-        let path = dir.join(&file_name);
-        let file =
-            File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-        let mcap = mcap::WriteOptions::new()
-            .profile("ros2")
-            .library(format!("ridematch {}", env!("CARGO_PKG_VERSION")))
-            .compression(Some(mcap::Compression::Zstd))
-            .chunk_size(Some(1 << 20))
-            .create(BufWriter::new(file))
-            .context("cannot start the MCAP file")?;
+        let file_name = format!("{name}_{index}.mcap");
+        let mcap = start_mcap(&dir.join(&file_name))?;
         let w = BagWriter {
             dir: dir.to_path_buf(),
             file_name,
@@ -86,9 +223,29 @@ impl BagWriter {
             last_ns: 0,
             last_flush: Instant::now(),
             flush_interval: Duration::from_millis(200),
+            earlier,
+            earlier_counts,
+            gaps: Vec::new(),
         };
         w.write_metadata()?;
         Ok(w)
+    }
+
+    /// Messages the files before the current one hold (0 for a new bag).
+    pub fn earlier_messages(&self) -> u64 {
+        self.earlier.iter().map(|f| f.count).sum()
+    }
+
+    /// The current file's name (`<name>_<index>.mcap`).
+    pub fn file_name(&self) -> &str {
+        &self.file_name
+    }
+
+    /// Notes that the bag lacks ticks `first..=last` (kept in `metadata.yaml`'s `custom_data` as
+    /// `ridematch_gaps`, written at once).
+    pub fn record_gap(&mut self, first: u32, last: u32) -> Result<()> {
+        self.gaps.push((first, last));
+        self.write_metadata()
     }
 
     pub fn dir(&self) -> &Path {
@@ -97,24 +254,8 @@ impl BagWriter {
 
     /// Adds a channel for `topic` with its schema; returns the channel index for [`Self::write`].
     pub fn add_topic(&mut self, topic: &Topic) -> Result<usize> {
-        let ros_type = (topic.ros_type)();
         let mcap = self.mcap.as_mut().context("bag already finished")?;
-        let schema = mcap.add_schema(&ros_type, "ros2msg", topic.definition.as_bytes())?;
-        let qos_yaml = topic.qos.rosbag2_yaml();
-        let metadata = BTreeMap::from([
-            ("offered_qos_profiles".to_string(), qos_yaml.clone()),
-            ("topic_type_hash".to_string(), topic.type_hash.to_string()),
-        ]);
-        let id = mcap.add_channel(schema, topic.name, "cdr", &metadata)?;
-        self.channels.push(Channel {
-            id,
-            topic: topic.name.into(),
-            ros_type,
-            type_hash: topic.type_hash,
-            qos_yaml,
-            count: 0,
-            sequence: 0,
-        });
+        self.channels.push(add_channel(mcap, topic)?);
         Ok(self.channels.len() - 1)
     }
 
@@ -190,11 +331,21 @@ impl BagWriter {
     /// The body of rosbag2's `metadata.yaml` (version 8; QoS as an embedded YAML string), i.e.
     /// what goes under `rosbag2_bagfile_information:` (and, unindented, into the MCAP record).
     fn bagfile_information(&self) -> String {
-        let start = self.first_ns.unwrap_or(0);
-        let duration = self.last_ns.saturating_sub(start);
-        let total: u64 = self.channels.iter().map(|c| c.count).sum();
+        let current = FileInfo {
+            name: self.file_name.clone(),
+            first_ns: self.first_ns,
+            last_ns: self.last_ns,
+            count: self.channels.iter().map(|c| c.count).sum(),
+        };
+        let files: Vec<&FileInfo> = self.earlier.iter().chain([&current]).collect();
+        let start = files.iter().filter_map(|f| f.first_ns).min().unwrap_or(0);
+        let end = files.iter().map(|f| f.last_ns).max().unwrap_or(0);
+        let total: u64 = files.iter().map(|f| f.count).sum();
         let mut y = format!("version: {METADATA_VERSION}\nstorage_identifier: mcap\n");
-        y += &format!("duration:\n  nanoseconds: {duration}\nstarting_time:\n  nanoseconds_since_epoch: {start}\n");
+        y += &format!(
+            "duration:\n  nanoseconds: {}\nstarting_time:\n  nanoseconds_since_epoch: {start}\n",
+            end.saturating_sub(start)
+        );
         y += &format!("message_count: {total}\ntopics_with_message_count:\n");
         for c in &self.channels {
             y += &format!(
@@ -203,19 +354,33 @@ impl BagWriter {
                 c.ros_type,
                 yaml_quoted(&c.qos_yaml),
                 c.type_hash,
-                c.count
+                c.count + self.earlier_counts.get(&c.topic).copied().unwrap_or(0)
             );
         }
         y += "compression_format: \"\"\ncompression_mode: \"\"\n";
-        y += &format!("relative_file_paths:\n  - {}\n", self.file_name);
+        y += "relative_file_paths:\n";
+        for f in &files {
+            y += &format!("  - {}\n", f.name);
+        }
+        y += "files:\n";
+        for f in &files {
+            let first = f.first_ns.unwrap_or(start);
+            y += &format!(
+                "  - path: {}\n    starting_time:\n      nanoseconds_since_epoch: {first}\n    duration:\n      nanoseconds: {}\n    message_count: {}\n",
+                f.name,
+                f.last_ns.saturating_sub(first),
+                f.count
+            );
+        }
         y += &format!(
-            "files:\n  - path: {}\n    starting_time:\n      nanoseconds_since_epoch: {start}\n    duration:\n      nanoseconds: {duration}\n    message_count: {total}\n",
-            self.file_name
-        );
-        y += &format!(
-            "custom_data:\n  ridematch_version: {}\nros_distro: {ROS_DISTRO}\n",
+            "custom_data:\n  ridematch_version: {}\n",
             yaml_quoted(env!("CARGO_PKG_VERSION"))
         );
+        if !self.gaps.is_empty() {
+            let gaps: Vec<String> = self.gaps.iter().map(|(a, b)| format!("{a}-{b}")).collect();
+            y += &format!("  ridematch_gaps: {}\n", yaml_quoted(&gaps.join(",")));
+        }
+        y += &format!("ros_distro: {ROS_DISTRO}\n");
         y
     }
 
@@ -262,6 +427,8 @@ pub struct BagMessage {
     pub topic: String,
     pub ros_type: String,
     pub log_time_ns: u64,
+    /// When it arrived (wall clock; for sqlite3 bags, the log time).
+    pub publish_time_ns: u64,
     /// CDR with encapsulation header.
     pub data: Vec<u8>,
 }
@@ -269,17 +436,18 @@ pub struct BagMessage {
 /// What [`read_bag`] found.
 #[derive(Debug)]
 pub struct BagContents {
-    /// The storage file read (`.mcap`, or `.db3` for a rosbag2 sqlite3 bag).
-    pub mcap_path: PathBuf,
+    /// The storage files read, in order (`.mcap` files, or one `.db3` of a rosbag2 sqlite3 bag).
+    pub files: Vec<PathBuf>,
     /// In file order (the order the recorder received them).
     pub messages: Vec<BagMessage>,
-    /// The file ended early (recorder killed): everything up to the last complete chunk was read.
+    /// A file ended early (recorder killed): everything up to its last complete chunk was read.
     pub truncated: Option<String>,
 }
 
-/// The storage file of a bag: a directory's one `.mcap` (ours) or `.db3` (rosbag2's sqlite3
-/// storage, e.g. what `rosbags-convert --dst-storage sqlite3` makes of ours), or such a file.
-pub fn storage_file(bag: &Path) -> Result<PathBuf> {
+/// The storage files of a bag, in order: a directory's `.mcap` files (ours: `<name>_0.mcap`,
+/// `<name>_1.mcap`… by index) or its one `.db3` (rosbag2's sqlite3 storage, e.g. what
+/// `rosbags-convert --dst-storage sqlite3` makes of ours), or such a file itself.
+pub fn storage_files(bag: &Path) -> Result<Vec<PathBuf>> {
     let is_storage = |p: &Path| p.extension().is_some_and(|e| e == "mcap" || e == "db3");
     if bag.exists() && !bag.is_dir() && !bag.is_file() {
         bail!("{} is not a regular file or a directory", bag.display());
@@ -290,7 +458,7 @@ pub fn storage_file(bag: &Path) -> Result<PathBuf> {
             "{} is not a bag: expected a bag directory, an .mcap or a .db3 file",
             bag.display()
         );
-        return Ok(bag.to_path_buf());
+        return Ok(vec![bag.to_path_buf()]);
     }
     ensure!(
         bag.is_dir(),
@@ -304,20 +472,25 @@ pub fn storage_file(bag: &Path) -> Result<PathBuf> {
         .map(|e| e.path())
         .filter(|p| is_storage(p))
         .collect();
-    files.sort();
-    match files.len() {
-        0 => bail!("{} holds no .mcap or .db3 file", bag.display()),
-        1 => Ok(files.remove(0)),
-        n => bail!(
-            "{} holds {n} storage files; pass one of them",
+    // By index, so `_10` follows `_9`; names without one by name.
+    files.sort_by_key(|p| (file_index(p), p.clone()));
+    let db3 = files
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "db3"))
+        .count();
+    match (files.len(), db3) {
+        (0, _) => bail!("{} holds no .mcap or .db3 file", bag.display()),
+        (1, _) | (_, 0) => Ok(files),
+        (n, _) => bail!(
+            "{} holds {n} storage files, {db3} of them sqlite3: pass one of them",
             bag.display()
         ),
     }
 }
 
-/// Finds the `.mcap` of a bag directory (or takes an `.mcap` path).
+/// Finds the first `.mcap` of a bag directory (or takes an `.mcap` path).
 pub fn mcap_file(bag: &Path) -> Result<PathBuf> {
-    let path = storage_file(bag)?;
+    let path = storage_files(bag)?.remove(0);
     ensure!(
         path.extension().is_some_and(|e| e == "mcap"),
         "{} is not an MCAP file",
@@ -343,6 +516,7 @@ fn read_db3(path: &Path) -> Result<BagContents> {
             topic: row.get(0)?,
             ros_type: row.get(1)?,
             log_time_ns: row.get::<_, i64>(2)?.max(0) as u64,
+            publish_time_ns: row.get::<_, i64>(2)?.max(0) as u64,
             data: row.get(3)?,
         })
     })?;
@@ -351,7 +525,7 @@ fn read_db3(path: &Path) -> Result<BagContents> {
         messages.push(row.with_context(|| format!("a damaged row in {}", path.display()))?);
     }
     Ok(BagContents {
-        mcap_path: path.to_path_buf(),
+        files: vec![path.to_path_buf()],
         messages,
         truncated: None,
     })
@@ -401,28 +575,55 @@ pub fn metadata_problems(bag: &Path, contents: &BagContents) -> Vec<String> {
         )),
         None => problems.push(format!("{} has no message_count", path.display())),
     }
-    let file = contents
-        .mcap_path
-        .file_name()
-        .map(|f| f.to_string_lossy().to_string())
-        .unwrap_or_default();
-    let listed = info["relative_file_paths"]
-        .as_vec()
-        .is_some_and(|v| v.iter().any(|p| p.as_str() == Some(file.as_str())));
-    if !listed {
-        problems.push(format!("{} does not list {file}", path.display()));
+    for file in &contents.files {
+        let file = file
+            .file_name()
+            .map(|f| f.to_string_lossy().to_string())
+            .unwrap_or_default();
+        let listed = info["relative_file_paths"]
+            .as_vec()
+            .is_some_and(|v| v.iter().any(|p| p.as_str() == Some(file.as_str())));
+        if !listed {
+            problems.push(format!("{} does not list {file}", path.display()));
+        }
     }
     problems
 }
 
-/// Reads every message of a bag (MCAP, or rosbag2 sqlite3) in file order. A damaged or cut-off tail is reported in
-/// [`BagContents::truncated`], not an error, as long as the file starts as an MCAP file.
+/// Reads every message of a bag (MCAP, or rosbag2 sqlite3) in file order, file after file. A
+/// damaged or cut-off tail is reported in [`BagContents::truncated`], not an error, as long as the
+/// file starts as an MCAP file.
 pub fn read_bag(bag: &Path) -> Result<BagContents> {
-    let path = storage_file(bag)?;
-    if path.extension().is_some_and(|e| e == "db3") {
-        return read_db3(&path);
+    let files = storage_files(bag)?;
+    if files[0].extension().is_some_and(|e| e == "db3") {
+        return read_db3(&files[0]);
     }
-    let buf = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut all = BagContents {
+        files: Vec::new(),
+        messages: Vec::new(),
+        truncated: None,
+    };
+    let several = files.len() > 1;
+    for path in files {
+        let c = read_mcap(&path)?;
+        all.messages.extend(c.messages);
+        if all.truncated.is_none() {
+            all.truncated = c.truncated.map(|t| {
+                if several {
+                    format!("{}: {t}", path.display())
+                } else {
+                    t
+                }
+            });
+        }
+        all.files.push(path);
+    }
+    Ok(all)
+}
+
+/// Reads one MCAP file (see [`read_bag`]).
+fn read_mcap(path: &Path) -> Result<BagContents> {
+    let buf = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     ensure!(
         buf.starts_with(MCAP_MAGIC),
         "{} is not an MCAP file (it does not start with the MCAP magic)",
@@ -446,6 +647,7 @@ pub fn read_bag(bag: &Path) -> Result<BagContents> {
                     .map(|s| s.name.clone())
                     .unwrap_or_default(),
                 log_time_ns: m.log_time,
+                publish_time_ns: m.publish_time,
                 data: m.data.into_owned(),
             }),
             Err(e) => {
@@ -458,7 +660,7 @@ pub fn read_bag(bag: &Path) -> Result<BagContents> {
         truncated = Some("the file has no footer (the recorder did not finish)".into());
     }
     Ok(BagContents {
-        mcap_path: path,
+        files: vec![path.to_path_buf()],
         messages,
         truncated,
     })

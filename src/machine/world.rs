@@ -167,15 +167,21 @@ pub struct WorldMachine {
     /// When the match-maker was last heard from (a new one may take over after
     /// [`REJOIN_AFTER`] of silence).
     match_maker_heard: Option<Instant>,
+    /// When the recorder was last heard from (a new one may take over after [`REJOIN_AFTER`]).
+    recorder_heard: Option<Instant>,
     /// A match-maker took over between ticks: send it the snapshot at the next tick.
     snapshot_due: bool,
+    /// A recorder took over between ticks: send the snapshot (without the tick again) at the
+    /// next tick.
+    recorder_snapshot_due: bool,
     /// The last `WorldTick` published (sent again after a snapshot).
     last_tick_msg: Option<rm::WorldTick>,
     out: Vec<Output>,
 }
 
-/// Silence of the match-maker after which the `JOINED` of another one takes over the episode
-/// (the heartbeats' lease: a live match-maker decides every tick, a dead one is silent).
+/// Silence of the match-maker (recorder) after which the `JOINED` of another one takes over the
+/// episode (the heartbeats' lease: a live match-maker decides every tick and a live recorder
+/// reports every few ticks; a dead one is silent).
 pub const REJOIN_AFTER: Duration = Duration::from_millis(1500);
 
 impl WorldMachine {
@@ -211,7 +217,9 @@ impl WorldMachine {
             applied: Vec::new(),
             final_tick: None,
             match_maker_heard: None,
+            recorder_heard: None,
             snapshot_due: false,
+            recorder_snapshot_due: false,
             last_tick_msg: None,
             out: Vec::new(),
             cfg,
@@ -393,7 +401,10 @@ impl WorldMachine {
         }
         if let Ok((p, from)) = &p {
             if self.may_take_over(p, *from, now) {
-                self.take_over(*from, now);
+                match p.role {
+                    rm::Progress::ROLE_RECORDER => self.take_over_recorder(*from, now),
+                    _ => self.take_over(*from, now),
+                }
                 return self.advance(now);
             }
         }
@@ -401,6 +412,9 @@ impl WorldMachine {
             self.owners.progress(from, &p)?;
             if self.owners.match_maker(from) == wire::Ownership::Owner {
                 self.match_maker_heard = Some(now);
+            }
+            if self.owners.recorder(from) == wire::Ownership::Owner {
+                self.recorder_heard = Some(now);
             }
             Ok(p)
         }) {
@@ -418,17 +432,51 @@ impl WorldMachine {
         self.advance(now)
     }
 
-    /// Whether `p` is the `JOINED` of a new match-maker that may take over this episode: it is
-    /// running, and its match-maker has been silent for [`REJOIN_AFTER`].
+    /// Whether `p` is the `JOINED` of a new match-maker (recorder) that may take over this
+    /// episode: it is running, and the old one has been silent for [`REJOIN_AFTER`].
     fn may_take_over(&self, p: &rm::Progress, from: Participant, now: Instant) -> bool {
+        let silent = |heard: Option<Instant>| {
+            heard.is_some_and(|h| now.saturating_duration_since(h) >= REJOIN_AFTER)
+        };
         p.kind == rm::Progress::JOINED
-            && p.role == rm::Progress::ROLE_MATCH_MAKER
             && p.episode == self.nonce
-            && self.owners.match_maker(from) == wire::Ownership::Foreign
             && matches!(self.phase, Phase::Begin { .. } | Phase::Deciding { .. })
-            && self
-                .match_maker_heard
-                .is_some_and(|h| now.saturating_duration_since(h) >= REJOIN_AFTER)
+            && match p.role {
+                rm::Progress::ROLE_MATCH_MAKER => {
+                    self.owners.match_maker(from) == wire::Ownership::Foreign
+                        && silent(self.match_maker_heard)
+                }
+                rm::Progress::ROLE_RECORDER => {
+                    self.cfg.with_recorder
+                        && self.owners.recorder(from) == wire::Ownership::Foreign
+                        && silent(self.recorder_heard)
+                }
+                _ => false,
+            }
+    }
+
+    /// A new recorder takes over: it gets the snapshot of the tick being decided (its totals
+    /// are where its recording resumes) and is taken to hold every tick published so far, so
+    /// the world runs on at once; what it missed is a gap in its bag.
+    fn take_over_recorder(&mut self, from: Participant, now: Instant) {
+        self.owners.take_over_recorder(from);
+        self.recorder_heard = Some(now);
+        self.journal.handled("recorder_rejoined");
+        self.journal.info(format!(
+            "a new recorder (participant {from}) took over episode {} at tick {}",
+            self.cfg.run_id, self.t
+        ));
+        match self.phase {
+            Phase::Deciding { .. } => {
+                self.recorder_tick = Some(self.t);
+                let owner = self.owners.match_maker_participant().unwrap_or_default();
+                self.out.push(Output::Snapshot(self.snapshot(owner)));
+            }
+            _ => {
+                self.recorder_tick = self.t.checked_sub(1).or(self.recorder_tick);
+                self.recorder_snapshot_due = true;
+            }
+        }
     }
 
     /// A new match-maker takes over: what the old one left half-sent is dropped, and the new one
@@ -467,6 +515,7 @@ impl WorldMachine {
             stamp: stamp(t),
             episode: self.nonce,
             match_maker: match_maker.0,
+            recorder: self.owners.recorder_participant().unwrap_or_default().0,
             tick: t,
             requests_total: self.totals.0,
             driver_states_total: self.totals.1,
@@ -603,6 +652,7 @@ impl WorldMachine {
                     ));
                     self.tick0 = Some(now);
                     self.match_maker_heard = Some(now);
+                    self.recorder_heard = Some(now);
                     self.phase = Phase::Begin { since: now };
                 }
                 Phase::Begin { .. } => {
@@ -682,12 +732,21 @@ impl WorldMachine {
         self.out.push(Output::Tick(tick.clone()));
         self.out
             .push(Output::Clock(rosgraph_msgs::Clock { clock: stamp(t) }));
-        if std::mem::take(&mut self.snapshot_due) && !done {
-            // A match-maker took over since the last tick: its state, then this tick again
-            // (DDS does not order the two topics; it ignores a tick it already holds).
+        let match_maker_due = std::mem::take(&mut self.snapshot_due) && !done;
+        let recorder_due = std::mem::take(&mut self.recorder_snapshot_due) && !done;
+        if match_maker_due || recorder_due {
+            // A match-maker (recorder) took over since the last tick: the state at this tick.
             let owner = self.owners.match_maker_participant().unwrap_or_default();
             self.out.push(Output::Snapshot(self.snapshot(owner)));
-            self.out.push(Output::Tick(tick.clone()));
+            if recorder_due {
+                // The recorder resumes after this tick.
+                self.recorder_tick = Some(t);
+            }
+            if match_maker_due {
+                // Then this tick again (DDS does not order the two topics; a match-maker
+                // ignores a tick it already holds, a rejoining recorder one up to the snapshot's).
+                self.out.push(Output::Tick(tick.clone()));
+            }
         }
         self.last_tick_msg = Some(tick);
         if done {

@@ -82,6 +82,8 @@ pub fn run(
     let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    let sub_recorder_progress =
+        subscription::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
     super::start_liveliness(
         &mut node,
         NODE,
@@ -109,7 +111,7 @@ pub fn run(
         let ready = subs.iter().all(|&n| n >= readers)
             && sub_decisions.get_publisher_count(&node) >= 1
             && sub_assignments.get_publisher_count(&node) >= 1
-            && (!opts.with_recorder || sub_progress.get_publisher_count(&node) >= 1);
+            && (!opts.with_recorder || sub_recorder_progress.get_publisher_count(&node) >= 1);
         if ready {
             break;
         }
@@ -128,7 +130,9 @@ pub fn run(
 
     let mut decisions = samples(&sub_decisions).fuse();
     let mut assignments = samples(&sub_assignments).fuse();
-    let mut progress = samples(&sub_progress).fuse();
+    // The match-maker's and the recorder's progress, as one stream (each says its role).
+    let mut progress =
+        futures::stream::select(samples(&sub_progress), samples(&sub_recorder_progress)).fuse();
     let me = node.fully_qualified_name();
     for (run_id, seed) in &opts.episodes {
         let mut world = WorldMachine::new(

@@ -110,12 +110,7 @@ pub fn run(
     let pub_counters = publisher::<rm::NodeCounters>(&mut node, &topics::COUNTERS)?;
     let me = node.fully_qualified_name();
     // This node's participant, as the world names it in a snapshot.
-    let my_participant = {
-        use rustdds::RTPSEntity;
-        let mut prefix = [0u8; 12];
-        prefix.copy_from_slice(&ctx.domain_participant().guid().to_bytes()[..12]);
-        crate::wire::Participant(prefix)
-    };
+    let my_participant = super::own_participant(&ctx);
 
     let mut mm = MatchMaker::new(
         Config {

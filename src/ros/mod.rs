@@ -315,6 +315,14 @@ pub fn samples<T: RosMessage + 'static>(
         .boxed_local()
 }
 
+/// This process's participant (its GUID prefix), as peers and the world's snapshot name it.
+pub fn own_participant(ctx: &Context) -> Participant {
+    use rustdds::RTPSEntity;
+    let mut prefix = [0u8; 12];
+    prefix.copy_from_slice(&ctx.domain_participant().guid().to_bytes()[..12]);
+    Participant(prefix)
+}
+
 /// The participant (GUID prefix: the first 12 bytes of the writer's GID) that sent a sample.
 pub fn participant_of(info: &ros2_client::MessageInfo) -> Participant {
     let gid = info.publisher_gid();

@@ -43,6 +43,21 @@ enum Sample {
 }
 
 impl Sample {
+    /// The tick the sample belongs to (its stamp's whole seconds), if it has a stamp.
+    fn tick(&self) -> Option<u32> {
+        use crate::msgs::RosMessage;
+        let stamp = match self {
+            Sample::Requests(m) => m.sim_stamp(),
+            Sample::Drivers(m) => m.sim_stamp(),
+            Sample::Events(m) => m.sim_stamp(),
+            Sample::Tick(m) => m.sim_stamp(),
+            Sample::Clock(m) => m.sim_stamp(),
+            Sample::Decisions(m) => m.sim_stamp(),
+            Sample::Assignments(m) => m.sim_stamp(),
+        };
+        stamp.map(|t| t.sec.max(0) as u32)
+    }
+
     /// Whether the match_maker (not the world) is the topic's writer.
     fn is_match_makers(&self) -> bool {
         matches!(self, Sample::Decisions(_) | Sample::Assignments(_))
@@ -56,6 +71,34 @@ pub const MAX_PENDING: usize = 10_000;
 
 /// JOINED messages kept while the recorder waits for the episode they name.
 const MAX_EARLY_JOINS: usize = 64;
+
+/// How long a recorder that continues a bag waits for the world to take it (its snapshot).
+pub const REJOIN_WAIT: Duration = Duration::from_secs(10);
+
+/// Whether `dir` holds a bag already, and of which episode: `None` for a new (or empty)
+/// directory; `Some(last)` when it holds a bag of the episode `nonce`, with the last tick its
+/// files hold (a recorder restarted mid-episode continues it); an error for another episode's.
+fn earlier_bag(dir: &Path, nonce: u64) -> Result<Option<Option<u32>>> {
+    let empty = std::fs::read_dir(dir).map_or(true, |mut d| d.next().is_none());
+    if empty {
+        return Ok(None);
+    }
+    let rec = crate::replay::Recording::from_bag(dir).with_context(|| {
+        format!(
+            "{} exists and is not a bag this recorder can continue: choose another run id",
+            dir.display()
+        )
+    })?;
+    let e = rec.episode().with_context(|| format!("{} holds no episode", dir.display()))?;
+    anyhow::ensure!(
+        e.nonce == nonce && !rec.complete(),
+        "{} already holds {} episode {}: choose another run id",
+        dir.display(),
+        if e.nonce == nonce { "all of" } else { "another" },
+        e.run_id
+    );
+    Ok(Some(rec.ticks.iter().map(|t| t.tick).max()))
+}
 
 /// Nanoseconds of a stamp (negative stamps, refused elsewhere, count as 0).
 fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
@@ -94,7 +137,7 @@ pub fn run(
     let sub_clock = subscription::<rosgraph_msgs::Clock>(&mut node, &topics::CLOCK)?;
     let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
-    let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
+    let pub_progress = publisher::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_snapshot = subscription::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
     super::start_liveliness(
@@ -107,9 +150,15 @@ pub fn run(
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
     let me = node.fully_qualified_name();
+    let my_participant = super::own_participant(&ctx);
 
-    fn open(dir: &Path) -> Result<BagWriter> {
-        let mut writer = BagWriter::create(dir)?;
+    /// A new bag in `dir`, or (`resume`) the next file of the one there.
+    fn open(dir: &Path, resume: bool) -> Result<BagWriter> {
+        let mut writer = if resume {
+            BagWriter::resume(dir)?
+        } else {
+            BagWriter::create(dir)?
+        };
         for t in topics::RECORDED {
             writer.add_topic(t)?;
         }
@@ -161,6 +210,16 @@ pub fn run(
         // Participants that said JOINED as match_maker after the owner did.
         let mut candidates: HashSet<Participant> = HashSet::new();
         let mut map = crate::mapview::MapView::new();
+        // A recorder that continues a bag (restarted mid-episode): since when it waits for the
+        // world's snapshot (it holds every sample until then), and the last tick the earlier
+        // files hold.
+        let mut resync: Option<std::time::Instant> = None;
+        let mut earlier_last_tick: Option<u32> = None;
+        let mut last_join = std::time::Instant::now();
+        // Samples at or before this tick belong to the gap (the world's snapshot tick).
+        let mut resumed_after: Option<u32> = None;
+        // The map needs the whole history of the vehicles: it is drawn only from tick 0 on.
+        let mut draw_map = true;
         let mut interrupted = false;
         let map_channel = topics::RECORDED.len();
         let result: Result<()> = smol::block_on(async {
@@ -177,8 +236,16 @@ pub fn run(
                                 warmup_s = e.warmup_s;
                                 paced = e.clock_factor > 0.0;
                                 let dir = out.map(Path::to_path_buf).unwrap_or_else(|| bags_dir.join(&e.run_id));
-                                log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
-                                let mut s = open(&dir)?;
+                                let earlier = earlier_bag(&dir, e.nonce)?;
+                                if let Some(last) = earlier {
+                                    log.info(&format!("continuing the bag of episode {} in {} (its files hold ticks up to {last:?}): waiting for the world to take this recorder", e.run_id, dir.display()));
+                                    resync = Some(std::time::Instant::now());
+                                    earlier_last_tick = last;
+                                    draw_map = false;
+                                } else {
+                                    log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
+                                }
+                                let mut s = open(&dir, earlier.is_some())?;
                                 s.write(ch(&topics::EPISODE), sim_now_ns, now_ns(), &cdr_encode(&e)?)?;
                                 sink = Some(s);
                                 counters.handled("messages");
@@ -196,6 +263,7 @@ pub fn run(
                                 pub_progress
                                     .publish(progress(&me, rm::Progress::JOINED, e.nonce, 0))
                                     .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+                                last_join = std::time::Instant::now();
                                 episode_nonce = e.nonce;
                                 owners_changed = true;
                                 for (p, from) in early_joins.drain(..).filter(|(p, _)| p.episode == e.nonce) {
@@ -259,6 +327,24 @@ pub fn run(
                                 owners_changed = true;
                                 counters.handled("match_maker_rejoined");
                             }
+                            // The world took this recorder (it continues a bag): it records
+                            // from the snapshot's tick on; what came before is a gap.
+                            if resync.is_some() && s.recorder == my_participant.0 {
+                                resync = None;
+                                resumed_after = Some(s.tick);
+                                received = (s.requests_total, s.driver_states_total, s.events_total);
+                                confirmed = Some(s.tick);
+                                world_ticks.clear();
+                                let first = earlier_last_tick.map_or(0, |t| t + 1);
+                                if first <= s.tick {
+                                    if let Some(w) = sink.as_mut() {
+                                        w.record_gap(first, s.tick)?;
+                                    }
+                                }
+                                log.info(&format!("the world took this recorder at tick {}: ticks {first}–{} are a gap in the bag", s.tick, s.tick));
+                                counters.handled("rejoined");
+                                owners_changed = true;
+                            }
                         }
                         // Other episodes' snapshots are not ours to judge.
                         Some(Ok(_)) => {}
@@ -268,7 +354,18 @@ pub fn run(
                     None
                 },
                 // Wait for an episode as long as it takes (like `ros2 bag record`); during one, silence means the world died.
-                    _ = after(if sink.is_some() { idle_timeout } else { super::FOREVER }).fuse() => bail!("nothing arrived for {idle_timeout:?}"),
+                    _ = after(match resync {
+                        // Waiting to be taken: JOINED again every second (the world takes a new
+                        // recorder only once the old one has been silent for a while).
+                        Some(_) => Duration::from_secs(1),
+                        None if sink.is_some() => idle_timeout,
+                        None => super::FOREVER,
+                    }).fuse() => {
+                        if resync.is_none() {
+                            bail!("nothing arrived for {idle_timeout:?}")
+                        }
+                        None
+                    },
                     // SIGINT / SIGTERM: stop recording and finish the bag (footer, summary, metadata).
                     sig = signals.next() => {
                         log.info(&format!("stopping on {sig:?}: finishing the bag"));
@@ -280,6 +377,21 @@ pub fn run(
                 let wall_ns = now_ns();
                 if let Some((sample, from)) = got {
                     pending.push((sample, from, wall_ns));
+                }
+                if let Some(since) = resync {
+                    // Everything waits for the snapshot, which says what belongs to the gap.
+                    anyhow::ensure!(
+                        pending.len() <= MAX_PENDING && since.elapsed() < REJOIN_WAIT,
+                        "the world did not take this recorder within {REJOIN_WAIT:?} ({} samples wait): is the episode over, or another recorder recording it?",
+                        pending.len()
+                    );
+                    if last_join.elapsed() >= Duration::from_secs(1) {
+                        pub_progress
+                            .publish(progress(&me, rm::Progress::JOINED, episode_nonce, 0))
+                            .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))?;
+                        last_join = std::time::Instant::now();
+                    }
+                    continue;
                 }
                 // Only a change of owners can settle the older kept samples.
                 let mut i = if std::mem::take(&mut owners_changed) {
@@ -319,6 +431,13 @@ pub fn run(
                                     owner: what.1,
                                 },
                             );
+                        }
+                        crate::wire::Ownership::Owner
+                            if resumed_after.is_some_and(|r| sample.tick().is_some_and(|t| t <= r)) =>
+                        {
+                            // A sample of a tick in the gap (the bag resumes after it).
+                            pending.remove(i);
+                            counters.handled("gap_samples_dropped");
                         }
                         crate::wire::Ownership::Owner => {
                             // In arrival order among the kept ones.
@@ -392,7 +511,7 @@ pub fn run(
                         next.checked_sub(1)
                     };
                     let from = map.next_tick();
-                    for t in drawable.into_iter().flat_map(|d| from..=d) {
+                    for t in drawable.into_iter().filter(|_| draw_map).flat_map(|d| from..=d) {
                         if let (Some(snap), Some(s)) = (map.render(t), sink.as_mut()) {
                             let msg = foxglove_msgs::GeoJSON {
                                 geojson: snap.geojson(),

@@ -157,11 +157,11 @@ class Peer:
         self.dp = DomainParticipant(domain)
         self.stream = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(16384), Policy.Durability.Volatile)
         self.latched = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(1), Policy.Durability.TransientLocal)
-        # /ridematch/progress: a stream with history for late readers (the nodes' JOINED).
+        # /ridematch/progress, /ridematch/recorder_progress: streams with history for late readers (JOINED).
         self.history = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(16384), Policy.Durability.TransientLocal)
 
     def qos(self, topic, latched):
-        return self.history if topic == "rt/ridematch/progress" else self.latched if latched else self.stream
+        return self.history if topic in ("rt/ridematch/progress", "rt/ridematch/recorder_progress") else self.latched if latched else self.stream
 
     def writer(self, topic, cls, latched=False):
         return DataWriter(self.dp, Topic(self.dp, topic, cls), qos=self.qos(topic, latched))
