@@ -465,7 +465,10 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
     )
     .unwrap();
     assert_eq!(w.tick(), held_at);
-    assert!(!w.take_output().iter().any(|o| matches!(o, world::Output::Snapshot(_))));
+    assert!(!w
+        .take_output()
+        .iter()
+        .any(|o| matches!(o, world::Output::Snapshot(_))));
     // After the silence it takes over; the snapshot names it, at the tick the world went on from.
     let later = t0 + Duration::from_millis(1600);
     w.on_progress(
@@ -483,7 +486,11 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
         .expect("a snapshot for the new recorder");
     assert_eq!(snapshot.recorder, RESTARTED.0);
     assert_eq!(snapshot.match_maker, MATCH_MAKER.0);
-    assert!(snapshot.tick >= held_at - 1 && snapshot.tick <= held_at + 1, "{}", snapshot.tick);
+    assert!(
+        snapshot.tick >= held_at - 1 && snapshot.tick <= held_at + 1,
+        "{}",
+        snapshot.tick
+    );
     let ticks_of_snapshot = out
         .iter()
         .filter(|o| matches!(o, world::Output::Tick(t) if t.tick == snapshot.tick))
@@ -496,7 +503,9 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
             world::Output::DriverState(d) => mm.on_driver(Ok((d, WORLD))).unwrap(),
             world::Output::Event(e) => mm.on_event(Ok((e, WORLD))).unwrap(),
             world::Output::Tick(t) => mm.on_tick(Ok((t, WORLD))).unwrap(),
-            world::Output::Snapshot(s) => mm.on_snapshot(Ok((s, WORLD)), Some(MATCH_MAKER)).unwrap(),
+            world::Output::Snapshot(s) => {
+                mm.on_snapshot(Ok((s, WORLD)), Some(MATCH_MAKER)).unwrap()
+            }
             _ => {}
         }
     }
@@ -513,7 +522,14 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
         assert!(rounds < 10_000, "stuck at tick {}", w.tick());
     }
     let out = w.outcome();
-    assert_eq!(out.counters.handled["recorder_rejoined"], 1, "{:?}", out.counters);
-    assert!(out.counters.rejected_total() > 0, "the old recorder's reports are refused");
+    assert_eq!(
+        out.counters.handled["recorder_rejoined"], 1,
+        "{:?}",
+        out.counters
+    );
+    assert!(
+        out.counters.rejected_total() > 0,
+        "the old recorder's reports are refused"
+    );
     assert_eq!(out.metrics, in_process(&setup, seed(0), "fixed:30"));
 }

@@ -61,7 +61,8 @@ fn in_netns(script: &str) -> (bool, String, String) {
         .stderr(std::fs::File::create(&err_path).unwrap())
         .status()
         .expect("unshare runs (util-linux; needs root)");
-    let read = |p: &Path| String::from_utf8_lossy(&std::fs::read(p).unwrap_or_default()).into_owned();
+    let read =
+        |p: &Path| String::from_utf8_lossy(&std::fs::read(p).unwrap_or_default()).into_owned();
     let mut err = read(&err_path);
     if status.code() == Some(124) || status.code() == Some(137) {
         err.push_str(&format!(
@@ -1772,4 +1773,114 @@ fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupt
         "the bag of the restarted episode"
     );
     assert_eq!(rec.decisions.len(), expected.ticks as usize);
+}
+
+/// kill -9 of the recorder mid-episode, then the same command again: the world holds (lockstep)
+/// until the new recorder has joined, the episode equals the uninterrupted one, and the bag
+/// directory holds the repaired first file and the next one, read as one bag (ours and rosbags),
+/// with the ticks the recorder missed recorded as a gap that `evaluate` reports.
+#[test]
+fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_the_gap() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let script = format!(
+        "O={o}\n\
+         $B node matcher > /dev/null 2> $O/m.err & M=$!\n\
+         $B node match-maker --policy fixed:10 2> $O/mm.err & P=$!\n\
+         $B node recorder --out $O/bag 2> $O/rec1.err & R=$!\n\
+         $B node demand-generator --duration 7200 --with-recorder --decision-timeout 90 --json > $O/world.json 2> $O/w.err & W=$!\n\
+         for i in $(seq 1 300); do grep -q 'joined by its match_maker' $O/w.err 2>/dev/null && break; sleep 0.1; done\n\
+         sleep 1\nkill -9 $R\nsleep 0.5\n\
+         $B node recorder --out $O/bag --idle-timeout 90 --json > $O/recorder.json 2> $O/rec2.err & R2=$!\n\
+         wait $W\nwait $R2\nwait $P\nkill $M\nwait $M || true",
+        o = o.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    assert!(
+        ok,
+        "{err}\n{}\n{}\n{}",
+        read("w.err"),
+        read("rec1.err"),
+        read("rec2.err")
+    );
+    let world = json_file(o, "world", &err);
+    let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(world["outcome"]["metrics"], expected_json);
+    assert_eq!(
+        world["outcome"]["counters"]["handled"]["recorder_rejoined"],
+        1,
+        "{}",
+        read("w.err")
+    );
+    let rec2 = read("rec2.err");
+    assert!(rec2.contains("took this recorder"), "{rec2}");
+
+    // Two files, the first repaired (finished), listed in metadata.yaml; one bag to every reader.
+    let bag = o.join("bag");
+    for f in ["bag_0.mcap", "bag_1.mcap"] {
+        let bytes = std::fs::read(bag.join(f)).unwrap();
+        assert!(bytes.ends_with(b"\x89MCAP0\r\n"), "{f} is finished");
+    }
+    let contents = read_bag(&bag).unwrap();
+    assert_eq!(contents.files.len(), 2);
+    assert!(contents.truncated.is_none(), "{:?}", contents.truncated);
+    assert!(ridematch::bag::metadata_problems(&bag, &contents).is_empty());
+    let mut per_topic = std::collections::BTreeMap::new();
+    for m in &contents.messages {
+        *per_topic.entry(m.topic.clone()).or_insert(0u64) += 1;
+    }
+    let py = python_readers(&bag, false);
+    for reader in ["mcap", "rosbags"] {
+        let theirs: std::collections::BTreeMap<String, u64> =
+            serde_json::from_value(py[reader].clone()).unwrap();
+        assert_eq!(theirs, per_topic, "{reader} reads the two files as one bag");
+    }
+
+    // The gap: the ticks the bag lacks, from its WorldTicks, as the recorder noted them.
+    let rec = Recording::from_contents(contents);
+    assert!(rec.complete());
+    let gaps = rec.gaps();
+    assert_eq!(gaps.len(), 1, "{gaps:?}");
+    let (first, last) = gaps[0];
+    assert!(
+        first > 0 && last >= first && last < expected.ticks,
+        "{gaps:?}"
+    );
+    let meta = std::fs::read_to_string(bag.join("metadata.yaml")).unwrap();
+    assert!(
+        meta.contains(&format!("ridematch_gaps: \"{first}-{last}\"")),
+        "{meta}"
+    );
+    // Every tick outside the gap is whole: its requests are the world's.
+    let in_gap = |t: u32| (first..=last).contains(&t);
+    assert!(rec.ticks.iter().all(|t| !in_gap(t.tick)));
+    assert!(rec.requests.iter().all(|r| !in_gap(r.stamp.sec as u32)));
+
+    // evaluate names the gap and refuses; with --allow-partial it evaluates what is there.
+    let evaluate = |extra: &[&str]| {
+        Command::new(common::ridematch_bin())
+            .args(["evaluate", "--bag"])
+            .arg(&bag)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let refused = evaluate(&[]);
+    let why = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(
+        why.contains(&format!("ticks {first}–{last} are missing")),
+        "{why}"
+    );
+    let partial = evaluate(&["--allow-partial", "--json"]);
+    assert!(
+        partial.status.success(),
+        "{}",
+        String::from_utf8_lossy(&partial.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&partial.stdout).unwrap();
+    assert_eq!(v["gaps"], serde_json::json!([[first, last]]));
 }

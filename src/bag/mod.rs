@@ -130,7 +130,11 @@ fn repair(path: &Path, messages: &[BagMessage]) -> Result<()> {
                     .iter()
                     .find(|t| t.name == m.topic)
                     .with_context(|| {
-                        format!("{} holds topic {}, not ridematch's", path.display(), m.topic)
+                        format!(
+                            "{} holds topic {}, not ridematch's",
+                            path.display(),
+                            m.topic
+                        )
                     })?;
                 channels.push(add_channel(&mut mcap, topic)?);
                 channels.len() - 1
@@ -664,4 +668,82 @@ fn read_mcap(path: &Path) -> Result<BagContents> {
         messages,
         truncated,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msgs::{cdr_encode, rosgraph_msgs, stamp};
+    use crate::topics;
+
+    fn clock(t: u32) -> Vec<u8> {
+        cdr_encode(&rosgraph_msgs::Clock { clock: stamp(t) }).unwrap()
+    }
+
+    /// A recorder killed after tick 2 (file 0 cut off), restarted: file 0 is repaired, the next
+    /// one continues, and the bag reads as one with every message in order.
+    #[test]
+    fn a_resumed_bag_repairs_the_cut_off_file_and_reads_as_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("run");
+        let mut w = BagWriter::create(&dir).unwrap();
+        let c = w.add_topic(&topics::CLOCK).unwrap();
+        for t in 0..3 {
+            w.write(c, t as u64 * 1_000_000_000, 7, &clock(t)).unwrap();
+        }
+        w.flush().unwrap();
+        // kill -9: nothing more reaches the file (no summary, no footer).
+        std::mem::forget(w);
+        let cut = read_bag(&dir).unwrap();
+        assert!(cut.truncated.is_some() && cut.messages.len() == 3);
+
+        let mut w = BagWriter::resume(&dir).unwrap();
+        assert_eq!(w.file_name(), "run_1.mcap");
+        assert_eq!(w.earlier_messages(), 3);
+        let c = w.add_topic(&topics::CLOCK).unwrap();
+        w.record_gap(3, 5).unwrap();
+        for t in 6..8 {
+            w.write(c, t as u64 * 1_000_000_000, 9, &clock(t)).unwrap();
+        }
+        w.finish().unwrap();
+
+        assert!(std::fs::read(dir.join("run_0.mcap"))
+            .unwrap()
+            .ends_with(MCAP_MAGIC));
+        let bag = read_bag(&dir).unwrap();
+        assert!(bag.truncated.is_none(), "{:?}", bag.truncated);
+        assert_eq!(bag.files.len(), 2);
+        let times: Vec<u64> = bag
+            .messages
+            .iter()
+            .map(|m| m.log_time_ns / 1_000_000_000)
+            .collect();
+        assert_eq!(times, [0, 1, 2, 6, 7]);
+        assert_eq!(
+            bag.messages[0].publish_time_ns, 7,
+            "the repair keeps receive times"
+        );
+        assert!(
+            metadata_problems(&dir, &bag).is_empty(),
+            "{:?}",
+            metadata_problems(&dir, &bag)
+        );
+        let meta = std::fs::read_to_string(dir.join("metadata.yaml")).unwrap();
+        assert!(
+            meta.contains("    - run_0.mcap\n    - run_1.mcap\n"),
+            "{meta}"
+        );
+        assert!(meta.contains("message_count: 5\n"), "{meta}");
+        assert!(meta.contains("ridematch_gaps: \"3-5\""), "{meta}");
+
+        // Another restart continues after the last file; `_10` sorts after `_9`.
+        let w = BagWriter::resume(&dir).unwrap();
+        assert_eq!(w.file_name(), "run_2.mcap");
+        drop(w);
+        let mut names: Vec<PathBuf> = (0..11)
+            .map(|i| PathBuf::from(format!("b_{i}.mcap")))
+            .collect();
+        names.sort_by_key(|p| (file_index(p), p.clone()));
+        assert_eq!(names[10], PathBuf::from("b_10.mcap"));
+    }
 }

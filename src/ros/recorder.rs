@@ -89,12 +89,18 @@ fn earlier_bag(dir: &Path, nonce: u64) -> Result<Option<Option<u32>>> {
             dir.display()
         )
     })?;
-    let e = rec.episode().with_context(|| format!("{} holds no episode", dir.display()))?;
+    let e = rec
+        .episode()
+        .with_context(|| format!("{} holds no episode", dir.display()))?;
     anyhow::ensure!(
         e.nonce == nonce && !rec.complete(),
         "{} already holds {} episode {}: choose another run id",
         dir.display(),
-        if e.nonce == nonce { "all of" } else { "another" },
+        if e.nonce == nonce {
+            "all of"
+        } else {
+            "another"
+        },
         e.run_id
     );
     Ok(Some(rec.ticks.iter().map(|t| t.tick).max()))
@@ -433,7 +439,8 @@ pub fn run(
                             );
                         }
                         crate::wire::Ownership::Owner
-                            if resumed_after.is_some_and(|r| sample.tick().is_some_and(|t| t <= r)) =>
+                            if resumed_after
+                                .is_some_and(|r| sample.tick().is_some_and(|t| t <= r)) =>
                         {
                             // A sample of a tick in the gap (the bag resumes after it).
                             pending.remove(i);
@@ -511,7 +518,11 @@ pub fn run(
                         next.checked_sub(1)
                     };
                     let from = map.next_tick();
-                    for t in drawable.into_iter().filter(|_| draw_map).flat_map(|d| from..=d) {
+                    for t in drawable
+                        .into_iter()
+                        .filter(|_| draw_map)
+                        .flat_map(|d| from..=d)
+                    {
                         if let (Some(snap), Some(s)) = (map.render(t), sink.as_mut()) {
                             let msg = foxglove_msgs::GeoJSON {
                                 geojson: snap.geojson(),

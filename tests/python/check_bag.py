@@ -2,6 +2,9 @@
 
 usage: check_bag.py BAG_DIR [--truncated]
 
+A bag may hold several files (<name>_0.mcap, <name>_1.mcap… when a restarted recorder continued
+it): the MCAP reader reads each, rosbags the bag as one.
+
 Prints JSON: per reader, messages decoded per topic, and under "jazzy" what a ROS 2 Jazzy tool
 sees: metadata version and distro, per topic the RIHS01 hash the bag carries (metadata.yaml and
 channel metadata) next to the one rosbags computes from the bag's own schema and the one of
@@ -106,12 +109,17 @@ def jazzy_view(bag_dir, mcap_path):
 def main():
     bag = Path(sys.argv[1])
     truncated = "--truncated" in sys.argv
-    mcaps = sorted(bag.glob("*.mcap"))
-    assert len(mcaps) == 1, mcaps
-    out = {"mcap": with_mcap(mcaps[0], truncated)}
+    mcaps = sorted(bag.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    assert mcaps, f"no .mcap in {bag}"
+    counts = {}
+    for m in mcaps:
+        for topic, n in with_mcap(m, truncated).items():
+            counts[topic] = n if topic == "_stopped_by" else counts.get(topic, 0) + n
+    out = {"mcap": counts, "files": [m.name for m in mcaps]}
     if not truncated:
         out["rosbags"] = with_rosbags(bag)
-        out["jazzy"] = jazzy_view(bag, mcaps[0])
+        # The last file carries the rosbag2 metadata record of the whole bag.
+        out["jazzy"] = jazzy_view(bag, mcaps[-1])
     print(json.dumps(out, sort_keys=True))
 
 
