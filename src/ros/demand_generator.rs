@@ -210,6 +210,7 @@ pub fn run(
             }
             Ok::<(), anyhow::Error>(())
         })?;
+        super::return_free_memory();
         report(world.outcome())?;
     }
     // Our writers must outlive the retransmissions of the last samples.

@@ -270,6 +270,7 @@ pub fn run(
                             outcome.episodes += 1;
                             outcome.decisions += summary.decisions;
                             outcome.matches += summary.matches;
+                            super::return_free_memory();
                             report(&summary);
                         }
                     }

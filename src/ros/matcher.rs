@@ -161,6 +161,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                         }
                         // Serving on: the next episode is whichever a match_maker joins next.
                         if t.done && once.is_none() {
+                            super::return_free_memory();
                             log.info(&format!(
                                 "the episode ended at tick {}; serving on (RSS {:.0} MB)",
                                 t.tick,

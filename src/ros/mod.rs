@@ -164,6 +164,7 @@ impl RosArgs {
 
     /// A DDS participant (loopback-only unless `--all-interfaces`) and its ROS context.
     pub fn context(&self, node: &str) -> Result<Context> {
+        limit_allocator_arenas();
         let mut builder = rustdds::DomainParticipantBuilder::new(self.domain()?);
         if !self.all_interfaces {
             builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
@@ -681,6 +682,28 @@ pub fn reject(counters: &mut Counters, log: &NodeLog, what: &str, r: Reject) {
 /// Every node reports it at exit, so memory under load is visible without external tools.
 pub fn peak_rss_mb() -> Option<f64> {
     proc_status_mb("VmHWM:")
+}
+
+/// Gives the C allocator's free pages back to the system; long-running nodes call it after each
+/// episode. Without it, glibc keeps what an episode freed in per-thread arenas (the DDS threads
+/// allocate too), and a node's resident memory creeps up episode after episode although nothing
+/// leaks.
+pub fn return_free_memory() {
+    #[cfg(target_env = "gnu")]
+    // SAFETY: malloc_trim only walks the allocator's own free lists.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+/// Caps the C allocator's arenas at two before the DDS threads start, so freed memory is reused
+/// instead of spread over one arena per thread (see [`return_free_memory`]).
+fn limit_allocator_arenas() {
+    #[cfg(target_env = "gnu")]
+    // SAFETY: mallopt sets a tuning parameter; called before this process's DDS threads exist.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
 }
 
 /// This process's resident memory now (VmRSS), MB: the long-running nodes report it after each

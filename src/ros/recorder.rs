@@ -575,6 +575,7 @@ pub fn run(
         }
         let messages = writer.counts();
         let bag = writer.finish()?;
+        super::return_free_memory();
         if interrupted {
             log.info(&format!(
                 "stopped before the episode's end; {} is finished and holds what arrived",
