@@ -1565,7 +1565,8 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
 }
 
 /// The RIHS01 hash of every interface type equals the one the real rosidl generators wrote for
-/// msg/ (build/msg-install/share/ridematch_msgs/{msg,srv}/*.json).
+/// msg/ (build/msg-install/share/ridematch_msgs/{msg,srv}/*.json), and for lifecycle_msgs the
+/// one of ROS 2's own package.
 #[test]
 fn type_hashes_equal_the_rosidl_generators() {
     use ridematch::msgs::{ridematch_msgs as rm, RosMessage};
@@ -1601,8 +1602,22 @@ fn type_hashes_equal_the_rosidl_generators() {
     check::<rm::RideEvent>(&share);
     check::<rm::RideRequest>(&share);
     check::<rm::WorldTick>(&share);
+    check::<rm::WorldSnapshot>(&share);
     check::<rm::MatchBatchRequest>(&share);
     check::<rm::MatchBatchResponse>(&share);
+    // lifecycle_msgs as ROS 2 ships it (rclpy's venv has the generators' output).
+    use ridematch::msgs::lifecycle_msgs as lc;
+    let share = root().join(".venv-ros/share/lifecycle_msgs");
+    check::<lc::State>(&share);
+    check::<lc::Transition>(&share);
+    check::<lc::TransitionDescription>(&share);
+    check::<lc::TransitionEvent>(&share);
+    check::<lc::ChangeStateRequest>(&share);
+    check::<lc::ChangeStateResponse>(&share);
+    check::<lc::GetStateRequest>(&share);
+    check::<lc::GetStateResponse>(&share);
+    check::<lc::GetAvailableStatesResponse>(&share);
+    check::<lc::GetAvailableTransitionsResponse>(&share);
 }
 
 /// The four nodes as long-running processes: one matcher, match-maker and recorder serve three
@@ -1883,4 +1898,81 @@ fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_
     );
     let v: serde_json::Value = serde_json::from_slice(&partial.stdout).unwrap();
     assert_eq!(v["gaps"], serde_json::json!([[first, last]]));
+}
+
+/// ROS 2's own lifecycle clients (rclpy, lifecycle_msgs) drive the nodes: a managed match-maker
+/// and world wait unconfigured, refuse an unavailable transition, run the episode once configured
+/// and activated (equal to in-process), and a shutdown stops the match-maker and the (unmanaged,
+/// active) matcher cleanly, with the transition events published.
+#[test]
+fn rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes() {
+    let venv = root().join(".venv-ros");
+    let install = root().join("build/msg-install");
+    let tmp = tempfile::tempdir().unwrap();
+    let env = format!(
+        "PYTHONPATH={i}/lib/python3.11/site-packages LD_LIBRARY_PATH={i}/lib AMENT_PREFIX_PATH={i}:{v} RMW_IMPLEMENTATION=rmw_fastrtps_cpp",
+        i = install.display(),
+        v = venv.display()
+    );
+    let script = format!(
+        "$B node matcher 2> {t}/m.err & M=$!\n\
+         $B node match-maker --policy fixed:30 --episodes forever --lifecycle 2> {t}/mm.err & P=$!\n\
+         $B node demand-generator --mode hailing --duration 120 --warmup 0 --drain off --seed 1 --episode 0 --json --lifecycle > {t}/world.json 2> {t}/w.err & W=$!\n\
+         env -u LD_LIBRARY_PATH {env} {v}/bin/python tests/python/lifecycle_peer.py > {t}/peer.json\n\
+         wait $W\nwait $P\nwait $M",
+        t = tmp.path().display(),
+        v = venv.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    let read = |f: &str| std::fs::read_to_string(tmp.path().join(f)).unwrap_or_default();
+    assert!(
+        ok,
+        "{err}\n{}\n{}\n{}",
+        read("w.err"),
+        read("mm.err"),
+        read("m.err")
+    );
+    let peer: serde_json::Value = serde_json::from_str(&read("peer.json")).unwrap();
+    let s = |id: u8, label: &str| serde_json::json!([id, label]);
+    assert_eq!(
+        peer["initial"]["match_maker"],
+        s(1, "unconfigured"),
+        "{peer}"
+    );
+    assert_eq!(peer["initial"]["demand_generator"], s(1, "unconfigured"));
+    assert_eq!(peer["initial"]["matcher"], s(3, "active"));
+    assert_eq!(
+        peer["match_maker_transitions"],
+        serde_json::json!([
+            [1, "configure", "unconfigured", "inactive"],
+            [5, "shutdown", "unconfigured", "finalized"]
+        ])
+    );
+    assert_eq!(
+        peer["states"],
+        serde_json::json!(["unconfigured", "inactive", "active", "finalized"])
+    );
+    assert_eq!(peer["graph"].as_array().unwrap().len(), 7);
+    assert_eq!(peer["activate_unconfigured"], false);
+    assert_eq!(peer["configure"], true);
+    assert_eq!(peer["activate"], true);
+    assert_eq!(peer["match_maker_active"], s(3, "active"));
+    assert_eq!(peer["world"], serde_json::json!([true, true]));
+    assert_eq!(peer["world_left"], true);
+    assert_eq!(peer["shutdown"], true);
+    assert_eq!(peer["matcher_shutdown"], true);
+    assert_eq!(
+        peer["events"],
+        serde_json::json!([
+            ["configure", "unconfigured", "inactive"],
+            ["activate", "inactive", "active"],
+            ["shutdown", "active", "finalized"]
+        ])
+    );
+    let world: serde_json::Value = serde_json::from_str(&read("world.json")).unwrap();
+    let (expected, _) = in_process(Mode::Hailing, 120, 0, false, "fixed:30");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(world["outcome"]["metrics"], expected_json);
+    assert!(read("mm.err").contains("waiting to be activated"));
 }

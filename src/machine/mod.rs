@@ -9,9 +9,11 @@
 //! | [`world::WorldMachine`] | `ros::demand_generator` | one episode of the world: publishes what happens, applies decided batches |
 //! | [`match_maker::MatchMaker`] | `ros::match_maker` | episode after episode: the pool from the topics, the timing policy each tick |
 //! | [`matcher::solve`] | `ros::matcher` | one `MatchBatch` pool solved, or refused with the reason |
+//! | [`lifecycle::Lifecycle`] | `ros::lifecycle` | every node's managed-node state (configure, activate, deactivate, shutdown) |
 //!
 //! The protocol both speak is docs/ARCHITECTURE.md, "Lockstep protocol".
 
+pub mod lifecycle;
 pub mod match_maker;
 pub mod matcher;
 pub mod world;

@@ -226,13 +226,24 @@ pub fn read_package(package: &str, dir: &Path) -> Result<Vec<Interface>, String>
     Ok(out)
 }
 
+/// Request and response of a `.srv`: the text before and after its one `---` line (either may
+/// be empty, e.g. a request without fields).
 fn split_service(text: &str) -> Option<(String, String)> {
-    let mut parts = text.split("\n---\n");
-    let (a, b) = (parts.next()?, parts.next()?);
-    parts
-        .next()
-        .is_none()
-        .then(|| (format!("{a}\n"), b.to_string()))
+    let mut req = String::new();
+    let mut resp = String::new();
+    let mut separators = 0;
+    for line in text.lines() {
+        if line.trim_end() == "---" {
+            separators += 1;
+        } else if separators == 0 {
+            req += line;
+            req.push('\n');
+        } else {
+            resp += line;
+            resp.push('\n');
+        }
+    }
+    (separators == 1).then_some((req, resp))
 }
 
 /// A field name as a Rust identifier (`r#match` for a keyword; serde still names it `match`).

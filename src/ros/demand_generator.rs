@@ -94,9 +94,16 @@ pub fn run(
             rm::Progress::ROLE_MATCHER,
         ],
     )?;
+    let lifecycle =
+        super::lifecycle::serve(&mut node, ros, NODE, super::lifecycle::OnShutdown::Exit)?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
+    // Configured and activated first (a managed world), then it looks for its peers.
+    if !lifecycle.wait_until_active(&log) {
+        log.info("shut down (lifecycle) before any episode");
+        return Ok(());
+    }
 
     // Wait until every reader of the world's streams and every writer it listens to is matched.
     let readers = 1 + opts.with_recorder as usize + opts.extra_readers;
@@ -135,6 +142,11 @@ pub fn run(
         futures::stream::select(samples(&sub_progress), samples(&sub_recorder_progress)).fuse();
     let me = node.fully_qualified_name();
     for (run_id, seed) in &opts.episodes {
+        // Deactivated: the next episode waits until the world is active again.
+        if !lifecycle.wait_until_active(&log) {
+            log.info("shut down (lifecycle): no more episodes");
+            break;
+        }
         let mut world = WorldMachine::new(
             setup,
             Config {

@@ -93,9 +93,24 @@ pub fn run(
         rm::Progress::ROLE_MATCH_MAKER,
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCHER],
     )?;
+    let lifecycle = super::lifecycle::serve(
+        &mut node,
+        ros,
+        NODE,
+        super::lifecycle::OnShutdown::Terminate,
+    )?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
+    if !lifecycle.wait_until_active(&log) {
+        log.info("shut down (lifecycle) before any episode");
+        return Ok(Outcome {
+            counters: Counters::default(),
+            episodes: 0,
+            decisions: 0,
+            matches: 0,
+        });
+    }
     // Only join the episode's topics once the matcher is there: the world starts when it sees us.
     super::wait_for_matcher(&client, &node, opts.startup_timeout)?;
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
@@ -139,6 +154,7 @@ pub fn run(
             .context("cannot listen for SIGINT/SIGTERM")?
             .fuse();
     let closed = |what: &str| anyhow::anyhow!("the {what} stream closed");
+    let mut stop = false;
     smol::block_on(async {
         loop {
             let got_input = futures::select! {
@@ -272,11 +288,16 @@ pub fn run(
                             outcome.matches += summary.matches;
                             super::return_free_memory();
                             report(&summary);
+                            // Deactivated: no new episode until active again.
+                            if !lifecycle.wait_until_active(&log) {
+                                log.info("shut down (lifecycle)");
+                                stop = true;
+                            }
                         }
                     }
                 }
             }
-            if opts.episodes.is_some_and(|n| outcome.episodes >= n) {
+            if stop || opts.episodes.is_some_and(|n| outcome.episodes >= n) {
                 break;
             }
         }

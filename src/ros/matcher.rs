@@ -9,7 +9,7 @@ use crate::msgs::ridematch_msgs as rm;
 use crate::parts::{BatchServer, Serve};
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
-use anyhow::Result;
+use anyhow::{Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
 use std::time::{Duration, Instant};
@@ -46,9 +46,23 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
         rm::Progress::ROLE_MATCHER,
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
     )?;
+    let lifecycle = super::lifecycle::serve(
+        &mut node,
+        ros,
+        NODE,
+        super::lifecycle::OnShutdown::Terminate,
+    )?;
     spin(&mut node)?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
+    if !lifecycle.wait_until_active(&log) {
+        log.info("shut down (lifecycle) before serving");
+        return Ok(Counters::default());
+    }
+    let mut signals =
+        async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
+            .context("cannot listen for SIGINT/SIGTERM")?
+            .fuse();
     let mut counters = Counters::default();
     let mut owners = crate::wire::Owners::default();
     // Episodes seen, by nonce, until a match_maker joins one of them.
@@ -171,6 +185,10 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                             served_by = None;
                             last_tick = None;
                             paced = false;
+                            if !lifecycle.wait_until_active(&log) {
+                                log.info("shut down (lifecycle)");
+                                return Ok(());
+                            }
                         }
                     }
                     // Before this node knows its episode, ticks are not its business yet.
@@ -178,6 +196,11 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                     Some(Ok(_)) => reject(&mut counters, &log, "tick", Reject::ForeignParticipant { what: "tick", owner: "the world" }),
                     Some(Err(r)) => reject(&mut counters, &log, "tick", r),
                     None => {}
+                },
+                // SIGINT / SIGTERM (or a lifecycle shutdown): stop serving, cleanly.
+                sig = signals.next() => {
+                    log.info(&format!("stopping on {sig:?}"));
+                    return Ok(());
                 },
                 _ = after(silence).fuse() => anyhow::bail!(
                     "the episode's world sent nothing for {silence:?} (last tick {last_tick:?}): it died or lost contact; exiting"

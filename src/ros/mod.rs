@@ -23,6 +23,7 @@
 //! `--domain-id`, else `ROS_DOMAIN_ID`, else 0.
 
 pub mod demand_generator;
+pub mod lifecycle;
 pub mod match_maker;
 pub mod matcher;
 pub mod names;
@@ -73,6 +74,12 @@ pub struct RosArgs {
     /// The enclave within the keystore (else ROS_SECURITY_ENCLAVE) [default: /ridematch/<node>]
     #[arg(long)]
     pub enclave: Option<String>,
+    /// A managed node (ROS 2 lifecycle): start unconfigured and take part in episodes only once
+    /// a client has configured and activated it (`ros2 lifecycle set /<node> configure`, then
+    /// `activate`). Without it the node starts active. Either way its lifecycle services answer:
+    /// `deactivate` lets it finish its episode and take no new one, `shutdown` stops it
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", default_value_t = false, action = clap::ArgAction::Set)]
+    pub lifecycle: bool,
 }
 
 /// The participant builder with DDS Security from `keystore/enclaves/<enclave>` (SROS2 file
@@ -324,6 +331,13 @@ pub fn own_participant(ctx: &Context) -> Participant {
     Participant(prefix)
 }
 
+/// Wall-clock time, nanoseconds since the Unix epoch.
+pub fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
 /// The participant (GUID prefix: the first 12 bytes of the writer's GID) that sent a sample.
 pub fn participant_of(info: &ros2_client::MessageInfo) -> Participant {
     let gid = info.publisher_gid();
@@ -411,7 +425,7 @@ pub fn start_liveliness(
 }
 
 /// The request/reply QoS of `MatchBatch`.
-fn service_qos() -> QosProfile {
+pub(crate) fn service_qos() -> QosProfile {
     qos(Qos {
         reliable: true,
         transient_local: false,

@@ -3,6 +3,7 @@
 //! episode protocol, so it also reports its progress (the world never runs far ahead of it) and
 //! stops by itself once it holds the whole episode.
 
+use super::now_ns;
 use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
 use crate::bag::BagWriter;
 use crate::msgs::{cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, stamp};
@@ -13,7 +14,7 @@ use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 pub const NODE: &str = "recorder";
 
@@ -23,12 +24,6 @@ pub struct Outcome {
     pub messages: Vec<(String, u64)>,
     pub counters: Counters,
     pub complete: bool,
-}
-
-fn now_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// A sample of a recorded topic, decoded.
@@ -153,6 +148,12 @@ pub fn run(
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
     )?;
     spin(&mut node)?;
+    let lifecycle = super::lifecycle::serve(
+        &mut node,
+        ros,
+        NODE,
+        super::lifecycle::OnShutdown::Terminate,
+    )?;
     let log = super::NodeLog::new(NODE, &node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
     let me = node.fully_qualified_name();
@@ -192,6 +193,10 @@ pub fn run(
     let mut recorded = 0u64;
     // One bag per episode; the subscriptions stay.
     loop {
+        if !lifecycle.wait_until_active(&log) {
+            log.info("shut down (lifecycle)");
+            return Ok(());
+        }
         let mut counters = Counters::default();
         let mut owners = crate::wire::Owners::default();
         let mut sink: Option<BagWriter> = None;
