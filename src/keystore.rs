@@ -42,6 +42,9 @@ pub fn node_topics(node: &str, deny: &[String]) -> (Vec<String>, Vec<String>) {
         "rt/parameter_events".into(),
         "ros_discovery_info".into(),
         format!("rr/{node}/*"),
+        // The lifecycle's transition events (its services are under rq/ and rr/ like the
+        // parameter services).
+        format!("rt/{node}/transition_event"),
     ];
     // Every node's spinner reads /clock (use_sim_time).
     let mut subscribe = vec![
