@@ -260,6 +260,11 @@ enum NodeCommand {
         /// SIGINT/SIGTERM, which finishes the bag being written).
         #[arg(long, default_value = "1", value_parser = parse_episode_count)]
         episodes: EpisodeCount,
+        /// Split each bag into files of this many simulated seconds (`<run>_0.mcap` holds
+        /// [0, s), `<run>_1.mcap` [s, 2s), …; 0 = one file), as `ros2 bag record
+        /// --max-bag-duration` does: a day-long episode with 3600 gives hourly files.
+        #[arg(long, default_value_t = 0)]
+        max_bag_duration: u32,
         /// Print each bag's outcome (bag, messages per topic, counters, complete) as a JSON line.
         #[arg(long)]
         json: bool,
@@ -1186,14 +1191,18 @@ fn node(cmd: NodeCommand) -> Result<()> {
             out,
             idle_timeout,
             episodes,
+            max_bag_duration,
             json,
         } => {
             ros::recorder::run(
                 &r,
-                &bags_dir,
-                out.as_deref(),
-                Duration::from_secs_f64(idle_timeout),
-                episodes.0,
+                &ros::recorder::Options {
+                    bags_dir,
+                    out,
+                    idle_timeout: Duration::from_secs_f64(idle_timeout),
+                    episodes: episodes.0,
+                    max_bag_duration_s: max_bag_duration,
+                },
                 |o| {
                     let rss = ros::rss_mb();
                     if json {

@@ -1976,3 +1976,56 @@ fn rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes() {
     assert_eq!(world["outcome"]["metrics"], expected_json);
     assert!(read("mm.err").contains("waiting to be activated"));
 }
+
+/// A long episode recorded with `--max-bag-duration`: one finished file per 600 simulated
+/// seconds, each holding its span's ticks, read as one bag (ours and rosbags) whose metrics are
+/// the in-process episode's.
+#[test]
+fn a_bag_split_by_duration_holds_each_span_in_its_own_file_and_evaluates_whole() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let script = format!(
+        "O={o}\n\
+         $B node matcher --once 2> $O/m.err & M=$!\n\
+         $B node match-maker --policy fixed:30 2> $O/mm.err & P=$!\n\
+         $B node recorder --out $O/bag --max-bag-duration 600 2> $O/rec.err & R=$!\n\
+         $B node demand-generator --mode hailing --duration 1800 --warmup 0 --drain off --seed 1 --episode 0 --with-recorder --json > $O/world.json 2> $O/w.err\n\
+         wait $M $P $R",
+        o = o.display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    assert!(ok, "{err}\n{}\n{}", read("w.err"), read("rec.err"));
+    let bag = o.join("bag");
+    let contents = read_bag(&bag).unwrap();
+    assert!(contents.files.len() >= 3, "{:?}", contents.files);
+    assert!(contents.truncated.is_none());
+    assert!(ridematch::bag::metadata_problems(&bag, &contents).is_empty());
+    for (k, f) in contents.files.iter().enumerate() {
+        let rec = Recording::from_contents(read_bag(f).unwrap());
+        // A file begins with the first sample of its span; a sample of the span before that
+        // the recorder takes later (its streams are read in no fixed order, the world at most
+        // 8 ticks ahead) still goes in.
+        let span = 600 * k as u32..600 * (k as u32 + 1);
+        assert!(
+            rec.ticks
+                .iter()
+                .all(|t| span.contains(&t.tick) || t.tick + 16 >= span.start && t.tick < span.start),
+            "{} holds ticks of another span",
+            f.display()
+        );
+        assert!(rec.ticks.iter().any(|t| span.contains(&t.tick)));
+    }
+    let mut per_topic = std::collections::BTreeMap::new();
+    for m in &contents.messages {
+        *per_topic.entry(m.topic.clone()).or_insert(0u64) += 1;
+    }
+    let py = python_readers(&bag, false);
+    let theirs: std::collections::BTreeMap<String, u64> =
+        serde_json::from_value(py["rosbags"].clone()).unwrap();
+    assert_eq!(theirs, per_topic, "rosbags reads the files as one bag");
+    let rec = Recording::from_contents(contents);
+    assert!(rec.complete() && rec.gaps().is_empty());
+    let (expected, _) = in_process(Mode::Hailing, 1800, 0, false, "fixed:30");
+    assert_eq!(rec.metrics().unwrap(), expected);
+}

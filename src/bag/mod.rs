@@ -75,6 +75,12 @@ pub struct BagWriter {
     earlier_counts: BTreeMap<String, u64>,
     /// Ticks the bag does not hold (first, last), as the recorder reported them.
     gaps: Vec<(u32, u32)>,
+    /// The topics added, in order (each new file gets them again).
+    topics: Vec<&'static Topic>,
+    /// Split into a new file every this many nanoseconds of log time (`ros2 bag record
+    /// --max-bag-duration`), at multiples of it; and where the current file ends.
+    max_file_duration_ns: Option<u64>,
+    split_at_ns: Option<u64>,
 }
 
 /// An MCAP writer with the layout of our bags (profile `ros2`, zstd chunks of 1 MiB).
@@ -230,6 +236,9 @@ impl BagWriter {
             earlier,
             earlier_counts,
             gaps: Vec::new(),
+            topics: Vec::new(),
+            max_file_duration_ns: None,
+            split_at_ns: None,
         };
         w.write_metadata()?;
         Ok(w)
@@ -257,10 +266,45 @@ impl BagWriter {
     }
 
     /// Adds a channel for `topic` with its schema; returns the channel index for [`Self::write`].
-    pub fn add_topic(&mut self, topic: &Topic) -> Result<usize> {
+    pub fn add_topic(&mut self, topic: &'static Topic) -> Result<usize> {
         let mcap = self.mcap.as_mut().context("bag already finished")?;
         self.channels.push(add_channel(mcap, topic)?);
+        self.topics.push(topic);
         Ok(self.channels.len() - 1)
+    }
+
+    /// Splits the bag into files of at most `seconds` of log time each, cut at multiples of it
+    /// (`<name>_0.mcap` holds [0, s), the next [s, 2s), …; a sample that comes late goes into the
+    /// file being written), as `ros2 bag record --max-bag-duration` does.
+    pub fn split_every(&mut self, seconds: u32) {
+        self.max_file_duration_ns = (seconds > 0).then(|| seconds as u64 * 1_000_000_000);
+    }
+
+    /// Finishes the current file and continues in the next, with the same channels.
+    fn split(&mut self) -> Result<()> {
+        let mut mcap = self.mcap.take().context("bag already finished")?;
+        mcap.finish().context("cannot finish the MCAP file")?;
+        drop(mcap);
+        let index = file_index(Path::new(&self.file_name)).unwrap_or(0) + 1;
+        let name = self
+            .dir
+            .file_name()
+            .map_or("bag".into(), |n| n.to_string_lossy().to_string());
+        self.earlier.push(FileInfo {
+            name: std::mem::replace(&mut self.file_name, format!("{name}_{index}.mcap")),
+            first_ns: self.first_ns.take(),
+            last_ns: std::mem::take(&mut self.last_ns),
+            count: self.channels.iter().map(|c| c.count).sum(),
+        });
+        let mut mcap = start_mcap(&self.dir.join(&self.file_name))?;
+        let mut channels = Vec::with_capacity(self.topics.len());
+        for (t, old) in self.topics.iter().zip(&self.channels) {
+            *self.earlier_counts.entry(old.topic.clone()).or_default() += old.count;
+            channels.push(add_channel(&mut mcap, t)?);
+        }
+        self.channels = channels;
+        self.mcap = Some(mcap);
+        self.write_metadata()
     }
 
     /// Writes one serialised message (CDR with encapsulation header): `log_time_ns` is when it
@@ -272,6 +316,17 @@ impl BagWriter {
         publish_time_ns: u64,
         cdr: &[u8],
     ) -> Result<()> {
+        if let Some(d) = self.max_file_duration_ns {
+            let boundary = (log_time_ns / d + 1) * d;
+            match self.split_at_ns {
+                Some(at) if log_time_ns >= at => {
+                    self.split()?;
+                    self.split_at_ns = Some(boundary);
+                }
+                None => self.split_at_ns = Some(boundary),
+                _ => {}
+            }
+        }
         let c = self
             .channels
             .get_mut(channel)
@@ -324,11 +379,14 @@ impl BagWriter {
         Ok(self.dir.clone())
     }
 
-    /// Messages written per topic.
+    /// Messages per topic the bag holds (all its files).
     pub fn counts(&self) -> Vec<(String, u64)> {
         self.channels
             .iter()
-            .map(|c| (c.topic.clone(), c.count))
+            .map(|c| {
+                let earlier = self.earlier_counts.get(&c.topic).copied().unwrap_or(0);
+                (c.topic.clone(), c.count + earlier)
+            })
             .collect()
     }
 
@@ -745,5 +803,55 @@ mod tests {
             .collect();
         names.sort_by_key(|p| (file_index(p), p.clone()));
         assert_eq!(names[10], PathBuf::from("b_10.mcap"));
+    }
+}
+
+#[cfg(test)]
+mod split_tests {
+    use super::*;
+    use crate::msgs::{cdr_encode, rosgraph_msgs, stamp};
+    use crate::topics;
+
+    #[test]
+    fn a_bag_split_every_2_s_holds_each_span_in_its_own_file_and_reads_as_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("day");
+        let mut w = BagWriter::create(&dir).unwrap();
+        let c = w.add_topic(&topics::CLOCK).unwrap();
+        w.split_every(2);
+        for t in 0..7u32 {
+            let cdr = cdr_encode(&rosgraph_msgs::Clock { clock: stamp(t) }).unwrap();
+            w.write(c, t as u64 * 1_000_000_000, 0, &cdr).unwrap();
+        }
+        w.finish().unwrap();
+        let bag = read_bag(&dir).unwrap();
+        let names: Vec<String> = bag
+            .files
+            .iter()
+            .map(|f| f.file_name().unwrap().to_string_lossy().into())
+            .collect();
+        assert_eq!(
+            names,
+            ["day_0.mcap", "day_1.mcap", "day_2.mcap", "day_3.mcap"]
+        );
+        assert!(bag.truncated.is_none());
+        assert_eq!(bag.messages.len(), 7);
+        for f in &bag.files {
+            let one = read_bag(f).unwrap();
+            assert!(one.truncated.is_none(), "{} is finished", f.display());
+            let spans: Vec<u64> = one
+                .messages
+                .iter()
+                .map(|m| m.log_time_ns / 2_000_000_000)
+                .collect();
+            assert!(
+                spans.windows(2).all(|w| w[0] == w[1]),
+                "{} holds one span",
+                f.display()
+            );
+        }
+        assert!(metadata_problems(&dir, &bag).is_empty());
+        let meta = std::fs::read_to_string(dir.join("metadata.yaml")).unwrap();
+        assert!(meta.contains("message_count: 7\n"), "{meta}");
     }
 }

@@ -106,17 +106,31 @@ fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
     (t.sec.max(0) as u64) * 1_000_000_000 + t.nanosec as u64
 }
 
+/// Where and how the recorder writes.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// One bag directory per run id in here.
+    pub bags_dir: PathBuf,
+    /// Exactly this bag directory (one episode).
+    pub out: Option<PathBuf>,
+    /// During an episode, give up after this long without a sample.
+    pub idle_timeout: Duration,
+    /// Episodes to record (`None`: until SIGINT/SIGTERM).
+    pub episodes: Option<u64>,
+    /// A new file every this many simulated seconds (0: one file per bag).
+    pub max_bag_duration_s: u32,
+}
+
 /// Records episode after episode, each into `<bags_dir>/<run_id>/` (or exactly `out` when
 /// given, for one episode), until `episodes` are recorded (`None`: until SIGINT/SIGTERM, which
 /// also finishes the bag being written); `report` gets each bag's outcome.
-pub fn run(
-    ros: &RosArgs,
-    bags_dir: &Path,
-    out: Option<&Path>,
-    idle_timeout: Duration,
-    episodes: Option<u64>,
-    mut report: impl FnMut(&Outcome),
-) -> Result<()> {
+pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> Result<()> {
+    let (bags_dir, out, idle_timeout, episodes) = (
+        opts.bags_dir.as_path(),
+        opts.out.as_deref(),
+        opts.idle_timeout,
+        opts.episodes,
+    );
     anyhow::ensure!(
         out.is_none() || episodes == Some(1),
         "--out names one bag: record one episode (--episodes 1), or use --bags-dir"
@@ -257,6 +271,7 @@ pub fn run(
                                     log.info(&format!("recording episode {} to {}", e.run_id, dir.display()));
                                 }
                                 let mut s = open(&dir, earlier.is_some())?;
+                                s.split_every(opts.max_bag_duration_s);
                                 s.write(ch(&topics::EPISODE), sim_now_ns, now_ns(), &cdr_encode(&e)?)?;
                                 sink = Some(s);
                                 counters.handled("messages");
