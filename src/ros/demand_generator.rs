@@ -3,7 +3,7 @@
 //! publishing what happens and applying the assignments it receives, in lockstep or paced by the
 //! wall clock.
 
-use super::{after, publisher, samples, spin, subscription, RosArgs};
+use super::{after, publisher, samples, subscription, RosArgs};
 pub use crate::machine::world::{Clock, Outcome};
 use crate::machine::world::{Config, Output, WorldMachine};
 use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs};
@@ -94,11 +94,8 @@ pub fn run(
             rm::Progress::ROLE_MATCHER,
         ],
     )?;
-    let lifecycle =
-        super::lifecycle::serve(&mut node, ros, NODE, super::lifecycle::OnShutdown::Exit)?;
-    spin(&mut node)?;
-    let log = super::NodeLog::new(NODE, &node);
-    log.info(&format!("ready as {}", node.fully_qualified_name()));
+    let (lifecycle, log) =
+        super::start_node(&mut node, ros, NODE, super::lifecycle::OnShutdown::Exit)?;
     // Configured and activated first (a managed world), then it looks for its peers.
     if !lifecycle.wait_until_active(&log) {
         log.info("shut down (lifecycle) before any episode");

@@ -3,7 +3,7 @@
 //! simulated second, calls the matcher's `MatchBatch` when it matches, and publishes every
 //! decision (with its observation) and batch; episode after episode.
 
-use super::{after, call_match_batch, publisher, samples, spin, subscription, RosArgs};
+use super::{after, call_match_batch, publisher, samples, subscription, RosArgs};
 use crate::data::RoadData;
 pub use crate::machine::match_maker::EpisodeSummary;
 use crate::machine::match_maker::{Config, MatchMaker, Output};
@@ -93,15 +93,12 @@ pub fn run(
         rm::Progress::ROLE_MATCH_MAKER,
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCHER],
     )?;
-    let lifecycle = super::lifecycle::serve(
+    let (lifecycle, log) = super::start_node(
         &mut node,
         ros,
         NODE,
         super::lifecycle::OnShutdown::Terminate,
     )?;
-    spin(&mut node)?;
-    let log = super::NodeLog::new(NODE, &node);
-    log.info(&format!("ready as {}", node.fully_qualified_name()));
     if !lifecycle.wait_until_active(&log) {
         log.info("shut down (lifecycle) before any episode");
         return Ok(Outcome {

@@ -46,15 +46,12 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
         rm::Progress::ROLE_MATCHER,
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
     )?;
-    let lifecycle = super::lifecycle::serve(
+    let (lifecycle, log) = super::start_node(
         &mut node,
         ros,
         NODE,
         super::lifecycle::OnShutdown::Terminate,
     )?;
-    spin(&mut node)?;
-    let log = super::NodeLog::new(NODE, &node);
-    log.info(&format!("ready as {}", node.fully_qualified_name()));
     if !lifecycle.wait_until_active(&log) {
         log.info("shut down (lifecycle) before serving");
         return Ok(Counters::default());

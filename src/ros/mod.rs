@@ -323,6 +323,21 @@ pub fn samples<T: RosMessage + 'static>(
         .boxed_local()
 }
 
+/// Brings a node up once its endpoints exist: its lifecycle services, the spinner (parameters,
+/// graph), and its log, which says it is ready.
+pub fn start_node(
+    node: &mut Node,
+    ros: &RosArgs,
+    name: &'static str,
+    on_shutdown: lifecycle::OnShutdown,
+) -> Result<(lifecycle::LifecycleHandle, NodeLog)> {
+    let handle = lifecycle::serve(node, ros, name, on_shutdown)?;
+    spin(node)?;
+    let log = NodeLog::new(name, node);
+    log.info(&format!("ready as {}", node.fully_qualified_name()));
+    Ok((handle, log))
+}
+
 /// This process's participant (its GUID prefix), as peers and the world's snapshot name it.
 pub fn own_participant(ctx: &Context) -> Participant {
     use rustdds::RTPSEntity;

@@ -4,7 +4,7 @@
 //! stops by itself once it holds the whole episode.
 
 use super::now_ns;
-use super::{after, publisher, reject, samples, spin, subscription, RosArgs};
+use super::{after, publisher, reject, samples, subscription, RosArgs};
 use crate::bag::BagWriter;
 use crate::msgs::{cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, stamp};
 use crate::topics;
@@ -161,15 +161,12 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
         rm::Progress::ROLE_RECORDER,
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
     )?;
-    spin(&mut node)?;
-    let lifecycle = super::lifecycle::serve(
+    let (lifecycle, log) = super::start_node(
         &mut node,
         ros,
         NODE,
         super::lifecycle::OnShutdown::Terminate,
     )?;
-    let log = super::NodeLog::new(NODE, &node);
-    log.info(&format!("ready as {}", node.fully_qualified_name()));
     let me = node.fully_qualified_name();
     let my_participant = super::own_participant(&ctx);
 

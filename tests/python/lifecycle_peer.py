@@ -10,27 +10,12 @@ transition events, waits until the world has run its episode and left, shuts the
 the matcher down, and prints one JSON object.
 """
 import json
-import time
 
 import rclpy
+from rclpy_util import call, spin_until
 from rclpy.node import Node
 from lifecycle_msgs.msg import Transition, TransitionEvent
 from lifecycle_msgs.srv import ChangeState, GetAvailableStates, GetAvailableTransitions, GetState
-
-
-def spin_until(node, cond, timeout):
-    end = time.time() + timeout
-    while time.time() < end and not cond():
-        rclpy.spin_once(node, timeout_sec=0.05)
-    return cond()
-
-
-def call(node, client, request, timeout=20.0):
-    if not client.wait_for_service(timeout_sec=timeout):
-        return None
-    fut = client.call_async(request)
-    spin_until(node, fut.done, timeout)
-    return fut.result() if fut.done() else None
 
 
 def main():

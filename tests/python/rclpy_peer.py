@@ -12,9 +12,9 @@ follows the episode to its last /ride/tick, and calls /match/match_batch with a 
 what it received (the test keeps the matcher serving). Prints one JSON object.
 """
 import json
-import time
 
 import rclpy
+from rclpy_util import call, spin_until
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -30,21 +30,6 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Relia
 TOPICS = ["/ride/episode", "/ride/requests", "/ride/driver_states", "/ride/events", "/ride/tick", "/clock",
           "/match/decisions", "/match/assignments"]
 NODES = ["demand_generator", "match_maker", "matcher", "recorder"]
-
-
-def spin_until(node, cond, timeout):
-    end = time.time() + timeout
-    while time.time() < end and not cond():
-        rclpy.spin_once(node, timeout_sec=0.05)
-    return cond()
-
-
-def call(node, client, request, timeout=10.0):
-    if not client.wait_for_service(timeout_sec=timeout):
-        return None
-    fut = client.call_async(request)
-    spin_until(node, fut.done, timeout)
-    return fut.result() if fut.done() else None
 
 
 def main():
