@@ -130,7 +130,11 @@ pub fn run(
         std::thread::sleep(Duration::from_millis(20));
     }
     // A reader matched a moment ago may still miss a volatile sample: let the matches settle.
-    std::thread::sleep(Duration::from_millis(300));
+    // Under DDS Security a pair is matched before its crypto tokens have arrived, and a sample
+    // sent in between can be lost for good (seen once in five full-suite runs: the recorder
+    // never held tick 0), so a secured world waits longer.
+    let secured = ros.keystore()?.is_some();
+    std::thread::sleep(Duration::from_millis(if secured { 2000 } else { 300 }));
 
     let mut decisions = samples(&sub_decisions).fuse();
     let mut assignments = samples(&sub_assignments).fuse();
