@@ -84,18 +84,20 @@ pub fn run(
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_recorder_progress =
         subscription::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
-    super::start_liveliness(
+    let (lifecycle, log) = super::start_node(
         &mut node,
+        ros,
         NODE,
-        rm::Progress::ROLE_WORLD,
-        &[
-            rm::Progress::ROLE_MATCH_MAKER,
-            rm::Progress::ROLE_RECORDER,
-            rm::Progress::ROLE_MATCHER,
-        ],
+        (
+            rm::Progress::ROLE_WORLD,
+            &[
+                rm::Progress::ROLE_MATCH_MAKER,
+                rm::Progress::ROLE_RECORDER,
+                rm::Progress::ROLE_MATCHER,
+            ],
+        ),
+        super::lifecycle::OnShutdown::AtNextEpisode,
     )?;
-    let (lifecycle, log) =
-        super::start_node(&mut node, ros, NODE, super::lifecycle::OnShutdown::Exit)?;
     // Configured and activated first (a managed world), then it looks for its peers.
     if !lifecycle.wait_until_active(&log) {
         log.info("shut down (lifecycle) before any episode");

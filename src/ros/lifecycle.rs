@@ -18,9 +18,9 @@ use std::sync::{Arc, Condvar, Mutex};
 pub enum OnShutdown {
     /// Raise SIGTERM: the node's own handler finishes what it holds (the recorder its bag).
     Terminate,
-    /// The node has nothing to finish: [`LifecycleHandle::wait_until_active`] returns false, and
-    /// a node busy elsewhere exits at once.
-    Exit,
+    /// Nothing at once: the node stops where it next asks
+    /// [`LifecycleHandle::wait_until_active`] (the world: before its next episode).
+    AtNextEpisode,
 }
 
 struct Shared {
@@ -35,14 +35,6 @@ pub struct LifecycleHandle {
 }
 
 impl LifecycleHandle {
-    pub fn state(&self) -> State {
-        self.shared
-            .lifecycle
-            .lock()
-            .expect("lifecycle lock")
-            .state()
-    }
-
     /// Returns at once when active; else logs why it waits and blocks until a client activates
     /// the node (true) or shuts it down (false: the node stops).
     pub fn wait_until_active(&self, log: &NodeLog) -> bool {
@@ -183,18 +175,10 @@ pub fn serve(
                     }
                 }
             });
-            match result {
-                OnShutdown::Terminate => {
-                    // SAFETY: sends a signal to this very process.
-                    unsafe {
-                        libc::kill(libc::getpid(), libc::SIGTERM);
-                    }
-                }
-                OnShutdown::Exit => {
-                    // A node waiting to be activated returns by itself; one busy elsewhere
-                    // has nothing to finish.
-                    std::thread::sleep(std::time::Duration::from_millis(500));
-                    std::process::exit(0);
+            if result == OnShutdown::Terminate {
+                // SAFETY: sends a signal to this very process.
+                unsafe {
+                    libc::kill(libc::getpid(), libc::SIGTERM);
                 }
             }
         })

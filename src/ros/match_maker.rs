@@ -87,16 +87,14 @@ pub fn run(
         timeout: opts.match_timeout,
         sample_budget: ros.sample_budget(),
     };
-    super::start_liveliness(
-        &mut node,
-        NODE,
-        rm::Progress::ROLE_MATCH_MAKER,
-        &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCHER],
-    )?;
     let (lifecycle, log) = super::start_node(
         &mut node,
         ros,
         NODE,
+        (
+            rm::Progress::ROLE_MATCH_MAKER,
+            &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCHER],
+        ),
         super::lifecycle::OnShutdown::Terminate,
     )?;
     if !lifecycle.wait_until_active(&log) {

@@ -40,16 +40,14 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
-    super::start_liveliness(
-        &mut node,
-        NODE,
-        rm::Progress::ROLE_MATCHER,
-        &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
-    )?;
     let (lifecycle, log) = super::start_node(
         &mut node,
         ros,
         NODE,
+        (
+            rm::Progress::ROLE_MATCHER,
+            &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
+        ),
         super::lifecycle::OnShutdown::Terminate,
     )?;
     if !lifecycle.wait_until_active(&log) {

@@ -323,14 +323,17 @@ pub fn samples<T: RosMessage + 'static>(
         .boxed_local()
 }
 
-/// Brings a node up once its endpoints exist: its lifecycle services, the spinner (parameters,
-/// graph), and its log, which says it is ready.
+/// Brings a node up once its endpoints exist: its heartbeats (as `role`, watching the peers of
+/// the roles in `watch`), its lifecycle services, the spinner (parameters, graph), and its log,
+/// which says it is ready.
 pub fn start_node(
     node: &mut Node,
     ros: &RosArgs,
     name: &'static str,
+    (role, watch): (u8, &'static [u8]),
     on_shutdown: lifecycle::OnShutdown,
 ) -> Result<(lifecycle::LifecycleHandle, NodeLog)> {
+    start_liveliness(node, name, role, watch)?;
     let handle = lifecycle::serve(node, ros, name, on_shutdown)?;
     spin(node)?;
     let log = NodeLog::new(name, node);
@@ -395,7 +398,7 @@ pub const PEER_LEASE: Duration = Duration::from_millis(1500);
 /// (stderr and `/rosout`) a watched peer silent for [`PEER_LEASE`] and its return. DDS liveliness
 /// QoS would be the standard tool, but rustdds tracks it per participant only, with a fixed 50-s
 /// lease.
-pub fn start_liveliness(
+fn start_liveliness(
     node: &mut Node,
     name: &'static str,
     me: u8,

@@ -155,16 +155,14 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_snapshot = subscription::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
-    super::start_liveliness(
-        &mut node,
-        NODE,
-        rm::Progress::ROLE_RECORDER,
-        &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
-    )?;
     let (lifecycle, log) = super::start_node(
         &mut node,
         ros,
         NODE,
+        (
+            rm::Progress::ROLE_RECORDER,
+            &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
+        ),
         super::lifecycle::OnShutdown::Terminate,
     )?;
     let me = node.fully_qualified_name();
