@@ -1736,6 +1736,49 @@ fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in
     assert!(easy["outcome"]["wall_s"].as_f64().unwrap() >= 4.9);
 }
 
+/// A recorded 7,200-s lockstep hailing episode (`fixed:10`, seed 1) in `o` whose `victim`
+/// (`match_maker` or `recorder`) gets kill -9 a second after the episode started and the same
+/// command again 0.5 s later. Fails with the nodes' logs unless every node ends well; returns
+/// the script's stderr and a reader of the files in `o` (`world.json`, `<node>.err`,
+/// `<victim>_restarted.err`).
+fn restarted_episode<'a>(o: &'a Path, victim: &str) -> (String, impl Fn(&str) -> String + 'a) {
+    let command = |node: &str| match node {
+        "match_maker" => "match-maker --policy fixed:10 --idle-timeout 90".to_string(),
+        "recorder" => format!("recorder --out {}/bag --idle-timeout 90", o.display()),
+        other => panic!("no restart test for {other}"),
+    };
+    let (victim_var, other_var) = if victim == "match_maker" {
+        ("P", "R")
+    } else {
+        ("R", "P")
+    };
+    let script = format!(
+        "O={o}\n\
+         $B node matcher > /dev/null 2> $O/matcher.err & M=$!\n\
+         $B node {mm} 2> $O/match_maker.err & P=$!\n\
+         $B node {rec} 2> $O/recorder.err & R=$!\n\
+         $B node demand-generator --duration 7200 --with-recorder --decision-timeout 90 --json > $O/world.json 2> $O/world.err & W=$!\n\
+         for i in $(seq 1 300); do grep -q 'joined by its match_maker' $O/world.err 2>/dev/null && break; sleep 0.1; done\n\
+         sleep 1\nkill -9 ${victim_var}\nsleep 0.5\n\
+         $B node {again} 2> $O/{victim}_restarted.err & V=$!\n\
+         wait $W\nwait $V\nwait ${other_var}\nkill $M\nwait $M || true",
+        o = o.display(),
+        mm = command("match_maker"),
+        rec = command("recorder"),
+        again = command(victim),
+    );
+    let (ok, _out, err) = in_netns(&script);
+    let read = move |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    assert!(
+        ok,
+        "{err}\n{}\n{}\n{}",
+        read("world.err"),
+        read(&format!("{victim}.err")),
+        read(&format!("{victim}_restarted.err"))
+    );
+    (err, read)
+}
+
 /// kill -9 of the match-maker a second into a recorded lockstep episode, the same command again
 /// half a second later: the world holds the tick, takes the new match-maker once the old one has
 /// been silent for 1.5 s, sends it the snapshot of that tick, and the episode and its bag equal
@@ -1746,27 +1789,7 @@ fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in
 fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path();
-    let script = format!(
-        "O={o}\n\
-         $B node matcher > /dev/null 2> $O/m.err & M=$!\n\
-         $B node match-maker --policy fixed:10 2> $O/mm1.err & P=$!\n\
-         $B node recorder --out $O/bag --idle-timeout 90 2> $O/rec.err & R=$!\n\
-         $B node demand-generator --duration 7200 --with-recorder --decision-timeout 90 --json > $O/world.json 2> $O/w.err & W=$!\n\
-         for i in $(seq 1 300); do grep -q 'joined by its match_maker' $O/w.err 2>/dev/null && break; sleep 0.1; done\n\
-         sleep 1\nkill -9 $P\nsleep 0.5\n\
-         $B node match-maker --policy fixed:10 --idle-timeout 90 2> $O/mm2.err & P2=$!\n\
-         wait $W\nwait $R\nwait $P2\nkill $M\nwait $M || true",
-        o = o.display()
-    );
-    let (ok, _out, err) = in_netns(&script);
-    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
-    assert!(
-        ok,
-        "{err}\n{}\n{}\n{}",
-        read("w.err"),
-        read("mm2.err"),
-        read("rec.err")
-    );
+    let (err, read) = restarted_episode(o, "match_maker");
     let world = json_file(o, "world", &err);
     let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
     let expected_json: serde_json::Value =
@@ -1776,9 +1799,9 @@ fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupt
         world["outcome"]["counters"]["handled"]["match_maker_rejoined"],
         1,
         "{}",
-        read("w.err")
+        read("world.err")
     );
-    let mm2 = read("mm2.err");
+    let mm2 = read("match_maker_restarted.err");
     assert!(mm2.contains("took over episode"), "{mm2}");
     let rec = Recording::from_bag(&o.join("bag")).unwrap();
     assert!(rec.complete() && rec.truncated.is_none());
@@ -1798,27 +1821,7 @@ fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupt
 fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_the_gap() {
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path();
-    let script = format!(
-        "O={o}\n\
-         $B node matcher > /dev/null 2> $O/m.err & M=$!\n\
-         $B node match-maker --policy fixed:10 2> $O/mm.err & P=$!\n\
-         $B node recorder --out $O/bag 2> $O/rec1.err & R=$!\n\
-         $B node demand-generator --duration 7200 --with-recorder --decision-timeout 90 --json > $O/world.json 2> $O/w.err & W=$!\n\
-         for i in $(seq 1 300); do grep -q 'joined by its match_maker' $O/w.err 2>/dev/null && break; sleep 0.1; done\n\
-         sleep 1\nkill -9 $R\nsleep 0.5\n\
-         $B node recorder --out $O/bag --idle-timeout 90 --json > $O/recorder.json 2> $O/rec2.err & R2=$!\n\
-         wait $W\nwait $R2\nwait $P\nkill $M\nwait $M || true",
-        o = o.display()
-    );
-    let (ok, _out, err) = in_netns(&script);
-    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
-    assert!(
-        ok,
-        "{err}\n{}\n{}\n{}",
-        read("w.err"),
-        read("rec1.err"),
-        read("rec2.err")
-    );
+    let (err, read) = restarted_episode(o, "recorder");
     let world = json_file(o, "world", &err);
     let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
     let expected_json: serde_json::Value =
@@ -1828,9 +1831,9 @@ fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_
         world["outcome"]["counters"]["handled"]["recorder_rejoined"],
         1,
         "{}",
-        read("w.err")
+        read("world.err")
     );
-    let rec2 = read("rec2.err");
+    let rec2 = read("recorder_restarted.err");
     assert!(rec2.contains("took this recorder"), "{rec2}");
 
     // Two files, the first repaired (finished), listed in metadata.yaml; one bag to every reader.

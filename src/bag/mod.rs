@@ -61,6 +61,8 @@ impl FileInfo {
 /// Writes one bag directory.
 pub struct BagWriter {
     dir: PathBuf,
+    /// The current file: `<name>_<index>.mcap`.
+    index: u64,
     file_name: String,
     mcap: Option<mcap::Writer<BufWriter<File>>>,
     channels: Vec<Channel>,
@@ -114,6 +116,14 @@ fn add_channel(mcap: &mut mcap::Writer<BufWriter<File>>, topic: &Topic) -> Resul
         count: 0,
         sequence: 0,
     })
+}
+
+/// The name of storage file `index` of the bag in `dir`: `<dir's name>_<index>.mcap`.
+fn storage_file_name(dir: &Path, index: u64) -> String {
+    let name = dir
+        .file_name()
+        .map_or("bag".into(), |n| n.to_string_lossy().to_string());
+    format!("{name}_{index}.mcap")
 }
 
 /// The index of a bag's storage file `<name>_<index>.mcap` (`None` for other names).
@@ -218,14 +228,11 @@ impl BagWriter {
         earlier: Vec<FileInfo>,
         earlier_counts: BTreeMap<String, u64>,
     ) -> Result<Self> {
-        let name = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().to_string())
-            .unwrap_or_else(|| "bag".into());
-        let file_name = format!("{name}_{index}.mcap");
+        let file_name = storage_file_name(dir, index);
         let mcap = start_mcap(&dir.join(&file_name))?;
         let w = BagWriter {
             dir: dir.to_path_buf(),
+            index,
             file_name,
             mcap: Some(mcap),
             channels: Vec::new(),
@@ -285,13 +292,10 @@ impl BagWriter {
         let mut mcap = self.mcap.take().context("bag already finished")?;
         mcap.finish().context("cannot finish the MCAP file")?;
         drop(mcap);
-        let index = file_index(Path::new(&self.file_name)).unwrap_or(0) + 1;
-        let name = self
-            .dir
-            .file_name()
-            .map_or("bag".into(), |n| n.to_string_lossy().to_string());
+        self.index += 1;
+        let next = storage_file_name(&self.dir, self.index);
         self.earlier.push(FileInfo {
-            name: std::mem::replace(&mut self.file_name, format!("{name}_{index}.mcap")),
+            name: std::mem::replace(&mut self.file_name, next),
             first_ns: self.first_ns.take(),
             last_ns: std::mem::take(&mut self.last_ns),
             count: self.channels.iter().map(|c| c.count).sum(),

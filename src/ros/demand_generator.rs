@@ -133,8 +133,8 @@ pub fn run(
     }
     // A reader matched a moment ago may still miss a volatile sample: let the matches settle.
     // Under DDS Security a pair is matched before its crypto tokens have arrived, and a sample
-    // sent in between can be lost for good (seen once in five full-suite runs: the recorder
-    // never held tick 0), so a secured world waits longer.
+    // sent in between can be lost for good (seen in CI: the recorder never held tick 0), so a
+    // secured world waits longer.
     let secured = ros.keystore()?.is_some();
     std::thread::sleep(Duration::from_millis(if secured { 2000 } else { 300 }));
 

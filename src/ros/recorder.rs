@@ -357,12 +357,13 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
                                 confirmed = Some(s.tick);
                                 world_ticks.clear();
                                 let first = earlier_last_tick.map_or(0, |t| t + 1);
+                                log.info(&format!("the world took this recorder at tick {}", s.tick));
                                 if first <= s.tick {
                                     if let Some(w) = sink.as_mut() {
                                         w.record_gap(first, s.tick)?;
                                     }
+                                    log.info(&format!("ticks {first}–{} are a gap in the bag", s.tick));
                                 }
-                                log.info(&format!("the world took this recorder at tick {}: ticks {first}–{} are a gap in the bag", s.tick, s.tick));
                                 counters.handled("rejoined");
                                 owners_changed = true;
                             }
