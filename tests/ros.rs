@@ -1738,10 +1738,16 @@ fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in
 
 /// A recorded 7,200-s lockstep hailing episode (`fixed:10`, seed 1) in `o` whose `victim`
 /// (`match_maker` or `recorder`) gets kill -9 a second after the episode started and the same
-/// command again 0.5 s later. Fails with the nodes' logs unless every node ends well; returns
-/// the script's stderr and a reader of the files in `o` (`world.json`, `<node>.err`,
-/// `<victim>_restarted.err`).
-fn restarted_episode<'a>(o: &'a Path, victim: &str) -> (String, impl Fn(&str) -> String + 'a) {
+/// command again 0.5 s later. Fails with the nodes' logs unless every node ends well and the
+/// world's metrics equal the in-process episode's after one `<victim>_rejoined`; returns those
+/// metrics and a reader of the files in `o` (`world.json`, `<node>.err`, `<victim>_restarted.err`).
+fn restarted_episode<'a>(
+    o: &'a Path,
+    victim: &str,
+) -> (
+    ridematch::metrics::EpisodeMetrics,
+    impl Fn(&str) -> String + 'a,
+) {
     let command = |node: &str| match node {
         "match_maker" => "match-maker --policy fixed:10 --idle-timeout 90".to_string(),
         "recorder" => format!("recorder --out {}/bag --idle-timeout 90", o.display()),
@@ -1776,7 +1782,19 @@ fn restarted_episode<'a>(o: &'a Path, victim: &str) -> (String, impl Fn(&str) ->
         read(&format!("{victim}.err")),
         read(&format!("{victim}_restarted.err"))
     );
-    (err, read)
+    // In lockstep the world's result is the uninterrupted run's, after exactly one takeover.
+    let world = json_file(o, "world", &err);
+    let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(world["outcome"]["metrics"], expected_json);
+    assert_eq!(
+        world["outcome"]["counters"]["handled"][format!("{victim}_rejoined")],
+        1,
+        "{}",
+        read("world.err")
+    );
+    (expected, read)
 }
 
 /// kill -9 of the match-maker a second into a recorded lockstep episode, the same command again
@@ -1789,18 +1807,7 @@ fn restarted_episode<'a>(o: &'a Path, victim: &str) -> (String, impl Fn(&str) ->
 fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path();
-    let (err, read) = restarted_episode(o, "match_maker");
-    let world = json_file(o, "world", &err);
-    let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
-    let expected_json: serde_json::Value =
-        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
-    assert_eq!(world["outcome"]["metrics"], expected_json);
-    assert_eq!(
-        world["outcome"]["counters"]["handled"]["match_maker_rejoined"],
-        1,
-        "{}",
-        read("world.err")
-    );
+    let (expected, read) = restarted_episode(o, "match_maker");
     let mm2 = read("match_maker_restarted.err");
     assert!(mm2.contains("took over episode"), "{mm2}");
     let rec = Recording::from_bag(&o.join("bag")).unwrap();
@@ -1821,18 +1828,7 @@ fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupt
 fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_the_gap() {
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path();
-    let (err, read) = restarted_episode(o, "recorder");
-    let world = json_file(o, "world", &err);
-    let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
-    let expected_json: serde_json::Value =
-        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
-    assert_eq!(world["outcome"]["metrics"], expected_json);
-    assert_eq!(
-        world["outcome"]["counters"]["handled"]["recorder_rejoined"],
-        1,
-        "{}",
-        read("world.err")
-    );
+    let (expected, read) = restarted_episode(o, "recorder");
     let rec2 = read("recorder_restarted.err");
     assert!(rec2.contains("took this recorder"), "{rec2}");
 
