@@ -162,6 +162,16 @@ fn in_process_episode(
     (metrics, matches)
 }
 
+/// `ridematch evaluate --bag <bag> <extra>`, run to its end.
+fn evaluate_bag(bag: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(common::ridematch_bin())
+        .args(["evaluate", "--bag"])
+        .arg(bag)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
 fn python_readers(bag: &Path, truncated: bool) -> serde_json::Value {
     let mut cmd = Command::new(venv_python());
     cmd.arg(root().join("tests/python/check_bag.py")).arg(bag);
@@ -592,14 +602,7 @@ fn a_recorder_killed_with_sigkill_leaves_a_readable_bag() {
         "python decoded {decoded}"
     );
     // `evaluate` refuses the cut bag unless told to evaluate what it holds.
-    let evaluate = |extra: &[&str]| {
-        Command::new(common::ridematch_bin())
-            .args(["evaluate", "--bag"])
-            .arg(&bag)
-            .args(extra)
-            .output()
-            .unwrap()
-    };
+    let evaluate = |extra: &[&str]| evaluate_bag(&bag, extra);
     let refused = evaluate(&[]);
     assert!(!refused.status.success());
     let why = String::from_utf8_lossy(&refused.stderr);
@@ -645,14 +648,7 @@ fn a_recorder_stopped_with_sigterm_finishes_its_bag_and_evaluate_refuses_partial
     // The indexed readers (summary, chunk indexes) open it, not only a linear scan.
     let py = python_readers(&bag, false);
     assert!(py["rosbags"]["/ride/tick"].as_u64().unwrap() > 0);
-    let evaluate = |b: &Path, extra: &[&str]| {
-        Command::new(common::ridematch_bin())
-            .args(["evaluate", "--bag"])
-            .arg(b)
-            .args(extra)
-            .output()
-            .unwrap()
-    };
+    let evaluate = evaluate_bag;
     let refused = evaluate(&bag, &[]);
     assert!(!refused.status.success());
     assert!(
@@ -1874,14 +1870,7 @@ fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_
     assert!(rec.requests.iter().all(|r| !in_gap(r.stamp.sec as u32)));
 
     // evaluate names the gap and refuses; with --allow-partial it evaluates what is there.
-    let evaluate = |extra: &[&str]| {
-        Command::new(common::ridematch_bin())
-            .args(["evaluate", "--bag"])
-            .arg(&bag)
-            .args(extra)
-            .output()
-            .unwrap()
-    };
+    let evaluate = |extra: &[&str]| evaluate_bag(&bag, extra);
     let refused = evaluate(&[]);
     let why = String::from_utf8_lossy(&refused.stderr);
     assert!(!refused.status.success());
