@@ -350,6 +350,38 @@ impl Recording {
     }
 }
 
+/// Whether `dir` holds a bag already, and of which episode (what a recorder asks before it
+/// writes there): `None` for a new (or empty) directory; `Some(last)` when it holds a bag of the
+/// episode `nonce`, with the last tick its files hold (a recorder restarted mid-episode continues
+/// it); an error for another episode's, or for one that is whole.
+pub fn continuable_bag(dir: &Path, nonce: u64) -> Result<Option<Option<u32>>> {
+    let empty = std::fs::read_dir(dir).map_or(true, |mut d| d.next().is_none());
+    if empty {
+        return Ok(None);
+    }
+    let rec = Recording::from_bag(dir).with_context(|| {
+        format!(
+            "{} exists and is not a bag this recorder can continue: choose another run id",
+            dir.display()
+        )
+    })?;
+    let e = rec
+        .episode()
+        .with_context(|| format!("{} holds no episode", dir.display()))?;
+    anyhow::ensure!(
+        e.nonce == nonce && !rec.complete(),
+        "{} already holds {} episode {}: choose another run id",
+        dir.display(),
+        if e.nonce == nonce {
+            "all of"
+        } else {
+            "another"
+        },
+        e.run_id
+    );
+    Ok(Some(rec.ticks.iter().map(|t| t.tick).max()))
+}
+
 /// Runs `policies` on the recorded scenario (in-process, with the recorded world rules).
 pub fn replay(
     rec: &Recording,

@@ -17,7 +17,21 @@ pub struct Qos {
 /// Deep enough for a whole default episode on one topic (≈ 5,000 driver-state changes), so even a
 /// stalled reader loses nothing; the world also never runs more than [`RECORDER_MAX_LAG_TICKS`]
 /// ahead of the recorder.
+///
+/// The depth is also what every node holds in memory: RustDDS keeps the last `depth` samples of a
+/// topic in each writer's history and each reader's cache, taken or not. A topic's memory grows
+/// until it holds `depth` samples and then stays flat; topics of a few samples per tick use
+/// [`TICK_DEPTH`], so that point comes within a few episodes (at 16,384, the 20 batches of a
+/// default episode took 800 episodes to fill it: 0.09 MB more per episode in every node that
+/// reads or writes them).
 pub const STREAM_DEPTH: i32 = 16_384;
+/// For topics of at most a few samples per tick (ticks, clock, decisions, batches in parts,
+/// snapshots in parts): more than 100 ticks' worth, far beyond the [`RECORDER_MAX_LAG_TICKS`] a
+/// reader may lag.
+pub const TICK_DEPTH: i32 = 1_024;
+/// Of progress reports a late reader gets this many (transient-local): an episode's JOINED and
+/// DONE, and the recorder's HOLDS of the last 2,000 ticks.
+pub const HISTORY_DEPTH: i32 = 256;
 /// How many ticks the world may run ahead of the recorder's last complete tick.
 pub const RECORDER_MAX_LAG_TICKS: u32 = 8;
 
@@ -31,7 +45,13 @@ pub const RELIABLE_STREAM: Qos = Qos {
 pub const RELIABLE_HISTORY: Qos = Qos {
     reliable: true,
     transient_local: true,
-    depth: STREAM_DEPTH,
+    depth: HISTORY_DEPTH,
+};
+/// A stream of a few samples per tick.
+pub const RELIABLE_PER_TICK: Qos = Qos {
+    reliable: true,
+    transient_local: false,
+    depth: TICK_DEPTH,
 };
 pub const LATCHED: Qos = Qos {
     reliable: true,
@@ -115,7 +135,7 @@ topic!(
     TICK,
     "/ride/tick",
     rm::WorldTick,
-    RELIABLE_STREAM,
+    RELIABLE_PER_TICK,
     "demand_generator",
     "match_maker, matcher, recorder",
     "end of a tick's world messages, with running totals so readers can check completeness"
@@ -124,7 +144,7 @@ topic!(
     CLOCK,
     "/clock",
     rosgraph_msgs::Clock,
-    RELIABLE_STREAM,
+    RELIABLE_PER_TICK,
     "demand_generator",
     "recorder (and any use_sim_time node)",
     "sim time: seconds since the episode start, one per tick"
@@ -133,7 +153,7 @@ topic!(
     DECISIONS,
     "/match/decisions",
     rm::MatchDecision,
-    RELIABLE_STREAM,
+    RELIABLE_PER_TICK,
     "match_maker",
     "demand_generator, recorder",
     "the timing decision of every tick with the observation it was made on"
@@ -142,7 +162,7 @@ topic!(
     ASSIGNMENTS,
     "/match/assignments",
     rm::Assignments,
-    RELIABLE_STREAM,
+    RELIABLE_PER_TICK,
     "match_maker",
     "demand_generator, recorder",
     "the batch of a match decision: driver → request(s), pickup/detour, solve time"
@@ -212,7 +232,7 @@ topic!(
     SNAPSHOT,
     "/ride/snapshot",
     rm::WorldSnapshot,
-    RELIABLE_STREAM,
+    RELIABLE_PER_TICK,
     "demand_generator",
     "match_maker, recorder",
     "the pool and history at the tick being decided, for a match-maker that rejoins a running episode (in parts when large); names the match-maker the world obeys from then on"

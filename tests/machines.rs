@@ -1,19 +1,23 @@
 //! The node state machines (`ridematch::machine`) wired together in memory, without DDS: the
 //! world's outputs go to the match-maker, its calls to the matcher's `solve`, its outputs back to
 //! the world, with invented senders and an invented clock. Lockstep must equal the in-process
-//! episode; wall pacing must count what comes late and never wait.
+//! episode; wall pacing must count what comes late and never wait. The recorder machine writes
+//! real bag files, which must evaluate to the in-process episode.
 
 mod common;
 
+use ridematch::bag::BagWriter;
 use ridematch::data::RoadData;
 use ridematch::experiment::run_episode;
 use ridematch::machine::match_maker::{self, MatchMaker};
 use ridematch::machine::matcher::solve;
+use ridematch::machine::recorder::{self, Recorder, Sample};
 use ridematch::machine::world::{self, Clock, WorldMachine};
 use ridematch::matching::Mode;
 use ridematch::msgs::ridematch_msgs as rm;
 use ridematch::policy::PolicySpec;
 use ridematch::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
+use ridematch::topics;
 use ridematch::wire::Participant;
 use std::time::{Duration, Instant};
 
@@ -532,4 +536,374 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
         "the old recorder's reports are refused"
     );
     assert_eq!(out.metrics, in_process(&setup, seed(0), "fixed:30"));
+}
+
+/// A recorder machine with its bag: what the shell does with its outputs, on files in `dir`.
+struct RecorderUnderTest {
+    rec: Recorder,
+    dir: std::path::PathBuf,
+    bag: Option<BagWriter>,
+    /// Its progress reports, to deliver to the world.
+    reports: Vec<rm::Progress>,
+    complete: Option<(rm::Progress, ridematch::wire::Counters)>,
+    gaps: Vec<(u32, u32)>,
+}
+
+impl RecorderUnderTest {
+    fn new(participant: Participant, dir: &std::path::Path) -> Self {
+        RecorderUnderTest {
+            rec: Recorder::new(recorder::Config {
+                node: "/recorder".into(),
+                participant,
+            }),
+            dir: dir.to_path_buf(),
+            bag: None,
+            reports: Vec::new(),
+            complete: None,
+            gaps: Vec::new(),
+        }
+    }
+
+    /// Steps the machine at `now` and carries out what it asks for.
+    fn step(&mut self, now: Instant) {
+        self.rec.step(now, 0).unwrap();
+        loop {
+            let out = self.rec.take_output();
+            if out.is_empty() {
+                return;
+            }
+            for o in out {
+                match o {
+                    recorder::Output::Open(e) => {
+                        let earlier =
+                            ridematch::replay::continuable_bag(&self.dir, e.nonce).unwrap();
+                        let mut bag = if earlier.is_some() {
+                            BagWriter::resume(&self.dir).unwrap()
+                        } else {
+                            BagWriter::create(&self.dir).unwrap()
+                        };
+                        for t in topics::RECORDED {
+                            bag.add_topic(t).unwrap();
+                        }
+                        bag.add_topic(&topics::MAP).unwrap();
+                        // Chunks close at the recorder's HOLDS only: what a kill loses is fixed.
+                        bag.flush_interval = Duration::from_secs(3600);
+                        self.bag = Some(bag);
+                        self.rec.on_bag(earlier, now, 0).unwrap();
+                    }
+                    recorder::Output::Join { progress, .. }
+                    | recorder::Output::Progress(progress) => self.reports.push(progress),
+                    recorder::Output::Write {
+                        channel,
+                        sim_ns,
+                        wall_ns,
+                        data,
+                    } => self
+                        .bag
+                        .as_mut()
+                        .unwrap()
+                        .write(channel, sim_ns, wall_ns, &data)
+                        .unwrap(),
+                    recorder::Output::Flush => self.bag.as_mut().unwrap().flush().unwrap(),
+                    recorder::Output::Gap { first, last } => {
+                        self.gaps.push((first, last));
+                        self.bag.as_mut().unwrap().record_gap(first, last).unwrap()
+                    }
+                    recorder::Output::Complete { last, counters } => {
+                        self.bag.take().unwrap().finish().unwrap();
+                        self.reports.push(last.clone());
+                        self.complete = Some((last, counters));
+                    }
+                }
+            }
+        }
+    }
+
+    /// One world output, as sent by the world.
+    fn world(&mut self, o: &world::Output, now: Instant) {
+        let sample = |s| Ok((s, WORLD));
+        match o.clone() {
+            world::Output::Episode(e) => self.rec.on_episode(Ok((e, WORLD))),
+            world::Output::Request(r) => self.rec.on_sample(sample(Sample::Requests(r)), 0),
+            world::Output::DriverState(d) => self.rec.on_sample(sample(Sample::Drivers(d)), 0),
+            world::Output::Event(e) => self.rec.on_sample(sample(Sample::Events(e)), 0),
+            world::Output::Tick(t) => self.rec.on_sample(sample(Sample::Tick(t)), 0),
+            world::Output::Clock(c) => self.rec.on_sample(sample(Sample::Clock(c)), 0),
+            world::Output::Snapshot(s) => self.rec.on_snapshot(Ok((s, WORLD))),
+            world::Output::Counters(_) => return,
+        }
+        self.step(now);
+    }
+
+    /// One match-maker output, as sent by the match-maker.
+    fn match_maker(&mut self, o: &match_maker::Output, now: Instant) {
+        match o.clone() {
+            match_maker::Output::Join { progress, .. } | match_maker::Output::Done(progress) => {
+                self.rec.on_progress(Ok((progress, MATCH_MAKER)))
+            }
+            match_maker::Output::Decision(d) => self
+                .rec
+                .on_sample(Ok((Sample::Decisions(d), MATCH_MAKER)), 0),
+            match_maker::Output::Assignments(a) => self
+                .rec
+                .on_sample(Ok((Sample::Assignments(a), MATCH_MAKER)), 0),
+            _ => return,
+        }
+        self.step(now);
+    }
+
+    /// Its reports reach the world, as sent by `me`.
+    fn report_to(&mut self, w: &mut WorldMachine, me: Participant, now: Instant) {
+        for p in self.reports.drain(..) {
+            w.on_progress(Ok((p, me)), now).unwrap();
+        }
+    }
+}
+
+/// One lockstep round: the world's output to the match-maker and the recorders, the
+/// match-maker's to the world and the recorders, the recorders' reports to the world. Whether
+/// anything was sent.
+fn round(
+    setup: &Setup,
+    w: &mut WorldMachine,
+    mm: &mut MatchMaker,
+    recorders: &mut [(&mut RecorderUnderTest, Participant)],
+    now: Instant,
+) -> bool {
+    let out = w.take_output();
+    let mut busy = !out.is_empty();
+    for o in &out {
+        for (r, _) in recorders.iter_mut() {
+            r.world(o, now);
+        }
+        match o.clone() {
+            world::Output::Episode(e) => mm.on_episode(Ok((e, WORLD))).unwrap(),
+            world::Output::Request(r) => mm.on_request(Ok((r, WORLD))).unwrap(),
+            world::Output::DriverState(d) => mm.on_driver(Ok((d, WORLD))).unwrap(),
+            world::Output::Event(e) => mm.on_event(Ok((e, WORLD))).unwrap(),
+            world::Output::Tick(t) => mm.on_tick(Ok((t, WORLD))).unwrap(),
+            world::Output::Snapshot(s) => {
+                mm.on_snapshot(Ok((s, WORLD)), Some(MATCH_MAKER)).unwrap()
+            }
+            world::Output::Clock(_) | world::Output::Counters(_) => {}
+        }
+    }
+    mm.step().unwrap();
+    let sent = match_maker_output(mm, setup);
+    busy |= !sent.is_empty();
+    for o in &sent {
+        for (r, _) in recorders.iter_mut() {
+            r.match_maker(o, now);
+        }
+    }
+    to_world(sent, w, MATCH_MAKER, now);
+    for (r, me) in recorders.iter_mut() {
+        busy |= !r.reports.is_empty();
+        r.report_to(w, *me, now);
+    }
+    busy
+}
+
+#[test]
+fn a_recorder_in_memory_writes_bags_that_evaluate_to_the_in_process_episodes() {
+    const RECORDER: Participant = Participant([4; 12]);
+    let setup = setup(Mode::Hailing, 200, 30);
+    let tmp = tempfile::tempdir().unwrap();
+    let mut mm = match_maker("fixed:30");
+    let mut r = RecorderUnderTest::new(RECORDER, &tmp.path().join("unused"));
+    // Episode after episode, one bag each.
+    for k in 0..2 {
+        let dir = tmp.path().join(format!("bag-{k}"));
+        r.dir = dir.clone();
+        let mut w = world_with(&setup, seed(k), Clock::Lockstep, true);
+        let now = Instant::now();
+        w.start(&setup, now);
+        let mut rounds = 0;
+        while r.complete.is_none() {
+            round(&setup, &mut w, &mut mm, &mut [(&mut r, RECORDER)], now);
+            rounds += 1;
+            assert!(rounds < 10_000, "stuck at tick {}", w.tick());
+        }
+        assert!(w.is_finished());
+        let (last, counters) = r.complete.take().unwrap();
+        assert_eq!(last.kind, rm::Progress::HOLDS);
+        assert_eq!(last.tick, w.tick());
+        assert_eq!(counters.rejected_total(), 0, "{counters:?}");
+        assert!(r.gaps.is_empty());
+        assert!(!r.rec.in_episode(), "it waits for the next episode");
+        let rec = ridematch::replay::Recording::from_bag(&dir).unwrap();
+        assert!(rec.complete() && rec.gaps().is_empty());
+        assert_eq!(rec.episode().unwrap().nonce, w.nonce());
+        let expected = in_process(&setup, seed(k), "fixed:30");
+        assert_eq!(rec.metrics().unwrap(), expected, "episode {k}");
+        assert_eq!(w.outcome().metrics, expected);
+    }
+}
+
+#[test]
+fn a_recorder_keeps_a_sample_of_a_writer_not_yet_known_and_refuses_a_strangers() {
+    const RECORDER: Participant = Participant([4; 12]);
+    let setup = setup(Mode::Hailing, 60, 0);
+    let tmp = tempfile::tempdir().unwrap();
+    let mut r = RecorderUnderTest::new(RECORDER, &tmp.path().join("bag"));
+    let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
+    let now = Instant::now();
+    w.start(&setup, now);
+    for o in &w.take_output() {
+        r.world(o, now);
+    }
+    assert!(r.rec.in_episode());
+    // A decision overtakes its match-maker's JOINED: it waits, and is written once it joined.
+    let decision = rm::MatchDecision {
+        stamp: ridematch::msgs::stamp(0),
+        tick: 0,
+        ..Default::default()
+    };
+    let messages = |r: &mut RecorderUnderTest| r.rec.journal().counters.handled["messages"];
+    assert_eq!(messages(&mut r), 1, "the episode");
+    r.rec
+        .on_sample(Ok((Sample::Decisions(decision.clone()), MATCH_MAKER)), 0);
+    r.step(now);
+    assert_eq!(messages(&mut r), 1, "kept, not written");
+    r.rec.on_progress(Ok((
+        rm::Progress {
+            stamp: ridematch::msgs::stamp(0),
+            node: "/match_maker".into(),
+            role: rm::Progress::ROLE_MATCH_MAKER,
+            kind: rm::Progress::JOINED,
+            episode: w.nonce(),
+            tick: 0,
+        },
+        MATCH_MAKER,
+    )));
+    r.step(now);
+    assert_eq!(messages(&mut r), 2, "written once its writer joined");
+    // A stranger's decision and world sample are refused.
+    r.rec
+        .on_sample(Ok((Sample::Decisions(decision), STRANGER)), 0);
+    r.rec
+        .on_sample(Ok((Sample::Clock(Default::default()), STRANGER)), 0);
+    r.step(now);
+    assert_eq!(messages(&mut r), 2);
+    let counters = r.rec.abandon();
+    assert_eq!(counters.rejected_total(), 2, "{counters:?}");
+    assert!(!r.rec.in_episode());
+}
+
+#[test]
+fn a_restarted_recorder_continues_the_bag_after_the_world_takes_it_and_the_gap_is_recorded() {
+    const RECORDER: Participant = Participant([4; 12]);
+    const RESTARTED: Participant = Participant([5; 12]);
+    let setup = setup(Mode::Hailing, 300, 60);
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("bag");
+    let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
+    let mut mm = match_maker("fixed:30");
+    let mut first = RecorderUnderTest::new(RECORDER, &dir);
+    let t0 = Instant::now();
+    w.start(&setup, t0);
+    let episode = w
+        .take_output()
+        .into_iter()
+        .inspect(|o| {
+            first.world(o, t0);
+            if let world::Output::Episode(e) = o {
+                mm.on_episode(Ok((e.clone(), WORLD))).unwrap();
+            }
+        })
+        .find_map(|o| match o {
+            world::Output::Episode(e) => Some(e),
+            _ => None,
+        })
+        .unwrap();
+    // The first recorder records up to tick 100, then dies: its open file is cut off.
+    let mut rounds = 0;
+    while w.tick() <= 100 {
+        round(&setup, &mut w, &mut mm, &mut [(&mut first, RECORDER)], t0);
+        rounds += 1;
+        assert!(rounds < 10_000, "stuck at tick {}", w.tick());
+    }
+    let held_by_first = first.rec.confirmed().unwrap();
+    // kill -9: what was not flushed never reaches the file.
+    std::mem::forget(first);
+    while round(&setup, &mut w, &mut mm, &mut [], t0) {}
+    let held_at = w.tick();
+    assert!(
+        held_at <= held_by_first + 9,
+        "the world holds for its recorder"
+    );
+    // The same command again: the episode (transient-local) comes again, the bag is continued.
+    let mut second = RecorderUnderTest::new(RESTARTED, &dir);
+    let later = t0 + Duration::from_millis(1600);
+    second.world(&world::Output::Episode(episode), later);
+    assert!(second.rec.resyncing());
+    assert_eq!(second.reports.len(), 1, "JOINED");
+    // Not taken yet: it says JOINED again each second, and writes nothing meanwhile.
+    second.step(later + Duration::from_millis(500));
+    assert_eq!(second.reports.len(), 1);
+    second.step(later + Duration::from_millis(1000));
+    assert_eq!(second.reports.len(), 2);
+    let again = later + Duration::from_millis(1000);
+    second.report_to(&mut w, RESTARTED, again);
+    let mut rounds = 0;
+    while second.complete.is_none() {
+        round(
+            &setup,
+            &mut w,
+            &mut mm,
+            &mut [(&mut second, RESTARTED)],
+            again,
+        );
+        rounds += 1;
+        assert!(rounds < 10_000, "stuck at tick {}", w.tick());
+    }
+    let (_, counters) = second.complete.take().unwrap();
+    assert_eq!(counters.handled["rejoined"], 1, "{counters:?}");
+    let rec = ridematch::replay::Recording::from_bag(&dir).unwrap();
+    assert!(rec.complete());
+    assert_eq!(second.gaps.len(), 1);
+    let (gap_first, gap_last) = second.gaps[0];
+    assert!(
+        gap_first <= held_by_first + 1,
+        "{gap_first} {held_by_first}: flushed at a HOLDS"
+    );
+    assert!(
+        (held_at - 1..=held_at + 1).contains(&gap_last),
+        "{gap_last} {held_at}"
+    );
+    assert_eq!(
+        rec.gaps(),
+        second.gaps,
+        "the bag lacks just the gap's ticks"
+    );
+    assert_eq!(w.outcome().metrics, in_process(&setup, seed(0), "fixed:30"));
+}
+
+#[test]
+fn a_restarted_recorder_that_is_never_taken_gives_up_with_the_reason() {
+    const RECORDER: Participant = Participant([4; 12]);
+    let setup = setup(Mode::Hailing, 60, 0);
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("bag");
+    let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
+    let t0 = Instant::now();
+    w.start(&setup, t0);
+    let out = w.take_output();
+    // A bag of the episode with tick 0 in it, as a recorder left it.
+    let mut first = RecorderUnderTest::new(RECORDER, &dir);
+    for o in &out {
+        first.world(o, t0);
+    }
+    first.bag.take().unwrap().finish().unwrap();
+    let mut second = RecorderUnderTest::new(RECORDER, &dir);
+    for o in &out {
+        second.world(o, t0);
+    }
+    assert!(second.rec.resyncing());
+    let err = second
+        .rec
+        .step(t0 + recorder::REJOIN_WAIT, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("did not take this recorder"), "{err}");
 }

@@ -1109,9 +1109,9 @@ fn a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded() {
     let expected_json: serde_json::Value =
         serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
     assert_eq!(metrics(&clean["world"]), expected_json);
-    // Refused, not stored. DDS itself sheds most of a flood (both sides keep KeepLast(16384), and
-    // the flooding writer overwrites what is not yet acknowledged): thousands still arrive, and
-    // each one taken is counted.
+    // Refused, not stored. DDS itself sheds most of a flood (the readers keep KeepLast(16384) of
+    // requests and KeepLast(1024) of decisions, and the flooding writer overwrites what is not
+    // yet acknowledged): thousands still arrive, and each one taken is counted.
     let refused = |v: &serde_json::Value| rejected(v, "foreign_participant");
     let (w, mm) = (
         refused(&flooded["world"]["outcome"]["counters"]),
@@ -1121,7 +1121,7 @@ fn a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded() {
     assert!(w > 1_000 && mm > 1_000, "world {w}, match_maker {mm}");
     assert_eq!(refused(&clean["match_maker"]["counters"]), 0);
     // Peak memory of each node under the flood stays within a bounded margin of the clean run's
-    // (the readers' queues are KeepLast(16384); nothing refused is kept).
+    // (the readers' queues are KeepLast; nothing refused is kept).
     for node in ["world", "match_maker", "recorder"] {
         let (c, f) = (
             clean[node]["peak_rss_mb"].as_f64().unwrap(),

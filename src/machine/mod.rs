@@ -9,6 +9,7 @@
 //! | [`world::WorldMachine`] | `ros::demand_generator` | one episode of the world: publishes what happens, applies decided batches |
 //! | [`match_maker::MatchMaker`] | `ros::match_maker` | episode after episode: the pool from the topics, the timing policy each tick |
 //! | [`matcher::solve`] | `ros::matcher` | one `MatchBatch` pool solved, or refused with the reason |
+//! | [`recorder::Recorder`] | `ros::recorder` | episode after episode: what the topics' owners publish, as bag writes; confirms whole ticks |
 //! | [`lifecycle::Lifecycle`] | `ros::lifecycle` | every node's managed-node state (configure, activate, deactivate, shutdown) |
 //!
 //! The protocol both speak is docs/ARCHITECTURE.md, "Lockstep protocol".
@@ -16,6 +17,7 @@
 pub mod lifecycle;
 pub mod match_maker;
 pub mod matcher;
+pub mod recorder;
 pub mod world;
 
 use crate::wire::{Counters, Reject};

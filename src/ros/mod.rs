@@ -15,8 +15,10 @@
 //! across topics), calls the matcher when it matches, publishes the `Assignments` and then the
 //! `MatchDecision` for t. The world applies them and only then runs tick t+1; it also never runs
 //! more than [`crate::topics::RECORDER_MAX_LAG_TICKS`] ahead of the recorder's `Progress`. Every
-//! topic is reliable with a KeepLast depth of a whole episode on both sides. So nothing is lost
-//! and a run is exactly the in-process `ridematch simulate` episode of the same seed.
+//! topic is reliable, with a KeepLast depth on both sides far beyond what a reader may lag (a
+//! whole default episode for the world's streams, over 100 ticks for the per-tick topics). So
+//! nothing is lost and a run is exactly the in-process `ridematch simulate` episode of the same
+//! seed.
 //!
 //! ## Network safety
 //! Participants bind to loopback only unless `--all-interfaces` is given; the domain id comes from

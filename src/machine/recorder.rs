@@ -1,0 +1,636 @@
+//! The recorder as a state machine (the `recorder` node without DDS or files), episode after
+//! episode.
+//!
+//! An `Episode` asks the shell to open its bag ([`Output::Open`]); the shell answers with
+//! [`Recorder::on_bag`], saying whether the directory already held part of this episode (a
+//! recorder restarted mid-episode continues it). The machine then writes every sample of the
+//! recorded topics that comes from the topic's owner (the episode's world, or the match-maker that
+//! joined it) as [`Output::Write`], holds samples whose owner is not known yet (DDS does not order
+//! across writers), refuses the rest, and confirms tick after tick once the tick's world data are
+//! all there and (in lockstep) it is decided. Every [`topics::RECORDER_MAX_LAG_TICKS`] confirmed
+//! ticks it promises what is on disk ([`Output::Flush`], then a `HOLDS` progress): the world never
+//! runs further ahead. The final tick ends the episode ([`Output::Complete`]).
+//!
+//! A recorder that continues a bag holds every sample until the world takes it (its
+//! `WorldSnapshot` names this recorder), saying `JOINED` again every second meanwhile; the ticks
+//! between the earlier files' last one and the snapshot's are a gap ([`Output::Gap`]), and the
+//! samples stamped in it are dropped (`gap_samples_dropped`).
+
+use super::Journal;
+use crate::mapview::MapView;
+use crate::msgs::{cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, stamp};
+use crate::topics;
+use crate::wire::{self, Counters, Ownership, Participant, Reject};
+use anyhow::{bail, Result};
+use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::time::{Duration, Instant};
+
+/// Samples whose writer's role nobody holds yet (DDS does not order across writers: a decision
+/// may overtake its match_maker's JOINED), kept until it is known. At most this many; more are
+/// refused.
+pub const MAX_PENDING: usize = 10_000;
+
+/// JOINED messages kept while the recorder waits for the episode they name.
+const MAX_EARLY_JOINS: usize = 64;
+
+/// How long a recorder that continues a bag waits for the world to take it (its snapshot).
+pub const REJOIN_WAIT: Duration = Duration::from_secs(10);
+
+/// How often a recorder waiting to be taken says JOINED again (the world takes a new recorder
+/// only once the old one has been silent for a while).
+pub const REJOIN_EVERY: Duration = Duration::from_secs(1);
+
+/// A sample of a recorded topic, decoded.
+#[derive(Debug, Clone)]
+pub enum Sample {
+    Requests(rm::RideRequest),
+    Drivers(rm::DriverState),
+    Events(rm::RideEvent),
+    Tick(rm::WorldTick),
+    Clock(rosgraph_msgs::Clock),
+    Decisions(rm::MatchDecision),
+    Assignments(rm::Assignments),
+}
+
+impl Sample {
+    /// The tick the sample belongs to (its stamp's whole seconds), if it has a stamp.
+    fn tick(&self) -> Option<u32> {
+        self.sim_stamp().map(|t| t.sec.max(0) as u32)
+    }
+
+    fn sim_stamp(&self) -> Option<&crate::msgs::builtin_interfaces::Time> {
+        use crate::msgs::RosMessage;
+        match self {
+            Sample::Requests(m) => m.sim_stamp(),
+            Sample::Drivers(m) => m.sim_stamp(),
+            Sample::Events(m) => m.sim_stamp(),
+            Sample::Tick(m) => m.sim_stamp(),
+            Sample::Clock(m) => m.sim_stamp(),
+            Sample::Decisions(m) => m.sim_stamp(),
+            Sample::Assignments(m) => m.sim_stamp(),
+        }
+    }
+
+    /// Whether the match_maker (not the world) is the topic's writer.
+    fn is_match_makers(&self) -> bool {
+        matches!(self, Sample::Decisions(_) | Sample::Assignments(_))
+    }
+
+    /// The topic it came on.
+    fn topic(&self) -> &'static topics::Topic {
+        match self {
+            Sample::Requests(_) => &topics::REQUESTS,
+            Sample::Drivers(_) => &topics::DRIVER_STATES,
+            Sample::Events(_) => &topics::EVENTS,
+            Sample::Tick(_) => &topics::TICK,
+            Sample::Clock(_) => &topics::CLOCK,
+            Sample::Decisions(_) => &topics::DECISIONS,
+            Sample::Assignments(_) => &topics::ASSIGNMENTS,
+        }
+    }
+
+    fn encode(&self) -> Result<Vec<u8>> {
+        match self {
+            Sample::Requests(m) => cdr_encode(m),
+            Sample::Drivers(m) => cdr_encode(m),
+            Sample::Events(m) => cdr_encode(m),
+            Sample::Tick(m) => cdr_encode(m),
+            Sample::Clock(m) => cdr_encode(m),
+            Sample::Decisions(m) => cdr_encode(m),
+            Sample::Assignments(m) => cdr_encode(m),
+        }
+    }
+}
+
+/// The bag channel of a recorded topic (the order of [`topics::RECORDED`]).
+fn channel(t: &topics::Topic) -> usize {
+    topics::recorded_channel(t).expect("the recorder records this topic")
+}
+
+/// The channel of `/ride/map`, after the recorded topics.
+pub const MAP_CHANNEL: usize = topics::RECORDED.len();
+
+/// Nanoseconds of a stamp (negative stamps, refused elsewhere, count as 0).
+fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
+    (t.sec.max(0) as u64) * 1_000_000_000 + t.nanosec as u64
+}
+
+/// Something the recorder does, in order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Output {
+    /// A new episode: open its bag (a new one, or the next file of the one in its directory) and
+    /// answer with [`Recorder::on_bag`] before anything else.
+    Open(rm::Episode),
+    /// Join the episode: publish `progress` once the node hears every topic it records.
+    Join {
+        progress: rm::Progress,
+        run_id: String,
+    },
+    /// Publish this progress now (JOINED again while waiting to be taken, or HOLDS).
+    Progress(rm::Progress),
+    /// Write one message into the open bag: `sim_ns` is its place on the bag's timeline
+    /// (simulated time), `wall_ns` when it arrived.
+    Write {
+        channel: usize,
+        sim_ns: u64,
+        wall_ns: u64,
+        data: Vec<u8>,
+    },
+    /// Close the chunk being written (a HOLDS that promises what is on disk follows).
+    Flush,
+    /// Ticks `first..=last` are missing from the bag (recorded in its metadata).
+    Gap { first: u32, last: u32 },
+    /// The episode is whole: finish the bag, then publish `last` (the final HOLDS).
+    Complete {
+        last: rm::Progress,
+        counters: Counters,
+    },
+}
+
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// This node's name, in its `Progress` messages.
+    pub node: String,
+    /// This node's participant, as the world names it in a snapshot.
+    pub participant: Participant,
+}
+
+/// A recorder that continues a bag, until the world takes it.
+#[derive(Debug)]
+struct Resync {
+    since: Instant,
+    last_join: Instant,
+    /// The last tick the earlier files hold.
+    earlier_last_tick: Option<u32>,
+}
+
+/// What the recorder knows of the episode it records (or waits for).
+#[derive(Default)]
+struct Session {
+    owners: wire::Owners,
+    /// The episode whose bag the shell is opening.
+    opening: Option<rm::Episode>,
+    /// A bag is open (the episode is being recorded).
+    open: bool,
+    nonce: u64,
+    /// Samples waiting for their writer's role to be known, with the wall time they arrived.
+    pending: Vec<(Sample, Participant, u64)>,
+    /// Only a change of owners can settle the older kept samples.
+    owners_changed: bool,
+    /// JOINED messages that overtook the episode they name.
+    early_joins: Vec<(rm::Progress, Participant)>,
+    /// Participants that said JOINED as match_maker after the owner did: maybe a match_maker
+    /// about to take over (the world's snapshot will say), so their samples wait.
+    candidates: HashSet<Participant>,
+    /// World samples written: (requests, driver states, events).
+    received: (u64, u64, u64),
+    /// World ticks not yet confirmed, by tick.
+    world_ticks: BTreeMap<u32, rm::WorldTick>,
+    /// Decisions of ticks not yet confirmed: whether the tick matched.
+    decided: BTreeMap<u32, bool>,
+    /// Ticks not yet confirmed whose batch is here.
+    batches: BTreeSet<u32>,
+    confirmed: Option<u32>,
+    /// Ticks before this are the world's warm-up: no decision is expected for them.
+    warmup_s: u32,
+    /// A world paced by the wall clock does not wait for decisions: a tick is whole with its
+    /// world data, and a decision that comes (late or never) is recorded as it arrives.
+    paced: bool,
+    /// The latest simulated time seen: the bag time of a message without a stamp.
+    sim_now_ns: u64,
+    map: MapView,
+    /// The map needs the whole history of the vehicles: it is drawn only from tick 0 on (not
+    /// after a rejoin).
+    draw_map: bool,
+    resync: Option<Resync>,
+    /// Samples at or before this tick belong to the gap (the world's snapshot tick).
+    resumed_after: Option<u32>,
+}
+
+/// The recorder (see the module doc).
+pub struct Recorder {
+    cfg: Config,
+    journal: Journal,
+    session: Session,
+    out: Vec<Output>,
+}
+
+impl Recorder {
+    pub fn new(cfg: Config) -> Self {
+        Recorder {
+            cfg,
+            journal: Journal::default(),
+            session: Session::default(),
+            out: Vec::new(),
+        }
+    }
+
+    /// What to do, in order.
+    pub fn take_output(&mut self) -> Vec<Output> {
+        std::mem::take(&mut self.out)
+    }
+
+    pub fn journal(&mut self) -> &mut Journal {
+        &mut self.journal
+    }
+
+    /// Whether an episode is being recorded (silence then means the world died).
+    pub fn in_episode(&self) -> bool {
+        self.session.open
+    }
+
+    /// Whether it waits for the world to take it (it continues a bag).
+    pub fn resyncing(&self) -> bool {
+        self.session.resync.is_some()
+    }
+
+    /// The last tick held whole, if any.
+    pub fn confirmed(&self) -> Option<u32> {
+        self.session.confirmed
+    }
+
+    /// An `Episode` sample: the first one of a world starts recording it ([`Output::Open`]).
+    pub fn on_episode(&mut self, m: Result<(rm::Episode, Participant), Reject>) {
+        // Never a path from the network: the run id names a directory under the bags dir.
+        let first = m.and_then(|(e, from)| {
+            wire::check_run_id(&e.run_id)?;
+            let first = self.session.owners.episode(from, e.nonce)?;
+            Ok((e, first))
+        });
+        match first {
+            Ok((e, true)) => {
+                self.session.warmup_s = e.warmup_s;
+                self.session.paced = e.clock_factor > 0.0;
+                self.session.opening = Some(e.clone());
+                self.out.push(Output::Open(e));
+            }
+            // The same episode again (a transient-local copy).
+            Ok((_, false)) => {}
+            Err(r) => self.journal.reject("episode", r),
+        }
+    }
+
+    /// The shell opened the bag of the episode of [`Output::Open`]: `earlier` is `None` for a new
+    /// bag, `Some(last)` when it continues one whose files hold ticks up to `last`. `now` and
+    /// `wall_ns` are the time.
+    pub fn on_bag(
+        &mut self,
+        earlier: Option<Option<u32>>,
+        now: Instant,
+        wall_ns: u64,
+    ) -> Result<()> {
+        let s = &mut self.session;
+        let Some(e) = s.opening.take() else {
+            bail!("a bag was opened without an episode to record");
+        };
+        s.draw_map = earlier.is_none();
+        if let Some(last) = earlier {
+            s.resync = Some(Resync {
+                since: now,
+                last_join: now,
+                earlier_last_tick: last,
+            });
+        }
+        self.out.push(Output::Write {
+            channel: channel(&topics::EPISODE),
+            sim_ns: s.sim_now_ns,
+            wall_ns,
+            data: cdr_encode(&e)?,
+        });
+        self.journal.handled("messages");
+        self.out.push(Output::Join {
+            progress: progress(&self.cfg.node, rm::Progress::JOINED, e.nonce, 0),
+            run_id: e.run_id.clone(),
+        });
+        s.open = true;
+        s.nonce = e.nonce;
+        s.owners_changed = true;
+        for (p, from) in std::mem::take(&mut s.early_joins) {
+            if p.episode == e.nonce {
+                if let Err(r) = s.owners.progress(from, &p) {
+                    self.journal.reject("progress", r);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A sample of a recorded topic that arrived at `wall_ns`; [`Recorder::step`] takes it.
+    pub fn on_sample(&mut self, m: Result<(Sample, Participant), Reject>, wall_ns: u64) {
+        match m {
+            Ok((sample, from)) => self.session.pending.push((sample, from, wall_ns)),
+            Err(r) => self.journal.reject("sample", r),
+        }
+    }
+
+    /// A `Progress` sample: who the episode's match_maker is (the participant that joined it).
+    pub fn on_progress(&mut self, m: Result<(rm::Progress, Participant), Reject>) {
+        let s = &mut self.session;
+        match m {
+            Ok((p, from))
+                if s.owners.nonce() == Some(p.episode)
+                    && p.role == rm::Progress::ROLE_MATCH_MAKER =>
+            {
+                match s.owners.progress(from, &p) {
+                    Ok(joined) => s.owners_changed |= joined,
+                    Err(r) => {
+                        if p.kind == rm::Progress::JOINED && s.candidates.len() < MAX_EARLY_JOINS {
+                            s.candidates.insert(from);
+                        }
+                        self.journal.reject("progress", r)
+                    }
+                }
+            }
+            // A JOINED may overtake the episode it joins (DDS orders per writer only): keep it
+            // (a few) until the episode is here.
+            Ok((p, from))
+                if s.owners.nonce().is_none()
+                    && p.role == rm::Progress::ROLE_MATCH_MAKER
+                    && p.kind == rm::Progress::JOINED =>
+            {
+                if s.early_joins.len() < MAX_EARLY_JOINS {
+                    s.early_joins.push((p, from));
+                }
+            }
+            // Our own reports, and other episodes' (not ours to judge).
+            Ok(_) => {}
+            Err(r) => self.journal.reject("progress", r),
+        }
+    }
+
+    /// A `WorldSnapshot` sample (or part) of the episode's world: it names the match_maker that
+    /// took over, or this recorder, taken to continue its bag.
+    pub fn on_snapshot(&mut self, m: Result<(rm::WorldSnapshot, Participant), Reject>) {
+        let snap = match m {
+            Ok((snap, from))
+                if self.session.owners.world(from) == Ownership::Owner
+                    && self.session.owners.nonce() == Some(snap.episode) =>
+            {
+                snap
+            }
+            // Other episodes' snapshots are not ours to judge.
+            Ok(_) => return,
+            Err(r) => {
+                self.journal.reject("snapshot", r);
+                return;
+            }
+        };
+        let s = &mut self.session;
+        let new = Participant(snap.match_maker);
+        if s.owners.match_maker(new) != Ownership::Owner {
+            self.journal.info(format!(
+                "a new match_maker (participant {new}) took over at tick {}",
+                snap.tick
+            ));
+            s.owners.take_over_match_maker(new);
+            s.owners_changed = true;
+            self.journal.handled("match_maker_rejoined");
+        }
+        if snap.recorder != self.cfg.participant.0 {
+            return;
+        }
+        let Some(resync) = s.resync.take() else {
+            return;
+        };
+        // Taken: it records from the snapshot's tick on; what came before is a gap.
+        s.resumed_after = Some(snap.tick);
+        s.received = (
+            snap.requests_total,
+            snap.driver_states_total,
+            snap.events_total,
+        );
+        s.confirmed = Some(snap.tick);
+        s.world_ticks.clear();
+        self.journal.info(format!(
+            "the world took this recorder at tick {}",
+            snap.tick
+        ));
+        let first = resync.earlier_last_tick.map_or(0, |t| t + 1);
+        if first <= snap.tick {
+            self.out.push(Output::Gap {
+                first,
+                last: snap.tick,
+            });
+            self.journal
+                .info(format!("ticks {first}–{} are a gap in the bag", snap.tick));
+        }
+        self.journal.handled("rejoined");
+        s.owners_changed = true;
+    }
+
+    /// Takes what came in: writes the samples of known owners, confirms the ticks that are whole
+    /// and, while waiting to be taken, says JOINED again. An error ends the episode's recording.
+    pub fn step(&mut self, now: Instant, wall_ns: u64) -> Result<()> {
+        if let Some(r) = &mut self.session.resync {
+            // Everything waits for the snapshot, which says what belongs to the gap.
+            let waiting = self.session.pending.len();
+            anyhow::ensure!(
+                waiting <= MAX_PENDING && now.duration_since(r.since) < REJOIN_WAIT,
+                "the world did not take this recorder within {REJOIN_WAIT:?} ({waiting} samples wait): is the episode over, or another recorder recording it?"
+            );
+            if now.duration_since(r.last_join) >= REJOIN_EVERY {
+                r.last_join = now;
+                let nonce = self.session.nonce;
+                self.out.push(Output::Progress(progress(
+                    &self.cfg.node,
+                    rm::Progress::JOINED,
+                    nonce,
+                    0,
+                )));
+            }
+            return Ok(());
+        }
+        if self.session.opening.is_some() {
+            // The shell answers Open first.
+            return Ok(());
+        }
+        self.take_pending()?;
+        self.confirm(wall_ns)
+    }
+
+    /// Writes the kept samples whose owner is known, in arrival order; refuses the foreign ones.
+    fn take_pending(&mut self) -> Result<()> {
+        let s = &mut self.session;
+        let mut i = if std::mem::take(&mut s.owners_changed) {
+            0
+        } else {
+            s.pending.len().saturating_sub(1)
+        };
+        while i < s.pending.len() {
+            let (sample, from, _) = &s.pending[i];
+            let ownership = if sample.is_match_makers() {
+                s.owners.match_maker(*from)
+            } else {
+                s.owners.world(*from)
+            };
+            let room = s.pending.len() <= MAX_PENDING;
+            match ownership {
+                Ownership::Unknown if room => i += 1,
+                Ownership::Foreign
+                    if sample.is_match_makers() && s.candidates.contains(from) && room =>
+                {
+                    i += 1
+                }
+                Ownership::Unknown | Ownership::Foreign => {
+                    let (sample, _, _) = s.pending.remove(i);
+                    self.journal
+                        .reject("sample", foreign(sample.is_match_makers()));
+                }
+                Ownership::Owner
+                    if s.resumed_after
+                        .is_some_and(|r| sample.tick().is_some_and(|t| t <= r)) =>
+                {
+                    // A sample of a tick in the gap (the bag resumes after it).
+                    s.pending.remove(i);
+                    self.journal.handled("gap_samples_dropped");
+                }
+                Ownership::Owner => {
+                    let (sample, _, wall_ns) = s.pending.remove(i);
+                    match &sample {
+                        Sample::Requests(r) => {
+                            s.received.0 += 1;
+                            s.map.request(r);
+                        }
+                        Sample::Drivers(d) => {
+                            s.received.1 += 1;
+                            s.map.driver(d);
+                        }
+                        Sample::Events(e) => {
+                            s.received.2 += 1;
+                            s.map.event(e);
+                        }
+                        Sample::Tick(t) => {
+                            s.world_ticks.insert(t.tick, t.clone());
+                        }
+                        Sample::Clock(_) => {}
+                        Sample::Decisions(d) => {
+                            s.decided.insert(d.tick, d.r#match);
+                        }
+                        Sample::Assignments(a) => {
+                            s.batches.insert(a.tick);
+                        }
+                    }
+                    // The bag's timeline is simulated time: the message's own stamp, else the
+                    // latest simulated time seen. Wall receive time is kept too.
+                    let sim_ns = sample.sim_stamp().map_or(s.sim_now_ns, stamp_ns);
+                    s.sim_now_ns = s.sim_now_ns.max(sim_ns);
+                    self.out.push(Output::Write {
+                        channel: channel(sample.topic()),
+                        sim_ns,
+                        wall_ns,
+                        data: sample.encode()?,
+                    });
+                    self.journal.handled("messages");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Advances the confirmed tick: world data of t complete, and t decided (with its batch).
+    fn confirm(&mut self, wall_ns: u64) -> Result<()> {
+        let s = &mut self.session;
+        if !s.open {
+            return Ok(());
+        }
+        loop {
+            let next = s.confirmed.map_or(0, |c| c + 1);
+            let Some(wt) = s.world_ticks.get(&next) else {
+                return Ok(());
+            };
+            let data_complete = s.received.0 >= wt.requests_total
+                && s.received.1 >= wt.driver_states_total
+                && s.received.2 >= wt.events_total;
+            let decision_complete = wt.done
+                || next < s.warmup_s
+                || s.paced
+                || s.decided
+                    .get(&next)
+                    .is_some_and(|&m| !m || s.batches.contains(&next));
+            if !(data_complete && decision_complete) {
+                return Ok(());
+            }
+            let done = wt.done;
+            s.confirmed = Some(next);
+            // What is confirmed is never looked at again: a day-long episode must not pile up.
+            s.world_ticks.remove(&next);
+            s.decided.remove(&next);
+            s.batches.remove(&next);
+            // A tick's matches reach the world after its WorldTick, so the map of tick t is
+            // complete once tick t + 1 is (or at the end).
+            let drawable = if done {
+                Some(next)
+            } else {
+                next.checked_sub(1)
+            };
+            if s.draw_map {
+                let from = s.map.next_tick();
+                for t in drawable.into_iter().flat_map(|d| from..=d) {
+                    if let Some(snap) = s.map.render(t) {
+                        let msg = foxglove_msgs::GeoJSON {
+                            geojson: snap.geojson(),
+                        };
+                        self.out.push(Output::Write {
+                            channel: MAP_CHANNEL,
+                            sim_ns: t as u64 * 1_000_000_000,
+                            wall_ns,
+                            data: cdr_encode(&msg)?,
+                        });
+                    }
+                }
+            }
+            if done {
+                let last = progress(&self.cfg.node, rm::Progress::HOLDS, s.nonce, next);
+                let counters = self.abandon();
+                self.out.push(Output::Complete { last, counters });
+                return Ok(());
+            }
+            if next.is_multiple_of(topics::RECORDER_MAX_LAG_TICKS) {
+                // Progress promises what is on disk: close the chunk first.
+                self.out.push(Output::Flush);
+                self.out.push(Output::Progress(progress(
+                    &self.cfg.node,
+                    rm::Progress::HOLDS,
+                    s.nonce,
+                    next,
+                )));
+            }
+        }
+    }
+
+    /// The episode's recording ends (whole, or stopped by a signal or an error): what still waits
+    /// for an owner is nobody's and is refused; the counters of the episode are returned and the
+    /// recorder waits for the next one.
+    pub fn abandon(&mut self) -> Counters {
+        for (sample, _, _) in std::mem::take(&mut self.session.pending) {
+            self.journal
+                .reject("sample", foreign(sample.is_match_makers()));
+        }
+        self.session = Session::default();
+        std::mem::take(&mut self.journal.counters)
+    }
+}
+
+/// The refusal of a sample from a participant that does not own its topic.
+fn foreign(match_makers: bool) -> Reject {
+    Reject::ForeignParticipant {
+        what: "sample",
+        owner: if match_makers {
+            "the match_maker"
+        } else {
+            "the world"
+        },
+    }
+}
+
+/// A recorder's `Progress`.
+fn progress(me: &str, kind: u8, episode: u64, tick: u32) -> rm::Progress {
+    rm::Progress {
+        stamp: stamp(tick),
+        node: me.into(),
+        role: rm::Progress::ROLE_RECORDER,
+        kind,
+        episode,
+        tick,
+    }
+}
