@@ -2,7 +2,8 @@
 # The four nodes as long-running processes (a benchmark, not a test), in a private network
 # namespace: one matcher, match-maker and recorder serve EPISODES (default 100) episodes that the
 # demand generator runs back to back (default scenario, MODE default hailing, policy fixed:30).
-# Prints each node's resident memory after episodes 1, 10 and EPISODES, and checks that every
+# Prints each node's resident memory and heap in use after episodes 1, 10, 100, 300, 600 and
+# EPISODES (and the growth per episode over the second half), and checks that every
 # bag evaluates (`ridematch evaluate`) to the in-process metrics of the same seed (`simulate`).
 #   EPISODES=100 MODE=hailing bash launch_scripts/bench_service.sh
 source "$(dirname "$0")/setup.sh"
@@ -41,8 +42,15 @@ def rss_lines(name, pattern):
 rss = {
     "demand_generator": [w["rss_mb"] for w in world],
     "match_maker": rss_lines("match_maker", r"\[match_maker\] episode .*RSS (\S+) MB"),
-    "matcher": rss_lines("matcher", r"serving on \(RSS (\S+) MB\)"),
+    "matcher": rss_lines("matcher", r"serving on \(RSS (\S+) MB"),
     "recorder": [r["rss_mb"] for r in recorder],
+}
+# What the allocator has handed out and not had back: growth here is memory something holds.
+heap = {
+    "demand_generator": [w["heap_mb"] for w in world],
+    "match_maker": rss_lines("match_maker", r"\[match_maker\] episode .*\(heap (\S+) MB\)"),
+    "matcher": rss_lines("matcher", r"serving on \(RSS \S+ MB, heap (\S+) MB\)"),
+    "recorder": [r["heap_mb"] for r in recorder],
 }
 bad = []
 for k in range(n):
@@ -55,11 +63,22 @@ for k in range(n):
         bad.append(f"episode {k}: the bag evaluates differently from in-process")
     if not recorder[k]["complete"]:
         bad.append(f"episode {k}: bag incomplete")
-marks = sorted({i for i in (1, 10, 100, n) if i <= n})
-print(f"{'node':<17}" + "".join(f"{'RSS after ep ' + str(i):>18}" for i in marks))
-for node, values in rss.items():
-    cells = "".join(f"{(f'{values[i - 1]:.0f} MB' if len(values) >= i else '-'):>18}" for i in marks)
-    print(f"{node:<17}{cells}")
+marks = sorted({i for i in (1, 10, 100, 300, 600, n) if i <= n})
+# Flat means: once the DDS histories are full (within the first ~100 episodes), no growth. The
+# growth is the least-squares slope over the episodes from `since` on: a single episode's value
+# is one point of a saw-tooth (the heap swings by several MB within an episode).
+since = n // 2 if n >= 200 else 1
+growth = f"MB/ep {since}-{n}"
+def slope(v):
+    xs = range(len(v))
+    mx, my = (len(v) - 1) / 2, sum(v) / len(v)
+    return sum((x - mx) * (y - my) for x, y in zip(xs, v)) / sum((x - mx) ** 2 for x in xs)
+for what, table in (("RSS", rss), ("heap", heap)):
+    print(f"{'node':<17}" + "".join(f"{what + ' after ep ' + str(i):>19}" for i in marks) + f"{growth:>16}")
+    for node, values in table.items():
+        cells = "".join(f"{(f'{values[i - 1]:.1f} MB' if len(values) >= i else '-'):>19}" for i in marks)
+        growth_cell = f"{slope(values[since - 1:n]):+.4f}" if len(values) >= n and n - since >= 2 else "-"
+        print(f"{node:<17}{cells}{growth_cell:>16}")
 print(f"{n - len({b.split(':')[0] for b in bad})} of {n} episodes: live metrics = bag = in-process")
 for b in bad:
     print("  " + b)

@@ -1092,6 +1092,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
                             "seed": out.seed,
                             "outcome": out,
                             "rss_mb": rss,
+                            "heap_mb": ros::heap_in_use_mb(),
                             "peak_rss_mb": ros::peak_rss_mb(),
                         }))?
                     );
@@ -1124,13 +1125,14 @@ fn node(cmd: NodeCommand) -> Result<()> {
             };
             let out = ros::match_maker::run(&a.ros, &opts, |e| {
                 eprintln!(
-                    "[match_maker] episode {} (seed {}): {} decisions, {} matches, {} ticks skipped, RSS {:.0} MB",
+                    "[match_maker] episode {} (seed {}): {} decisions, {} matches, {} ticks skipped, RSS {:.0} MB (heap {:.1} MB)",
                     e.run_id,
                     e.seed,
                     e.decisions,
                     e.matches,
                     e.ticks_skipped,
-                    ros::rss_mb().unwrap_or(f64::NAN)
+                    ros::rss_mb().unwrap_or(f64::NAN),
+                    ros::heap_in_use_mb().unwrap_or(f64::NAN)
                 );
             })?;
             let peak = ros::peak_rss_mb();
@@ -1208,6 +1210,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
                     if json {
                         if let Ok(mut v) = serde_json::to_value(o) {
                             v["rss_mb"] = serde_json::json!(rss);
+                            v["heap_mb"] = serde_json::json!(ros::heap_in_use_mb());
                             v["peak_rss_mb"] = serde_json::json!(ros::peak_rss_mb());
                             println!("{v}");
                         }

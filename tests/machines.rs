@@ -74,18 +74,24 @@ fn world_with(setup: &Setup, seed: u64, clock: Clock, with_recorder: bool) -> Wo
     )
 }
 
+/// One world output reaches the match-maker (`me`: its participant, when it knows it), as sent
+/// by `from`.
+fn deliver(mm: &mut MatchMaker, o: world::Output, from: Participant, me: Option<Participant>) {
+    match o {
+        world::Output::Episode(e) => mm.on_episode(Ok((e, from))).unwrap(),
+        world::Output::Request(r) => mm.on_request(Ok((r, from))).unwrap(),
+        world::Output::DriverState(d) => mm.on_driver(Ok((d, from))).unwrap(),
+        world::Output::Event(e) => mm.on_event(Ok((e, from))).unwrap(),
+        world::Output::Tick(t) => mm.on_tick(Ok((t, from))).unwrap(),
+        world::Output::Snapshot(snap) => mm.on_snapshot(Ok((snap, from)), me).unwrap(),
+        world::Output::Clock(_) | world::Output::Counters(_) => {}
+    }
+}
+
 /// Everything the world published goes to the match-maker, as sent by `from`.
 fn to_match_maker(w: &mut WorldMachine, mm: &mut MatchMaker, from: Participant) {
     for o in w.take_output() {
-        match o {
-            world::Output::Episode(e) => mm.on_episode(Ok((e, from))).unwrap(),
-            world::Output::Request(r) => mm.on_request(Ok((r, from))).unwrap(),
-            world::Output::DriverState(d) => mm.on_driver(Ok((d, from))).unwrap(),
-            world::Output::Event(e) => mm.on_event(Ok((e, from))).unwrap(),
-            world::Output::Tick(t) => mm.on_tick(Ok((t, from))).unwrap(),
-            world::Output::Snapshot(snap) => mm.on_snapshot(Ok((snap, from)), None).unwrap(),
-            world::Output::Clock(_) | world::Output::Counters(_) => {}
-        }
+        deliver(mm, o, from, None);
     }
     mm.step().unwrap();
 }
@@ -502,16 +508,7 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
     assert!(ticks_of_snapshot <= 1, "no tick again for a recorder");
     // Replay what the world published to the match-maker (it ignores the snapshot: it is synced).
     for o in out {
-        match o {
-            world::Output::Request(r) => mm.on_request(Ok((r, WORLD))).unwrap(),
-            world::Output::DriverState(d) => mm.on_driver(Ok((d, WORLD))).unwrap(),
-            world::Output::Event(e) => mm.on_event(Ok((e, WORLD))).unwrap(),
-            world::Output::Tick(t) => mm.on_tick(Ok((t, WORLD))).unwrap(),
-            world::Output::Snapshot(s) => {
-                mm.on_snapshot(Ok((s, WORLD)), Some(MATCH_MAKER)).unwrap()
-            }
-            _ => {}
-        }
+        deliver(&mut mm, o, WORLD, Some(MATCH_MAKER));
     }
     mm.step().unwrap();
     // The old recorder's late reports no longer count; the new one's do.
@@ -672,21 +669,11 @@ fn round(
 ) -> bool {
     let out = w.take_output();
     let mut busy = !out.is_empty();
-    for o in &out {
+    for o in out {
         for (r, _) in recorders.iter_mut() {
-            r.world(o, now);
+            r.world(&o, now);
         }
-        match o.clone() {
-            world::Output::Episode(e) => mm.on_episode(Ok((e, WORLD))).unwrap(),
-            world::Output::Request(r) => mm.on_request(Ok((r, WORLD))).unwrap(),
-            world::Output::DriverState(d) => mm.on_driver(Ok((d, WORLD))).unwrap(),
-            world::Output::Event(e) => mm.on_event(Ok((e, WORLD))).unwrap(),
-            world::Output::Tick(t) => mm.on_tick(Ok((t, WORLD))).unwrap(),
-            world::Output::Snapshot(s) => {
-                mm.on_snapshot(Ok((s, WORLD)), Some(MATCH_MAKER)).unwrap()
-            }
-            world::Output::Clock(_) | world::Output::Counters(_) => {}
-        }
+        deliver(mm, o, WORLD, Some(MATCH_MAKER));
     }
     mm.step().unwrap();
     let sent = match_maker_output(mm, setup);

@@ -172,9 +172,10 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                         if t.done && once.is_none() {
                             super::return_free_memory();
                             log.info(&format!(
-                                "the episode ended at tick {}; serving on (RSS {:.0} MB)",
+                                "the episode ended at tick {}; serving on (RSS {:.0} MB, heap {:.1} MB)",
                                 t.tick,
-                                super::rss_mb().unwrap_or(f64::NAN)
+                                super::rss_mb().unwrap_or(f64::NAN),
+                                super::heap_in_use_mb().unwrap_or(f64::NAN)
                             ));
                             owners = crate::wire::Owners::default();
                             served_by = None;

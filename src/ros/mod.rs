@@ -746,6 +746,20 @@ pub fn rss_mb() -> Option<f64> {
     proc_status_mb("VmRSS:")
 }
 
+/// Memory the C allocator has handed out and not had back (`mallinfo2`: in-use bytes of every
+/// arena plus mmapped blocks), MB. Unlike [`rss_mb`] it excludes free memory the allocator keeps:
+/// growth here is memory something still holds, growth of RSS alone is fragmentation.
+pub fn heap_in_use_mb() -> Option<f64> {
+    #[cfg(target_env = "gnu")]
+    {
+        // SAFETY: mallinfo2 only reads the allocator's statistics.
+        let info = unsafe { libc::mallinfo2() };
+        Some((info.uordblks + info.hblkhd) as f64 / (1024.0 * 1024.0))
+    }
+    #[cfg(not(target_env = "gnu"))]
+    None
+}
+
 fn proc_status_mb(key: &str) -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let kb: f64 = status

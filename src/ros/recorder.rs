@@ -138,16 +138,15 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
         // Ok(Some(..)): the episode is whole; Ok(None): stopped by a signal.
         let result: Result<Option<(rm::Progress, Counters)>> = smol::block_on(async {
             loop {
-                let arrived = now_ns();
                 futures::select! {
                     m = s_episode.next() => rec.on_episode(m.ok_or_else(|| closed("episode"))?),
-                    m = s_requests.next() => rec.on_sample(sample(m, Sample::Requests)?, arrived),
-                    m = s_drivers.next() => rec.on_sample(sample(m, Sample::Drivers)?, arrived),
-                    m = s_events.next() => rec.on_sample(sample(m, Sample::Events)?, arrived),
-                    m = s_tick.next() => rec.on_sample(sample(m, Sample::Tick)?, arrived),
-                    m = s_clock.next() => rec.on_sample(sample(m, Sample::Clock)?, arrived),
-                    m = s_decisions.next() => rec.on_sample(sample(m, Sample::Decisions)?, arrived),
-                    m = s_assignments.next() => rec.on_sample(sample(m, Sample::Assignments)?, arrived),
+                    m = s_requests.next() => rec.on_sample(sample(m, Sample::Requests)?, now_ns()),
+                    m = s_drivers.next() => rec.on_sample(sample(m, Sample::Drivers)?, now_ns()),
+                    m = s_events.next() => rec.on_sample(sample(m, Sample::Events)?, now_ns()),
+                    m = s_tick.next() => rec.on_sample(sample(m, Sample::Tick)?, now_ns()),
+                    m = s_clock.next() => rec.on_sample(sample(m, Sample::Clock)?, now_ns()),
+                    m = s_decisions.next() => rec.on_sample(sample(m, Sample::Decisions)?, now_ns()),
+                    m = s_assignments.next() => rec.on_sample(sample(m, Sample::Assignments)?, now_ns()),
                     m = s_progress.next() => rec.on_progress(m.ok_or_else(|| closed("progress"))?),
                     m = s_snapshot.next() => rec.on_snapshot(m.ok_or_else(|| closed("snapshot"))?),
                     // Wait for an episode as long as it takes (like `ros2 bag record`); during
