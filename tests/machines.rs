@@ -777,15 +777,16 @@ fn a_recorder_keeps_a_sample_of_a_writer_not_yet_known_and_refuses_a_strangers()
     assert!(!r.rec.in_episode());
 }
 
-#[test]
-fn a_restarted_recorder_continues_the_bag_after_the_world_takes_it_and_the_gap_is_recorded() {
+/// A recorder dies at tick 100 of an episode run with `policy`; the same command again continues
+/// its bag once the world takes it.
+fn restarted_recorder_episode(policy: &str) {
     const RECORDER: Participant = Participant([4; 12]);
     const RESTARTED: Participant = Participant([5; 12]);
     let setup = setup(Mode::Hailing, 300, 60);
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("bag");
     let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
-    let mut mm = match_maker("fixed:30");
+    let mut mm = match_maker(policy);
     let mut first = RecorderUnderTest::new(RECORDER, &dir);
     let t0 = Instant::now();
     w.start(&setup, t0);
@@ -863,7 +864,15 @@ fn a_restarted_recorder_continues_the_bag_after_the_world_takes_it_and_the_gap_i
         second.gaps,
         "the bag lacks just the gap's ticks"
     );
-    assert_eq!(w.outcome().metrics, in_process(&setup, seed(0), "fixed:30"));
+    assert_eq!(w.outcome().metrics, in_process(&setup, seed(0), policy));
+}
+
+#[test]
+fn a_restarted_recorder_continues_the_bag_after_the_world_takes_it_and_the_gap_is_recorded() {
+    restarted_recorder_episode("fixed:30");
+    // A batch every tick: the batch of the snapshot's tick reaches the world after the snapshot
+    // (its MATCHED events and EN_ROUTE states are stamped with that tick, yet are new).
+    restarted_recorder_episode("fixed:1");
 }
 
 #[test]

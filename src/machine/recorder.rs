@@ -14,7 +14,8 @@
 //! A recorder that continues a bag holds every sample until the world takes it (its
 //! `WorldSnapshot` names this recorder), saying `JOINED` again every second meanwhile; the ticks
 //! between the earlier files' last one and the snapshot's are a gap ([`Output::Gap`]), and the
-//! samples stamped in it are dropped (`gap_samples_dropped`).
+//! samples the snapshot covers are dropped (`gap_samples_dropped`): those stamped in the gap,
+//! except the batch of the snapshot's tick, which reaches the world after the snapshot.
 
 use super::Journal;
 use crate::mapview::MapView;
@@ -68,6 +69,22 @@ impl Sample {
             Sample::Clock(m) => m.sim_stamp(),
             Sample::Decisions(m) => m.sim_stamp(),
             Sample::Assignments(m) => m.sim_stamp(),
+        }
+    }
+
+    /// Whether the world published it after its snapshot of tick `s` (so the snapshot's totals
+    /// do not count it): stamped later, or part of the batch of tick `s` itself, which the world
+    /// applies after the snapshot (its MATCHED events and EN_ROUTE driver states are stamped `s`
+    /// and come with tick `s + 1`; every other sample stamped `s` came with tick `s`).
+    fn after_snapshot(&self, s: u32) -> bool {
+        match self.tick() {
+            None => true,
+            Some(t) if t != s => t > s,
+            Some(_) => match self {
+                Sample::Drivers(d) => d.status == rm::DriverState::EN_ROUTE,
+                Sample::Events(e) => e.kind == rm::RideEvent::MATCHED,
+                _ => false,
+            },
         }
     }
 
@@ -476,11 +493,9 @@ impl Recorder {
                     self.journal
                         .reject("sample", foreign(sample.is_match_makers()));
                 }
-                Ownership::Owner
-                    if s.resumed_after
-                        .is_some_and(|r| sample.tick().is_some_and(|t| t <= r)) =>
-                {
-                    // A sample of a tick in the gap (the bag resumes after it).
+                Ownership::Owner if s.resumed_after.is_some_and(|r| !sample.after_snapshot(r)) => {
+                    // A sample the snapshot covers: of a tick in the gap (the bag resumes after
+                    // it).
                     s.pending.remove(i);
                     self.journal.handled("gap_samples_dropped");
                 }
