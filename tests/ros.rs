@@ -1456,10 +1456,12 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
         i = install.display(),
         v = venv.display()
     );
+    // The peer reads the graph and every node's parameters before it subscribes (each service
+    // call bounded at 2 × 10 s): the world waits for its readers longer than the default 30 s.
     let script = format!(
         "$B node matcher & M=$!\n$B node match-maker --policy fixed:30 & P=$!\n$B node recorder --out {t}/bag & R=$!\n\
          env -u LD_LIBRARY_PATH {env} {v}/bin/python tests/python/rclpy_peer.py > {t}/peer.json & PEER=$!\n\
-         $B node demand-generator --duration 120 --json --with-recorder --extra-readers 1 > {t}/world.json\n\
+         $B node demand-generator --duration 120 --json --with-recorder --extra-readers 1 --startup-timeout 120 > {t}/world.json\n\
          wait $PEER; kill $M; wait $P $R",
         t = tmp.path().display(),
         v = venv.display()
@@ -1469,6 +1471,10 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
     let peer: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tmp.path().join("peer.json")).unwrap())
             .unwrap();
+    eprintln!(
+        "the rclpy peer read the graph and parameters in {} s",
+        peer["before_subscribing_s"]
+    );
     let world: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tmp.path().join("world.json")).unwrap())
             .unwrap();

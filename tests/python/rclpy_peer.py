@@ -12,6 +12,7 @@ follows the episode to its last /ride/tick, and calls /match/match_batch with a 
 what it received (the test keeps the matcher serving). Prints one JSON object.
 """
 import json
+import time
 
 import rclpy
 from rclpy_util import call, spin_until
@@ -33,12 +34,19 @@ NODES = ["demand_generator", "match_maker", "matcher", "recorder"]
 
 
 def main():
+    started = time.monotonic()
     rclpy.init()
     node = Node("rclpy_peer", parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
     # Before subscribing (the world waits for this peer's readers, so every node is up): the
     # graph, every writer with its node and type hash, and each node's parameters.
     spin_until(node, lambda: set(NODES) <= {n for n, _ in node.get_node_names_and_namespaces()}, 60)
-    spin_until(node, lambda: all(node.get_publishers_info_by_topic(t) for t in TOPICS), 20)
+    # A writer shows up (DDS discovery) before the node it belongs to is known (ros_discovery_info
+    # comes separately): wait until every topic's writers are attributed to a node.
+    def attributed(t):
+        infos = node.get_publishers_info_by_topic(t)
+        return infos and all(i.node_name in NODES for i in infos)
+
+    spin_until(node, lambda: all(attributed(t) for t in TOPICS), 20)
     names = sorted(n for n, _ns in node.get_node_names_and_namespaces())
     writers = {}
     for t in TOPICS:
@@ -55,6 +63,8 @@ def main():
         values = call(node, node.create_client(GetParameters, f"/{n}/get_parameters"), req)
         params[n] = {k: _value(v) for k, v in zip(req.names, values.values if values else [])}
 
+    # How long the graph and parameter queries took (the world waits for this peer's readers).
+    before_subscribing_s = time.monotonic() - started
     got = {"requests": [], "driver_states": [], "events": [], "ticks": [], "clock": [], "episode": []}
     node.create_subscription(RideRequest, "/ride/requests", got["requests"].append, STREAM)
     node.create_subscription(DriverState, "/ride/driver_states", got["driver_states"].append, STREAM)
@@ -80,6 +90,7 @@ def main():
     req.requests, req.drivers = pool_requests, idle
     resp = call(node, node.create_client(MatchBatch, "/match/match_batch"), req)
     print(json.dumps({
+        "before_subscribing_s": round(before_subscribing_s, 1),
         "nodes": names,
         "writers": writers,
         "parameters": params,
