@@ -60,7 +60,7 @@ pub struct MapView {
     pending: BTreeMap<u32, Vec<Input>>,
     /// Unmatched passengers: id → origin (lon, lat).
     waiting: BTreeMap<u64, (f64, f64)>,
-    /// Every driver seen: id → (status, lon, lat).
+    /// Every driver seen and not gone offline: id → (status, lon, lat).
     drivers: BTreeMap<u64, (u8, f64, f64)>,
     origins: HashMap<u64, (f64, f64)>,
     next_tick: u32,
@@ -137,6 +137,11 @@ impl MapView {
                     self.waiting.insert(r.id, at);
                 }
             }
+            // A driver that went offline is not drawn; it is forgotten, so a day of drivers
+            // coming and going does not pile up (rendering walks every driver held).
+            Input::Driver(d) if d.status == rm::DriverState::OFFLINE => {
+                self.drivers.remove(&d.id);
+            }
             Input::Driver(d) => {
                 if d.lon.is_finite() && d.lat.is_finite() {
                     self.drivers.insert(d.id, (d.status, d.lon, d.lat));
@@ -203,5 +208,35 @@ impl Snapshot {
             "geometry": {"type": "MultiLineString", "coordinates": lines},
         }));
         json!({"type": "FeatureCollection", "features": features}).to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn driver(t: u32, id: u64, status: u8) -> rm::DriverState {
+        rm::DriverState {
+            stamp: crate::msgs::stamp(t),
+            id,
+            status,
+            lon: -73.98,
+            lat: 40.75,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_driver_that_goes_offline_is_no_longer_drawn_or_held() {
+        let mut view = MapView::new();
+        view.driver(&driver(0, 1, rm::DriverState::IDLE));
+        view.driver(&driver(0, 2, rm::DriverState::IDLE));
+        assert_eq!(view.render(0).unwrap().layers[2].len(), 2);
+        view.driver(&driver(1, 1, rm::DriverState::OFFLINE));
+        assert_eq!(view.render(1).unwrap().layers[2].len(), 1);
+        assert_eq!(view.drivers.len(), 1, "drivers that left must not pile up");
+        // Back again: drawn again.
+        view.driver(&driver(2, 1, rm::DriverState::IDLE));
+        assert_eq!(view.render(2).unwrap().layers[2].len(), 2);
     }
 }
