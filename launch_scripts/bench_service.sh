@@ -37,19 +37,19 @@ tmp, n = Path(sys.argv[1]), int(sys.argv[2])
 world = [json.loads(l) for l in (tmp / "world.json").read_text().splitlines()]
 recorder = [json.loads(l) for l in (tmp / "recorder.json").read_text().splitlines()]
 expected = json.loads((tmp / "in_process.json").read_text())["results"][0]["episode_metrics"]
-def rss_lines(name, pattern):
+def logged(name, pattern):
     return [float(m) for m in re.findall(pattern, (tmp / f"{name}.err").read_text())]
 rss = {
     "demand_generator": [w["rss_mb"] for w in world],
-    "match_maker": rss_lines("match_maker", r"\[match_maker\] episode .*RSS (\S+) MB"),
-    "matcher": rss_lines("matcher", r"serving on \(RSS (\S+) MB"),
+    "match_maker": logged("match_maker", r"\[match_maker\] episode .*RSS (\S+) MB"),
+    "matcher": logged("matcher", r"serving on \(RSS (\S+) MB"),
     "recorder": [r["rss_mb"] for r in recorder],
 }
 # What the allocator has handed out and not had back: growth here is memory something holds.
 heap = {
     "demand_generator": [w["heap_mb"] for w in world],
-    "match_maker": rss_lines("match_maker", r"\[match_maker\] episode .*\(heap (\S+) MB\)"),
-    "matcher": rss_lines("matcher", r"serving on \(RSS \S+ MB, heap (\S+) MB\)"),
+    "match_maker": logged("match_maker", r"\[match_maker\] episode .*\(heap (\S+) MB\)"),
+    "matcher": logged("matcher", r"serving on \(RSS \S+ MB, heap (\S+) MB\)"),
     "recorder": [r["heap_mb"] for r in recorder],
 }
 bad = []

@@ -17,7 +17,6 @@ use ridematch::matching::Mode;
 use ridematch::msgs::ridematch_msgs as rm;
 use ridematch::policy::PolicySpec;
 use ridematch::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
-use ridematch::topics;
 use ridematch::wire::Participant;
 use std::time::{Duration, Instant};
 
@@ -574,15 +573,8 @@ impl RecorderUnderTest {
                     recorder::Output::Open(e) => {
                         let earlier =
                             ridematch::replay::continuable_bag(&self.dir, e.nonce).unwrap();
-                        let mut bag = if earlier.is_some() {
-                            BagWriter::resume(&self.dir).unwrap()
-                        } else {
-                            BagWriter::create(&self.dir).unwrap()
-                        };
-                        for t in topics::RECORDED {
-                            bag.add_topic(t).unwrap();
-                        }
-                        bag.add_topic(&topics::MAP).unwrap();
+                        let mut bag =
+                            BagWriter::for_recording(&self.dir, earlier.is_some()).unwrap();
                         // Chunks close at the recorder's HOLDS only: what a kill loses is fixed.
                         bag.flush_interval = Duration::from_secs(3600);
                         self.bag = Some(bag);

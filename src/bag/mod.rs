@@ -174,6 +174,22 @@ fn repair(path: &Path, messages: &[BagMessage]) -> Result<()> {
 }
 
 impl BagWriter {
+    /// The bag of a recorder: a new one in `dir`, or (`resume`) the next file of the one there,
+    /// with a channel for every topic of [`crate::topics::RECORDED`] (in its order) and then
+    /// `/ride/map`.
+    pub fn for_recording(dir: &Path, resume: bool) -> Result<Self> {
+        let mut writer = if resume {
+            BagWriter::resume(dir)?
+        } else {
+            BagWriter::create(dir)?
+        };
+        for t in crate::topics::RECORDED {
+            writer.add_topic(t)?;
+        }
+        writer.add_topic(&crate::topics::MAP)?;
+        Ok(writer)
+    }
+
     /// Creates `dir` (which must not exist yet, or be empty) with `<name>_0.mcap` in it.
     pub fn create(dir: &Path) -> Result<Self> {
         if dir.exists() {

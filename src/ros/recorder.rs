@@ -91,20 +91,6 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
         participant: super::own_participant(&ctx),
     });
 
-    /// A new bag in `dir`, or (`resume`) the next file of the one there.
-    fn open(dir: &Path, resume: bool, split_every_s: u32) -> Result<BagWriter> {
-        let mut writer = if resume {
-            BagWriter::resume(dir)?
-        } else {
-            BagWriter::create(dir)?
-        };
-        for t in topics::RECORDED {
-            writer.add_topic(t)?;
-        }
-        writer.add_topic(&topics::MAP)?;
-        writer.split_every(split_every_s);
-        Ok(writer)
-    }
     let publish = |p: rm::Progress| {
         pub_progress
             .publish(p)
@@ -187,8 +173,9 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
                                     Some(last) => log.info(&format!("continuing the bag of episode {} in {} (its files hold ticks up to {last:?}): waiting for the world to take this recorder", e.run_id, dir.display())),
                                     None => log.info(&format!("recording episode {} to {}", e.run_id, dir.display())),
                                 }
-                                sink =
-                                    Some(open(&dir, earlier.is_some(), opts.max_bag_duration_s)?);
+                                let mut bag = BagWriter::for_recording(&dir, earlier.is_some())?;
+                                bag.split_every(opts.max_bag_duration_s);
+                                sink = Some(bag);
                                 rec.on_bag(earlier, Instant::now(), now_ns())?;
                             }
                             Output::Join { progress, run_id } => {
