@@ -564,18 +564,30 @@ fn an_extended_observation_policy_over_dds_equals_in_process() {
 fn a_recorder_killed_with_sigkill_leaves_a_readable_bag() {
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("bag");
-    // A long, busy episode; kill the recorder once it has flushed some chunks. The world then
-    // reports that the recorder stopped (expected) and the others are stopped.
+    let world_log = tmp.path().join("world.log");
+    // A long, busy episode; kill the recorder once it has flushed some chunks (waiting up to
+    // 180 s: on a loaded machine start-up alone can take a while). The world then reports that
+    // the recorder stopped (expected) and the others are stopped.
     let script = format!(
         "$B node matcher --once & M=$!\n$B node match-maker --policy fixed:10 & P=$!\n$B node recorder --out {bag} & R=$!\n\
-         ($B node demand-generator --duration 3600 --demand-scale 2 --decision-timeout 3 --with-recorder > /dev/null 2>&1 || true) & W=$!\n\
-         for i in $(seq 1 3000); do s=$(stat -c %s {bag}/bag_0.mcap 2>/dev/null || echo 0); [ \"$s\" -gt 200000 ] && break; sleep 0.01; done\n\
-         kill -9 $R\nwait $W || true\nkill $M $P 2>/dev/null || true\necho killed-at $s",
-        bag = bag.display()
+         ($B node demand-generator --duration 3600 --demand-scale 2 --decision-timeout 3 --with-recorder > {log} 2>&1 || true) & W=$!\n\
+         s=0; while [ $SECONDS -lt 180 ]; do s=$(stat -c %s {bag}/bag_0.mcap 2>/dev/null || echo 0); [ \"$s\" -gt 200000 ] && break; sleep 0.01; done\n\
+         kill -9 $R\nwait $W || true\nkill $M $P 2>/dev/null || true\necho killed-at $s after $SECONDS s",
+        bag = bag.display(),
+        log = world_log.display()
     );
     let (ok, out, err) = in_netns(&script);
     assert!(ok, "{err}");
-    assert!(out.contains("killed-at"), "{out}");
+    let world = std::fs::read_to_string(&world_log).unwrap_or_default();
+    let killed_at: u64 = out
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no killed-at line: {out}"));
+    assert!(
+        killed_at > 200_000,
+        "the recorder had not written 200 kB when it was killed ({out}); the world said:\n{world}\n{err}"
+    );
     let contents = read_bag(&bag).unwrap();
     assert!(
         contents.truncated.is_some(),
@@ -1437,6 +1449,24 @@ fn two_namespaced_episodes_share_a_domain_without_seeing_each_other() {
     }
 }
 
+/// The rclpy venv and the environment its peers run in (the README's "rclpy" recipe):
+/// `ridematch_msgs` from build/msg-install, Fast DDS as the RMW. Run it under
+/// `env -u LD_LIBRARY_PATH` so the torch libraries stay out of the peer.
+fn rclpy_env() -> (PathBuf, String) {
+    let venv = root().join(".venv-ros");
+    let install = root().join("build/msg-install");
+    assert!(
+        venv.join("bin/python").exists() && install.join(".msg-sha256").exists(),
+        "launch_scripts/test.sh installs rclpy and builds msg/ (ensure_ros_peer)"
+    );
+    let env = format!(
+        "PYTHONPATH={i}/lib/python3.11/site-packages LD_LIBRARY_PATH={i}/lib AMENT_PREFIX_PATH={i}:{v} RMW_IMPLEMENTATION=rmw_fastrtps_cpp",
+        i = install.display(),
+        v = venv.display()
+    );
+    (venv, env)
+}
+
 /// A genuine rclpy node (PyPI `ros-rclpy` on rmw_fastrtps_cpp, Fast DDS) with the `ridematch_msgs`
 /// types the real rosidl generators built from msg/ (launch_scripts/setup.sh: ensure_ros_peer),
 /// next to a live episode: it sees the four nodes by name and every writer attributed to its node,
@@ -1444,24 +1474,15 @@ fn two_namespaced_episodes_share_a_domain_without_seeing_each_other() {
 /// parameters and gets from MatchBatch the assignments `ridematch match` computes.
 #[test]
 fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
-    let venv = root().join(".venv-ros");
-    let install = root().join("build/msg-install");
-    assert!(
-        venv.join("bin/python").exists() && install.join(".msg-sha256").exists(),
-        "launch_scripts/test.sh installs rclpy and builds msg/ (ensure_ros_peer)"
-    );
+    let (venv, env) = rclpy_env();
     let tmp = tempfile::tempdir().unwrap();
-    let env = format!(
-        "PYTHONPATH={i}/lib/python3.11/site-packages LD_LIBRARY_PATH={i}/lib AMENT_PREFIX_PATH={i}:{v} RMW_IMPLEMENTATION=rmw_fastrtps_cpp",
-        i = install.display(),
-        v = venv.display()
-    );
     // The peer reads the graph and every node's parameters before it subscribes (each service
-    // call bounded at 2 × 10 s): the world waits for its readers longer than the default 30 s.
+    // call bounded at 2 × 10 s, asked up to 3 times): the world waits for its readers longer than
+    // the default 30 s.
     let script = format!(
         "$B node matcher & M=$!\n$B node match-maker --policy fixed:30 & P=$!\n$B node recorder --out {t}/bag & R=$!\n\
          env -u LD_LIBRARY_PATH {env} {v}/bin/python tests/python/rclpy_peer.py > {t}/peer.json & PEER=$!\n\
-         $B node demand-generator --duration 120 --json --with-recorder --extra-readers 1 --startup-timeout 120 > {t}/world.json\n\
+         $B node demand-generator --duration 120 --json --with-recorder --extra-readers 1 --startup-timeout 240 > {t}/world.json\n\
          wait $PEER; kill $M; wait $P $R",
         t = tmp.path().display(),
         v = venv.display()
@@ -1471,9 +1492,10 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
     let peer: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tmp.path().join("peer.json")).unwrap())
             .unwrap();
+    assert!(peer.get("failed").is_none(), "the rclpy peer: {peer}");
     eprintln!(
-        "the rclpy peer read the graph and parameters in {} s",
-        peer["before_subscribing_s"]
+        "the rclpy peer read the graph and parameters in {} s (service calls per node: {})",
+        peer["before_subscribing_s"], peer["parameter_attempts"]
     );
     let world: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tmp.path().join("world.json")).unwrap())
@@ -1900,14 +1922,8 @@ fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_
 /// active) matcher cleanly, with the transition events published.
 #[test]
 fn rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes() {
-    let venv = root().join(".venv-ros");
-    let install = root().join("build/msg-install");
+    let (venv, env) = rclpy_env();
     let tmp = tempfile::tempdir().unwrap();
-    let env = format!(
-        "PYTHONPATH={i}/lib/python3.11/site-packages LD_LIBRARY_PATH={i}/lib AMENT_PREFIX_PATH={i}:{v} RMW_IMPLEMENTATION=rmw_fastrtps_cpp",
-        i = install.display(),
-        v = venv.display()
-    );
     let script = format!(
         "$B node matcher 2> {t}/m.err & M=$!\n\
          $B node match-maker --policy fixed:30 --episodes forever --lifecycle 2> {t}/mm.err & P=$!\n\

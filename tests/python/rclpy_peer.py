@@ -1,8 +1,8 @@
 """A genuine rclpy node (PyPI `ros-rclpy` on rmw_fastrtps_cpp) next to a live ridematch episode,
 using the `ridematch_msgs` Python types the real rosidl generators built from msg/.
 
-usage: rclpy_peer.py   (run in the test's network namespace, with the environment that
-                        launch_scripts/setup.sh's ros_peer_env prints)
+usage: rclpy_peer.py   (beside a live episode, in the environment of the README's rclpy recipe;
+                        the test runs it in a private network namespace)
 
 Before it subscribes (the world waits for its readers, so all nodes are up) it lists the nodes,
 the writers of every topic with the node they belong to and their type hash, and reads every
@@ -15,7 +15,7 @@ import json
 import time
 
 import rclpy
-from rclpy_util import call, spin_until
+from rclpy_util import call, call_retrying, spin_until
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -52,30 +52,44 @@ def main():
     for t in TOPICS:
         writers[t] = [{"node": i.node_name, "namespace": i.node_namespace, "type": i.topic_type,
                        "type_hash": str(i.topic_type_hash)} for i in node.get_publishers_info_by_topic(t)]
-    params = {}
+    params, param_attempts = {}, {}
     for n in NODES:
-        listed = call(node, node.create_client(ListParameters, f"/{n}/list_parameters"), ListParameters.Request())
+        listed, tries = call_retrying(node, node.create_client(ListParameters, f"/{n}/list_parameters"),
+                                      ListParameters.Request())
+        param_attempts[n] = tries
         if listed is None:
             params[n] = None
             continue
         req = GetParameters.Request()
         req.names = list(listed.result.names)
-        values = call(node, node.create_client(GetParameters, f"/{n}/get_parameters"), req)
+        values, tries = call_retrying(node, node.create_client(GetParameters, f"/{n}/get_parameters"), req)
+        param_attempts[n] += tries
         params[n] = {k: _value(v) for k, v in zip(req.names, values.values if values else [])}
 
     # How long the graph and parameter queries took (the world waits for this peer's readers).
     before_subscribing_s = time.monotonic() - started
     got = {"requests": [], "driver_states": [], "events": [], "ticks": [], "clock": [], "episode": []}
-    node.create_subscription(RideRequest, "/ride/requests", got["requests"].append, STREAM)
-    node.create_subscription(DriverState, "/ride/driver_states", got["driver_states"].append, STREAM)
-    node.create_subscription(RideEvent, "/ride/events", got["events"].append, STREAM)
-    node.create_subscription(WorldTick, "/ride/tick", got["ticks"].append, STREAM)
-    node.create_subscription(Clock, "/clock", got["clock"].append, STREAM)
-    node.create_subscription(Episode, "/ride/episode", got["episode"].append, LATCHED)
-    spin_until(node, lambda: got["ticks"], 60)
-
+    subs = {
+        "requests": node.create_subscription(RideRequest, "/ride/requests", got["requests"].append, STREAM),
+        "driver_states": node.create_subscription(DriverState, "/ride/driver_states", got["driver_states"].append,
+                                                  STREAM),
+        "events": node.create_subscription(RideEvent, "/ride/events", got["events"].append, STREAM),
+        "ticks": node.create_subscription(WorldTick, "/ride/tick", got["ticks"].append, STREAM),
+        "clock": node.create_subscription(Clock, "/clock", got["clock"].append, STREAM),
+        "episode": node.create_subscription(Episode, "/ride/episode", got["episode"].append, LATCHED),
+    }
+    subscribed = time.monotonic()
     # The whole episode, then stragglers (the world publishes /clock right after its last tick).
-    spin_until(node, lambda: got["ticks"] and got["ticks"][-1].done, 120)
+    spin_until(node, lambda: got["ticks"] and got["ticks"][-1].done, 180)
+    if not got["ticks"]:
+        # Nothing to compare: say what this side saw, for the test's failure message.
+        print(json.dumps({"failed": "no /ride/tick sample arrived", "after_subscribing_s": round(time.monotonic() - subscribed, 1),
+                          "before_subscribing_s": round(before_subscribing_s, 1), "nodes": names, "writers": writers,
+                          "matched_writers": {k: s.get_publisher_count() for k, s in subs.items()},
+                          "counts": {k: len(v) for k, v in got.items()}}))
+        node.destroy_node()
+        rclpy.shutdown()
+        return
     last = got["ticks"][-1]
     spin_until(node, lambda: len(got["requests"]) >= last.requests_total and len(got["driver_states"]) >= last.driver_states_total
                and len(got["events"]) >= last.events_total and len(got["clock"]) >= len(got["ticks"]), 10)
@@ -94,6 +108,7 @@ def main():
         "nodes": names,
         "writers": writers,
         "parameters": params,
+        "parameter_attempts": param_attempts,
         "counts": {k: len(v) for k, v in got.items()},
         "totals": {"requests": last.requests_total, "driver_states": last.driver_states_total, "events": last.events_total,
                    "ticks": last.tick + 1, "done": last.done},

@@ -17,3 +17,17 @@ def call(node, client, request, timeout=10.0):
     fut = client.call_async(request)
     spin_until(node, fut.done, timeout)
     return fut.result() if fut.done() else None
+
+
+def call_retrying(node, client, request, attempts=3, timeout=10.0):
+    """`call`, asked again when no reply comes; returns (reply or None, attempts used).
+
+    A DDS service is two topics, and a reply written before the server has matched this client's
+    reply reader is lost for good: rmw_fastrtps servers wait a moment for that match, ros2-client's
+    do not, and on a loaded machine the match can lag the request. A client that hears nothing
+    asks again, as `ros2 param get` users do."""
+    for attempt in range(1, attempts + 1):
+        reply = call(node, client, request, timeout)
+        if reply is not None:
+            return reply, attempt
+    return None, attempts
