@@ -7,7 +7,8 @@ usage: rclpy_peer.py   (beside a live episode, in the environment of the README'
 Before it subscribes (the world waits for its readers, so all nodes are up) it lists the nodes,
 the writers of every topic with the node they belong to and their type hash, and reads every
 node's parameters through the standard parameter services. Then it subscribes to every world
-topic (reliable, KeepLast(16384), as the world offers them) and to /clock with use_sim_time,
+topic (reliable, KeepLast(16384), as the world offers them) and to /clock with use_sim_time
+(/ride/tick last, once the other readers have matched their writers),
 follows the episode to its last /ride/tick, and calls /match/match_batch with a pool taken from
 what it received (the test keeps the matcher serving). Prints one JSON object.
 """
@@ -74,18 +75,24 @@ def main():
         "driver_states": node.create_subscription(DriverState, "/ride/driver_states", got["driver_states"].append,
                                                   STREAM),
         "events": node.create_subscription(RideEvent, "/ride/events", got["events"].append, STREAM),
-        "ticks": node.create_subscription(WorldTick, "/ride/tick", got["ticks"].append, STREAM),
         "clock": node.create_subscription(Clock, "/clock", got["clock"].append, STREAM),
         "episode": node.create_subscription(Episode, "/ride/episode", got["episode"].append, LATCHED),
     }
     subscribed = time.monotonic()
+    # The world starts once it has matched this peer's readers of its four streams; a match is
+    # two-sided, so /ride/tick (the fourth) is only subscribed once Fast DDS has matched the
+    # world's writers here too: then nothing the world sends can arrive before this side knows it.
+    matched = lambda: {k: sub.get_publisher_count() for k, sub in subs.items()}
+    spin_until(node, lambda: all(n >= 1 for n in matched().values()), 30)
+    matched_before_tick = matched()
+    subs["ticks"] = node.create_subscription(WorldTick, "/ride/tick", got["ticks"].append, STREAM)
     # The whole episode, then stragglers (the world publishes /clock right after its last tick).
     spin_until(node, lambda: got["ticks"] and got["ticks"][-1].done, 180)
     if not got["ticks"]:
         # Nothing to compare: say what this side saw, for the test's failure message.
         print(json.dumps({"failed": "no /ride/tick sample arrived", "after_subscribing_s": round(time.monotonic() - subscribed, 1),
                           "before_subscribing_s": round(before_subscribing_s, 1), "nodes": names, "writers": writers,
-                          "matched_writers": {k: s.get_publisher_count() for k, s in subs.items()},
+                          "matched_writers_before_tick": matched_before_tick, "matched_writers": matched(),
                           "counts": {k: len(v) for k, v in got.items()}}))
         node.destroy_node()
         rclpy.shutdown()
