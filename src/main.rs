@@ -226,6 +226,10 @@ enum NodeCommand {
         /// With --once: give up when the episode's world sends nothing for this many seconds.
         #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
         idle_timeout: f64,
+        /// With --once: give up when no episode has started this many seconds after start-up
+        /// (without --once the matcher is a service and waits as long as it takes).
+        #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
+        startup_timeout: f64,
         /// Print the counters as JSON at exit.
         #[arg(long)]
         json: bool,
@@ -1154,6 +1158,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
             ros: r,
             once,
             idle_timeout,
+            startup_timeout,
             json,
             data,
         } => {
@@ -1164,7 +1169,10 @@ fn node(cmd: NodeCommand) -> Result<()> {
             let counters = ros::matcher::run(
                 &r,
                 &net,
-                once.then(|| Duration::from_secs_f64(idle_timeout)),
+                once.then(|| ros::matcher::Once {
+                    startup: Duration::from_secs_f64(startup_timeout),
+                    idle: Duration::from_secs_f64(idle_timeout),
+                }),
             )?;
             if json {
                 println!("{}", serde_json::to_string(&counters)?);

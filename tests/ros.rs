@@ -1347,6 +1347,31 @@ fn random_decisions_and_batches_from_the_joined_match_maker_never_break_the_worl
     );
 }
 
+/// `matcher --once` bounds its wait for an episode (a script that never starts its world fails
+/// instead of hanging); a serving matcher waits as long as it takes.
+#[test]
+fn a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says_why() {
+    let script = "set +e\n\
+         $B node matcher --once --startup-timeout 2 2> once.err; echo once-rc $?\n\
+         timeout 4 $B node matcher --startup-timeout 1 2> serving.err; echo serving-rc $?\n\
+         cat once.err";
+    let tmp = tempfile::tempdir().unwrap();
+    let script = format!("cd {}\n{script}", tmp.path().display());
+    let started = std::time::Instant::now();
+    let (ok, out, err) = in_netns(&script);
+    assert!(ok, "{err}");
+    assert!(out.contains("once-rc 1"), "--once must fail: {out}");
+    assert!(
+        out.contains("no episode started within 2s"),
+        "the reason: {out}"
+    );
+    assert!(
+        out.contains("serving-rc 124"),
+        "a serving matcher outlives --startup-timeout (killed by timeout): {out}"
+    );
+    assert!(started.elapsed() < std::time::Duration::from_secs(60));
+}
+
 #[test]
 fn matcher_refuses_malformed_pools_without_panicking() {
     use ridematch::msgs::ridematch_msgs as rm;

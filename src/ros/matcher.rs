@@ -22,11 +22,20 @@ pub use crate::machine::matcher::{solve, MAX_ERROR_LEN, MAX_POOL};
 /// Episodes remembered while none is joined (a flood of episodes is refused beyond this).
 pub const MAX_CANDIDATE_EPISODES: usize = 64;
 
-/// Serves `MatchBatch` forever, or with `once = Some(idle)` until the final tick of the episode
-/// that a match_maker joined first (an error when that episode's world sends nothing for
-/// `idle`). Ticks count only from the participant that published that episode: a stray `done`
-/// or a second world on the domain ends nothing.
-pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<Counters> {
+/// The bounds of a matcher that serves one episode (`--once`).
+#[derive(Clone, Copy, Debug)]
+pub struct Once {
+    /// No episode joined by a match_maker within this: an error.
+    pub startup: Duration,
+    /// The served episode's world silent for this: an error.
+    pub idle: Duration,
+}
+
+/// Serves `MatchBatch` forever, or with `once` until the final tick of the episode that a
+/// match_maker joined first (an error when none is joined within `once.startup`, or when that
+/// episode's world then sends nothing for `once.idle`). Ticks count only from the participant
+/// that published that episode: a stray `done` or a second world on the domain ends nothing.
+pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Counters> {
     let ctx = ros.context(NODE)?;
     let mut node = ros.node(
         &ctx,
@@ -77,12 +86,15 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
     let mut episodes = samples(&sub_episode).fuse();
     let mut ticks = samples(&sub_tick).fuse();
     let mut progress = samples(&sub_progress).fuse();
+    let started = std::time::Instant::now();
     smol::block_on(async {
         loop {
-            // Only an episode that started can go silent.
+            // Only an episode that started can go silent; until one starts, `--once` waits
+            // for it from start-up (whatever else arrives meanwhile).
             let silence = match once {
-                Some(idle) if owners.nonce().is_some() => idle,
-                _ => super::FOREVER,
+                Some(o) if owners.nonce().is_some() => o.idle,
+                Some(o) => o.startup.saturating_sub(started.elapsed()),
+                None => super::FOREVER,
             };
             futures::select! {
                 r = requests.next() => match r {
@@ -198,9 +210,16 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Duration>) -> Result<C
                     log.info(&format!("stopping on {sig:?}"));
                     return Ok(());
                 },
-                _ = after(silence).fuse() => anyhow::bail!(
-                    "the episode's world sent nothing for {silence:?} (last tick {last_tick:?}): it died or lost contact; exiting"
-                ),
+                _ = after(silence).fuse() => match once {
+                    Some(o) if owners.nonce().is_none() => anyhow::bail!(
+                        "no episode started within {:?} ({} seen without a match_maker): is a demand_generator with its match_maker running on this domain and namespace? exiting",
+                        o.startup,
+                        candidates.len()
+                    ),
+                    _ => anyhow::bail!(
+                        "the episode's world sent nothing for {silence:?} (last tick {last_tick:?}): it died or lost contact; exiting"
+                    ),
+                },
             }
         }
     })?;
