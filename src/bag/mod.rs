@@ -235,7 +235,14 @@ impl BagWriter {
             earlier.push(FileInfo::of(name, &contents.messages));
             next = next.max(index + 1);
         }
-        Self::open(dir, next, earlier, counts)
+        let gaps = recorded_gaps(dir)?;
+        let mut w = Self::open(dir, next, earlier, counts)?;
+        if !gaps.is_empty() {
+            // An earlier restart's gaps stay in `metadata.yaml` next to this one's.
+            w.gaps = gaps;
+            w.write_metadata()?;
+        }
+        Ok(w)
     }
 
     fn open(
@@ -613,6 +620,41 @@ fn read_db3(path: &Path) -> Result<BagContents> {
     })
 }
 
+/// The tick ranges `metadata.yaml` says the bag lacks (`custom_data.ridematch_gaps`, written by
+/// [`BagWriter::record_gap`]); none when the bag has no metadata yet.
+fn recorded_gaps(dir: &Path) -> Result<Vec<(u32, u32)>> {
+    let path = dir.join("metadata.yaml");
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let docs = yaml_rust2::YamlLoader::load_from_str(&text)
+        .with_context(|| format!("{} is not YAML", path.display()))?;
+    let listed = docs.first().and_then(|d| {
+        d["rosbag2_bagfile_information"]["custom_data"]["ridematch_gaps"]
+            .as_str()
+            .map(str::to_owned)
+    });
+    let Some(listed) = listed else {
+        return Ok(Vec::new());
+    };
+    listed
+        .split(',')
+        .map(|range| {
+            range
+                .split_once('-')
+                .and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)))
+                .with_context(|| {
+                    format!(
+                        "{}: ridematch_gaps holds {range:?}, not FIRST-LAST ticks",
+                        path.display()
+                    )
+                })
+        })
+        .collect()
+}
+
 /// What is wrong with a bag's `metadata.yaml` given what its storage file held: missing, not a
 /// regular file, not rosbag2 metadata, or counting other messages than were read. Empty = fine.
 /// (A bare `.mcap` or `.db3` file has no metadata to check.)
@@ -814,10 +856,21 @@ mod tests {
         assert!(meta.contains("message_count: 5\n"), "{meta}");
         assert!(meta.contains("ridematch_gaps: \"3-5\""), "{meta}");
 
-        // Another restart continues after the last file; `_10` sorts after `_9`.
-        let w = BagWriter::resume(&dir).unwrap();
+        // Another restart continues after the last file and keeps the earlier gap next to its
+        // own; `_10` sorts after `_9`.
+        let mut w = BagWriter::resume(&dir).unwrap();
         assert_eq!(w.file_name(), "run_2.mcap");
+        w.record_gap(8, 9).unwrap();
+        let meta = std::fs::read_to_string(dir.join("metadata.yaml")).unwrap();
+        assert!(meta.contains("ridematch_gaps: \"3-5,8-9\""), "{meta}");
         drop(w);
+        std::fs::write(
+            dir.join("metadata.yaml"),
+            meta.replace("3-5,8-9", "3-5,eight"),
+        )
+        .unwrap();
+        let bad = BagWriter::resume(&dir).err().expect("malformed gaps");
+        assert!(format!("{bad:#}").contains("\"eight\""), "{bad:#}");
         let mut names: Vec<PathBuf> = (0..11)
             .map(|i| PathBuf::from(format!("b_{i}.mcap")))
             .collect();
