@@ -60,6 +60,7 @@ enum Command {
     /// en-route and on-trip vehicles, waiting passengers and the tick's matches, as the bag's
     /// `/ride/map` shows them in Foxglove.
     Map {
+        /// Bag directory (or its .mcap file) to draw from.
         #[arg(long)]
         bag: PathBuf,
         /// The tick (simulated second) to draw.
@@ -193,7 +194,6 @@ struct EvaluateArgs {
     /// Learned replay policies sample their actions.
     #[arg(long)]
     sample: bool,
-    /// Print JSON instead of the table.
     /// Evaluate a bag that is cut short, damaged, incomplete or without valid metadata (what it
     /// holds; each problem is reported) instead of refusing it.
     #[arg(long)]
@@ -202,6 +202,7 @@ struct EvaluateArgs {
     /// or cancellation (simulated seconds), driver, pooled partner, planned pickup and detour.
     #[arg(long, value_name = "FILE")]
     requests_csv: Option<PathBuf>,
+    /// Print JSON instead of the table.
     #[arg(long)]
     json: bool,
     #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]

@@ -720,3 +720,60 @@ fn ros_security_enable_without_a_keystore_is_a_clear_error() {
         stderr(&o)
     );
 }
+
+/// `--help` of every command (and of every node under `node`) says what each option does: an
+/// option that shows only its name is one a newcomer has to read the source for.
+#[test]
+fn every_option_of_every_command_says_what_it_does() {
+    fn help(path: &[String]) -> String {
+        let mut args: Vec<&str> = path.iter().map(String::as_str).collect();
+        args.push("--help");
+        let out = ridematch(&args);
+        assert!(out.status.success(), "{args:?}: {}", stderr(&out));
+        String::from_utf8(out.stdout).unwrap()
+    }
+    // The names listed under `Commands:` (clap's own `help` aside).
+    fn commands(text: &str) -> Vec<String> {
+        text.lines()
+            .skip_while(|l| !l.starts_with("Commands:"))
+            .skip(1)
+            .take_while(|l| !l.trim().is_empty())
+            .filter_map(|l| l.split_whitespace().next())
+            .filter(|c| *c != "help")
+            .map(str::to_owned)
+            .collect()
+    }
+    let is_option = |l: &str| {
+        let t = l.trim_start();
+        l.starts_with("  ")
+            && (t.starts_with("--") || (t.starts_with('-') && t.get(2..4) == Some(", ")))
+    };
+    let mut todo: Vec<Vec<String>> = commands(&help(&[])).into_iter().map(|c| vec![c]).collect();
+    assert!(todo.len() > 10, "{todo:?}");
+    let (mut silent, mut seen) = (Vec::new(), 0);
+    while let Some(path) = todo.pop() {
+        let text = help(&path);
+        for sub in commands(&text) {
+            let mut p = path.clone();
+            p.push(sub);
+            todo.push(p);
+        }
+        let lines: Vec<&str> = text.lines().collect();
+        for (i, l) in lines.iter().enumerate() {
+            if !is_option(l) {
+                continue;
+            }
+            seen += 1;
+            // Short help stands on the option's line after two spaces; long help on the next.
+            let (name, rest) = l.trim_start().split_once("  ").unwrap_or((l.trim(), ""));
+            let next = lines.get(i + 1).copied().unwrap_or("");
+            let described = !rest.trim().is_empty()
+                || (!next.trim().is_empty() && !is_option(next) && next.starts_with("          "));
+            if !described && !name.starts_with("-h, --help") && !name.starts_with("-V") {
+                silent.push(format!("{} {name}", path.join(" ")));
+            }
+        }
+    }
+    assert!(seen > 100, "only {seen} options found: is the help format still clap's?");
+    assert!(silent.is_empty(), "options without help: {silent:#?}");
+}
