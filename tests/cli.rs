@@ -774,6 +774,9 @@ fn every_option_of_every_command_says_what_it_does() {
             }
         }
     }
-    assert!(seen > 100, "only {seen} options found: is the help format still clap's?");
+    assert!(
+        seen > 100,
+        "only {seen} options found: is the help format still clap's?"
+    );
     assert!(silent.is_empty(), "options without help: {silent:#?}");
 }
