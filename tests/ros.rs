@@ -30,8 +30,10 @@ fn in_netns(script: &str) -> (bool, String, String) {
     let _turn = ONE_AT_A_TIME
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
+    // RustDDS's event loops stop on an error they only log (`log` crate, shown by RUST_LOG): a
+    // test whose participant went silent then says why in its stderr.
     let full = format!(
-        "set -e\nip link set lo up\nB={}\ncd {}\n{script}",
+        "set -e\nip link set lo up\nexport RUST_LOG=${{RUST_LOG:-{DDS_LOOP_ERRORS}}}\nB={}\ncd {}\n{script}",
         common::ridematch_bin().display(),
         root().display()
     );
@@ -75,6 +77,10 @@ fn in_netns(script: &str) -> (bool, String, String) {
 
 /// Longest one netns script may run before `timeout` kills it (the longest test takes ≈ 60 s).
 const NETNS_SCRIPT_LIMIT_S: u32 = 600;
+
+/// The RUST_LOG filter of the nodes in [`in_netns`]: errors of RustDDS's event loop and discovery.
+const DDS_LOOP_ERRORS: &str =
+    "rustdds::rtps::dp_event_loop=error,rustdds::discovery::discovery=error";
 
 /// How the nodes of a distributed episode talk: flags every node gets, and the netns set-up.
 #[derive(Default, Clone)]
@@ -1351,16 +1357,22 @@ fn random_decisions_and_batches_from_the_joined_match_maker_never_break_the_worl
 /// instead of hanging); a serving matcher waits as long as it takes.
 #[test]
 fn a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says_why() {
+    // Timed inside the script: the test may first wait its turn for the namespace lock.
     let script = "set +e\n\
-         $B node matcher --once --startup-timeout 2 2> once.err; echo once-rc $?\n\
+         $B node matcher --once --startup-timeout 2 2> once.err; echo once-rc $? after $SECONDS s\n\
          timeout 4 $B node matcher --startup-timeout 1 2> serving.err; echo serving-rc $?\n\
          cat once.err";
     let tmp = tempfile::tempdir().unwrap();
     let script = format!("cd {}\n{script}", tmp.path().display());
-    let started = std::time::Instant::now();
     let (ok, out, err) = in_netns(&script);
     assert!(ok, "{err}");
-    assert!(out.contains("once-rc 1"), "--once must fail: {out}");
+    assert!(out.contains("once-rc 1 after"), "--once must fail: {out}");
+    let after: u64 = out
+        .split("once-rc 1 after ")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next()?.parse().ok())
+        .unwrap();
+    assert!(after < 30, "gave up {after} s after start-up: {out}");
     assert!(
         out.contains("no episode started within 2s"),
         "the reason: {out}"
@@ -1369,7 +1381,6 @@ fn a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says
         out.contains("serving-rc 124"),
         "a serving matcher outlives --startup-timeout (killed by timeout): {out}"
     );
-    assert!(started.elapsed() < std::time::Duration::from_secs(60));
 }
 
 #[test]

@@ -174,6 +174,7 @@ impl RosArgs {
     /// A DDS participant (loopback-only unless `--all-interfaces`) and its ROS context.
     pub fn context(&self, node: &str) -> Result<Context> {
         limit_allocator_arenas();
+        show_dds_log();
         let mut builder = rustdds::DomainParticipantBuilder::new(self.domain()?);
         if !self.all_interfaces {
             builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
@@ -728,6 +729,18 @@ pub fn return_free_memory() {
     unsafe {
         libc::malloc_trim(0);
     }
+}
+
+/// What RustDDS and ros2-client log about themselves (through the `log` crate) goes to stderr when
+/// `RUST_LOG` asks for it, e.g. `RUST_LOG=rustdds=warn` or
+/// `RUST_LOG=rustdds::rtps::dp_event_loop=error,rustdds::discovery::discovery=error` (a DDS
+/// event loop that stops on an error says so there and nowhere else). Off by default: the nodes'
+/// own lines say what a user needs.
+fn show_dds_log() {
+    // Several participants in one process (tests, bench) share the logger: the first installs it.
+    let _ = env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("off"))
+        .format_timestamp_millis()
+        .try_init();
 }
 
 /// Caps the C allocator's arenas at two before the DDS threads start, so freed memory is reused
