@@ -31,7 +31,7 @@ fn in_netns(script: &str) -> (bool, String, String) {
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     // RustDDS's event loops stop on an error they only log (`log` crate, shown by RUST_LOG): a
-    // test whose participant went silent then says why in its stderr.
+    // test whose participant's loop stopped then shows why in its stderr.
     let full = format!(
         "set -e\nip link set lo up\nexport RUST_LOG=${{RUST_LOG:-{DDS_LOOP_ERRORS}}}\nB={}\ncd {}\n{script}",
         common::ridematch_bin().display(),
