@@ -25,9 +25,8 @@ pub struct Qos {
 /// default episode took 800 episodes to fill it: 0.09 MB more per episode in every node that
 /// reads or writes them).
 pub const STREAM_DEPTH: i32 = 16_384;
-/// For topics of at most a few samples per tick (ticks, clock, decisions, batches in parts,
-/// snapshots in parts): more than 100 ticks' worth, far beyond the [`RECORDER_MAX_LAG_TICKS`] a
-/// reader may lag.
+/// For topics of at most a few samples per tick (ticks, clock, batches in parts, snapshots in
+/// parts): more than 100 ticks' worth, far beyond the [`RECORDER_MAX_LAG_TICKS`] a reader may lag.
 pub const TICK_DEPTH: i32 = 1_024;
 /// Of progress reports a late reader gets this many (transient-local): an episode's JOINED and
 /// DONE, and the recorder's HOLDS of the last 2,000 ticks.
@@ -149,11 +148,16 @@ topic!(
     "recorder (and any use_sim_time node)",
     "sim time: seconds since the episode start, one per tick"
 );
+// Decisions keep a stream's depth although they come once a tick: RustDDS caches a topic once per
+// participant, for all its writers, so a stranger's burst of decisions beyond the depth evicts the
+// match_maker's before the world or the recorder has taken it. (At 1,024 the flood test once
+// stalled at tick 0 in CI, the recorder short of a sample; not reproduced since, so this is the
+// likely cause, not a proven one.) A decision is ≈ 150 bytes: 16,384 hold ≈ 2.5 MB per node.
 topic!(
     DECISIONS,
     "/match/decisions",
     rm::MatchDecision,
-    RELIABLE_PER_TICK,
+    RELIABLE_STREAM,
     "match_maker",
     "demand_generator, recorder",
     "the timing decision of every tick with the observation it was made on"

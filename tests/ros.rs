@@ -1128,7 +1128,7 @@ fn a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded() {
         serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
     assert_eq!(metrics(&clean["world"]), expected_json);
     // Refused, not stored. DDS itself sheds most of a flood (the readers keep KeepLast(16384) of
-    // requests and KeepLast(1024) of decisions, and the flooding writer overwrites what is not
+    // requests and of decisions, and the flooding writer overwrites what is not
     // yet acknowledged): thousands still arrive, and each one taken is counted.
     let refused = |v: &serde_json::Value| rejected(v, "foreign_participant");
     let (w, mm) = (
