@@ -203,7 +203,7 @@ impl BagWriter {
             );
         }
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        Self::open(dir, 0, Vec::new(), BTreeMap::new())
+        Self::open(dir, 0, Vec::new(), BTreeMap::new(), Vec::new())
     }
 
     /// Continues the bag in `dir` (a recorder restarted mid-episode): repairs a file the
@@ -235,14 +235,9 @@ impl BagWriter {
             earlier.push(FileInfo::of(name, &contents.messages));
             next = next.max(index + 1);
         }
+        // An earlier restart's gaps stay in `metadata.yaml` next to this one's.
         let gaps = recorded_gaps(dir)?;
-        let mut w = Self::open(dir, next, earlier, counts)?;
-        if !gaps.is_empty() {
-            // An earlier restart's gaps stay in `metadata.yaml` next to this one's.
-            w.gaps = gaps;
-            w.write_metadata()?;
-        }
-        Ok(w)
+        Self::open(dir, next, earlier, counts, gaps)
     }
 
     fn open(
@@ -250,6 +245,7 @@ impl BagWriter {
         index: u64,
         earlier: Vec<FileInfo>,
         earlier_counts: BTreeMap<String, u64>,
+        gaps: Vec<(u32, u32)>,
     ) -> Result<Self> {
         let file_name = storage_file_name(dir, index);
         let mcap = start_mcap(&dir.join(&file_name))?;
@@ -265,7 +261,7 @@ impl BagWriter {
             flush_interval: Duration::from_millis(200),
             earlier,
             earlier_counts,
-            gaps: Vec::new(),
+            gaps,
             topics: Vec::new(),
             max_file_duration_ns: None,
             split_at_ns: None,
