@@ -111,6 +111,43 @@ pub const SPEED_RANGE_KMH: std::ops::RangeInclusive<f64> = 1.0..=200.0;
 /// outside the city, not a rounding of it.
 pub const MAX_SNAP_M: f64 = 1_000.0;
 
+/// Metres per degree of latitude (and of longitude at the equator) on the sphere of
+/// [`haversine_m`].
+const M_PER_DEGREE: f64 = 6_371_008.8 * std::f64::consts::PI / 180.0;
+
+/// The city's bounding box (its road nodes') widened by [`MAX_SNAP_M`] on every side: a batch
+/// point outside it is outside the city, in every distance mode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CityBounds {
+    pub lon: (f64, f64),
+    pub lat: (f64, f64),
+}
+
+impl CityBounds {
+    /// The bounds of a road graph's nodes; `None` for a graph without nodes.
+    pub fn of(graph: &impl crate::data::RoadGraph) -> Option<CityBounds> {
+        let nodes = graph.nodes();
+        let first = nodes.first()?;
+        let (mut lon, mut lat) = ((first.lon, first.lon), (first.lat, first.lat));
+        for n in nodes {
+            lon = (lon.0.min(n.lon), lon.1.max(n.lon));
+            lat = (lat.0.min(n.lat), lat.1.max(n.lat));
+        }
+        let margin_lat = MAX_SNAP_M / M_PER_DEGREE;
+        // A degree of longitude shrinks with the cosine of the latitude: widen by the widest.
+        let widest = lat.0.abs().max(lat.1.abs()).min(89.0).to_radians().cos();
+        let margin_lon = MAX_SNAP_M / (M_PER_DEGREE * widest);
+        Some(CityBounds {
+            lon: (lon.0 - margin_lon, lon.1 + margin_lon),
+            lat: (lat.0 - margin_lat, lat.1 + margin_lat),
+        })
+    }
+
+    pub fn contains(&self, p: LonLat) -> bool {
+        (self.lon.0..=self.lon.1).contains(&p.lon) && (self.lat.0..=self.lat.1).contains(&p.lat)
+    }
+}
+
 impl BatchInput {
     /// Parses and validates: bad JSON, wrong types, unknown fields, NaN or out-of-range
     /// coordinates and duplicate ids are errors that say where.
@@ -166,6 +203,37 @@ impl BatchInput {
                 d.id,
                 d.position.lon,
                 d.position.lat
+            );
+        }
+        Ok(())
+    }
+
+    /// Refuses every point outside the city's `bounds`, naming the first one.
+    pub fn check_within(&self, bounds: &CityBounds) -> Result<()> {
+        let points = self
+            .requests
+            .iter()
+            .flat_map(|r| {
+                [
+                    (format!("request {} origin", r.id), r.origin),
+                    (format!("request {} destination", r.id), r.destination),
+                ]
+            })
+            .chain(
+                self.drivers
+                    .iter()
+                    .map(|d| (format!("driver {}", d.id), d.position)),
+            );
+        for (what, p) in points {
+            ensure!(
+                bounds.contains(p),
+                "{what}: ({}, {}) lies outside the city (longitude {:.4}..{:.4}, latitude {:.4}..{:.4}: its road network and {MAX_SNAP_M} m around it)",
+                p.lon,
+                p.lat,
+                bounds.lon.0,
+                bounds.lon.1,
+                bounds.lat.0,
+                bounds.lat.1
             );
         }
         Ok(())
@@ -272,5 +340,49 @@ impl BatchInput {
                 .map(|d| self.drivers[d].id)
                 .collect(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{RoadData, RoadNode};
+
+    /// The bounds are the nodes' box widened by MAX_SNAP_M: 900 m beyond the farthest node is
+    /// inside, 1,100 m beyond it (north, or east at this latitude) is not.
+    #[test]
+    fn city_bounds_widen_the_nodes_box_by_the_snap_distance() {
+        let node = |lon, lat| RoadNode {
+            node: 0,
+            osm_id: 0,
+            lon,
+            lat,
+            zone: 0,
+        };
+        let roads = RoadData {
+            zones: vec![],
+            nodes: vec![node(-74.0, 40.70), node(-73.95, 40.80)],
+            edges: vec![],
+        };
+        let b = CityBounds::of(&roads).unwrap();
+        let north = |m: f64| LonLat {
+            lon: -73.97,
+            lat: 40.80 + m / M_PER_DEGREE,
+        };
+        let east = |m: f64| LonLat {
+            lon: -73.95 + m / (M_PER_DEGREE * 40.80f64.to_radians().cos()),
+            lat: 40.75,
+        };
+        assert!(b.contains(north(900.0)) && !b.contains(north(1_100.0)));
+        assert!(b.contains(east(900.0)) && !b.contains(east(1_100.0)));
+        assert!(!b.contains(LonLat { lon: 0.0, lat: 0.0 }));
+        assert_eq!(
+            CityBounds::of(&RoadData {
+                zones: vec![],
+                nodes: vec![],
+                edges: vec![]
+            }),
+            None
+        );
     }
 }

@@ -782,9 +782,14 @@ fn run(cli: Cli) -> Result<()> {
                 }
             };
             let input = ridematch::batch::BatchInput::from_json(&text)?;
+            let roads = data::RoadData::load(&data)?;
+            // In every distance mode: a point outside the city is an error, not a trip.
+            if let Some(bounds) = ridematch::batch::CityBounds::of(&roads) {
+                input.check_within(&bounds)?;
+            }
             let net = match input.distance {
                 ridematch::batch::DistanceKind::Road => Some(ridematch::city::RoadNetwork::cached(
-                    &data::RoadData::load(&data)?,
+                    &roads,
                     &data::cache_dir(),
                 )?),
                 ridematch::batch::DistanceKind::Haversine => None,
@@ -1056,6 +1061,9 @@ fn parse_run_id(s: &str) -> Result<String, String> {
 fn node(cmd: NodeCommand) -> Result<()> {
     use ridematch::ros;
     use std::time::Duration;
+    // Before any thread starts (the data loading's thread pool, the DDS threads): every thread
+    // inherits the mask, and only the node's signal thread takes a stop signal.
+    ros::signals::block_in_this_thread();
     match cmd {
         NodeCommand::DemandGenerator(a) => {
             let setup = a.world.setup()?;
@@ -1099,6 +1107,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
                             "rss_mb": rss,
                             "heap_mb": ros::heap_in_use_mb(),
                             "peak_rss_mb": ros::peak_rss_mb(),
+                            "poll_interrupts": ros::poll_guard::interrupts(),
                         }))?
                     );
                 } else {
@@ -1144,15 +1153,17 @@ fn node(cmd: NodeCommand) -> Result<()> {
             if a.json {
                 let mut v = serde_json::to_value(&out)?;
                 v["peak_rss_mb"] = serde_json::json!(peak);
+                v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
                 println!("{}", serde_json::to_string(&v)?);
             }
             eprintln!(
-                "[match_maker] {} episodes, {} decisions, {} matches, counters {}, peak RSS {:.0} MB",
+                "[match_maker] {} episodes, {} decisions, {} matches, counters {}, peak RSS {:.0} MB, interrupted DDS waits {}",
                 out.episodes,
                 out.decisions,
                 out.matches,
                 serde_json::to_string(&out.counters)?,
-                peak.unwrap_or(f64::NAN)
+                peak.unwrap_or(f64::NAN),
+                ros::poll_guard::interrupts()
             );
         }
         NodeCommand::Matcher {
@@ -1176,12 +1187,15 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 }),
             )?;
             if json {
-                println!("{}", serde_json::to_string(&counters)?);
+                let mut v = serde_json::to_value(&counters)?;
+                v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
+                println!("{}", serde_json::to_string(&v)?);
             }
             eprintln!(
-                "[matcher] counters {}, peak RSS {:.0} MB",
+                "[matcher] counters {}, peak RSS {:.0} MB, interrupted DDS waits {}",
                 serde_json::to_string(&counters)?,
-                ros::peak_rss_mb().unwrap_or(f64::NAN)
+                ros::peak_rss_mb().unwrap_or(f64::NAN),
+                ros::poll_guard::interrupts()
             );
         }
         NodeCommand::BenchMatcher {
@@ -1221,6 +1235,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
                             v["rss_mb"] = serde_json::json!(rss);
                             v["heap_mb"] = serde_json::json!(ros::heap_in_use_mb());
                             v["peak_rss_mb"] = serde_json::json!(ros::peak_rss_mb());
+                            v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
                             println!("{v}");
                         }
                     }
@@ -1235,8 +1250,9 @@ fn node(cmd: NodeCommand) -> Result<()> {
                 },
             )?;
             eprintln!(
-                "[recorder] peak RSS {:.0} MB",
-                ros::peak_rss_mb().unwrap_or(f64::NAN)
+                "[recorder] peak RSS {:.0} MB, interrupted DDS waits {}",
+                ros::peak_rss_mb().unwrap_or(f64::NAN),
+                ros::poll_guard::interrupts()
             );
         }
     }

@@ -317,10 +317,22 @@ fn match_rejects_bad_input_with_a_clear_error() {
             r#"{"mode":"hailing","speed_kmh":1e-300,"requests":[],"drivers":[]}"#.to_string(),
             "speed_kmh must be within",
         ),
-        // Road distances: a point off the map is refused, not snapped across the world.
+        // A point off the map is refused in every distance mode, not snapped across the world
+        // or driven to Sydney.
         (
             r#"{"mode":"hailing","distance":"road","requests":[{"id":1,"origin":{"lon":0.0,"lat":0.0},"destination":{"lon":151.21,"lat":-33.87}}],"drivers":[{"id":7,"position":{"lon":-73.99,"lat":40.74}}]}"#.to_string(),
-            "request 1 origin: (0, 0) is",
+            "request 1 origin: (0, 0) lies outside the city",
+        ),
+        (
+            batch(
+                r#"{"id":1,"origin":{"lon":0.0,"lat":0.0},"destination":{"lon":151.21,"lat":-33.87}}"#,
+                ok_drv,
+            ),
+            "request 1 origin: (0, 0) lies outside the city",
+        ),
+        (
+            batch(ok_req, r#"{"id":7,"position":{"lon":-73.99,"lat":41.2}}"#),
+            "driver 7: (-73.99, 41.2) lies outside the city",
         ),
         (
             format!(

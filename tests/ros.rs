@@ -2300,3 +2300,254 @@ fn a_bag_split_by_duration_holds_each_span_in_its_own_file_and_evaluates_whole_a
     let (expected, _) = in_process(Mode::Hailing, 1800, 0, false, "fixed:30");
     assert_eq!(rec.metrics().unwrap(), expected);
 }
+
+/// What one node of a [`paused_episode`] left: its exit status, stdout (its `--json`) and
+/// stderr.
+struct NodeEnd {
+    rc: String,
+    json: String,
+    err: String,
+}
+
+impl NodeEnd {
+    fn json(&self) -> serde_json::Value {
+        serde_json::from_str(self.json.lines().last().unwrap_or_default())
+            .unwrap_or_else(|e| panic!("not JSON ({e}):\n{}\n{}", self.json, self.err))
+    }
+}
+
+/// The four nodes in lockstep on a 2-hour hailing episode (fixed:10); a second after the world
+/// is joined, `victim` is stopped with SIGSTOP for `pause_s` seconds and continued with
+/// SIGCONT. `victim_env` goes before the victim's command (e.g. `RIDEMATCH_POLL_GUARD=off`),
+/// `extra` after every command of the node it names. Returns every node's end, by name.
+fn paused_episode(
+    o: &Path,
+    victim: &str,
+    pause_s: u32,
+    victim_env: &str,
+    extra: &[(&str, &str)],
+) -> std::collections::HashMap<String, NodeEnd> {
+    let nodes = [
+        ("matcher", "matcher --once --json"),
+        ("match_maker", "match-maker --policy fixed:10 --json"),
+        ("recorder", "recorder --out $O/bag --json"),
+        (
+            "world",
+            "demand-generator --duration 7200 --with-recorder --json",
+        ),
+    ];
+    let mut script = format!("O={}\n", o.display());
+    for (name, cmd) in nodes {
+        let env = if name == victim { victim_env } else { "" };
+        let more = extra
+            .iter()
+            .filter(|(n, _)| *n == name)
+            .map(|(_, f)| *f)
+            .collect::<Vec<_>>()
+            .join(" ");
+        let var = if name == victim { "V" } else { "X" };
+        script += &format!(
+            "(set +e; {env} $B node {cmd} {more} > $O/{name}.out 2> $O/{name}.err; echo $? > $O/{name}.rc) & {var}=$!\n"
+        );
+    }
+    // The bash subshell is the victim's parent: stop the node itself.
+    script += &format!(
+        "for i in $(seq 1 600); do grep -q 'joined by its match_maker' $O/world.err 2>/dev/null && break; sleep 0.1; done\n\
+         sleep 1\nN=$(pgrep -P $V)\nkill -STOP $N\nsleep {pause_s}\nkill -CONT $N\nwait\n"
+    );
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "{err}");
+    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    nodes
+        .iter()
+        .map(|(n, _)| {
+            (
+                n.to_string(),
+                NodeEnd {
+                    rc: read(&format!("{n}.rc")).trim().to_string(),
+                    json: read(&format!("{n}.out")),
+                    err: read(&format!("{n}.err")),
+                },
+            )
+        })
+        .collect()
+}
+
+/// Every node ended with status 0, the world's result and the bag equal the uninterrupted
+/// in-process run.
+fn check_paused_episode_is_exact(
+    o: &Path,
+    ends: &std::collections::HashMap<String, NodeEnd>,
+    what: &str,
+) {
+    for (name, end) in ends {
+        assert_eq!(end.rc, "0", "{what}: {name} failed:\n{}", end.err);
+    }
+    let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(
+        ends["world"].json()["outcome"]["metrics"],
+        expected_json,
+        "{what}: the world's result"
+    );
+    let rec = Recording::from_bag(&o.join("bag")).unwrap();
+    assert!(rec.complete() && rec.truncated.is_none() && rec.gaps().is_empty());
+    assert_eq!(rec.metrics().unwrap(), expected, "{what}: the bag");
+}
+
+/// SIGSTOP for 3 s, then SIGCONT, of each of the four nodes mid-episode: Linux hands every
+/// waiting epoll of the stopped process an EINTR, which used to end RustDDS's event loops for
+/// good (the node never heard or sent anything again). Now the interrupted waits are counted and
+/// go on, and the episode and its bag equal the uninterrupted run.
+#[test]
+fn a_3_s_pause_of_any_node_leaves_the_episode_and_its_bag_exact() {
+    for victim in ["matcher", "match_maker", "recorder", "world"] {
+        let tmp = tempfile::tempdir().unwrap();
+        let ends = paused_episode(tmp.path(), victim, 3, "", &[]);
+        check_paused_episode_is_exact(tmp.path(), &ends, &format!("{victim} paused 3 s"));
+        let end = &ends[victim];
+        let json = end.json();
+        assert!(
+            json["poll_interrupts"].as_u64().unwrap_or(0) >= 1,
+            "the paused {victim} saw no interrupted wait: {json}\n{}",
+            end.err
+        );
+    }
+}
+
+/// The match_maker stopped for 60 s: in lockstep the world holds the tick (its decision timeout
+/// raised to 90 s; with the default 30 s it gives up and every node exits non-zero, naming the
+/// missing decision), and once the match_maker is continued the episode goes on exactly.
+#[test]
+fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let long = "--idle-timeout 120";
+    let ends = paused_episode(
+        tmp.path(),
+        "match_maker",
+        60,
+        "",
+        &[
+            ("world", "--decision-timeout 90"),
+            ("matcher", long),
+            ("recorder", long),
+            ("match_maker", long),
+        ],
+    );
+    check_paused_episode_is_exact(tmp.path(), &ends, "match_maker paused 60 s");
+    assert!(
+        ends["world"]
+            .err
+            .contains("no heartbeat from the match_maker"),
+        "the world did not notice the silent match_maker:\n{}",
+        ends["world"].err
+    );
+}
+
+/// With the guard off (`RIDEMATCH_POLL_GUARD=off`), a 3-s pause ends the paused node's DDS loops
+/// as RustDDS alone would: the node notices within 2 s, replaces its participant
+/// (`participant_restarts`) and rejoins — the matcher serves on, the match_maker takes the
+/// world's snapshot, the recorder continues its bag in the next file, the ticks it could not
+/// hear a gap — and the episode equals the uninterrupted run.
+#[test]
+fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exact() {
+    let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    for victim in ["matcher", "match_maker", "recorder"] {
+        let tmp = tempfile::tempdir().unwrap();
+        // The match_maker sends a call the dead matcher never answered again after 10 s (by
+        // then the new matcher is there).
+        let ends = paused_episode(
+            tmp.path(),
+            victim,
+            3,
+            "RIDEMATCH_POLL_GUARD=off",
+            &[("match_maker", "--match-timeout 10")],
+        );
+        for (name, end) in &ends {
+            assert_eq!(end.rc, "0", "{victim} healed: {name} failed:\n{}", end.err);
+        }
+        let v = &ends[victim];
+        assert!(
+            v.err.contains("DDS participant stopped working") && v.err.contains("replacing it"),
+            "{victim} did not say it replaced its participant:\n{}",
+            v.err
+        );
+        let json = v.json();
+        let restarts = if victim == "recorder" {
+            &json["counters"]["handled"]["participant_restarts"]
+        } else if victim == "matcher" {
+            &json["handled"]["participant_restarts"]
+        } else {
+            &json["counters"]["handled"]["participant_restarts"]
+        };
+        assert_eq!(restarts, 1, "{victim}: {json}");
+        assert_eq!(
+            ends["world"].json()["outcome"]["metrics"],
+            expected_json,
+            "{victim} healed: the world's result\n{}",
+            ends["world"].err
+        );
+        let rec = Recording::from_bag(&tmp.path().join("bag")).unwrap();
+        if victim == "recorder" {
+            // Continued in the next file; what it could not hear (if anything) is a gap, noted
+            // in metadata.yaml.
+            assert!(rec.complete(), "the healed recorder's bag is not whole");
+            assert_eq!(read_bag(&tmp.path().join("bag")).unwrap().files.len(), 2);
+            let meta = std::fs::read_to_string(tmp.path().join("bag/metadata.yaml")).unwrap();
+            match rec.gaps().as_slice() {
+                [] => assert_eq!(
+                    rec.metrics().unwrap(),
+                    expected,
+                    "the healed recorder's bag"
+                ),
+                [(first, last)] => assert!(
+                    meta.contains(&format!("ridematch_gaps: \"{first}-{last}\"")),
+                    "{meta}"
+                ),
+                more => panic!("more than one gap: {more:?}"),
+            }
+        } else {
+            assert!(rec.complete() && rec.gaps().is_empty());
+            assert_eq!(rec.metrics().unwrap(), expected, "{victim} healed: the bag");
+        }
+    }
+}
+
+/// The world's DDS loops killed the same way: it cannot replace its participant yet (its peers
+/// would take a new one for a stranger), so it stops within 2 s of the loss naming it, and the
+/// other nodes exit non-zero within their timeouts, none hangs.
+#[test]
+fn a_world_whose_dds_loops_die_stops_at_once_naming_the_cause_and_nothing_hangs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let short = "--idle-timeout 5";
+    let started = std::time::Instant::now();
+    let ends = paused_episode(
+        tmp.path(),
+        "world",
+        3,
+        "RIDEMATCH_POLL_GUARD=off",
+        &[
+            ("matcher", short),
+            ("recorder", short),
+            ("match_maker", short),
+        ],
+    );
+    let world = &ends["world"];
+    assert_ne!(world.rc, "0");
+    assert!(
+        world.err.contains("DDS participant stopped working"),
+        "the world did not name the cause:\n{}",
+        world.err
+    );
+    for name in ["matcher", "match_maker", "recorder"] {
+        assert_ne!(ends[name].rc, "0", "{name} exited 0:\n{}", ends[name].err);
+    }
+    assert!(
+        started.elapsed() < std::time::Duration::from_secs(60),
+        "the nodes took {:?} to stop",
+        started.elapsed()
+    );
+}

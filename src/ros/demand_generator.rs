@@ -39,7 +39,7 @@ pub fn run(
     opts: &Options,
     mut report: impl FnMut(Outcome) -> Result<()>,
 ) -> Result<()> {
-    let ctx = ros.context(NODE)?;
+    let (ctx, threads) = ros.context(NODE)?;
     let cfg = setup.world;
     let first_seed = opts.episodes.first().map_or(0, |e| e.1);
     let sc = setup.conditions(first_seed);
@@ -84,7 +84,7 @@ pub fn run(
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_recorder_progress =
         subscription::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
-    let (lifecycle, log) = super::start_node(
+    let up = super::start_node(
         &mut node,
         ros,
         NODE,
@@ -97,9 +97,11 @@ pub fn run(
             ],
         ),
         super::lifecycle::OnShutdown::AtNextEpisode,
+        (threads, None),
     )?;
+    let (lifecycle, log) = (&up.lifecycle, &up.log);
     // Configured and activated first (a managed world), then it looks for its peers.
-    if !lifecycle.wait_until_active(&log) {
+    if !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before any episode");
         return Ok(());
     }
@@ -144,9 +146,13 @@ pub fn run(
     let mut progress =
         futures::stream::select(samples(&sub_progress), samples(&sub_recorder_progress)).fuse();
     let me = node.fully_qualified_name();
+    // A signal ends the episode with an error naming it; so does the loss of this participant
+    // (the world does not replace its participant yet: its peers would take the new one for a
+    // stranger).
+    let mut stops = up.stops().fuse();
     for (run_id, seed) in &opts.episodes {
         // Deactivated: the next episode waits until the world is active again.
-        if !lifecycle.wait_until_active(&log) {
+        if !lifecycle.wait_until_active(log) {
             log.info("shut down (lifecycle): no more episodes");
             break;
         }
@@ -216,6 +222,10 @@ pub fn run(
                     d = decisions.next() => world.on_decision(d.context("decision stream closed")?, Instant::now())?,
                     a = assignments.next() => world.on_assignments(a.context("assignment stream closed")?, Instant::now())?,
                     p = progress.next() => world.on_progress(p.context("progress stream closed")?, Instant::now())?,
+                    stop = stops.next() => {
+                        let sig = super::signal_or_lost(stop)?;
+                        bail!("stopped by {sig} in episode {run_id}");
+                    },
                     _ = after(wait).fuse() => {}
                 }
                 // Deadlines and pacing are checked after every input: a busy stream never

@@ -9,7 +9,7 @@ use super::{NodeLog, RosArgs};
 use crate::machine::lifecycle::{Lifecycle, State, TRANSITIONS};
 use crate::msgs::lifecycle_msgs as lc;
 use anyhow::{Context as _, Result};
-use futures::StreamExt;
+use futures::{FutureExt, StreamExt};
 use ros2_client::{Name, Node, ServiceTypeName};
 use std::sync::{Arc, Condvar, Mutex};
 
@@ -77,12 +77,16 @@ where
 }
 
 /// Starts the lifecycle services of `node` (our node `name`): a managed node (`--lifecycle`)
-/// starts unconfigured, any other active.
+/// starts unconfigured, any other active; a node that replaced its participant
+/// ([`super::healing`]) serves the state it had (`keep`). The services stop when `stop`'s sender
+/// is dropped.
 pub fn serve(
     node: &mut Node,
     ros: &RosArgs,
     name: &'static str,
     on_shutdown: OnShutdown,
+    keep: Option<LifecycleHandle>,
+    stop: smol::channel::Receiver<()>,
 ) -> Result<LifecycleHandle> {
     let log = NodeLog::new(name, node);
     let change: Srv<lc::ChangeStateRequest, lc::ChangeStateResponse> =
@@ -112,10 +116,15 @@ pub fn serve(
     let events = node
         .create_publisher::<lc::TransitionEvent>(&events_topic, Some(super::qos(EVENTS_QOS)))
         .context("cannot publish transition_event")?;
-    let shared = Arc::new(Shared {
-        lifecycle: Mutex::new(Lifecycle::new(ros.lifecycle)),
-        changed: Condvar::new(),
-    });
+    let shared = keep.map_or_else(
+        || {
+            Arc::new(Shared {
+                lifecycle: Mutex::new(Lifecycle::new(ros.lifecycle)),
+                changed: Condvar::new(),
+            })
+        },
+        |h| h.shared,
+    );
     let handle = LifecycleHandle {
         shared: shared.clone(),
     };
@@ -128,6 +137,7 @@ pub fn serve(
                 let mut states_rq = get_states.receive_request_stream().fuse();
                 let mut transitions_rq = get_transitions.receive_request_stream().fuse();
                 let mut graph_rq = get_graph.receive_request_stream().fuse();
+                let mut stopped = Box::pin(stop.recv().fuse());
                 let current = || shared.lifecycle.lock().expect("lifecycle lock").clone();
                 loop {
                     // A malformed request is the client's problem: skipped, never fatal.
@@ -148,7 +158,7 @@ pub fn serve(
                                     if t.goal == State::Finalized {
                                         // Let the response and the event go out first.
                                         std::thread::sleep(std::time::Duration::from_millis(200));
-                                        return on_shutdown;
+                                        return Some(on_shutdown);
                                     }
                                 }
                                 None => log.warn(&format!(
@@ -172,10 +182,12 @@ pub fn serve(
                             let available_transitions = TRANSITIONS.iter().map(|t| t.description()).collect();
                             let _ = get_graph.async_send_response(id, lc::GetAvailableTransitionsResponse { available_transitions }).await;
                         },
+                        // The node let go of this participant: its services go with it.
+                        _ = stopped => return None,
                     }
                 }
             });
-            if result == OnShutdown::Terminate {
+            if result == Some(OnShutdown::Terminate) {
                 // SAFETY: sends a signal to this very process.
                 unsafe {
                     libc::kill(libc::getpid(), libc::SIGTERM);

@@ -10,7 +10,7 @@ use crate::machine::match_maker::{Config, MatchMaker, Output};
 use crate::msgs::ridematch_msgs as rm;
 use crate::topics;
 use crate::wire::Counters;
-use anyhow::{bail, Context as _, Result};
+use anyhow::{bail, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
 use std::path::PathBuf;
@@ -62,14 +62,41 @@ pub struct Outcome {
 }
 
 /// Serves episodes until `opts.episodes` are done or a signal stops it between episodes;
-/// `report` gets each episode's summary as it ends.
+/// `report` gets each episode's summary as it ends. A participant that dies is replaced
+/// ([`super::healing`]) and the node rejoins its episode as a restarted match_maker does (the
+/// world's snapshot), so a lockstep episode goes on exactly.
 pub fn run(
     ros: &RosArgs,
     opts: &Options,
     mut report: impl FnMut(&EpisodeSummary),
 ) -> Result<Outcome> {
     let data = RoadData::load(&opts.data_dir)?;
-    let ctx = ros.context(NODE)?;
+    let mut outcome = Outcome {
+        counters: Counters::default(),
+        episodes: 0,
+        decisions: 0,
+        matches: 0,
+    };
+    let mut lifecycle = None;
+    super::healing(NODE, |restarts| {
+        if restarts > 0 {
+            outcome.counters.handled("participant_restarts");
+        }
+        serve(ros, opts, &data, &mut outcome, &mut lifecycle, &mut report)
+    })?;
+    Ok(outcome)
+}
+
+/// One participant's life: episodes until done, stopped, or the participant is lost.
+fn serve(
+    ros: &RosArgs,
+    opts: &Options,
+    data: &RoadData,
+    outcome: &mut Outcome,
+    keep: &mut Option<super::lifecycle::LifecycleHandle>,
+    report: &mut impl FnMut(&EpisodeSummary),
+) -> Result<()> {
+    let (ctx, threads) = ros.context(NODE)?;
     let mut node = ros.node(
         &ctx,
         NODE,
@@ -87,7 +114,7 @@ pub fn run(
         timeout: opts.match_timeout,
         sample_budget: ros.sample_budget(),
     };
-    let (lifecycle, log) = super::start_node(
+    let up = super::start_node(
         &mut node,
         ros,
         NODE,
@@ -96,15 +123,13 @@ pub fn run(
             &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCHER],
         ),
         super::lifecycle::OnShutdown::Terminate,
+        (threads, keep.take()),
     )?;
-    if !lifecycle.wait_until_active(&log) {
+    *keep = Some(up.lifecycle.clone());
+    let (lifecycle, log) = (&up.lifecycle, &up.log);
+    if !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before any episode");
-        return Ok(Outcome {
-            counters: Counters::default(),
-            episodes: 0,
-            decisions: 0,
-            matches: 0,
-        });
+        return Ok(());
     }
     // Only join the episode's topics once the matcher is there: the world starts when it sees us.
     super::wait_for_matcher(&client, &node, opts.startup_timeout)?;
@@ -129,14 +154,10 @@ pub fn run(
             data_dir: opts.data_dir.clone(),
             node: me.clone(),
         },
-        data,
+        data.clone(),
     );
-    let mut outcome = Outcome {
-        counters: Counters::default(),
-        episodes: 0,
-        decisions: 0,
-        matches: 0,
-    };
+    // The counts go on from the participant before (if any).
+    mm.journal().counters = std::mem::take(&mut outcome.counters);
     let mut s_episode = samples(&sub_episode).fuse();
     let mut s_requests = samples(&sub_requests).fuse();
     let mut s_drivers = samples(&sub_drivers).fuse();
@@ -144,13 +165,10 @@ pub fn run(
     let mut s_tick = samples(&sub_tick).fuse();
     let mut s_snapshot = samples(&sub_snapshot).fuse();
     let mut last_input = std::time::Instant::now();
-    let mut signals =
-        async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
-            .context("cannot listen for SIGINT/SIGTERM")?
-            .fuse();
+    let mut stops = up.stops().fuse();
     let closed = |what: &str| anyhow::anyhow!("the {what} stream closed");
     let mut stop = false;
-    smol::block_on(async {
+    let served = smol::block_on(async {
         loop {
             let got_input = futures::select! {
                 m = s_episode.next() => { mm.on_episode(m.ok_or_else(|| closed("episode"))?)?; true },
@@ -168,11 +186,13 @@ pub fn run(
                     mm.on_time(std::time::Instant::now());
                     false
                 },
-                sig = signals.next() => {
+                stop = stops.next() => {
+                    // A lost participant: the error makes `healing` replace it.
+                    let sig = super::signal_or_lost(stop)?;
                     if mm.in_episode() {
-                        log.warn(&format!("stopping on {sig:?} in the middle of an episode (at tick {})", mm.next_tick()));
+                        log.warn(&format!("stopping on {sig} in the middle of an episode (at tick {})", mm.next_tick()));
                     } else {
-                        log.info(&format!("stopping on {sig:?}"));
+                        log.info(&format!("stopping on {sig}"));
                     }
                     break;
                 },
@@ -232,7 +252,7 @@ pub fn run(
                             progress: p,
                             run_id,
                         } => {
-                            super::await_writers(&log, &run_id, || {
+                            super::await_writers(log, &run_id, || {
                                 vec![
                                     sub_requests.get_publisher_count(&node),
                                     sub_drivers.get_publisher_count(&node),
@@ -250,7 +270,7 @@ pub fn run(
                                 pool,
                                 &format!("tick {tick}"),
                                 &call,
-                                &log,
+                                log,
                                 &mut mm.journal().counters,
                             )
                             .await?;
@@ -284,7 +304,7 @@ pub fn run(
                             super::return_free_memory();
                             report(&summary);
                             // Deactivated: no new episode until active again.
-                            if !lifecycle.wait_until_active(&log) {
+                            if !lifecycle.wait_until_active(log) {
                                 log.info("shut down (lifecycle)");
                                 stop = true;
                             }
@@ -297,9 +317,10 @@ pub fn run(
             }
         }
         Ok::<(), anyhow::Error>(())
-    })?;
+    });
+    outcome.counters = std::mem::take(&mut mm.journal().counters);
+    served?;
     // Let the last samples be acknowledged before the writers go away.
     std::thread::sleep(Duration::from_millis(300));
-    outcome.counters = mm.journal().counters.clone();
-    Ok(outcome)
+    Ok(())
 }

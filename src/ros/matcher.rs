@@ -9,7 +9,7 @@ use crate::msgs::ridematch_msgs as rm;
 use crate::parts::{BatchServer, Serve};
 use crate::topics;
 use crate::wire::{self, Counters, Reject};
-use anyhow::{Context as _, Result};
+use anyhow::Result;
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
 use std::time::{Duration, Instant};
@@ -35,8 +35,30 @@ pub struct Once {
 /// match_maker joined first (an error when none is joined within `once.startup`, or when that
 /// episode's world then sends nothing for `once.idle`). Ticks count only from the participant
 /// that published that episode: a stray `done` or a second world on the domain ends nothing.
+/// A matcher whose participant died serves on with a new one ([`super::healing`]); a client's
+/// call in flight is sent again by the client.
 pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Counters> {
-    let ctx = ros.context(NODE)?;
+    let mut counters = Counters::default();
+    let mut lifecycle = None;
+    let started = Instant::now();
+    super::healing(NODE, |restarts| {
+        if restarts > 0 {
+            counters.handled("participant_restarts");
+        }
+        serve(ros, net, once, started, &mut counters, &mut lifecycle)
+    })?;
+    Ok(counters)
+}
+
+fn serve(
+    ros: &RosArgs,
+    net: &RoadNetwork,
+    once: Option<Once>,
+    started: Instant,
+    counters: &mut Counters,
+    keep: &mut Option<super::lifecycle::LifecycleHandle>,
+) -> Result<()> {
+    let (ctx, threads) = ros.context(NODE)?;
     let mut node = ros.node(
         &ctx,
         NODE,
@@ -49,7 +71,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
-    let (lifecycle, log) = super::start_node(
+    let up = super::start_node(
         &mut node,
         ros,
         NODE,
@@ -58,16 +80,15 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
             &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
         ),
         super::lifecycle::OnShutdown::Terminate,
+        (threads, keep.take()),
     )?;
-    if !lifecycle.wait_until_active(&log) {
+    *keep = Some(up.lifecycle.clone());
+    let (lifecycle, log) = (&up.lifecycle, &up.log);
+    if !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before serving");
-        return Ok(Counters::default());
+        return Ok(());
     }
-    let mut signals =
-        async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
-            .context("cannot listen for SIGINT/SIGTERM")?
-            .fuse();
-    let mut counters = Counters::default();
+    let mut stops = up.stops().fuse();
     let mut owners = crate::wire::Owners::default();
     // Episodes seen, by nonce, until a match_maker joins one of them.
     let mut candidates: std::collections::HashMap<u64, (wire::Participant, String, bool)> =
@@ -86,7 +107,6 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
     let mut episodes = samples(&sub_episode).fuse();
     let mut ticks = samples(&sub_tick).fuse();
     let mut progress = samples(&sub_progress).fuse();
-    let started = std::time::Instant::now();
     smol::block_on(async {
         loop {
             // Only an episode that started can go silent; until one starts, `--once` waits
@@ -113,7 +133,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
                             Ok(resp) => resp,
                             Err(r) => {
                                 let refusal = BatchServer::refusal(&r, bounded_error(r.to_string()));
-                                reject(&mut counters, &log, "batch", r);
+                                reject(counters, log, "batch", r);
                                 refusal
                             }
                         };
@@ -121,13 +141,13 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
                             log.warn(&format!("cannot send a response: {e:?}"));
                         }
                     }
-                    Some(Err(e)) => reject(&mut counters, &log, "batch", Reject::Undecodable(e.to_string())),
+                    Some(Err(e)) => reject(counters, log, "batch", Reject::Undecodable(e.to_string())),
                     None => anyhow::bail!("service request stream closed"),
                 },
                 e = episodes.next() => match e {
                     Some(Ok((e, from))) if owners.nonce().is_some() => {
                         if let Err(r) = owners.episode(from, e.nonce) {
-                            reject(&mut counters, &log, "episode", r);
+                            reject(counters, log, "episode", r);
                         }
                     }
                     Some(Ok((e, from))) if joined.contains_key(&e.nonce) => {
@@ -141,10 +161,10 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
                         if candidates.len() < MAX_CANDIDATE_EPISODES {
                             candidates.insert(e.nonce, (from, e.run_id, e.clock_factor > 0.0));
                         } else {
-                            reject(&mut counters, &log, "episode", Reject::BadField(format!("more than {MAX_CANDIDATE_EPISODES} episodes without a match_maker")));
+                            reject(counters, log, "episode", Reject::BadField(format!("more than {MAX_CANDIDATE_EPISODES} episodes without a match_maker")));
                         }
                     }
-                    Some(Err(r)) => reject(&mut counters, &log, "episode", r),
+                    Some(Err(r)) => reject(counters, log, "episode", r),
                     None => {}
                 },
                 // The episode to serve is the one a match_maker joined.
@@ -193,7 +213,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
                             served_by = None;
                             last_tick = None;
                             paced = false;
-                            if !lifecycle.wait_until_active(&log) {
+                            if !lifecycle.wait_until_active(log) {
                                 log.info("shut down (lifecycle)");
                                 return Ok(());
                             }
@@ -201,13 +221,15 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
                     }
                     // Before this node knows its episode, ticks are not its business yet.
                     Some(Ok((_, from))) if owners.world(from) == wire::Ownership::Unknown => {}
-                    Some(Ok(_)) => reject(&mut counters, &log, "tick", Reject::ForeignParticipant { what: "tick", owner: "the world" }),
-                    Some(Err(r)) => reject(&mut counters, &log, "tick", r),
+                    Some(Ok(_)) => reject(counters, log, "tick", Reject::ForeignParticipant { what: "tick", owner: "the world" }),
+                    Some(Err(r)) => reject(counters, log, "tick", r),
                     None => {}
                 },
-                // SIGINT / SIGTERM (or a lifecycle shutdown): stop serving, cleanly.
-                sig = signals.next() => {
-                    log.info(&format!("stopping on {sig:?}"));
+                // SIGHUP / SIGINT / SIGTERM (or a lifecycle shutdown): stop serving, cleanly; a
+                // participant lost: serve on with a new one.
+                stop = stops.next() => {
+                    let sig = super::signal_or_lost(stop)?;
+                    log.info(&format!("stopping on {sig}"));
                     return Ok(());
                 },
                 _ = after(silence).fuse() => match once {
@@ -222,8 +244,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
                 },
             }
         }
-    })?;
-    Ok(counters)
+    })
 }
 
 /// Round-trip latency of `MatchBatch` against a running matcher, for the pools a policy really
@@ -236,7 +257,7 @@ pub fn bench_latency(
     calls: usize,
 ) -> Result<()> {
     use crate::policy::{Baseline, TimingPolicy};
-    let ctx = ros.context("matcher_bench")?;
+    let (ctx, _) = ros.context("matcher_bench")?;
     let mut node = ros.node(&ctx, "matcher_bench", &[])?;
     let client = super::match_batch_client(&mut node, ros)?;
     spin(&mut node)?;

@@ -29,7 +29,10 @@ pub mod lifecycle;
 pub mod match_maker;
 pub mod matcher;
 pub mod names;
+pub mod poll_guard;
 pub mod recorder;
+pub mod signals;
+pub mod watchdog;
 
 use crate::msgs::{ridematch_msgs as rm, RosMessage};
 use crate::topics::{Qos, Topic};
@@ -171,10 +174,15 @@ impl RosArgs {
         })
     }
 
-    /// A DDS participant (loopback-only unless `--all-interfaces`) and its ROS context.
-    pub fn context(&self, node: &str) -> Result<Context> {
+    /// A DDS participant (loopback-only unless `--all-interfaces`) and its ROS context, with the
+    /// DDS threads it started (for [`start_node`]'s watch). The threads inherit a mask that
+    /// blocks the stop signals ([`signals`]), and an interrupted wait does not end their loops
+    /// ([`poll_guard`]).
+    pub fn context(&self, node: &str) -> Result<(Context, watchdog::DdsThreads)> {
         limit_allocator_arenas();
         show_dds_log();
+        signals::block_in_this_thread();
+        poll_guard::install();
         let mut builder = rustdds::DomainParticipantBuilder::new(self.domain()?);
         if !self.all_interfaces {
             builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
@@ -182,10 +190,11 @@ impl RosArgs {
         if let Some(keystore) = self.keystore()? {
             builder = secured(builder, &keystore, &self.enclave(node))?;
         }
-        let dp = builder
-            .build()
+        let (dp, threads) = watchdog::DdsThreads::started_by(|| builder.build())
             .context("cannot create the DDS participant")?;
-        Context::from_domain_participant(dp).context("cannot create the ROS 2 context")
+        let ctx =
+            Context::from_domain_participant(dp).context("cannot create the ROS 2 context")?;
+        Ok((ctx, threads))
     }
 
     /// The keystore: `--keystore`, else (as SROS2 reads them) ROS_SECURITY_KEYSTORE when
@@ -326,8 +335,47 @@ pub fn samples<T: RosMessage + 'static>(
         .boxed_local()
 }
 
+/// A node that is up ([`start_node`]): its lifecycle, its log, and what tells its loop to stop.
+/// Dropping it stops the heartbeat and lifecycle threads of this participant.
+pub struct Started {
+    pub lifecycle: lifecycle::LifecycleHandle,
+    pub log: NodeLog,
+    /// Says once, within [`WATCH_PERIOD`], that this participant's DDS threads ended.
+    pub lost: smol::channel::Receiver<ParticipantLost>,
+    _threads_stop: smol::channel::Sender<()>,
+}
+
+impl Started {
+    /// What stops the node's loop: SIGHUP, SIGINT, SIGTERM (subscribed from now on; before, they
+    /// end the process) or the loss of the participant.
+    pub fn stops(&self) -> futures::stream::BoxStream<'static, Stop> {
+        futures::stream::select(
+            signals::subscribe().map(Stop::Signal),
+            self.lost.clone().map(Stop::ParticipantLost),
+        )
+        .boxed()
+    }
+}
+
+/// Why a node's loop stops before its work is done.
+#[derive(Debug, Clone)]
+pub enum Stop {
+    Signal(signals::Signal),
+    ParticipantLost(ParticipantLost),
+}
+
+/// This node's DDS participant stopped working: threads of it ended (RustDDS ends its event loop
+/// and discovery on any error it meets, and logs it only with `RUST_LOG`). The node replaces
+/// the participant ([`healing`]) or, where it cannot, stops with this error.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("this node's DDS participant stopped working: its threads {threads:?} ended (RUST_LOG=rustdds=error shows why)")]
+pub struct ParticipantLost {
+    pub threads: Vec<String>,
+}
+
 /// Brings a node up once its endpoints exist: its heartbeats (as `role`, watching the peers of
-/// the roles in `watch`), its lifecycle services, the spinner (parameters, graph), and its log,
+/// the roles in `watch`) and the watch over its participant's DDS `threads`, its lifecycle
+/// services (in the state of `keep` after a heal), the spinner (parameters, graph), and its log,
 /// which says it is ready.
 pub fn start_node(
     node: &mut Node,
@@ -335,13 +383,52 @@ pub fn start_node(
     name: &'static str,
     (role, watch): (u8, &'static [u8]),
     on_shutdown: lifecycle::OnShutdown,
-) -> Result<(lifecycle::LifecycleHandle, NodeLog)> {
-    start_liveliness(node, name, role, watch)?;
-    let handle = lifecycle::serve(node, ros, name, on_shutdown)?;
+    (threads, keep): (watchdog::DdsThreads, Option<lifecycle::LifecycleHandle>),
+) -> Result<Started> {
+    let (stop_tx, stop_rx) = smol::channel::bounded(1);
+    let lost = start_liveliness(node, name, role, watch, threads, stop_rx.clone())?;
+    let lifecycle = lifecycle::serve(node, ros, name, on_shutdown, keep, stop_rx)?;
     spin(node)?;
     let log = NodeLog::new(name, node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
-    Ok((handle, log))
+    Ok(Started {
+        lifecycle,
+        log,
+        lost,
+        _threads_stop: stop_tx,
+    })
+}
+
+/// What a node's loop does with a [`Stop`]: a signal is returned (the node stops cleanly), a lost
+/// participant becomes the error that makes [`healing`] replace it.
+pub fn signal_or_lost(stop: Option<Stop>) -> Result<signals::Signal> {
+    match stop {
+        Some(Stop::Signal(s)) => Ok(s),
+        Some(Stop::ParticipantLost(lost)) => Err(lost.into()),
+        None => Err(anyhow::anyhow!("the node's stop stream ended")),
+    }
+}
+
+/// Heals to try in a row before a node gives up: a participant that dies again and again is
+/// not something a new one fixes.
+pub const MAX_HEALS: u32 = 20;
+
+/// Runs a node's shell, and again on a fresh participant whenever it returns
+/// [`ParticipantLost`] (at most [`MAX_HEALS`] times): `run` gets how many participants it
+/// replaced so far. Any other end, good or bad, is returned as it is.
+pub fn healing<T>(name: &str, mut run: impl FnMut(u32) -> Result<T>) -> Result<T> {
+    let mut restarts = 0;
+    loop {
+        match run(restarts) {
+            Err(e) if e.downcast_ref::<ParticipantLost>().is_some() && restarts < MAX_HEALS => {
+                restarts += 1;
+                eprintln!(
+                    "[{name}] {e}: replacing it (participant_restarts = {restarts}) and rejoining"
+                );
+            }
+            other => return other,
+        }
+    }
 }
 
 /// This process's participant (its GUID prefix), as peers and the world's snapshot name it.
@@ -396,27 +483,45 @@ pub const HEARTBEAT_PERIOD: Duration = Duration::from_millis(500);
 /// dead peer is reported within 1.6 s of its last beat, i.e. within 2 s of its death).
 pub const PEER_LEASE: Duration = Duration::from_millis(1500);
 
-/// This node's heartbeat and its watch over the peers whose roles are in `watch`, on a thread of
-/// their own (so no wait of the node delays them): beats every [`HEARTBEAT_PERIOD`], and logs
-/// (stderr and `/rosout`) a watched peer silent for [`PEER_LEASE`] and its return. DDS liveliness
-/// QoS would be the standard tool, but rustdds tracks it per participant only, with a fixed 50-s
-/// lease.
+/// How often the heartbeat thread looks at the participant's DDS threads.
+pub const WATCH_PERIOD: Duration = Duration::from_millis(100);
+
+/// This node's heartbeat, its watch over the peers whose roles are in `watch` and over its own
+/// participant's DDS `threads`, on a thread of their own (so no wait of the node delays them):
+/// beats every [`HEARTBEAT_PERIOD`], logs (stderr and `/rosout`) a watched peer silent for
+/// [`PEER_LEASE`] and its return, and says on the returned channel when a DDS thread of its own
+/// ended (then the thread stops, as it does when `stop`'s sender is dropped). DDS liveliness QoS
+/// would be the standard tool for peers, but rustdds tracks it per participant only, with a
+/// fixed 50-s lease.
 fn start_liveliness(
     node: &mut Node,
     name: &'static str,
     me: u8,
     watch: &'static [u8],
-) -> Result<()> {
+    threads: watchdog::DdsThreads,
+    stop: smol::channel::Receiver<()>,
+) -> Result<smol::channel::Receiver<ParticipantLost>> {
     let publisher = publisher::<rm::Progress>(node, &crate::topics::HEARTBEAT)?;
     let subscription = subscription::<rm::Progress>(node, &crate::topics::HEARTBEAT)?;
     let log = NodeLog::new(name, node);
     let me_name = node.fully_qualified_name();
+    let (lost_tx, lost_rx) = smol::channel::bounded(1);
+    if threads.is_empty() {
+        log.warn("cannot find this participant's DDS threads (no /proc?): a DDS loop that ends will go unnoticed");
+    }
     std::thread::Builder::new()
         .name("heartbeat".into())
         .spawn(move || {
             let mut live = crate::wire::Liveness::new(PEER_LEASE);
             let mut next_beat = std::time::Instant::now();
-            loop {
+            while !stop.is_closed() {
+                let ended = threads.ended();
+                if !ended.is_empty() {
+                    let lost = ParticipantLost { threads: ended };
+                    eprintln!("[{name}] {lost}");
+                    let _ = lost_tx.try_send(lost);
+                    return;
+                }
                 let now = std::time::Instant::now();
                 if now >= next_beat {
                     let _ = publisher.publish(rm::Progress {
@@ -438,11 +543,11 @@ fn start_liveliness(
                 for gone in live.check(now) {
                     log.warn(&gone.to_string());
                 }
-                std::thread::sleep(Duration::from_millis(100));
+                std::thread::sleep(WATCH_PERIOD);
             }
         })
         .context("cannot spawn the heartbeat thread")?;
-    Ok(())
+    Ok(lost_rx)
 }
 
 /// The request/reply QoS of `MatchBatch`.

@@ -43,20 +43,46 @@ pub struct Options {
 }
 
 /// Records episode after episode, each into `<bags_dir>/<run_id>/` (or exactly `out` when
-/// given, for one episode), until `episodes` are recorded (`None`: until SIGINT/SIGTERM, which
-/// also finishes the bag being written); `report` gets each bag's outcome.
+/// given, for one episode), until `episodes` are recorded (`None`: until SIGHUP/SIGINT/SIGTERM,
+/// which also finish the bag being written); `report` gets each bag's outcome. A participant
+/// that dies is replaced ([`super::healing`]): the bag so far is finished, and the recorder
+/// continues it in the next file as a restarted recorder does (the ticks it could not hear are
+/// a gap in `metadata.yaml`).
 pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> Result<()> {
+    anyhow::ensure!(
+        opts.out.is_none() || opts.episodes == Some(1),
+        "--out names one bag: record one episode (--episodes 1), or use --bags-dir"
+    );
+    let mut recorded = 0u64;
+    let mut lifecycle = None;
+    super::healing(NODE, |restarts| {
+        serve(
+            ros,
+            opts,
+            restarts,
+            &mut recorded,
+            &mut lifecycle,
+            &mut report,
+        )
+    })
+}
+
+/// One participant's life: bags until done, stopped, or the participant is lost.
+fn serve(
+    ros: &RosArgs,
+    opts: &Options,
+    restarts: u32,
+    recorded: &mut u64,
+    keep: &mut Option<super::lifecycle::LifecycleHandle>,
+    report: &mut impl FnMut(&Outcome),
+) -> Result<()> {
     let (bags_dir, out, idle_timeout, episodes) = (
         opts.bags_dir.as_path(),
         opts.out.as_deref(),
         opts.idle_timeout,
         opts.episodes,
     );
-    anyhow::ensure!(
-        out.is_none() || episodes == Some(1),
-        "--out names one bag: record one episode (--episodes 1), or use --bags-dir"
-    );
-    let ctx = ros.context(NODE)?;
+    let (ctx, threads) = ros.context(NODE)?;
     let mut node = ros.node(
         &ctx,
         NODE,
@@ -76,7 +102,7 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_snapshot = subscription::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
-    let (lifecycle, log) = super::start_node(
+    let up = super::start_node(
         &mut node,
         ros,
         NODE,
@@ -85,11 +111,17 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
             &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
         ),
         super::lifecycle::OnShutdown::Terminate,
+        (threads, keep.take()),
     )?;
+    *keep = Some(up.lifecycle.clone());
+    let (lifecycle, log) = (&up.lifecycle, &up.log);
     let mut rec = Recorder::new(Config {
         node: node.fully_qualified_name(),
         participant: super::own_participant(&ctx),
     });
+    if restarts > 0 {
+        rec.journal().handled("participant_restarts");
+    }
 
     let publish = |p: rm::Progress| {
         pub_progress
@@ -109,14 +141,10 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
     let mut s_progress = samples(&sub_progress).fuse();
     let mut s_snapshot = samples(&sub_snapshot).fuse();
 
-    let mut signals =
-        async_signal::Signals::new([async_signal::Signal::Term, async_signal::Signal::Int])
-            .context("cannot listen for SIGINT/SIGTERM")?
-            .fuse();
-    let mut recorded = 0u64;
+    let mut stops = up.stops().fuse();
     // One bag per episode; the subscriptions stay.
     loop {
-        if !lifecycle.wait_until_active(&log) {
+        if !lifecycle.wait_until_active(log) {
             log.info("shut down (lifecycle)");
             return Ok(());
         }
@@ -148,9 +176,12 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
                             bail!("nothing arrived for {idle_timeout:?}")
                         }
                     },
-                    // SIGINT / SIGTERM: stop recording and finish the bag (footer, summary, metadata).
-                    sig = signals.next() => {
-                        log.info(&format!("stopping on {sig:?}: finishing the bag"));
+                    // SIGHUP / SIGINT / SIGTERM: stop recording and finish the bag (footer,
+                    // summary, metadata). A lost participant: finish it too, then `healing`
+                    // continues it on a new participant.
+                    stop = stops.next() => {
+                        let sig = super::signal_or_lost(stop)?;
+                        log.info(&format!("stopping on {sig}: finishing the bag"));
                         return Ok(None);
                     },
                 };
@@ -179,7 +210,7 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
                                 rec.on_bag(earlier, Instant::now(), now_ns())?;
                             }
                             Output::Join { progress, run_id } => {
-                                super::await_writers(&log, &run_id, || {
+                                super::await_writers(log, &run_id, || {
                                     vec![
                                         sub_requests.get_publisher_count(&node),
                                         sub_drivers.get_publisher_count(&node),
@@ -255,8 +286,8 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
                 )));
             }
         }
-        recorded += 1;
-        if episodes.is_some_and(|n| recorded >= n) {
+        *recorded += 1;
+        if episodes.is_some_and(|n| *recorded >= n) {
             // Let the last HOLDS be acknowledged before the writer goes away.
             std::thread::sleep(Duration::from_millis(300));
             return Ok(());
