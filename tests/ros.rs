@@ -2337,24 +2337,28 @@ fn paused_episode(
         ),
     ];
     let mut script = format!("O={}\n", o.display());
-    for (name, cmd) in nodes {
-        let env = if name == victim { victim_env } else { "" };
+    for (i, (name, cmd)) in nodes.iter().enumerate() {
+        let env = if *name == victim { victim_env } else { "" };
         let more = extra
             .iter()
-            .filter(|(n, _)| *n == name)
+            .filter(|(n, _)| n == name)
             .map(|(_, f)| *f)
             .collect::<Vec<_>>()
             .join(" ");
-        let var = if name == victim { "V" } else { "X" };
         script += &format!(
-            "(set +e; {env} $B node {cmd} {more} > $O/{name}.out 2> $O/{name}.err; echo $? > $O/{name}.rc) & {var}=$!\n"
+            "env {env} $B node {cmd} {more} > $O/{name}.out 2> $O/{name}.err & P{i}=$!\n"
         );
+        if *name == victim {
+            script += &format!("V=$P{i}\n");
+        }
     }
-    // The bash subshell is the victim's parent: stop the node itself.
     script += &format!(
         "for i in $(seq 1 600); do grep -q 'joined by its match_maker' $O/world.err 2>/dev/null && break; sleep 0.1; done\n\
-         sleep 1\nN=$(pgrep -P $V)\nkill -STOP $N\nsleep {pause_s}\nkill -CONT $N\nwait\n"
+         sleep 1\nkill -STOP $V\nsleep {pause_s}\nkill -CONT $V\nset +e\n"
     );
+    for (i, (name, _)) in nodes.iter().enumerate() {
+        script += &format!("wait $P{i}; echo $? > $O/{name}.rc\n");
+    }
     let (ok, _out, err) = in_netns(&script);
     assert!(ok, "{err}");
     let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
@@ -2458,13 +2462,21 @@ fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exa
     for victim in ["matcher", "match_maker", "recorder"] {
         let tmp = tempfile::tempdir().unwrap();
         // The match_maker sends a call the dead matcher never answered again after 10 s (by
-        // then the new matcher is there).
+        // then the new matcher is there). The timeouts outlast RustDDS's 50-s lease: until it
+        // ends, the peers keep the dead participant's readers matched, and a reliable writer
+        // blocks once 8,192 samples wait for their acknowledgement (the world holds meanwhile).
+        let long = "--idle-timeout 90";
         let ends = paused_episode(
             tmp.path(),
             victim,
             3,
             "RIDEMATCH_POLL_GUARD=off",
-            &[("match_maker", "--match-timeout 10")],
+            &[
+                ("match_maker", "--match-timeout 10 --idle-timeout 90"),
+                ("world", "--decision-timeout 90"),
+                ("matcher", long),
+                ("recorder", long),
+            ],
         );
         for (name, end) in &ends {
             assert_eq!(end.rc, "0", "{victim} healed: {name} failed:\n{}", end.err);
@@ -2550,4 +2562,147 @@ fn a_world_whose_dds_loops_die_stops_at_once_naming_the_cause_and_nothing_hangs(
         "the nodes took {:?} to stop",
         started.elapsed()
     );
+}
+
+/// The stop signals go to one thread: SIGUSR1 is logged and ignored (the matcher serves on),
+/// SIGHUP stops a serving matcher cleanly (exit 0, as SIGTERM and SIGINT do), and a node still
+/// starting up (a match-maker waiting for its matcher) ends at once on SIGTERM with 128 + 15.
+#[test]
+fn stop_signals_stop_a_node_cleanly_and_sigusr1_is_ignored() {
+    let tmp = tempfile::tempdir().unwrap();
+    let script = format!(
+        "O={}\n$B node matcher 2> $O/matcher.err & M=$!\n\
+         for i in $(seq 1 300); do grep -q 'ready as' $O/matcher.err && break; sleep 0.1; done\n\
+         kill -USR1 $M\nsleep 1\nkill -0 $M\necho alive > $O/alive\nkill -HUP $M\nset +e\nwait $M; echo $? > $O/matcher.rc\n\
+         $B node match-maker --policy fixed:10 --startup-timeout 60 2> $O/match_maker.err & P=$!\n\
+         sleep 2\nkill -TERM $P\nwait $P; echo $? > $O/match_maker.rc\n",
+        tmp.path().display()
+    );
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "{err}");
+    let read = |f: &str| std::fs::read_to_string(tmp.path().join(f)).unwrap_or_default();
+    let matcher = read("matcher.err");
+    assert_eq!(read("alive").trim(), "alive", "SIGUSR1 ended the matcher:\n{matcher}");
+    assert!(matcher.contains("ignoring SIGUSR1"), "{matcher}");
+    assert!(matcher.contains("stopping on SIGHUP"), "{matcher}");
+    assert_eq!(read("matcher.rc").trim(), "0", "{matcher}");
+    let mm = read("match_maker.err");
+    assert_eq!(read("match_maker.rc").trim(), "143", "{mm}");
+    assert!(mm.contains("stopping on SIGTERM"), "{mm}");
+}
+
+/// Two hosts: network namespaces joined by a veth pair with an Ethernet MTU (1,500), the world
+/// and the recorder on one, the match-maker and matcher on the other, every node on
+/// `--all-interfaces` (discovery by multicast over the link, samples below one datagram).
+/// `shape` runs on both ends of the link first (e.g. a `tc qdisc`); with `cut_s`, the link goes
+/// down for that long a second into the episode and comes back. Returns the nodes' ends.
+fn two_hosts(
+    o: &Path,
+    shape: &str,
+    cut_s: Option<u32>,
+    duration_s: u32,
+) -> std::collections::HashMap<String, NodeEnd> {
+    // Link-local addresses, inside namespaces this test makes and removes.
+    let mut script = format!(
+        "O={o}\nS=$RANDOM$RANDOM\nA=rmA$S\nZ=rmZ$S\n\
+         trap 'ip netns del $A 2>/dev/null; ip netns del $Z 2>/dev/null' EXIT\n\
+         ip netns add $A\nip netns add $Z\n\
+         ip link add va type veth peer name vb\nip link set va netns $A\nip link set vb netns $Z\n\
+         for end in \"$A va 169.254.77.1\" \"$Z vb 169.254.77.2\"; do set -- $end\n\
+           ip -n $1 link set lo up\n ip -n $1 addr add $3/24 dev $2\n ip -n $1 link set $2 mtu 1500 up\n\
+           ip -n $1 route add 224.0.0.0/4 dev $2\n\
+           SHAPE_DEV=$2 ip netns exec $1 bash -c '{shape}'\n\
+         done\n",
+        o = o.display(),
+    );
+    let nodes = [
+        ("matcher", "Z", "matcher --once --json"),
+        ("match_maker", "Z", "match-maker --policy fixed:10 --json"),
+        ("recorder", "A", "recorder --out $O/bag --json"),
+        (
+            "world",
+            "A",
+            &*format!("demand-generator --duration {duration_s} --with-recorder --json"),
+        ),
+    ];
+    for (i, (name, host, cmd)) in nodes.iter().enumerate() {
+        script += &format!(
+            "ip netns exec ${host} $B node {cmd} --all-interfaces > $O/{name}.out 2> $O/{name}.err & P{i}=$!\n"
+        );
+    }
+    if let Some(cut) = cut_s {
+        script += &format!(
+            "for i in $(seq 1 600); do grep -q 'joined by its match_maker' $O/world.err 2>/dev/null && break; sleep 0.1; done\n\
+             sleep 1\nip -n $A link set va down\ndate +%s.%N > $O/cut\nsleep {cut}\nip -n $A link set va up\n\
+             ip -n $A route add 224.0.0.0/4 dev va\n"
+        );
+    }
+    script += "set +e\n";
+    for (i, (name, _, _)) in nodes.iter().enumerate() {
+        script += &format!("wait $P{i}; echo $? > $O/{name}.rc\n");
+    }
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "{err}");
+    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    nodes
+        .iter()
+        .map(|(n, _, _)| {
+            (
+                n.to_string(),
+                NodeEnd {
+                    rc: read(&format!("{n}.rc")).trim().to_string(),
+                    json: read(&format!("{n}.out")),
+                    err: read(&format!("{n}.err")),
+                },
+            )
+        })
+        .collect()
+}
+
+/// Every node of a two-host episode ended with 0, and the world's result and the bag equal the
+/// in-process run.
+fn check_two_host_episode_is_exact(
+    o: &Path,
+    ends: &std::collections::HashMap<String, NodeEnd>,
+    duration_s: u32,
+    what: &str,
+) {
+    for (name, end) in ends {
+        assert_eq!(end.rc, "0", "{what}: {name} failed:\n{}", end.err);
+    }
+    let (expected, _) = in_process(Mode::Hailing, duration_s, 0, false, "fixed:10");
+    let expected_json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
+    assert_eq!(
+        ends["world"].json()["outcome"]["metrics"],
+        expected_json,
+        "{what}: the world's result"
+    );
+    let rec = Recording::from_bag(&o.join("bag")).unwrap();
+    assert!(rec.complete() && rec.truncated.is_none() && rec.gaps().is_empty());
+    assert_eq!(rec.metrics().unwrap(), expected, "{what}: the bag");
+}
+
+/// Two hosts over a veth pair (MTU 1,500), the link shaped by a token bucket (8 mbit/s, 32 kB
+/// burst, 30 ms queue: it delays and drops datagrams): the episode and its bag equal
+/// in-process.
+#[test]
+fn two_hosts_over_a_shaped_1500_byte_link_give_the_in_process_episode() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ends = two_hosts(
+        tmp.path(),
+        "tc qdisc add dev $SHAPE_DEV root tbf rate 8mbit burst 32kb latency 30ms",
+        None,
+        1800,
+    );
+    check_two_host_episode_is_exact(tmp.path(), &ends, 1800, "a shaped link");
+}
+
+/// The same two hosts with the link cut for 5 s mid-episode and restored: the protocol repairs
+/// what was lost, the episode and its bag equal in-process.
+#[test]
+fn two_hosts_whose_link_is_cut_for_5_s_finish_the_episode_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ends = two_hosts(tmp.path(), "true", Some(5), 3600);
+    check_two_host_episode_is_exact(tmp.path(), &ends, 3600, "a 5-s cut");
 }
