@@ -2345,9 +2345,8 @@ fn paused_episode(
             .map(|(_, f)| *f)
             .collect::<Vec<_>>()
             .join(" ");
-        script += &format!(
-            "env {env} $B node {cmd} {more} > $O/{name}.out 2> $O/{name}.err & P{i}=$!\n"
-        );
+        script +=
+            &format!("env {env} $B node {cmd} {more} > $O/{name}.out 2> $O/{name}.err & P{i}=$!\n");
         if *name == victim {
             script += &format!("V=$P{i}\n");
         }
@@ -2420,9 +2419,12 @@ fn a_3_s_pause_of_any_node_leaves_the_episode_and_its_bag_exact() {
     }
 }
 
-/// The match_maker stopped for 60 s: in lockstep the world holds the tick (its decision timeout
-/// raised to 90 s; with the default 30 s it gives up and every node exits non-zero, naming the
-/// missing decision), and once the match_maker is continued the episode goes on exactly.
+/// The match_maker stopped for 60 s, longer than RustDDS keeps a silent participant (50 s): its
+/// peers drop it, and heard again under the same GUID it would never be matched on a topic
+/// again. In lockstep the world holds the tick (its decision timeout raised to 90 s; with the
+/// default 30 s it gives up and every node exits non-zero, naming the missing decision); the
+/// continued match_maker sees that it did not run for 60 s, replaces its participant, rejoins
+/// from the world's snapshot, and the episode goes on exactly.
 #[test]
 fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exactly() {
     let tmp = tempfile::tempdir().unwrap();
@@ -2582,7 +2584,11 @@ fn stop_signals_stop_a_node_cleanly_and_sigusr1_is_ignored() {
     assert!(ok, "{err}");
     let read = |f: &str| std::fs::read_to_string(tmp.path().join(f)).unwrap_or_default();
     let matcher = read("matcher.err");
-    assert_eq!(read("alive").trim(), "alive", "SIGUSR1 ended the matcher:\n{matcher}");
+    assert_eq!(
+        read("alive").trim(),
+        "alive",
+        "SIGUSR1 ended the matcher:\n{matcher}"
+    );
     assert!(matcher.contains("ignoring SIGUSR1"), "{matcher}");
     assert!(matcher.contains("stopping on SIGHUP"), "{matcher}");
     assert_eq!(read("matcher.rc").trim(), "0", "{matcher}");

@@ -364,14 +364,49 @@ pub enum Stop {
     ParticipantLost(ParticipantLost),
 }
 
-/// This node's DDS participant stopped working: threads of it ended (RustDDS ends its event loop
-/// and discovery on any error it meets, and logs it only with `RUST_LOG`). The node replaces
-/// the participant ([`healing`]) or, where it cannot, stops with this error.
+/// This node's DDS participant stopped working. The node replaces the participant
+/// ([`healing`]) or, where it cannot, stops with this error.
 #[derive(Debug, Clone, thiserror::Error)]
-#[error("this node's DDS participant stopped working: its threads {threads:?} ended (RUST_LOG=rustdds=error shows why)")]
+#[error("this node's DDS participant stopped working: {why}")]
 pub struct ParticipantLost {
-    pub threads: Vec<String>,
+    pub why: LostBecause,
 }
+
+/// How a participant is known to be lost.
+#[derive(Debug, Clone)]
+pub enum LostBecause {
+    /// Threads of it ended: RustDDS ends its event loop and discovery on any error it meets, and
+    /// logs it only with `RUST_LOG`.
+    ThreadsEnded(Vec<String>),
+    /// The process did not run for this long (stopped, frozen): longer than its peers keep a
+    /// silent participant ([`SILENCE_PEERS_FORGET`]). RustDDS then drops it; when it is heard
+    /// again under the same GUID, its peers match its built-in endpoints anew but never its
+    /// topics (they take the re-sent discovery data for data they have read), so neither side
+    /// hears the other again. A new participant is discovered from scratch.
+    Paused(Duration),
+}
+
+impl std::fmt::Display for LostBecause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LostBecause::ThreadsEnded(threads) => write!(
+                f,
+                "its threads {threads:?} ended (RUST_LOG=rustdds=error shows why)"
+            ),
+            LostBecause::Paused(d) => write!(
+                f,
+                "the process did not run for {:.1} s, longer than its peers keep a silent participant ({} s)",
+                d.as_secs_f64(),
+                SILENCE_PEERS_FORGET.as_secs()
+            ),
+        }
+    }
+}
+
+/// A pause after which this node's peers may have forgotten its participant: RustDDS drops a
+/// participant 50 s after its last announcement (it announces every 10 s), so 40 s of silence
+/// can be enough; a margin below that.
+pub const SILENCE_PEERS_FORGET: Duration = Duration::from_secs(30);
 
 /// Brings a node up once its endpoints exist: its heartbeats (as `role`, watching the peers of
 /// the roles in `watch`) and the watch over its participant's DDS `threads`, its lifecycle
@@ -514,15 +549,26 @@ fn start_liveliness(
         .spawn(move || {
             let mut live = crate::wire::Liveness::new(PEER_LEASE);
             let mut next_beat = std::time::Instant::now();
+            let mut last_round = std::time::Instant::now();
             while !stop.is_closed() {
                 let ended = threads.ended();
-                if !ended.is_empty() {
-                    let lost = ParticipantLost { threads: ended };
+                // The monotonic clock runs on while the process is stopped.
+                let gap = last_round.elapsed();
+                let why = if !ended.is_empty() {
+                    Some(LostBecause::ThreadsEnded(ended))
+                } else if gap > SILENCE_PEERS_FORGET {
+                    Some(LostBecause::Paused(gap))
+                } else {
+                    None
+                };
+                if let Some(why) = why {
+                    let lost = ParticipantLost { why };
                     eprintln!("[{name}] {lost}");
                     let _ = lost_tx.try_send(lost);
                     return;
                 }
                 let now = std::time::Instant::now();
+                last_round = now;
                 if now >= next_beat {
                     let _ = publisher.publish(rm::Progress {
                         node: me_name.clone(),
