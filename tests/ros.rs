@@ -2360,10 +2360,17 @@ fn paused_episode(
     }
     let (ok, _out, err) = in_netns(&script);
     assert!(ok, "{err}");
+    node_ends(o, nodes.iter().map(|n| n.0))
+}
+
+/// What the script left of each node `<name>`: `<name>.rc`, `.out`, `.err` in `o`.
+fn node_ends<'a>(
+    o: &Path,
+    names: impl Iterator<Item = &'a str>,
+) -> std::collections::HashMap<String, NodeEnd> {
     let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
-    nodes
-        .iter()
-        .map(|(n, _)| {
+    names
+        .map(|n| {
             (
                 n.to_string(),
                 NodeEnd {
@@ -2376,17 +2383,18 @@ fn paused_episode(
         .collect()
 }
 
-/// Every node ended with status 0, the world's result and the bag equal the uninterrupted
-/// in-process run.
-fn check_paused_episode_is_exact(
+/// Every node ended with status 0, and the world's result and the bag equal the uninterrupted
+/// in-process run of `duration_s` (hailing, fixed:10).
+fn check_episode_is_exact(
     o: &Path,
     ends: &std::collections::HashMap<String, NodeEnd>,
+    duration_s: u32,
     what: &str,
 ) {
     for (name, end) in ends {
         assert_eq!(end.rc, "0", "{what}: {name} failed:\n{}", end.err);
     }
-    let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
+    let (expected, _) = in_process(Mode::Hailing, duration_s, 0, false, "fixed:10");
     let expected_json: serde_json::Value =
         serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
     assert_eq!(
@@ -2408,7 +2416,7 @@ fn a_3_s_pause_of_any_node_leaves_the_episode_and_its_bag_exact() {
     for victim in ["matcher", "match_maker", "recorder", "world"] {
         let tmp = tempfile::tempdir().unwrap();
         let ends = paused_episode(tmp.path(), victim, 3, "", &[]);
-        check_paused_episode_is_exact(tmp.path(), &ends, &format!("{victim} paused 3 s"));
+        check_episode_is_exact(tmp.path(), &ends, 7200, &format!("{victim} paused 3 s"));
         let end = &ends[victim];
         let json = end.json();
         assert!(
@@ -2441,7 +2449,7 @@ fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exact
             ("match_maker", long),
         ],
     );
-    check_paused_episode_is_exact(tmp.path(), &ends, "match_maker paused 60 s");
+    check_episode_is_exact(tmp.path(), &ends, 7200, "match_maker paused 60 s");
     assert!(
         ends["world"]
             .err
@@ -2649,44 +2657,7 @@ fn two_hosts(
     }
     let (ok, _out, err) = in_netns(&script);
     assert!(ok, "{err}");
-    let read = |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
-    nodes
-        .iter()
-        .map(|(n, _, _)| {
-            (
-                n.to_string(),
-                NodeEnd {
-                    rc: read(&format!("{n}.rc")).trim().to_string(),
-                    json: read(&format!("{n}.out")),
-                    err: read(&format!("{n}.err")),
-                },
-            )
-        })
-        .collect()
-}
-
-/// Every node of a two-host episode ended with 0, and the world's result and the bag equal the
-/// in-process run.
-fn check_two_host_episode_is_exact(
-    o: &Path,
-    ends: &std::collections::HashMap<String, NodeEnd>,
-    duration_s: u32,
-    what: &str,
-) {
-    for (name, end) in ends {
-        assert_eq!(end.rc, "0", "{what}: {name} failed:\n{}", end.err);
-    }
-    let (expected, _) = in_process(Mode::Hailing, duration_s, 0, false, "fixed:10");
-    let expected_json: serde_json::Value =
-        serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
-    assert_eq!(
-        ends["world"].json()["outcome"]["metrics"],
-        expected_json,
-        "{what}: the world's result"
-    );
-    let rec = Recording::from_bag(&o.join("bag")).unwrap();
-    assert!(rec.complete() && rec.truncated.is_none() && rec.gaps().is_empty());
-    assert_eq!(rec.metrics().unwrap(), expected, "{what}: the bag");
+    node_ends(o, nodes.iter().map(|n| n.0))
 }
 
 /// Two hosts over a veth pair (MTU 1,500), the link shaped by a token bucket (8 mbit/s, 32 kB
@@ -2701,7 +2672,7 @@ fn two_hosts_over_a_shaped_1500_byte_link_give_the_in_process_episode() {
         None,
         1800,
     );
-    check_two_host_episode_is_exact(tmp.path(), &ends, 1800, "a shaped link");
+    check_episode_is_exact(tmp.path(), &ends, 1800, "a shaped link");
 }
 
 /// The same two hosts with the link cut for 5 s mid-episode and restored: the protocol repairs
@@ -2710,5 +2681,5 @@ fn two_hosts_over_a_shaped_1500_byte_link_give_the_in_process_episode() {
 fn two_hosts_whose_link_is_cut_for_5_s_finish_the_episode_exactly() {
     let tmp = tempfile::tempdir().unwrap();
     let ends = two_hosts(tmp.path(), "true", Some(5), 3600);
-    check_two_host_episode_is_exact(tmp.path(), &ends, 3600, "a 5-s cut");
+    check_episode_is_exact(tmp.path(), &ends, 3600, "a 5-s cut");
 }
