@@ -340,7 +340,8 @@ pub fn samples<T: RosMessage + 'static>(
 pub struct Started {
     pub lifecycle: lifecycle::LifecycleHandle,
     pub log: NodeLog,
-    /// Says once, within [`WATCH_PERIOD`], that this participant's DDS threads ended.
+    /// Says once, within [`WATCH_PERIOD`], that this participant's DDS threads ended or that the
+    /// process did not run for longer than [`SILENCE_PEERS_FORGET`].
     pub lost: smol::channel::Receiver<ParticipantLost>,
     _threads_stop: smol::channel::Sender<()>,
 }
@@ -395,7 +396,7 @@ impl std::fmt::Display for LostBecause {
             ),
             LostBecause::Paused(d) => write!(
                 f,
-                "the process did not run for {:.1} s, longer than its peers keep a silent participant ({} s)",
+                "the process did not run for {:.1} s (more than {} s): its peers may have dropped this participant, and RustDDS never matches a dropped participant's topics again",
                 d.as_secs_f64(),
                 SILENCE_PEERS_FORGET.as_secs()
             ),
@@ -444,18 +445,34 @@ pub fn signal_or_lost(stop: Option<Stop>) -> Result<signals::Signal> {
     }
 }
 
-/// Heals to try in a row before a node gives up: a participant that dies again and again is
-/// not something a new one fixes.
+/// Heals in a row (each participant lost within [`HEALTHY_RUN`] of the one before) after which a
+/// node gives up: a participant that dies again and again is not something a new one fixes.
 pub const MAX_HEALS: u32 = 20;
 
+/// A participant that worked this long before it was lost starts the count of
+/// [`MAX_HEALS`] afresh: a service that heals after each of many laptop suspends over months
+/// is not failing.
+pub const HEALTHY_RUN: Duration = Duration::from_secs(600);
+
 /// Runs a node's shell, and again on a fresh participant whenever it returns
-/// [`ParticipantLost`] (at most [`MAX_HEALS`] times): `run` gets how many participants it
-/// replaced so far. Any other end, good or bad, is returned as it is.
+/// [`ParticipantLost`] (at most [`MAX_HEALS`] times in a row): `run` gets how many participants
+/// it replaced so far. Any other end, good or bad, is returned as it is.
 pub fn healing<T>(name: &str, mut run: impl FnMut(u32) -> Result<T>) -> Result<T> {
-    let mut restarts = 0;
+    let (mut restarts, mut in_a_row) = (0, 0);
     loop {
+        let started = std::time::Instant::now();
         match run(restarts) {
-            Err(e) if e.downcast_ref::<ParticipantLost>().is_some() && restarts < MAX_HEALS => {
+            Err(e) if e.downcast_ref::<ParticipantLost>().is_some() => {
+                in_a_row = if started.elapsed() > HEALTHY_RUN {
+                    1
+                } else {
+                    in_a_row + 1
+                };
+                if in_a_row > MAX_HEALS {
+                    return Err(e.context(format!(
+                        "{MAX_HEALS} participants in a row were lost within {HEALTHY_RUN:?} of each other: giving up"
+                    )));
+                }
                 restarts += 1;
                 eprintln!(
                     "[{name}] {e}: replacing it (participant_restarts = {restarts}) and rejoining"
@@ -943,4 +960,50 @@ pub const FOREVER: Duration = Duration::from_secs(100 * 365 * 86_400);
 /// A timer future for `select!`.
 pub async fn after(d: Duration) {
     smol::Timer::after(d).await;
+}
+
+#[cfg(test)]
+mod healing_tests {
+    use super::*;
+
+    fn lost() -> anyhow::Error {
+        ParticipantLost {
+            why: LostBecause::ThreadsEnded(vec!["RustDDS discove".into()]),
+        }
+        .into()
+    }
+
+    /// A lost participant is replaced and the shell runs again, told how many it replaced;
+    /// another error, or success, ends the healing.
+    #[test]
+    fn a_lost_participant_is_replaced_and_other_ends_are_returned() {
+        let mut seen = Vec::new();
+        let out = healing("test", |restarts| {
+            seen.push(restarts);
+            if restarts < 2 {
+                Err(lost())
+            } else {
+                Ok(restarts)
+            }
+        });
+        assert_eq!(out.unwrap(), 2);
+        assert_eq!(seen, [0, 1, 2]);
+        let other = healing("test", |_| -> Result<()> { anyhow::bail!("no matcher") });
+        assert_eq!(other.unwrap_err().to_string(), "no matcher");
+    }
+
+    /// A participant lost again and again (each soon after the last) ends the node with the
+    /// reason, after MAX_HEALS replacements.
+    #[test]
+    fn participants_lost_in_a_row_end_the_node_after_max_heals() {
+        let mut runs = 0;
+        let out = healing("test", |_| -> Result<()> {
+            runs += 1;
+            Err(lost())
+        });
+        let e = out.unwrap_err();
+        assert_eq!(runs, MAX_HEALS + 1);
+        assert!(format!("{e:#}").contains("giving up"), "{e:#}");
+        assert!(e.downcast_ref::<ParticipantLost>().is_some());
+    }
 }
