@@ -78,11 +78,21 @@ pub fn run(
         matches: 0,
     };
     let mut lifecycle = None;
+    // The wait for the matcher is one budget, however many participants it takes.
+    let matcher_deadline = std::time::Instant::now() + opts.startup_timeout;
     super::healing(NODE, |restarts| {
         if restarts > 0 {
             outcome.counters.handled("participant_restarts");
         }
-        serve(ros, opts, &data, &mut outcome, &mut lifecycle, &mut report)
+        serve(
+            ros,
+            opts,
+            &data,
+            matcher_deadline,
+            &mut outcome,
+            &mut lifecycle,
+            &mut report,
+        )
     })?;
     Ok(outcome)
 }
@@ -92,6 +102,7 @@ fn serve(
     ros: &RosArgs,
     opts: &Options,
     data: &RoadData,
+    matcher_deadline: std::time::Instant,
     outcome: &mut Outcome,
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
     report: &mut impl FnMut(&EpisodeSummary),
@@ -132,7 +143,23 @@ fn serve(
         return Ok(());
     }
     // Only join the episode's topics once the matcher is there: the world starts when it sees us.
-    super::wait_for_matcher(&client, &node, opts.startup_timeout)?;
+    // A matcher not discovered within DISCOVERY_RETRY may be one whose discovery stalled (seen
+    // in a soak: the matcher up and serving, this node never matched its service): a new
+    // participant discovers it from scratch.
+    let left = matcher_deadline.saturating_duration_since(std::time::Instant::now());
+    if let Err(e) = super::wait_for_matcher(&client, &node, left.min(super::DISCOVERY_RETRY)) {
+        if left <= super::DISCOVERY_RETRY {
+            return Err(e);
+        }
+        return Err(super::ParticipantLost {
+            why: super::LostBecause::NotDiscovered(format!(
+                "no matcher serving {} within {:?}",
+                topics::MATCH_BATCH_SERVICE,
+                super::DISCOVERY_RETRY
+            )),
+        }
+        .into());
+    }
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
     let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;

@@ -385,7 +385,15 @@ pub enum LostBecause {
     /// topics (they take the re-sent discovery data for data they have read), so neither side
     /// hears the other again. A new participant is discovered from scratch.
     Paused(Duration),
+    /// A peer this node needs was not discovered in time although it may be there: a discovery
+    /// exchange that stalls is not repaired (seen: a matcher serving, and a match-maker that
+    /// never matched its service), and a new participant starts it afresh.
+    NotDiscovered(String),
 }
+
+/// How long a node waits for a peer's endpoints on one participant before it tries a new one
+/// (within its start-up timeout).
+pub const DISCOVERY_RETRY: Duration = Duration::from_secs(10);
 
 impl std::fmt::Display for LostBecause {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -400,6 +408,9 @@ impl std::fmt::Display for LostBecause {
                 d.as_secs_f64(),
                 SILENCE_PEERS_FORGET.as_secs()
             ),
+            LostBecause::NotDiscovered(what) => {
+                write!(f, "{what} (its discovery may have stalled)")
+            }
         }
     }
 }
