@@ -44,7 +44,10 @@ for k in $(seq 0 $((RUNS - 1))); do
     "$B" node demand-generator --mode "$MODE" --duration "$DURATION" --seed 1 --episode "$K" \
       --with-recorder --decision-timeout 90 --json > "$D/world.json" 2> "$D/world.err"
     echo "world $?" > "$D/rc"
-    for p in M:$M P:$P R:$R; do wait "${p#*:}"; echo "${p%%:*} $?" >> "$D/rc"; done
+    # The others end with the episode, or within their timeouts when it failed; no longer.
+    ( sleep 120; kill $M $P $R 2> /dev/null ) & G=$!
+    for p in matcher:$M match_maker:$P recorder:$R; do wait "${p#*:}"; echo "${p%%:*} $?" >> "$D/rc"; done
+    kill $G 2> /dev/null || true
     if [ "$LOSSY" = 1 ]; then tc -s qdisc show dev lo > "$D/qdisc.txt"; fi
   ' soak "$B" "$D" "$MODE" "$DURATION" "$k" "$LOSSY" "$CAPTURE" > "$D/run.log" 2>&1 || echo "netns $?" >> "$D/rc"
   "$B" evaluate --bag "$D/bag" --json > "$D/eval.json" 2> "$D/eval.err" || true

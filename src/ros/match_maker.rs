@@ -78,8 +78,9 @@ pub fn run(
         matches: 0,
     };
     let mut lifecycle = None;
-    // The wait for the matcher is one budget, however many participants it takes.
-    let matcher_deadline = std::time::Instant::now() + opts.startup_timeout;
+    // A wait for the matcher is one budget (the start-up timeout), however many participants it
+    // takes; once found, a later wait (after a heal) gets a budget of its own.
+    let mut matcher_deadline = None;
     super::healing(NODE, |restarts| {
         if restarts > 0 {
             outcome.counters.handled("participant_restarts");
@@ -88,7 +89,7 @@ pub fn run(
             ros,
             opts,
             &data,
-            matcher_deadline,
+            &mut matcher_deadline,
             &mut outcome,
             &mut lifecycle,
             &mut report,
@@ -102,7 +103,7 @@ fn serve(
     ros: &RosArgs,
     opts: &Options,
     data: &RoadData,
-    matcher_deadline: std::time::Instant,
+    matcher_deadline: &mut Option<std::time::Instant>,
     outcome: &mut Outcome,
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
     report: &mut impl FnMut(&EpisodeSummary),
@@ -146,7 +147,9 @@ fn serve(
     // A matcher not discovered within DISCOVERY_RETRY may be one whose discovery stalled (seen
     // in a soak: the matcher up and serving, this node never matched its service): a new
     // participant discovers it from scratch.
-    let left = matcher_deadline.saturating_duration_since(std::time::Instant::now());
+    let deadline =
+        *matcher_deadline.get_or_insert_with(|| std::time::Instant::now() + opts.startup_timeout);
+    let left = deadline.saturating_duration_since(std::time::Instant::now());
     if let Err(e) = super::wait_for_matcher(&client, &node, left.min(super::DISCOVERY_RETRY)) {
         if left <= super::DISCOVERY_RETRY {
             return Err(e);
@@ -160,6 +163,7 @@ fn serve(
         }
         .into());
     }
+    *matcher_deadline = None;
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
     let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
