@@ -83,6 +83,11 @@ print("failed " + "; ".join(why) if why else ("healed" if restarts else "ok"))
 PY
 )
   echo "$verdict" > "$D/verdict"
+  # On the shaped loopback: what the token bucket sent and dropped in this run.
+  if [ -f "$D/qdisc.txt" ]; then
+    grep -o 'Sent [0-9]* bytes [0-9]* pkt (dropped [0-9]*' "$D/qdisc.txt" | head -1 \
+      | awk -v k="$k" '{print k, $4, $7}' >> "$OUT/drops.txt"
+  fi
   case "$verdict" in
     ok) rm -rf "$D" ;;
     healed) rm -f "$D/lo.pcap" ;;
@@ -103,5 +108,11 @@ for k in range(n):
     if key == "failed":
         failed.append(f"  run {k}: {verdict[7:]} ({out / f'run-{k}'})")
 print(f"{n} runs: {counts['ok']} ok, {counts['healed']} healed, {counts['failed']} failed")
+drops = out / "drops.txt"
+if drops.exists():
+    rows = [l.split() for l in drops.read_text().splitlines() if l.strip()]
+    sent = sum(int(r[1]) for r in rows)
+    dropped = sum(int(r[2].rstrip(",")) for r in rows)
+    print(f"the token bucket sent {sent} datagrams in {len(rows)} runs and dropped {dropped} ({dropped / len(rows):.0f} a run)")
 print("\n".join(failed))
 PY

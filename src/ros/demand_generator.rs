@@ -97,7 +97,7 @@ pub fn run(
             ],
         ),
         super::lifecycle::OnShutdown::AtNextEpisode,
-        (threads, None),
+        (threads, &mut None),
     )?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     // Configured and activated first (a managed world), then it looks for its peers.

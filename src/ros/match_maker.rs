@@ -135,9 +135,8 @@ fn serve(
             &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCHER],
         ),
         super::lifecycle::OnShutdown::Terminate,
-        (threads, keep.take()),
+        (threads, keep),
     )?;
-    *keep = Some(up.lifecycle.clone());
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     if !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before any episode");

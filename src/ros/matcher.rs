@@ -80,9 +80,8 @@ fn serve(
             &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
         ),
         super::lifecycle::OnShutdown::Terminate,
-        (threads, keep.take()),
+        (threads, keep),
     )?;
-    *keep = Some(up.lifecycle.clone());
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     if !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before serving");

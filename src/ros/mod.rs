@@ -422,7 +422,7 @@ pub const SILENCE_PEERS_FORGET: Duration = Duration::from_secs(30);
 
 /// Brings a node up once its endpoints exist: its heartbeats (as `role`, watching the peers of
 /// the roles in `watch`) and the watch over its participant's DDS `threads`, its lifecycle
-/// services (in the state of `keep` after a heal), the spinner (parameters, graph), and its log,
+/// services (in the state of `keep` after a heal; `keep` then holds them for the next), the spinner (parameters, graph), and its log,
 /// which says it is ready.
 pub fn start_node(
     node: &mut Node,
@@ -430,11 +430,15 @@ pub fn start_node(
     name: &'static str,
     (role, watch): (u8, &'static [u8]),
     on_shutdown: lifecycle::OnShutdown,
-    (threads, keep): (watchdog::DdsThreads, Option<lifecycle::LifecycleHandle>),
+    (threads, keep): (
+        watchdog::DdsThreads,
+        &mut Option<lifecycle::LifecycleHandle>,
+    ),
 ) -> Result<Started> {
     let (stop_tx, stop_rx) = smol::channel::bounded(1);
     let lost = start_liveliness(node, name, role, watch, threads, stop_rx.clone())?;
-    let lifecycle = lifecycle::serve(node, ros, name, on_shutdown, keep, stop_rx)?;
+    let lifecycle = lifecycle::serve(node, ros, name, on_shutdown, keep.take(), stop_rx)?;
+    *keep = Some(lifecycle.clone());
     spin(node)?;
     let log = NodeLog::new(name, node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));

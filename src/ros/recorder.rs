@@ -111,9 +111,8 @@ fn serve(
             &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
         ),
         super::lifecycle::OnShutdown::Terminate,
-        (threads, keep.take()),
+        (threads, keep),
     )?;
-    *keep = Some(up.lifecycle.clone());
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     let mut rec = Recorder::new(Config {
         node: node.fully_qualified_name(),
