@@ -35,6 +35,6 @@ for pause in ${PAUSE:-3 60}; do
     set -- $variant
     features=$([ "$2" = guard ] && echo guard || true)
     bin=$(build "$1" "$features")
-    log "RustDDS $1${features:+ + our guard}, stopped $pause s: samples per second after SIGCONT: $(run "$bin" "$pause" "$after")"
+    log "RustDDS $1${features:+ + our guard}, stopped $pause s: samples it took each second (stopped after the 3rd): $(run "$bin" "$pause" "$after")"
   done
 done
