@@ -98,9 +98,18 @@ impl std::fmt::Display for Participant {
 /// It does not authenticate anybody (a participant that reads the nonce can join first; DDS
 /// Security is what stops that): it keeps one episode's messages apart from everything else on
 /// the domain.
+///
+/// The world may move to a new participant mid-episode (a handover, [`EpisodeNews::HandedOver`]):
+/// only a participant that knows the world's secret key can, since an `Episode` carries the lock
+/// of the next handover and a handover reveals the key ([`handover_lock`]); a stranger that read
+/// the nonce, or copied an older handover, is refused.
 #[derive(Debug, Clone, Default)]
 pub struct Owners {
     world: Option<(Participant, u64)>,
+    /// The lock the world's next handover must open.
+    world_lock: u64,
+    /// Handovers taken so far.
+    handovers: u32,
     match_maker: Option<Participant>,
     recorder: Option<Participant>,
 }
@@ -125,20 +134,43 @@ impl Owners {
         }
     }
 
-    /// An `Episode` from `from`: `Ok(true)` the first (the episode is now this one), `Ok(false)`
-    /// the same episode again (a transient-local copy), an error for any other episode.
-    pub fn episode(&mut self, from: Participant, nonce: u64) -> Result<bool, Reject> {
+    /// An `Episode` from `from`: the first (the episode is now this one), the same episode again
+    /// (a transient-local copy), its world's handover to `from`; an error for any other episode
+    /// or a handover whose key does not open the lock.
+    pub fn episode(&mut self, from: Participant, e: &rm::Episode) -> Result<EpisodeNews, Reject> {
         match self.world {
             None => {
-                self.world = Some((from, nonce));
-                Ok(true)
+                self.world = Some((from, e.nonce));
+                self.world_lock = e.handover_lock;
+                self.handovers = e.handover;
+                Ok(EpisodeNews::First)
             }
-            Some(w) if w == (from, nonce) => Ok(false),
+            Some(w) if w == (from, e.nonce) => Ok(EpisodeNews::Again),
+            Some((_, nonce))
+                if nonce == e.nonce
+                    && e.handover > self.handovers
+                    && e.handover_key != 0
+                    && handover_lock(e.handover_key) == self.world_lock =>
+            {
+                self.world = Some((from, nonce));
+                self.world_lock = e.handover_lock;
+                self.handovers = e.handover;
+                Ok(EpisodeNews::HandedOver)
+            }
+            Some((_, nonce)) if nonce == e.nonce && e.handover > 0 => Err(Reject::BadField(format!(
+                "handover {} of episode {nonce:#018x} from participant {from}: its key does not open the world's lock",
+                e.handover
+            ))),
             Some(_) => Err(Reject::ForeignParticipant {
                 what: "episode",
                 owner: "the world",
             }),
         }
+    }
+
+    /// How many handovers of the world were taken.
+    pub fn handovers(&self) -> u32 {
+        self.handovers
     }
 
     /// The nonce of the episode, once there is one.
@@ -239,9 +271,9 @@ impl Owners {
                 )))
             }
         };
-        if p.kind > rm::Progress::DONE {
+        if p.kind > rm::Progress::DONE && p.kind != rm::Progress::RESUMED {
             return Err(Reject::BadField(format!(
-                "progress kind {} is not JOINED, HOLDS or DONE",
+                "progress kind {} is not JOINED, HOLDS, DONE or RESUMED",
                 p.kind
             )));
         }
@@ -255,6 +287,34 @@ impl Owners {
             None => Err(foreign(owner)),
         }
     }
+}
+
+/// What an `Episode` sample is to a consumer that may already hold one ([`Owners::episode`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EpisodeNews {
+    /// The first: the episode is now this one.
+    First,
+    /// The same episode from the same world again (a transient-local copy).
+    Again,
+    /// The episode's world moved to the sender's participant (its key opened the lock).
+    HandedOver,
+}
+
+/// The lock that a world's handover key opens: the first 8 bytes (little-endian) of SHA-256 over
+/// a fixed label and the key. Knowing a lock does not tell the key, so only the world that drew
+/// the key can hand its episode over.
+pub fn handover_lock(key: u64) -> u64 {
+    use sha2::Digest as _;
+    let mut h = sha2::Sha256::new();
+    h.update(b"ridematch handover");
+    h.update(key.to_le_bytes());
+    let d = h.finalize();
+    u64::from_le_bytes(d[..8].try_into().expect("SHA-256 has 32 bytes"))
+}
+
+/// A fresh handover key: random, never 0 (0 is "no handover").
+pub fn new_handover_key() -> u64 {
+    rand::random::<u64>().max(1)
 }
 
 /// A fresh episode nonce: random, never 0 (0 is "no episode" in a `Progress`).

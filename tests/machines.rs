@@ -125,7 +125,9 @@ fn to_world(
     let mut ended = 0;
     for o in sent {
         match o {
-            match_maker::Output::Join { progress, .. } | match_maker::Output::Done(progress) => {
+            match_maker::Output::Join { progress, .. }
+            | match_maker::Output::Done(progress)
+            | match_maker::Output::Progress(progress) => {
                 w.on_progress(Ok((progress, from)), now).unwrap()
             }
             match_maker::Output::Assignments(a) => w.on_assignments(Ok((a, from)), now).unwrap(),
@@ -610,15 +612,20 @@ impl RecorderUnderTest {
 
     /// One world output, as sent by the world.
     fn world(&mut self, o: &world::Output, now: Instant) {
-        let sample = |s| Ok((s, WORLD));
+        self.world_from(o, WORLD, now)
+    }
+
+    /// One world output, as sent by the participant `from`.
+    fn world_from(&mut self, o: &world::Output, from: Participant, now: Instant) {
+        let sample = |s| Ok((s, from));
         match o.clone() {
-            world::Output::Episode(e) => self.rec.on_episode(Ok((e, WORLD))),
+            world::Output::Episode(e) => self.rec.on_episode(Ok((e, from))).unwrap(),
             world::Output::Request(r) => self.rec.on_sample(sample(Sample::Requests(r)), 0),
             world::Output::DriverState(d) => self.rec.on_sample(sample(Sample::Drivers(d)), 0),
             world::Output::Event(e) => self.rec.on_sample(sample(Sample::Events(e)), 0),
             world::Output::Tick(t) => self.rec.on_sample(sample(Sample::Tick(t)), 0),
             world::Output::Clock(c) => self.rec.on_sample(sample(Sample::Clock(c)), 0),
-            world::Output::Snapshot(s) => self.rec.on_snapshot(Ok((s, WORLD))),
+            world::Output::Snapshot(s) => self.rec.on_snapshot(Ok((s, from))),
             world::Output::Counters(_) => return,
         }
         self.step(now);
@@ -627,7 +634,9 @@ impl RecorderUnderTest {
     /// One match-maker output, as sent by the match-maker.
     fn match_maker(&mut self, o: &match_maker::Output, now: Instant) {
         match o.clone() {
-            match_maker::Output::Join { progress, .. } | match_maker::Output::Done(progress) => {
+            match_maker::Output::Join { progress, .. }
+            | match_maker::Output::Done(progress)
+            | match_maker::Output::Progress(progress) => {
                 self.rec.on_progress(Ok((progress, MATCH_MAKER)))
             }
             match_maker::Output::Decision(d) => self
@@ -659,13 +668,25 @@ fn round(
     recorders: &mut [(&mut RecorderUnderTest, Participant)],
     now: Instant,
 ) -> bool {
+    round_from(WORLD, setup, w, mm, recorders, now)
+}
+
+/// [`round`] with the world publishing from participant `world_from`.
+fn round_from(
+    world_from: Participant,
+    setup: &Setup,
+    w: &mut WorldMachine,
+    mm: &mut MatchMaker,
+    recorders: &mut [(&mut RecorderUnderTest, Participant)],
+    now: Instant,
+) -> bool {
     let out = w.take_output();
     let mut busy = !out.is_empty();
     for o in out {
         for (r, _) in recorders.iter_mut() {
-            r.world(&o, now);
+            r.world_from(&o, world_from, now);
         }
-        deliver(mm, o, WORLD, Some(MATCH_MAKER));
+        deliver(mm, o, world_from, Some(MATCH_MAKER));
     }
     mm.step().unwrap();
     let sent = match_maker_output(mm, setup);
@@ -894,4 +915,230 @@ fn a_restarted_recorder_that_is_never_taken_gives_up_with_the_reason() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("did not take this recorder"), "{err}");
+}
+
+/// What a world's dying participant took with it.
+#[derive(Debug, Clone, Copy)]
+enum Lost {
+    /// The second half of what it published in one round (its peers got the first).
+    HalfOfARound,
+    /// The match-maker's decision and batch (the recorder got them; the world did not).
+    TheDecision,
+}
+
+/// A world whose participant dies at tick `die_at` of a lockstep episode with a recorder,
+/// losing `lost`, hands the episode over to a new participant: its match-maker and recorder take
+/// the new one for the world (after two forgeries are refused), skip what it sends again that
+/// they hold, and the episode and the bag equal the uninterrupted in-process run.
+fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
+    const RECORDER: Participant = Participant([4; 12]);
+    const NEW_WORLD: Participant = Participant([5; 12]);
+    let setup = setup(mode, 200, 30);
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("bag");
+    let mut mm = match_maker(policy);
+    let mut r = RecorderUnderTest::new(RECORDER, &dir);
+    let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
+    let now = Instant::now();
+    w.start(&setup, now);
+    let mut rounds = 0;
+    while w.tick() < die_at {
+        round(&setup, &mut w, &mut mm, &mut [(&mut r, RECORDER)], now);
+        rounds += 1;
+        assert!(rounds < 10_000, "stuck at tick {}", w.tick());
+    }
+    match lost {
+        Lost::HalfOfARound => {
+            let out = w.take_output();
+            assert!(
+                out.len() >= 2,
+                "tick {die_at} published {} samples",
+                out.len()
+            );
+            for o in &out[..out.len() / 2] {
+                r.world(o, now);
+                deliver(&mut mm, o.clone(), WORLD, Some(MATCH_MAKER));
+            }
+            mm.step().unwrap();
+            for o in match_maker_output(&mut mm, &setup) {
+                r.match_maker(&o, now);
+            }
+        }
+        Lost::TheDecision => {
+            // Tick `die_at` reaches both peers whole; the decision reaches the recorder only.
+            for o in w.take_output() {
+                r.world(&o, now);
+                deliver(&mut mm, o, WORLD, Some(MATCH_MAKER));
+            }
+            mm.step().unwrap();
+            let sent = match_maker_output(&mut mm, &setup);
+            assert!(
+                sent.iter()
+                    .any(|o| matches!(o, match_maker::Output::Decision(_))),
+                "tick {die_at} is decided"
+            );
+            for o in &sent {
+                r.match_maker(o, now);
+            }
+        }
+    }
+    r.report_to(&mut w, RECORDER, now);
+    let at = w.tick();
+    w.handover(now);
+    let out = w.take_output();
+    let [world::Output::Episode(handover)] = &out[..] else {
+        panic!("a handover publishes the episode alone first: {out:?}");
+    };
+    assert_eq!(handover.handover, 1);
+    assert_eq!(handover.handover_tick, at);
+    assert!(w.is_resuming());
+    // A stranger with the nonce but a made-up key, then with no key at all: both refused.
+    let mut forged = handover.clone();
+    forged.handover_key ^= 1;
+    let mut keyless = handover.clone();
+    keyless.handover_key = 0;
+    for e in [forged, keyless] {
+        r.world_from(&world::Output::Episode(e.clone()), STRANGER, now);
+        mm.on_episode(Ok((e, STRANGER))).unwrap();
+    }
+    assert!(
+        r.reports.is_empty() && mm.take_output().is_empty(),
+        "nobody answers a forgery"
+    );
+    // The world's new participant.
+    r.world_from(&world::Output::Episode(handover.clone()), NEW_WORLD, now);
+    mm.on_episode(Ok((handover.clone(), NEW_WORLD))).unwrap();
+    // A stranger's copy of the real handover, now that its key is spent: refused too.
+    mm.on_episode(Ok((handover.clone(), STRANGER))).unwrap();
+    r.world_from(&world::Output::Episode(handover.clone()), STRANGER, now);
+    let answers = match_maker_output(&mut mm, &setup);
+    assert!(
+        answers.iter().any(|o| matches!(o, match_maker::Output::Progress(p) if p.kind == rm::Progress::RESUMED && p.tick == 1)),
+        "{answers:?}"
+    );
+    let resent = answers
+        .iter()
+        .any(|o| matches!(o, match_maker::Output::Decision(_)));
+    assert_eq!(
+        resent,
+        matches!(lost, Lost::TheDecision),
+        "the decision the world lacks is sent again"
+    );
+    for o in &answers {
+        r.match_maker(o, now);
+    }
+    to_world(answers, &mut w, MATCH_MAKER, now);
+    assert!(w.is_resuming(), "the recorder has not resumed yet");
+    r.report_to(&mut w, RECORDER, now);
+    assert!(!w.is_resuming());
+    // The old participant's late samples are a stranger's now.
+    let mut stale = mm_handled(&mut mm, "replayed_duplicates");
+    assert_eq!(stale, 0);
+    while r.complete.is_none() {
+        round_from(
+            NEW_WORLD,
+            &setup,
+            &mut w,
+            &mut mm,
+            &mut [(&mut r, RECORDER)],
+            now,
+        );
+        rounds += 1;
+        assert!(
+            rounds < 20_000,
+            "stuck at tick {} after the handover: match-maker at {} ({:?}), world {:?}, recorder {:?}",
+            w.tick(),
+            mm.next_tick(),
+            mm.journal().counters,
+            w.journal().counters,
+            r.rec.journal().counters
+        );
+    }
+    stale = mm_handled(&mut mm, "replayed_duplicates");
+    assert!(
+        stale > 0,
+        "the match-maker skipped what the world sent again"
+    );
+    assert!(w.is_finished());
+    let (_, counters) = r.complete.take().unwrap();
+    assert_eq!(counters.handled["world_handovers"], 1, "{counters:?}");
+    assert!(counters.handled["replayed_duplicates"] > 0, "{counters:?}");
+    // Refused: the two forgeries and the copy of the spent handover.
+    assert_eq!(counters.rejected_total(), 3, "{counters:?}");
+    assert!(r.gaps.is_empty());
+    let mmc = &mm.journal().counters;
+    assert_eq!(mmc.rejected_total(), 3, "{mmc:?}");
+    assert_eq!(mmc.handled["world_handovers"], 1);
+    let rec = ridematch::replay::Recording::from_bag(&dir).unwrap();
+    assert!(rec.complete() && rec.gaps().is_empty());
+    let expected = in_process(&setup, seed(0), policy);
+    assert_eq!(
+        rec.metrics().unwrap(),
+        expected,
+        "{mode:?} {lost:?}: the bag"
+    );
+    let out = w.outcome();
+    assert_eq!(out.counters.handled["handovers"], 1);
+    assert_eq!(out.metrics, expected, "{mode:?} {lost:?}: the episode");
+    // The bag holds each message once, in order: topic by topic, the uninterrupted run's.
+    let uninterrupted = tmp.path().join("uninterrupted");
+    let mut mm = match_maker(policy);
+    let mut r = RecorderUnderTest::new(RECORDER, &uninterrupted);
+    let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
+    w.start(&setup, now);
+    while r.complete.is_none() {
+        round(&setup, &mut w, &mut mm, &mut [(&mut r, RECORDER)], now);
+    }
+    let (got, want) = (per_topic(&dir), per_topic(&uninterrupted));
+    assert_eq!(
+        got.keys().collect::<Vec<_>>(),
+        want.keys().collect::<Vec<_>>()
+    );
+    for (topic, want) in &want {
+        let got = &got[topic];
+        let first_difference = got.iter().zip(want).position(|(a, b)| a != b);
+        assert!(
+            got.len() == want.len() && first_difference.is_none(),
+            "{mode:?} {lost:?}: {topic} holds {} messages, the uninterrupted bag {}; first difference at {first_difference:?}",
+            got.len(),
+            want.len()
+        );
+    }
+}
+
+/// A bag's messages, topic by topic in order (the episode's own aside: its nonce and lock are
+/// drawn afresh each run; so is the matcher's measured solve time of a batch).
+fn per_topic(bag: &std::path::Path) -> std::collections::BTreeMap<String, Vec<Vec<u8>>> {
+    use ridematch::msgs::{cdr_decode, cdr_encode};
+    let mut topics = std::collections::BTreeMap::<String, Vec<Vec<u8>>>::new();
+    for m in ridematch::bag::read_bag(bag).unwrap().messages {
+        let data = match m.topic.as_str() {
+            "/ride/episode" => continue,
+            "/match/assignments" => {
+                let mut a: rm::Assignments = cdr_decode(&m.data).unwrap();
+                a.solve_time_s = 0.0;
+                cdr_encode(&a).unwrap()
+            }
+            _ => m.data,
+        };
+        topics.entry(m.topic).or_default().push(data);
+    }
+    topics
+}
+
+fn mm_handled(mm: &mut MatchMaker, what: &str) -> u64 {
+    mm.journal()
+        .counters
+        .handled
+        .get(what)
+        .copied()
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_world_that_hands_its_episode_over_to_a_new_participant_goes_on_exactly_and_refuses_forgeries()
+{
+    handed_over_episode(Mode::Hailing, "fixed:30", 100, Lost::HalfOfARound);
+    handed_over_episode(Mode::Hailing, "fixed:30", 120, Lost::TheDecision);
+    handed_over_episode(Mode::Pooling, "rule", 150, Lost::HalfOfARound);
 }

@@ -48,3 +48,20 @@ uint32 road_nodes
 # How the world paces its ticks: 0 = lockstep (tick t+1 starts once tick t is decided); F > 0 =
 # wall clock, F simulated seconds per wall second, and the world never waits for a decision.
 float64 clock_factor
+# Handover: a world that had to replace its DDS participant mid-episode publishes its Episode again
+# from the new one. The world keeps a secret key; handover_lock is lock(key) (the first 8 bytes of
+# SHA-256 over "ridematch handover" and the key's 8 little-endian bytes). A handover reveals the
+# key in handover_key (0 in the first Episode) and brings the lock of the next one: a peer takes
+# the new participant for the episode's world only if lock(handover_key) equals the lock it holds.
+uint64 handover_lock
+uint64 handover_key
+# The number of this handover (0: the first Episode, no handover); peers answer with a Progress
+# RESUMED whose tick is this number.
+uint32 handover
+# In a handover: the tick whose decision the world waits for (a match_maker that decided it sends
+# its decision again), and how many requests, driver states and events the world published before
+# the samples it sends again (a reader skips those it holds already).
+uint32 handover_tick
+uint64 replay_requests_from
+uint64 replay_driver_states_from
+uint64 replay_events_from

@@ -59,6 +59,8 @@ pub enum Output {
     Decision(rm::MatchDecision),
     /// The episode's end.
     Done(rm::Progress),
+    /// Publish this progress now (RESUMED: this node took the world's handover).
+    Progress(rm::Progress),
     /// Time to publish the counters (monitoring), at this tick.
     Counters(u32),
     /// An episode is over.
@@ -181,6 +183,12 @@ struct Episode {
     snapshot_parts: Assembler<rm::WorldSnapshot>,
     /// The last tick received (a copy of it, re-sent after a snapshot, is ignored).
     last_tick: Option<rm::WorldTick>,
+    /// After the world's handover: how many of the requests, driver states and events it sends
+    /// again this node holds already (skipped).
+    replay_skip: (u64, u64, u64),
+    /// The last decision published, with its batch: sent again after a handover whose world
+    /// has not got it.
+    last_sent: Option<(u32, Vec<Output>)>,
 }
 
 /// A world sample that came before the match-maker was synced.
@@ -222,8 +230,14 @@ pub struct MatchMaker {
     data: RoadData,
     journal: Journal,
     episode: Option<Episode>,
+    /// The last few episodes that ended: their owners and DONE (a copy of their `Episode` is not
+    /// a new one; a handover of their world gets the DONE again).
+    ended: VecDeque<(wire::Owners, rm::Progress)>,
     out: Vec<Output>,
 }
+
+/// Ended episodes remembered.
+const ENDED_KEPT: usize = 4;
 
 impl MatchMaker {
     pub fn new(cfg: Config, data: RoadData) -> Self {
@@ -232,6 +246,7 @@ impl MatchMaker {
             data,
             journal: Journal::default(),
             episode: None,
+            ended: VecDeque::new(),
             out: Vec::new(),
         }
     }
@@ -267,8 +282,30 @@ impl MatchMaker {
         if let Some(ep) = &mut self.episode {
             // The same episode again (a transient-local copy) is nothing to do; another one is
             // refused until this one ended.
-            if let Err(r) = ep.owners.episode(from, e.nonce) {
-                self.journal.reject("episode", r);
+            match ep.owners.episode(from, &e) {
+                Ok(wire::EpisodeNews::HandedOver) => return self.take_handover(&e, from),
+                Ok(_) => {}
+                Err(r) => self.journal.reject("episode", r),
+            }
+            return Ok(());
+        }
+        if let Some((owners, done)) = self
+            .ended
+            .iter_mut()
+            .find(|(o, _)| o.nonce() == Some(e.nonce))
+        {
+            // An episode that ended here: a copy is nothing to do, its world's handover gets the
+            // DONE again (the old participant may not have got it).
+            match owners.episode(from, &e) {
+                Ok(wire::EpisodeNews::HandedOver) => {
+                    let resumed =
+                        progress(&self.cfg.node, rm::Progress::RESUMED, e.nonce, e.handover);
+                    self.out.push(Output::Progress(resumed));
+                    self.out.push(Output::Done(done.clone()));
+                    self.journal.handled("world_handovers");
+                }
+                Ok(_) => self.journal.handled("ended_episode_repeats"),
+                Err(r) => self.journal.reject("episode", r),
             }
             return Ok(());
         }
@@ -306,7 +343,7 @@ impl MatchMaker {
             policy.name()
         ));
         let mut owners = wire::Owners::default();
-        owners.episode(from, e.nonce).expect("no episode yet");
+        owners.episode(from, &e).expect("no episode yet");
         // Join it: the world starts once it sees this, and listens to us only.
         self.out.push(Output::Join {
             progress: progress(&self.cfg.node, rm::Progress::JOINED, e.nonce, 0),
@@ -335,7 +372,48 @@ impl MatchMaker {
             next_join: None,
             snapshot_parts: Assembler::new(1, crate::batch::MAX_BATCH_SIDE, Order::Any),
             last_tick: None,
+            replay_skip: (0, 0, 0),
+            last_sent: None,
         });
+        Ok(())
+    }
+
+    /// The episode's world moved to participant `from` (its handover `e`, checked): answers
+    /// RESUMED, skips what the world sends again that this node holds, and sends its decision
+    /// again if the world waits for it.
+    fn take_handover(&mut self, e: &rm::Episode, from: Participant) -> Result<()> {
+        let node = self.cfg.node.clone();
+        let ep = self.episode.as_mut().expect("in an episode");
+        let held = ep.pool.received;
+        let from_ = (
+            e.replay_requests_from,
+            e.replay_driver_states_from,
+            e.replay_events_from,
+        );
+        if from_.0 > held.0 || from_.1 > held.1 || from_.2 > held.2 {
+            bail!(
+                "the world's handover {} sends again from (requests, driver states, events) {from_:?}, but this match_maker holds only {held:?}: samples are lost",
+                e.handover
+            );
+        }
+        ep.replay_skip = (held.0 - from_.0, held.1 - from_.1, held.2 - from_.2);
+        self.journal.handled("world_handovers");
+        self.journal.info(format!(
+            "the world of episode {} moved to participant {from} (handover {}, at tick {}); skipping the {:?} samples it sends again that this node holds",
+            e.run_id, e.handover, e.handover_tick, ep.replay_skip
+        ));
+        self.out.push(Output::Progress(progress(
+            &node,
+            rm::Progress::RESUMED,
+            e.nonce,
+            e.handover,
+        )));
+        if let Some((t, sent)) = &ep.last_sent {
+            if *t >= e.handover_tick {
+                self.journal.handled("decisions_sent_again");
+                self.out.extend(sent.iter().cloned());
+            }
+        }
         Ok(())
     }
 
@@ -508,8 +586,8 @@ impl MatchMaker {
 
     pub fn on_request(&mut self, m: Result<(rm::RideRequest, Participant), Reject>) -> Result<()> {
         self.remember_early(&m, Early::Request);
-        let Some((r, ep)) = world_sample(&mut self.journal, &mut self.episode, m, "request", |p| {
-            &mut p.received.0
+        let Some((r, ep)) = world_sample(&mut self.journal, &mut self.episode, m, "request", |e| {
+            (&mut e.pool.received.0, &mut e.replay_skip.0)
         }) else {
             return Ok(());
         };
@@ -547,7 +625,7 @@ impl MatchMaker {
             &mut self.episode,
             m,
             "driver state",
-            |p| &mut p.received.1,
+            |e| (&mut e.pool.received.1, &mut e.replay_skip.1),
         ) else {
             return Ok(());
         };
@@ -575,8 +653,8 @@ impl MatchMaker {
 
     pub fn on_event(&mut self, m: Result<(rm::RideEvent, Participant), Reject>) -> Result<()> {
         self.remember_early(&m, Early::Event);
-        let Some((e, ep)) = world_sample(&mut self.journal, &mut self.episode, m, "event", |p| {
-            &mut p.received.2
+        let Some((e, ep)) = world_sample(&mut self.journal, &mut self.episode, m, "event", |e| {
+            (&mut e.pool.received.2, &mut e.replay_skip.2)
         }) else {
             return Ok(());
         };
@@ -629,7 +707,10 @@ impl MatchMaker {
                 // The world publishes every tick once, in order: the next one is the only one
                 // that can come.
                 let expected = ep.ticks.back().map_or(ep.next_tick, |b| b.tick + 1);
-                if t.tick < expected {
+                if t.tick < expected && ep.owners.handovers() > 0 {
+                    // Sent again after the world's handover: held already.
+                    self.journal.handled("replayed_duplicates");
+                } else if t.tick < expected {
                     self.journal.reject(
                         "tick",
                         Reject::TimeBackwards {
@@ -720,8 +801,12 @@ impl MatchMaker {
             if tick.done {
                 self.out.push(Output::Counters(t));
                 let done = progress(&self.cfg.node, rm::Progress::DONE, ep.msg.nonce, t);
-                self.out.push(Output::Done(done));
+                self.out.push(Output::Done(done.clone()));
                 let ep = self.episode.take().expect("checked");
+                if self.ended.len() >= ENDED_KEPT {
+                    self.ended.pop_front();
+                }
+                self.ended.push_back((ep.owners.clone(), done));
                 self.out.push(Output::Ended(ep.summary));
                 return Ok(());
             }
@@ -801,6 +886,7 @@ impl MatchMaker {
         let ep = self.episode.as_mut().expect("in an episode");
         ep.summary.decisions += 1;
         let do_match = batch.is_some();
+        let first = self.out.len();
         if let Some(b) = batch {
             ep.summary.matches += 1;
             if !b.assignments.is_empty() {
@@ -836,6 +922,7 @@ impl MatchMaker {
             preview_f_pick_s: obs.preview.map_or(0.0, |p| p.f_pick_s),
             preview_f_detour_s: obs.preview.map_or(0.0, |p| p.f_detour_s),
         }));
+        ep.last_sent = Some((t, self.out[first..].to_vec()));
         if t.is_multiple_of(50) {
             self.out.push(Output::Counters(t));
         }
@@ -855,14 +942,15 @@ fn progress(node: &str, kind: u8, episode: u64, tick: u32) -> rm::Progress {
 }
 
 /// A world sample, taken only from the participant whose episode this is (none before it):
-/// `count` counts those (what the world's totals count: its own samples, never anybody else's
-/// nor undecodable ones, which have no known sender).
+/// `counts` gives the topic's count of those (what the world's totals count: its own samples,
+/// never anybody else's nor undecodable ones, which have no known sender) and how many of what a
+/// handed-over world sends again are still to skip.
 fn world_sample<'a, T>(
     journal: &mut Journal,
     episode: &'a mut Option<Episode>,
     m: Result<(T, Participant), Reject>,
     what: &'static str,
-    count: fn(&mut Pool) -> &mut u64,
+    counts: fn(&mut Episode) -> (&mut u64, &mut u64),
 ) -> Option<(T, &'a mut Episode)> {
     let checked = m.and_then(|(x, from)| match episode.as_ref() {
         Some(ep) => ep.owners.require_world(from, what).map(|()| x),
@@ -875,7 +963,14 @@ fn world_sample<'a, T>(
     match checked {
         Ok(x) => {
             let ep = episode.as_mut().expect("checked");
-            *count(&mut ep.pool) += 1;
+            // After a handover, what the world sends again that this node holds (in order).
+            let (count, skip) = counts(ep);
+            if *skip > 0 {
+                *skip -= 1;
+                journal.handled("replayed_duplicates");
+                return None;
+            }
+            *count += 1;
             Some((x, ep))
         }
         Err(r) => {

@@ -23,7 +23,7 @@ use crate::msgs::{cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs
 use crate::topics;
 use crate::wire::{self, Counters, Ownership, Participant, Reject};
 use anyhow::{bail, Result};
-use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::collections::{BTreeMap, BTreeSet, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 /// Samples whose writer's role nobody holds yet (DDS does not order across writers: a decision
@@ -222,13 +222,29 @@ struct Session {
     resync: Option<Resync>,
     /// Samples at or before this tick belong to the gap (the world's snapshot tick).
     resumed_after: Option<u32>,
+    /// After the world's handover: how many of the requests, driver states and events it sends
+    /// again this recorder holds already (skipped).
+    replay_skip: (u64, u64, u64),
+    /// The newest tick and clock written (after a handover, older ones are sent-again copies).
+    newest_tick: Option<u32>,
+    newest_clock_ns: Option<u64>,
+    /// Batch parts of ticks not yet confirmed: (tick, part).
+    batch_parts: BTreeSet<(u32, u32)>,
+    /// The last HOLDS published (sent again after a handover).
+    last_holds: Option<rm::Progress>,
 }
+
+/// Episodes whose recording ended, remembered (a copy of their `Episode` is not a new one; a
+/// handover of their world gets the final HOLDS again).
+const ENDED_KEPT: usize = 4;
 
 /// The recorder (see the module doc).
 pub struct Recorder {
     cfg: Config,
     journal: Journal,
     session: Session,
+    /// Recently completed episodes: their owners and final HOLDS.
+    ended: VecDeque<(wire::Owners, rm::Progress)>,
     out: Vec<Output>,
 }
 
@@ -238,6 +254,7 @@ impl Recorder {
             cfg,
             journal: Journal::default(),
             session: Session::default(),
+            ended: VecDeque::new(),
             out: Vec::new(),
         }
     }
@@ -266,24 +283,120 @@ impl Recorder {
         self.session.confirmed
     }
 
-    /// An `Episode` sample: the first one of a world starts recording it ([`Output::Open`]).
-    pub fn on_episode(&mut self, m: Result<(rm::Episode, Participant), Reject>) {
-        // Never a path from the network: the run id names a directory under the bags dir.
-        let first = m.and_then(|(e, from)| {
+    /// An `Episode` sample: the first one of a world starts recording it ([`Output::Open`]); a
+    /// handover of its world moves the recording to the world's new participant. An error ends
+    /// the episode's recording (a handover that would leave a hole in the bag).
+    pub fn on_episode(&mut self, m: Result<(rm::Episode, Participant), Reject>) -> Result<()> {
+        let (e, from) = match m.and_then(|(e, from)| {
+            // Never a path from the network: the run id names a directory under the bags dir.
             wire::check_run_id(&e.run_id)?;
-            let first = self.session.owners.episode(from, e.nonce)?;
-            Ok((e, first))
-        });
-        match first {
-            Ok((e, true)) => {
+            Ok((e, from))
+        }) {
+            Ok(x) => x,
+            Err(r) => {
+                self.journal.reject("episode", r);
+                return Ok(());
+            }
+        };
+        if self.session.owners.nonce().is_none() {
+            if let Some((owners, last)) = self
+                .ended
+                .iter_mut()
+                .find(|(o, _)| o.nonce() == Some(e.nonce))
+            {
+                // Recorded already: a copy is nothing to do; its world's handover gets the final
+                // HOLDS again (the old participant may not have got it).
+                match owners.episode(from, &e) {
+                    Ok(wire::EpisodeNews::HandedOver) => {
+                        let resumed =
+                            progress(&self.cfg.node, rm::Progress::RESUMED, e.nonce, e.handover);
+                        self.out.push(Output::Progress(resumed));
+                        self.out.push(Output::Progress(last.clone()));
+                        self.journal.handled("world_handovers");
+                    }
+                    Ok(_) => self.journal.handled("ended_episode_repeats"),
+                    Err(r) => self.journal.reject("episode", r),
+                }
+                return Ok(());
+            }
+        }
+        let s = &self.session;
+        if s.open && s.opening.is_none() && s.resync.is_none() {
+            // What came from the old participant is the old world's: take it first.
+            self.take_pending()?;
+        }
+        match self.session.owners.episode(from, &e) {
+            Ok(wire::EpisodeNews::First) => {
                 self.session.warmup_s = e.warmup_s;
                 self.session.paced = e.clock_factor > 0.0;
                 self.session.opening = Some(e.clone());
                 self.out.push(Output::Open(e));
             }
             // The same episode again (a transient-local copy).
-            Ok((_, false)) => {}
+            Ok(wire::EpisodeNews::Again) => {}
+            Ok(wire::EpisodeNews::HandedOver) => self.take_handover(&e, from)?,
             Err(r) => self.journal.reject("episode", r),
+        }
+        Ok(())
+    }
+
+    /// The episode's world moved to participant `from` (its handover `e`, checked): answers
+    /// RESUMED (and its last HOLDS again) and skips what the world sends again that it holds.
+    fn take_handover(&mut self, e: &rm::Episode, from: Participant) -> Result<()> {
+        let s = &mut self.session;
+        let held = s.received;
+        let from_ = (
+            e.replay_requests_from,
+            e.replay_driver_states_from,
+            e.replay_events_from,
+        );
+        if from_.0 > held.0 || from_.1 > held.1 || from_.2 > held.2 {
+            bail!(
+                "the world's handover {} sends again from (requests, driver states, events) {from_:?}, but this recorder holds only {held:?}: the bag would have a hole",
+                e.handover
+            );
+        }
+        s.replay_skip = (held.0 - from_.0, held.1 - from_.1, held.2 - from_.2);
+        s.owners_changed = true;
+        self.journal.handled("world_handovers");
+        self.journal.info(format!(
+            "the world of episode {} moved to participant {from} (handover {}, at tick {}); skipping the {:?} samples it sends again that the bag holds",
+            e.run_id, e.handover, e.handover_tick, s.replay_skip
+        ));
+        self.out.push(Output::Progress(progress(
+            &self.cfg.node,
+            rm::Progress::RESUMED,
+            e.nonce,
+            e.handover,
+        )));
+        if let Some(h) = s.last_holds.clone() {
+            self.out.push(Output::Progress(h));
+        }
+        Ok(())
+    }
+
+    /// Whether a world sample is a copy that the world's handover sent again and the bag holds
+    /// (counted, not written).
+    fn sent_again(s: &mut Session, sample: &Sample) -> bool {
+        if s.owners.handovers() == 0 {
+            return false;
+        }
+        let skip = |n: &mut u64| {
+            let dup = *n > 0;
+            *n = n.saturating_sub(1);
+            dup
+        };
+        let older = |t: u32, newest: Option<u32>| newest.is_some_and(|n| t <= n);
+        match sample {
+            Sample::Requests(_) => skip(&mut s.replay_skip.0),
+            Sample::Drivers(_) => skip(&mut s.replay_skip.1),
+            Sample::Events(_) => skip(&mut s.replay_skip.2),
+            Sample::Tick(t) => older(t.tick, s.newest_tick),
+            Sample::Clock(c) => s.newest_clock_ns.is_some_and(|n| stamp_ns(&c.clock) <= n),
+            Sample::Decisions(d) => older(d.tick, s.confirmed) || s.decided.contains_key(&d.tick),
+            Sample::Assignments(a) => {
+                older(a.tick, s.confirmed) || s.batch_parts.contains(&(a.tick, a.part))
+            }
         }
     }
 
@@ -499,6 +612,10 @@ impl Recorder {
                     s.pending.remove(i);
                     self.journal.handled("gap_samples_dropped");
                 }
+                Ownership::Owner if Self::sent_again(s, &sample.clone()) => {
+                    s.pending.remove(i);
+                    self.journal.handled("replayed_duplicates");
+                }
                 Ownership::Owner => {
                     let (sample, _, wall_ns) = s.pending.remove(i);
                     match &sample {
@@ -516,13 +633,17 @@ impl Recorder {
                         }
                         Sample::Tick(t) => {
                             s.world_ticks.insert(t.tick, t.clone());
+                            s.newest_tick = s.newest_tick.max(Some(t.tick));
                         }
-                        Sample::Clock(_) => {}
+                        Sample::Clock(c) => {
+                            s.newest_clock_ns = s.newest_clock_ns.max(Some(stamp_ns(&c.clock)));
+                        }
                         Sample::Decisions(d) => {
                             s.decided.insert(d.tick, d.r#match);
                         }
                         Sample::Assignments(a) => {
                             s.batches.insert(a.tick);
+                            s.batch_parts.insert((a.tick, a.part));
                         }
                     }
                     // The bag's timeline is simulated time: the message's own stamp, else the
@@ -571,6 +692,7 @@ impl Recorder {
             s.world_ticks.remove(&next);
             s.decided.remove(&next);
             s.batches.remove(&next);
+            s.batch_parts = s.batch_parts.split_off(&(next + 1, 0));
             // A tick's matches reach the world after its WorldTick, so the map of tick t is
             // complete once tick t + 1 is (or at the end).
             let drawable = if done {
@@ -596,6 +718,11 @@ impl Recorder {
             }
             if done {
                 let last = progress(&self.cfg.node, rm::Progress::HOLDS, s.nonce, next);
+                if self.ended.len() >= ENDED_KEPT {
+                    self.ended.pop_front();
+                }
+                self.ended
+                    .push_back((self.session.owners.clone(), last.clone()));
                 let counters = self.abandon();
                 self.out.push(Output::Complete { last, counters });
                 return Ok(());
@@ -603,12 +730,9 @@ impl Recorder {
             if next.is_multiple_of(topics::RECORDER_MAX_LAG_TICKS) {
                 // Progress promises what is on disk: close the chunk first.
                 self.out.push(Output::Flush);
-                self.out.push(Output::Progress(progress(
-                    &self.cfg.node,
-                    rm::Progress::HOLDS,
-                    s.nonce,
-                    next,
-                )));
+                let holds = progress(&self.cfg.node, rm::Progress::HOLDS, s.nonce, next);
+                s.last_holds = Some(holds.clone());
+                self.out.push(Output::Progress(holds));
             }
         }
     }

@@ -24,7 +24,7 @@ use crate::topics;
 use crate::wire::{self, Participant, Reject};
 use crate::world::{ApplyError, Assignment, Event, Fleet, World};
 use anyhow::{bail, Context as _, Result};
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -177,7 +177,39 @@ pub struct WorldMachine {
     /// The last `WorldTick` published (sent again after a snapshot).
     last_tick_msg: Option<rm::WorldTick>,
     out: Vec<Output>,
+    /// The episode as published (sent again, from a new participant, in a handover).
+    episode_msg: Option<rm::Episode>,
+    /// The secret key whose lock the last `Episode` carries (revealed by the next handover).
+    key: u64,
+    /// Handovers so far (the number in the last `Episode`).
+    handovers: u32,
+    /// What was published and may not have reached every consumer yet (a handover sends it
+    /// again), in order, each with the tick whose `WorldTick` it precedes or is.
+    log: VecDeque<(u32, Output)>,
+    /// Requests, driver states and events published before the log's first entry.
+    log_base: (u64, u64, u64),
+    /// The tick of the next `WorldTick` to be published (the log's tag).
+    log_tag: u32,
+    /// The last tick whose decision came: the match_maker held every sample up to its tick.
+    decided_through: Option<u32>,
+    /// A handover waits for its peers' RESUMED before sending the log again.
+    resuming: Option<Resuming>,
+    /// The log sent again after a handover: published before anything new, never logged again.
+    replay: Vec<Output>,
 }
+
+/// A handover waiting for the peers to take the world's new participant.
+#[derive(Debug, Clone, Copy)]
+struct Resuming {
+    since: Instant,
+    match_maker: bool,
+    recorder: bool,
+}
+
+/// At most this many published samples are kept for a handover; beyond, the oldest are dropped
+/// (a handover then leaves a consumer that lags that far with a gap it reports). Lockstep never
+/// comes near: the world runs at most [`topics::RECORDER_MAX_LAG_TICKS`] ahead of its consumers.
+pub const MAX_REPLAY_LOG: usize = 200_000;
 
 /// Silence of the match-maker (recorder) after which the `JOINED` of another one takes over the
 /// episode (the heartbeats' lease: a live match-maker decides every tick and a live recorder
@@ -222,6 +254,15 @@ impl WorldMachine {
             recorder_snapshot_due: false,
             last_tick_msg: None,
             out: Vec::new(),
+            episode_msg: None,
+            key: wire::new_handover_key(),
+            handovers: 0,
+            log: VecDeque::new(),
+            log_base: (0, 0, 0),
+            log_tag: 0,
+            decided_through: None,
+            resuming: None,
+            replay: Vec::new(),
             cfg,
         }
     }
@@ -230,7 +271,7 @@ impl WorldMachine {
     pub fn start(&mut self, setup: &Setup, now: Instant) {
         let cfg = setup.world;
         let sc = setup.conditions(self.cfg.seed);
-        self.out.push(Output::Episode(rm::Episode {
+        let episode = rm::Episode {
             run_id: self.cfg.run_id.clone(),
             nonce: self.nonce,
             mode: cfg.params.mode.as_str().into(),
@@ -267,11 +308,20 @@ impl WorldMachine {
                 .collect(),
             road_nodes: self.net.node_count() as u32,
             clock_factor: self.cfg.clock.factor(),
-        }));
+            handover_lock: wire::handover_lock(self.key),
+            ..Default::default()
+        };
+        self.episode_msg = Some(episode.clone());
+        self.out.push(Output::Episode(episode));
         self.phase = Phase::Joining {
             deadline: now + self.cfg.join_timeout,
             others: 0,
         };
+    }
+
+    /// The episode's run id.
+    pub fn run_id(&self) -> &str {
+        &self.cfg.run_id
     }
 
     /// This episode's nonce (in its `Episode` and every `Progress` about it).
@@ -292,7 +342,132 @@ impl WorldMachine {
 
     /// What to publish, in order.
     pub fn take_output(&mut self) -> Vec<Output> {
-        std::mem::take(&mut self.out)
+        let out = std::mem::take(&mut self.out);
+        for o in &out {
+            let tag = self.log_tag;
+            match o {
+                Output::Episode(_) | Output::Counters(_) => continue,
+                Output::Tick(t) => {
+                    self.log.push_back((t.tick, o.clone()));
+                    self.log_tag = self.log_tag.max(t.tick + 1);
+                }
+                _ => self.log.push_back((tag, o.clone())),
+            }
+        }
+        if self.resuming.is_none() {
+            self.trim_log();
+        }
+        let mut replay = std::mem::take(&mut self.replay);
+        replay.extend(out);
+        replay
+    }
+
+    /// Drops from the log what every consumer holds (it is never needed again). Not while a
+    /// handover waits: its `Episode` said where the log starts.
+    fn trim_log(&mut self) {
+        let held = match (self.decided_through, self.cfg.with_recorder) {
+            (d, false) => d,
+            (d, true) => d.min(self.recorder_tick),
+        };
+        while let Some((tag, _)) = self.log.front() {
+            let needed = held.is_none_or(|h| *tag > h) && self.log.len() <= MAX_REPLAY_LOG;
+            if needed {
+                break;
+            }
+            if let Some((_, o)) = self.log.pop_front() {
+                match o {
+                    Output::Request(_) => self.log_base.0 += 1,
+                    Output::DriverState(_) => self.log_base.1 += 1,
+                    Output::Event(_) => self.log_base.2 += 1,
+                    _ => {}
+                }
+            }
+        }
+    }
+
+    /// The world now publishes from a new DDS participant (its old one died): publishes the
+    /// `Episode` again with the key of the last one's lock, so its peers take the new one as the
+    /// world, and once they all said RESUMED sends again what they may have missed (they skip
+    /// what they hold). Until then the episode holds.
+    pub fn handover(&mut self, now: Instant) {
+        let Some(mut e) = self.episode_msg.clone() else {
+            return;
+        };
+        self.trim_log();
+        let key = std::mem::replace(&mut self.key, wire::new_handover_key());
+        self.handovers += 1;
+        e.handover = self.handovers;
+        e.handover_key = key;
+        e.handover_lock = wire::handover_lock(self.key);
+        e.handover_tick = self.t;
+        (
+            e.replay_requests_from,
+            e.replay_driver_states_from,
+            e.replay_events_from,
+        ) = self.log_base;
+        self.journal.info(format!(
+            "handover {} of episode {} at tick {}: {} sample(s) to send again once the peers resumed",
+            self.handovers,
+            self.cfg.run_id,
+            self.t,
+            self.log.len()
+        ));
+        self.journal.handled("handovers");
+        // The log's Episode is the last one published: a late joiner gets this one.
+        self.episode_msg = Some(e.clone());
+        self.out.push(Output::Episode(e));
+        let recorder_done = self.final_tick.is_some() && self.recorder_tick >= self.final_tick;
+        let resuming = Resuming {
+            since: now,
+            match_maker: self.owners.has_match_maker() && !self.match_maker_done,
+            recorder: self.cfg.with_recorder && self.owners.has_recorder() && !recorder_done,
+        };
+        match self.phase {
+            // Nothing but the episode went out yet: peers join the new participant as they would
+            // have the old one.
+            Phase::Joining { .. } | Phase::Finished => {}
+            _ => {
+                self.resuming = Some(resuming);
+                self.resume(now);
+            }
+        }
+    }
+
+    /// Ends a handover once no peer is awaited: the log goes out again and the phase's wait
+    /// starts anew.
+    fn resume(&mut self, now: Instant) {
+        let Some(r) = self.resuming else {
+            return;
+        };
+        if r.match_maker || r.recorder {
+            return;
+        }
+        self.resuming = None;
+        self.journal.info(format!(
+            "the peers took handover {}: sending {} sample(s) again",
+            self.handovers,
+            self.log.len()
+        ));
+        self.replay.extend(self.log.iter().map(|(_, o)| o.clone()));
+        self.phase = match self.phase {
+            Phase::Begin { .. } => Phase::Begin { since: now },
+            Phase::Deciding { .. } => Phase::Deciding { since: now },
+            Phase::Ending { .. } => Phase::Ending {
+                deadline: now + self.cfg.decision_timeout,
+            },
+            p => p,
+        };
+        if self.match_maker_heard.is_some() {
+            self.match_maker_heard = Some(now);
+        }
+        if self.recorder_heard.is_some() {
+            self.recorder_heard = Some(now);
+        }
+    }
+
+    /// Whether a handover waits for its peers.
+    pub fn is_resuming(&self) -> bool {
+        self.resuming.is_some()
     }
 
     pub fn journal(&mut self) -> &mut Journal {
@@ -302,6 +477,9 @@ impl WorldMachine {
     /// When [`WorldMachine::on_time`] must be called next at the latest (a timeout, or with wall
     /// pacing the next tick's time); `None` once finished.
     pub fn wake_at(&self) -> Option<Instant> {
+        if let Some(r) = self.resuming {
+            return Some(r.since + self.cfg.decision_timeout);
+        }
         match self.phase {
             Phase::Joining { deadline, .. } | Phase::Ending { deadline } => Some(deadline),
             Phase::Begin { since } => Some(match self.cfg.clock {
@@ -325,6 +503,21 @@ impl WorldMachine {
     /// Time passes: timeouts and wall pacing. An error ends the episode (nobody joined, no
     /// decision or recorder progress within the timeout in lockstep).
     pub fn on_time(&mut self, now: Instant) -> Result<()> {
+        if let Some(r) = self.resuming {
+            if now >= r.since + self.cfg.decision_timeout {
+                bail!(
+                    "{} did not take the world's new participant (handover {}) within {:?}",
+                    match (r.match_maker, r.recorder) {
+                        (true, true) => "neither the match_maker nor the recorder",
+                        (true, false) => "the match_maker",
+                        _ => "the recorder",
+                    },
+                    self.handovers,
+                    self.cfg.decision_timeout
+                );
+            }
+            return Ok(());
+        }
         match self.phase {
             Phase::Joining { deadline, others } if now >= deadline => bail!(
                 "no match_maker{} joined episode {} within {:?}{}",
@@ -424,6 +617,15 @@ impl WorldMachine {
                 }
                 (rm::Progress::ROLE_MATCH_MAKER, rm::Progress::DONE) => {
                     self.match_maker_done = true
+                }
+                (role, rm::Progress::RESUMED) if p.tick == self.handovers => {
+                    if let Some(r) = &mut self.resuming {
+                        match role {
+                            rm::Progress::ROLE_RECORDER => r.recorder = false,
+                            _ => r.match_maker = false,
+                        }
+                    }
+                    self.resume(now);
                 }
                 _ => {}
             },
@@ -632,6 +834,9 @@ impl WorldMachine {
 
     /// Runs the world as far as it can go now.
     fn advance(&mut self, now: Instant) -> Result<()> {
+        if self.resuming.is_some() {
+            return Ok(());
+        }
         loop {
             match self.phase {
                 Phase::Joining { .. } => {
@@ -688,6 +893,7 @@ impl WorldMachine {
                         self.decided.insert(t);
                     }
                     self.journal.handled("decisions");
+                    self.decided_through = Some(t);
                     if d.r#match {
                         let batch = self.pending_batches.remove(&t).expect("checked");
                         self.apply(t, &batch)?;

@@ -32,12 +32,51 @@ pub struct Options {
     pub clock: Clock,
 }
 
-/// Runs the episodes back to back; `report` gets each one's outcome as it ends.
+/// Runs the episodes back to back; `report` gets each one's outcome as it ends. A participant
+/// that dies is replaced ([`super::healing`]): mid-episode the world hands its episode over to the
+/// new one ([`WorldMachine::handover`]), so the episode, its nonce and its bag go on exactly.
 pub fn run(
     ros: &RosArgs,
     setup: &Setup,
     opts: &Options,
     mut report: impl FnMut(Outcome) -> Result<()>,
+) -> Result<()> {
+    let mut lifecycle = None;
+    let mut at = Position {
+        next: 0,
+        running: None,
+        restarts: 0,
+    };
+    super::healing(NODE, |restarts| {
+        if restarts > at.restarts {
+            at.restarts = restarts;
+            if let Some(world) = &mut at.running {
+                world.journal().handled("participant_restarts");
+            }
+        }
+        serve(ros, setup, opts, &mut report, &mut at, &mut lifecycle)
+    })
+}
+
+/// Where the episodes are, across participants.
+struct Position {
+    /// The index of the next episode to start.
+    next: usize,
+    /// The episode running when the participant was lost (handed over to the next one).
+    running: Option<WorldMachine>,
+    /// Participants replaced so far.
+    restarts: u32,
+}
+
+/// One participant's life: the episodes from `at` on, until done, stopped, or the participant is
+/// lost.
+fn serve(
+    ros: &RosArgs,
+    setup: &Setup,
+    opts: &Options,
+    report: &mut impl FnMut(Outcome) -> Result<()>,
+    at: &mut Position,
+    keep: &mut Option<super::lifecycle::LifecycleHandle>,
 ) -> Result<()> {
     let (ctx, threads) = ros.context(NODE)?;
     let cfg = setup.world;
@@ -97,11 +136,11 @@ pub fn run(
             ],
         ),
         super::lifecycle::OnShutdown::AtNextEpisode,
-        (threads, &mut None),
+        (threads, keep),
     )?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     // Configured and activated first (a managed world), then it looks for its peers.
-    if !lifecycle.wait_until_active(log) {
+    if at.running.is_none() && !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before any episode");
         return Ok(());
     }
@@ -146,28 +185,44 @@ pub fn run(
     let mut progress =
         futures::stream::select(samples(&sub_progress), samples(&sub_recorder_progress)).fuse();
     let me = node.fully_qualified_name();
-    // A signal ends the episode with an error naming it; so does the loss of this participant
-    // (the world does not replace its participant yet: its peers would take the new one for a
-    // stranger).
+    // A signal ends the episode with an error naming it; the loss of this participant ends it
+    // with ParticipantLost, and the next participant takes the episode over.
     let mut stops = up.stops().fuse();
-    for (run_id, seed) in &opts.episodes {
-        // Deactivated: the next episode waits until the world is active again.
-        if !lifecycle.wait_until_active(log) {
-            log.info("shut down (lifecycle): no more episodes");
-            break;
-        }
-        let mut world = WorldMachine::new(
-            setup,
-            Config {
-                run_id: run_id.clone(),
-                seed: *seed,
-                with_recorder: opts.with_recorder,
-                clock: opts.clock,
-                join_timeout: opts.startup_timeout,
-                decision_timeout: opts.decision_timeout,
-            },
-        );
-        world.start(setup, Instant::now());
+    while at.running.is_some() || at.next < opts.episodes.len() {
+        let mut world = match at.running.take() {
+            Some(mut world) => {
+                log.info(&format!(
+                    "handing episode {} over to this participant at tick {}",
+                    world.run_id(),
+                    world.tick()
+                ));
+                world.handover(Instant::now());
+                world
+            }
+            None => {
+                // Deactivated: the next episode waits until the world is active again.
+                if !lifecycle.wait_until_active(log) {
+                    log.info("shut down (lifecycle): no more episodes");
+                    break;
+                }
+                let (run_id, seed) = &opts.episodes[at.next];
+                at.next += 1;
+                let mut world = WorldMachine::new(
+                    setup,
+                    Config {
+                        run_id: run_id.clone(),
+                        seed: *seed,
+                        with_recorder: opts.with_recorder,
+                        clock: opts.clock,
+                        join_timeout: opts.startup_timeout,
+                        decision_timeout: opts.decision_timeout,
+                    },
+                );
+                world.start(setup, Instant::now());
+                world
+            }
+        };
+        let run_id = world.run_id().to_string();
         // Publishes what the machine produced, in order, and logs its lines.
         let flush = |world: &mut WorldMachine| -> Result<()> {
             for o in world.take_output() {
@@ -213,7 +268,7 @@ pub fn run(
             Ok(())
         };
         flush(&mut world)?;
-        smol::block_on(async {
+        let ran = smol::block_on(async {
             while !world.is_finished() {
                 let wait = world.wake_at().map_or(super::FOREVER, |w| {
                     w.saturating_duration_since(Instant::now())
@@ -234,7 +289,17 @@ pub fn run(
                 flush(&mut world)?;
             }
             Ok::<(), anyhow::Error>(())
-        })?;
+        });
+        if let Err(e) = ran {
+            if e.downcast_ref::<super::ParticipantLost>().is_some() {
+                log.warn(&format!(
+                    "{e} in episode {run_id} at tick {}: handing it over to a new participant",
+                    world.tick()
+                ));
+                at.running = Some(world);
+            }
+            return Err(e);
+        }
         super::return_free_memory();
         report(world.outcome())?;
     }

@@ -321,7 +321,7 @@ fn serve(
                         Output::Decision(d) => pub_decisions
                             .publish(d)
                             .map_err(|e| failed(topics::DECISIONS.name, &e))?,
-                        Output::Done(p) => pub_progress
+                        Output::Done(p) | Output::Progress(p) => pub_progress
                             .publish(p)
                             .map_err(|e| failed(topics::PROGRESS.name, &e))?,
                         Output::Counters(t) => {

@@ -90,7 +90,7 @@ fn serve(
     let mut stops = up.stops().fuse();
     let mut owners = crate::wire::Owners::default();
     // Episodes seen, by nonce, until a match_maker joins one of them.
-    let mut candidates: std::collections::HashMap<u64, (wire::Participant, String, bool)> =
+    let mut candidates: std::collections::HashMap<u64, (wire::Participant, rm::Episode)> =
         Default::default();
     // Episodes a match_maker joined before their Episode message arrived here.
     let mut joined: std::collections::HashMap<u64, wire::Participant> = Default::default();
@@ -145,20 +145,25 @@ fn serve(
                 },
                 e = episodes.next() => match e {
                     Some(Ok((e, from))) if owners.nonce().is_some() => {
-                        if let Err(r) = owners.episode(from, e.nonce) {
-                            reject(counters, log, "episode", r);
+                        match owners.episode(from, &e) {
+                            Ok(wire::EpisodeNews::HandedOver) => log.info(&format!(
+                                "the world of episode {} moved to participant {from} (handover {})",
+                                e.run_id, e.handover
+                            )),
+                            Ok(_) => {}
+                            Err(r) => reject(counters, log, "episode", r),
                         }
                     }
                     Some(Ok((e, from))) if joined.contains_key(&e.nonce) => {
                         served_by = joined.get(&e.nonce).copied();
                         paced = e.clock_factor > 0.0;
-                        owners.episode(from, e.nonce).expect("no episode yet");
+                        owners.episode(from, &e).expect("no episode yet");
                         log.info(&format!("serving episode {}", e.run_id));
                         candidates.clear();
                     }
                     Some(Ok((e, from))) => {
                         if candidates.len() < MAX_CANDIDATE_EPISODES {
-                            candidates.insert(e.nonce, (from, e.run_id, e.clock_factor > 0.0));
+                            candidates.insert(e.nonce, (from, e));
                         } else {
                             reject(counters, log, "episode", Reject::BadField(format!("more than {MAX_CANDIDATE_EPISODES} episodes without a match_maker")));
                         }
@@ -170,11 +175,11 @@ fn serve(
                 p = progress.next() => {
                     if let Some(Ok((p, from))) = p {
                         if owners.nonce().is_none() && p.role == rm::Progress::ROLE_MATCH_MAKER && p.kind == rm::Progress::JOINED {
-                            if let Some((world, run_id, is_paced)) = candidates.remove(&p.episode) {
-                                owners.episode(world, p.episode).expect("no episode yet");
+                            if let Some((world, e)) = candidates.remove(&p.episode) {
+                                owners.episode(world, &e).expect("no episode yet");
                                 served_by = Some(from);
-                                paced = is_paced;
-                                log.info(&format!("serving episode {run_id}"));
+                                paced = e.clock_factor > 0.0;
+                                log.info(&format!("serving episode {}", e.run_id));
                                 candidates.clear();
                             } else if joined.len() < MAX_CANDIDATE_EPISODES {
                                 // DDS does not order across writers: the episode may come later.

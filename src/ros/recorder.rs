@@ -152,7 +152,7 @@ fn serve(
         let result: Result<Option<(rm::Progress, Counters)>> = smol::block_on(async {
             loop {
                 futures::select! {
-                    m = s_episode.next() => rec.on_episode(m.ok_or_else(|| closed("episode"))?),
+                    m = s_episode.next() => rec.on_episode(m.ok_or_else(|| closed("episode"))?)?,
                     m = s_requests.next() => rec.on_sample(sample(m, Sample::Requests)?, now_ns()),
                     m = s_drivers.next() => rec.on_sample(sample(m, Sample::Drivers)?, now_ns()),
                     m = s_events.next() => rec.on_sample(sample(m, Sample::Events)?, now_ns()),
