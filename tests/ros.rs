@@ -2463,7 +2463,9 @@ fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exact
 /// as RustDDS alone would: the node notices within 2 s, replaces its participant
 /// (`participant_restarts`) and rejoins — the matcher serves on, the match_maker takes the
 /// world's snapshot, the recorder continues its bag in the next file, the ticks it could not
-/// hear a gap — and the episode equals the uninterrupted run.
+/// hear a gap, the world hands its episode over to the new participant (its peers check the
+/// handover's key, answer RESUMED and skip what it sends again that they hold) — and the episode
+/// equals the uninterrupted run.
 ///
 /// Run once more when it fails (like the older ROS tests): once in about seven tries here the
 /// recorder's new participant took seven ticks from the world and then nothing more, while the
@@ -2480,7 +2482,7 @@ fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exa
     let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
     let expected_json: serde_json::Value =
         serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();
-    for victim in ["matcher", "match_maker", "recorder"] {
+    for victim in ["world", "matcher", "match_maker", "recorder"] {
         let tmp = tempfile::tempdir().unwrap();
         // The match_maker sends a call the dead matcher never answered again after 10 s (by
         // then the new matcher is there). The timeouts outlast RustDDS's 50-s lease: until it
@@ -2511,6 +2513,8 @@ fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exa
         let json = v.json();
         let restarts = if victim == "recorder" {
             &json["counters"]["handled"]["participant_restarts"]
+        } else if victim == "world" {
+            &json["outcome"]["counters"]["handled"]["participant_restarts"]
         } else if victim == "matcher" {
             &json["handled"]["participant_restarts"]
         } else {
@@ -2546,43 +2550,14 @@ fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exa
             assert!(rec.complete() && rec.gaps().is_empty());
             assert_eq!(rec.metrics().unwrap(), expected, "{victim} healed: the bag");
         }
+        if victim == "world" {
+            // Its peers took the handover and skipped what they held.
+            for peer in ["match_maker", "recorder"] {
+                let handled = &ends[peer].json()["counters"]["handled"];
+                assert_eq!(handled["world_handovers"], 1, "{peer}: {handled}");
+            }
+        }
     }
-}
-
-/// The world's DDS loops killed the same way: it cannot replace its participant yet (its peers
-/// would take a new one for a stranger), so it stops within 2 s of the loss naming it, and the
-/// other nodes exit non-zero within their timeouts, none hangs.
-#[test]
-fn a_world_whose_dds_loops_die_stops_at_once_naming_the_cause_and_nothing_hangs() {
-    let tmp = tempfile::tempdir().unwrap();
-    let short = "--idle-timeout 5";
-    let started = std::time::Instant::now();
-    let ends = paused_episode(
-        tmp.path(),
-        "world",
-        3,
-        "RIDEMATCH_POLL_GUARD=off",
-        &[
-            ("matcher", short),
-            ("recorder", short),
-            ("match_maker", short),
-        ],
-    );
-    let world = &ends["world"];
-    assert_ne!(world.rc, "0");
-    assert!(
-        world.err.contains("DDS participant stopped working"),
-        "the world did not name the cause:\n{}",
-        world.err
-    );
-    for name in ["matcher", "match_maker", "recorder"] {
-        assert_ne!(ends[name].rc, "0", "{name} exited 0:\n{}", ends[name].err);
-    }
-    assert!(
-        started.elapsed() < std::time::Duration::from_secs(60),
-        "the nodes took {:?} to stop",
-        started.elapsed()
-    );
 }
 
 /// The stop signals go to one thread: SIGUSR1 is logged and ignored (the matcher serves on),
