@@ -9,9 +9,6 @@ build_release full
 ensure_venv "$RIDEMATCH_ROOT/tests/python/requirements-ros.txt"
 ensure_ros_peer
 cd "$RIDEMATCH_ROOT"
-# The ROS tests run a failing test once more (tests/ros.rs: once_more_if_it_fails) and note it here.
-rm -f target/ros-test-retries.log
-trap 'rc=$?; if [ -s target/ros-test-retries.log ]; then log "ROS tests that failed once and passed or failed when run again:"; cat target/ros-test-retries.log; fi; exit $rc' EXIT
 cargo test --release --locked --features "$FULL_FEATURES" "$@"
 if [ $# -eq 0 ]; then
   log "cargo fmt --check"

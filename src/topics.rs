@@ -108,7 +108,7 @@ topic!(
     LATCHED,
     "demand_generator",
     "match_maker, matcher, recorder",
-    "the episode's nonce, mode, seed, scenario and world rules (once, latched)"
+    "the episode's nonce, mode, seed, scenario and world rules (latched; published again, with the key of its lock, when the world hands the episode over to a new participant)"
 );
 topic!(
     REQUESTS,
@@ -191,7 +191,7 @@ topic!(
     RELIABLE_HISTORY,
     "match_maker",
     "demand_generator, matcher, recorder",
-    "JOINED: the match-maker takes part in the episode (the world listens only to participants that joined); DONE: it saw the episode end"
+    "JOINED: the match-maker takes part in the episode (the world listens only to participants that joined); DONE: it saw the episode end; RESUMED: it took the world's handover to a new participant"
 );
 // The recorder's progress has a topic of its own because the recorder also reads the
 // match-maker's: a node must never read a reliable topic it writes (see
@@ -203,7 +203,7 @@ topic!(
     RELIABLE_HISTORY,
     "recorder",
     "demand_generator",
-    "JOINED: the recorder records the episode; HOLDS: last tick it holds in full, on disk (bounds how far the world runs ahead)"
+    "JOINED: the recorder records the episode; HOLDS: last tick it holds in full, on disk (bounds how far the world runs ahead); RESUMED: it took the world's handover"
 );
 
 /// Heartbeats are not history: a late reader needs none, and a lost one is replaced in 0.5 s.

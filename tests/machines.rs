@@ -1142,3 +1142,69 @@ fn a_world_that_hands_its_episode_over_to_a_new_participant_goes_on_exactly_and_
     handed_over_episode(Mode::Hailing, "fixed:30", 120, Lost::TheDecision);
     handed_over_episode(Mode::Pooling, "rule", 150, Lost::HalfOfARound);
 }
+
+/// A world that hands over an episode its consumers finished (its old participant may have lost
+/// their last word): each answers RESUMED and says its last word again (the match-maker DONE, the
+/// recorder its final HOLDS); a plain copy of the old `Episode` starts nothing.
+#[test]
+fn consumers_of_a_finished_episode_answer_its_handover_with_their_last_word() {
+    const RECORDER: Participant = Participant([4; 12]);
+    const NEW_WORLD: Participant = Participant([5; 12]);
+    let setup = setup(Mode::Hailing, 60, 0);
+    let tmp = tempfile::tempdir().unwrap();
+    let mut mm = match_maker("fixed:10");
+    let mut r = RecorderUnderTest::new(RECORDER, &tmp.path().join("bag"));
+    let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
+    let now = Instant::now();
+    w.start(&setup, now);
+    let first = w.take_output();
+    let episode = first
+        .iter()
+        .find_map(|o| match o {
+            world::Output::Episode(e) => Some(e.clone()),
+            _ => None,
+        })
+        .unwrap();
+    for o in first {
+        r.world(&o, now);
+        deliver(&mut mm, o, WORLD, Some(MATCH_MAKER));
+    }
+    while r.complete.is_none() {
+        round(&setup, &mut w, &mut mm, &mut [(&mut r, RECORDER)], now);
+    }
+    let (final_holds, _) = r.complete.take().unwrap();
+    assert!(!mm.in_episode() && !r.rec.in_episode());
+    r.reports.clear();
+    // A copy of the episode: nothing.
+    mm.on_episode(Ok((episode.clone(), WORLD))).unwrap();
+    r.world(&world::Output::Episode(episode), now);
+    assert!(mm.take_output().is_empty() && r.reports.is_empty());
+    // Its handover: RESUMED and the last word.
+    w.handover(now);
+    let [world::Output::Episode(handover)] = &w.take_output()[..] else {
+        panic!("the handover of a finished episode is its Episode alone");
+    };
+    mm.on_episode(Ok((handover.clone(), NEW_WORLD))).unwrap();
+    let said: Vec<(u8, u32)> = match_maker_output(&mut mm, &setup)
+        .into_iter()
+        .map(|o| match o {
+            match_maker::Output::Progress(p) => (p.kind, p.tick),
+            o => panic!("{o:?}"),
+        })
+        .collect();
+    assert_eq!(
+        said,
+        [(rm::Progress::RESUMED, 1), (rm::Progress::DONE, w.tick())]
+    );
+    r.world_from(&world::Output::Episode(handover.clone()), NEW_WORLD, now);
+    let said: Vec<(u8, u32)> = r.reports.iter().map(|p| (p.kind, p.tick)).collect();
+    assert_eq!(
+        said,
+        [
+            (rm::Progress::RESUMED, 1),
+            (final_holds.kind, final_holds.tick)
+        ]
+    );
+    assert_eq!(mm.journal().counters.handled["ended_episode_repeats"], 1);
+    assert_eq!(r.rec.journal().counters.handled["world_handovers"], 1);
+}

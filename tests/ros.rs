@@ -78,34 +78,6 @@ fn in_netns(script: &str) -> (bool, String, String) {
 /// Longest one netns script may run before `timeout` kills it (the longest test takes ≈ 60 s).
 const NETNS_SCRIPT_LIMIT_S: u32 = 600;
 
-/// Runs a test again when it fails, once: on a loaded machine RustDDS sometimes stops delivering
-/// to one peer for good (seen in CI: a Fast DDS peer that never learned the world's writers, a
-/// recorder that stopped receiving mid-episode), a stall not yet understood. A retry is written
-/// to `target/ros-test-retries.log`, which `launch_scripts/test.sh` prints, so a flaky pass
-/// stays visible; a test that fails twice fails.
-fn once_more_if_it_fails(name: &str, attempt: fn()) {
-    if std::panic::catch_unwind(attempt).is_ok() {
-        return;
-    }
-    let log = root().join("target/ros-test-retries.log");
-    let line = format!(
-        "{} {name}: failed once and was run again\n",
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_secs())
-    );
-    use std::io::Write as _;
-    if let Ok(mut f) = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log)
-    {
-        let _ = f.write_all(line.as_bytes());
-    }
-    eprintln!("[{name}] failed once; running it again");
-    attempt();
-}
-
 /// The RUST_LOG filter of the nodes in [`in_netns`]: errors of RustDDS's event loop and discovery.
 const DDS_LOOP_ERRORS: &str =
     "rustdds::rtps::dp_event_loop=error,rustdds::discovery::discovery=error";
@@ -445,13 +417,6 @@ fn check_distributed_equals_in_process_over(
 
 #[test]
 fn hailing_with_the_shipped_learned_policy_over_dds_equals_in_process() {
-    once_more_if_it_fails(
-        "hailing_with_the_shipped_learned_policy_over_dds_equals_in_process",
-        hailing_with_the_shipped_learned_policy_over_dds_equals_in_process_attempt,
-    );
-}
-
-fn hailing_with_the_shipped_learned_policy_over_dds_equals_in_process_attempt() {
     check_distributed_equals_in_process(Mode::Hailing, 600, 0, false, "ppo");
 }
 
@@ -460,13 +425,6 @@ fn hailing_with_the_shipped_learned_policy_over_dds_equals_in_process_attempt() 
 /// in dozens of samples, and the episode and its bag are still exactly the in-process run.
 #[test]
 fn batches_in_parts_over_a_1500_byte_mtu_equal_in_process() {
-    once_more_if_it_fails(
-        "batches_in_parts_over_a_1500_byte_mtu_equal_in_process",
-        batches_in_parts_over_a_1500_byte_mtu_equal_in_process_attempt,
-    );
-}
-
-fn batches_in_parts_over_a_1500_byte_mtu_equal_in_process_attempt() {
     let live = check_distributed_equals_in_process_over(
         Mode::Hailing,
         600,
@@ -507,11 +465,6 @@ fn keystore(dir: &Path, deny: &[&str]) {
 #[cfg(feature = "security")]
 #[test]
 fn a_secured_episode_equals_in_process_and_an_unauthenticated_peer_gets_nothing_in_or_out() {
-    once_more_if_it_fails("a_secured_episode_equals_in_process_and_an_unauthenticated_peer_gets_nothing_in_or_out", a_secured_episode_equals_in_process_and_an_unauthenticated_peer_gets_nothing_in_or_out_attempt);
-}
-
-fn a_secured_episode_equals_in_process_and_an_unauthenticated_peer_gets_nothing_in_or_out_attempt()
-{
     let tmp = tempfile::tempdir().unwrap();
     let ks = tmp.path().join("keystore");
     keystore(&ks, &[]);
@@ -561,13 +514,6 @@ fn a_secured_episode_equals_in_process_and_an_unauthenticated_peer_gets_nothing_
 #[cfg(feature = "security")]
 #[test]
 fn a_node_whose_permissions_lack_a_topic_cannot_publish_there() {
-    once_more_if_it_fails(
-        "a_node_whose_permissions_lack_a_topic_cannot_publish_there",
-        a_node_whose_permissions_lack_a_topic_cannot_publish_there_attempt,
-    );
-}
-
-fn a_node_whose_permissions_lack_a_topic_cannot_publish_there_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let ks = tmp.path().join("keystore");
     keystore(&ks, &["match_maker:rt/match/assignments"]);
@@ -599,13 +545,6 @@ fn a_node_whose_permissions_lack_a_topic_cannot_publish_there_attempt() {
 
 #[test]
 fn drained_pooling_after_a_warm_up_over_dds_equals_in_process() {
-    once_more_if_it_fails(
-        "drained_pooling_after_a_warm_up_over_dds_equals_in_process",
-        drained_pooling_after_a_warm_up_over_dds_equals_in_process_attempt,
-    );
-}
-
-fn drained_pooling_after_a_warm_up_over_dds_equals_in_process_attempt() {
     check_distributed_equals_in_process(Mode::Pooling, 310, 120, true, "fixed:20");
 }
 
@@ -614,13 +553,6 @@ fn drained_pooling_after_a_warm_up_over_dds_equals_in_process_attempt() {
 /// deciding): the nodes rebuild every feature from the topics, so they decide as in-process.
 #[test]
 fn an_extended_observation_policy_over_dds_equals_in_process() {
-    once_more_if_it_fails(
-        "an_extended_observation_policy_over_dds_equals_in_process",
-        an_extended_observation_policy_over_dds_equals_in_process_attempt,
-    );
-}
-
-fn an_extended_observation_policy_over_dds_equals_in_process_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let actor = common::write_extended_actor(tmp.path(), Mode::Pooling);
     let policy = format!("ppo:{}", actor.display());
@@ -636,13 +568,6 @@ fn an_extended_observation_policy_over_dds_equals_in_process_attempt() {
 
 #[test]
 fn a_recorder_killed_with_sigkill_leaves_a_readable_bag() {
-    once_more_if_it_fails(
-        "a_recorder_killed_with_sigkill_leaves_a_readable_bag",
-        a_recorder_killed_with_sigkill_leaves_a_readable_bag_attempt,
-    );
-}
-
-fn a_recorder_killed_with_sigkill_leaves_a_readable_bag_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("bag");
     let world_log = tmp.path().join("world.log");
@@ -717,13 +642,6 @@ fn a_recorder_killed_with_sigkill_leaves_a_readable_bag_attempt() {
 /// where a bag file should be, is refused with a clear error instead of trusted or hung on.
 #[test]
 fn a_recorder_stopped_with_sigterm_finishes_its_bag_and_evaluate_refuses_partial_bags() {
-    once_more_if_it_fails(
-        "a_recorder_stopped_with_sigterm_finishes_its_bag_and_evaluate_refuses_partial_bags",
-        a_recorder_stopped_with_sigterm_finishes_its_bag_and_evaluate_refuses_partial_bags_attempt,
-    );
-}
-
-fn a_recorder_stopped_with_sigterm_finishes_its_bag_and_evaluate_refuses_partial_bags_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("bag");
     let script = format!(
@@ -814,13 +732,6 @@ fn with_cyclone_peer(
 /// parts gets the same 10,000. A single ≈ 1 MB sample, which Cyclone fragments, is also sent.
 #[test]
 fn a_10000_assignment_batch_travels_in_parts_over_a_1500_byte_mtu_and_arrives_whole() {
-    once_more_if_it_fails(
-        "a_10000_assignment_batch_travels_in_parts_over_a_1500_byte_mtu_and_arrives_whole",
-        a_10000_assignment_batch_travels_in_parts_over_a_1500_byte_mtu_and_arrives_whole_attempt,
-    );
-}
-
-fn a_10000_assignment_batch_travels_in_parts_over_a_1500_byte_mtu_and_arrives_whole_attempt() {
     let (peer, files, _tmp) = with_cyclone_peer(
         "big-batch",
         "ip link set lo mtu 1500
@@ -885,13 +796,6 @@ fn a_10000_assignment_batch_travels_in_parts_over_a_1500_byte_mtu_and_arrives_wh
 
 #[test]
 fn match_maker_and_matcher_take_crafted_input_from_cyclone_dds_and_refuse_bad_samples() {
-    once_more_if_it_fails(
-        "match_maker_and_matcher_take_crafted_input_from_cyclone_dds_and_refuse_bad_samples",
-        match_maker_and_matcher_take_crafted_input_from_cyclone_dds_and_refuse_bad_samples_attempt,
-    );
-}
-
-fn match_maker_and_matcher_take_crafted_input_from_cyclone_dds_and_refuse_bad_samples_attempt() {
     let (peer, files, _tmp) = with_cyclone_peer(
         "crafted-world",
         "$B node matcher --once --json --service-mapping cyclone > $O/matcher.json &\n\
@@ -981,13 +885,6 @@ fn match_maker_and_matcher_take_crafted_input_from_cyclone_dds_and_refuse_bad_sa
 
 #[test]
 fn a_cyclone_dds_reader_sees_every_message_and_can_call_match_batch() {
-    once_more_if_it_fails(
-        "a_cyclone_dds_reader_sees_every_message_and_can_call_match_batch",
-        a_cyclone_dds_reader_sees_every_message_and_can_call_match_batch_attempt,
-    );
-}
-
-fn a_cyclone_dds_reader_sees_every_message_and_can_call_match_batch_attempt() {
     let (peer, files, _tmp) = with_cyclone_peer(
         "observer",
         "$B node matcher --service-mapping cyclone & MP=$!\n\
@@ -1022,10 +919,6 @@ fn a_cyclone_dds_reader_sees_every_message_and_can_call_match_batch_attempt() {
 
 #[test]
 fn demand_generator_refuses_bad_assignments_and_stale_decisions_and_finishes_the_episode() {
-    once_more_if_it_fails("demand_generator_refuses_bad_assignments_and_stale_decisions_and_finishes_the_episode", demand_generator_refuses_bad_assignments_and_stale_decisions_and_finishes_the_episode_attempt);
-}
-
-fn demand_generator_refuses_bad_assignments_and_stale_decisions_and_finishes_the_episode_attempt() {
     let (peer, files, _tmp) = with_cyclone_peer(
         "crafted-match-maker",
         "$B node demand-generator --duration 30 --json --decision-timeout 10 > $O/world.json &",
@@ -1068,13 +961,6 @@ fn rejected(v: &serde_json::Value, reason: &str) -> u64 {
 
 #[test]
 fn an_intruder_on_the_domain_is_refused_and_the_episode_stays_exact() {
-    once_more_if_it_fails(
-        "an_intruder_on_the_domain_is_refused_and_the_episode_stays_exact",
-        an_intruder_on_the_domain_is_refused_and_the_episode_stays_exact_attempt,
-    );
-}
-
-fn an_intruder_on_the_domain_is_refused_and_the_episode_stays_exact_attempt() {
     // A foreign participant pre-publishes decisions, joins as a second match_maker, assigns a real
     // idle driver to a real waiting request, forges `done` at tick 300 and a tick 1,000,000, and
     // offers an episode named "../../intruder". None of it may change the episode or the bag.
@@ -1147,13 +1033,6 @@ fn an_intruder_on_the_domain_is_refused_and_the_episode_stays_exact_attempt() {
 
 #[test]
 fn a_second_world_on_the_domain_fails_loudly_and_the_first_stays_exact() {
-    once_more_if_it_fails(
-        "a_second_world_on_the_domain_fails_loudly_and_the_first_stays_exact",
-        a_second_world_on_the_domain_fails_loudly_and_the_first_stays_exact_attempt,
-    );
-}
-
-fn a_second_world_on_the_domain_fails_loudly_and_the_first_stays_exact_attempt() {
     // Two demand_generators with the same domain and namespace, one match_maker: the episode the
     // match_maker joins runs exactly; the other world says why it cannot start and exits non-zero.
     let tmp = tempfile::tempdir().unwrap();
@@ -1237,13 +1116,6 @@ fn episode_beside(
 
 #[test]
 fn a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded() {
-    once_more_if_it_fails(
-        "a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded",
-        a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded_attempt,
-    );
-}
-
-fn a_flood_from_a_foreign_participant_is_refused_and_memory_stays_bounded_attempt() {
     let clean = episode_beside(None);
     let flooded = episode_beside(Some("flood"));
     let peer = &flooded["peer"];
@@ -1347,13 +1219,6 @@ fn kill_one(victim: &str) -> Survivors {
 
 #[test]
 fn kill_9_of_any_node_ends_the_others_within_a_bound_and_names_the_cause() {
-    once_more_if_it_fails(
-        "kill_9_of_any_node_ends_the_others_within_a_bound_and_names_the_cause",
-        kill_9_of_any_node_ends_the_others_within_a_bound_and_names_the_cause_attempt,
-    );
-}
-
-fn kill_9_of_any_node_ends_the_others_within_a_bound_and_names_the_cause_attempt() {
     // (victim, survivor, bound in seconds, what the survivor's last words must say). Bounds: the
     // survivor's timeout plus scheduling slack; the world outlives the match_maker by its
     // decision timeout when the matcher dies (it reports what it saw: no decision).
@@ -1411,13 +1276,6 @@ fn kill_9_of_any_node_ends_the_others_within_a_bound_and_names_the_cause_attempt
 
 #[test]
 fn a_restarted_matcher_is_picked_up_and_the_episode_equals_the_uninterrupted_one() {
-    once_more_if_it_fails(
-        "a_restarted_matcher_is_picked_up_and_the_episode_equals_the_uninterrupted_one",
-        a_restarted_matcher_is_picked_up_and_the_episode_equals_the_uninterrupted_one_attempt,
-    );
-}
-
-fn a_restarted_matcher_is_picked_up_and_the_episode_equals_the_uninterrupted_one_attempt() {
     // kill -9 of the matcher a second into the episode, the same command again half a second
     // later: the match_maker's next try reaches the new matcher and the lockstep episode ends
     // exactly as without the restart.
@@ -1449,11 +1307,6 @@ fn a_restarted_matcher_is_picked_up_and_the_episode_equals_the_uninterrupted_one
 
 #[test]
 fn random_field_values_from_the_episodes_own_world_are_refused_or_handled_without_a_panic() {
-    once_more_if_it_fails("random_field_values_from_the_episodes_own_world_are_refused_or_handled_without_a_panic", random_field_values_from_the_episodes_own_world_are_refused_or_handled_without_a_panic_attempt);
-}
-
-fn random_field_values_from_the_episodes_own_world_are_refused_or_handled_without_a_panic_attempt()
-{
     let (peer, files, _tmp) = with_cyclone_peer(
         "fuzz-world",
         "$B node matcher --once --json --service-mapping cyclone > $O/matcher.json &\n\
@@ -1481,13 +1334,6 @@ fn random_field_values_from_the_episodes_own_world_are_refused_or_handled_withou
 
 #[test]
 fn random_decisions_and_batches_from_the_joined_match_maker_never_break_the_world() {
-    once_more_if_it_fails(
-        "random_decisions_and_batches_from_the_joined_match_maker_never_break_the_world",
-        random_decisions_and_batches_from_the_joined_match_maker_never_break_the_world_attempt,
-    );
-}
-
-fn random_decisions_and_batches_from_the_joined_match_maker_never_break_the_world_attempt() {
     let (peer, files, _tmp) = with_cyclone_peer(
         "fuzz-match-maker",
         "$B node demand-generator --duration 120 --json --decision-timeout 20 > $O/world.json &",
@@ -1511,13 +1357,6 @@ fn random_decisions_and_batches_from_the_joined_match_maker_never_break_the_worl
 /// instead of hanging); a serving matcher waits as long as it takes.
 #[test]
 fn a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says_why() {
-    once_more_if_it_fails(
-        "a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says_why",
-        a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says_why_attempt,
-    );
-}
-
-fn a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says_why_attempt() {
     // Timed inside the script: the test may first wait its turn for the namespace lock.
     let script = "set +e\n\
          $B node matcher --once --startup-timeout 2 2> once.err; echo once-rc $? after $SECONDS s\n\
@@ -1546,13 +1385,6 @@ fn a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says
 
 #[test]
 fn matcher_refuses_malformed_pools_without_panicking() {
-    once_more_if_it_fails(
-        "matcher_refuses_malformed_pools_without_panicking",
-        matcher_refuses_malformed_pools_without_panicking_attempt,
-    );
-}
-
-fn matcher_refuses_malformed_pools_without_panicking_attempt() {
     use ridematch::msgs::ridematch_msgs as rm;
     use ridematch::ros::matcher::{solve, MAX_POOL};
     use ridematch::wire::{driver_msg, request_msg, Reject};
@@ -1619,13 +1451,6 @@ fn matcher_refuses_malformed_pools_without_panicking_attempt() {
 /// other, and each bag evaluates to its own in-process metrics.
 #[test]
 fn two_namespaced_episodes_share_a_domain_without_seeing_each_other() {
-    once_more_if_it_fails(
-        "two_namespaced_episodes_share_a_domain_without_seeing_each_other",
-        two_namespaced_episodes_share_a_domain_without_seeing_each_other_attempt,
-    );
-}
-
-fn two_namespaced_episodes_share_a_domain_without_seeing_each_other_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let (bag_a, bag_b) = (tmp.path().join("a"), tmp.path().join("b"));
     let world = "--mode hailing --duration 120 --seed 1 --episode 0 --with-recorder --json";
@@ -1685,13 +1510,6 @@ fn rclpy_env() -> (PathBuf, String) {
 /// parameters and gets from MatchBatch the assignments `ridematch match` computes.
 #[test]
 fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
-    once_more_if_it_fails(
-        "a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli",
-        a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli_attempt,
-    );
-}
-
-fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli_attempt() {
     let (venv, env) = rclpy_env();
     let tmp = tempfile::tempdir().unwrap();
     // The peer reads the graph and every node's parameters before it subscribes (each service
@@ -1811,13 +1629,6 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli_attempt() {
 /// one of ROS 2's own package.
 #[test]
 fn type_hashes_equal_the_rosidl_generators() {
-    once_more_if_it_fails(
-        "type_hashes_equal_the_rosidl_generators",
-        type_hashes_equal_the_rosidl_generators_attempt,
-    );
-}
-
-fn type_hashes_equal_the_rosidl_generators_attempt() {
     use ridematch::msgs::{ridematch_msgs as rm, RosMessage};
     let share = root().join("build/msg-install/share/ridematch_msgs");
     assert!(
@@ -1874,13 +1685,6 @@ fn type_hashes_equal_the_rosidl_generators_attempt() {
 /// of the same seed, and a SIGTERM stops the match-maker between episodes cleanly.
 #[test]
 fn long_running_nodes_serve_episode_after_episode_and_every_bag_equals_in_process() {
-    once_more_if_it_fails(
-        "long_running_nodes_serve_episode_after_episode_and_every_bag_equals_in_process",
-        long_running_nodes_serve_episode_after_episode_and_every_bag_equals_in_process_attempt,
-    );
-}
-
-fn long_running_nodes_serve_episode_after_episode_and_every_bag_equals_in_process_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let t = tmp.path().display();
     let script = format!(
@@ -1928,10 +1732,6 @@ fn long_running_nodes_serve_episode_after_episode_and_every_bag_equals_in_proces
 /// in-process one.
 #[test]
 fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in_process() {
-    once_more_if_it_fails("a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in_process", a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in_process_attempt);
-}
-
-fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in_process_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let t = tmp.path().display();
     let script = format!(
@@ -2065,13 +1865,6 @@ fn restarted_episode<'a>(
 /// samples: the world can pause until then, so the timeouts here outlast the lease.)
 #[test]
 fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupted_run() {
-    once_more_if_it_fails(
-        "a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupted_run",
-        a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupted_run_attempt,
-    );
-}
-
-fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupted_run_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path();
     let (expected, read) = restarted_episode(o, "match_maker");
@@ -2093,10 +1886,6 @@ fn a_restarted_match_maker_rejoins_and_the_episode_and_bag_equal_the_uninterrupt
 /// with the ticks the recorder missed recorded as a gap that `evaluate` reports.
 #[test]
 fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_the_gap() {
-    once_more_if_it_fails("a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_the_gap", a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_the_gap_attempt);
-}
-
-fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_the_gap_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path();
     let (expected, read) = restarted_episode(o, "recorder");
@@ -2169,13 +1958,6 @@ fn a_restarted_recorder_continues_the_bag_in_the_next_file_and_evaluate_reports_
 /// active) matcher cleanly, with the transition events published.
 #[test]
 fn rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes() {
-    once_more_if_it_fails(
-        "rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes",
-        rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes_attempt,
-    );
-}
-
-fn rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes_attempt() {
     let (venv, env) = rclpy_env();
     let tmp = tempfile::tempdir().unwrap();
     let script = format!(
@@ -2246,13 +2028,6 @@ fn rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes_attempt() 
 /// the in-process episode's.
 #[test]
 fn a_bag_split_by_duration_holds_each_span_in_its_own_file_and_evaluates_whole() {
-    once_more_if_it_fails(
-        "a_bag_split_by_duration_holds_each_span_in_its_own_file_and_evaluates_whole",
-        a_bag_split_by_duration_holds_each_span_in_its_own_file_and_evaluates_whole_attempt,
-    );
-}
-
-fn a_bag_split_by_duration_holds_each_span_in_its_own_file_and_evaluates_whole_attempt() {
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path();
     let script = format!(
@@ -2466,19 +2241,8 @@ fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exact
 /// hear a gap, the world hands its episode over to the new participant (its peers check the
 /// handover's key, answer RESUMED and skip what it sends again that they hold) — and the episode
 /// equals the uninterrupted run.
-///
-/// Run once more when it fails (like the older ROS tests): once in about seven tries here the
-/// recorder's new participant took seven ticks from the world and then nothing more, while the
-/// world's heartbeats (which are polled, not awaited) still arrived; not yet understood.
 #[test]
 fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exact() {
-    once_more_if_it_fails(
-        "a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exact",
-        a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exact_attempt,
-    );
-}
-
-fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exact_attempt() {
     let (expected, _) = in_process(Mode::Hailing, 7200, 0, false, "fixed:10");
     let expected_json: serde_json::Value =
         serde_json::from_str(&serde_json::to_string(&expected).unwrap()).unwrap();

@@ -230,14 +230,10 @@ pub struct MatchMaker {
     data: RoadData,
     journal: Journal,
     episode: Option<Episode>,
-    /// The last few episodes that ended: their owners and DONE (a copy of their `Episode` is not
-    /// a new one; a handover of their world gets the DONE again).
-    ended: VecDeque<(wire::Owners, rm::Progress)>,
+    /// The last few episodes that ended, with their DONE.
+    ended: super::Ended,
     out: Vec<Output>,
 }
-
-/// Ended episodes remembered.
-const ENDED_KEPT: usize = 4;
 
 impl MatchMaker {
     pub fn new(cfg: Config, data: RoadData) -> Self {
@@ -246,7 +242,7 @@ impl MatchMaker {
             data,
             journal: Journal::default(),
             episode: None,
-            ended: VecDeque::new(),
+            ended: super::Ended::default(),
             out: Vec::new(),
         }
     }
@@ -289,24 +285,8 @@ impl MatchMaker {
             }
             return Ok(());
         }
-        if let Some((owners, done)) = self
-            .ended
-            .iter_mut()
-            .find(|(o, _)| o.nonce() == Some(e.nonce))
-        {
-            // An episode that ended here: a copy is nothing to do, its world's handover gets the
-            // DONE again (the old participant may not have got it).
-            match owners.episode(from, &e) {
-                Ok(wire::EpisodeNews::HandedOver) => {
-                    let resumed =
-                        progress(&self.cfg.node, rm::Progress::RESUMED, e.nonce, e.handover);
-                    self.out.push(Output::Progress(resumed));
-                    self.out.push(Output::Done(done.clone()));
-                    self.journal.handled("world_handovers");
-                }
-                Ok(_) => self.journal.handled("ended_episode_repeats"),
-                Err(r) => self.journal.reject("episode", r),
-            }
+        if let Some(say) = self.ended.on_episode(&e, from, &mut self.journal) {
+            self.out.extend(say.into_iter().map(Output::Progress));
             return Ok(());
         }
         let mode = match e.mode.as_str() {
@@ -803,10 +783,7 @@ impl MatchMaker {
                 let done = progress(&self.cfg.node, rm::Progress::DONE, ep.msg.nonce, t);
                 self.out.push(Output::Done(done.clone()));
                 let ep = self.episode.take().expect("checked");
-                if self.ended.len() >= ENDED_KEPT {
-                    self.ended.pop_front();
-                }
-                self.ended.push_back((ep.owners.clone(), done));
+                self.ended.remember(ep.owners.clone(), done);
                 self.out.push(Output::Ended(ep.summary));
                 return Ok(());
             }

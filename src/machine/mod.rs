@@ -20,7 +20,9 @@ pub mod matcher;
 pub mod recorder;
 pub mod world;
 
-use crate::wire::{Counters, Reject};
+use crate::msgs::{ridematch_msgs as rm, stamp};
+use crate::wire::{self, Counters, Participant, Reject};
+use std::collections::VecDeque;
 
 /// Severity of a [`LogLine`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -71,5 +73,58 @@ impl Journal {
     /// The lines logged since the last call.
     pub fn take_lines(&mut self) -> Vec<LogLine> {
         std::mem::take(&mut self.lines)
+    }
+}
+
+/// The last few episodes that ended at a consumer (match-maker, recorder), with the consumer's
+/// last word on each (DONE, the final HOLDS): a copy of their `Episode` is not a new episode, and
+/// a handover of their world gets that word again (the world's old participant may not have got
+/// it).
+#[derive(Debug, Default)]
+pub struct Ended(VecDeque<(wire::Owners, rm::Progress)>);
+
+impl Ended {
+    /// Episodes remembered.
+    pub const KEPT: usize = 4;
+
+    pub fn remember(&mut self, owners: wire::Owners, last: rm::Progress) {
+        if self.0.len() >= Self::KEPT {
+            self.0.pop_front();
+        }
+        self.0.push_back((owners, last));
+    }
+
+    /// `None` when `e` is of none of them; else what to publish: RESUMED and the last word for a
+    /// handover, nothing for a copy or a refused one (counted in `journal`).
+    pub fn on_episode(
+        &mut self,
+        e: &rm::Episode,
+        from: Participant,
+        journal: &mut Journal,
+    ) -> Option<Vec<rm::Progress>> {
+        let (owners, last) = self
+            .0
+            .iter_mut()
+            .find(|(o, _)| o.nonce() == Some(e.nonce))?;
+        Some(match owners.episode(from, e) {
+            Ok(wire::EpisodeNews::HandedOver) => {
+                journal.handled("world_handovers");
+                let resumed = rm::Progress {
+                    stamp: stamp(e.handover),
+                    kind: rm::Progress::RESUMED,
+                    tick: e.handover,
+                    ..last.clone()
+                };
+                vec![resumed, last.clone()]
+            }
+            Ok(_) => {
+                journal.handled("ended_episode_repeats");
+                Vec::new()
+            }
+            Err(r) => {
+                journal.reject("episode", r);
+                Vec::new()
+            }
+        })
     }
 }

@@ -23,7 +23,7 @@ use crate::msgs::{cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs
 use crate::topics;
 use crate::wire::{self, Counters, Ownership, Participant, Reject};
 use anyhow::{bail, Result};
-use std::collections::{BTreeMap, BTreeSet, HashSet, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, HashSet};
 use std::time::{Duration, Instant};
 
 /// Samples whose writer's role nobody holds yet (DDS does not order across writers: a decision
@@ -234,17 +234,13 @@ struct Session {
     last_holds: Option<rm::Progress>,
 }
 
-/// Episodes whose recording ended, remembered (a copy of their `Episode` is not a new one; a
-/// handover of their world gets the final HOLDS again).
-const ENDED_KEPT: usize = 4;
-
 /// The recorder (see the module doc).
 pub struct Recorder {
     cfg: Config,
     journal: Journal,
     session: Session,
-    /// Recently completed episodes: their owners and final HOLDS.
-    ended: VecDeque<(wire::Owners, rm::Progress)>,
+    /// Recently completed episodes, with their final HOLDS.
+    ended: super::Ended,
     out: Vec<Output>,
 }
 
@@ -254,7 +250,7 @@ impl Recorder {
             cfg,
             journal: Journal::default(),
             session: Session::default(),
-            ended: VecDeque::new(),
+            ended: super::Ended::default(),
             out: Vec::new(),
         }
     }
@@ -299,24 +295,8 @@ impl Recorder {
             }
         };
         if self.session.owners.nonce().is_none() {
-            if let Some((owners, last)) = self
-                .ended
-                .iter_mut()
-                .find(|(o, _)| o.nonce() == Some(e.nonce))
-            {
-                // Recorded already: a copy is nothing to do; its world's handover gets the final
-                // HOLDS again (the old participant may not have got it).
-                match owners.episode(from, &e) {
-                    Ok(wire::EpisodeNews::HandedOver) => {
-                        let resumed =
-                            progress(&self.cfg.node, rm::Progress::RESUMED, e.nonce, e.handover);
-                        self.out.push(Output::Progress(resumed));
-                        self.out.push(Output::Progress(last.clone()));
-                        self.journal.handled("world_handovers");
-                    }
-                    Ok(_) => self.journal.handled("ended_episode_repeats"),
-                    Err(r) => self.journal.reject("episode", r),
-                }
+            if let Some(say) = self.ended.on_episode(&e, from, &mut self.journal) {
+                self.out.extend(say.into_iter().map(Output::Progress));
                 return Ok(());
             }
         }
@@ -718,11 +698,8 @@ impl Recorder {
             }
             if done {
                 let last = progress(&self.cfg.node, rm::Progress::HOLDS, s.nonce, next);
-                if self.ended.len() >= ENDED_KEPT {
-                    self.ended.pop_front();
-                }
                 self.ended
-                    .push_back((self.session.owners.clone(), last.clone()));
+                    .remember(self.session.owners.clone(), last.clone());
                 let counters = self.abandon();
                 self.out.push(Output::Complete { last, counters });
                 return Ok(());
