@@ -2234,6 +2234,41 @@ fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exact
     );
 }
 
+/// The world stopped for 60 s: its peers drop its participant (50 s) and wait (their idle
+/// timeouts raised to 120 s); the continued world sees that it did not run for 60 s, hands its
+/// episode over to a new participant (its peers check the key, answer RESUMED and skip what it
+/// sends again), and the episode and its bag go on exactly.
+#[test]
+fn a_60_s_pause_of_the_world_hands_its_episode_over_and_it_goes_on_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let long = "--idle-timeout 120";
+    let ends = paused_episode(
+        tmp.path(),
+        "world",
+        60,
+        "",
+        &[
+            ("world", "--decision-timeout 90"),
+            ("matcher", long),
+            ("recorder", long),
+            ("match_maker", long),
+        ],
+    );
+    check_episode_is_exact(tmp.path(), &ends, 7200, "world paused 60 s");
+    let world = &ends["world"];
+    assert_eq!(
+        world.json()["outcome"]["counters"]["handled"]["participant_restarts"],
+        1,
+        "{}",
+        world.err
+    );
+    assert!(world.err.contains("handing it over"), "{}", world.err);
+    for peer in ["match_maker", "recorder"] {
+        let handled = &ends[peer].json()["counters"]["handled"];
+        assert_eq!(handled["world_handovers"], 1, "{peer}: {handled}");
+    }
+}
+
 /// With the guard off (`RIDEMATCH_POLL_GUARD=off`), a 3-s pause ends the paused node's DDS loops
 /// as RustDDS alone would: the node notices within 2 s, replaces its participant
 /// (`participant_restarts`) and rejoins — the matcher serves on, the match_maker takes the
