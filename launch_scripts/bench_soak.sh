@@ -74,7 +74,7 @@ try:
 except Exception as e:
     why.append(f"the bag does not evaluate ({e.__class__.__name__})")
 restarts = 0
-for name, path in [("matcher", ["handled"]), ("match_maker", ["counters", "handled"]), ("recorder", ["counters", "handled"])]:
+for name, path in [("matcher", ["handled"]), ("match_maker", ["counters", "handled"]), ("recorder", ["counters", "handled"]), ("world", ["outcome", "counters", "handled"])]:
     v = last_json(f"{name}.json")
     for p in path:
         v = (v or {}).get(p, {})
