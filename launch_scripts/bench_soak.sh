@@ -9,18 +9,23 @@
 #   failed  anything else; its logs (and, with CAPTURE=1, a tcpdump of its loopback) are kept.
 # LOSSY=1 shapes the namespace's loopback with a token bucket (tc tbf: 4 mbit, 96 kB burst,
 # 20 ms queue), which drops hundreds of datagrams per episode for the protocol to repair.
+# KILL_LOOPS=<node> (matcher, match_maker, recorder or world) ends that node's DDS loops in every
+# run as RustDDS alone would (RIDEMATCH_POLL_GUARD=off, then SIGSTOP for 3 s a second after the
+# world started): a soak of the heal, which must then count every run as healed.
 # EPISODE_SEEDS: run k is episode k of seed 1, so every run is a different episode.
 #   RUNS=200 bash launch_scripts/bench_soak.sh
 #   RUNS=50 LOSSY=1 bash launch_scripts/bench_soak.sh
+#   RUNS=20 KILL_LOOPS=recorder CAPTURE=1 bash launch_scripts/bench_soak.sh
 source "$(dirname "$0")/setup.sh"
 ensure_apt build-essential pkg-config util-linux iproute2 tcpdump
 build_release
 RUNS="${RUNS:-200}" MODE="${MODE:-hailing}" DURATION="${DURATION:-1800}" BUSY="${BUSY:-2}"
-LOSSY="${LOSSY:-0}" CAPTURE="${CAPTURE:-0}"
+LOSSY="${LOSSY:-0}" CAPTURE="${CAPTURE:-0}" KILL_LOOPS="${KILL_LOOPS:-}"
+case "$KILL_LOOPS" in ""|matcher|match_maker|recorder|world) ;; *) log "KILL_LOOPS must be matcher, match_maker, recorder or world, not $KILL_LOOPS"; exit 2 ;; esac
 B="$RIDEMATCH_BIN"
 OUT="${OUT:-$(mktemp -d)}"
 mkdir -p "$OUT"
-log "soak: $RUNS fresh $MODE episodes of $DURATION s beside $BUSY busy loops$([ "$LOSSY" = 1 ] && echo ', on a lossy loopback'); runs in $OUT"
+log "soak: $RUNS fresh $MODE episodes of $DURATION s beside $BUSY busy loops$([ "$LOSSY" = 1 ] && echo ', on a lossy loopback')$([ -n "$KILL_LOOPS" ] && echo ", the $KILL_LOOPS's DDS loops ended in each"); runs in $OUT"
 busy=()
 for _ in $(seq 1 "$BUSY"); do (while :; do :; done) & busy+=($!); done
 trap 'kill "${busy[@]}" 2>/dev/null || true' EXIT
@@ -33,23 +38,30 @@ for k in $(seq 0 $((RUNS - 1))); do
   # One episode in its own namespace (and PID namespace: nothing outlives it), bounded in time.
   timeout --kill-after=10 600 "${NS[@]}" --pid --fork --kill-child bash -c '
     set -u
-    B=$1 D=$2 MODE=$3 DURATION=$4 K=$5 LOSSY=$6 CAPTURE=$7
+    B=$1 D=$2 MODE=$3 DURATION=$4 K=$5 LOSSY=$6 CAPTURE=$7 KILL_LOOPS=$8
+    guard() { if [ "$1" = "$KILL_LOOPS" ]; then echo RIDEMATCH_POLL_GUARD=off; fi; }
     ip link set lo up
     if [ "$LOSSY" = 1 ]; then tc qdisc add dev lo root tbf rate 4mbit burst 96kb latency 20ms; fi
     if [ "$CAPTURE" = 1 ]; then tcpdump -i lo -s 256 -w "$D/lo.pcap" 2> /dev/null & sleep 0.5; fi
     L="--idle-timeout 90"
-    "$B" node matcher --once --json $L > "$D/matcher.json" 2> "$D/matcher.err" & M=$!
-    "$B" node match-maker --policy fixed:10 --json $L > "$D/match_maker.json" 2> "$D/match_maker.err" & P=$!
-    "$B" node recorder --out "$D/bag" --json $L > "$D/recorder.json" 2> "$D/recorder.err" & R=$!
-    "$B" node demand-generator --mode "$MODE" --duration "$DURATION" --seed 1 --episode "$K" \
-      --with-recorder --decision-timeout 90 --json > "$D/world.json" 2> "$D/world.err"
-    echo "world $?" > "$D/rc"
+    env $(guard matcher) "$B" node matcher --once --json $L > "$D/matcher.json" 2> "$D/matcher.err" & M=$!
+    env $(guard match_maker) "$B" node match-maker --policy fixed:10 --match-timeout 10 --json $L \
+      > "$D/match_maker.json" 2> "$D/match_maker.err" & P=$!
+    env $(guard recorder) "$B" node recorder --out "$D/bag" --json $L > "$D/recorder.json" 2> "$D/recorder.err" & R=$!
+    env $(guard world) "$B" node demand-generator --mode "$MODE" --duration "$DURATION" --seed 1 --episode "$K" \
+      --with-recorder --decision-timeout 90 --json > "$D/world.json" 2> "$D/world.err" & W=$!
+    if [ -n "$KILL_LOOPS" ]; then
+      declare -A pid=([matcher]=$M [match_maker]=$P [recorder]=$R [world]=$W)
+      for _ in $(seq 1 600); do grep -q "joined by its match_maker" "$D/world.err" 2> /dev/null && break; sleep 0.1; done
+      sleep 1; kill -STOP "${pid[$KILL_LOOPS]}"; sleep 3; kill -CONT "${pid[$KILL_LOOPS]}"
+    fi
+    wait $W; echo "world $?" > "$D/rc"
     # The others end with the episode, or within their timeouts when it failed; no longer.
     ( sleep 120; kill $M $P $R 2> /dev/null ) & G=$!
     for p in matcher:$M match_maker:$P recorder:$R; do wait "${p#*:}"; echo "${p%%:*} $?" >> "$D/rc"; done
     kill $G 2> /dev/null || true
     if [ "$LOSSY" = 1 ]; then tc -s qdisc show dev lo > "$D/qdisc.txt"; fi
-  ' soak "$B" "$D" "$MODE" "$DURATION" "$k" "$LOSSY" "$CAPTURE" > "$D/run.log" 2>&1 || echo "netns $?" >> "$D/rc"
+  ' soak "$B" "$D" "$MODE" "$DURATION" "$k" "$LOSSY" "$CAPTURE" "$KILL_LOOPS" > "$D/run.log" 2>&1 || echo "netns $?" >> "$D/rc"
   "$B" evaluate --bag "$D/bag" --json > "$D/eval.json" 2> "$D/eval.err" || true
   verdict=$(python3 - "$OUT" "$k" <<'PY'
 import json, sys
