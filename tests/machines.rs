@@ -351,9 +351,12 @@ fn the_world_obeys_only_its_match_maker_and_only_for_the_tick_it_runs() {
 /// kill -9 of the match-maker at tick `die_at` of a lockstep episode, and a new one started: it
 /// gets the episode (transient local), says JOINED until the world, once the old one has been
 /// silent for REJOIN_AFTER, takes it and sends it the snapshot of the tick being decided. The
-/// episode then equals the uninterrupted in-process one.
-fn restarted_match_maker_episode(mode: Mode, policy: &str, die_at: u32) {
+/// episode then equals the uninterrupted in-process one. With `world_heals` the world also
+/// replaces its participant right then (a handover that waits for the dead match-maker's
+/// RESUMED until the new one takes over).
+fn restarted_match_maker_episode(mode: Mode, policy: &str, die_at: u32, world_heals: bool) {
     const RESTARTED: Participant = Participant([3; 12]);
+    const NEW_WORLD: Participant = Participant([5; 12]);
     let setup = setup(mode, 300, 60);
     let mut w = world(&setup, seed(0), Clock::Lockstep);
     let mut mm = match_maker(policy);
@@ -379,19 +382,30 @@ fn restarted_match_maker_episode(mode: Mode, policy: &str, die_at: u32) {
     drop(mm);
     w.take_output();
     let mut mm = match_maker(policy);
-    mm.on_episode(Ok((episode, WORLD))).unwrap();
+    let (episode, world_is) = if world_heals {
+        w.handover(t0);
+        let [world::Output::Episode(handover)] = &w.take_output()[..] else {
+            panic!("a handover publishes the episode first");
+        };
+        assert!(w.is_resuming());
+        (handover.clone(), NEW_WORLD)
+    } else {
+        (episode, WORLD)
+    };
+    mm.on_episode(Ok((episode, world_is))).unwrap();
     let mut now = t0;
     let mut rounds = 0;
     while !w.is_finished() {
         now += Duration::from_millis(250);
         mm.on_time(now);
         w.on_time(now).unwrap();
-        to_match_maker(&mut w, &mut mm, WORLD);
+        to_match_maker(&mut w, &mut mm, world_is);
         let sent = match_maker_output(&mut mm, &setup);
         to_world(sent, &mut w, RESTARTED, now);
         rounds += 1;
         assert!(rounds < 100_000, "stuck at tick {}", w.tick());
     }
+    assert!(!w.is_resuming());
     let taken = now - t0;
     let out = w.outcome();
     assert_eq!(
@@ -413,8 +427,14 @@ fn restarted_match_maker_episode(mode: Mode, policy: &str, die_at: u32) {
 
 #[test]
 fn a_restarted_match_maker_takes_over_from_the_snapshot_and_the_episode_equals_in_process() {
-    restarted_match_maker_episode(Mode::Hailing, "fixed:30", 150);
-    restarted_match_maker_episode(Mode::Pooling, "rule", 200);
+    restarted_match_maker_episode(Mode::Hailing, "fixed:30", 150, false);
+    restarted_match_maker_episode(Mode::Pooling, "rule", 200, false);
+}
+
+#[test]
+fn a_world_handover_that_waits_for_a_dead_match_maker_ends_when_a_new_one_takes_over() {
+    restarted_match_maker_episode(Mode::Hailing, "fixed:30", 150, true);
+    restarted_match_maker_episode(Mode::Pooling, "rule", 200, true);
 }
 
 /// A recorder's progress report.

@@ -661,6 +661,11 @@ impl WorldMachine {
     /// are where its recording resumes) and is taken to hold every tick published so far, so
     /// the world runs on at once; what it missed is a gap in its bag.
     fn take_over_recorder(&mut self, from: Participant, now: Instant) {
+        // A handover waits for the old recorder no more: the new one resumes from the snapshot.
+        if let Some(r) = &mut self.resuming {
+            r.recorder = false;
+        }
+        self.resume(now);
         self.owners.take_over_recorder(from);
         self.recorder_heard = Some(now);
         self.journal.handled("recorder_rejoined");
@@ -684,6 +689,12 @@ impl WorldMachine {
     /// A new match-maker takes over: what the old one left half-sent is dropped, and the new one
     /// gets the state of the tick being decided.
     fn take_over(&mut self, from: Participant, now: Instant) {
+        // A handover waits for the old match-maker no more; what it sends again goes out before
+        // the snapshot (the new match-maker drops what the snapshot covers).
+        if let Some(r) = &mut self.resuming {
+            r.match_maker = false;
+        }
+        self.resume(now);
         self.owners.take_over_match_maker(from);
         self.match_maker_heard = Some(now);
         self.pending_decisions.clear();
