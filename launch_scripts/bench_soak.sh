@@ -11,7 +11,9 @@
 # 20 ms queue), which drops hundreds of datagrams per episode for the protocol to repair.
 # KILL_LOOPS=<node> (matcher, match_maker, recorder or world) ends that node's DDS loops in every
 # run as RustDDS alone would (RIDEMATCH_POLL_GUARD=off, then SIGSTOP for 3 s a second after the
-# world started): a soak of the heal, which must then count every run as healed.
+# world started): a soak of the heal, which must then count every run as healed. A healed
+# recorder's bag may hold a gap (the ticks it could not hear, recorded in its metadata): with
+# KILL_LOOPS=recorder such a run is healed when the gap is the bag's only defect.
 # EPISODE_SEEDS: run k is episode k of seed 1, so every run is a different episode.
 #   RUNS=200 bash launch_scripts/bench_soak.sh
 #   RUNS=50 LOSSY=1 bash launch_scripts/bench_soak.sh
@@ -63,10 +65,10 @@ for k in $(seq 0 $((RUNS - 1))); do
     if [ "$LOSSY" = 1 ]; then tc -s qdisc show dev lo > "$D/qdisc.txt"; fi
   ' soak "$B" "$D" "$MODE" "$DURATION" "$k" "$LOSSY" "$CAPTURE" "$KILL_LOOPS" > "$D/run.log" 2>&1 || echo "netns $?" >> "$D/rc"
   "$B" evaluate --bag "$D/bag" --json > "$D/eval.json" 2> "$D/eval.err" || true
-  verdict=$(python3 - "$OUT" "$k" <<'PY'
+  verdict=$(python3 - "$OUT" "$k" "$KILL_LOOPS" <<'PY'
 import json, sys
 from pathlib import Path
-out, k = Path(sys.argv[1]), int(sys.argv[2])
+out, k, kill_loops = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 d = out / f"run-{k}"
 expected = json.loads((out / "in_process.json").read_text())["results"][0]["episode_metrics"][k]
 def last_json(name):
@@ -79,19 +81,26 @@ if any(v != "0" for v in rcs.values()) or len(rcs) < 4:
 world = last_json("world.json")
 if not world or world["outcome"]["metrics"] != expected:
     why.append("the world's metrics differ from in-process")
+gap = ""
 try:
     ev = json.loads((d / "eval.json").read_text())
     if ev["results"][0]["metrics"] != expected:
         why.append("the bag's metrics differ")
 except Exception as e:
-    why.append(f"the bag does not evaluate ({e.__class__.__name__})")
+    err = (d / "eval.err").read_text() if (d / "eval.err").exists() else ""
+    lines = [l.strip() for l in err.splitlines() if "are missing" in l]
+    # A healed recorder continues its bag after the ticks it could not hear: a gap, and nothing else.
+    if kill_loops == "recorder" and len(lines) == 1 and "not a complete, intact bag" in err and err.count("\n  ") == 1:
+        gap = " (" + lines[0] + ")"
+    else:
+        why.append(f"the bag does not evaluate ({e.__class__.__name__})")
 restarts = 0
 for name, path in [("matcher", ["handled"]), ("match_maker", ["counters", "handled"]), ("recorder", ["counters", "handled"]), ("world", ["outcome", "counters", "handled"])]:
     v = last_json(f"{name}.json")
     for p in path:
         v = (v or {}).get(p, {})
     restarts += (v or {}).get("participant_restarts", 0) if isinstance(v, dict) else 0
-print("failed " + "; ".join(why) if why else ("healed" if restarts else "ok"))
+print("failed " + "; ".join(why) if why else ("healed" + gap if restarts else "ok"))
 PY
 )
   echo "$verdict" > "$D/verdict"

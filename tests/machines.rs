@@ -630,21 +630,22 @@ impl RecorderUnderTest {
         }
     }
 
-    /// One world output, as sent by the world.
+    /// One world output, as the world sent it (`published` says its sequence number).
     fn world(&mut self, o: &world::Output, now: Instant) {
-        self.world_from(o, WORLD, now)
+        let seq = published(o, WORLD);
+        self.world_from(o, WORLD, now, seq)
     }
 
-    /// One world output, as sent by the participant `from`.
-    fn world_from(&mut self, o: &world::Output, from: Participant, now: Instant) {
+    /// One world output, as sent by the participant `from` with writer sequence number `seq`.
+    fn world_from(&mut self, o: &world::Output, from: Participant, now: Instant, seq: Option<u64>) {
         let sample = |s| Ok((s, from));
         match o.clone() {
             world::Output::Episode(e) => self.rec.on_episode(Ok((e, from))).unwrap(),
-            world::Output::Request(r) => self.rec.on_sample(sample(Sample::Requests(r)), 0),
-            world::Output::DriverState(d) => self.rec.on_sample(sample(Sample::Drivers(d)), 0),
-            world::Output::Event(e) => self.rec.on_sample(sample(Sample::Events(e)), 0),
-            world::Output::Tick(t) => self.rec.on_sample(sample(Sample::Tick(t)), 0),
-            world::Output::Clock(c) => self.rec.on_sample(sample(Sample::Clock(c)), 0),
+            world::Output::Request(r) => self.rec.on_sample(sample(Sample::Requests(r)), seq, 0),
+            world::Output::DriverState(d) => self.rec.on_sample(sample(Sample::Drivers(d)), seq, 0),
+            world::Output::Event(e) => self.rec.on_sample(sample(Sample::Events(e)), seq, 0),
+            world::Output::Tick(t) => self.rec.on_sample(sample(Sample::Tick(t)), None, 0),
+            world::Output::Clock(c) => self.rec.on_sample(sample(Sample::Clock(c)), None, 0),
             world::Output::Snapshot(s) => self.rec.on_snapshot(Ok((s, from))),
             world::Output::Counters(_) => return,
         }
@@ -659,12 +660,14 @@ impl RecorderUnderTest {
             | match_maker::Output::Progress(progress) => {
                 self.rec.on_progress(Ok((progress, MATCH_MAKER)))
             }
-            match_maker::Output::Decision(d) => self
-                .rec
-                .on_sample(Ok((Sample::Decisions(d), MATCH_MAKER)), 0),
-            match_maker::Output::Assignments(a) => self
-                .rec
-                .on_sample(Ok((Sample::Assignments(a), MATCH_MAKER)), 0),
+            match_maker::Output::Decision(d) => {
+                self.rec
+                    .on_sample(Ok((Sample::Decisions(d), MATCH_MAKER)), None, 0)
+            }
+            match_maker::Output::Assignments(a) => {
+                self.rec
+                    .on_sample(Ok((Sample::Assignments(a), MATCH_MAKER)), None, 0)
+            }
             _ => return,
         }
         self.step(now);
@@ -676,6 +679,45 @@ impl RecorderUnderTest {
             w.on_progress(Ok((p, me)), now).unwrap();
         }
     }
+}
+
+thread_local! {
+    /// What each world participant published so far, by topic: DDS numbers a writer's samples
+    /// 1, 2, … (the recorder places a sample in the world's stream by it).
+    static PUBLISHED: std::cell::RefCell<std::collections::HashMap<(Participant, &'static str), u64>> =
+        Default::default();
+}
+
+/// The writer sequence number of world output `o` published by `from` (requests, driver
+/// states and events; `None` for the rest). Call once per publication.
+fn published(o: &world::Output, from: Participant) -> Option<u64> {
+    let topic = match o {
+        world::Output::Request(_) => "requests",
+        world::Output::DriverState(_) => "driver_states",
+        world::Output::Event(_) => "events",
+        _ => return None,
+    };
+    PUBLISHED.with(|p| {
+        let mut p = p.borrow_mut();
+        let n = p.entry((from, topic)).or_default();
+        *n += 1;
+        Some(*n)
+    })
+}
+
+/// What the world's shell adds to a snapshot: the sequence numbers its writers reached.
+fn stamp_snapshot(o: &mut world::Output, from: Participant) {
+    if let world::Output::Snapshot(snap) = o {
+        let last = |topic| PUBLISHED.with(|p| p.borrow().get(&(from, topic)).copied().unwrap_or(0));
+        snap.requests_seq = last("requests");
+        snap.driver_states_seq = last("driver_states");
+        snap.events_seq = last("events");
+    }
+}
+
+/// New participants: their writers number from 1 again.
+fn fresh_participants() {
+    PUBLISHED.with(|p| p.borrow_mut().clear());
 }
 
 /// One lockstep round: the world's output to the match-maker and the recorders, the
@@ -702,9 +744,11 @@ fn round_from(
 ) -> bool {
     let out = w.take_output();
     let mut busy = !out.is_empty();
-    for o in out {
+    for mut o in out {
+        let seq = published(&o, world_from);
+        stamp_snapshot(&mut o, world_from);
         for (r, _) in recorders.iter_mut() {
-            r.world_from(&o, world_from, now);
+            r.world_from(&o, world_from, now, seq);
         }
         deliver(mm, o, world_from, Some(MATCH_MAKER));
     }
@@ -781,8 +825,11 @@ fn a_recorder_keeps_a_sample_of_a_writer_not_yet_known_and_refuses_a_strangers()
     };
     let messages = |r: &mut RecorderUnderTest| r.rec.journal().counters.handled["messages"];
     assert_eq!(messages(&mut r), 1, "the episode");
-    r.rec
-        .on_sample(Ok((Sample::Decisions(decision.clone()), MATCH_MAKER)), 0);
+    r.rec.on_sample(
+        Ok((Sample::Decisions(decision.clone()), MATCH_MAKER)),
+        None,
+        0,
+    );
     r.step(now);
     assert_eq!(messages(&mut r), 1, "kept, not written");
     r.rec.on_progress(Ok((
@@ -800,9 +847,9 @@ fn a_recorder_keeps_a_sample_of_a_writer_not_yet_known_and_refuses_a_strangers()
     assert_eq!(messages(&mut r), 2, "written once its writer joined");
     // A stranger's decision and world sample are refused.
     r.rec
-        .on_sample(Ok((Sample::Decisions(decision), STRANGER)), 0);
+        .on_sample(Ok((Sample::Decisions(decision), STRANGER)), None, 0);
     r.rec
-        .on_sample(Ok((Sample::Clock(Default::default()), STRANGER)), 0);
+        .on_sample(Ok((Sample::Clock(Default::default()), STRANGER)), None, 0);
     r.step(now);
     assert_eq!(messages(&mut r), 2);
     let counters = r.rec.abandon();
@@ -816,6 +863,7 @@ fn restarted_recorder_episode(policy: &str) {
     const RECORDER: Participant = Participant([4; 12]);
     const RESTARTED: Participant = Participant([5; 12]);
     let setup = setup(Mode::Hailing, 300, 60);
+    fresh_participants();
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("bag");
     let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
@@ -954,6 +1002,7 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     const RECORDER: Participant = Participant([4; 12]);
     const NEW_WORLD: Participant = Participant([5; 12]);
     let setup = setup(mode, 200, 30);
+    fresh_participants();
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("bag");
     let mut mm = match_maker(policy);
@@ -1018,7 +1067,7 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     let mut keyless = handover.clone();
     keyless.handover_key = 0;
     for e in [forged, keyless] {
-        r.world_from(&world::Output::Episode(e.clone()), STRANGER, now);
+        r.world_from(&world::Output::Episode(e.clone()), STRANGER, now, None);
         mm.on_episode(Ok((e, STRANGER))).unwrap();
     }
     assert!(
@@ -1026,11 +1075,21 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
         "nobody answers a forgery"
     );
     // The world's new participant.
-    r.world_from(&world::Output::Episode(handover.clone()), NEW_WORLD, now);
+    r.world_from(
+        &world::Output::Episode(handover.clone()),
+        NEW_WORLD,
+        now,
+        None,
+    );
     mm.on_episode(Ok((handover.clone(), NEW_WORLD))).unwrap();
     // A stranger's copy of the real handover, now that its key is spent: refused too.
     mm.on_episode(Ok((handover.clone(), STRANGER))).unwrap();
-    r.world_from(&world::Output::Episode(handover.clone()), STRANGER, now);
+    r.world_from(
+        &world::Output::Episode(handover.clone()),
+        STRANGER,
+        now,
+        None,
+    );
     let answers = match_maker_output(&mut mm, &setup);
     assert!(
         answers.iter().any(|o| matches!(o, match_maker::Output::Progress(p) if p.kind == rm::Progress::RESUMED && p.tick == 1)),
@@ -1102,6 +1161,7 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     assert_eq!(out.metrics, expected, "{mode:?} {lost:?}: the episode");
     // The bag holds each message once, in order: topic by topic, the uninterrupted run's.
     let uninterrupted = tmp.path().join("uninterrupted");
+    fresh_participants();
     let mut mm = match_maker(policy);
     let mut r = RecorderUnderTest::new(RECORDER, &uninterrupted);
     let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
@@ -1216,7 +1276,12 @@ fn consumers_of_a_finished_episode_answer_its_handover_with_their_last_word() {
         said,
         [(rm::Progress::RESUMED, 1), (rm::Progress::DONE, w.tick())]
     );
-    r.world_from(&world::Output::Episode(handover.clone()), NEW_WORLD, now);
+    r.world_from(
+        &world::Output::Episode(handover.clone()),
+        NEW_WORLD,
+        now,
+        None,
+    );
     let said: Vec<(u8, u32)> = r.reports.iter().map(|p| (p.kind, p.tick)).collect();
     assert_eq!(
         said,
@@ -1227,4 +1292,90 @@ fn consumers_of_a_finished_episode_answer_its_handover_with_their_last_word() {
     );
     assert_eq!(mm.journal().counters.handled["ended_episode_repeats"], 1);
     assert_eq!(r.rec.journal().counters.handled["world_handovers"], 1);
+}
+
+/// A recorder that continues its bag drops what the world's snapshot covers by the samples'
+/// writer sequence numbers, not by their stamps: a pickup at the matched driver's own node is
+/// stamped with the snapshot's tick and published after it (its PICKED_UP and ON_TRIP), and
+/// dropping it left the recorder one sample short of every later tick, for ever (found by
+/// `KILL_LOOPS=recorder bench_soak.sh` with a capture: the recorder had every sample, acked,
+/// and confirmed nothing past the snapshot's next HOLDS).
+#[test]
+fn a_resuming_recorder_drops_what_the_snapshot_covers_by_sequence_number_not_by_stamp() {
+    const RECORDER: Participant = Participant([4; 12]);
+    let mut rec = Recorder::new(recorder::Config {
+        node: "/recorder".into(),
+        participant: RECORDER,
+    });
+    let episode = rm::Episode {
+        run_id: "resume".into(),
+        nonce: 7,
+        ..Default::default()
+    };
+    let now = Instant::now();
+    rec.on_episode(Ok((episode, WORLD))).unwrap();
+    assert!(matches!(
+        &rec.take_output()[..],
+        [recorder::Output::Open(_)]
+    ));
+    // The bag's earlier files hold ticks up to 5: it waits to be taken.
+    rec.on_bag(Some(Some(5)), now, 0).unwrap();
+    assert!(rec.resyncing());
+    rec.take_output();
+    let on_trip = |seq| {
+        let d = rm::DriverState {
+            stamp: ridematch::msgs::stamp(10),
+            id: 3,
+            status: rm::DriverState::ON_TRIP,
+            ..Default::default()
+        };
+        (Ok((Sample::Drivers(d), WORLD)), Some(seq))
+    };
+    let picked_up = |seq| {
+        let e = rm::RideEvent {
+            stamp: ridematch::msgs::stamp(10),
+            kind: rm::RideEvent::PICKED_UP,
+            request: seq,
+            ..Default::default()
+        };
+        (Ok((Sample::Events(e), WORLD)), Some(seq))
+    };
+    // Stamped 10 (the snapshot's tick), numbered before and after the snapshot's 30 and 15.
+    for (m, seq) in [on_trip(30), on_trip(31), picked_up(15), picked_up(16)] {
+        rec.on_sample(m, seq, 0);
+    }
+    rec.on_snapshot(Ok((
+        rm::WorldSnapshot {
+            episode: 7,
+            match_maker: MATCH_MAKER.0,
+            recorder: RECORDER.0,
+            tick: 10,
+            requests_total: 20,
+            driver_states_total: 30,
+            events_total: 15,
+            driver_states_seq: 30,
+            events_seq: 15,
+            ..Default::default()
+        },
+        WORLD,
+    )));
+    rec.step(now, 0).unwrap();
+    let written: Vec<usize> = rec
+        .take_output()
+        .into_iter()
+        .filter_map(|o| match o {
+            recorder::Output::Write { channel, .. } => Some(channel),
+            _ => None,
+        })
+        .collect();
+    let channel = |t| ridematch::topics::recorded_channel(t).unwrap();
+    assert_eq!(
+        written,
+        [
+            channel(&ridematch::topics::DRIVER_STATES),
+            channel(&ridematch::topics::EVENTS)
+        ],
+        "the samples numbered after the snapshot are written, the others dropped"
+    );
+    assert_eq!(rec.journal().counters.handled["gap_samples_dropped"], 2);
 }

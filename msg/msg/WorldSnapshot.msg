@@ -17,6 +17,13 @@ uint32 tick
 uint64 requests_total
 uint64 driver_states_total
 uint64 events_total
+# The DDS writer sequence numbers of the last request, driver state and event the world's
+# participant published before this snapshot (0: none): a recorder that resumes drops exactly
+# the samples numbered up to these (a stamp cannot tell: a pickup at the matched driver's own
+# node carries the snapshot's tick and still comes after it).
+uint64 requests_seq
+uint64 driver_states_seq
+uint64 events_seq
 # As in WorldTick: the last match decision and the last dispatching match before `tick`.
 int64 last_match_tick
 int64 last_dispatch_tick

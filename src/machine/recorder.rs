@@ -190,8 +190,9 @@ struct Session {
     /// A bag is open (the episode is being recorded).
     open: bool,
     nonce: u64,
-    /// Samples waiting for their writer's role to be known, with the wall time they arrived.
-    pending: Vec<(Sample, Participant, u64)>,
+    /// Samples waiting for their writer's role to be known, with the wall time they arrived and
+    /// their writer's sequence number (when the transport says it).
+    pending: Vec<(Sample, Participant, u64, Option<u64>)>,
     /// Only a change of owners can settle the older kept samples.
     owners_changed: bool,
     /// JOINED messages that overtook the episode they name.
@@ -222,6 +223,9 @@ struct Session {
     resync: Option<Resync>,
     /// Samples at or before this tick belong to the gap (the world's snapshot tick).
     resumed_after: Option<u32>,
+    /// The writer sequence numbers of the world's last request, driver state and event before
+    /// the snapshot that took this recorder.
+    snapshot_seqs: Option<(u64, u64, u64)>,
     /// After the world's handover: how many of the requests, driver states and events it sends
     /// again this recorder holds already (skipped).
     replay_skip: (u64, u64, u64),
@@ -325,11 +329,7 @@ impl Recorder {
     fn take_handover(&mut self, e: &rm::Episode, from: Participant) -> Result<()> {
         let s = &mut self.session;
         let held = s.received;
-        let from_ = (
-            e.replay_requests_from,
-            e.replay_driver_states_from,
-            e.replay_events_from,
-        );
+        let from_ = replay_from(e);
         if from_.0 > held.0 || from_.1 > held.1 || from_.2 > held.2 {
             bail!(
                 "the world's handover {} sends again from (requests, driver states, events) {from_:?}, but this recorder holds only {held:?}: the bag would have a hole",
@@ -425,10 +425,17 @@ impl Recorder {
         Ok(())
     }
 
-    /// A sample of a recorded topic that arrived at `wall_ns`; [`Recorder::step`] takes it.
-    pub fn on_sample(&mut self, m: Result<(Sample, Participant), Reject>, wall_ns: u64) {
+    /// A sample of a recorded topic that arrived at `wall_ns`, with its writer's sequence number
+    /// `seq` (1 for a writer's first sample) when the transport says it; [`Recorder::step`] takes
+    /// it.
+    pub fn on_sample(
+        &mut self,
+        m: Result<(Sample, Participant), Reject>,
+        seq: Option<u64>,
+        wall_ns: u64,
+    ) {
         match m {
-            Ok((sample, from)) => self.session.pending.push((sample, from, wall_ns)),
+            Ok((sample, from)) => self.session.pending.push((sample, from, wall_ns, seq)),
             Err(r) => self.journal.reject("sample", r),
         }
     }
@@ -504,6 +511,7 @@ impl Recorder {
         };
         // Taken: it records from the snapshot's tick on; what came before is a gap.
         s.resumed_after = Some(snap.tick);
+        s.snapshot_seqs = Some((snap.requests_seq, snap.driver_states_seq, snap.events_seq));
         s.received = (
             snap.requests_total,
             snap.driver_states_total,
@@ -567,7 +575,7 @@ impl Recorder {
             s.pending.len().saturating_sub(1)
         };
         while i < s.pending.len() {
-            let (sample, from, _) = &s.pending[i];
+            let (sample, from, _, seq) = &s.pending[i];
             let ownership = if sample.is_match_makers() {
                 s.owners.match_maker(*from)
             } else {
@@ -582,11 +590,11 @@ impl Recorder {
                     i += 1
                 }
                 Ownership::Unknown | Ownership::Foreign => {
-                    let (sample, _, _) = s.pending.remove(i);
+                    let (sample, ..) = s.pending.remove(i);
                     self.journal
                         .reject("sample", foreign(sample.is_match_makers()));
                 }
-                Ownership::Owner if s.resumed_after.is_some_and(|r| !sample.after_snapshot(r)) => {
+                Ownership::Owner if s.covered_by_snapshot(sample, *seq) => {
                     // A sample the snapshot covers: of a tick in the gap (the bag resumes after
                     // it).
                     s.pending.remove(i);
@@ -597,7 +605,7 @@ impl Recorder {
                     self.journal.handled("replayed_duplicates");
                 }
                 Ownership::Owner => {
-                    let (sample, _, wall_ns) = s.pending.remove(i);
+                    let (sample, _, wall_ns, _) = s.pending.remove(i);
                     match &sample {
                         Sample::Requests(r) => {
                             s.received.0 += 1;
@@ -718,13 +726,46 @@ impl Recorder {
     /// for an owner is nobody's and is refused; the counters of the episode are returned and the
     /// recorder waits for the next one.
     pub fn abandon(&mut self) -> Counters {
-        for (sample, _, _) in std::mem::take(&mut self.session.pending) {
+        for (sample, ..) in std::mem::take(&mut self.session.pending) {
             self.journal
                 .reject("sample", foreign(sample.is_match_makers()));
         }
         self.session = Session::default();
         std::mem::take(&mut self.journal.counters)
     }
+}
+
+impl Session {
+    /// Whether the snapshot that took this recorder covers a sample of the world's (its totals
+    /// count it: it belongs to the gap). A request, driver state or event is covered when its
+    /// writer sequence number is at most the snapshot's for its topic: exact, whatever its stamp
+    /// (a pickup at the matched driver's own node fires in the very tick it was matched, so its
+    /// PICKED_UP and ON_TRIP carry the snapshot's tick and still come after it; deciding by the
+    /// stamp dropped them, and the recorder then waited for ever for a tick it counted one
+    /// sample short of). Without a sequence number, and for the other topics, the stamp decides
+    /// ([`Sample::after_snapshot`]).
+    fn covered_by_snapshot(&self, sample: &Sample, seq: Option<u64>) -> bool {
+        let Some(r) = self.resumed_after else {
+            return false;
+        };
+        let by_number = match (sample, self.snapshot_seqs, seq) {
+            (Sample::Requests(_), Some(s), Some(n)) => Some(n <= s.0),
+            (Sample::Drivers(_), Some(s), Some(n)) => Some(n <= s.1),
+            (Sample::Events(_), Some(s), Some(n)) => Some(n <= s.2),
+            _ => None,
+        };
+        by_number.unwrap_or_else(|| !sample.after_snapshot(r))
+    }
+}
+
+/// Where a handed-over world's replay starts: the samples its `Episode` says were published
+/// before.
+fn replay_from(e: &rm::Episode) -> (u64, u64, u64) {
+    (
+        e.replay_requests_from,
+        e.replay_driver_states_from,
+        e.replay_events_from,
+    )
 }
 
 /// The refusal of a sample from a participant that does not own its topic.

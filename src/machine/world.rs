@@ -733,6 +733,10 @@ impl WorldMachine {
             requests_total: self.totals.0,
             driver_states_total: self.totals.1,
             events_total: self.totals.2,
+            // Where the participant's writers stand is the shell's to say.
+            requests_seq: 0,
+            driver_states_seq: 0,
+            events_seq: 0,
             last_match_tick: self.world.last_match_tick(),
             last_dispatch_tick: self.world.last_dispatch_tick(),
             waiting: requests

@@ -188,6 +188,18 @@ fn serve(
     // A signal ends the episode with an error naming it; the loss of this participant ends it
     // with ParticipantLost, and the next participant takes the episode over.
     let mut stops = up.stops().fuse();
+    // What this participant's writers published so far: DDS numbers their samples 1, 2, …, and
+    // a snapshot says where it stands (a resuming recorder drops exactly what it covers).
+    let published = std::cell::Cell::new((0u64, 0u64, 0u64));
+    let count = |i: usize| {
+        let mut p = published.get();
+        match i {
+            0 => p.0 += 1,
+            1 => p.1 += 1,
+            _ => p.2 += 1,
+        }
+        published.set(p);
+    };
     while at.running.is_some() || at.next < opts.episodes.len() {
         let mut world = match at.running.take() {
             Some(mut world) => {
@@ -233,22 +245,32 @@ fn serve(
                     Output::Episode(m) => pub_episode
                         .publish(m)
                         .map_err(|e| failed(topics::EPISODE.name, &e))?,
-                    Output::Request(m) => pub_requests
-                        .publish(m)
-                        .map_err(|e| failed(topics::REQUESTS.name, &e))?,
-                    Output::DriverState(m) => pub_drivers
-                        .publish(m)
-                        .map_err(|e| failed(topics::DRIVER_STATES.name, &e))?,
-                    Output::Event(m) => pub_events
-                        .publish(m)
-                        .map_err(|e| failed(topics::EVENTS.name, &e))?,
+                    Output::Request(m) => {
+                        pub_requests
+                            .publish(m)
+                            .map_err(|e| failed(topics::REQUESTS.name, &e))?;
+                        count(0);
+                    }
+                    Output::DriverState(m) => {
+                        pub_drivers
+                            .publish(m)
+                            .map_err(|e| failed(topics::DRIVER_STATES.name, &e))?;
+                        count(1);
+                    }
+                    Output::Event(m) => {
+                        pub_events
+                            .publish(m)
+                            .map_err(|e| failed(topics::EVENTS.name, &e))?;
+                        count(2);
+                    }
                     Output::Tick(m) => pub_tick
                         .publish(m)
                         .map_err(|e| failed(topics::TICK.name, &e))?,
                     Output::Clock(m) => pub_clock
                         .publish(m)
                         .map_err(|e| failed(topics::CLOCK.name, &e))?,
-                    Output::Snapshot(m) => {
+                    Output::Snapshot(mut m) => {
+                        (m.requests_seq, m.driver_states_seq, m.events_seq) = published.get();
                         let tick = m.tick;
                         for part in crate::parts::snapshot_parts(m, budget)
                             .map_err(|r| anyhow::anyhow!("the snapshot of tick {tick}: {r}"))?

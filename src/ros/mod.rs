@@ -326,11 +326,21 @@ pub fn subscription<T: RosMessage + ros2_client::Message + 'static>(
 pub fn samples<T: RosMessage + 'static>(
     sub: &ros2_client::Subscription<T>,
 ) -> futures::stream::LocalBoxStream<'_, Result<(T, Participant), Reject>> {
+    numbered_samples(sub)
+        .map(|r| r.map(|(m, from, _)| (m, from)))
+        .boxed_local()
+}
+
+/// [`samples`] with each sample's writer sequence number (1 for a writer's first sample).
+pub fn numbered_samples<T: RosMessage + 'static>(
+    sub: &ros2_client::Subscription<T>,
+) -> futures::stream::LocalBoxStream<'_, Result<(T, Participant, u64), Reject>> {
     sub.async_stream()
         .map(|r| {
             let (m, info) = r.map_err(|e| Reject::Undecodable(e.to_string()))?;
             m.check_bounds().map_err(Reject::OverBound)?;
-            Ok((m, participant_of(&info)))
+            let seq = info.sequence_number().max(0) as u64;
+            Ok((m, participant_of(&info), seq))
         })
         .boxed_local()
 }

@@ -5,7 +5,7 @@
 //! whole episode; episode after episode.
 
 use super::now_ns;
-use super::{after, publisher, samples, subscription, RosArgs};
+use super::{after, numbered_samples, publisher, samples, subscription, RosArgs};
 use crate::bag::BagWriter;
 use crate::machine::recorder::{Config, Output, Recorder, Sample, REJOIN_EVERY};
 use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs};
@@ -130,13 +130,13 @@ fn serve(
     let closed = |what: &str| anyhow::anyhow!("the {what} stream closed");
 
     let mut s_episode = samples(&sub_episode).fuse();
-    let mut s_requests = samples(&sub_requests).fuse();
-    let mut s_drivers = samples(&sub_drivers).fuse();
-    let mut s_events = samples(&sub_events).fuse();
-    let mut s_tick = samples(&sub_tick).fuse();
-    let mut s_clock = samples(&sub_clock).fuse();
-    let mut s_decisions = samples(&sub_decisions).fuse();
-    let mut s_assignments = samples(&sub_assignments).fuse();
+    let mut s_requests = numbered_samples(&sub_requests).fuse();
+    let mut s_drivers = numbered_samples(&sub_drivers).fuse();
+    let mut s_events = numbered_samples(&sub_events).fuse();
+    let mut s_tick = numbered_samples(&sub_tick).fuse();
+    let mut s_clock = numbered_samples(&sub_clock).fuse();
+    let mut s_decisions = numbered_samples(&sub_decisions).fuse();
+    let mut s_assignments = numbered_samples(&sub_assignments).fuse();
     let mut s_progress = samples(&sub_progress).fuse();
     let mut s_snapshot = samples(&sub_snapshot).fuse();
 
@@ -153,13 +153,13 @@ fn serve(
             loop {
                 futures::select! {
                     m = s_episode.next() => rec.on_episode(m.ok_or_else(|| closed("episode"))?)?,
-                    m = s_requests.next() => rec.on_sample(sample(m, Sample::Requests)?, now_ns()),
-                    m = s_drivers.next() => rec.on_sample(sample(m, Sample::Drivers)?, now_ns()),
-                    m = s_events.next() => rec.on_sample(sample(m, Sample::Events)?, now_ns()),
-                    m = s_tick.next() => rec.on_sample(sample(m, Sample::Tick)?, now_ns()),
-                    m = s_clock.next() => rec.on_sample(sample(m, Sample::Clock)?, now_ns()),
-                    m = s_decisions.next() => rec.on_sample(sample(m, Sample::Decisions)?, now_ns()),
-                    m = s_assignments.next() => rec.on_sample(sample(m, Sample::Assignments)?, now_ns()),
+                    m = s_requests.next() => take(&mut rec, m, Sample::Requests)?,
+                    m = s_drivers.next() => take(&mut rec, m, Sample::Drivers)?,
+                    m = s_events.next() => take(&mut rec, m, Sample::Events)?,
+                    m = s_tick.next() => take(&mut rec, m, Sample::Tick)?,
+                    m = s_clock.next() => take(&mut rec, m, Sample::Clock)?,
+                    m = s_decisions.next() => take(&mut rec, m, Sample::Decisions)?,
+                    m = s_assignments.next() => take(&mut rec, m, Sample::Assignments)?,
                     m = s_progress.next() => rec.on_progress(m.ok_or_else(|| closed("progress"))?),
                     m = s_snapshot.next() => rec.on_snapshot(m.ok_or_else(|| closed("snapshot"))?),
                     // Wait for an episode as long as it takes (like `ros2 bag record`); during
@@ -299,11 +299,15 @@ fn writer(sink: &mut Option<BagWriter>) -> Result<&mut BagWriter> {
     sink.as_mut().context("no bag is open")
 }
 
-/// A received sample as a [`Sample`] with its sender (a refused one keeps its reason).
-fn sample<T>(
-    m: Option<Result<(T, Participant), Reject>>,
+/// A received sample goes to the recorder as a [`Sample`] with its sender and sequence number (a
+/// refused one keeps its reason).
+fn take<T>(
+    rec: &mut Recorder,
+    m: Option<Result<(T, Participant, u64), Reject>>,
     wrap: fn(T) -> Sample,
-) -> Result<Result<(Sample, Participant), Reject>> {
+) -> Result<()> {
     let m = m.ok_or_else(|| anyhow::anyhow!("a subscription stream closed"))?;
-    Ok(m.map(|(msg, from)| (wrap(msg), from)))
+    let seq = m.as_ref().ok().map(|(_, _, seq)| *seq);
+    rec.on_sample(m.map(|(msg, from, _)| (wrap(msg), from)), seq, now_ns());
+    Ok(())
 }
