@@ -2202,19 +2202,17 @@ fn a_3_s_pause_of_any_node_leaves_the_episode_and_its_bag_exact() {
     }
 }
 
-/// The match_maker stopped for 60 s, longer than RustDDS keeps a silent participant (50 s): its
-/// peers drop it, and heard again under the same GUID it would never be matched on a topic
-/// again. In lockstep the world holds the tick (its decision timeout raised to 90 s; with the
-/// default 30 s it gives up and every node exits non-zero, naming the missing decision); the
-/// continued match_maker sees that it did not run for 60 s, replaces its participant, rejoins
-/// from the world's snapshot, and the episode goes on exactly.
-#[test]
-fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exactly() {
-    let tmp = tempfile::tempdir().unwrap();
+/// A 2-hour episode whose `victim` is stopped for 60 s mid-episode, with the world's decision
+/// timeout (90 s) and the others' idle timeouts (120 s) outlasting the pause and RustDDS's 50-s
+/// lease; checked equal to the in-process run.
+fn exact_episode_after_a_60_s_pause(
+    o: &Path,
+    victim: &str,
+) -> std::collections::HashMap<String, NodeEnd> {
     let long = "--idle-timeout 120";
     let ends = paused_episode(
-        tmp.path(),
-        "match_maker",
+        o,
+        victim,
         60,
         "",
         &[
@@ -2224,7 +2222,20 @@ fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exact
             ("match_maker", long),
         ],
     );
-    check_episode_is_exact(tmp.path(), &ends, 7200, "match_maker paused 60 s");
+    check_episode_is_exact(o, &ends, 7200, &format!("{victim} paused 60 s"));
+    ends
+}
+
+/// The match_maker stopped for 60 s, longer than RustDDS keeps a silent participant (50 s): its
+/// peers drop it, and heard again under the same GUID it would never be matched on a topic
+/// again. In lockstep the world holds the tick (its decision timeout raised to 90 s; with the
+/// default 30 s it gives up and every node exits non-zero, naming the missing decision); the
+/// continued match_maker sees that it did not run for 60 s, replaces its participant, rejoins
+/// from the world's snapshot, and the episode goes on exactly.
+#[test]
+fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ends = exact_episode_after_a_60_s_pause(tmp.path(), "match_maker");
     assert!(
         ends["world"]
             .err
@@ -2241,20 +2252,7 @@ fn a_60_s_pause_of_the_match_maker_holds_the_world_and_the_episode_goes_on_exact
 #[test]
 fn a_60_s_pause_of_the_world_hands_its_episode_over_and_it_goes_on_exactly() {
     let tmp = tempfile::tempdir().unwrap();
-    let long = "--idle-timeout 120";
-    let ends = paused_episode(
-        tmp.path(),
-        "world",
-        60,
-        "",
-        &[
-            ("world", "--decision-timeout 90"),
-            ("matcher", long),
-            ("recorder", long),
-            ("match_maker", long),
-        ],
-    );
-    check_episode_is_exact(tmp.path(), &ends, 7200, "world paused 60 s");
+    let ends = exact_episode_after_a_60_s_pause(tmp.path(), "world");
     let world = &ends["world"];
     assert_eq!(
         world.json()["outcome"]["counters"]["handled"]["participant_restarts"],
