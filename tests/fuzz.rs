@@ -196,8 +196,9 @@ fn mutated_samples_of_every_type_are_decoded_or_refused_never_a_panic() {
         fuzz(5, &episode, |m| {
             let _ = wire::check_run_id(&m.run_id);
             let mut owners = Owners::default();
-            let _ = owners.episode(owner, m.nonce);
-            let _ = owners.episode(Participant([2; 12]), m.nonce);
+            let _ = owners.episode(owner, &m);
+            // A mutant from another participant: a handover whose key is whatever the bits say.
+            let _ = owners.episode(Participant([2; 12]), &m);
         }),
     ));
     let assignments = rm::Assignments {

@@ -137,7 +137,7 @@ fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
 pub enum Output {
     /// A new episode: open its bag (a new one, or the next file of the one in its directory) and
     /// answer with [`Recorder::on_bag`] before anything else.
-    Open(rm::Episode),
+    Open(Box<rm::Episode>),
     /// Join the episode: publish `progress` once the node hears every topic it records.
     Join {
         progress: rm::Progress,
@@ -314,7 +314,7 @@ impl Recorder {
                 self.session.warmup_s = e.warmup_s;
                 self.session.paced = e.clock_factor > 0.0;
                 self.session.opening = Some(e.clone());
-                self.out.push(Output::Open(e));
+                self.out.push(Output::Open(Box::new(e)));
             }
             // The same episode again (a transient-local copy).
             Ok(wire::EpisodeNews::Again) => {}
