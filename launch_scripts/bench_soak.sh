@@ -34,6 +34,7 @@ trap 'kill "${busy[@]}" 2>/dev/null || true' EXIT
 "$B" simulate --mode "$MODE" --policy fixed:10 --duration "$DURATION" --episodes "$RUNS" --seed 1 \
   --split evaluation --per-episode --json > "$OUT/in_process.json"
 netns_prefix
+started=$SECONDS
 for k in $(seq 0 $((RUNS - 1))); do
   D="$OUT/run-$k"
   mkdir -p "$D"
@@ -115,10 +116,10 @@ PY
   esac
   printf '[soak] run %d/%d: %s\n' "$((k + 1))" "$RUNS" "$verdict" >&2
 done
-python3 - "$OUT" "$RUNS" <<'PY'
+python3 - "$OUT" "$RUNS" "$((SECONDS - started))" <<'PY'
 import sys
 from pathlib import Path
-out, n = Path(sys.argv[1]), int(sys.argv[2])
+out, n, took = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 counts = {"ok": 0, "healed": 0, "failed": 0}
 failed = []
 for k in range(n):
@@ -128,7 +129,7 @@ for k in range(n):
     counts[key] += 1
     if key == "failed":
         failed.append(f"  run {k}: {verdict[7:]} ({out / f'run-{k}'})")
-print(f"{n} runs: {counts['ok']} ok, {counts['healed']} healed, {counts['failed']} failed")
+print(f"{n} runs: {counts['ok']} ok, {counts['healed']} healed, {counts['failed']} failed ({took} s, {took / n:.1f} s a run)")
 drops = out / "drops.txt"
 if drops.exists():
     rows = [l.split() for l in drops.read_text().splitlines() if l.strip()]

@@ -312,9 +312,31 @@ pub fn handover_lock(key: u64) -> u64 {
     u64::from_le_bytes(d[..8].try_into().expect("SHA-256 has 32 bytes"))
 }
 
-/// A fresh handover key: random, never 0 (0 is "no handover").
+/// A fresh handover key: random, never 0 (0 is "no handover"), drawn like a nonce.
 pub fn new_handover_key() -> u64 {
-    rand::random::<u64>().max(1)
+    new_nonce()
+}
+
+/// How many of the requests, driver states and events a handed-over world sends again (its
+/// `Episode`'s `replay_*_from` on) a consumer that holds `held` of them already has: the ones to
+/// skip. An error when the world's replay starts after what the consumer holds (samples lost).
+pub fn replay_skip(e: &rm::Episode, held: (u64, u64, u64)) -> Result<(u64, u64, u64), String> {
+    let from = (
+        e.replay_requests_from,
+        e.replay_driver_states_from,
+        e.replay_events_from,
+    );
+    match (
+        held.0.checked_sub(from.0),
+        held.1.checked_sub(from.1),
+        held.2.checked_sub(from.2),
+    ) {
+        (Some(r), Some(d), Some(v)) => Ok((r, d, v)),
+        _ => Err(format!(
+            "the world's handover {} sends again from (requests, driver states, events) {from:?}, but {held:?} are held",
+            e.handover
+        )),
+    }
 }
 
 /// A fresh episode nonce: random, never 0 (0 is "no episode" in a `Progress`).

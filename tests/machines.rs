@@ -73,6 +73,16 @@ fn world_with(setup: &Setup, seed: u64, clock: Clock, with_recorder: bool) -> Wo
     )
 }
 
+/// The `Episode` among a world's outputs.
+fn episode_in(out: &[world::Output]) -> rm::Episode {
+    out.iter()
+        .find_map(|o| match o {
+            world::Output::Episode(e) => Some(e.clone()),
+            _ => None,
+        })
+        .expect("the world published its episode")
+}
+
 /// One world output reaches the match-maker (`me`: its participant, when it knows it), as sent
 /// by `from`.
 fn deliver(mm: &mut MatchMaker, o: world::Output, from: Participant, me: Option<Participant>) {
@@ -363,13 +373,7 @@ fn restarted_match_maker_episode(mode: Mode, policy: &str, die_at: u32, world_he
     let t0 = Instant::now();
     w.start(&setup, t0);
     let out = w.take_output();
-    let episode = out
-        .iter()
-        .find_map(|o| match o {
-            world::Output::Episode(e) => Some(e.clone()),
-            _ => None,
-        })
-        .unwrap();
+    let episode = episode_in(&out);
     mm.on_episode(Ok((episode.clone(), WORLD))).unwrap();
     let sent = match_maker_output(&mut mm, &setup);
     to_world(sent, &mut w, MATCH_MAKER, t0);
@@ -1110,9 +1114,9 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     assert!(w.is_resuming(), "the recorder has not resumed yet");
     r.report_to(&mut w, RECORDER, now);
     assert!(!w.is_resuming());
-    // The old participant's late samples are a stranger's now.
-    let mut stale = mm_handled(&mut mm, "replayed_duplicates");
-    assert_eq!(stale, 0);
+    // Nothing was skipped yet: the world sends again only now that both resumed.
+    let mut skipped = mm_handled(&mut mm, "replayed_duplicates");
+    assert_eq!(skipped, 0);
     while r.complete.is_none() {
         round_from(
             NEW_WORLD,
@@ -1133,9 +1137,9 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
             r.rec.journal().counters
         );
     }
-    stale = mm_handled(&mut mm, "replayed_duplicates");
+    skipped = mm_handled(&mut mm, "replayed_duplicates");
     assert!(
-        stale > 0,
+        skipped > 0,
         "the match-maker skipped what the world sent again"
     );
     assert!(w.is_finished());
@@ -1238,13 +1242,7 @@ fn consumers_of_a_finished_episode_answer_its_handover_with_their_last_word() {
     let now = Instant::now();
     w.start(&setup, now);
     let first = w.take_output();
-    let episode = first
-        .iter()
-        .find_map(|o| match o {
-            world::Output::Episode(e) => Some(e.clone()),
-            _ => None,
-        })
-        .unwrap();
+    let episode = episode_in(&first);
     for o in first {
         r.world(&o, now);
         deliver(&mut mm, o, WORLD, Some(MATCH_MAKER));

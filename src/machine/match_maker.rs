@@ -364,19 +364,8 @@ impl MatchMaker {
     fn take_handover(&mut self, e: &rm::Episode, from: Participant) -> Result<()> {
         let node = self.cfg.node.clone();
         let ep = self.episode.as_mut().expect("in an episode");
-        let held = ep.pool.received;
-        let from_ = (
-            e.replay_requests_from,
-            e.replay_driver_states_from,
-            e.replay_events_from,
-        );
-        if from_.0 > held.0 || from_.1 > held.1 || from_.2 > held.2 {
-            bail!(
-                "the world's handover {} sends again from (requests, driver states, events) {from_:?}, but this match_maker holds only {held:?}: samples are lost",
-                e.handover
-            );
-        }
-        ep.replay_skip = (held.0 - from_.0, held.1 - from_.1, held.2 - from_.2);
+        ep.replay_skip = wire::replay_skip(e, ep.pool.received)
+            .map_err(|lost| anyhow::anyhow!("{lost}: this match_maker's pool would be wrong"))?;
         self.journal.handled("world_handovers");
         self.journal.info(format!(
             "the world of episode {} moved to participant {from} (handover {}, at tick {}); skipping the {:?} samples it sends again that this node holds",

@@ -328,15 +328,8 @@ impl Recorder {
     /// RESUMED (and its last HOLDS again) and skips what the world sends again that it holds.
     fn take_handover(&mut self, e: &rm::Episode, from: Participant) -> Result<()> {
         let s = &mut self.session;
-        let held = s.received;
-        let from_ = replay_from(e);
-        if from_.0 > held.0 || from_.1 > held.1 || from_.2 > held.2 {
-            bail!(
-                "the world's handover {} sends again from (requests, driver states, events) {from_:?}, but this recorder holds only {held:?}: the bag would have a hole",
-                e.handover
-            );
-        }
-        s.replay_skip = (held.0 - from_.0, held.1 - from_.1, held.2 - from_.2);
+        s.replay_skip = wire::replay_skip(e, s.received)
+            .map_err(|lost| anyhow::anyhow!("{lost}: the bag would have a hole"))?;
         s.owners_changed = true;
         self.journal.handled("world_handovers");
         self.journal.info(format!(
@@ -575,7 +568,7 @@ impl Recorder {
             s.pending.len().saturating_sub(1)
         };
         while i < s.pending.len() {
-            let (sample, from, _, seq) = &s.pending[i];
+            let (sample, from, ..) = &s.pending[i];
             let ownership = if sample.is_match_makers() {
                 s.owners.match_maker(*from)
             } else {
@@ -594,18 +587,17 @@ impl Recorder {
                     self.journal
                         .reject("sample", foreign(sample.is_match_makers()));
                 }
-                Ownership::Owner if s.covered_by_snapshot(sample, *seq) => {
-                    // A sample the snapshot covers: of a tick in the gap (the bag resumes after
-                    // it).
-                    s.pending.remove(i);
-                    self.journal.handled("gap_samples_dropped");
-                }
-                Ownership::Owner if Self::sent_again(s, &sample.clone()) => {
-                    s.pending.remove(i);
-                    self.journal.handled("replayed_duplicates");
-                }
                 Ownership::Owner => {
-                    let (sample, _, wall_ns, _) = s.pending.remove(i);
+                    let (sample, _, wall_ns, seq) = s.pending.remove(i);
+                    if s.covered_by_snapshot(&sample, seq) {
+                        // Of a tick in the gap (the bag resumes after the snapshot).
+                        self.journal.handled("gap_samples_dropped");
+                        continue;
+                    }
+                    if Self::sent_again(s, &sample) {
+                        self.journal.handled("replayed_duplicates");
+                        continue;
+                    }
                     match &sample {
                         Sample::Requests(r) => {
                             s.received.0 += 1;
@@ -756,16 +748,6 @@ impl Session {
         };
         by_number.unwrap_or_else(|| !sample.after_snapshot(r))
     }
-}
-
-/// Where a handed-over world's replay starts: the samples its `Episode` says were published
-/// before.
-fn replay_from(e: &rm::Episode) -> (u64, u64, u64) {
-    (
-        e.replay_requests_from,
-        e.replay_driver_states_from,
-        e.replay_events_from,
-    )
 }
 
 /// The refusal of a sample from a participant that does not own its topic.

@@ -181,8 +181,6 @@ pub struct WorldMachine {
     episode_msg: Option<rm::Episode>,
     /// The secret key whose lock the last `Episode` carries (revealed by the next handover).
     key: u64,
-    /// Handovers so far (the number in the last `Episode`).
-    handovers: u32,
     /// What was published and may not have reached every consumer yet (a handover sends it
     /// again), in order, each with the tick whose `WorldTick` it precedes or is.
     log: VecDeque<(u32, Output)>,
@@ -207,7 +205,7 @@ struct Resuming {
 }
 
 /// At most this many published samples are kept for a handover; beyond, the oldest are dropped
-/// (a handover then leaves a consumer that lags that far with a gap it reports). Lockstep never
+/// (a consumer that lags that far then ends at a handover, naming the samples lost). Lockstep never
 /// comes near: the world runs at most [`topics::RECORDER_MAX_LAG_TICKS`] ahead of its consumers.
 pub const MAX_REPLAY_LOG: usize = 200_000;
 
@@ -256,7 +254,6 @@ impl WorldMachine {
             out: Vec::new(),
             episode_msg: None,
             key: wire::new_handover_key(),
-            handovers: 0,
             log: VecDeque::new(),
             log_base: (0, 0, 0),
             log_tag: 0,
@@ -395,8 +392,7 @@ impl WorldMachine {
         };
         self.trim_log();
         let key = std::mem::replace(&mut self.key, wire::new_handover_key());
-        self.handovers += 1;
-        e.handover = self.handovers;
+        e.handover += 1;
         e.handover_key = key;
         e.handover_lock = wire::handover_lock(self.key);
         e.handover_tick = self.t;
@@ -407,7 +403,7 @@ impl WorldMachine {
         ) = self.log_base;
         self.journal.info(format!(
             "handover {} of episode {} at tick {}: {} sample(s) to send again once the peers resumed",
-            self.handovers,
+            e.handover,
             self.cfg.run_id,
             self.t,
             self.log.len()
@@ -445,7 +441,7 @@ impl WorldMachine {
         self.resuming = None;
         self.journal.info(format!(
             "the peers took handover {}: sending {} sample(s) again",
-            self.handovers,
+            self.handovers(),
             self.log.len()
         ));
         self.replay.extend(self.log.iter().map(|(_, o)| o.clone()));
@@ -463,6 +459,11 @@ impl WorldMachine {
         if self.recorder_heard.is_some() {
             self.recorder_heard = Some(now);
         }
+    }
+
+    /// Handovers so far (the number in the last `Episode` published).
+    fn handovers(&self) -> u32 {
+        self.episode_msg.as_ref().map_or(0, |e| e.handover)
     }
 
     /// Whether a handover waits for its peers.
@@ -512,7 +513,7 @@ impl WorldMachine {
                         (true, false) => "the match_maker",
                         _ => "the recorder",
                     },
-                    self.handovers,
+                    self.handovers(),
                     self.cfg.decision_timeout
                 );
             }
@@ -618,7 +619,7 @@ impl WorldMachine {
                 (rm::Progress::ROLE_MATCH_MAKER, rm::Progress::DONE) => {
                     self.match_maker_done = true
                 }
-                (role, rm::Progress::RESUMED) if p.tick == self.handovers => {
+                (role, rm::Progress::RESUMED) if p.tick == self.handovers() => {
                     if let Some(r) = &mut self.resuming {
                         match role {
                             rm::Progress::ROLE_RECORDER => r.recorder = false,

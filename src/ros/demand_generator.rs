@@ -45,15 +45,8 @@ pub fn run(
     let mut at = Position {
         next: 0,
         running: None,
-        restarts: 0,
     };
-    super::healing(NODE, |restarts| {
-        if restarts > at.restarts {
-            at.restarts = restarts;
-            if let Some(world) = &mut at.running {
-                world.journal().handled("participant_restarts");
-            }
-        }
+    super::healing(NODE, |_| {
         serve(ros, setup, opts, &mut report, &mut at, &mut lifecycle)
     })
 }
@@ -64,8 +57,6 @@ struct Position {
     next: usize,
     /// The episode running when the participant was lost (handed over to the next one).
     running: Option<WorldMachine>,
-    /// Participants replaced so far.
-    restarts: u32,
 }
 
 /// One participant's life: the episodes from `at` on, until done, stopped, or the participant is
@@ -318,6 +309,7 @@ fn serve(
                     "{e} in episode {run_id} at tick {}: handing it over to a new participant",
                     world.tick()
                 ));
+                world.journal().handled("participant_restarts");
                 at.running = Some(world);
             }
             return Err(e);

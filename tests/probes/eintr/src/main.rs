@@ -57,7 +57,9 @@ fn main() {
     }
 }
 
-/// The same guard as ridematch's `ros::poll_guard` (feature `guard`): EINTR as an empty wait.
+/// The same guard as ridematch's `ros::poll_guard` (feature `guard`): EINTR as an empty wait. A
+/// copy on purpose: the probe builds against other RustDDS versions than ridematch pins, so it
+/// cannot depend on ridematch.
 #[cfg(feature = "guard")]
 #[no_mangle]
 pub unsafe extern "C" fn epoll_wait(
