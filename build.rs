@@ -1,9 +1,9 @@
-//! 1. Generates the Rust message types from the ROS 2 interface files (see src/msgs/codegen.rs).
+//! 1. Generates the Rust message types from the ROS 2 interface files (see src/protocol/msgs/codegen.rs).
 //! 2. Embeds every file under `data/` (city, scenarios, shipped policies) with its SHA-256, so an
 //!    installed binary runs from any directory (see `ridematch::data::resolve_data_dir`).
 //! 3. With the `rl` feature, embeds libtorch's directory as an rpath so the binaries and tests run
 //!    without LD_LIBRARY_PATH (torch-sys tells dependents where it linked libtorch from).
-#[path = "src/msgs/codegen.rs"]
+#[path = "src/protocol/msgs/codegen.rs"]
 mod msggen;
 
 use sha2::{Digest, Sha256};
@@ -59,13 +59,13 @@ fn embed_data(root: &Path, out_dir: &Path) {
 fn main() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     println!("cargo:rerun-if-changed=msg");
-    println!("cargo:rerun-if-changed=src/msgs/std");
-    println!("cargo:rerun-if-changed=src/msgs/codegen.rs");
+    println!("cargo:rerun-if-changed=src/protocol/msgs/std");
+    println!("cargo:rerun-if-changed=src/protocol/msgs/codegen.rs");
     let mut interfaces =
         msggen::read_package("ridematch_msgs", &root.join("msg")).unwrap_or_else(|e| panic!("{e}"));
-    let std_dir = root.join("src/msgs/std");
+    let std_dir = root.join("src/protocol/msgs/std");
     let mut packages: Vec<_> = std::fs::read_dir(&std_dir)
-        .expect("src/msgs/std")
+        .expect("src/protocol/msgs/std")
         .filter_map(|e| e.ok())
         .collect();
     packages.sort_by_key(|e| e.file_name());

@@ -3,28 +3,11 @@
 //! The offline core (`--no-default-features`) has no ROS, torch, clap, progress-bar or plotting
 //! dependency; features `cli` (the command line), `ros` (the nodes) and `rl` (the trainer) add them:
 //!
-//! | module | concept |
-//! |---|---|
-//! | [`data`] | calibrated Manhattan data under `data/` and the `calibrate` command that writes it |
-//! | [`city`] | road graph, all-pairs shortest distances, snapping, haversine |
-//! | [`demand`] | Poisson requests and idle drivers of one episode, drawn from one seed |
-//! | [`matching`] | exact passenger–driver assignment and passenger–passenger pairing |
-//! | [`world`] | the 1-second time-stepped ride-hailing / ride-pooling world |
-//! | [`baseline`] | the baselines (first-dispatch, fixed interval, rule) as plain data and their decision |
-//! | [`policy`] | timing policy specs and the trait: the baselines, tuned rules, learned policies |
-//! | [`metrics`] | per-passenger metrics and mean ± 95 % CI over episodes |
-//! | [`scenario`] | scenario files (distributions of episodes), the setup, seeds of episodes |
-//! | [`experiment`] | running several policies on the same episodes; grid-search tuning |
-//! | [`headroom`] | yardsticks of what timing can gain: best and hindsight fixed interval, clairvoyant lookahead |
-//! | [`msgs`] | ROS 2 message types generated from the interface package `msg/` |
-//! | [`parts`] | samples below one datagram: batches and assignments split and joined |
-//! | [`machine`] | the nodes as plain state machines (world, match-maker), driven by the `ros` shells and by tests |
-//! | [`keystore`] | DDS Security governance and per-node permissions from the topic table |
-//! | [`batch`] | the JSON batch format of `ridematch match` |
-//! | [`mapview`] | a map-ready view of each tick (GeoJSON for Foxglove's Map panel) |
-//! | [`results`] | `docs/RESULTS.md` and training plots regenerated from runs |
-//! | [`rl`] | the match-timing MDP with PBRS, vectorised environments |
-
+//! The modules are folders by concern in layers, each using only its own folder and the layers
+//! below: `data` and `matching` at the bottom, then `policy` (what a timing policy sees and
+//! decides), `sim` (city, demand, world, metrics, scenarios), `rl` and `protocol`, `bag`, `eval`
+//! and `machine` (the nodes as state machines), and `ros` (the DDS shells). docs/ARCHITECTURE.md
+//! has the picture and the one table of every module; `tests/layout.rs` holds the tree to both.
 //!
 //! The matchers are plain generic functions over any location type and distance:
 //!
@@ -40,30 +23,13 @@
 //! ```
 
 pub mod bag;
-pub mod baseline;
-pub mod batch;
-#[cfg(feature = "cli")]
-pub mod bench;
-pub mod city;
 pub mod data;
-pub mod demand;
-pub mod experiment;
-pub mod headroom;
-pub mod keystore;
+pub mod eval;
 pub mod machine;
-pub mod mapview;
 pub mod matching;
-pub mod metrics;
-pub mod msgs;
-pub mod parts;
 pub mod policy;
-pub mod replay;
-pub mod report;
-pub mod results;
+pub mod protocol;
 pub mod rl;
 #[cfg(feature = "ros")]
 pub mod ros;
-pub mod scenario;
-pub mod topics;
-pub mod wire;
-pub mod world;
+pub mod sim;

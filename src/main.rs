@@ -4,13 +4,13 @@ use anyhow::{bail, ensure, Context, Result};
 use clap::{Args, CommandFactory, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use ridematch::data::{self, CityData};
-use ridematch::demand::RateShape;
-use ridematch::experiment;
+use ridematch::eval::experiment;
 use ridematch::matching::{Mode, PickupCost};
 use ridematch::policy::{self, PolicySpec, TunedRule};
-use ridematch::report::Yardstick;
-use ridematch::scenario::{self, ScenarioSpec, SeedPurpose, Setup};
-use ridematch::world::Fleet;
+use ridematch::sim::demand::RateShape;
+use ridematch::sim::metrics::Yardstick;
+use ridematch::sim::scenario::{self, ScenarioSpec, SeedPurpose, Setup};
+use ridematch::sim::world::Fleet;
 use std::io::Read;
 
 #[path = "cli/figures.rs"]
@@ -73,7 +73,7 @@ enum Command {
         data: PathBuf,
     },
     /// Benchmarks: simulator ticks/s, assignment and pairing solve times.
-    Bench(ridematch::bench::BenchArgs),
+    Bench(ridematch::eval::bench::BenchArgs),
     /// The paper's Tables II and III on the default scenario: its strategies, the tuned rule and the
     /// shipped learned policy (`ppo`), on held-out evaluation episodes.
     Reproduce {
@@ -134,7 +134,7 @@ enum Command {
         spread_episodes: u64,
         /// Reject a checkpoint worse than this × the best fixed interval on one of the first 20
         /// validation episodes (degenerate greedy policies, e.g. one that never matches).
-        #[arg(long, default_value_t = ridematch::results::SCREEN_FACTOR)]
+        #[arg(long, default_value_t = ridematch::eval::results::SCREEN_FACTOR)]
         screen_factor: f64,
         /// Copy each mode's chosen checkpoint to <data>/policies/ppo-<mode>.safetensors (+ .json):
         /// the shipped policy of `--policy ppo`, the demo and the nodes.
@@ -383,7 +383,7 @@ struct TrainArgs {
     /// idle-driver trend, time since the last dispatch and the quality of the batch a match now
     /// would make).
     #[arg(long, value_enum, default_value = "paper")]
-    features: ridematch::rl::env::Features,
+    features: ridematch::policy::features::Features,
     /// Run directory (config, CSV logs, checkpoints; an existing run resumes).
     #[arg(long)]
     out: PathBuf,
@@ -459,7 +459,7 @@ struct WorldArgs {
 impl WorldArgs {
     /// The scenario file with the explicit flags applied, checked.
     fn spec(&self) -> Result<ScenarioSpec> {
-        use ridematch::scenario::Sampled;
+        use ridematch::sim::scenario::Sampled;
         let mut s = ScenarioSpec::load(&self.scenario, &self.data)?;
         if let Some(w) = self.weekday {
             s.weekdays = vec![w];
@@ -543,7 +543,7 @@ struct HeadroomArgs {
     #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..))]
     lookahead_episodes: u64,
     /// Fixed intervals to search, seconds (1 = first-dispatch).
-    #[arg(long, value_delimiter = ',', default_values_t = ridematch::headroom::DEFAULT_GRID)]
+    #[arg(long, value_delimiter = ',', default_values_t = ridematch::eval::headroom::DEFAULT_GRID)]
     grid: Vec<u32>,
     /// Seconds each lookahead rollout looks ahead.
     #[arg(long, default_value_t = 60)]
@@ -781,18 +781,17 @@ fn run(cli: Cli) -> Result<()> {
                     s
                 }
             };
-            let input = ridematch::batch::BatchInput::from_json(&text)?;
+            let input = ridematch::sim::batch::BatchInput::from_json(&text)?;
             let roads = data::RoadData::load(&data)?;
             // In every distance mode: a point outside the city is an error, not a trip.
-            if let Some(bounds) = ridematch::batch::CityBounds::of(&roads) {
+            if let Some(bounds) = ridematch::sim::batch::CityBounds::of(&roads) {
                 input.check_within(&bounds)?;
             }
             let net = match input.distance {
-                ridematch::batch::DistanceKind::Road => Some(ridematch::city::RoadNetwork::cached(
-                    &roads,
-                    &data::cache_dir(),
-                )?),
-                ridematch::batch::DistanceKind::Haversine => None,
+                ridematch::sim::batch::DistanceKind::Road => Some(
+                    ridematch::sim::city::RoadNetwork::cached(&roads, &data::cache_dir())?,
+                ),
+                ridematch::sim::batch::DistanceKind::Haversine => None,
             };
             println!(
                 "{}",
@@ -808,7 +807,7 @@ fn run(cli: Cli) -> Result<()> {
             mapfig::write_map(&bag, tick, &out, &data)?;
             println!("wrote {}", out.display());
         }
-        Command::Bench(args) => ridematch::bench::run(&args)?,
+        Command::Bench(args) => ridematch::eval::bench::run(&args)?,
         Command::Results {
             runs,
             out,
@@ -834,7 +833,7 @@ fn run(cli: Cli) -> Result<()> {
                     .expect("valid template"),
             );
             spinner.enable_steady_tick(std::time::Duration::from_millis(250));
-            let cfg = ridematch::results::ResultsConfig {
+            let cfg = ridematch::eval::results::ResultsConfig {
                 runs_dir: runs,
                 data_dir: data,
                 out,
@@ -847,7 +846,7 @@ fn run(cli: Cli) -> Result<()> {
                 ship,
                 command,
             };
-            ridematch::results::write_results(
+            ridematch::eval::results::write_results(
                 &cfg,
                 &|what: &str| spinner.set_message(what.to_string()),
                 &training_plot::draw,
@@ -858,7 +857,7 @@ fn run(cli: Cli) -> Result<()> {
         #[cfg(feature = "rl")]
         Command::Train(args) => train(args)?,
         Command::Evaluate(args) => evaluate(args)?,
-        Command::Topics => print!("{}", ridematch::topics::markdown_table()),
+        Command::Topics => print!("{}", ridematch::protocol::topics::markdown_table()),
         Command::SecurityDocuments {
             out,
             deny,
@@ -877,7 +876,7 @@ fn security_documents(
     not_before: &str,
     not_after: &str,
 ) -> Result<()> {
-    use ridematch::keystore;
+    use ridematch::protocol::keystore;
     let mut denied: std::collections::HashMap<&str, Vec<String>> = Default::default();
     for d in deny {
         let Some((node, topic)) = d.split_once(':') else {
@@ -914,7 +913,7 @@ fn security_documents(
 }
 
 fn evaluate(args: EvaluateArgs) -> Result<()> {
-    use ridematch::replay::{replay, request_rows, Recording};
+    use ridematch::eval::replay::{replay, request_rows, Recording};
     let contents = ridematch::bag::read_bag(&args.bag)?;
     let mut problems = ridematch::bag::metadata_problems(&args.bag, &contents);
     let rec = Recording::from_contents(contents);
@@ -964,7 +963,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
     let name = format!("{} (recorded)", rec.policy().unwrap_or("unknown policy"));
     let mut results = vec![experiment::PolicyResult {
         policy: name,
-        summary: ridematch::metrics::Summary::of(std::slice::from_ref(&recorded)),
+        summary: ridematch::sim::metrics::Summary::of(std::slice::from_ref(&recorded)),
         episodes: vec![recorded.clone()],
     }];
     let specs: Vec<PolicySpec> = args
@@ -1005,7 +1004,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         );
         print!(
             "{}",
-            ridematch::report::paper_table(
+            ridematch::eval::report::paper_table(
                 mode,
                 &results,
                 Yardstick::for_drain(rec.episode()?.drain)
@@ -1052,7 +1051,7 @@ fn parse_episode_count(s: &str) -> Result<EpisodeCount, String> {
 }
 
 fn parse_run_id(s: &str) -> Result<String, String> {
-    ridematch::wire::check_run_id(s)
+    ridematch::protocol::wire::check_run_id(s)
         .map(|()| s.to_string())
         .map_err(|e| e.to_string())
 }
@@ -1174,7 +1173,7 @@ fn node(cmd: NodeCommand) -> Result<()> {
             json,
             data,
         } => {
-            let net = ridematch::city::RoadNetwork::cached(
+            let net = ridematch::sim::city::RoadNetwork::cached(
                 &data::RoadData::load(&data)?,
                 &data::cache_dir(),
             )?;
@@ -1315,7 +1314,11 @@ fn simulate(args: SimulateArgs) -> Result<()> {
         );
         print!(
             "{}",
-            ridematch::report::paper_table(mode, &results, Yardstick::for_drain(setup.spec.drain))
+            ridematch::eval::report::paper_table(
+                mode,
+                &results,
+                Yardstick::for_drain(setup.spec.drain)
+            )
         );
     }
     Ok(())
@@ -1338,7 +1341,7 @@ fn reproduce(
         let spec = ScenarioSpec::load(name, data_dir)?;
         for (mode, table) in [(Mode::Hailing, "II"), (Mode::Pooling, "III")] {
             let setup = Setup::from_spec(&city, spec.clone(), spec.world(Some(mode)))?;
-            let mut names = ridematch::results::baselines(mode);
+            let mut names = ridematch::eval::results::baselines(mode);
             if spec.name != "paper"
                 && policy::tuned_rule_path(data_dir, mode, Some(&spec.name)).exists()
             {
@@ -1368,8 +1371,11 @@ fn reproduce(
                 setup.describe(),
                 episodes
             );
-            let table =
-                ridematch::report::paper_table(mode, &results, Yardstick::for_drain(spec.drain));
+            let table = ridematch::eval::report::paper_table(
+                mode,
+                &results,
+                Yardstick::for_drain(spec.drain),
+            );
             println!("{heading}\n{table}");
             md += &format!("\n## {heading}\n\n```\n{table}```\n");
         }
@@ -1400,7 +1406,7 @@ fn headroom(args: HeadroomArgs) -> Result<()> {
     if args.json {
         bars.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let report = ridematch::headroom::headroom(
+    let report = ridematch::eval::headroom::headroom(
         &setup,
         &args.grid,
         args.episodes,

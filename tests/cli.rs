@@ -597,10 +597,16 @@ fn zero_episodes_and_unsafe_run_ids_are_refused_up_front() {
     }
     // Every id the recorder would not accept as a bag directory name, nor the CLI.
     for bad in ["../../x", "/tmp/x", ".hidden", "", &"a".repeat(65), "a b"] {
-        assert!(ridematch::wire::check_run_id(bad).is_err(), "{bad:?}");
+        assert!(
+            ridematch::protocol::wire::check_run_id(bad).is_err(),
+            "{bad:?}"
+        );
     }
     for good in ["test", "hailing-s1-e0-1765780000", "run_1.v2"] {
-        assert!(ridematch::wire::check_run_id(good).is_ok(), "{good:?}");
+        assert!(
+            ridematch::protocol::wire::check_run_id(good).is_ok(),
+            "{good:?}"
+        );
     }
     if cfg!(feature = "ros") {
         let o = ridematch(&["node", "demand-generator", "--run-id", "../escape"]);

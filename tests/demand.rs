@@ -3,7 +3,7 @@
 mod common;
 
 use ridematch::data::BIN_SECONDS;
-use ridematch::demand::{DemandModel, ScenarioConfig};
+use ridematch::sim::demand::{DemandModel, ScenarioConfig};
 use std::collections::HashMap;
 
 const EPISODES: u64 = 300;

@@ -11,8 +11,10 @@ mod common;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use ridematch::matching::Mode;
-use ridematch::msgs::{builtin_interfaces::Time, cdr_decode, cdr_encode, ridematch_msgs as rm};
-use ridematch::wire::{self, Owners, Participant};
+use ridematch::protocol::msgs::{
+    builtin_interfaces::Time, cdr_decode, cdr_encode, ridematch_msgs as rm,
+};
+use ridematch::protocol::wire::{self, Owners, Participant};
 use serde::{de::DeserializeOwned, Serialize};
 
 /// Mutants per message type.
@@ -125,7 +127,7 @@ fn stamp(sec: i32) -> Time {
 fn mutated_samples_of_every_type_are_decoded_or_refused_never_a_panic() {
     let (_, net) = common::manhattan();
     let net = &**net;
-    let spec = ridematch::demand::RequestSpec {
+    let spec = ridematch::sim::demand::RequestSpec {
         id: 7,
         t: 3,
         origin: 100,
@@ -228,10 +230,10 @@ fn mutated_samples_of_every_type_are_decoded_or_refused_never_a_panic() {
     };
     // One assembler across all mutants, as the world keeps one: part numbers, counts and
     // totals of every kind reach it (the unmutated sample is part 1 of 3 after a part 0).
-    let mut tick_parts = ridematch::parts::Assembler::new(
+    let mut tick_parts = ridematch::protocol::parts::Assembler::new(
         1,
-        ridematch::batch::MAX_BATCH_SIDE,
-        ridematch::parts::Order::Any,
+        ridematch::sim::batch::MAX_BATCH_SIDE,
+        ridematch::protocol::parts::Order::Any,
     );
     results.push((
         "Assignments",
@@ -284,20 +286,22 @@ fn mutated_samples_of_every_type_are_decoded_or_refused_never_a_panic() {
             pickup_cost: "per-rider".into(),
             requests: vec![
                 request.clone(),
-                wire::request_msg(net, &ridematch::demand::RequestSpec { id: 8, ..spec }),
+                wire::request_msg(net, &ridematch::sim::demand::RequestSpec { id: 8, ..spec }),
             ],
             drivers: vec![driver.clone()],
             ..Default::default()
         };
         // Through the parts protocol first, as the matcher node takes a call.
-        let mut server = ridematch::parts::BatchServer::new(
+        let mut server = ridematch::protocol::parts::BatchServer::new(
             ridematch::ros::matcher::MAX_POOL,
-            ridematch::parts::NETWORK_SAMPLE_BYTES,
+            ridematch::protocol::parts::NETWORK_SAMPLE_BYTES,
         );
         results.push((
             "MatchBatchRequest",
             fuzz(9, &batch, |m| {
-                if let Ok(ridematch::parts::Serve::Solve(pool)) = server.receive(m.clone()) {
+                if let Ok(ridematch::protocol::parts::Serve::Solve(pool)) =
+                    server.receive(m.clone())
+                {
                     if let Ok(answer) = ridematch::ros::matcher::solve(net, &pool) {
                         let _ = server.answer(pool.batch, answer);
                     }

@@ -8,16 +8,16 @@ mod common;
 
 use ridematch::bag::BagWriter;
 use ridematch::data::RoadData;
-use ridematch::experiment::run_episode;
+use ridematch::eval::experiment::run_episode;
 use ridematch::machine::match_maker::{self, MatchMaker};
 use ridematch::machine::matcher::solve;
 use ridematch::machine::recorder::{self, Recorder, Sample};
 use ridematch::machine::world::{self, Clock, WorldMachine};
 use ridematch::matching::Mode;
-use ridematch::msgs::ridematch_msgs as rm;
 use ridematch::policy::PolicySpec;
-use ridematch::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
-use ridematch::wire::Participant;
+use ridematch::protocol::msgs::ridematch_msgs as rm;
+use ridematch::protocol::wire::Participant;
+use ridematch::sim::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
 use std::time::{Duration, Instant};
 
 const WORLD: Participant = Participant([1; 12]);
@@ -38,7 +38,7 @@ fn seed(k: u64) -> u64 {
     episode_seed(SeedPurpose::Evaluation, 1, k)
 }
 
-fn in_process(setup: &Setup, seed: u64, policy: &str) -> ridematch::metrics::EpisodeMetrics {
+fn in_process(setup: &Setup, seed: u64, policy: &str) -> ridematch::sim::metrics::EpisodeMetrics {
     let spec = PolicySpec::parse(policy, setup.world.params.mode, &common::data_dir()).unwrap();
     run_episode(setup, setup.scenario(seed), seed, spec.build().as_mut()).unwrap()
 }
@@ -444,7 +444,7 @@ fn a_world_handover_that_waits_for_a_dead_match_maker_ends_when_a_new_one_takes_
 /// A recorder's progress report.
 fn recorder_progress(kind: u8, episode: u64, tick: u32) -> rm::Progress {
     rm::Progress {
-        stamp: ridematch::msgs::stamp(tick),
+        stamp: ridematch::protocol::msgs::stamp(tick),
         node: "/recorder".into(),
         role: rm::Progress::ROLE_RECORDER,
         kind,
@@ -567,7 +567,7 @@ struct RecorderUnderTest {
     bag: Option<BagWriter>,
     /// Its progress reports, to deliver to the world.
     reports: Vec<rm::Progress>,
-    complete: Option<(rm::Progress, ridematch::wire::Counters)>,
+    complete: Option<(rm::Progress, ridematch::protocol::wire::Counters)>,
     gaps: Vec<(u32, u32)>,
 }
 
@@ -598,7 +598,7 @@ impl RecorderUnderTest {
                 match o {
                     recorder::Output::Open(e) => {
                         let earlier =
-                            ridematch::replay::continuable_bag(&self.dir, e.nonce).unwrap();
+                            ridematch::eval::replay::continuable_bag(&self.dir, e.nonce).unwrap();
                         let mut bag =
                             BagWriter::for_recording(&self.dir, earlier.is_some()).unwrap();
                         // Chunks close at the recorder's HOLDS only: what a kill loses is fixed.
@@ -799,7 +799,7 @@ fn a_recorder_in_memory_writes_bags_that_evaluate_to_the_in_process_episodes() {
         assert_eq!(counters.rejected_total(), 0, "{counters:?}");
         assert!(r.gaps.is_empty());
         assert!(!r.rec.in_episode(), "it waits for the next episode");
-        let rec = ridematch::replay::Recording::from_bag(&dir).unwrap();
+        let rec = ridematch::eval::replay::Recording::from_bag(&dir).unwrap();
         assert!(rec.complete() && rec.gaps().is_empty());
         assert_eq!(rec.episode().unwrap().nonce, w.nonce());
         let expected = in_process(&setup, seed(k), "fixed:30");
@@ -823,7 +823,7 @@ fn a_recorder_keeps_a_sample_of_a_writer_not_yet_known_and_refuses_a_strangers()
     assert!(r.rec.in_episode());
     // A decision overtakes its match-maker's JOINED: it waits, and is written once it joined.
     let decision = rm::MatchDecision {
-        stamp: ridematch::msgs::stamp(0),
+        stamp: ridematch::protocol::msgs::stamp(0),
         tick: 0,
         ..Default::default()
     };
@@ -838,7 +838,7 @@ fn a_recorder_keeps_a_sample_of_a_writer_not_yet_known_and_refuses_a_strangers()
     assert_eq!(messages(&mut r), 1, "kept, not written");
     r.rec.on_progress(Ok((
         rm::Progress {
-            stamp: ridematch::msgs::stamp(0),
+            stamp: ridematch::protocol::msgs::stamp(0),
             node: "/match_maker".into(),
             role: rm::Progress::ROLE_MATCH_MAKER,
             kind: rm::Progress::JOINED,
@@ -932,7 +932,7 @@ fn restarted_recorder_episode(policy: &str) {
     }
     let (_, counters) = second.complete.take().unwrap();
     assert_eq!(counters.handled["rejoined"], 1, "{counters:?}");
-    let rec = ridematch::replay::Recording::from_bag(&dir).unwrap();
+    let rec = ridematch::eval::replay::Recording::from_bag(&dir).unwrap();
     assert!(rec.complete());
     assert_eq!(second.gaps.len(), 1);
     let (gap_first, gap_last) = second.gaps[0];
@@ -1152,7 +1152,7 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     let mmc = &mm.journal().counters;
     assert_eq!(mmc.rejected_total(), 3, "{mmc:?}");
     assert_eq!(mmc.handled["world_handovers"], 1);
-    let rec = ridematch::replay::Recording::from_bag(&dir).unwrap();
+    let rec = ridematch::eval::replay::Recording::from_bag(&dir).unwrap();
     assert!(rec.complete() && rec.gaps().is_empty());
     let expected = in_process(&setup, seed(0), policy);
     assert_eq!(
@@ -1193,7 +1193,7 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
 /// A bag's messages, topic by topic in order (the episode's own aside: its nonce and lock are
 /// drawn afresh each run; so is the matcher's measured solve time of a batch).
 fn per_topic(bag: &std::path::Path) -> std::collections::BTreeMap<String, Vec<Vec<u8>>> {
-    use ridematch::msgs::{cdr_decode, cdr_encode};
+    use ridematch::protocol::msgs::{cdr_decode, cdr_encode};
     let mut topics = std::collections::BTreeMap::<String, Vec<Vec<u8>>>::new();
     for m in ridematch::bag::read_bag(bag).unwrap().messages {
         let data = match m.topic.as_str() {
@@ -1322,7 +1322,7 @@ fn a_resuming_recorder_drops_what_the_snapshot_covers_by_sequence_number_not_by_
     rec.take_output();
     let on_trip = |seq| {
         let d = rm::DriverState {
-            stamp: ridematch::msgs::stamp(10),
+            stamp: ridematch::protocol::msgs::stamp(10),
             id: 3,
             status: rm::DriverState::ON_TRIP,
             ..Default::default()
@@ -1331,7 +1331,7 @@ fn a_resuming_recorder_drops_what_the_snapshot_covers_by_sequence_number_not_by_
     };
     let picked_up = |seq| {
         let e = rm::RideEvent {
-            stamp: ridematch::msgs::stamp(10),
+            stamp: ridematch::protocol::msgs::stamp(10),
             kind: rm::RideEvent::PICKED_UP,
             request: seq,
             ..Default::default()
@@ -1366,12 +1366,12 @@ fn a_resuming_recorder_drops_what_the_snapshot_covers_by_sequence_number_not_by_
             _ => None,
         })
         .collect();
-    let channel = |t| ridematch::topics::recorded_channel(t).unwrap();
+    let channel = |t| ridematch::protocol::topics::recorded_channel(t).unwrap();
     assert_eq!(
         written,
         [
-            channel(&ridematch::topics::DRIVER_STATES),
-            channel(&ridematch::topics::EVENTS)
+            channel(&ridematch::protocol::topics::DRIVER_STATES),
+            channel(&ridematch::protocol::topics::EVENTS)
         ],
         "the samples numbered after the snapshot are written, the others dropped"
     );

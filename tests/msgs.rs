@@ -1,6 +1,6 @@
 //! The message layer: generated types ↔ interface files, CDR bytes, the topic table in the README.
 
-use ridematch::msgs::{
+use ridematch::protocol::msgs::{
     builtin_interfaces::Time, cdr_decode, cdr_encode, ridematch_msgs as rm, RosMessage,
 };
 use std::path::Path;
@@ -108,7 +108,7 @@ fn cdr_bytes_are_the_ros2_wire_format() {
 fn readme_shows_the_topic_table_of_the_code() {
     let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
     assert!(
-        readme.contains(&ridematch::topics::markdown_table()),
+        readme.contains(&ridematch::protocol::topics::markdown_table()),
         "README topic table is stale: paste `ridematch topics`"
     );
 }
@@ -118,7 +118,7 @@ fn readme_shows_the_topic_table_of_the_code() {
 /// follows the same rules. The ROS tests check every recorded type against rosbags' hashing too.
 #[test]
 fn type_hashes_of_standard_types_are_jazzys() {
-    use ridematch::msgs::rosgraph_msgs;
+    use ridematch::protocol::msgs::rosgraph_msgs;
     assert_eq!(
         Time::TYPE_HASH,
         "RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197"
@@ -128,13 +128,13 @@ fn type_hashes_of_standard_types_are_jazzys() {
         "RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564"
     );
     // Every type has its own hash.
-    let mut hashes: Vec<&str> = ridematch::topics::RECORDED
+    let mut hashes: Vec<&str> = ridematch::protocol::topics::RECORDED
         .iter()
         .map(|t| t.type_hash)
         .collect();
     hashes.sort();
     hashes.dedup();
-    assert_eq!(hashes.len(), ridematch::topics::RECORDED.len());
+    assert_eq!(hashes.len(), ridematch::protocol::topics::RECORDED.len());
 }
 
 /// The shipped Foxglove layout only names topics and fields that exist, and its Map panel has a
@@ -148,7 +148,7 @@ fn the_foxglove_layout_names_real_topics_and_fields() {
         for p in panel["paths"].as_array().into_iter().flatten() {
             let value = p["value"].as_str().unwrap();
             let (topic, field) = value.split_once('.').unwrap();
-            let t = ridematch::topics::ALL
+            let t = ridematch::protocol::topics::ALL
                 .iter()
                 .find(|t| t.name == topic)
                 .unwrap_or_else(|| panic!("{id}: unknown topic {topic}"));
@@ -161,16 +161,16 @@ fn the_foxglove_layout_names_real_topics_and_fields() {
     }
     assert!(paths >= 4);
     assert!(layout["configById"]["map!ridematch"].is_object());
-    let map = &ridematch::topics::MAP;
+    let map = &ridematch::protocol::topics::MAP;
     assert_eq!((map.ros_type)(), "foxglove_msgs/msg/GeoJSON");
     assert_eq!(map.fields, ["geojson"]);
 }
 
 #[test]
 fn msg_bounds_are_the_limits_the_code_enforces_and_over_long_fields_are_caught() {
-    use ridematch::msgs::RosMessage;
+    use ridematch::protocol::msgs::RosMessage;
     // One source of truth per limit: the .msg bound is the constant the code checks.
-    let side = ridematch::batch::MAX_BATCH_SIDE;
+    let side = ridematch::sim::batch::MAX_BATCH_SIDE;
     let srv = rm::MatchBatchRequest::DEFINITION;
     assert!(
         srv.contains(&format!("RideRequest[<={side}] requests")),
@@ -186,7 +186,7 @@ fn msg_bounds_are_the_limits_the_code_enforces_and_over_long_fields_are_caught()
     assert!(rm::Assignments::DEFINITION.contains(&format!("Assignment[<={side}] assignments")));
     assert!(rm::Episode::DEFINITION.contains(&format!(
         "string<={} run_id",
-        ridematch::wire::MAX_RUN_ID_LEN
+        ridematch::protocol::wire::MAX_RUN_ID_LEN
     )));
     #[cfg(feature = "ros")]
     assert!(rm::MatchBatchResponse::DEFINITION.contains(&format!(
@@ -217,7 +217,7 @@ fn msg_bounds_are_the_limits_the_code_enforces_and_over_long_fields_are_caught()
         .unwrap_err()
         .contains("shocks: zones has 264"));
     let big = rm::Assignments {
-        assignments: vec![rm::Assignment::default(); ridematch::batch::MAX_BATCH_SIDE + 1],
+        assignments: vec![rm::Assignment::default(); ridematch::sim::batch::MAX_BATCH_SIDE + 1],
         ..Default::default()
     };
     assert!(big.check_bounds().is_err());

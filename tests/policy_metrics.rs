@@ -3,9 +3,9 @@
 mod common;
 
 use ridematch::matching::Mode;
-use ridematch::metrics::{student_t_975, EpisodeMetrics, MeanCi, Summary};
+use ridematch::policy::Observation;
 use ridematch::policy::{PolicySpec, RuleThresholds};
-use ridematch::world::Observation;
+use ridematch::sim::metrics::{student_t_975, EpisodeMetrics, MeanCi, Summary};
 use std::path::Path;
 
 fn obs(since: u32, unmatched: u32, idle: u32) -> Observation {

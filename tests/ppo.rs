@@ -6,7 +6,7 @@
 mod common;
 
 use clap::Parser;
-use ridematch::rl::mlp::ActorNet;
+use ridematch::policy::learned::ActorNet;
 use ridematch::rl::ppo::{logprob_entropy, ppo_losses, Adam, PpoArgs};
 use tch::{Kind, Tensor};
 

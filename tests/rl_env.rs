@@ -4,11 +4,12 @@ mod common;
 
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
-use ridematch::demand::{DriverSpec, RequestSpec, Scenario, ScenarioConfig};
 use ridematch::matching::{MatchParams, Mode};
-use ridematch::rl::env::{Features, MatchTimingEnv, RewardConfig, RewardTarget};
-use ridematch::scenario::Setup;
-use ridematch::world::WorldConfig;
+use ridematch::policy::features::Features;
+use ridematch::rl::env::{MatchTimingEnv, RewardConfig, RewardTarget};
+use ridematch::sim::demand::{DriverSpec, RequestSpec, Scenario, ScenarioConfig};
+use ridematch::sim::scenario::Setup;
+use ridematch::sim::world::WorldConfig;
 use std::sync::Arc;
 
 fn manhattan_setup(mode: Mode) -> Arc<Setup> {
@@ -223,8 +224,8 @@ fn terminal_cost_charges_the_leftover_pool_its_pickup_time() {
 
 #[test]
 fn hiding_the_time_zeroes_only_t_and_old_checkpoint_metadata_still_loads() {
-    use ridematch::rl::env::{normalise, ObsScales};
-    use ridematch::world::Observation;
+    use ridematch::policy::features::{normalise, ObsScales};
+    use ridematch::policy::Observation;
     let obs = Observation {
         t: 300,
         since_last_match_s: 30,
@@ -259,7 +260,7 @@ fn hiding_the_time_zeroes_only_t_and_old_checkpoint_metadata_still_loads() {
 }
 
 fn day_setup(mode: Mode) -> Arc<Setup> {
-    use ridematch::scenario::ScenarioSpec;
+    use ridematch::sim::scenario::ScenarioSpec;
     let (data, _) = common::manhattan();
     let spec = ScenarioSpec::load("day", &common::data_dir()).unwrap();
     Arc::new(Setup::from_spec(data, spec.clone(), spec.world(Some(mode))).unwrap())
@@ -270,7 +271,7 @@ fn day_setup(mode: Mode) -> Arc<Setup> {
 /// PBRS on or off, and the environment's episode is the one `run_episode` simulates.
 #[test]
 fn scored_return_equals_minus_the_headline_numerator_on_drained_episodes() {
-    use ridematch::experiment::run_episode;
+    use ridematch::eval::experiment::run_episode;
     use ridematch::policy::PolicySpec;
     for mode in [Mode::Hailing, Mode::Pooling] {
         let setup = day_setup(mode);
@@ -386,8 +387,8 @@ fn scored_reward_charges_a_cancellation_its_penalty() {
 /// preview is the batch a match would make, and the normalised vector has 13 entries.
 #[test]
 fn extended_observation_follows_its_definitions() {
-    use ridematch::rl::env::{normalise, ObsScales};
-    use ridematch::world::RECENT_S;
+    use ridematch::policy::features::{normalise, ObsScales};
+    use ridematch::policy::RECENT_S;
     let setup = day_setup(Mode::Pooling);
     let scenario = setup.scenario(7);
     let requests = scenario.requests.clone();
@@ -396,7 +397,7 @@ fn extended_observation_follows_its_definitions() {
     let mut obs = env.reset(7).unwrap();
     let scales = ObsScales {
         features: Features::Extended,
-        ..ObsScales::for_setup(&setup)
+        ..setup.obs_scales()
     };
     let mut idle_history = Vec::new();
     let mut last_dispatch: Option<u32> = None;

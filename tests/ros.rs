@@ -6,11 +6,11 @@
 mod common;
 
 use ridematch::bag::read_bag;
-use ridematch::experiment::run_episode;
+use ridematch::eval::experiment::run_episode;
+use ridematch::eval::replay::{replay, Recording};
 use ridematch::matching::Mode;
 use ridematch::policy::PolicySpec;
-use ridematch::replay::{replay, Recording};
-use ridematch::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
+use ridematch::sim::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -123,7 +123,10 @@ fn in_process(
     warmup_s: u32,
     drain: bool,
     policy: &str,
-) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
+) -> (
+    ridematch::sim::metrics::EpisodeMetrics,
+    Vec<(u32, u64, u64)>,
+) {
     in_process_episode(mode, duration_s, warmup_s, drain, policy, 0)
 }
 
@@ -135,7 +138,10 @@ fn in_process_episode(
     drain: bool,
     policy: &str,
     k: u64,
-) -> (ridematch::metrics::EpisodeMetrics, Vec<(u32, u64, u64)>) {
+) -> (
+    ridematch::sim::metrics::EpisodeMetrics,
+    Vec<(u32, u64, u64)>,
+) {
     let (data, _) = common::manhattan();
     // What the nodes run by default: the `paper` scenario, here shortened as on their command line.
     let mut scenario = ScenarioSpec::load("paper", &common::data_dir()).unwrap();
@@ -156,7 +162,7 @@ fn in_process_episode(
         let preview = p.wants_preview();
         world.step_previewed(preview, |o| p.decide(o)).unwrap();
         for e in world.drain_events() {
-            if let ridematch::world::Event::Matched {
+            if let ridematch::sim::world::Event::Matched {
                 t, request, driver, ..
             } = e
             {
@@ -310,10 +316,13 @@ fn check_distributed_equals_in_process_over(
         serde_json::json!(["ROS_DISTRO", "serialized_metadata"])
     );
     let topics = jazzy["topics"].as_object().unwrap();
-    assert_eq!(topics.len(), ridematch::topics::RECORDED.len() + 1);
-    for t in ridematch::topics::RECORDED
+    assert_eq!(
+        topics.len(),
+        ridematch::protocol::topics::RECORDED.len() + 1
+    );
+    for t in ridematch::protocol::topics::RECORDED
         .iter()
-        .chain([&&ridematch::topics::MAP])
+        .chain([&&ridematch::protocol::topics::MAP])
     {
         let seen = &topics[t.name];
         for key in ["metadata_hash", "channel_hash", "rosbags_hash"] {
@@ -329,7 +338,7 @@ fn check_distributed_equals_in_process_over(
     }
     assert!(topics["/clock"].get("jazzy_store_hash").is_some());
     // One row per request: the scored ones add up to the metrics.
-    let rows = ridematch::replay::request_rows(&rec).unwrap();
+    let rows = ridematch::eval::replay::request_rows(&rec).unwrap();
     assert_eq!(rows.len(), rec.requests.len());
     let scored: Vec<_> = rows.iter().filter(|r| r.scored).collect();
     assert_eq!(scored.len() as u64, expected.requests);
@@ -363,16 +372,18 @@ fn check_distributed_equals_in_process_over(
     let maps: Vec<String> = ours
         .messages
         .iter()
-        .filter(|m| m.topic == ridematch::topics::MAP.name)
+        .filter(|m| m.topic == ridematch::protocol::topics::MAP.name)
         .map(|m| {
-            ridematch::msgs::cdr_decode::<ridematch::msgs::foxglove_msgs::GeoJSON>(&m.data)
+            ridematch::protocol::msgs::cdr_decode::<
+                    ridematch::protocol::msgs::foxglove_msgs::GeoJSON,
+                >(&m.data)
                 .unwrap()
                 .geojson
         })
         .collect();
     let last_tick = rec.ticks.iter().map(|t| t.tick).max().unwrap();
     assert_eq!(maps.len() as u32, last_tick + 1, "one map per tick");
-    let mut view = ridematch::mapview::MapView::new();
+    let mut view = ridematch::protocol::mapview::MapView::new();
     rec.requests.iter().for_each(|r| view.request(r));
     rec.driver_states.iter().for_each(|d| view.driver(d));
     rec.events.iter().for_each(|e| view.event(e));
@@ -1385,11 +1396,11 @@ fn a_matcher_once_without_an_episode_gives_up_after_its_startup_timeout_and_says
 
 #[test]
 fn matcher_refuses_malformed_pools_without_panicking() {
-    use ridematch::msgs::ridematch_msgs as rm;
+    use ridematch::protocol::msgs::ridematch_msgs as rm;
+    use ridematch::protocol::wire::{driver_msg, request_msg, Reject};
     use ridematch::ros::matcher::{solve, MAX_POOL};
-    use ridematch::wire::{driver_msg, request_msg, Reject};
     let (_, net) = common::manhattan();
-    let spec = ridematch::demand::RequestSpec {
+    let spec = ridematch::sim::demand::RequestSpec {
         id: 1,
         t: 0,
         origin: 10,
@@ -1544,7 +1555,7 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
             peer["nodes"]
         );
     }
-    for t in ridematch::topics::RECORDED {
+    for t in ridematch::protocol::topics::RECORDED {
         let writers = peer["writers"][t.name].as_array().unwrap();
         let expected = t.publisher.split(' ').next().unwrap();
         assert_eq!(writers.len(), 1, "{}: {writers:?}", t.name);
@@ -1629,7 +1640,7 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
 /// one of ROS 2's own package.
 #[test]
 fn type_hashes_equal_the_rosidl_generators() {
-    use ridematch::msgs::{ridematch_msgs as rm, RosMessage};
+    use ridematch::protocol::msgs::{ridematch_msgs as rm, RosMessage};
     let share = root().join("build/msg-install/share/ridematch_msgs");
     assert!(
         share.exists(),
@@ -1666,7 +1677,7 @@ fn type_hashes_equal_the_rosidl_generators() {
     check::<rm::MatchBatchRequest>(&share);
     check::<rm::MatchBatchResponse>(&share);
     // lifecycle_msgs as ROS 2 ships it (rclpy's venv has the generators' output).
-    use ridematch::msgs::lifecycle_msgs as lc;
+    use ridematch::protocol::msgs::lifecycle_msgs as lc;
     let share = root().join(".venv-ros/share/lifecycle_msgs");
     check::<lc::State>(&share);
     check::<lc::Transition>(&share);
@@ -1774,7 +1785,7 @@ fn a_paced_world_never_waits_counts_what_came_late_and_at_an_easy_pace_equals_in
         rec.complete(),
         "the recorder does not wait for decisions of a paced world"
     );
-    let live: ridematch::metrics::EpisodeMetrics =
+    let live: ridematch::sim::metrics::EpisodeMetrics =
         serde_json::from_value(out["metrics"].clone()).unwrap();
     let from_bag = rec.metrics().unwrap();
     assert_eq!(
@@ -1805,7 +1816,7 @@ fn restarted_episode<'a>(
     o: &'a Path,
     victim: &str,
 ) -> (
-    ridematch::metrics::EpisodeMetrics,
+    ridematch::sim::metrics::EpisodeMetrics,
     impl Fn(&str) -> String + 'a,
 ) {
     let command = |node: &str| match node {

@@ -3,13 +3,14 @@
 
 mod common;
 
-use ridematch::demand::{RateShape, ScenarioConfig, Shock};
-use ridematch::experiment::{compare, run_episode};
+use ridematch::eval::experiment::{compare, run_episode};
 use ridematch::matching::{solve_batch, MatchParams, Mode, PickupCost};
-use ridematch::metrics::MeanCi;
+use ridematch::policy::Observation;
 use ridematch::policy::{PolicySpec, TimingPolicy};
-use ridematch::scenario::{episode_seed, Sampled, ScenarioSpec, SeedPurpose, Setup};
-use ridematch::world::{Observation, WorldConfig};
+use ridematch::sim::demand::{RateShape, ScenarioConfig, Shock};
+use ridematch::sim::metrics::MeanCi;
+use ridematch::sim::scenario::{episode_seed, Sampled, ScenarioSpec, SeedPurpose, Setup};
+use ridematch::sim::world::WorldConfig;
 
 fn shipped(name: &str) -> ScenarioSpec {
     ScenarioSpec::load(name, &common::data_dir()).unwrap_or_else(|e| panic!("{name}: {e:#}"))
@@ -286,7 +287,7 @@ fn stopping_early_pays_under_the_paper_metric_but_not_under_the_drained_one() {
     let episodes = 12;
     let mean = |spec: &ScenarioSpec,
                 stop_at: u32,
-                metric: fn(&ridematch::metrics::EpisodeMetrics) -> f64| {
+                metric: fn(&ridematch::sim::metrics::EpisodeMetrics) -> f64| {
         let setup = setup_of(spec, Mode::Hailing);
         let values: Vec<f64> = (0..episodes)
             .map(|i| {
@@ -304,8 +305,8 @@ fn stopping_early_pays_under_the_paper_metric_but_not_under_the_drained_one() {
             .collect();
         MeanCi::of(values).mean
     };
-    let per_served = |e: &ridematch::metrics::EpisodeMetrics| e.avg_total_waiting_s();
-    let headline = |e: &ridematch::metrics::EpisodeMetrics| e.avg_wait_drained_s();
+    let per_served = |e: &ridematch::sim::metrics::EpisodeMetrics| e.avg_total_waiting_s();
+    let headline = |e: &ridematch::sim::metrics::EpisodeMetrics| e.avg_wait_drained_s();
     let paper_gap = mean(&paper, 540, per_served) - mean(&paper, u32::MAX, per_served);
     let drained_gap = mean(&drained, 540, headline) - mean(&drained, u32::MAX, headline);
     eprintln!("stopping 60 s early: per served {paper_gap:+.3} s, drained {drained_gap:+.3} s");
@@ -381,7 +382,7 @@ fn interpolated_rates_are_continuous_and_shocks_multiply_their_zones() {
             rates,
             ..ScenarioConfig::default()
         };
-        ridematch::demand::DemandModel::new(data, config.clone())
+        ridematch::sim::demand::DemandModel::new(data, config.clone())
             .unwrap()
             .expected_counts_of(&config)
             .unwrap()
@@ -507,13 +508,13 @@ fn sampled_values_are_checked() {
 
 #[test]
 fn the_lookahead_waits_for_a_closer_driver_it_knows_is_coming() {
-    use ridematch::demand::{DriverSpec, RequestSpec, Scenario};
-    use ridematch::headroom::{lookahead_run, Lookahead};
-    use ridematch::world::World;
+    use ridematch::eval::headroom::{lookahead_run, Lookahead};
+    use ridematch::sim::demand::{DriverSpec, RequestSpec, Scenario};
+    use ridematch::sim::world::World;
     // 10 × 10 grid of 100-m blocks: node (x, y) = 10·y + x. One request at (0,0) at t = 0; a driver
     // idle 900 m away from t = 0, and one 100 m away from t = 10.
     let data = common::grid_city(10, 0.0);
-    let net = std::sync::Arc::new(ridematch::city::RoadNetwork::new(&data).unwrap());
+    let net = std::sync::Arc::new(ridematch::sim::city::RoadNetwork::new(&data).unwrap());
     let world = || {
         let scenario = Scenario {
             duration_s: 60,
@@ -583,7 +584,7 @@ fn the_lookahead_waits_for_a_closer_driver_it_knows_is_coming() {
 
 #[test]
 fn tune_pairing_rewrites_min_ddr_and_its_sweep_and_keeps_everything_else() {
-    use ridematch::experiment::PairingRow;
+    use ridematch::sim::scenario::PairingRow;
     let text = std::fs::read_to_string(ScenarioSpec::locate("shock", &common::data_dir())).unwrap();
     let row = |d: f64| PairingRow {
         min_ddr: d,
@@ -595,14 +596,14 @@ fn tune_pairing_rewrites_min_ddr_and_its_sweep_and_keeps_everything_else() {
         },
         pooled_share: 0.5,
     };
-    let once = ridematch::scenario::with_pairing_sweep(
+    let once = ridematch::sim::scenario::with_pairing_sweep(
         &text,
         0.7,
         "ridematch tune-pairing --scenario shock",
         &[row(0.5), row(0.7)],
     )
     .unwrap();
-    let twice = ridematch::scenario::with_pairing_sweep(
+    let twice = ridematch::sim::scenario::with_pairing_sweep(
         &once,
         0.8,
         "ridematch tune-pairing --scenario shock",

@@ -2,11 +2,11 @@
 
 mod common;
 
-use ridematch::city::RoadNetwork;
-use ridematch::demand::{DriverSpec, RequestSpec, Scenario};
 use ridematch::matching::{MatchParams, Mode};
 use ridematch::policy::{Baseline, TimingPolicy};
-use ridematch::world::{ApplyError, Assignment, Event, Fleet, World, WorldConfig};
+use ridematch::sim::city::RoadNetwork;
+use ridematch::sim::demand::{DriverSpec, RequestSpec, Scenario};
+use ridematch::sim::world::{ApplyError, Assignment, Event, Fleet, World, WorldConfig};
 use std::sync::Arc;
 
 const SIDE: u32 = 10;
@@ -459,7 +459,7 @@ fn observation_follows_the_pools() {
 #[test]
 fn cached_hypothetical_batch_always_equals_a_fresh_solve() {
     use ridematch::matching::solve_batch;
-    use ridematch::scenario::{episode_seed, SeedPurpose, Setup};
+    use ridematch::sim::scenario::{episode_seed, SeedPurpose, Setup};
     let (data, _) = common::manhattan();
     let setup = Setup::new(
         data,
@@ -494,7 +494,8 @@ fn cached_hypothetical_batch_always_equals_a_fresh_solve() {
 /// order and warm-up requests ahead of their tick: the counts still follow the definition.
 #[test]
 fn recent_activity_counts_requests_arriving_out_of_order() {
-    use ridematch::world::{Observation, RecentActivity, RECENT_S};
+    use ridematch::policy::{Observation, RECENT_S};
+    use ridematch::sim::world::RecentActivity;
     let mut a = RecentActivity::new(RecentActivity::clock_at_tick0(8 * 3600, 100));
     for t in [5, 3, 70, 4, 69, 11, 70] {
         a.request_arrived(t);

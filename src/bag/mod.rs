@@ -19,7 +19,7 @@
 //! it holds as a finished MCAP file), then continues in the next file; `metadata.yaml` lists them
 //! all, as rosbag2 does for a split bag, so every rosbag2 reader opens them as one bag.
 
-use crate::topics::Topic;
+use crate::protocol::topics::Topic;
 use anyhow::{bail, ensure, Context, Result};
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -142,7 +142,7 @@ fn repair(path: &Path, messages: &[BagMessage]) -> Result<()> {
         let c = match channels.iter().position(|c| c.topic == m.topic) {
             Some(c) => c,
             None => {
-                let topic = crate::topics::ALL
+                let topic = crate::protocol::topics::ALL
                     .iter()
                     .find(|t| t.name == m.topic)
                     .with_context(|| {
@@ -175,7 +175,7 @@ fn repair(path: &Path, messages: &[BagMessage]) -> Result<()> {
 
 impl BagWriter {
     /// The bag of a recorder: a new one in `dir`, or (`resume`) the next file of the one there,
-    /// with a channel for every topic of [`crate::topics::RECORDED`] (in its order) and then
+    /// with a channel for every topic of [`crate::protocol::topics::RECORDED`] (in its order) and then
     /// `/ride/map`.
     pub fn for_recording(dir: &Path, resume: bool) -> Result<Self> {
         let mut writer = if resume {
@@ -183,10 +183,10 @@ impl BagWriter {
         } else {
             BagWriter::create(dir)?
         };
-        for t in crate::topics::RECORDED {
+        for t in crate::protocol::topics::RECORDED {
             writer.add_topic(t)?;
         }
-        writer.add_topic(&crate::topics::MAP)?;
+        writer.add_topic(&crate::protocol::topics::MAP)?;
         Ok(writer)
     }
 
@@ -789,8 +789,8 @@ fn read_mcap(path: &Path) -> Result<BagContents> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msgs::{cdr_encode, rosgraph_msgs, stamp};
-    use crate::topics;
+    use crate::protocol::msgs::{cdr_encode, rosgraph_msgs, stamp};
+    use crate::protocol::topics;
 
     fn clock(t: u32) -> Vec<u8> {
         cdr_encode(&rosgraph_msgs::Clock { clock: stamp(t) }).unwrap()
@@ -878,8 +878,8 @@ mod tests {
 #[cfg(test)]
 mod split_tests {
     use super::*;
-    use crate::msgs::{cdr_encode, rosgraph_msgs, stamp};
-    use crate::topics;
+    use crate::protocol::msgs::{cdr_encode, rosgraph_msgs, stamp};
+    use crate::protocol::topics;
 
     #[test]
     fn a_bag_split_every_2_s_holds_each_span_in_its_own_file_and_reads_as_one() {

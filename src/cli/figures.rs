@@ -3,13 +3,13 @@
 
 use anyhow::{Context, Result};
 use plotters::prelude::*;
-use ridematch::experiment::{compare, PolicyResult};
-use ridematch::headroom::{lookahead_episode, Lookahead};
+use ridematch::eval::experiment::{compare, PolicyResult};
+use ridematch::eval::headroom::{lookahead_episode, Lookahead};
 use ridematch::matching::Mode;
-use ridematch::metrics::{MeanCi, Summary};
 use ridematch::policy::PolicySpec;
-use ridematch::report::Yardstick;
-use ridematch::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
+use ridematch::sim::metrics::Yardstick;
+use ridematch::sim::metrics::{MeanCi, Summary};
+use ridematch::sim::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
 use std::path::Path;
 
 /// Fixed intervals on the trade-off curve, seconds (1 = first-dispatch).

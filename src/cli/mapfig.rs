@@ -1,12 +1,12 @@
 //! `ridematch map`: one tick of a recorded episode drawn on the road network, as SVG or PNG — the
-//! same view (`ridematch::mapview`) the recorder writes into every bag as `/ride/map` for
+//! same view (`ridematch::protocol::mapview`) the recorder writes into every bag as `/ride/map` for
 //! Foxglove's Map panel.
 
 use anyhow::{ensure, Context, Result};
 use plotters::prelude::*;
 use ridematch::data::RoadData;
-use ridematch::mapview::{MapView, Snapshot, LAYERS, MATCH_COLOUR};
-use ridematch::replay::Recording;
+use ridematch::eval::replay::Recording;
+use ridematch::protocol::mapview::{MapView, Snapshot, LAYERS, MATCH_COLOUR};
 use std::path::Path;
 
 const WIDTH: u32 = 900;

@@ -1,10 +1,10 @@
 //! The training plot of `ridematch results` (`docs/training-<mode>.svg`): the library computes the
-//! paired curves ([`ridematch::results::training_plot`]), this draws them — one colour per
+//! paired curves ([`ridematch::eval::results::training_plot`]), this draws them — one colour per
 //! configuration, one line style per seed.
 
 use anyhow::{ensure, Result};
 use plotters::prelude::*;
-use ridematch::results::TrainingPlot;
+use ridematch::eval::results::TrainingPlot;
 use std::path::Path;
 
 pub fn draw(plot: &TrainingPlot, path: &Path) -> Result<()> {

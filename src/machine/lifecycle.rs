@@ -4,7 +4,7 @@
 //! ours take part in episodes only while active (a deactivated node finishes the episode it is in
 //! and takes no new one) and stop cleanly on shutdown.
 
-use crate::msgs::lifecycle_msgs as lc;
+use crate::protocol::msgs::lifecycle_msgs as lc;
 
 /// A primary state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

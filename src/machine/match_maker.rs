@@ -18,13 +18,14 @@
 
 use super::Journal;
 use crate::data::RoadData;
-use crate::demand::RequestSpec;
 use crate::matching::Mode;
-use crate::msgs::{ridematch_msgs as rm, stamp};
-use crate::parts::{Assembler, Order, Pushed};
+use crate::policy::{MatchPreview, Observation};
 use crate::policy::{PolicySpec, TimingPolicy};
-use crate::wire::{self, Participant, Reject};
-use crate::world::{MatchPreview, Observation, RecentActivity};
+use crate::protocol::msgs::{ridematch_msgs as rm, stamp};
+use crate::protocol::parts::{Assembler, Order, Pushed};
+use crate::protocol::wire::{self, Participant, Reject};
+use crate::sim::demand::RequestSpec;
+use crate::sim::world::RecentActivity;
 use anyhow::{bail, Result};
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::path::PathBuf;
@@ -350,7 +351,7 @@ impl MatchMaker {
             early: Vec::new(),
             early_ticks: VecDeque::new(),
             next_join: None,
-            snapshot_parts: Assembler::new(1, crate::batch::MAX_BATCH_SIDE, Order::Any),
+            snapshot_parts: Assembler::new(1, crate::sim::batch::MAX_BATCH_SIDE, Order::Any),
             last_tick: None,
             replay_skip: (0, 0, 0),
             last_sent: None,

@@ -2,23 +2,23 @@
 //! ([`crate::matching::solve_batch`]) on the road network's shortest distances, or refused with
 //! the reason. The `matcher` node serves it; the in-memory tests call it directly.
 
-use crate::city::RoadNetwork;
 use crate::matching::{solve_batch, MatchParams, Mode, PickupCost};
-use crate::msgs::ridematch_msgs as rm;
-use crate::wire::{self, Reject};
+use crate::protocol::msgs::ridematch_msgs as rm;
+use crate::protocol::wire::{self, Reject};
+use crate::sim::city::RoadNetwork;
 use std::collections::HashSet;
 use std::time::Instant;
 
 /// Largest pool side served: bounds the memory one request can make the matcher use (an
 /// assignment of n × m costs n·m·8 bytes; a pooling batch checks n² pairs).
-pub const MAX_POOL: usize = crate::batch::MAX_BATCH_SIDE;
+pub const MAX_POOL: usize = crate::sim::batch::MAX_BATCH_SIDE;
 
 /// Solves one service request; a malformed pool is refused with the reason (never a panic).
 pub fn solve(
     net: &RoadNetwork,
     req: &rm::MatchBatchRequest,
 ) -> Result<rm::MatchBatchResponse, Reject> {
-    use crate::msgs::RosMessage;
+    use crate::protocol::msgs::RosMessage;
     req.check_bounds().map_err(Reject::OverBound)?;
     let started = Instant::now();
     let mode = match req.mode.as_str() {
@@ -49,11 +49,11 @@ pub fn solve(
             req.drivers.len()
         )));
     }
-    if mode == Mode::Pooling && req.requests.len() > crate::batch::MAX_POOLING_REQUESTS {
+    if mode == Mode::Pooling && req.requests.len() > crate::sim::batch::MAX_POOLING_REQUESTS {
         return Err(Reject::BadField(format!(
             "a pooling pool of {} requests exceeds the matcher's limit of {} (pairing checks every pair)",
             req.requests.len(),
-            crate::batch::MAX_POOLING_REQUESTS
+            crate::sim::batch::MAX_POOLING_REQUESTS
         )));
     }
     let mut requests = Vec::with_capacity(req.requests.len());

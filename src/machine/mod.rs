@@ -20,8 +20,8 @@ pub mod matcher;
 pub mod recorder;
 pub mod world;
 
-use crate::msgs::{ridematch_msgs as rm, stamp};
-use crate::wire::{self, Counters, Participant, Reject};
+use crate::protocol::msgs::{ridematch_msgs as rm, stamp};
+use crate::protocol::wire::{self, Counters, Participant, Reject};
 use std::collections::VecDeque;
 
 /// Severity of a [`LogLine`].

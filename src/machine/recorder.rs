@@ -7,7 +7,7 @@
 //! recorded topics that comes from the topic's owner (the episode's world, or the match-maker that
 //! joined it) as [`Output::Write`], holds samples whose owner is not known yet (DDS does not order
 //! across writers), refuses the rest, and confirms tick after tick once the tick's world data are
-//! all there and (in lockstep) it is decided. Every [`topics::RECORDER_MAX_LAG_TICKS`] confirmed
+//! all there and (in lockstep) it is decided. Every [`crate::protocol::topics::RECORDER_MAX_LAG_TICKS`] confirmed
 //! ticks it promises what is on disk ([`Output::Flush`], then a `HOLDS` progress): the world never
 //! runs further ahead. The final tick ends the episode ([`Output::Complete`]).
 //!
@@ -18,10 +18,12 @@
 //! except the batch of the snapshot's tick, which reaches the world after the snapshot.
 
 use super::Journal;
-use crate::mapview::MapView;
-use crate::msgs::{cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, stamp};
-use crate::topics;
-use crate::wire::{self, Counters, Ownership, Participant, Reject};
+use crate::protocol::mapview::MapView;
+use crate::protocol::msgs::{
+    cdr_encode, foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, stamp,
+};
+use crate::protocol::topics;
+use crate::protocol::wire::{self, Counters, Ownership, Participant, Reject};
 use anyhow::{bail, Result};
 use std::collections::{BTreeMap, BTreeSet, HashSet};
 use std::time::{Duration, Instant};
@@ -59,8 +61,8 @@ impl Sample {
         self.sim_stamp().map(|t| t.sec.max(0) as u32)
     }
 
-    fn sim_stamp(&self) -> Option<&crate::msgs::builtin_interfaces::Time> {
-        use crate::msgs::RosMessage;
+    fn sim_stamp(&self) -> Option<&crate::protocol::msgs::builtin_interfaces::Time> {
+        use crate::protocol::msgs::RosMessage;
         match self {
             Sample::Requests(m) => m.sim_stamp(),
             Sample::Drivers(m) => m.sim_stamp(),
@@ -119,7 +121,7 @@ impl Sample {
     }
 }
 
-/// The bag channel of a recorded topic (the order of [`topics::RECORDED`]).
+/// The bag channel of a recorded topic (the order of [`crate::protocol::topics::RECORDED`]).
 fn channel(t: &topics::Topic) -> usize {
     topics::recorded_channel(t).expect("the recorder records this topic")
 }
@@ -128,7 +130,7 @@ fn channel(t: &topics::Topic) -> usize {
 pub const MAP_CHANNEL: usize = topics::RECORDED.len();
 
 /// Nanoseconds of a stamp (negative stamps, refused elsewhere, count as 0).
-fn stamp_ns(t: &crate::msgs::builtin_interfaces::Time) -> u64 {
+fn stamp_ns(t: &crate::protocol::msgs::builtin_interfaces::Time) -> u64 {
     (t.sec.max(0) as u64) * 1_000_000_000 + t.nanosec as u64
 }
 

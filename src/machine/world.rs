@@ -14,15 +14,15 @@
 //! running, minus the assignments no longer valid (`late_assignments_dropped`).
 
 use super::Journal;
-use crate::city::RoadNetwork;
-use crate::demand::RequestSpec;
-use crate::metrics::EpisodeMetrics;
-use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs, stamp};
-use crate::parts::{Assembler, Order, Pushed};
-use crate::scenario::Setup;
-use crate::topics;
-use crate::wire::{self, Participant, Reject};
-use crate::world::{ApplyError, Assignment, Event, Fleet, World};
+use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs, stamp};
+use crate::protocol::parts::{Assembler, Order, Pushed};
+use crate::protocol::topics;
+use crate::protocol::wire::{self, Participant, Reject};
+use crate::sim::city::RoadNetwork;
+use crate::sim::demand::RequestSpec;
+use crate::sim::metrics::EpisodeMetrics;
+use crate::sim::scenario::Setup;
+use crate::sim::world::{ApplyError, Assignment, Event, Fleet, World};
 use anyhow::{bail, Context as _, Result};
 use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::sync::Arc;
@@ -71,7 +71,7 @@ pub struct Config {
     /// The episode seed (the scenario is `setup.scenario(seed)`).
     pub seed: u64,
     /// Also wait for a recorder: to join, and (lockstep) never more than
-    /// [`topics::RECORDER_MAX_LAG_TICKS`] ahead of its `Progress`.
+    /// [`crate::protocol::topics::RECORDER_MAX_LAG_TICKS`] ahead of its `Progress`.
     pub with_recorder: bool,
     pub clock: Clock,
     /// How long to wait for the joins.
@@ -137,7 +137,7 @@ enum Phase {
 pub struct WorldMachine {
     cfg: Config,
     net: Arc<RoadNetwork>,
-    warmup_policy: crate::baseline::Baseline,
+    warmup_policy: crate::policy::baseline::Baseline,
     world: World,
     requests_by_id: HashMap<u64, RequestSpec>,
     nonce: u64,
@@ -206,7 +206,7 @@ struct Resuming {
 
 /// At most this many published samples are kept for a handover; beyond, the oldest are dropped
 /// (a consumer that lags that far then ends at a handover, naming the samples lost). Lockstep never
-/// comes near: the world runs at most [`topics::RECORDER_MAX_LAG_TICKS`] ahead of its consumers.
+/// comes near: the world runs at most [`crate::protocol::topics::RECORDER_MAX_LAG_TICKS`] ahead of its consumers.
 pub const MAX_REPLAY_LOG: usize = 200_000;
 
 /// Silence of the match-maker (recorder) after which the `JOINED` of another one takes over the
@@ -578,7 +578,7 @@ impl WorldMachine {
         self.advance(now)
     }
 
-    /// A `Progress` sample: JOINED makes its sender the role's owner (see [`wire::Owners`]);
+    /// A `Progress` sample: JOINED makes its sender the role's owner (see [`crate::protocol::wire::Owners`]);
     /// HOLDS of the recorder advances its tick, DONE of the match_maker ends its part.
     pub fn on_progress(
         &mut self,
@@ -1152,7 +1152,7 @@ impl WorldMachine {
 /// the current tick's.
 fn batch_assembler(clock: Clock) -> Assembler<rm::Assignments> {
     let open = if clock == Clock::Lockstep { 1 } else { 4 };
-    Assembler::new(open, crate::batch::MAX_BATCH_SIDE, Order::Any)
+    Assembler::new(open, crate::sim::batch::MAX_BATCH_SIDE, Order::Any)
 }
 
 fn duplicate(tick: u32) -> Reject {

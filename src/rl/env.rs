@@ -1,9 +1,9 @@
 //! The match-timing MDP (paper §3) over the world, with potential-based reward shaping.
 //!
 //! * **State / observation** s_t = [T_t, ΔT_t, N_p, W̄_p, W_max, N_d], taken after the tick's
-//!   arrivals and expiries ([`Features::Paper`]); [`Features::Extended`] adds what a dispatcher
+//!   arrivals and expiries ([`crate::policy::features::Features::Paper`]); [`crate::policy::features::Features::Extended`] adds what a dispatcher
 //!   also sees (time of day, recent arrivals, idle-driver trend, time since the last dispatch, and
-//!   the quality of the batch a match now would make). The network sees it normalised ([`normalise`]).
+//!   the quality of the batch a match now would make). The network sees it normalised ([`crate::policy::features::normalise`]).
 //! * **Action** a_t ∈ {0 skip, 1 match}.
 //! * **Reward** ([`RewardTarget`]). The paper's: R^H = −(φ·R_m + R_w), R^P = −(φ·R_m + τ·R_d + R_w)
 //!   with R_m = Δt·N_unmatched after the action, R_w = f_pick and R_d = f_detour of the batch when
@@ -11,7 +11,7 @@
 //!   formula serves both modes. The scored target counts the same terms for the *scored* requests
 //!   only (pickup per rider) and charges each scored cancellation the scenario's penalty, so that
 //!   with φ = τ = 1 the undiscounted return is exactly −(the headline numerator): −Σ over scored
-//!   requests of their drained wait ([`crate::metrics::EpisodeMetrics::avg_wait_drained_s`] ×
+//!   requests of their drained wait ([`crate::sim::metrics::EpisodeMetrics::avg_wait_drained_s`] ×
 //!   requests). The policy decides through the drain, so leaving work at the horizon is charged.
 //! * Optional **terminal cost** (not in the paper, see [`RewardConfig::terminal_cost`]).
 //! * **PBRS** Φ(s) = −(f_pick(s) + f_detour(s)) of the batch a match at s *would* produce
@@ -23,45 +23,12 @@
 //! costs one extra batch per *skipped* tick only; the extended observation's preview is that
 //! same batch.
 
-use crate::scenario::Setup;
-use crate::world::{Observation, World};
+use crate::policy::Observation;
+use crate::sim::scenario::Setup;
+use crate::sim::world::World;
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
-
-/// Which observation the policy sees.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "lowercase")]
-pub enum Features {
-    /// The paper's six: [T_t, ΔT_t, N_p, W̄_p, W_max, N_d].
-    #[default]
-    Paper,
-    /// The six, then time of day, arrivals of the last minute, idle-driver trend over the last
-    /// minute, time since the last dispatch, and the batch a match now would make: the fraction of
-    /// waiting requests it dispatches, its f_pick and its f_detour per dispatched rider.
-    Extended,
-}
-
-impl Features {
-    /// Length of the observation vector.
-    pub fn dim(self) -> usize {
-        match self {
-            Features::Paper => 6,
-            Features::Extended => 13,
-        }
-    }
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Features::Paper => "paper",
-            Features::Extended => "extended",
-        }
-    }
-    /// Whether the observation needs [`Observation::preview`] (one matching per tick).
-    pub fn needs_preview(self) -> bool {
-        self == Features::Extended
-    }
-}
 
 /// What the reward accounts for (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -125,90 +92,6 @@ impl Default for RewardConfig {
     }
 }
 
-/// Scales that bring the observation to O(1) for the network:
-/// T_t / duration, ΔT_t / 60 s, N_p and N_d / (expected requests per 60 s of the scenario),
-/// W̄_p and W_max / cancellation time (300 s); extended: (hour of day − 12) / 12, arrivals and the
-/// idle trend of the last minute / the same count, time since the last dispatch / 60 s, the
-/// preview's dispatched fraction as is and its per-rider f_pick and f_detour / 300 s.
-/// They depend on the scenario only, never on the episode.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct ObsScales {
-    /// Show the policy 0 instead of T_t (`train --observe-time off`, not in the paper): it then
-    /// cannot tell that the horizon is near. Absent in older checkpoints = false.
-    #[serde(default)]
-    pub hide_time: bool,
-    /// Absent in older checkpoints = the paper's six.
-    #[serde(default)]
-    pub features: Features,
-    pub duration_s: f64,
-    pub interval_s: f64,
-    pub count: f64,
-    pub wait_s: f64,
-}
-
-impl ObsScales {
-    pub fn for_setup(setup: &Setup) -> Self {
-        let per_minute = setup.expected_requests_per_minute().max(1.0);
-        ObsScales {
-            hide_time: false,
-            features: Features::Paper,
-            duration_s: setup.spec.duration_s as f64,
-            interval_s: 60.0,
-            count: per_minute,
-            wait_s: setup.world.cancel_after_s as f64,
-        }
-    }
-
-    pub fn dim(&self) -> usize {
-        self.features.dim()
-    }
-}
-
-/// The normalised observation the policy network sees (length [`ObsScales::dim`]).
-pub fn normalise(obs: &Observation, s: &ObsScales) -> Vec<f32> {
-    let mut x = Vec::with_capacity(s.dim());
-    normalise_into(obs, s, &mut x);
-    x
-}
-
-/// [`normalise`], appending to `out`.
-pub fn normalise_into(obs: &Observation, s: &ObsScales, out: &mut Vec<f32>) {
-    let t = if s.hide_time {
-        0.0
-    } else {
-        obs.t as f64 / s.duration_s
-    };
-    let paper = [
-        t,
-        obs.since_last_match_s as f64 / s.interval_s,
-        obs.unmatched as f64 / s.count,
-        obs.mean_wait_s / s.wait_s,
-        obs.max_wait_s / s.wait_s,
-        obs.idle_drivers as f64 / s.count,
-    ];
-    out.extend(paper.iter().map(|&v| v as f32));
-    if s.features == Features::Extended {
-        let p = obs.preview.unwrap_or_default();
-        let per_rider = |v: f64| {
-            if p.riders == 0 {
-                0.0
-            } else {
-                v / p.riders as f64 / s.wait_s
-            }
-        };
-        let extended = [
-            (obs.clock_s as f64 / 3600.0 - 12.0) / 12.0,
-            obs.arrivals_recent as f64 / s.count,
-            obs.idle_trend as f64 / s.count,
-            obs.since_dispatch_s as f64 / s.interval_s,
-            p.riders as f64 / obs.unmatched.max(1) as f64,
-            per_rider(p.f_pick_s),
-            per_rider(p.f_detour_s),
-        ];
-        out.extend(extended.iter().map(|&v| v as f32));
-    }
-}
-
 /// What one step returns.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Transition {
@@ -267,14 +150,14 @@ impl MatchTimingEnv {
         setup: Arc<Setup>,
         reward: RewardConfig,
         preview: bool,
-        scenario: crate::demand::Scenario,
+        scenario: crate::sim::demand::Scenario,
     ) -> Result<Self> {
         let mut env = Self::new(setup, reward).with_preview(preview);
         env.reset_to(scenario)?;
         Ok(env)
     }
 
-    fn reset_to(&mut self, scenario: crate::demand::Scenario) -> Result<Observation> {
+    fn reset_to(&mut self, scenario: crate::sim::demand::Scenario) -> Result<Observation> {
         let mut world = self.setup.warmed_up_world(scenario)?;
         self.obs = self.observe(&mut world)?;
         self.phi_now = self.potential(&mut world)?;

@@ -4,7 +4,6 @@
 
 pub mod env;
 pub mod gae;
-pub mod mlp;
 pub mod normalize;
 #[cfg(feature = "rl")]
 pub mod ppo;

@@ -8,12 +8,13 @@
 //! * actions and minibatch permutations are drawn from our own seeded RNG (saved on resume too);
 //! * environments are the world of this crate, stepped in parallel ([`super::vec_env`]).
 
-use super::env::{Features, ObsScales, RewardConfig};
+use super::env::RewardConfig;
 use super::gae::gae;
-use super::mlp::CheckpointMeta;
 use super::normalize::RewardNormalizer;
 use super::vec_env::{EnvPosition, FinishedEpisode, VecEnv};
-use crate::scenario::Setup;
+use crate::policy::features::{Features, ObsScales};
+use crate::policy::learned::CheckpointMeta;
+use crate::sim::scenario::Setup;
 use anyhow::{ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::seq::SliceRandom;
@@ -404,7 +405,7 @@ impl TrainOptions {
         ObsScales {
             hide_time: self.hide_time,
             features: self.features,
-            ..ObsScales::for_setup(setup)
+            ..setup.obs_scales()
         }
     }
 }
@@ -849,7 +850,7 @@ fn save_checkpoint(
 pub fn write_checkpoint(agent: &Agent, path: &Path, meta: &CheckpointMeta) -> Result<()> {
     Tensor::write_safetensors(&agent.parameters(), path)?;
     std::fs::write(
-        super::mlp::meta_path(path),
+        crate::policy::learned::meta_path(path),
         serde_json::to_string_pretty(meta)? + "\n",
     )?;
     Ok(())

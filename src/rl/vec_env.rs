@@ -4,9 +4,10 @@
 //! [`episode_seed`]`(Training, base_seed, k · num_envs + i)`: every episode of a run is distinct,
 //! and none is an evaluation episode.
 
-use super::env::{normalise_into, MatchTimingEnv, ObsScales, RewardConfig, Transition};
-use crate::metrics::EpisodeMetrics;
-use crate::scenario::{episode_seed, SeedPurpose, Setup};
+use super::env::{MatchTimingEnv, RewardConfig, Transition};
+use crate::policy::features::{normalise_into, ObsScales};
+use crate::sim::metrics::EpisodeMetrics;
+use crate::sim::scenario::{episode_seed, SeedPurpose, Setup};
 use anyhow::{ensure, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};

@@ -6,9 +6,9 @@
 use super::{after, publisher, samples, subscription, RosArgs};
 pub use crate::machine::world::{Clock, Outcome};
 use crate::machine::world::{Config, Output, WorldMachine};
-use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs};
-use crate::scenario::Setup;
-use crate::topics;
+use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs};
+use crate::protocol::topics;
+use crate::sim::scenario::Setup;
 use anyhow::{bail, Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
@@ -263,7 +263,7 @@ fn serve(
                     Output::Snapshot(mut m) => {
                         (m.requests_seq, m.driver_states_seq, m.events_seq) = published.get();
                         let tick = m.tick;
-                        for part in crate::parts::snapshot_parts(m, budget)
+                        for part in crate::protocol::parts::snapshot_parts(m, budget)
                             .map_err(|r| anyhow::anyhow!("the snapshot of tick {tick}: {r}"))?
                         {
                             pub_snapshot

@@ -7,7 +7,7 @@
 
 use super::{NodeLog, RosArgs};
 use crate::machine::lifecycle::{Lifecycle, State, TRANSITIONS};
-use crate::msgs::lifecycle_msgs as lc;
+use crate::protocol::msgs::lifecycle_msgs as lc;
 use anyhow::{Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::{Name, Node, ServiceTypeName};
@@ -199,7 +199,7 @@ pub fn serve(
 }
 
 /// `transition_event`: reliable, volatile, as rclcpp offers it.
-const EVENTS_QOS: crate::topics::Qos = crate::topics::Qos {
+const EVENTS_QOS: crate::protocol::topics::Qos = crate::protocol::topics::Qos {
     reliable: true,
     transient_local: false,
     depth: 10,

@@ -7,9 +7,9 @@ use super::{after, call_match_batch, publisher, samples, subscription, RosArgs};
 use crate::data::RoadData;
 pub use crate::machine::match_maker::EpisodeSummary;
 use crate::machine::match_maker::{Config, MatchMaker, Output};
-use crate::msgs::ridematch_msgs as rm;
-use crate::topics;
-use crate::wire::Counters;
+use crate::protocol::msgs::ridematch_msgs as rm;
+use crate::protocol::topics;
+use crate::protocol::wire::Counters;
 use anyhow::{bail, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
@@ -51,7 +51,7 @@ enum Input {
     Snapshot(Sample<rm::WorldSnapshot>),
 }
 
-type Sample<T> = Result<(T, crate::wire::Participant), crate::wire::Reject>;
+type Sample<T> = Result<(T, crate::protocol::wire::Participant), crate::protocol::wire::Reject>;
 
 #[derive(Debug, serde::Serialize)]
 pub struct Outcome {
@@ -310,7 +310,7 @@ fn serve(
                             let t = whole.tick;
                             // In parts when larger than one sample; the world joins them.
                             for part in
-                                crate::parts::assignments_parts(whole, call.sample_budget)
+                                crate::protocol::parts::assignments_parts(whole, call.sample_budget)
                                     .map_err(|r| anyhow::anyhow!("assignments of tick {t}: {r}"))?
                             {
                                 pub_assignments

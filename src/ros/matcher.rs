@@ -3,12 +3,12 @@
 
 use super::{after, reject, samples, spin, subscription, RosArgs};
 
-use crate::city::RoadNetwork;
 use crate::matching::Mode;
-use crate::msgs::ridematch_msgs as rm;
-use crate::parts::{BatchServer, Serve};
-use crate::topics;
-use crate::wire::{self, Counters, Reject};
+use crate::protocol::msgs::ridematch_msgs as rm;
+use crate::protocol::parts::{BatchServer, Serve};
+use crate::protocol::topics;
+use crate::protocol::wire::{self, Counters, Reject};
+use crate::sim::city::RoadNetwork;
 use anyhow::Result;
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
@@ -88,7 +88,7 @@ fn serve(
         return Ok(());
     }
     let mut stops = up.stops().fuse();
-    let mut owners = crate::wire::Owners::default();
+    let mut owners = crate::protocol::wire::Owners::default();
     // Episodes seen, by nonce, until a match_maker joins one of them.
     let mut candidates: std::collections::HashMap<u64, (wire::Participant, rm::Episode)> =
         Default::default();
@@ -213,7 +213,7 @@ fn serve(
                                 super::rss_mb().unwrap_or(f64::NAN),
                                 super::heap_in_use_mb().unwrap_or(f64::NAN)
                             ));
-                            owners = crate::wire::Owners::default();
+                            owners = crate::protocol::wire::Owners::default();
                             served_by = None;
                             last_tick = None;
                             paced = false;
@@ -256,8 +256,8 @@ fn serve(
 /// `first-dispatch`, `fixed:30` and `fixed:60` (small, typical and large pools).
 pub fn bench_latency(
     ros: &RosArgs,
-    setup_hailing: &crate::scenario::Setup,
-    setup_pooling: &crate::scenario::Setup,
+    setup_hailing: &crate::sim::scenario::Setup,
+    setup_pooling: &crate::sim::scenario::Setup,
     calls: usize,
 ) -> Result<()> {
     use crate::policy::{Baseline, TimingPolicy};
@@ -289,8 +289,11 @@ pub fn bench_latency(
         ];
         for mut p in policies {
             let name = p.name();
-            let seed =
-                crate::scenario::episode_seed(crate::scenario::SeedPurpose::Evaluation, 1, 0);
+            let seed = crate::sim::scenario::episode_seed(
+                crate::sim::scenario::SeedPurpose::Evaluation,
+                1,
+                0,
+            );
             let mut world = setup.world(setup.scenario(seed));
             let mut pools = Vec::new();
             while !world.is_done() {

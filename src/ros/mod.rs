@@ -6,7 +6,7 @@
 //! | `demand_generator` | [`demand_generator`] | the world: publishes requests, driver states, events, ticks and `/clock`; applies assignments |
 //! | `match_maker` | [`match_maker`] | keeps the pool from the topics, runs the timing policy every tick, calls the matcher |
 //! | `matcher` | [`matcher`] | the `MatchBatch` service |
-//! | `recorder` | [`recorder`] | writes every topic of [`crate::topics::RECORDED`] to a rosbag2-compatible MCAP bag |
+//! | `recorder` | [`recorder`] | writes every topic of [`crate::protocol::topics::RECORDED`] to a rosbag2-compatible MCAP bag |
 //!
 //! ## Lockstep protocol (docs/ARCHITECTURE.md, "Lockstep protocol")
 //! For tick t the world publishes the tick's requests, driver-state changes and events, then a
@@ -14,7 +14,7 @@
 //! only when it holds as many messages as the totals say (DDS orders samples per writer, not
 //! across topics), calls the matcher when it matches, publishes the `Assignments` and then the
 //! `MatchDecision` for t. The world applies them and only then runs tick t+1; it also never runs
-//! more than [`crate::topics::RECORDER_MAX_LAG_TICKS`] ahead of the recorder's `Progress`. Every
+//! more than [`crate::protocol::topics::RECORDER_MAX_LAG_TICKS`] ahead of the recorder's `Progress`. Every
 //! topic is reliable, with a KeepLast depth on both sides far beyond what a reader may lag (a
 //! whole default episode for the world's streams, over 100 ticks for the per-tick topics). So
 //! nothing is lost and a run is exactly the in-process `ridematch simulate` episode of the same
@@ -34,9 +34,9 @@ pub mod recorder;
 pub mod signals;
 pub mod watchdog;
 
-use crate::msgs::{ridematch_msgs as rm, RosMessage};
-use crate::topics::{Qos, Topic};
-use crate::wire::{Counters, Participant, Reject};
+use crate::protocol::msgs::{ridematch_msgs as rm, RosMessage};
+use crate::protocol::topics::{Qos, Topic};
+use crate::protocol::wire::{Counters, Participant, Reject};
 use anyhow::{Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::{
@@ -99,7 +99,7 @@ fn secured(
     let dir = keystore
         .join("enclaves")
         .join(enclave.trim_start_matches('/'));
-    for f in crate::keystore::ENCLAVE_FILES {
+    for f in crate::protocol::keystore::ENCLAVE_FILES {
         anyhow::ensure!(
             dir.join(f).is_file(),
             "the keystore enclave {} has no {f} (make it with launch_scripts/keystore.sh {})",
@@ -124,7 +124,7 @@ fn secured(
 }
 
 fn parse_sample_bytes(s: &str) -> Result<usize, String> {
-    use crate::parts::{LOOPBACK_SAMPLE_BYTES, MIN_SAMPLE_BYTES};
+    use crate::protocol::parts::{LOOPBACK_SAMPLE_BYTES, MIN_SAMPLE_BYTES};
     let n: usize = s
         .parse()
         .map_err(|_| format!("`{s}` is not a number of bytes"))?;
@@ -165,12 +165,12 @@ impl RosArgs {
         }
     }
 
-    /// Bytes per sample this node sends ([`crate::parts`]).
+    /// Bytes per sample this node sends ([`crate::protocol::parts`]).
     pub fn sample_budget(&self) -> usize {
         self.max_sample_bytes.unwrap_or(if self.all_interfaces {
-            crate::parts::NETWORK_SAMPLE_BYTES
+            crate::protocol::parts::NETWORK_SAMPLE_BYTES
         } else {
-            crate::parts::LOOPBACK_SAMPLE_BYTES
+            crate::protocol::parts::LOOPBACK_SAMPLE_BYTES
         })
     }
 
@@ -578,8 +578,8 @@ fn start_liveliness(
     threads: watchdog::DdsThreads,
     stop: smol::channel::Receiver<()>,
 ) -> Result<smol::channel::Receiver<ParticipantLost>> {
-    let publisher = publisher::<rm::Progress>(node, &crate::topics::HEARTBEAT)?;
-    let subscription = subscription::<rm::Progress>(node, &crate::topics::HEARTBEAT)?;
+    let publisher = publisher::<rm::Progress>(node, &crate::protocol::topics::HEARTBEAT)?;
+    let subscription = subscription::<rm::Progress>(node, &crate::protocol::topics::HEARTBEAT)?;
     let log = NodeLog::new(name, node);
     let me_name = node.fully_qualified_name();
     let (lost_tx, lost_rx) = smol::channel::bounded(1);
@@ -589,7 +589,7 @@ fn start_liveliness(
     std::thread::Builder::new()
         .name("heartbeat".into())
         .spawn(move || {
-            let mut live = crate::wire::Liveness::new(PEER_LEASE);
+            let mut live = crate::protocol::wire::Liveness::new(PEER_LEASE);
             let mut next_beat = std::time::Instant::now();
             let mut last_round = std::time::Instant::now();
             while !stop.is_closed() {
@@ -643,13 +643,13 @@ pub(crate) fn service_qos() -> QosProfile {
     qos(Qos {
         reliable: true,
         transient_local: false,
-        depth: crate::topics::SERVICE_DEPTH,
+        depth: crate::protocol::topics::SERVICE_DEPTH,
     })
 }
 
 fn match_batch_name(node: &Node) -> Result<(Name, ServiceTypeName)> {
     Ok((
-        resolved_name(node, crate::topics::MATCH_BATCH_SERVICE)?,
+        resolved_name(node, crate::protocol::topics::MATCH_BATCH_SERVICE)?,
         ServiceTypeName::new("ridematch_msgs", "MatchBatch"),
     ))
 }
@@ -688,7 +688,7 @@ pub fn wait_for_matcher(client: &MatchBatchClient, node: &Node, timeout: Duratio
     smol::block_on(async {
         futures::select! {
             _ = client.wait_for_service(node).fuse() => Ok(()),
-            _ = after(timeout).fuse() => Err(anyhow::anyhow!("no matcher serving {} within {timeout:?}", crate::topics::MATCH_BATCH_SERVICE)),
+            _ = after(timeout).fuse() => Err(anyhow::anyhow!("no matcher serving {} within {timeout:?}", crate::protocol::topics::MATCH_BATCH_SERVICE)),
         }
     })
 }
@@ -759,7 +759,7 @@ fn judge(
 }
 
 /// One `MatchBatch` of `request`, in parts when the pool or its answer exceeds one sample
-/// ([`crate::parts`]). `None`: the matcher refused the batch (logged and counted; it matches
+/// ([`crate::protocol::parts`]). `None`: the matcher refused the batch (logged and counted; it matches
 /// nobody). A matcher that lost the earlier parts (restarted) gets the whole batch once more.
 pub async fn call_match_batch(
     client: &MatchBatchClient,
@@ -769,7 +769,7 @@ pub async fn call_match_batch(
     log: &NodeLog,
     counters: &mut Counters,
 ) -> Result<Option<rm::MatchBatchResponse>> {
-    use crate::parts;
+    use crate::protocol::parts;
     let refused = |r: &rm::MatchBatchResponse, counters: &mut Counters| {
         log.warn(&format!(
             "matcher refused the batch of {label}: {}",
@@ -778,7 +778,7 @@ pub async fn call_match_batch(
         counters.handled("matcher_errors");
     };
     for _ in 0..2 {
-        let batch = crate::wire::new_nonce();
+        let batch = crate::protocol::wire::new_nonce();
         let calls = parts::pool_parts(request.clone(), batch, call.sample_budget)
             .map_err(|r| anyhow::anyhow!("cannot send the pool of {label}: {r}"))?;
         let mut answer = Vec::new();

@@ -6,7 +6,7 @@
 //!
 //! Names: an absolute name (`/x`) stays; a relative one (`x`) is resolved against the node's
 //! namespace; `~/x` against the node's fully qualified name. Remaps then apply to the resolved
-//! name (both sides of a rule are resolved the same way). Every topic of [`crate::topics`] is
+//! name (both sides of a rule are resolved the same way). Every topic of [`crate::protocol::topics`] is
 //! used as a relative name, so in namespace `/fleet_a` the world publishes
 //! `/fleet_a/ride/requests`, and two namespaced episodes share a domain without seeing each other.
 //!

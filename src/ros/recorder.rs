@@ -1,5 +1,5 @@
 //! `recorder`: a thin DDS shell over [`crate::machine::recorder::Recorder`]: subscribes to every
-//! topic of [`topics::RECORDED`] and writes them to a rosbag2-compatible bag ([`crate::bag`]) as
+//! topic of [`crate::protocol::topics::RECORDED`] and writes them to a rosbag2-compatible bag ([`crate::bag`]) as
 //! they arrive, like `ros2 bag record`. It knows the episode protocol, so it also reports its
 //! progress (the world never runs far ahead of it) and finishes a bag by itself once it holds the
 //! whole episode; episode after episode.
@@ -8,9 +8,9 @@ use super::now_ns;
 use super::{after, numbered_samples, publisher, samples, subscription, RosArgs};
 use crate::bag::BagWriter;
 use crate::machine::recorder::{Config, Output, Recorder, Sample, REJOIN_EVERY};
-use crate::msgs::{ridematch_msgs as rm, rosgraph_msgs};
-use crate::topics;
-use crate::wire::{Counters, Participant, Reject};
+use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs};
+use crate::protocol::topics;
+use crate::protocol::wire::{Counters, Participant, Reject};
 use anyhow::{bail, Context as _, Result};
 use futures::{FutureExt, StreamExt};
 use ros2_client::ParameterValue;
@@ -198,7 +198,7 @@ fn serve(
                                 let dir = out
                                     .map(Path::to_path_buf)
                                     .unwrap_or_else(|| bags_dir.join(&e.run_id));
-                                let earlier = crate::replay::continuable_bag(&dir, e.nonce)?;
+                                let earlier = crate::eval::replay::continuable_bag(&dir, e.nonce)?;
                                 match earlier {
                                     Some(last) => log.info(&format!("continuing the bag of episode {} in {} (its files hold ticks up to {last:?}): waiting for the world to take this recorder", e.run_id, dir.display())),
                                     None => log.info(&format!("recording episode {} to {}", e.run_id, dir.display())),

@@ -1,10 +1,10 @@
 //! Shared test fixtures: a small synthetic grid city and the real calibrated city (loaded once).
 #![allow(dead_code)]
 
-use ridematch::city::RoadNetwork;
 use ridematch::data::{
     CityData, DemandRate, DestinationCount, RoadEdge, RoadNode, SupplyRate, Zone,
 };
+use ridematch::sim::city::RoadNetwork;
 use std::sync::{Arc, OnceLock};
 
 /// Spacing of the synthetic grid, degrees (≈ 111 m north–south).

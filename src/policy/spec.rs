@@ -1,56 +1,12 @@
-//! Timing policies: given the observation s_t, match now or wait.
-//!
-//! | spec | rule |
-//! |---|---|
-//! | `first-dispatch` | match every tick |
-//! | `fixed:<k>` | match when ΔT_t ≥ k, i.e. every k seconds (t = k−1, 2k−1, …) |
-//! | `rule:<n>,<k>` | match when min(N_p, N_d) ≥ n (n matchable pairs have accumulated), or ΔT_t ≥ k |
-//! | `rule` | `rule:` with the thresholds tuned by `ridematch tune-rule` on `paper`, read from `data/policies/rule-<mode>.json` |
-//! | `rule@<scenario>` | the thresholds tuned on another scenario, `data/policies/rule-<mode>-<scenario>.json` |
-//!
-//! The rule is a fixed interval that fires early when the pools are rich: `rule:∞,k` = `fixed:k`.
-//! A rule on the oldest wait (W_max) was tried first and dropped: with supply below demand the
-//! pool keeps a backlog of requests no driver can serve yet, W_max stays near its cap, and the rule
-//! degenerates to first-dispatch (best tuned W_max rule on the training seeds: 133 s average total
-//! waiting against 117 s for `fixed:30`).
-//!
-//! | `ppo:<checkpoint>` | a learned actor ([`crate::rl::mlp`]), greedy; `simulate --sample` samples instead |
-//! | `ppo` | the shipped learned policy of the mode, `data/policies/ppo-<mode>.safetensors` |
-//!
-//! Every policy sees only the [`Observation`]; the preview in it is filled for policies that ask
-//! ([`TimingPolicy::wants_preview`]).
+//! Policy specs (`first-dispatch`, `fixed:<k>`, `rule…`, `ppo…`; the table in [`crate::policy`])
+//! and the factory that builds a [`TimingPolicy`] from one, reading tuned rules and learned
+//! checkpoints from the data directory.
 
 use crate::matching::Mode;
-use crate::world::Observation;
+use crate::policy::{Baseline, RuleThresholds, TimingPolicy};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-
-/// Decides, every tick, whether to run the matcher.
-pub trait TimingPolicy: Send {
-    /// Short name for tables (the spec it was built from).
-    fn name(&self) -> String;
-    /// `true` = match now (action 1), `false` = wait (action 0).
-    fn decide(&mut self, obs: &Observation) -> bool;
-    /// Called before each episode with its seed (stochastic policies seed their RNG from it).
-    fn reset(&mut self, _episode_seed: u64) {}
-    /// Whether `decide` needs [`Observation::preview`] (the batch a match now would make): the
-    /// caller then runs one matching per tick to fill it.
-    fn wants_preview(&self) -> bool {
-        false
-    }
-}
-
-pub use crate::baseline::{Baseline, RuleThresholds};
-
-impl TimingPolicy for Baseline {
-    fn name(&self) -> String {
-        Baseline::name(self)
-    }
-    fn decide(&mut self, obs: &Observation) -> bool {
-        Baseline::decide(self, obs)
-    }
-}
 
 /// The file `tune-rule` writes and `rule` reads.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -88,7 +44,7 @@ pub enum PolicySpec {
     Rule(RuleThresholds),
     /// A learned actor (`ppo:<checkpoint>`), greedy unless `sample`.
     Learned {
-        net: std::sync::Arc<crate::rl::mlp::ActorNet>,
+        net: std::sync::Arc<crate::policy::learned::ActorNet>,
         spec: String,
         sample: bool,
     },
@@ -136,8 +92,9 @@ impl PolicySpec {
             spec.strip_prefix("ppo:").map(std::path::PathBuf::from)
         };
         if let Some(path) = ppo_path {
-            let net = crate::rl::mlp::ActorNet::load(&path).with_context(|| format!("`{spec}`"))?;
-            crate::rl::mlp::ensure_mode(&net, mode, &path)?;
+            let net = crate::policy::learned::ActorNet::load(&path)
+                .with_context(|| format!("`{spec}`"))?;
+            crate::policy::learned::ensure_mode(&net, mode, &path)?;
             let stem = path.file_stem().map_or_else(
                 || path.display().to_string(),
                 |s| s.to_string_lossy().into_owned(),
@@ -186,7 +143,7 @@ impl PolicySpec {
                 } else {
                     spec.clone()
                 };
-                Box::new(crate::rl::mlp::LearnedPolicy::new(
+                Box::new(crate::policy::learned::LearnedPolicy::new(
                     net.clone(),
                     name,
                     *sample,

@@ -19,12 +19,12 @@
 //!
 //! The fraction of the headroom a policy captures is (best fixed − policy) / (best fixed − lookahead).
 
-use crate::experiment::{compare, PolicyResult, Progress};
-use crate::metrics::{EpisodeMetrics, MeanCi, Summary};
+use crate::eval::experiment::{compare, PolicyResult, Progress};
 use crate::policy::{PolicySpec, TimingPolicy};
-use crate::report::Yardstick;
-use crate::scenario::{episode_seed, SeedPurpose, Setup};
-use crate::world::World;
+use crate::sim::metrics::Yardstick;
+use crate::sim::metrics::{EpisodeMetrics, MeanCi, Summary};
+use crate::sim::scenario::{episode_seed, SeedPurpose, Setup};
+use crate::sim::world::World;
 use anyhow::Result;
 use rayon::prelude::*;
 use serde::Serialize;

@@ -21,8 +21,8 @@
 //! drivers, so an episode's demand does not depend on the policy (common random numbers) and
 //! changing `supply_scale` leaves the requests unchanged.
 
-use crate::city::{NodeId, RoadNetwork};
 use crate::data::{CityData, ZoneId, BINS_PER_DAY, BIN_SECONDS, WEEKDAYS};
+use crate::sim::city::{NodeId, RoadNetwork};
 use anyhow::{bail, ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};

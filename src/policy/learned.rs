@@ -6,10 +6,10 @@
 //! architecture, training progress). Simulation, the ROS nodes and the evaluator all decide with
 //! this forward pass, so every execution path makes identical decisions.
 
-use super::env::{normalise, ObsScales};
 use crate::matching::Mode;
+use crate::policy::features::{normalise, ObsScales};
+use crate::policy::Observation;
 use crate::policy::TimingPolicy;
-use crate::world::Observation;
 use anyhow::{bail, ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};

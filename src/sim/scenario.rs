@@ -13,12 +13,13 @@
 //! its own, and [`DemandModel::sample_config`] the requests and drivers, so every policy of a
 //! comparison runs on exactly the same episodes (common random numbers).
 
-use crate::baseline::Baseline;
-use crate::city::RoadNetwork;
 use crate::data::{CityData, ZoneId};
-use crate::demand::{DemandModel, RateShape, Scenario, ScenarioConfig, Shock};
 use crate::matching::{MatchParams, Mode, PickupCost, DEFAULT_MIN_DDR, DEFAULT_SPEED_KMH};
-use crate::world::{ApplyError, Fleet, World, WorldConfig};
+use crate::policy::baseline::Baseline;
+use crate::policy::features::{Features, ObsScales};
+use crate::sim::city::RoadNetwork;
+use crate::sim::demand::{DemandModel, RateShape, Scenario, ScenarioConfig, Shock};
+use crate::sim::world::{ApplyError, Fleet, World, WorldConfig};
 use anyhow::{bail, ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -749,6 +750,19 @@ impl Setup {
         Ok(world)
     }
 
+    /// The observation scales of a learned policy trained on this setup: they depend on the
+    /// scenario only, never on the episode.
+    pub fn obs_scales(&self) -> ObsScales {
+        ObsScales {
+            hide_time: false,
+            features: Features::Paper,
+            duration_s: self.spec.duration_s as f64,
+            interval_s: 60.0,
+            count: self.expected_requests_per_minute().max(1.0),
+            wait_s: self.world.cancel_after_s as f64,
+        }
+    }
+
     /// Mean expected requests per minute of the scored window over the scenario's episodes (the
     /// scale of the policy network's count features).
     pub fn expected_requests_per_minute(&self) -> f64 {
@@ -770,6 +784,17 @@ impl Setup {
     }
 }
 
+/// One row of the pairing sweep: a min_ddr and the best of the timing policies under it.
+#[derive(Debug, Clone, Serialize)]
+pub struct PairingRow {
+    pub min_ddr: f64,
+    /// The timing policy with the lowest mean headline under this threshold.
+    pub best_policy: String,
+    pub headline: crate::sim::metrics::MeanCi,
+    /// Share of served passengers who rode pooled.
+    pub pooled_share: f64,
+}
+
 const SWEEP_COMMENT: [&str; 2] = [
     "# Written by `ridematch tune-pairing`: the sweep that chose min_ddr (training episodes; the best",
     "# timing policy under each threshold, its mean headline metric and the share of riders pooled).",
@@ -782,7 +807,7 @@ pub fn with_pairing_sweep(
     text: &str,
     min_ddr: f64,
     command: &str,
-    rows: &[crate::experiment::PairingRow],
+    rows: &[PairingRow],
 ) -> Result<String> {
     let mut lines: Vec<String> = Vec::new();
     let (mut in_sweep, mut replaced, mut in_table) = (false, false, false);

@@ -3,7 +3,7 @@
 //! drive their warm-up with them (a scenario's `warmup_policy`) and [`crate::policy`] builds its
 //! baselines from them.
 
-use crate::world::Observation;
+use crate::policy::{Observation, TimingPolicy};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
@@ -101,4 +101,13 @@ fn parse_rule(spec: &str, args: &str) -> Result<Baseline> {
         min_pairs,
         max_interval_s,
     }))
+}
+
+impl TimingPolicy for Baseline {
+    fn name(&self) -> String {
+        Baseline::name(self)
+    }
+    fn decide(&mut self, obs: &Observation) -> bool {
+        Baseline::decide(self, obs)
+    }
 }

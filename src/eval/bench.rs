@@ -2,11 +2,11 @@
 //! by side with SciPy's `linear_sum_assignment` and networkx's `max_weight_matching` run by
 //! `tests/python/bench_reference.py` on the *same* instances (written to `--instances`).
 
-use crate::city::{NodeId, RoadNetwork};
 use crate::data::{self, CityData};
 use crate::matching::{min_cost_assignment, pairing, MatchParams, Mode};
 use crate::policy::{PolicySpec, TimingPolicy};
-use crate::scenario::{episode_seed, SeedPurpose, Setup};
+use crate::sim::city::{NodeId, RoadNetwork};
+use crate::sim::scenario::{episode_seed, SeedPurpose, Setup};
 use anyhow::{ensure, Context, Result};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// The Python reference (SciPy's `linear_sum_assignment`, networkx's `max_weight_matching`).
-const REFERENCE_SCRIPT: &str = include_str!("../tests/python/bench_reference.py");
+const REFERENCE_SCRIPT: &str = include_str!("../../tests/python/bench_reference.py");
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {

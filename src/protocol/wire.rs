@@ -4,12 +4,12 @@
 //! Each rejection has a [`Reject`] reason whose [`Reject::counter`] name is what the nodes count
 //! and publish on `/ridematch/counters`.
 
-use crate::city::{NodeId, RoadNetwork};
 use crate::data::RoadGraph;
-use crate::demand::RequestSpec;
 use crate::matching::{Mode, Sequence};
-use crate::msgs::{ridematch_msgs as rm, stamp, tick_of};
-use crate::world;
+use crate::protocol::msgs::{ridematch_msgs as rm, stamp, tick_of};
+use crate::sim::city::{NodeId, RoadNetwork};
+use crate::sim::demand::RequestSpec;
+use crate::sim::world;
 use std::collections::{BTreeMap, HashMap};
 use thiserror::Error;
 
@@ -406,7 +406,7 @@ impl Counters {
     }
 }
 
-pub fn tick_of_stamp(s: &crate::msgs::builtin_interfaces::Time) -> Result<u32, Reject> {
+pub fn tick_of_stamp(s: &crate::protocol::msgs::builtin_interfaces::Time) -> Result<u32, Reject> {
     tick_of(s).ok_or(Reject::BadStamp {
         sec: s.sec,
         nanosec: s.nanosec,
@@ -468,7 +468,7 @@ fn check_node(
     let (nlon, nlat) = net.lon_lat(node);
     let ok = lat.is_finite()
         && lon.is_finite()
-        && crate::city::haversine_m(lon, lat, nlon, nlat) <= MAX_COORDINATE_OFFSET_M;
+        && crate::sim::city::haversine_m(lon, lat, nlon, nlat) <= MAX_COORDINATE_OFFSET_M;
     if !ok {
         return Err(Reject::BadCoordinates { node, lat, lon });
     }

@@ -1,5 +1,5 @@
 //! ROS 2 message types, generated at build time from the interface package in `msg/`
-//! (`ridematch_msgs`) and the standard definitions vendored in `src/msgs/std/`, so the Rust
+//! (`ridematch_msgs`) and the standard definitions vendored in `src/protocol/msgs/std/`, so the Rust
 //! structs and the `.msg` files cannot drift: the field order of each struct *is* the `.msg`
 //! order, which is what CDR (the ROS 2 wire format) serialises.
 //!

@@ -1,15 +1,15 @@
 //! Running policies on episodes: the engine behind `simulate` and `tune-rule`.
 //!
 //! Episode `i` of a run with base seed `s` uses the episode of [`episode_seed`]`(purpose, s, i)`
-//! (see [`crate::scenario`]); every policy of a comparison runs on that same episode (common random
+//! (see [`crate::sim::scenario`]); every policy of a comparison runs on that same episode (common random
 //! numbers), after the same warm-up. Episodes run
 //! in parallel (rayon) and are collected in index order, so results do not depend on thread count.
 
-use crate::demand::Scenario;
-use crate::metrics::{EpisodeMetrics, Summary};
 use crate::policy::{PolicySpec, RuleThresholds, TimingPolicy};
-use crate::report::Yardstick;
-use crate::scenario::{episode_seed, SeedPurpose, Setup};
+use crate::sim::demand::Scenario;
+use crate::sim::metrics::Yardstick;
+use crate::sim::metrics::{EpisodeMetrics, Summary};
+use crate::sim::scenario::{episode_seed, PairingRow, SeedPurpose, Setup};
 use anyhow::Result;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -142,17 +142,6 @@ pub fn tune_rule(
 /// The default min_ddr values `tune-pairing` sweeps.
 pub const PAIRING_GRID_MIN_DDR: [f64; 8] = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
 
-/// One row of the pairing sweep: a min_ddr and the best of the timing policies under it.
-#[derive(Debug, Clone, Serialize)]
-pub struct PairingRow {
-    pub min_ddr: f64,
-    /// The timing policy with the lowest mean headline under this threshold.
-    pub best_policy: String,
-    pub headline: crate::metrics::MeanCi,
-    /// Share of served passengers who rode pooled.
-    pub pooled_share: f64,
-}
-
 /// Sweeps the pooling threshold on training episodes: for every `min_ddr`, every timing policy of
 /// `policies` on the same episodes; rows in `min_ddr` order, and the index of the best row.
 pub fn tune_pairing(
@@ -186,7 +175,7 @@ pub fn tune_pairing(
             progress,
         )?;
         let mean =
-            |r: &PolicyResult| crate::metrics::MeanCi::of(r.per_episode(|e| yardstick.of(e)));
+            |r: &PolicyResult| crate::sim::metrics::MeanCi::of(r.per_episode(|e| yardstick.of(e)));
         let best = results
             .iter()
             .min_by(|a, b| mean(a).mean.total_cmp(&mean(b).mean))

@@ -1,5 +1,5 @@
 //! DDS Security documents, SROS2 style, written from the topic table: one governance document for
-//! the domain and, per node, a permissions grant that allows exactly the topics [`crate::topics`]
+//! the domain and, per node, a permissions grant that allows exactly the topics [`crate::protocol::topics`]
 //! says the node publishes and reads (plus what every ROS 2 node uses: `/rosout`, `/clock`,
 //! parameter events, its own parameter services, `ros_discovery_info`), everything else denied.
 //! `launch_scripts/keystore.sh` makes the certificate authorities and identities with openssl,
@@ -7,10 +7,10 @@
 //!
 //! One source of truth: a node whose row in the topic table is wrong cannot talk under security.
 
-use crate::topics::{self, Topic};
+use crate::protocol::topics::{self, Topic};
 
 /// The nodes that get an identity (each its own enclave in the keystore).
-pub use crate::topics::NODES;
+pub use crate::protocol::topics::NODES;
 
 /// The files of one enclave (SROS2's names, which rustdds reads).
 pub const ENCLAVE_FILES: [&str; 6] = [

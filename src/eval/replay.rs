@@ -2,7 +2,7 @@
 //! and supply through other timing policies (`ridematch evaluate`).
 //!
 //! [`Recording::metrics`] recomputes [`EpisodeMetrics`] from the messages with the world's own
-//! counting rules (see [`crate::metrics`]): served passengers and their planned pickup/detour from
+//! counting rules (see [`crate::sim::metrics`]): served passengers and their planned pickup/detour from
 //! `MATCHED` events (summed in event order, so the floating-point totals are bit-identical to the
 //! live world's), cancellations from `CANCELLED`, driver idle spells from `DriverState`
 //! transitions, decisions from `/match/decisions`. Nothing is read from the world's internals.
@@ -12,15 +12,15 @@
 //! demand; the recorded policy itself reproduces the recorded metrics (a test checks it).
 
 use crate::bag::{read_bag, BagContents};
-use crate::demand::{DriverSpec, RateShape, RequestSpec, Scenario, ScenarioConfig, Shock};
-use crate::experiment::{run_episode, PolicyResult};
+use crate::eval::experiment::{run_episode, PolicyResult};
 use crate::matching::{MatchParams, Mode, PickupCost};
-use crate::metrics::{EpisodeMetrics, Summary};
-use crate::msgs::{cdr_decode, ridematch_msgs as rm, rosgraph_msgs, tick_of};
 use crate::policy::PolicySpec;
-use crate::scenario::Setup;
-use crate::topics;
-use crate::world::{Fleet, WorldConfig};
+use crate::protocol::msgs::{cdr_decode, ridematch_msgs as rm, rosgraph_msgs, tick_of};
+use crate::protocol::topics;
+use crate::sim::demand::{DriverSpec, RateShape, RequestSpec, Scenario, ScenarioConfig, Shock};
+use crate::sim::metrics::{EpisodeMetrics, Summary};
+use crate::sim::scenario::Setup;
+use crate::sim::world::{Fleet, WorldConfig};
 use anyhow::{bail, Context, Result};
 use std::collections::HashMap;
 use std::path::Path;
@@ -392,7 +392,7 @@ pub fn replay(
     let mut setup = Setup::new(&data, rec.scenario_config()?, rec.world_config()?)?;
     let recorded = &rec.episode()?.warmup_policy;
     if !recorded.is_empty() {
-        setup.spec.warmup_policy = crate::baseline::Baseline::parse_explicit(recorded)
+        setup.spec.warmup_policy = crate::policy::baseline::Baseline::parse_explicit(recorded)
             .context("the recorded warm-up policy")?;
     }
     let e = rec.episode()?;

@@ -2,7 +2,7 @@
 //! over episodes.
 //!
 //! Counting rules (only *scored* requests count: those arriving in the scenario's scored window,
-//! see [`crate::world`]; warm-up and post-window arrivals are served but never counted):
+//! see [`crate::sim::world`]; warm-up and post-window arrivals are served but never counted):
 //! * **Headline — drained average total waiting** ([`EpisodeMetrics::avg_wait_drained_s`]): over
 //!   *every* scored request, served ones count matching + pickup + detour, a cancelled one its
 //!   `cancel_after_s` of waiting plus the scenario's `cancel_penalty_s`, one still unresolved at the
@@ -285,6 +285,48 @@ impl Summary {
             avg_driver_idle_s: m(&|e| e.avg_driver_idle_s()),
             decisions: m(&|e| e.decisions as f64),
             interval_histogram: hist.into_iter().collect(),
+        }
+    }
+}
+
+/// Which number ranks the policies (the `*` and the paired Δ column).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Yardstick {
+    /// Average total waiting over every scored request, cancellations charged (drained scenarios).
+    Drained,
+    /// The paper's average total waiting per served passenger (scenarios without drain, e.g. `paper`).
+    PerServed,
+}
+
+impl Yardstick {
+    /// The headline of a scenario: drained when it drains, the paper's per-served metric otherwise.
+    pub fn for_drain(drain: bool) -> Self {
+        if drain {
+            Yardstick::Drained
+        } else {
+            Yardstick::PerServed
+        }
+    }
+
+    pub fn of(self, e: &EpisodeMetrics) -> f64 {
+        match self {
+            Yardstick::Drained => e.avg_wait_drained_s(),
+            Yardstick::PerServed => e.avg_total_waiting_s(),
+        }
+    }
+
+    /// The same metric over episodes (mean ± CI of the episodes' values).
+    pub fn of_summary(self, s: &Summary) -> MeanCi {
+        match self {
+            Yardstick::Drained => s.avg_wait_drained_s,
+            Yardstick::PerServed => s.avg_total_waiting_s,
+        }
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Yardstick::Drained => "average total waiting over all scored requests (drained)",
+            Yardstick::PerServed => "average total waiting per served passenger (the paper's)",
         }
     }
 }

@@ -9,11 +9,11 @@
 //! `road` snaps every point to its nearest road node and uses shortest road distances;
 //! `haversine` uses great-circle distances (Earth radius 6,371,008.8 m).
 
-use crate::city::{haversine_m, NodeId, RoadNetwork};
 use crate::data::finite_lon_lat;
 use crate::matching::{
     solve_batch, MatchParams, Mode, PickupCost, Sequence, DEFAULT_MIN_DDR, DEFAULT_SPEED_KMH,
 };
+use crate::sim::city::{haversine_m, NodeId, RoadNetwork};
 use anyhow::{bail, ensure, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::HashSet;

@@ -8,7 +8,7 @@
 //! The recorder feeds it live and writes `/ride/map` into the bag; `ridematch map` feeds it a
 //! recording after the fact.
 
-use crate::msgs::{ridematch_msgs as rm, tick_of};
+use crate::protocol::msgs::{ridematch_msgs as rm, tick_of};
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, HashMap};
 
@@ -72,7 +72,7 @@ impl MapView {
     }
 
     /// Inputs stamped before the last rendered tick are applied at the next one (never lost).
-    fn push(&mut self, stamp: &crate::msgs::builtin_interfaces::Time, input: Input) {
+    fn push(&mut self, stamp: &crate::protocol::msgs::builtin_interfaces::Time, input: Input) {
         let t = tick_of(stamp).unwrap_or(0).max(self.next_tick);
         self.pending.entry(t).or_default().push(input);
     }
@@ -217,7 +217,7 @@ mod tests {
 
     fn driver(t: u32, id: u64, status: u8) -> rm::DriverState {
         rm::DriverState {
-            stamp: crate::msgs::stamp(t),
+            stamp: crate::protocol::msgs::stamp(t),
             id,
             status,
             lon: -73.98,

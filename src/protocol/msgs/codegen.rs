@@ -1,7 +1,7 @@
 // Compiled into build.rs (`#[path]`), not into the crate.
 //! Generates the Rust message types from the ROS 2 interface files (`.msg`, `.srv`) so the two can
 //! never drift: `msg/` (package `ridematch_msgs`) and the few standard ROS definitions the project
-//! uses, vendored under `src/msgs/std/<package>/msg/`.
+//! uses, vendored under `src/protocol/msgs/std/<package>/msg/`.
 //!
 //! Supported subset of the ROS 2 interface language (everything the project's files use; anything
 //! else is a build error, never a silent mistranslation): primitive types, `string` and bounded
@@ -270,7 +270,7 @@ fn rust_type(ty: &FieldType) -> String {
     let base = match &ty.base {
         Base::Primitive(_, rust) => rust.to_string(),
         Base::String(_) => "String".into(),
-        Base::Nested(pkg, name) => format!("crate::msgs::{pkg}::{}", rust_name(name)),
+        Base::Nested(pkg, name) => format!("crate::protocol::msgs::{pkg}::{}", rust_name(name)),
     };
     match ty.array {
         None => base,
@@ -508,7 +508,11 @@ pub fn generate(interfaces: &[Interface]) -> Result<String, String> {
             }
             writeln!(out, "    }}").unwrap();
             let def = full_definition(ty, &all)?;
-            writeln!(out, "    impl crate::msgs::RosMessage for {name} {{").unwrap();
+            writeln!(
+                out,
+                "    impl crate::protocol::msgs::RosMessage for {name} {{"
+            )
+            .unwrap();
             writeln!(out, "        const PACKAGE: &'static str = {pkg:?};").unwrap();
             writeln!(out, "        const KIND: &'static str = {:?};", ty.kind).unwrap();
             writeln!(out, "        const NAME: &'static str = {:?};", ty.name).unwrap();
@@ -535,7 +539,7 @@ pub fn generate(interfaces: &[Interface]) -> Result<String, String> {
             if let Some(f) = stamp_field {
                 writeln!(
                     out,
-                    "        fn sim_stamp(&self) -> Option<&crate::msgs::builtin_interfaces::Time> {{ Some(&self.{}) }}",
+                    "        fn sim_stamp(&self) -> Option<&crate::protocol::msgs::builtin_interfaces::Time> {{ Some(&self.{}) }}",
                     field_ident(&f.name)
                 )
                 .unwrap();

@@ -1,52 +1,10 @@
 //! Text tables in the layout of the paper's Tables II (hailing) and III (pooling), with the drained
 //! headline beside the paper's per-served columns.
 
-use crate::experiment::PolicyResult;
+use crate::eval::experiment::PolicyResult;
 use crate::matching::Mode;
-use crate::metrics::{EpisodeMetrics, MeanCi, Summary};
+use crate::sim::metrics::Yardstick;
 use std::fmt::Write;
-
-/// Which number ranks the policies (the `*` and the paired Δ column).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Yardstick {
-    /// Average total waiting over every scored request, cancellations charged (drained scenarios).
-    Drained,
-    /// The paper's average total waiting per served passenger (scenarios without drain, e.g. `paper`).
-    PerServed,
-}
-
-impl Yardstick {
-    /// The headline of a scenario: drained when it drains, the paper's per-served metric otherwise.
-    pub fn for_drain(drain: bool) -> Self {
-        if drain {
-            Yardstick::Drained
-        } else {
-            Yardstick::PerServed
-        }
-    }
-
-    pub fn of(self, e: &EpisodeMetrics) -> f64 {
-        match self {
-            Yardstick::Drained => e.avg_wait_drained_s(),
-            Yardstick::PerServed => e.avg_total_waiting_s(),
-        }
-    }
-
-    /// The same metric over episodes (mean ± CI of the episodes' values).
-    pub fn of_summary(self, s: &Summary) -> MeanCi {
-        match self {
-            Yardstick::Drained => s.avg_wait_drained_s,
-            Yardstick::PerServed => s.avg_total_waiting_s,
-        }
-    }
-
-    pub fn label(self) -> &'static str {
-        match self {
-            Yardstick::Drained => "average total waiting over all scored requests (drained)",
-            Yardstick::PerServed => "average total waiting per served passenger (the paper's)",
-        }
-    }
-}
 
 /// Strategy rows × (avg pickup, avg matching, avg detour, avg total waiting per served, avg waiting
 /// over all scored requests) ± 95 % CI, the counts the paper leaves out (served, cancelled,
@@ -92,7 +50,7 @@ pub fn paper_table(mode: Mode, results: &[PolicyResult], yardstick: Yardstick) -
         let mark = |on: bool| if is_best && on { " *" } else { "" };
         let delta = match &best_episodes {
             Some(b) if !is_best && b.len() == r.episodes.len() => {
-                crate::metrics::MeanCi::paired_difference(&per_episode(r), b).display()
+                crate::sim::metrics::MeanCi::paired_difference(&per_episode(r), b).display()
             }
             _ => "-".to_string(),
         };

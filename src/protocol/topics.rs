@@ -2,7 +2,7 @@
 //! The nodes, the recorder's bag metadata and the README table (`ridematch topics`) all read this
 //! one table.
 
-use crate::msgs::{foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, RosMessage};
+use crate::protocol::msgs::{foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, RosMessage};
 
 /// The QoS a topic is offered with (and requested with: readers use the same).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

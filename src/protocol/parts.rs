@@ -13,8 +13,8 @@
 //!
 //! Plain data in, data out: no DDS here, so the protocol is unit-tested; the nodes carry the parts.
 
-use crate::msgs::ridematch_msgs as rm;
-use crate::wire::Reject;
+use crate::protocol::msgs::ridematch_msgs as rm;
+use crate::protocol::wire::Reject;
 use serde::Serialize;
 use std::collections::{BTreeMap, VecDeque};
 
@@ -687,7 +687,7 @@ mod tests {
             let mut asm = Assembler::new(4, 10_000, Order::Any);
             let mut whole = None;
             for p in parts {
-                assert!(crate::msgs::cdr_encode(&p).unwrap().len() <= budget);
+                assert!(crate::protocol::msgs::cdr_encode(&p).unwrap().len() <= budget);
                 assert_eq!(whole, None, "complete before the last part");
                 if let Pushed::Complete(m) = asm.push(p).unwrap() {
                     whole = Some(m);
@@ -735,7 +735,9 @@ mod tests {
         let mut asm = Assembler::new(1, 10_000, Order::Any);
         let mut whole = None;
         for part in parts {
-            assert!(crate::msgs::cdr_encode(&part).unwrap().len() <= NETWORK_SAMPLE_BYTES);
+            assert!(
+                crate::protocol::msgs::cdr_encode(&part).unwrap().len() <= NETWORK_SAMPLE_BYTES
+            );
             if let Pushed::Complete(m) = asm.push(part).unwrap() {
                 whole = Some(m);
             }
@@ -847,7 +849,7 @@ mod tests {
         let mut server = BatchServer::new(10_000, NETWORK_SAMPLE_BYTES);
         let mut solved = None;
         for (i, c) in calls.iter().enumerate() {
-            assert!(crate::msgs::cdr_encode(c).unwrap().len() <= NETWORK_SAMPLE_BYTES);
+            assert!(crate::protocol::msgs::cdr_encode(c).unwrap().len() <= NETWORK_SAMPLE_BYTES);
             match server.receive(c.clone()).unwrap() {
                 Serve::Reply(ack) => {
                     assert!(ack.ok && ack.parts == 0 && ack.part == i as u32);

@@ -21,15 +21,17 @@
 //! Every number is the scenario's headline ([`Yardstick::for_drain`]). Nothing is typed by hand.
 
 use crate::data::CityData;
-use crate::demand::ScenarioConfig;
-use crate::experiment::{compare, PolicyResult};
+use crate::eval::experiment::{compare, PolicyResult};
+use crate::eval::report::paper_table;
 use crate::matching::Mode;
-use crate::metrics::{EpisodeMetrics, MeanCi};
+use crate::policy::features::Features;
 use crate::policy::{PolicySpec, TimingPolicy};
-use crate::report::{paper_table, Yardstick};
-use crate::rl::env::{Features, RewardConfig};
-use crate::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
-use crate::world::WorldConfig;
+use crate::rl::env::RewardConfig;
+use crate::sim::demand::ScenarioConfig;
+use crate::sim::metrics::Yardstick;
+use crate::sim::metrics::{EpisodeMetrics, MeanCi};
+use crate::sim::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
+use crate::sim::world::WorldConfig;
 use anyhow::{ensure, Context, Result};
 use rayon::prelude::*;
 use std::fmt::Write as _;
@@ -222,7 +224,12 @@ fn reference_on_training_episodes(
         .par_iter()
         .map(|&seed| {
             let mut p = reference.build();
-            let m = crate::experiment::run_episode(setup, setup.scenario(seed), seed, p.as_mut())?;
+            let m = crate::eval::experiment::run_episode(
+                setup,
+                setup.scenario(seed),
+                seed,
+                p.as_mut(),
+            )?;
             Ok((seed, yardstick.of(&m)))
         })
         .collect()
@@ -534,7 +541,7 @@ fn mode_section(
         format!("rule@{scenario}")
     };
     let rule = PolicySpec::parse(&rule_name, mode, &cfg.data_dir).ok();
-    let grid: Vec<PolicySpec> = crate::headroom::DEFAULT_GRID
+    let grid: Vec<PolicySpec> = crate::eval::headroom::DEFAULT_GRID
         .iter()
         .map(|&k| {
             if k == 1 {
@@ -677,7 +684,10 @@ fn mode_section(
                 let to = crate::policy::shipped_ppo_path(&cfg.data_dir, mode);
                 std::fs::copy(c, &to)
                     .with_context(|| format!("cannot ship {} to {}", c.display(), to.display()))?;
-                std::fs::copy(crate::rl::mlp::meta_path(c), crate::rl::mlp::meta_path(&to))?;
+                std::fs::copy(
+                    crate::policy::learned::meta_path(c),
+                    crate::policy::learned::meta_path(&to),
+                )?;
                 let _ = writeln!(
                     s,
                     "Shipped as `data/policies/{}` (`--policy ppo`, the demo and the nodes).\n",
