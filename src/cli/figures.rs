@@ -3,6 +3,7 @@
 
 use anyhow::{Context, Result};
 use plotters::prelude::*;
+use ridematch::data;
 use ridematch::eval::experiment::{compare, PolicyResult};
 use ridematch::eval::headroom::{lookahead_episode, Lookahead};
 use ridematch::matching::Mode;
@@ -11,6 +12,7 @@ use ridematch::sim::metrics::Yardstick;
 use ridematch::sim::metrics::{MeanCi, Summary};
 use ridematch::sim::scenario::{episode_seed, ScenarioSpec, SeedPurpose, Setup};
 use std::path::Path;
+use std::path::PathBuf;
 
 /// Fixed intervals on the trade-off curve, seconds (1 = first-dispatch).
 pub const CURVE_INTERVALS: [u32; 11] = [1, 5, 10, 15, 20, 30, 40, 60, 80, 90, 120];
@@ -336,4 +338,43 @@ pub fn write(
         written.push(path);
     }
     Ok(written)
+}
+
+#[derive(clap::Args)]
+pub struct FiguresArgs {
+    /// Scenarios (repeatable).
+    #[arg(long = "scenario", default_values_t = ["paper".to_string(), "day".into()])]
+    pub scenarios: Vec<String>,
+    /// Policies whose interval histograms to draw (repeatable), beside the lookahead's.
+    #[arg(long = "policy", default_values_t = ["rule".to_string(), "ppo".into()])]
+    pub policies: Vec<String>,
+    /// Evaluation episodes per point and policy.
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..))]
+    pub episodes: u64,
+    /// Episodes of the lookahead's histogram (0: leave it out).
+    #[arg(long, default_value_t = 20)]
+    pub lookahead_episodes: u64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value = "docs/figures")]
+    pub out: PathBuf,
+    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
+    pub data: PathBuf,
+}
+
+pub fn run(a: FiguresArgs) -> Result<()> {
+    let paths = write(
+        &a.scenarios,
+        &a.policies,
+        a.episodes,
+        a.lookahead_episodes,
+        a.seed,
+        &a.data,
+        &a.out,
+        super::common::progress_bar,
+    )?;
+    for path in paths {
+        println!("wrote {}", path.display());
+    }
+    Ok(())
 }

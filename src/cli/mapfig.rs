@@ -4,10 +4,12 @@
 
 use anyhow::{ensure, Context, Result};
 use plotters::prelude::*;
+use ridematch::data;
 use ridematch::data::RoadData;
 use ridematch::eval::replay::Recording;
 use ridematch::protocol::mapview::{MapView, Snapshot, LAYERS, MATCH_COLOUR};
 use std::path::Path;
+use std::path::PathBuf;
 
 const WIDTH: u32 = 900;
 const HEIGHT: u32 = 1200;
@@ -139,5 +141,26 @@ pub fn write_map(bag: &Path, tick: u32, out: &Path, data: &Path) -> Result<()> {
         }
         _ => anyhow::bail!("--out must end in .svg or .png: {}", out.display()),
     }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct MapArgs {
+    /// Bag directory (or its .mcap file) to draw from.
+    #[arg(long)]
+    pub bag: PathBuf,
+    /// The tick (simulated second) to draw.
+    #[arg(long)]
+    pub tick: u32,
+    /// Output file, `.svg` or `.png`.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
+    pub data: PathBuf,
+}
+
+pub fn run(args: MapArgs) -> Result<()> {
+    write_map(&args.bag, args.tick, &args.out, &args.data)?;
+    println!("wrote {}", args.out.display());
     Ok(())
 }
