@@ -5,19 +5,13 @@
 
 mod common;
 
-use clap::Parser;
 use ridematch::policy::learned::ActorNet;
-use ridematch::rl::ppo::{logprob_entropy, ppo_losses, Adam, PpoArgs};
+use ridematch::rl::ppo::{logprob_entropy, ppo_losses, Adam};
+use ridematch::rl::ppo_config::PpoConfig;
 use tch::{Kind, Tensor};
 
-#[derive(Parser)]
-struct Wrap {
-    #[command(flatten)]
-    ppo: PpoArgs,
-}
-
-fn defaults() -> PpoArgs {
-    Wrap::parse_from(["x"]).ppo
+fn defaults() -> PpoConfig {
+    PpoConfig::default()
 }
 
 fn close(a: f64, b: f64) -> bool {

@@ -5,6 +5,7 @@ use anyhow::Result;
 use clap::{Args, Subcommand};
 use ridematch::data::{self, CityData};
 use ridematch::matching::Mode;
+use ridematch::ros::{Mapping, RosOptions};
 use ridematch::sim::scenario::{self, SeedPurpose, Setup};
 use std::path::PathBuf;
 
@@ -17,7 +18,7 @@ pub enum NodeCommand {
     /// Serves the MatchBatch service.
     Matcher {
         #[command(flatten)]
-        ros: ridematch::ros::RosArgs,
+        ros: RosFlags,
         /// Exit after the episode's last tick instead of serving forever (and fail when its
         /// world goes silent for --idle-timeout).
         #[arg(long)]
@@ -38,7 +39,7 @@ pub enum NodeCommand {
     /// Benchmark: MatchBatch round trips against a running matcher, on real episode pools.
     BenchMatcher {
         #[command(flatten)]
-        ros: ridematch::ros::RosArgs,
+        ros: RosFlags,
         /// Calls per pool family.
         #[arg(long, default_value_t = 200)]
         calls: usize,
@@ -48,7 +49,7 @@ pub enum NodeCommand {
     /// Records each episode's topics to bags/<run-id>/ (rosbag2 MCAP), --episodes of them.
     Recorder {
         #[command(flatten)]
-        ros: ridematch::ros::RosArgs,
+        ros: RosFlags,
         /// Directory that receives one bag directory per run id.
         #[arg(long, default_value = "bags")]
         bags_dir: PathBuf,
@@ -77,7 +78,7 @@ pub enum NodeCommand {
 #[derive(Args)]
 pub struct DemandGeneratorArgs {
     #[command(flatten)]
-    pub ros: ridematch::ros::RosArgs,
+    pub ros: RosFlags,
     #[command(flatten)]
     pub world: WorldArgs,
     /// Base seed: the episode is episode --episode of `simulate --seed` (same scenario, same result).
@@ -119,7 +120,7 @@ pub struct DemandGeneratorArgs {
 #[derive(Args)]
 pub struct MatchMakerArgs {
     #[command(flatten)]
-    pub ros: ridematch::ros::RosArgs,
+    pub ros: RosFlags,
     /// Timing policy: first-dispatch, fixed:<k>, rule, rule:<n>,<k>, ppo, ppo:<checkpoint>.
     #[arg(long, default_value = "ppo")]
     pub policy: String,
@@ -223,7 +224,7 @@ pub fn node(cmd: NodeCommand) -> Result<()> {
                 decision_timeout: Duration::from_secs_f64(a.decision_timeout),
                 clock: a.clock,
             };
-            ros::demand_generator::run(&a.ros, &setup, &opts, |out| {
+            ros::demand_generator::run(&a.ros.options(), &setup, &opts, |out| {
                 let rss = ros::rss_mb();
                 if a.json {
                     println!(
@@ -265,7 +266,7 @@ pub fn node(cmd: NodeCommand) -> Result<()> {
                 startup_timeout: Duration::from_secs_f64(a.startup_timeout),
                 match_timeout: Duration::from_secs_f64(a.match_timeout),
             };
-            let out = ros::match_maker::run(&a.ros, &opts, |e| {
+            let out = ros::match_maker::run(&a.ros.options(), &opts, |e| {
                 eprintln!(
                     "[match_maker] episode {} (seed {}): {} decisions, {} matches, {} ticks skipped, RSS {:.0} MB (heap {:.1} MB)",
                     e.run_id,
@@ -295,13 +296,14 @@ pub fn node(cmd: NodeCommand) -> Result<()> {
             );
         }
         NodeCommand::Matcher {
-            ros: r,
+            ros: flags,
             once,
             idle_timeout,
             startup_timeout,
             json,
             data,
         } => {
+            let r = flags.options();
             let net = ridematch::sim::city::RoadNetwork::cached(
                 &data::RoadData::load(&data)?,
                 &data::cache_dir(),
@@ -327,10 +329,11 @@ pub fn node(cmd: NodeCommand) -> Result<()> {
             );
         }
         NodeCommand::BenchMatcher {
-            ros: r,
+            ros: flags,
             calls,
             data,
         } => {
+            let r = flags.options();
             let city = CityData::load(&data)?;
             let (hailing, pooling) = (
                 Setup::default_for(&city, Mode::Hailing)?,
@@ -339,7 +342,7 @@ pub fn node(cmd: NodeCommand) -> Result<()> {
             ros::matcher::bench_latency(&r, &hailing, &pooling, calls)?;
         }
         NodeCommand::Recorder {
-            ros: r,
+            ros: flags,
             bags_dir,
             out,
             idle_timeout,
@@ -347,6 +350,7 @@ pub fn node(cmd: NodeCommand) -> Result<()> {
             max_bag_duration,
             json,
         } => {
+            let r = flags.options();
             ros::recorder::run(
                 &r,
                 &ros::recorder::Options {
@@ -385,4 +389,76 @@ pub fn node(cmd: NodeCommand) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The flags every node takes, as [`RosOptions`].
+#[derive(Debug, Clone, Args)]
+pub struct RosFlags {
+    /// DDS domain id (default: ROS_DOMAIN_ID, else 0).
+    #[arg(long)]
+    pub domain_id: Option<u16>,
+    /// Node namespace (ROS style, e.g. /fleet_a); every topic and the service resolve against it
+    /// (`--ros-args -r __ns:=/fleet_a` does the same).
+    #[arg(long, default_value = "/")]
+    pub namespace: String,
+    /// Service mapping of MatchBatch: `enhanced` talks to rmw_fastrtps peers, `cyclone` to
+    /// rmw_cyclonedds peers (both sides must agree).
+    #[arg(long, value_parser = ["enhanced", "cyclone"], default_value = "enhanced")]
+    pub service_mapping: String,
+    /// Discover and talk on every network interface instead of loopback only (`--all-interfaces`
+    /// alone = true; `--all-interfaces=false` as launch files pass it).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", default_value_t = false, action = clap::ArgAction::Set)]
+    pub all_interfaces: bool,
+    /// Largest sample this node sends, bytes: larger pools, answers and assignments travel in
+    /// parts, because rustdds cannot deliver a sample that needs fragmentation [default: 60000 on
+    /// loopback, 1200 with --all-interfaces]
+    #[arg(long, value_parser = parse_sample_bytes)]
+    pub max_sample_bytes: Option<usize>,
+    /// DDS Security: an SROS2-style keystore (made by launch_scripts/keystore.sh); the node
+    /// authenticates with its enclave's identity, and talks only to participants of the same
+    /// CA, on the topics its permissions allow, encrypted. Needs the `security` build feature.
+    /// As with SROS2, ROS_SECURITY_ENABLE=true with ROS_SECURITY_KEYSTORE does the same
+    #[arg(long, value_name = "DIR")]
+    pub keystore: Option<std::path::PathBuf>,
+    /// The enclave within the keystore (else ROS_SECURITY_ENCLAVE) [default: /ridematch/<node>]
+    #[arg(long)]
+    pub enclave: Option<String>,
+    /// A managed node (ROS 2 lifecycle): start unconfigured and take part in episodes only once
+    /// a client has configured and activated it (`ros2 lifecycle set /<node> configure`, then
+    /// `activate`). Without it the node starts active. Either way its lifecycle services answer:
+    /// `deactivate` lets it finish its episode and take no new one, `shutdown` stops it
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", default_value_t = false, action = clap::ArgAction::Set)]
+    pub lifecycle: bool,
+}
+
+impl RosFlags {
+    pub fn options(&self) -> RosOptions {
+        RosOptions {
+            domain_id: self.domain_id.clone(),
+            namespace: self.namespace.clone(),
+            service_mapping: if self.service_mapping == "cyclone" {
+                Mapping::Cyclone
+            } else {
+                Mapping::Enhanced
+            },
+            all_interfaces: self.all_interfaces.clone(),
+            max_sample_bytes: self.max_sample_bytes.clone(),
+            keystore: self.keystore.clone(),
+            enclave: self.enclave.clone(),
+            lifecycle: self.lifecycle.clone(),
+        }
+    }
+}
+
+fn parse_sample_bytes(s: &str) -> Result<usize, String> {
+    use ridematch::protocol::parts::{LOOPBACK_SAMPLE_BYTES, MIN_SAMPLE_BYTES};
+    let n: usize = s
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number of bytes"))?;
+    if !(MIN_SAMPLE_BYTES..=LOOPBACK_SAMPLE_BYTES).contains(&n) {
+        return Err(format!(
+            "{n} is outside {MIN_SAMPLE_BYTES}..={LOOPBACK_SAMPLE_BYTES} bytes (a sample must fit one UDP datagram)"
+        ));
+    }
+    Ok(n)
 }

@@ -4,15 +4,15 @@ use super::common::WorldArgs;
 use anyhow::Result;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use ridematch::rl::ppo_config::{PpoConfig, HYPERPARAMETERS};
 use std::path::PathBuf;
 
-#[cfg(feature = "rl")]
 #[derive(Args)]
 pub struct TrainArgs {
     #[command(flatten)]
     pub world: WorldArgs,
     #[command(flatten)]
-    pub ppo: ridematch::rl::ppo::PpoArgs,
+    pub ppo: PpoFlags,
     /// Potential-based reward shaping.
     #[arg(long, value_parser = ["on", "off"], default_value = "on")]
     pub pbrs: String,
@@ -52,7 +52,6 @@ pub struct TrainArgs {
     pub stop_after_updates: Option<u64>,
 }
 
-#[cfg(feature = "rl")]
 pub fn train(args: TrainArgs) -> Result<()> {
     use ridematch::rl::env::{RewardConfig, RewardTarget};
     use ridematch::rl::ppo::{self, TrainOptions, PAPER_CHECKPOINTS};
@@ -70,7 +69,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         },
         checkpoint_episodes: {
             // Episodes last at least the scored window, which bounds how many a run can finish.
-            let max_episodes = args.ppo.total_timesteps / u64::from(setup.spec.duration_s.max(1));
+            let max_episodes = args.ppo.0.total_timesteps / u64::from(setup.spec.duration_s.max(1));
             let mut v = PAPER_CHECKPOINTS.to_vec();
             if let Some(every) = args.checkpoint_every {
                 v.extend((1..=max_episodes / every).map(|k| k * every));
@@ -83,23 +82,23 @@ pub fn train(args: TrainArgs) -> Result<()> {
         hide_time: args.observe_time == "off",
         features: args.features,
     };
-    let bar = ProgressBar::new(args.ppo.num_iterations());
+    let bar = ProgressBar::new(args.ppo.0.num_iterations());
     bar.set_style(
         ProgressStyle::with_template("training [{bar:40}] {pos}/{len} updates · {msg} · eta {eta}")
             .expect("valid template")
             .progress_chars("=> "),
     );
     let mut warned = false;
-    let checkpoints = ppo::train(setup, &args.ppo, &opts, |u| {
+    let checkpoints = ppo::train(setup, &args.ppo.0, &opts, |u| {
         bar.set_position(u.update);
         if let Some(r) = u.recent_return.filter(|r| {
-            !warned && !args.ppo.norm_reward && (r * args.ppo.reward_scale).abs() > 100.0
+            !warned && !args.ppo.0.norm_reward && (r * args.ppo.0.reward_scale).abs() > 100.0
         }) {
             warned = true;
             // `suspend`, not `println`: the warning must also reach a non-terminal stderr.
             bar.suspend(|| eprintln!(
                 "warning: scaled episode returns are ≈ {:.0}; a tanh critic cannot fit targets that large (explained variance stays ≈ 0 and the policy learns from noise). Try --reward-scale {:.0e}.",
-                r * args.ppo.reward_scale,
+                r * args.ppo.0.reward_scale,
                 1.0 / r.abs()
             ));
         }
@@ -116,4 +115,46 @@ pub fn train(args: TrainArgs) -> Result<()> {
         println!("checkpoint {}", c.display());
     }
     Ok(())
+}
+
+/// The PPO flags, one per row of [`HYPERPARAMETERS`]: the library's table gives each flag its
+/// name, default and help, so this type holds no fact of its own.
+pub struct PpoFlags(pub PpoConfig);
+
+impl clap::FromArgMatches for PpoFlags {
+    fn from_arg_matches(matches: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        let mut flags = PpoFlags(PpoConfig::default());
+        flags.update_from_arg_matches(matches)?;
+        Ok(flags)
+    }
+    fn update_from_arg_matches(&mut self, matches: &clap::ArgMatches) -> Result<(), clap::Error> {
+        for h in HYPERPARAMETERS {
+            if let Some(value) = matches.get_one::<String>(h.name) {
+                h.set(&mut self.0, value)
+                    .map_err(|e| clap::Error::raw(clap::error::ErrorKind::InvalidValue, e))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl clap::Args for PpoFlags {
+    fn augment_args(cmd: clap::Command) -> clap::Command {
+        HYPERPARAMETERS.iter().fold(cmd, |cmd, h| {
+            // Parse once at the command line, so a bad value is a usage error naming its flag.
+            let check = move |s: &str| h.set(&mut PpoConfig::default(), s).map(|()| s.to_string());
+            let arg = clap::Arg::new(h.name)
+                .long(h.flag())
+                .help(h.help)
+                .value_name(h.name.to_uppercase())
+                .value_parser(check);
+            cmd.arg(match h.default {
+                Some(d) => arg.default_value(d),
+                None => arg,
+            })
+        })
+    }
+    fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
+        Self::augment_args(cmd)
+    }
 }

@@ -7,4 +7,5 @@ pub mod gae;
 pub mod normalize;
 #[cfg(feature = "rl")]
 pub mod ppo;
+pub mod ppo_config;
 pub mod vec_env;

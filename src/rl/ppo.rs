@@ -1,5 +1,5 @@
 //! PPO on libtorch, following CleanRL's `ppo.py` line by line (discrete actions), with the
-//! paper's Appendix A defaults. Every default sits next to its flag in [`PpoArgs`].
+//! paper's Appendix A defaults. Every hyperparameter, its default and its meaning are in [`super::ppo_config`].
 //!
 //! Differences from `ppo.py`, each for a reason:
 //! * 3 hidden layers of 64 (the paper) instead of 2;
@@ -11,6 +11,7 @@
 use super::env::RewardConfig;
 use super::gae::gae;
 use super::normalize::RewardNormalizer;
+use super::ppo_config::PpoConfig;
 use super::vec_env::{EnvPosition, FinishedEpisode, VecEnv};
 use crate::policy::features::{Features, ObsScales};
 use crate::policy::learned::CheckpointMeta;
@@ -25,125 +26,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 use tch::{nn, nn::Module, Kind, Tensor};
-
-/// PPO hyperparameters (paper Appendix A; CleanRL names).
-#[derive(clap::Args, Debug, Clone, Serialize, Deserialize)]
-pub struct PpoArgs {
-    /// Seed of the network initialisation, action sampling and training episodes (paper: 10).
-    #[arg(long, default_value_t = 10)]
-    pub seed: u64,
-    /// Total environment steps (paper: 4,800 episodes × 600 = 2,880,000).
-    #[arg(long, default_value_t = 2_880_000)]
-    pub total_timesteps: u64,
-    /// Adam learning rate (paper: 2.5e-4).
-    #[arg(long, default_value_t = 2.5e-4)]
-    pub learning_rate: f64,
-    /// Parallel environments (paper: 4).
-    #[arg(long, default_value_t = 4)]
-    pub num_envs: usize,
-    /// Steps per environment per rollout (paper: 120).
-    #[arg(long, default_value_t = 120)]
-    pub num_steps: usize,
-    /// Anneal the learning rate linearly to 0 (paper: true).
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    pub anneal_lr: bool,
-    /// Discount factor γ (paper: 1, the undiscounted finite-horizon return).
-    #[arg(long, default_value_t = 1.0)]
-    pub gamma: f64,
-    /// GAE λ (paper: 0.95).
-    #[arg(long, default_value_t = 0.95)]
-    pub gae_lambda: f64,
-    /// Minibatches per update epoch (paper: 8).
-    #[arg(long, default_value_t = 8)]
-    pub num_minibatches: usize,
-    /// Update epochs K (paper: 4).
-    #[arg(long, default_value_t = 4)]
-    pub update_epochs: usize,
-    /// Normalise advantages per minibatch (paper: true).
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    pub norm_adv: bool,
-    /// Surrogate clipping coefficient (paper: 0.2).
-    #[arg(long, default_value_t = 0.2)]
-    pub clip_coef: f64,
-    /// Clipped value loss (paper: true).
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    pub clip_vloss: bool,
-    /// Entropy coefficient (paper: 0.01).
-    #[arg(long, default_value_t = 0.01)]
-    pub ent_coef: f64,
-    /// Value-loss coefficient (paper: 0.5).
-    #[arg(long, default_value_t = 0.5)]
-    pub vf_coef: f64,
-    /// Maximum global gradient norm (paper: 1).
-    #[arg(long, default_value_t = 1.0)]
-    pub max_grad_norm: f64,
-    /// Stop an update's epochs early when approx KL exceeds this (paper: none).
-    #[arg(long)]
-    pub target_kl: Option<f64>,
-    /// Hidden units per layer (paper: 64).
-    #[arg(long, default_value_t = 64)]
-    pub hidden: usize,
-    /// Hidden layers of actor and critic (paper: 3).
-    #[arg(long, default_value_t = 3)]
-    pub layers: usize,
-    /// Multiply rewards by this before learning (1 = the paper's raw rewards). Needed only with
-    /// `--norm-reward false`: then choose it so that episode returns are O(1), e.g. 1e-5 for
-    /// returns ≈ −2·10⁵ (with returns of −20 or more the tanh critic saturates, predicts one
-    /// constant for every state — explained variance ≈ 0 in `updates.csv` — and the advantages
-    /// are noise).
-    #[arg(long, default_value_t = 1.0)]
-    pub reward_scale: f64,
-    /// Divide rewards by the running standard deviation of the discounted return (gym's
-    /// `NormalizeReward`, as CleanRL's continuous-action PPO; not in the paper, whose raw returns
-    /// a tanh critic cannot fit). See [`super::normalize`].
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    #[serde(default)]
-    pub norm_reward: bool,
-}
-
-impl PpoArgs {
-    pub fn batch_size(&self) -> usize {
-        self.num_envs * self.num_steps
-    }
-    pub fn minibatch_size(&self) -> usize {
-        self.batch_size() / self.num_minibatches
-    }
-    pub fn num_iterations(&self) -> u64 {
-        self.total_timesteps / self.batch_size() as u64
-    }
-    pub fn validate(&self) -> Result<()> {
-        ensure!(
-            self.num_envs > 0 && self.num_steps > 0,
-            "--num-envs and --num-steps must be positive"
-        );
-        ensure!(
-            self.num_minibatches > 0 && self.batch_size().is_multiple_of(self.num_minibatches),
-            "--num-minibatches must divide num_envs × num_steps"
-        );
-        ensure!(
-            self.num_iterations() > 0,
-            "--total-timesteps must cover at least one rollout ({} steps)",
-            self.batch_size()
-        );
-        ensure!(
-            self.learning_rate > 0.0 && self.learning_rate.is_finite(),
-            "--learning-rate must be positive"
-        );
-        ensure!(
-            (0.0..=1.0).contains(&self.gamma) && (0.0..=1.0).contains(&self.gae_lambda),
-            "--gamma and --gae-lambda must be in [0, 1]"
-        );
-        ensure!(
-            self.layers > 0 && self.hidden > 0,
-            "--layers and --hidden must be positive"
-        );
-        ensure!(
-            self.reward_scale > 0.0 && self.reward_scale.is_finite(),
-            "--reward-scale must be positive"
-        );
-        Ok(())
-    }
-}
 
 /// `nn.Sequential(Linear, Tanh, …, Linear)` with CleanRL's orthogonal initialisation:
 /// hidden layers gain √2, output layer gain `out_gain`, zero biases.
@@ -242,7 +124,7 @@ pub fn ppo_losses(
     oldvalue: &Tensor,
     returns: &Tensor,
     entropy: &Tensor,
-    a: &PpoArgs,
+    a: &PpoConfig,
 ) -> Losses {
     let logratio = newlogprob - oldlogprob;
     let ratio = logratio.exp();
@@ -459,7 +341,7 @@ fn rng_from_state(s: [u64; 4]) -> Xoshiro256PlusPlus {
 /// `opts.out`. Resumes when `opts.out` holds a resume state of the same configuration.
 pub fn train(
     setup: Arc<Setup>,
-    args: &PpoArgs,
+    args: &PpoConfig,
     opts: &TrainOptions,
     mut on_update: impl FnMut(&UpdateInfo),
 ) -> Result<Vec<PathBuf>> {
@@ -819,7 +701,7 @@ fn log_episode(f: &mut std::fs::File, episode: u64, step: u64, e: &FinishedEpiso
 /// Writes `checkpoints/NAME.safetensors` and its `NAME.json`.
 fn save_checkpoint(
     agent: &Agent,
-    args: &PpoArgs,
+    args: &PpoConfig,
     opts: &TrainOptions,
     setup: &Setup,
     name: &str,

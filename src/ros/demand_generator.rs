@@ -3,7 +3,7 @@
 //! publishing what happens and applying the assignments it receives, in lockstep or paced by the
 //! wall clock.
 
-use super::{after, publisher, samples, subscription, RosArgs};
+use super::{after, publisher, samples, subscription, RosOptions};
 pub use crate::machine::world::{Clock, Outcome};
 use crate::machine::world::{Config, Output, WorldMachine};
 use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs};
@@ -36,7 +36,7 @@ pub struct Options {
 /// that dies is replaced ([`super::healing`]): mid-episode the world hands its episode over to the
 /// new one ([`WorldMachine::handover`]), so the episode, its nonce and its bag go on exactly.
 pub fn run(
-    ros: &RosArgs,
+    ros: &RosOptions,
     setup: &Setup,
     opts: &Options,
     mut report: impl FnMut(Outcome) -> Result<()>,
@@ -62,7 +62,7 @@ struct Position {
 /// One participant's life: the episodes from `at` on, until done, stopped, or the participant is
 /// lost.
 fn serve(
-    ros: &RosArgs,
+    ros: &RosOptions,
     setup: &Setup,
     opts: &Options,
     report: &mut impl FnMut(Outcome) -> Result<()>,

@@ -5,7 +5,7 @@
 //! our nodes as they drive any managed node. The node asks [`LifecycleHandle::wait_until_active`]
 //! where it would start an episode; `shutdown` stops it as SIGTERM does.
 
-use super::{NodeLog, RosArgs};
+use super::{NodeLog, RosOptions};
 use crate::machine::lifecycle::{Lifecycle, State, TRANSITIONS};
 use crate::protocol::msgs::lifecycle_msgs as lc;
 use anyhow::{Context as _, Result};
@@ -61,7 +61,12 @@ fn private_name(node: &Node, leaf: &str) -> Result<Name> {
     Name::parse(&full).with_context(|| format!("bad service name {full}"))
 }
 
-fn server<Req, Resp>(node: &mut Node, ros: &RosArgs, leaf: &str, ty: &str) -> Result<Srv<Req, Resp>>
+fn server<Req, Resp>(
+    node: &mut Node,
+    ros: &RosOptions,
+    leaf: &str,
+    ty: &str,
+) -> Result<Srv<Req, Resp>>
 where
     Req: ros2_client::Message + Clone + 'static,
     Resp: ros2_client::Message + 'static,
@@ -82,7 +87,7 @@ where
 /// is dropped.
 pub fn serve(
     node: &mut Node,
-    ros: &RosArgs,
+    ros: &RosOptions,
     name: &'static str,
     on_shutdown: OnShutdown,
     keep: Option<LifecycleHandle>,

@@ -3,7 +3,7 @@
 //! simulated second, calls the matcher's `MatchBatch` when it matches, and publishes every
 //! decision (with its observation) and batch; episode after episode.
 
-use super::{after, call_match_batch, publisher, samples, subscription, RosArgs};
+use super::{after, call_match_batch, publisher, samples, subscription, RosOptions};
 use crate::data::RoadData;
 pub use crate::machine::match_maker::EpisodeSummary;
 use crate::machine::match_maker::{Config, MatchMaker, Output};
@@ -66,7 +66,7 @@ pub struct Outcome {
 /// ([`super::healing`]) and the node rejoins its episode as a restarted match_maker does (the
 /// world's snapshot), so a lockstep episode goes on exactly.
 pub fn run(
-    ros: &RosArgs,
+    ros: &RosOptions,
     opts: &Options,
     mut report: impl FnMut(&EpisodeSummary),
 ) -> Result<Outcome> {
@@ -100,7 +100,7 @@ pub fn run(
 
 /// One participant's life: episodes until done, stopped, or the participant is lost.
 fn serve(
-    ros: &RosArgs,
+    ros: &RosOptions,
     opts: &Options,
     data: &RoadData,
     matcher_deadline: &mut Option<std::time::Instant>,

@@ -1,7 +1,7 @@
 //! `matcher`: the `MatchBatch` service — one exact batched matching ([`crate::matching::solve_batch`])
 //! over the pool it is given, on the road network's shortest distances.
 
-use super::{after, reject, samples, spin, subscription, RosArgs};
+use super::{after, reject, samples, spin, subscription, RosOptions};
 
 use crate::matching::Mode;
 use crate::protocol::msgs::ridematch_msgs as rm;
@@ -37,7 +37,7 @@ pub struct Once {
 /// that published that episode: a stray `done` or a second world on the domain ends nothing.
 /// A matcher whose participant died serves on with a new one ([`super::healing`]); a client's
 /// call in flight is sent again by the client.
-pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Counters> {
+pub fn run(ros: &RosOptions, net: &RoadNetwork, once: Option<Once>) -> Result<Counters> {
     let mut counters = Counters::default();
     let mut lifecycle = None;
     let started = Instant::now();
@@ -51,7 +51,7 @@ pub fn run(ros: &RosArgs, net: &RoadNetwork, once: Option<Once>) -> Result<Count
 }
 
 fn serve(
-    ros: &RosArgs,
+    ros: &RosOptions,
     net: &RoadNetwork,
     once: Option<Once>,
     started: Instant,
@@ -255,7 +255,7 @@ fn serve(
 /// builds: snapshots of the default hailing/pooling episode's pool at every decision of
 /// `first-dispatch`, `fixed:30` and `fixed:60` (small, typical and large pools).
 pub fn bench_latency(
-    ros: &RosArgs,
+    ros: &RosOptions,
     setup_hailing: &crate::sim::scenario::Setup,
     setup_pooling: &crate::sim::scenario::Setup,
     calls: usize,

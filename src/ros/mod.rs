@@ -47,44 +47,52 @@ use ros2_client::{
 use std::net::{IpAddr, Ipv4Addr};
 use std::time::Duration;
 
-/// Options every node takes.
-#[derive(Debug, Clone, clap::Args)]
-pub struct RosArgs {
+/// Options every node takes (the CLI's flags are `cli::node::RosFlags`); `Default` is a
+/// loopback-only node on domain ROS_DOMAIN_ID (else 0) in the root namespace.
+#[derive(Debug, Clone)]
+pub struct RosOptions {
     /// DDS domain id (default: ROS_DOMAIN_ID, else 0).
-    #[arg(long)]
     pub domain_id: Option<u16>,
     /// Node namespace (ROS style, e.g. /fleet_a); every topic and the service resolve against it
     /// (`--ros-args -r __ns:=/fleet_a` does the same).
-    #[arg(long, default_value = "/")]
     pub namespace: String,
     /// Service mapping of MatchBatch: `enhanced` talks to rmw_fastrtps peers, `cyclone` to
     /// rmw_cyclonedds peers (both sides must agree).
-    #[arg(long, value_enum, default_value_t = Mapping::Enhanced)]
     pub service_mapping: Mapping,
     /// Discover and talk on every network interface instead of loopback only (`--all-interfaces`
     /// alone = true; `--all-interfaces=false` as launch files pass it).
-    #[arg(long, num_args = 0..=1, default_missing_value = "true", default_value_t = false, action = clap::ArgAction::Set)]
     pub all_interfaces: bool,
     /// Largest sample this node sends, bytes: larger pools, answers and assignments travel in
     /// parts, because rustdds cannot deliver a sample that needs fragmentation [default: 60000 on
     /// loopback, 1200 with --all-interfaces]
-    #[arg(long, value_parser = parse_sample_bytes)]
     pub max_sample_bytes: Option<usize>,
     /// DDS Security: an SROS2-style keystore (made by launch_scripts/keystore.sh); the node
     /// authenticates with its enclave's identity, and talks only to participants of the same
     /// CA, on the topics its permissions allow, encrypted. Needs the `security` build feature.
     /// As with SROS2, ROS_SECURITY_ENABLE=true with ROS_SECURITY_KEYSTORE does the same
-    #[arg(long, value_name = "DIR")]
     pub keystore: Option<std::path::PathBuf>,
     /// The enclave within the keystore (else ROS_SECURITY_ENCLAVE) [default: /ridematch/<node>]
-    #[arg(long)]
     pub enclave: Option<String>,
     /// A managed node (ROS 2 lifecycle): start unconfigured and take part in episodes only once
     /// a client has configured and activated it (`ros2 lifecycle set /<node> configure`, then
     /// `activate`). Without it the node starts active. Either way its lifecycle services answer:
     /// `deactivate` lets it finish its episode and take no new one, `shutdown` stops it
-    #[arg(long, num_args = 0..=1, default_missing_value = "true", default_value_t = false, action = clap::ArgAction::Set)]
     pub lifecycle: bool,
+}
+
+impl Default for RosOptions {
+    fn default() -> Self {
+        RosOptions {
+            domain_id: None,
+            namespace: "/".into(),
+            service_mapping: Mapping::Enhanced,
+            all_interfaces: false,
+            max_sample_bytes: None,
+            keystore: None,
+            enclave: None,
+            lifecycle: false,
+        }
+    }
 }
 
 /// The participant builder with DDS Security from `keystore/enclaves/<enclave>` (SROS2 file
@@ -123,21 +131,11 @@ fn secured(
     )
 }
 
-fn parse_sample_bytes(s: &str) -> Result<usize, String> {
-    use crate::protocol::parts::{LOOPBACK_SAMPLE_BYTES, MIN_SAMPLE_BYTES};
-    let n: usize = s
-        .parse()
-        .map_err(|_| format!("`{s}` is not a number of bytes"))?;
-    if !(MIN_SAMPLE_BYTES..=LOOPBACK_SAMPLE_BYTES).contains(&n) {
-        return Err(format!(
-            "{n} is outside {MIN_SAMPLE_BYTES}..={LOOPBACK_SAMPLE_BYTES} bytes (a sample must fit one UDP datagram)"
-        ));
-    }
-    Ok(n)
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+/// The MatchBatch service mapping: `Enhanced` talks to rmw_fastrtps peers, `Cyclone` to
+/// rmw_cyclonedds peers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Mapping {
+    #[default]
     Enhanced,
     Cyclone,
 }
@@ -151,7 +149,7 @@ impl Mapping {
     }
 }
 
-impl RosArgs {
+impl RosOptions {
     pub fn domain(&self) -> Result<u16> {
         if let Some(d) = self.domain_id {
             return Ok(d);
@@ -436,7 +434,7 @@ pub const SILENCE_PEERS_FORGET: Duration = Duration::from_secs(30);
 /// which says it is ready.
 pub fn start_node(
     node: &mut Node,
-    ros: &RosArgs,
+    ros: &RosOptions,
     name: &'static str,
     (role, watch): (u8, &'static [u8]),
     on_shutdown: lifecycle::OnShutdown,
@@ -658,7 +656,7 @@ pub type MatchBatchClient = ros2_client::Client<rm::MatchBatchRequest, rm::Match
 pub type MatchBatchServer = ros2_client::Server<rm::MatchBatchRequest, rm::MatchBatchResponse>;
 
 /// A `MatchBatch` client with the configured service mapping.
-pub fn match_batch_client(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchClient> {
+pub fn match_batch_client(node: &mut Node, ros: &RosOptions) -> Result<MatchBatchClient> {
     let (name, ty) = match_batch_name(node)?;
     node.create_client(
         ros.service_mapping.to_ros(),
@@ -671,7 +669,7 @@ pub fn match_batch_client(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchCl
 }
 
 /// The `MatchBatch` server with the configured service mapping.
-pub fn match_batch_server(node: &mut Node, ros: &RosArgs) -> Result<MatchBatchServer> {
+pub fn match_batch_server(node: &mut Node, ros: &RosOptions) -> Result<MatchBatchServer> {
     let (name, ty) = match_batch_name(node)?;
     node.create_server(
         ros.service_mapping.to_ros(),

@@ -5,7 +5,7 @@
 //! whole episode; episode after episode.
 
 use super::now_ns;
-use super::{after, numbered_samples, publisher, samples, subscription, RosArgs};
+use super::{after, numbered_samples, publisher, samples, subscription, RosOptions};
 use crate::bag::BagWriter;
 use crate::machine::recorder::{Config, Output, Recorder, Sample, REJOIN_EVERY};
 use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs};
@@ -48,7 +48,7 @@ pub struct Options {
 /// that dies is replaced ([`super::healing`]): the bag so far is finished, and the recorder
 /// continues it in the next file as a restarted recorder does (the ticks it could not hear are
 /// a gap in `metadata.yaml`).
-pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> Result<()> {
+pub fn run(ros: &RosOptions, opts: &Options, mut report: impl FnMut(&Outcome)) -> Result<()> {
     anyhow::ensure!(
         opts.out.is_none() || opts.episodes == Some(1),
         "--out names one bag: record one episode (--episodes 1), or use --bags-dir"
@@ -69,7 +69,7 @@ pub fn run(ros: &RosArgs, opts: &Options, mut report: impl FnMut(&Outcome)) -> R
 
 /// One participant's life: bags until done, stopped, or the participant is lost.
 fn serve(
-    ros: &RosArgs,
+    ros: &RosOptions,
     opts: &Options,
     restarts: u32,
     recorded: &mut u64,
