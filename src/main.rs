@@ -33,7 +33,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Headroom(args) => cli::headroom::headroom(args),
         Command::Match(args) => cli::match_batch::run(args),
         Command::Map(args) => cli::mapfig::run(args),
-        Command::Bench(args) => ridematch::eval::bench::run(&args),
+        Command::Bench(args) => cli::bench::run(args),
         Command::Results(args) => cli::results::run(args),
         #[cfg(feature = "rl")]
         Command::Train(args) => cli::train::train(args),

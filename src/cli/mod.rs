@@ -2,6 +2,7 @@
 //! subcommand's module holds its flags and a thin handler over the library; `main.rs` only
 //! parses and dispatches.
 
+pub mod bench;
 pub mod calibrate;
 pub mod common;
 pub mod evaluate;
@@ -20,6 +21,7 @@ pub mod train;
 pub mod training_plot;
 pub mod tune;
 
+use bench::BenchArgs;
 use calibrate::CalibrateArgs;
 use clap::{Parser, Subcommand};
 use evaluate::EvaluateArgs;
@@ -65,7 +67,7 @@ pub enum Command {
     /// `/ride/map` shows them in Foxglove.
     Map(MapArgs),
     /// Benchmarks: simulator ticks/s, assignment and pairing solve times.
-    Bench(ridematch::eval::bench::BenchArgs),
+    Bench(BenchArgs),
     /// The paper's Tables II and III on the default scenario: its strategies, the tuned rule and the
     /// shipped learned policy (`ppo`), on held-out evaluation episodes.
     Reproduce(ReproduceArgs),

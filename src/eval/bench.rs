@@ -2,7 +2,7 @@
 //! by side with SciPy's `linear_sum_assignment` and networkx's `max_weight_matching` run by
 //! `tests/python/bench_reference.py` on the *same* instances (written to `--instances`).
 
-use crate::data::{self, CityData};
+use crate::data::CityData;
 use crate::matching::{min_cost_assignment, pairing, MatchParams, Mode};
 use crate::policy::{PolicySpec, TimingPolicy};
 use crate::sim::city::{NodeId, RoadNetwork};
@@ -17,28 +17,31 @@ use std::time::Instant;
 /// The Python reference (SciPy's `linear_sum_assignment`, networkx's `max_weight_matching`).
 const REFERENCE_SCRIPT: &str = include_str!("../../tests/python/bench_reference.py");
 
-#[derive(clap::Args, Debug, Clone)]
-pub struct BenchArgs {
-    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
+/// What `ridematch bench` measures and where it writes its instances.
+#[derive(Debug, Clone)]
+pub struct BenchConfig {
+    /// The data directory (or `embedded`).
     pub data: PathBuf,
     /// Episodes per simulator measurement (single thread).
-    #[arg(long, default_value_t = 20)]
     pub episodes: u64,
     /// Repetitions per solver measurement (the median is reported).
-    #[arg(long, default_value_t = 5)]
     pub repeats: usize,
     /// Directory the benchmark instances are written to (for the Python reference).
-    #[arg(long, default_value = "target/bench-instances")]
     pub instances: PathBuf,
-    /// Also run the Python reference (SciPy, networkx) with this interpreter and print ratios.
-    #[arg(long)]
+    /// The Python interpreter of the reference (SciPy, networkx), if any.
     pub reference: Option<PathBuf>,
     /// Skip the simulator part.
-    #[arg(long)]
     pub solvers_only: bool,
-    /// Write all measurements as JSON here.
-    #[arg(long)]
-    pub json: Option<PathBuf>,
+}
+
+/// Everything one benchmark run measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    /// Seconds to build the all-pairs distance table, and to read it back from the disk cache.
+    pub table_build_s: f64,
+    pub table_cached_s: f64,
+    pub sim: Vec<SimMeasurement>,
+    pub solve: Vec<SolveMeasurement>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -109,27 +112,56 @@ fn write_f64(path: &Path, values: &[f64]) -> Result<()> {
     std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
-pub fn run(args: &BenchArgs) -> Result<()> {
+/// The whole benchmark, phase by phase; `say` hears one line per measurement as it is taken.
+pub fn run(cfg: &BenchConfig, say: &mut dyn FnMut(String)) -> Result<BenchReport> {
     ensure!(
-        args.repeats > 0 && args.episodes > 0,
+        cfg.repeats > 0 && cfg.episodes > 0,
         "--repeats and --episodes must be positive"
     );
-    let data = CityData::load(&args.data)?;
+    let data = CityData::load(&cfg.data)?;
+    let (net, table_build_s, table_cached_s) = distance_table(&data, say)?;
+    let sim = if cfg.solvers_only {
+        Vec::new()
+    } else {
+        simulator(&data, cfg.episodes, say)?
+    };
+    std::fs::create_dir_all(&cfg.instances)?;
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(2024);
+    let mut index = Vec::new();
+    let mut solve = assignments(&net, &mut rng, cfg, &mut index)?;
+    solve.extend(pairings(&net, &mut rng, cfg, &mut index, say)?);
+    std::fs::write(
+        cfg.instances.join("index.json"),
+        serde_json::to_string_pretty(&index)?,
+    )?;
+    if let Some(python) = &cfg.reference {
+        solve.extend(python_reference(python, cfg)?);
+    }
+    Ok(BenchReport {
+        table_build_s,
+        table_cached_s,
+        sim,
+        solve,
+    })
+}
+
+/// Builds the distance table, then reads it back from a fresh disk cache (what every later
+/// process pays instead); seconds of both.
+fn distance_table(data: &CityData, say: &mut dyn FnMut(String)) -> Result<(RoadNetwork, f64, f64)> {
     let t0 = Instant::now();
-    let net = RoadNetwork::new(&data)?;
+    let net = RoadNetwork::new(data)?;
     let table_s = t0.elapsed().as_secs_f64();
-    println!(
+    say(format!(
         "distance table: {} nodes, {:.1} MB, built in {:.2} s ({} rayon threads)",
         net.node_count(),
         net.table_bytes() as f64 / 1e6,
         table_s,
         rayon::current_num_threads()
-    );
-    // What every later process pays instead: the same table read back from the on-disk cache.
+    ));
     let cache = std::env::temp_dir().join(format!("ridematch-bench-cache.{}", std::process::id()));
-    RoadNetwork::cached(&data, &cache)?;
+    RoadNetwork::cached(data, &cache)?;
     let t0 = Instant::now();
-    let cached = RoadNetwork::cached(&data, &cache)?;
+    let cached = RoadNetwork::cached(data, &cache)?;
     let cached_s = t0.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&cache);
     ensure!(
@@ -137,61 +169,85 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             == net.distance_m(0, (net.node_count() - 1) as u32),
         "the cached distance table differs from the built one"
     );
-    println!("distance table read back from the cache in {cached_s:.3} s");
+    say(format!(
+        "distance table read back from the cache in {cached_s:.3} s"
+    ));
+    Ok((net, table_s, cached_s))
+}
 
+/// Simulator ticks/s in both modes: first-dispatch, a fixed interval, and the same with a
+/// hypothetical match every tick.
+fn simulator(
+    data: &CityData,
+    episodes: u64,
+    say: &mut dyn FnMut(String),
+) -> Result<Vec<SimMeasurement>> {
     let mut sims = Vec::new();
-    if !args.solvers_only {
-        for mode in [Mode::Hailing, Mode::Pooling] {
-            let setup = Setup::default_for(&data, mode)?;
-            let fixed = if mode == Mode::Hailing { 15 } else { 20 };
-            for (spec, hyp) in [
-                (PolicySpec::FirstDispatch, false),
-                (PolicySpec::Fixed(fixed), false),
-                (PolicySpec::Fixed(fixed), true),
-            ] {
-                let m = sim_ticks_per_s(&setup, &spec, args.episodes, hyp)?;
-                println!(
-                    "sim {:<8} {:<15} hypothetical match every tick: {:<5} {:>10.0} ticks/s",
-                    mode.as_str(),
-                    m.policy,
-                    hyp,
-                    m.ticks_per_s
-                );
-                sims.push(m);
-            }
+    for mode in [Mode::Hailing, Mode::Pooling] {
+        let setup = Setup::default_for(data, mode)?;
+        let fixed = if mode == Mode::Hailing { 15 } else { 20 };
+        for (spec, hyp) in [
+            (PolicySpec::FirstDispatch, false),
+            (PolicySpec::Fixed(fixed), false),
+            (PolicySpec::Fixed(fixed), true),
+        ] {
+            let m = sim_ticks_per_s(&setup, &spec, episodes, hyp)?;
+            say(format!(
+                "sim {:<8} {:<15} hypothetical match every tick: {:<5} {:>10.0} ticks/s",
+                mode.as_str(),
+                m.policy,
+                hyp,
+                m.ticks_per_s
+            ));
+            sims.push(m);
         }
     }
+    Ok(sims)
+}
 
-    std::fs::create_dir_all(&args.instances)?;
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(2024);
+/// The median of `repeats` timed runs of `solve` (ms) and the objective of the last.
+fn timed(repeats: usize, mut solve: impl FnMut() -> Result<f64>) -> Result<(f64, f64)> {
+    let mut times = Vec::with_capacity(repeats);
+    let mut objective = 0.0;
+    for _ in 0..repeats {
+        let t = Instant::now();
+        objective = solve()?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok((median_ms(times), objective))
+}
+
+/// Assignment instances on random road nodes: ours, and pathfinding's Kuhn–Munkres where it
+/// finishes in reasonable time.
+fn assignments(
+    net: &RoadNetwork,
+    rng: &mut Xoshiro256PlusPlus,
+    cfg: &BenchConfig,
+    index: &mut Vec<serde_json::Value>,
+) -> Result<Vec<SolveMeasurement>> {
     let speed = MatchParams::new(Mode::Hailing).speed_mps;
     let mut solves = Vec::new();
-    let mut index = Vec::new();
     for (rows, cols) in [(50usize, 300usize), (200, 1000), (2000, 2000)] {
-        let req = random_nodes(&mut rng, &net, rows);
-        let drv = random_nodes(&mut rng, &net, cols);
+        let req = random_nodes(rng, net, rows);
+        let drv = random_nodes(rng, net, cols);
         let cost: Vec<f64> = req
             .iter()
             .flat_map(|&r| drv.iter().map(move |&d| (d, r)))
             .map(|(d, r)| net.distance_m(d, r) / speed)
             .collect();
         let name = format!("assign_{rows}x{cols}");
-        write_f64(&args.instances.join(format!("{name}.f64")), &cost)?;
+        write_f64(&cfg.instances.join(format!("{name}.f64")), &cost)?;
         index.push(
             serde_json::json!({"kind": "assignment", "name": name, "rows": rows, "cols": cols}),
         );
-        let mut times = Vec::new();
-        let mut objective = 0.0;
-        for _ in 0..args.repeats {
-            let t = Instant::now();
+        let (median_ms, objective) = timed(cfg.repeats, || {
             let pairs = min_cost_assignment(rows, cols, &cost)?;
-            times.push(t.elapsed().as_secs_f64() * 1e3);
-            objective = pairs.iter().map(|&(r, c)| cost[r * cols + c]).sum();
-        }
+            Ok(pairs.iter().map(|&(r, c)| cost[r * cols + c]).sum())
+        })?;
         solves.push(SolveMeasurement {
             instance: name.clone(),
             solver: "ridematch (lap)".into(),
-            median_ms: median_ms(times),
+            median_ms,
             objective,
         });
         // pathfinding's Kuhn–Munkres on integer milliseconds, for reference (maximises, so negate).
@@ -201,25 +257,33 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 cols,
                 cost.iter().map(|c| -(c * 1000.0).round() as i64).collect(),
             )?;
-            let mut times = Vec::new();
-            let mut objective = 0.0;
-            for _ in 0..args.repeats {
-                let t = Instant::now();
+            let (median_ms, objective) = timed(cfg.repeats, || {
                 let (total, _) = pathfinding::kuhn_munkres::kuhn_munkres(&weights);
-                times.push(t.elapsed().as_secs_f64() * 1e3);
-                objective = -total as f64 / 1000.0;
-            }
+                Ok(-total as f64 / 1000.0)
+            })?;
             solves.push(SolveMeasurement {
                 instance: name,
                 solver: "pathfinding kuhn_munkres".into(),
-                median_ms: median_ms(times),
+                median_ms,
                 objective,
             });
         }
     }
+    Ok(solves)
+}
+
+/// Pairing instances: random trips, their feasible pairs, the maximum-DDR matching.
+fn pairings(
+    net: &RoadNetwork,
+    rng: &mut Xoshiro256PlusPlus,
+    cfg: &BenchConfig,
+    index: &mut Vec<serde_json::Value>,
+    say: &mut dyn FnMut(String),
+) -> Result<Vec<SolveMeasurement>> {
+    let mut solves = Vec::new();
     for n in [100usize, 1000] {
-        let o = random_nodes(&mut rng, &net, n);
-        let d = random_nodes(&mut rng, &net, n);
+        let o = random_nodes(rng, net, n);
+        let d = random_nodes(rng, net, n);
         let trips: Vec<(NodeId, NodeId)> = o.into_iter().zip(d).collect();
         let dist = |a: &NodeId, b: &NodeId| net.distance_m(*a, *b);
         let name = format!("pair_{n}");
@@ -236,84 +300,55 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 ]
             })
             .collect();
-        write_f64(&args.instances.join(format!("{name}.f64")), &edges)?;
+        write_f64(&cfg.instances.join(format!("{name}.f64")), &edges)?;
         index.push(serde_json::json!({"kind": "pairing", "name": name, "vertices": n, "edges": candidates.len()}));
-        let mut times = Vec::new();
-        let mut objective = 0.0;
-        for _ in 0..args.repeats {
-            let t = Instant::now();
+        let (median_ms, objective) = timed(cfg.repeats, || {
             let chosen = pairing::max_ddr_pairing(&candidates);
-            times.push(t.elapsed().as_secs_f64() * 1e3);
-            objective = chosen
+            Ok(chosen
                 .iter()
                 .map(|p| (p.ddr * pairing::DDR_WEIGHT_SCALE).round())
-                .sum();
-        }
-        println!(
+                .sum())
+        })?;
+        say(format!(
             "pairing {n} requests: {} feasible pairs enumerated in {enum_ms:.1} ms",
             candidates.len()
-        );
+        ));
         solves.push(SolveMeasurement {
             instance: name,
             solver: "ridematch (mwmatching)".into(),
-            median_ms: median_ms(times),
+            median_ms,
             objective,
         });
     }
-    std::fs::write(
-        args.instances.join("index.json"),
-        serde_json::to_string_pretty(&index)?,
-    )?;
+    Ok(solves)
+}
 
-    if let Some(python) = &args.reference {
-        // The reference script is built in, so an installed binary benchmarks from anywhere.
-        let script = args.instances.join("bench_reference.py");
-        std::fs::write(&script, REFERENCE_SCRIPT)
-            .with_context(|| format!("cannot write {}", script.display()))?;
-        let out = std::process::Command::new(python)
-            .arg(&script)
-            .arg(&args.instances)
-            .arg(args.repeats.to_string())
-            .output()
-            .with_context(|| format!("cannot run {}", python.display()))?;
-        ensure!(
-            out.status.success(),
-            "reference benchmark failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let reference: Vec<SolveMeasurement> =
-            serde_json::from_slice::<Vec<serde_json::Value>>(&out.stdout)?
-                .into_iter()
-                .map(|v| SolveMeasurement {
-                    instance: v["instance"].as_str().unwrap_or_default().into(),
-                    solver: v["solver"].as_str().unwrap_or_default().into(),
-                    median_ms: v["median_ms"].as_f64().unwrap_or(f64::NAN),
-                    objective: v["objective"].as_f64().unwrap_or(f64::NAN),
-                })
-                .collect();
-        solves.extend(reference);
-    }
-    println!(
-        "\n{:<16} {:<28} {:>12} {:>18} {:>12}",
-        "instance", "solver", "median ms", "objective", "vs ridematch"
+/// SciPy and networkx on the same instance files, run by `python`.
+fn python_reference(python: &Path, cfg: &BenchConfig) -> Result<Vec<SolveMeasurement>> {
+    // The reference script is built in, so an installed binary benchmarks from anywhere.
+    let script = cfg.instances.join("bench_reference.py");
+    std::fs::write(&script, REFERENCE_SCRIPT)
+        .with_context(|| format!("cannot write {}", script.display()))?;
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .arg(&cfg.instances)
+        .arg(cfg.repeats.to_string())
+        .output()
+        .with_context(|| format!("cannot run {}", python.display()))?;
+    ensure!(
+        out.status.success(),
+        "reference benchmark failed: {}",
+        String::from_utf8_lossy(&out.stderr)
     );
-    for s in &solves {
-        let ours = solves
-            .iter()
-            .find(|o| o.instance == s.instance && o.solver.starts_with("ridematch"));
-        let ratio = ours.map_or(f64::NAN, |o| s.median_ms / o.median_ms);
-        println!(
-            "{:<16} {:<28} {:>12.3} {:>18.3} {:>11.2}×",
-            s.instance, s.solver, s.median_ms, s.objective, ratio
-        );
-    }
-    if let Some(path) = &args.json {
-        std::fs::write(
-            path,
-            serde_json::to_string_pretty(
-                &serde_json::json!({"table_build_s": table_s, "table_cached_s": cached_s, "sim": sims, "solve": solves}),
-            )?,
-        )?;
-    }
-    Ok(())
+    Ok(
+        serde_json::from_slice::<Vec<serde_json::Value>>(&out.stdout)?
+            .into_iter()
+            .map(|v| SolveMeasurement {
+                instance: v["instance"].as_str().unwrap_or_default().into(),
+                solver: v["solver"].as_str().unwrap_or_default().into(),
+                median_ms: v["median_ms"].as_f64().unwrap_or(f64::NAN),
+                objective: v["objective"].as_f64().unwrap_or(f64::NAN),
+            })
+            .collect(),
+    )
 }
