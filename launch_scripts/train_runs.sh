@@ -6,7 +6,7 @@
 #   launch_scripts/train_runs.sh              # everything (≈ 2.5 h on 2 cores)
 #   launch_scripts/train_runs.sh hailing-pbrs-r1e5-s10 pooling-nopbrs-r1e5-s11   # just these
 #
-# Run names: <mode>-<pbrs|nopbrs>[-tc]-r1e5[-2880k]-s<seed>: reward scale 1e-5 (see README,
+# Run names: <mode>-<pbrs|nopbrs>[-tc]-r1e5[-2880k]-s<seed>: reward scale 1e-5 (see docs/TRAINING.md,
 # "Reward scale"), -tc = --terminal-cost on (not in the paper), 960,000 steps in hailing and
 # 480,000 in pooling unless -2880k (the paper's budget).
 source "$(dirname "$0")/setup.sh"

@@ -1,4 +1,4 @@
-//! The message layer: generated types ↔ interface files, CDR bytes, the topic table in the README.
+//! The message layer: generated types ↔ interface files, CDR bytes, the topic table in docs/ROS.md (tests/docs.rs).
 
 use ridematch::protocol::msgs::{
     builtin_interfaces::Time, cdr_decode, cdr_encode, ridematch_msgs as rm, RosMessage,
@@ -102,15 +102,6 @@ fn cdr_bytes_are_the_ros2_wire_format() {
         "a truncated sample is an error, not a panic"
     );
     assert!(cdr_decode::<rm::Progress>(&[1, 2]).is_err());
-}
-
-#[test]
-fn readme_shows_the_topic_table_of_the_code() {
-    let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
-    assert!(
-        readme.contains(&ridematch::protocol::topics::markdown_table()),
-        "README topic table is stale: paste `ridematch topics`"
-    );
 }
 
 /// The RIHS01 hashes of the standard types are the ones ROS 2 Jazzy publishes for them (values

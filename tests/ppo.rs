@@ -259,7 +259,7 @@ fn smoke_training_produces_finite_losses_and_loadable_checkpoints_and_resumes_ex
         "{torch:?} vs {ours:?}"
     );
 
-    // … and equals PyTorch's, loading the checkpoint as the README shows (when the venv exists).
+    // … and equals PyTorch's, loading the checkpoint as docs/TRAINING.md shows (when the venv exists).
     let python = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
     if python.exists() {
         let script = concat!(
@@ -355,7 +355,7 @@ fn extended_observation_trains_and_its_checkpoint_decides_in_simulate() {
     let x: Vec<f32> = (0..13).map(|i| 0.1 * i as f32 - 0.4).collect();
     let ours = net.logits(&x);
     assert!(ours.iter().all(|v| v.is_finite()));
-    // PyTorch reads the 13-input actor too (the README's snippet).
+    // PyTorch reads the 13-input actor too (docs/TRAINING.md's snippet).
     let python = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
     if python.exists() {
         let o = std::process::Command::new(&python)

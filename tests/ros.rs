@@ -1496,7 +1496,7 @@ fn two_namespaced_episodes_share_a_domain_without_seeing_each_other() {
     }
 }
 
-/// The rclpy venv and the environment its peers run in (the README's "rclpy" recipe):
+/// The rclpy venv and the environment its peers run in (docs/ROS.md's "rclpy" recipe):
 /// `ridematch_msgs` from build/msg-install, Fast DDS as the RMW. Run it under
 /// `env -u LD_LIBRARY_PATH` so the torch libraries stay out of the peer.
 fn rclpy_env() -> (PathBuf, String) {

@@ -84,7 +84,7 @@ pub enum Command {
     Train(TrainArgs),
     /// The paper's metrics of a recorded bag, and replays of its demand through other policies.
     Evaluate(EvaluateArgs),
-    /// Print the table of ROS 2 topics, types and QoS (as in the README).
+    /// Print the table of ROS 2 topics, types and QoS (as in docs/ROS.md).
     Topics,
     /// Write the DDS Security governance and per-node permissions (XML, unsigned) from the topic
     /// table; launch_scripts/keystore.sh signs them and makes the identities.

@@ -1,5 +1,5 @@
 //! Every ROS 2 topic and service of ridematch: name, type, QoS, who publishes, who listens.
-//! The nodes, the recorder's bag metadata and the README table (`ridematch topics`) all read this
+//! The nodes, the recorder's bag metadata and the table in docs/ROS.md (`ridematch topics`) all read this
 //! one table.
 
 use crate::protocol::msgs::{foxglove_msgs, ridematch_msgs as rm, rosgraph_msgs, RosMessage};
@@ -325,7 +325,7 @@ impl Topic {
     }
 }
 
-/// The README table of topics and the service.
+/// The table of topics and the service in docs/ROS.md.
 pub fn markdown_table() -> String {
     let mut s = String::from(
         "| topic | type | QoS | published by | read by | carries |\n|---|---|---|---|---|---|\n",

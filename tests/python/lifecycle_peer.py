@@ -1,7 +1,7 @@
 """Drives ridematch's nodes through their ROS 2 lifecycle services with rclpy (PyPI `ros-rclpy`
 on rmw_fastrtps_cpp, ROS 2's own lifecycle_msgs), as `ros2 lifecycle` or a launch system would.
 
-usage: lifecycle_peer.py   (in the test's network namespace, in the environment of the README's rclpy recipe)
+usage: lifecycle_peer.py   (in the test's network namespace, in the environment of docs/ROS.md's rclpy recipe)
 
 The match_maker and demand_generator run with --lifecycle (start unconfigured), the matcher
 without (starts active). The peer checks their states and transitions, refuses an unavailable

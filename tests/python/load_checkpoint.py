@@ -1,4 +1,4 @@
-"""Load a ridematch PPO checkpoint in plain PyTorch (the README's snippet, tested by tests/ppo.rs).
+"""Load a ridematch PPO checkpoint in plain PyTorch (docs/TRAINING.md's snippet, tested by tests/ppo.rs).
 
 Usage: python load_checkpoint.py CHECKPOINT.safetensors OBS0 … OBSn
 Prints the actor's two logits [skip, match] for the given normalised observation (6 values for

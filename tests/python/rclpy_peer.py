@@ -1,7 +1,7 @@
 """A genuine rclpy node (PyPI `ros-rclpy` on rmw_fastrtps_cpp) next to a live ridematch episode,
 using the `ridematch_msgs` Python types the real rosidl generators built from msg/.
 
-usage: rclpy_peer.py   (beside a live episode, in the environment of the README's rclpy recipe;
+usage: rclpy_peer.py   (beside a live episode, in the environment of docs/ROS.md's rclpy recipe;
                         the test runs it in a private network namespace)
 
 Before it subscribes (the world waits for its readers, so all nodes are up) it lists the nodes,
