@@ -2,7 +2,7 @@
 # The whole test suite, from a fresh machine: installs what the tests need (Debian packages, the
 # torch venv for the trainer's tests, the Python peers, rclpy with msg/ built by rosidl), then `cargo test` with every feature,
 # formatting and lints, and the lean install (no torch) checked from another directory.
-# Arguments go to `cargo test` (e.g. `--test ros`) and skip the format, lint and install checks.
+# Arguments go to `cargo test` (e.g. `--test ros_faults`) and skip the format, lint and install checks.
 source "$(dirname "$0")/setup.sh"
 ensure_apt build-essential pkg-config python3-venv util-linux iproute2
 build_release full
