@@ -347,13 +347,71 @@ pub fn train(
 ) -> Result<Vec<PathBuf>> {
     args.validate()?;
     tch::set_num_threads(1);
+    let resuming = write_or_check_config(&setup, args, opts)?;
+    let mut run = Run::start(setup, args, opts, resuming)?;
+    let iterations = args.num_iterations();
+    let (start, start_step, first_update) =
+        (Instant::now(), run.state.global_step, run.state.update);
+    let mut checkpoints = Vec::new();
+    while run.state.update < iterations {
+        run.state.update += 1;
+        let lr = if args.anneal_lr {
+            (1.0 - (run.state.update - 1) as f64 / iterations as f64) * args.learning_rate
+        } else {
+            args.learning_rate
+        };
+        let rollout = run.collect_rollout()?;
+        let (adv, ret) = run.advantages(&rollout)?;
+        let (losses, clipfrac) = run.learn(&rollout, &adv, &ret, lr);
+        let sps = (run.state.global_step - start_step) as f64 / start.elapsed().as_secs_f64();
+        run.log_update(
+            sps,
+            lr,
+            &losses,
+            clipfrac,
+            explained_variance(&ret, &rollout.values),
+        )?;
+        ensure!(
+            losses.v_loss.is_finite() && losses.pg_loss.is_finite(),
+            "update {}: non-finite loss",
+            run.state.update
+        );
+        checkpoints.extend(run.due_checkpoints()?);
+        let stopping = opts
+            .stop_after_updates
+            .is_some_and(|k| run.state.update - first_update >= k);
+        if stopping
+            || run.state.update.is_multiple_of(RESUME_EVERY_UPDATES)
+            || run.state.update == iterations
+        {
+            run.save_resume()?;
+        }
+        let recent_return = (!run.recent.is_empty())
+            .then(|| run.recent.iter().sum::<f64>() / run.recent.len() as f64);
+        on_update(&UpdateInfo {
+            update: run.state.update,
+            updates: iterations,
+            global_step: run.state.global_step,
+            sps,
+            recent_return,
+        });
+        if stopping && run.state.update < iterations {
+            return Ok(checkpoints);
+        }
+    }
+    checkpoints.push(run.checkpoint("final")?);
+    Ok(checkpoints)
+}
+
+/// Writes the run's `config.json`, or, when the directory holds a resumable run, checks that
+/// it is this configuration. Whether the run resumes.
+fn write_or_check_config(setup: &Setup, args: &PpoConfig, opts: &TrainOptions) -> Result<bool> {
     std::fs::create_dir_all(opts.out.join("checkpoints"))?;
     let config = serde_json::json!({
         "ppo": args, "train": opts, "scenario": setup.demand.config(), "scenario_spec": setup.spec, "world": setup.world,
     });
     let config_path = opts.out.join("config.json");
-    let resume_path = opts.out.join("resume.json");
-    let resuming = resume_path.exists();
+    let resuming = opts.out.join("resume.json").exists();
     if resuming {
         let old: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path)?)?;
         ensure!(
@@ -364,135 +422,146 @@ pub fn train(
     } else {
         std::fs::write(&config_path, serde_json::to_string_pretty(&config)? + "\n")?;
     }
+    Ok(resuming)
+}
 
-    tch::manual_seed(args.seed as i64);
-    let scales = opts.obs_scales(&setup);
-    let obs_dim = scales.dim();
-    let agent = Agent::new(obs_dim, args.hidden, args.layers);
-    let mut opt = Adam::new(agent.parameters(), 1e-5);
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(args.seed);
-    let mut envs = VecEnv::new(setup.clone(), opts.reward, scales, args.num_envs, args.seed)?;
-    let mut state = ResumeState {
-        update: 0,
-        global_step: 0,
-        episodes: 0,
-        adam_step: 0,
-        rng: rng_state(&rng),
-        envs: envs.positions(),
-        next_done: vec![false; args.num_envs],
-        normalizer: RewardNormalizer::new(args.num_envs, args.gamma),
-        next_checkpoint: 0,
-        csv_bytes: [0, 0],
-    };
-    if resuming {
-        state = serde_json::from_str(&std::fs::read_to_string(&resume_path)?)?;
-        let tensors = Tensor::read_safetensors(opts.out.join("resume.safetensors"))?;
-        let find = |name: &str| {
-            tensors
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, t)| t.shallow_clone())
-                .with_context(|| format!("resume state lacks {name}"))
+/// A training run in progress: networks, optimiser, RNG, environments, logs, and where it stands
+/// ([`ResumeState`], what a resumed run continues from).
+struct Run<'a> {
+    args: &'a PpoConfig,
+    opts: &'a TrainOptions,
+    setup: Arc<Setup>,
+    obs_dim: usize,
+    agent: Agent,
+    opt: Adam,
+    rng: Xoshiro256PlusPlus,
+    envs: VecEnv,
+    state: ResumeState,
+    next_obs: Vec<f32>,
+    next_done: Vec<bool>,
+    updates_csv: std::fs::File,
+    episodes_csv: std::fs::File,
+    /// Returns of the last 20 finished episodes (the progress bar's).
+    recent: std::collections::VecDeque<f64>,
+}
+
+/// One rollout: `num_steps` vector steps of `num_envs` transitions, step-major.
+struct Rollout {
+    obs: Vec<f32>,
+    actions: Vec<i64>,
+    logprobs: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    dones: Vec<bool>,
+}
+
+impl<'a> Run<'a> {
+    /// A fresh run from `args.seed`, or the stored one exactly where it stopped.
+    fn start(
+        setup: Arc<Setup>,
+        args: &'a PpoConfig,
+        opts: &'a TrainOptions,
+        resuming: bool,
+    ) -> Result<Self> {
+        tch::manual_seed(args.seed as i64);
+        let scales = opts.obs_scales(&setup);
+        let obs_dim = scales.dim();
+        let agent = Agent::new(obs_dim, args.hidden, args.layers);
+        let mut opt = Adam::new(agent.parameters(), 1e-5);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(args.seed);
+        let mut envs = VecEnv::new(setup.clone(), opts.reward, scales, args.num_envs, args.seed)?;
+        let mut state = ResumeState {
+            update: 0,
+            global_step: 0,
+            episodes: 0,
+            adam_step: 0,
+            rng: rng_state(&rng),
+            envs: envs.positions(),
+            next_done: vec![false; args.num_envs],
+            normalizer: RewardNormalizer::new(args.num_envs, args.gamma),
+            next_checkpoint: 0,
+            csv_bytes: [0, 0],
         };
-        tch::no_grad(|| -> Result<()> {
-            for (k, (name, p)) in opt.params.iter_mut().enumerate() {
-                p.copy_(&find(name)?);
-                opt.m[k] = find(&format!("adam.m.{name}"))?;
-                opt.v[k] = find(&format!("adam.v.{name}"))?;
-            }
-            Ok(())
-        })?;
-        opt.step = state.adam_step;
-        rng = rng_from_state(state.rng);
-        envs.resume_at(&state.envs)?;
-    }
-    // A fresh run starts its logs anew; a resumed one keeps exactly the rows up to its state.
-    let open_csv = |name: &str, header: &str, keep: u64| -> Result<std::fs::File> {
-        let path = opts.out.join(name);
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .with_context(|| format!("cannot open {}", path.display()))?;
         if resuming {
-            ensure!(
-                f.metadata()?.len() >= keep,
-                "{} is shorter than the resume state says; the run directory was modified",
-                path.display()
-            );
-            f.set_len(keep)?;
-        } else {
-            f.set_len(0)?;
-            writeln!(f, "{header}")?;
+            state = serde_json::from_str(&std::fs::read_to_string(opts.out.join("resume.json"))?)?;
+            let tensors = Tensor::read_safetensors(opts.out.join("resume.safetensors"))?;
+            let find = |name: &str| {
+                tensors
+                    .iter()
+                    .find(|(n, _)| n == name)
+                    .map(|(_, t)| t.shallow_clone())
+                    .with_context(|| format!("resume state lacks {name}"))
+            };
+            tch::no_grad(|| -> Result<()> {
+                for (k, (name, p)) in opt.params.iter_mut().enumerate() {
+                    p.copy_(&find(name)?);
+                    opt.m[k] = find(&format!("adam.m.{name}"))?;
+                    opt.v[k] = find(&format!("adam.v.{name}"))?;
+                }
+                Ok(())
+            })?;
+            opt.step = state.adam_step;
+            rng = rng_from_state(state.rng);
+            envs.resume_at(&state.envs)?;
         }
-        Ok(f)
-    };
-    let mut updates_csv = open_csv(
-        "updates.csv",
-        "update,global_step,sps,learning_rate,policy_loss,value_loss,entropy,old_approx_kl,approx_kl,clipfrac,explained_variance,reward_divisor",
-        state.csv_bytes[0],
-    )?;
-    let mut episodes_csv = open_csv(
-        "episodes.csv",
-        "episode,global_step,env,seed,return,shaped_return,avg_pickup_s,avg_matching_s,avg_detour_s,avg_total_waiting_s,served,cancelled,still_waiting,decisions,requests,avg_wait_drained_s",
-        state.csv_bytes[1],
-    )?;
+        let updates_csv = open_log(
+            opts,
+            "updates.csv",
+            "update,global_step,sps,learning_rate,policy_loss,value_loss,entropy,old_approx_kl,approx_kl,clipfrac,explained_variance,reward_divisor",
+            resuming.then_some(state.csv_bytes[0]),
+        )?;
+        let episodes_csv = open_log(
+            opts,
+            "episodes.csv",
+            "episode,global_step,env,seed,return,shaped_return,avg_pickup_s,avg_matching_s,avg_detour_s,avg_total_waiting_s,served,cancelled,still_waiting,decisions,requests,avg_wait_drained_s",
+            resuming.then_some(state.csv_bytes[1]),
+        )?;
+        let next_obs = envs.observations();
+        let next_done = state.next_done.clone();
+        Ok(Run {
+            args,
+            opts,
+            setup,
+            obs_dim,
+            agent,
+            opt,
+            rng,
+            envs,
+            state,
+            next_obs,
+            next_done,
+            updates_csv,
+            episodes_csv,
+            recent: Default::default(),
+        })
+    }
 
-    let (n, steps) = (args.num_envs, args.num_steps);
-    let batch = args.batch_size();
-    let iterations = args.num_iterations();
-    let mut checkpoints = Vec::new();
-    let mut recent: std::collections::VecDeque<f64> = Default::default();
-    let start = Instant::now();
-    let start_step = state.global_step;
-    let mut next_obs = envs.observations();
-    let mut next_done = state.next_done.clone();
-    let save_resume = |state: &mut ResumeState,
-                       opt: &Adam,
-                       rng: &Xoshiro256PlusPlus,
-                       envs: &VecEnv,
-                       next_done: &[bool],
-                       files: [&mut std::fs::File; 2]|
-     -> Result<()> {
-        state.adam_step = opt.step;
-        state.rng = rng_state(rng);
-        state.envs = envs.positions();
-        state.next_done = next_done.to_vec();
-        let mut tensors = agent.parameters();
-        tensors.extend(opt.state_tensors());
-        Tensor::write_safetensors(&tensors, opts.out.join("resume.safetensors"))?;
-        for (k, f) in files.into_iter().enumerate() {
-            f.flush()?;
-            state.csv_bytes[k] = f.metadata()?.len();
-        }
-        // The JSON last: it is what marks the state as complete.
-        std::fs::write(&resume_path, serde_json::to_string_pretty(state)?)?;
-        Ok(())
-    };
-
-    let first_update = state.update;
-    while state.update < iterations {
-        state.update += 1;
-        let lr = if args.anneal_lr {
-            (1.0 - (state.update - 1) as f64 / iterations as f64) * args.learning_rate
-        } else {
-            args.learning_rate
+    /// `num_steps` steps of every environment under the current policy, actions sampled;
+    /// rewards scaled and (with `norm_reward`) normalised; finished episodes logged.
+    fn collect_rollout(&mut self) -> Result<Rollout> {
+        let (n, steps, batch, obs_dim) = (
+            self.args.num_envs,
+            self.args.num_steps,
+            self.args.batch_size(),
+            self.obs_dim,
+        );
+        let mut r = Rollout {
+            obs: Vec::with_capacity(batch * obs_dim),
+            actions: Vec::with_capacity(batch),
+            logprobs: Vec::with_capacity(batch),
+            values: Vec::with_capacity(batch),
+            rewards: Vec::with_capacity(batch),
+            dones: Vec::with_capacity(batch),
         };
-        let mut obs_buf: Vec<f32> = Vec::with_capacity(batch * obs_dim);
-        let mut actions: Vec<i64> = Vec::with_capacity(batch);
-        let mut logprobs: Vec<f32> = Vec::with_capacity(batch);
-        let mut values: Vec<f32> = Vec::with_capacity(batch);
-        let mut rewards: Vec<f32> = Vec::with_capacity(batch);
-        let mut dones: Vec<bool> = Vec::with_capacity(batch);
         for _ in 0..steps {
-            state.global_step += n as u64;
-            let obs_t = Tensor::from_slice(&next_obs).view([n as i64, obs_dim as i64]);
-            obs_buf.extend(&next_obs);
-            dones.extend(&next_done);
+            self.state.global_step += n as u64;
+            let obs_t = Tensor::from_slice(&self.next_obs).view([n as i64, obs_dim as i64]);
+            r.obs.extend(&self.next_obs);
+            r.dones.extend(&self.next_done);
             let (probs, value) = tch::no_grad(|| {
                 (
-                    agent.logits(&obs_t).softmax(-1, Kind::Float),
-                    agent.value(&obs_t),
+                    self.agent.logits(&obs_t).softmax(-1, Kind::Float),
+                    self.agent.value(&obs_t),
                 )
             });
             let probs: Vec<f32> = Vec::<f32>::try_from(probs.flatten(0, -1))?;
@@ -500,59 +569,82 @@ pub fn train(
             let mut act = Vec::with_capacity(n);
             for e in 0..n {
                 let p_match = probs[2 * e + 1] as f64;
-                let a = rng.random_bool(p_match.clamp(0.0, 1.0));
+                let a = self.rng.random_bool(p_match.clamp(0.0, 1.0));
                 act.push(a);
-                actions.push(a as i64);
-                logprobs.push(probs[2 * e + a as usize].max(f32::MIN_POSITIVE).ln());
+                r.actions.push(a as i64);
+                r.logprobs
+                    .push(probs[2 * e + a as usize].max(f32::MIN_POSITIVE).ln());
             }
-            values.extend(value);
-            let out = envs.step(&act)?;
-            let mut r: Vec<f64> = out.rewards.iter().map(|r| r * args.reward_scale).collect();
-            if args.norm_reward {
-                state.normalizer.normalise(&mut r, &out.dones);
+            r.values.extend(value);
+            let out = self.envs.step(&act)?;
+            let mut rewards: Vec<f64> = out
+                .rewards
+                .iter()
+                .map(|r| r * self.args.reward_scale)
+                .collect();
+            if self.args.norm_reward {
+                self.state.normalizer.normalise(&mut rewards, &out.dones);
             }
-            rewards.extend(r.iter().map(|&r| r as f32));
-            next_obs = out.obs;
-            next_done = out.dones;
+            r.rewards.extend(rewards.iter().map(|&r| r as f32));
+            self.next_obs = out.obs;
+            self.next_done = out.dones;
             for fin in out.finished {
-                state.episodes += 1;
-                log_episode(&mut episodes_csv, state.episodes, state.global_step, &fin)?;
-                recent.push_back(fin.episode_return);
-                if recent.len() > 20 {
-                    recent.pop_front();
+                self.state.episodes += 1;
+                log_episode(
+                    &mut self.episodes_csv,
+                    self.state.episodes,
+                    self.state.global_step,
+                    &fin,
+                )?;
+                self.recent.push_back(fin.episode_return);
+                if self.recent.len() > 20 {
+                    self.recent.pop_front();
                 }
             }
         }
-        // Bootstrap value (zero past a finished episode, handled by next_done).
-        let next_obs_t = Tensor::from_slice(&next_obs).view([n as i64, obs_dim as i64]);
-        let next_value: Vec<f32> = Vec::<f32>::try_from(tch::no_grad(|| agent.value(&next_obs_t)))?;
-        let (adv, ret) = gae(
-            &rewards,
-            &values,
-            &dones,
-            &next_value,
-            &next_done,
-            args.gamma as f32,
-            args.gae_lambda as f32,
-        );
+        Ok(r)
+    }
 
-        let b_obs = Tensor::from_slice(&obs_buf).view([batch as i64, obs_dim as i64]);
-        let b_actions = Tensor::from_slice(&actions);
-        let b_logprobs = Tensor::from_slice(&logprobs);
-        let b_adv = Tensor::from_slice(&adv);
-        let b_ret = Tensor::from_slice(&ret);
-        let b_values = Tensor::from_slice(&values);
+    /// GAE advantages and returns, bootstrapped from the value of the next observation (zero
+    /// past a finished episode, which `next_done` marks).
+    fn advantages(&self, r: &Rollout) -> Result<(Vec<f32>, Vec<f32>)> {
+        let n = self.args.num_envs;
+        let next_obs_t = Tensor::from_slice(&self.next_obs).view([n as i64, self.obs_dim as i64]);
+        let next_value: Vec<f32> =
+            Vec::<f32>::try_from(tch::no_grad(|| self.agent.value(&next_obs_t)))?;
+        Ok(gae(
+            &r.rewards,
+            &r.values,
+            &r.dones,
+            &next_value,
+            &self.next_done,
+            self.args.gamma as f32,
+            self.args.gae_lambda as f32,
+        ))
+    }
+
+    /// `update_epochs` passes over shuffled minibatches (stopping early past `target_kl`): the
+    /// last minibatch's losses and the mean clip fraction.
+    fn learn(&mut self, r: &Rollout, adv: &[f32], ret: &[f32], lr: f64) -> (Losses, f64) {
+        let args = self.args;
+        let batch = args.batch_size();
+        let b_obs = Tensor::from_slice(&r.obs).view([batch as i64, self.obs_dim as i64]);
+        let b_actions = Tensor::from_slice(&r.actions);
+        let b_logprobs = Tensor::from_slice(&r.logprobs);
+        let b_adv = Tensor::from_slice(adv);
+        let b_ret = Tensor::from_slice(ret);
+        let b_values = Tensor::from_slice(&r.values);
         let mut inds: Vec<i64> = (0..batch as i64).collect();
         let mut clipfracs = Vec::new();
         let mut last: Option<Losses> = None;
         'epochs: for _ in 0..args.update_epochs {
-            inds.shuffle(&mut rng);
+            inds.shuffle(&mut self.rng);
             for mb in inds.chunks(args.minibatch_size()) {
                 let idx = Tensor::from_slice(mb);
-                let logits = agent.logits(&b_obs.index_select(0, &idx));
+                let logits = self.agent.logits(&b_obs.index_select(0, &idx));
                 let (newlogprob, entropy) =
                     logprob_entropy(&logits, &b_actions.index_select(0, &idx));
-                let newvalue = agent.value(&b_obs.index_select(0, &idx));
+                let newvalue = self.agent.value(&b_obs.index_select(0, &idx));
                 let l = ppo_losses(
                     &newlogprob,
                     &b_logprobs.index_select(0, &idx),
@@ -564,10 +656,10 @@ pub fn train(
                     args,
                 );
                 clipfracs.push(l.clipfrac);
-                opt.zero_grad();
+                self.opt.zero_grad();
                 l.loss.backward();
-                opt.clip_grad_norm(args.max_grad_norm);
-                opt.step(lr);
+                self.opt.clip_grad_norm(args.max_grad_norm);
+                self.opt.step(lr);
                 let kl = l.approx_kl;
                 last = Some(l);
                 if args.target_kl.is_some_and(|t| kl > t) {
@@ -575,22 +667,24 @@ pub fn train(
                 }
             }
         }
-        let explained_variance = {
-            let var_y = variance(&ret);
-            if var_y == 0.0 {
-                f64::NAN
-            } else {
-                let diff: Vec<f32> = ret.iter().zip(&values).map(|(r, v)| r - v).collect();
-                1.0 - variance(&diff) / var_y
-            }
-        };
-        let l = last.expect("at least one minibatch");
-        let sps = (state.global_step - start_step) as f64 / start.elapsed().as_secs_f64();
+        let clipfrac = clipfracs.iter().sum::<f64>() / clipfracs.len() as f64;
+        (last.expect("at least one minibatch"), clipfrac)
+    }
+
+    /// One row of `updates.csv`.
+    fn log_update(
+        &mut self,
+        sps: f64,
+        lr: f64,
+        l: &Losses,
+        clipfrac: f64,
+        explained_variance: f64,
+    ) -> Result<()> {
         writeln!(
-            updates_csv,
+            self.updates_csv,
             "{},{},{:.1},{:e},{},{},{},{},{},{},{},{}",
-            state.update,
-            state.global_step,
+            self.state.update,
+            self.state.global_step,
             sps,
             lr,
             l.pg_loss,
@@ -598,75 +692,109 @@ pub fn train(
             l.entropy,
             l.old_approx_kl,
             l.approx_kl,
-            clipfracs.iter().sum::<f64>() / clipfracs.len() as f64,
+            clipfrac,
             explained_variance,
-            if args.norm_reward {
-                state.normalizer.scale()
+            if self.args.norm_reward {
+                self.state.normalizer.scale()
             } else {
                 1.0
             }
         )?;
-        ensure!(
-            l.v_loss.is_finite() && l.pg_loss.is_finite(),
-            "update {}: non-finite loss",
-            state.update
-        );
+        Ok(())
+    }
 
-        // Checkpoints at the paper's episode counts (and at the end).
-        while state.next_checkpoint < opts.checkpoint_episodes.len()
-            && state.episodes >= opts.checkpoint_episodes[state.next_checkpoint]
+    /// Checkpoints at the episode counts reached since the last ones (the paper's and
+    /// `--checkpoint-every`'s).
+    fn due_checkpoints(&mut self) -> Result<Vec<PathBuf>> {
+        let mut saved = Vec::new();
+        let at = &self.opts.checkpoint_episodes;
+        while self.state.next_checkpoint < at.len()
+            && self.state.episodes >= at[self.state.next_checkpoint]
         {
-            let ep = opts.checkpoint_episodes[state.next_checkpoint];
-            checkpoints.push(save_checkpoint(
-                &agent,
-                args,
-                opts,
-                &setup,
-                &format!("episode_{ep:05}"),
-                state.episodes,
-                state.global_step,
-            )?);
-            state.next_checkpoint += 1;
+            let ep = at[self.state.next_checkpoint];
+            saved.push(self.checkpoint(&format!("episode_{ep:05}"))?);
+            self.state.next_checkpoint += 1;
         }
-        let stopping = opts
-            .stop_after_updates
-            .is_some_and(|k| state.update - first_update >= k);
-        if stopping
-            || state.update.is_multiple_of(RESUME_EVERY_UPDATES)
-            || state.update == iterations
+        Ok(saved)
+    }
+
+    fn checkpoint(&self, name: &str) -> Result<PathBuf> {
+        save_checkpoint(
+            &self.agent,
+            self.args,
+            self.opts,
+            &self.setup,
+            name,
+            self.state.episodes,
+            self.state.global_step,
+        )
+    }
+
+    /// Everything a resumed run needs: parameters and Adam moments, RNG, environment positions,
+    /// the logs' lengths; the JSON last, as it marks the state complete.
+    fn save_resume(&mut self) -> Result<()> {
+        self.state.adam_step = self.opt.step;
+        self.state.rng = rng_state(&self.rng);
+        self.state.envs = self.envs.positions();
+        self.state.next_done = self.next_done.clone();
+        let mut tensors = self.agent.parameters();
+        tensors.extend(self.opt.state_tensors());
+        Tensor::write_safetensors(&tensors, self.opts.out.join("resume.safetensors"))?;
+        for (k, f) in [&mut self.updates_csv, &mut self.episodes_csv]
+            .into_iter()
+            .enumerate()
         {
-            save_resume(
-                &mut state,
-                &opt,
-                &rng,
-                &envs,
-                &next_done,
-                [&mut updates_csv, &mut episodes_csv],
-            )?;
+            f.flush()?;
+            self.state.csv_bytes[k] = f.metadata()?.len();
         }
-        let recent_return =
-            (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64);
-        on_update(&UpdateInfo {
-            update: state.update,
-            updates: iterations,
-            global_step: state.global_step,
-            sps,
-            recent_return,
-        });
-        if stopping && state.update < iterations {
-            return Ok(checkpoints);
+        std::fs::write(
+            self.opts.out.join("resume.json"),
+            serde_json::to_string_pretty(&self.state)?,
+        )?;
+        Ok(())
+    }
+}
+
+/// A log of the run: a fresh run starts it anew with its header; a resumed one keeps exactly the
+/// `keep` bytes its state accounts for.
+fn open_log(
+    opts: &TrainOptions,
+    name: &str,
+    header: &str,
+    keep: Option<u64>,
+) -> Result<std::fs::File> {
+    let path = opts.out.join(name);
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    match keep {
+        Some(keep) => {
+            ensure!(
+                f.metadata()?.len() >= keep,
+                "{} is shorter than the resume state says; the run directory was modified",
+                path.display()
+            );
+            f.set_len(keep)?;
+        }
+        None => {
+            f.set_len(0)?;
+            writeln!(f, "{header}")?;
         }
     }
-    checkpoints.push(save_checkpoint(
-        &agent,
-        args,
-        opts,
-        &setup,
-        "final",
-        state.episodes,
-        state.global_step,
-    )?);
-    Ok(checkpoints)
+    Ok(f)
+}
+
+/// The share of the returns' variance the value predictions explain (NaN for constant returns).
+fn explained_variance(ret: &[f32], values: &[f32]) -> f64 {
+    let var_y = variance(ret);
+    if var_y == 0.0 {
+        f64::NAN
+    } else {
+        let diff: Vec<f32> = ret.iter().zip(values).map(|(r, v)| r - v).collect();
+        1.0 - variance(&diff) / var_y
+    }
 }
 
 fn variance(x: &[f32]) -> f64 {
