@@ -434,18 +434,18 @@ pub struct RosFlags {
 impl RosFlags {
     pub fn options(&self) -> RosOptions {
         RosOptions {
-            domain_id: self.domain_id.clone(),
+            domain_id: self.domain_id,
             namespace: self.namespace.clone(),
             service_mapping: if self.service_mapping == "cyclone" {
                 Mapping::Cyclone
             } else {
                 Mapping::Enhanced
             },
-            all_interfaces: self.all_interfaces.clone(),
-            max_sample_bytes: self.max_sample_bytes.clone(),
+            all_interfaces: self.all_interfaces,
+            max_sample_bytes: self.max_sample_bytes,
             keystore: self.keystore.clone(),
             enclave: self.enclave.clone(),
-            lifecycle: self.lifecycle.clone(),
+            lifecycle: self.lifecycle,
         }
     }
 }

@@ -511,9 +511,76 @@ fn mode_section(
     stage: &(dyn Fn(&str) + Sync),
     plot: PlotTraining<'_>,
 ) -> Result<String> {
-    let m = mode.as_str();
+    let setup = common_setup(data, runs)?;
+    let yardstick = Yardstick::for_drain(setup.spec.drain);
+    let mut s = format!(
+        "\n## Ride-{} on `{}`\n\n{}\n\nMetric: {}.\n",
+        mode.as_str(),
+        setup.spec.name,
+        setup.describe(),
+        yardstick.label()
+    );
+    let base = Baselines::on_validation(&setup, cfg, mode, yardstick, stage)?;
+    let mut validated: Vec<(&Run, Vec<Validated>)> = Vec::new();
+    for (k, r) in runs.iter().enumerate() {
+        stage(&format!(
+            "{}: validating the checkpoints of {} ({}/{})",
+            mode.as_str(),
+            r.name,
+            k + 1,
+            runs.len()
+        ));
+        validated.push((
+            r,
+            validate_run(
+                &setup,
+                r,
+                cfg,
+                &base.val_grid[base.best_k].episodes,
+                yardstick,
+            )?,
+        ));
+    }
+    let shipped = choose_shipped(&validated);
+    let eval = headline(
+        &mut s,
+        &setup,
+        cfg,
+        mode,
+        yardstick,
+        &base,
+        shipped.as_ref(),
+        stage,
+    )?;
+    let fixed_eval = eval
+        .iter()
+        .find(|r| r.policy == base.best_fixed.name())
+        .expect("evaluated");
+    let per_config = every_run(
+        &mut s, &setup, cfg, mode, yardstick, &validated, &base, fixed_eval, stage,
+    )?;
+    across_seeds(&mut s, &per_config, &base.best_fixed);
+    s += &learning_speed_table(&validated, cfg.screen_factor);
+    let svg = format!("training-{}.svg", mode.as_str());
+    stage(&format!(
+        "{}: {} on the training episodes of the plot",
+        mode.as_str(),
+        base.best_fixed.name()
+    ));
+    let reference = reference_on_training_episodes(&setup, runs, &base.best_fixed, yardstick)?;
+    let curves = training_plot(runs, mode, yardstick, &base.best_fixed.name(), &reference)?;
+    plot(&curves, &cfg.out.join(&svg))?;
+    let _ = write!(
+        s,
+        "\n![training curves]({svg})\n\n(Training curves: each logged training episode whose seed is divisible by {CURVE_SUBSAMPLE}, the run's sampled policy minus `{}` on that same episode; runs of one seed train on the same episodes.)\n",
+        base.best_fixed.name()
+    );
+    Ok(s)
+}
+
+/// The one setup every run of a mode was trained on (runs of another scenario belong elsewhere).
+fn common_setup(data: &CityData, runs: &[&Run]) -> Result<Setup> {
     let first = runs[0];
-    // Every run of a mode is evaluated on one setup: runs of another scenario belong elsewhere.
     if let Some(other) = runs
         .iter()
         .find(|r| r.scenario != first.scenario || r.world != first.world)
@@ -524,96 +591,112 @@ fn mode_section(
             other.name
         );
     }
-    let setup = Setup::from_spec(data, first.scenario.clone(), first.world)?;
-    let yardstick = Yardstick::for_drain(setup.spec.drain);
-    let scenario = setup.spec.name.clone();
-    let mut s = format!(
-        "\n## Ride-{} on `{scenario}`\n\n{}\n\nMetric: {}.\n",
-        mode.as_str(),
-        setup.describe(),
-        yardstick.label()
-    );
+    Setup::from_spec(data, first.scenario.clone(), first.world)
+}
 
-    // --- Baselines on validation: the best fixed interval is chosen there. ---
-    let rule_name = if scenario == "paper" {
-        "rule".to_string()
-    } else {
-        format!("rule@{scenario}")
-    };
-    let rule = PolicySpec::parse(&rule_name, mode, &cfg.data_dir).ok();
-    let grid: Vec<PolicySpec> = crate::eval::headroom::DEFAULT_GRID
-        .iter()
-        .map(|&k| {
-            if k == 1 {
-                PolicySpec::FirstDispatch
-            } else {
-                PolicySpec::Fixed(k)
-            }
-        })
-        .collect();
-    stage(&format!(
-        "{m}: fixed intervals on {} validation episodes",
-        cfg.validation_episodes
-    ));
-    let val_grid = compare(
-        &setup,
-        &grid,
-        cfg.validation_episodes,
-        SeedPurpose::Validation,
-        cfg.seed,
-        None,
-    )?;
-    let best_k = (0..grid.len())
-        .min_by(|&a, &b| {
-            yardstick
-                .of_summary(&val_grid[a].summary)
-                .mean
-                .total_cmp(&yardstick.of_summary(&val_grid[b].summary).mean)
-        })
-        .expect("grid");
-    let best_fixed = grid[best_k].clone();
-    let best_fixed_val = yardstick.of_summary(&val_grid[best_k].summary).mean;
-    let rule_val = match &rule {
-        Some(r) => Some(
-            yardstick
-                .of_summary(
-                    &compare(
-                        &setup,
-                        std::slice::from_ref(r),
-                        cfg.validation_episodes,
-                        SeedPurpose::Validation,
-                        cfg.seed,
-                        None,
-                    )?[0]
-                        .summary,
-                )
-                .mean,
-        ),
-        None => None,
-    };
+/// The baselines on validation episodes: the grid of fixed intervals (the best is chosen here)
+/// and the rule tuned for the scenario, if there is one.
+struct Baselines {
+    val_grid: Vec<PolicyResult>,
+    best_k: usize,
+    best_fixed: PolicySpec,
+    best_fixed_val: f64,
+    rule_name: String,
+    rule: Option<PolicySpec>,
+    rule_val: Option<f64>,
+}
 
-    // --- Every checkpoint on validation. ---
-    let mut validated: Vec<(&Run, Vec<Validated>)> = Vec::new();
-    for (k, r) in runs.iter().enumerate() {
+impl Baselines {
+    fn on_validation(
+        setup: &Setup,
+        cfg: &ResultsConfig,
+        mode: Mode,
+        yardstick: Yardstick,
+        stage: &(dyn Fn(&str) + Sync),
+    ) -> Result<Self> {
+        let (m, scenario) = (mode.as_str(), &setup.spec.name);
+        let rule_name = if scenario == "paper" {
+            "rule".to_string()
+        } else {
+            format!("rule@{scenario}")
+        };
+        let rule = PolicySpec::parse(&rule_name, mode, &cfg.data_dir).ok();
+        let grid: Vec<PolicySpec> = crate::eval::headroom::DEFAULT_GRID
+            .iter()
+            .map(|&k| {
+                if k == 1 {
+                    PolicySpec::FirstDispatch
+                } else {
+                    PolicySpec::Fixed(k)
+                }
+            })
+            .collect();
         stage(&format!(
-            "{m}: validating the checkpoints of {} ({}/{})",
-            r.name,
-            k + 1,
-            runs.len()
+            "{m}: fixed intervals on {} validation episodes",
+            cfg.validation_episodes
         ));
-        validated.push((
-            r,
-            validate_run(&setup, r, cfg, &val_grid[best_k].episodes, yardstick)?,
-        ));
+        let val_grid = compare(
+            setup,
+            &grid,
+            cfg.validation_episodes,
+            SeedPurpose::Validation,
+            cfg.seed,
+            None,
+        )?;
+        let best_k = (0..grid.len())
+            .min_by(|&a, &b| {
+                yardstick
+                    .of_summary(&val_grid[a].summary)
+                    .mean
+                    .total_cmp(&yardstick.of_summary(&val_grid[b].summary).mean)
+            })
+            .expect("grid");
+        let best_fixed = grid[best_k].clone();
+        let best_fixed_val = yardstick.of_summary(&val_grid[best_k].summary).mean;
+        let rule_val = match &rule {
+            Some(r) => Some(
+                yardstick
+                    .of_summary(
+                        &compare(
+                            setup,
+                            std::slice::from_ref(r),
+                            cfg.validation_episodes,
+                            SeedPurpose::Validation,
+                            cfg.seed,
+                            None,
+                        )?[0]
+                            .summary,
+                    )
+                    .mean,
+            ),
+            None => None,
+        };
+
+        Ok(Baselines {
+            val_grid,
+            best_k,
+            best_fixed,
+            best_fixed_val,
+            rule_name,
+            rule,
+            rule_val,
+        })
     }
-    let chosen_of = |v: &[Validated]| -> Option<(PathBuf, f64)> {
-        v.iter()
-            .filter_map(|c| c.mean.map(|m| (c.checkpoint.clone(), m)))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-    };
+}
+
+/// A run's chosen checkpoint: the one with the best mean on all validation episodes.
+fn chosen_of(v: &[Validated]) -> Option<(PathBuf, f64)> {
+    v.iter()
+        .filter_map(|c| c.mean.map(|m| (c.checkpoint.clone(), m)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+/// The checkpoint to ship: configurations ranked by the mean over seeds of each seed's chosen
+/// checkpoint, then the best seed of the best configuration.
+fn choose_shipped<'r>(validated: &[(&'r Run, Vec<Validated>)]) -> Option<(&'r Run, PathBuf, f64)> {
     // Configurations by their mean over seeds of each seed's chosen checkpoint.
     let mut configs: Vec<(String, Vec<f64>)> = Vec::new();
-    for (r, v) in &validated {
+    for (r, v) in validated {
         if let Some((_, m)) = chosen_of(v) {
             match configs.iter_mut().find(|c| c.0 == r.config) {
                 Some(c) => c.1.push(m),
@@ -628,17 +711,41 @@ fn mode_section(
             mean(&a.1).total_cmp(&mean(&b.1))
         })
         .map(|c| c.0.clone());
-    let shipped: Option<(&Run, PathBuf, f64)> = best_config.as_ref().and_then(|bc| {
+    best_config.as_ref().and_then(|bc| {
         validated
             .iter()
             .filter(|(r, _)| &r.config == bc)
             .filter_map(|(r, v)| chosen_of(v).map(|(c, m)| (*r, c, m)))
             .min_by(|a, b| a.2.total_cmp(&b.2))
-    });
+    })
+}
 
-    // --- Headline evaluation. ---
+/// The held-out evaluation: the baselines and the shipped checkpoint on the evaluation
+/// episodes, the paper's table, the paired differences and the headroom captured. Ships the
+/// checkpoint with `--ship`.
+#[allow(clippy::too_many_arguments)]
+fn headline(
+    s: &mut String,
+    setup: &Setup,
+    cfg: &ResultsConfig,
+    mode: Mode,
+    yardstick: Yardstick,
+    base: &Baselines,
+    shipped: Option<&(&Run, PathBuf, f64)>,
+    stage: &(dyn Fn(&str) + Sync),
+) -> Result<Vec<PolicyResult>> {
+    let (m, scenario) = (mode.as_str(), &setup.spec.name);
+    let Baselines {
+        best_fixed,
+        best_fixed_val,
+        rule_name,
+        rule,
+        rule_val,
+        ..
+    } = base;
+    let (best_fixed_val, rule_val) = (*best_fixed_val, *rule_val);
     let mut specs = vec![PolicySpec::FirstDispatch];
-    if best_fixed != PolicySpec::FirstDispatch {
+    if *best_fixed != PolicySpec::FirstDispatch {
         specs.push(best_fixed.clone());
     }
     specs.extend(rule.clone());
@@ -647,7 +754,7 @@ fn mode_section(
     }
     stage(&format!("{m}: {} evaluation episodes", cfg.eval_episodes));
     let eval = compare(
-        &setup,
+        setup,
         &specs,
         cfg.eval_episodes,
         SeedPurpose::Evaluation,
@@ -671,7 +778,7 @@ fn mode_section(
         rule_name,
         rule_val.map_or("not tuned on this scenario".into(), |v| format!("{v:.3} s on validation"))
     );
-    match &shipped {
+    match shipped {
         Some((r, c, m)) => {
             let _ = writeln!(
                 s,
@@ -696,13 +803,13 @@ fn mode_section(
                 );
             }
         }
-        None => s += "No checkpoint passed validation.\n\n",
+        None => *s += "No checkpoint passed validation.\n\n",
     }
-    s += "```text\n";
-    s += &paper_table(mode, &eval, yardstick);
-    s += "```\n";
+    *s += "```text\n";
+    *s += &paper_table(mode, &eval, yardstick);
+    *s += "```\n";
     if let Some(p) = ppo_eval {
-        s += "\n| chosen PPO − baseline | Δ (s) | verdict |\n|---|---|---|\n";
+        *s += "\n| chosen PPO − baseline | Δ (s) | verdict |\n|---|---|---|\n";
         for b in [Some(fixed_eval), rule_eval].into_iter().flatten() {
             let d = MeanCi::paired_difference(&per(p, n_eval), &per(b, n_eval));
             let _ = writeln!(
@@ -713,10 +820,33 @@ fn mode_section(
                 verdict(&d)
             );
         }
-        s += &headroom_section(cfg, &scenario, mode, &eval, p, fixed_eval, yardstick)?;
+        *s += &headroom_section(cfg, scenario, mode, &eval, p, fixed_eval, yardstick)?;
     }
 
-    // --- Seeds, ablation, learning speed. ---
+    Ok(eval)
+}
+
+/// Each configuration's (evaluation mean, Δ vs the best fixed interval), one pair per seed.
+type PerConfig = Vec<(String, Vec<(f64, f64)>)>;
+
+/// The table of every run's chosen checkpoint on the first `spread_episodes` evaluation
+/// episodes (seed spread, ablation); each configuration's (evaluation, Δ) per seed.
+#[allow(clippy::too_many_arguments)]
+fn every_run(
+    s: &mut String,
+    setup: &Setup,
+    cfg: &ResultsConfig,
+    mode: Mode,
+    yardstick: Yardstick,
+    validated: &[(&Run, Vec<Validated>)],
+    base: &Baselines,
+    fixed_eval: &PolicyResult,
+    stage: &(dyn Fn(&str) + Sync),
+) -> Result<PerConfig> {
+    let (m, best_fixed) = (mode.as_str(), &base.best_fixed);
+    let per = |r: &PolicyResult, n: usize| -> Vec<f64> {
+        r.episodes[..n].iter().map(|e| yardstick.of(e)).collect()
+    };
     let n_spread = cfg.spread_episodes.min(cfg.eval_episodes) as usize;
     let chosen: Vec<(&Run, PathBuf, f64)> = validated
         .iter()
@@ -730,7 +860,7 @@ fn mode_section(
         "{m}: every run's chosen checkpoint on {n_spread} evaluation episodes"
     ));
     let spread = compare(
-        &setup,
+        setup,
         &chosen_specs,
         n_spread as u64,
         SeedPurpose::Evaluation,
@@ -774,7 +904,7 @@ fn mode_section(
             None => per_config.push((r.config.clone(), vec![(e.mean, d.mean)])),
         }
     }
-    for (r, v) in &validated {
+    for (r, v) in validated {
         if chosen_of(v).is_none() {
             let _ = writeln!(
                 s,
@@ -785,13 +915,18 @@ fn mode_section(
             );
         }
     }
+    Ok(per_config)
+}
+
+/// Each configuration's evaluation mean over seeds, its spread, and its mean Δ.
+fn across_seeds(s: &mut String, per_config: &PerConfig, best_fixed: &PolicySpec) {
     let _ = write!(
         s,
         "\n### Across seeds (configuration = run name without `-s<seed>`)\n\n\
          | configuration | seeds | evaluation mean (s) | spread across seeds: sd (min – max) | Δ vs `{}`: mean over seeds (s) |\n|---|---|---|---|---|\n",
         best_fixed.name()
     );
-    for (config, v) in &per_config {
+    for (config, v) in per_config {
         let vals: Vec<f64> = v.iter().map(|x| x.0).collect();
         let n = vals.len() as f64;
         let mean = vals.iter().sum::<f64>() / n;
@@ -817,21 +952,6 @@ fn mode_section(
             v.iter().map(|x| x.1).sum::<f64>() / n
         );
     }
-    s += &learning_speed_table(&validated, cfg.screen_factor);
-    let svg = format!("training-{}.svg", mode.as_str());
-    stage(&format!(
-        "{m}: {} on the training episodes of the plot",
-        best_fixed.name()
-    ));
-    let reference = reference_on_training_episodes(&setup, runs, &best_fixed, yardstick)?;
-    let curves = training_plot(runs, mode, yardstick, &best_fixed.name(), &reference)?;
-    plot(&curves, &cfg.out.join(&svg))?;
-    let _ = write!(
-        s,
-        "\n![training curves]({svg})\n\n(Training curves: each logged training episode whose seed is divisible by {CURVE_SUBSAMPLE}, the run's sampled policy minus `{}` on that same episode; runs of one seed train on the same episodes.)\n",
-        best_fixed.name()
-    );
-    Ok(s)
 }
 
 /// The distinct items, in order of first appearance.
