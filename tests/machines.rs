@@ -9,10 +9,10 @@ mod common;
 use ridematch::bag::BagWriter;
 use ridematch::data::RoadData;
 use ridematch::eval::experiment::run_episode;
+use ridematch::machine::demand_generator::{self, Clock, DemandGenerator};
 use ridematch::machine::match_maker::{self, MatchMaker};
 use ridematch::machine::matcher::solve;
 use ridematch::machine::recorder::{self, Recorder, Sample};
-use ridematch::machine::world::{self, Clock, WorldMachine};
 use ridematch::matching::Mode;
 use ridematch::policy::PolicySpec;
 use ridematch::protocol::msgs::ridematch_msgs as rm;
@@ -55,14 +55,14 @@ fn match_maker(policy: &str) -> MatchMaker {
     )
 }
 
-fn world(setup: &Setup, seed: u64, clock: Clock) -> WorldMachine {
+fn world(setup: &Setup, seed: u64, clock: Clock) -> DemandGenerator {
     world_with(setup, seed, clock, false)
 }
 
-fn world_with(setup: &Setup, seed: u64, clock: Clock, with_recorder: bool) -> WorldMachine {
-    WorldMachine::new(
+fn world_with(setup: &Setup, seed: u64, clock: Clock, with_recorder: bool) -> DemandGenerator {
+    DemandGenerator::new(
         setup,
-        world::Config {
+        demand_generator::Config {
             run_id: format!("test-{seed}"),
             seed,
             with_recorder,
@@ -74,10 +74,10 @@ fn world_with(setup: &Setup, seed: u64, clock: Clock, with_recorder: bool) -> Wo
 }
 
 /// The `Episode` among a world's outputs.
-fn episode_in(out: &[world::Output]) -> rm::Episode {
+fn episode_in(out: &[demand_generator::Output]) -> rm::Episode {
     out.iter()
         .find_map(|o| match o {
-            world::Output::Episode(e) => Some(e.clone()),
+            demand_generator::Output::Episode(e) => Some(e.clone()),
             _ => None,
         })
         .expect("the world published its episode")
@@ -85,20 +85,25 @@ fn episode_in(out: &[world::Output]) -> rm::Episode {
 
 /// One world output reaches the match-maker (`me`: its participant, when it knows it), as sent
 /// by `from`.
-fn deliver(mm: &mut MatchMaker, o: world::Output, from: Participant, me: Option<Participant>) {
+fn deliver(
+    mm: &mut MatchMaker,
+    o: demand_generator::Output,
+    from: Participant,
+    me: Option<Participant>,
+) {
     match o {
-        world::Output::Episode(e) => mm.on_episode(Ok((e, from))).unwrap(),
-        world::Output::Request(r) => mm.on_request(Ok((r, from))).unwrap(),
-        world::Output::DriverState(d) => mm.on_driver(Ok((d, from))).unwrap(),
-        world::Output::Event(e) => mm.on_event(Ok((e, from))).unwrap(),
-        world::Output::Tick(t) => mm.on_tick(Ok((t, from))).unwrap(),
-        world::Output::Snapshot(snap) => mm.on_snapshot(Ok((snap, from)), me).unwrap(),
-        world::Output::Clock(_) | world::Output::Counters(_) => {}
+        demand_generator::Output::Episode(e) => mm.on_episode(Ok((e, from))).unwrap(),
+        demand_generator::Output::Request(r) => mm.on_request(Ok((r, from))).unwrap(),
+        demand_generator::Output::DriverState(d) => mm.on_driver(Ok((d, from))).unwrap(),
+        demand_generator::Output::Event(e) => mm.on_event(Ok((e, from))).unwrap(),
+        demand_generator::Output::Tick(t) => mm.on_tick(Ok((t, from))).unwrap(),
+        demand_generator::Output::Snapshot(snap) => mm.on_snapshot(Ok((snap, from)), me).unwrap(),
+        demand_generator::Output::Clock(_) | demand_generator::Output::Counters(_) => {}
     }
 }
 
 /// Everything the world published goes to the match-maker, as sent by `from`.
-fn to_match_maker(w: &mut WorldMachine, mm: &mut MatchMaker, from: Participant) {
+fn to_match_maker(w: &mut DemandGenerator, mm: &mut MatchMaker, from: Participant) {
     for o in w.take_output() {
         deliver(mm, o, from, None);
     }
@@ -128,7 +133,7 @@ fn match_maker_output(mm: &mut MatchMaker, setup: &Setup) -> Vec<match_maker::Ou
 /// episodes that ended on the match-maker's side.
 fn to_world(
     sent: Vec<match_maker::Output>,
-    w: &mut WorldMachine,
+    w: &mut DemandGenerator,
     from: Participant,
     now: Instant,
 ) -> usize {
@@ -150,7 +155,7 @@ fn to_world(
 }
 
 /// Starts the episode and lets the match-maker join it; the time it started.
-fn start_and_join(setup: &Setup, w: &mut WorldMachine, mm: &mut MatchMaker) -> Instant {
+fn start_and_join(setup: &Setup, w: &mut DemandGenerator, mm: &mut MatchMaker) -> Instant {
     let t0 = Instant::now();
     w.start(setup, t0);
     to_match_maker(w, mm, WORLD);
@@ -160,7 +165,7 @@ fn start_and_join(setup: &Setup, w: &mut WorldMachine, mm: &mut MatchMaker) -> I
 }
 
 /// One lockstep episode between `w` and `mm`, delivered at once.
-fn lockstep(setup: &Setup, w: &mut WorldMachine, mm: &mut MatchMaker) {
+fn lockstep(setup: &Setup, w: &mut DemandGenerator, mm: &mut MatchMaker) {
     let now = Instant::now();
     w.start(setup, now);
     let mut idle_rounds = 0;
@@ -388,7 +393,7 @@ fn restarted_match_maker_episode(mode: Mode, policy: &str, die_at: u32, world_he
     let mut mm = match_maker(policy);
     let (episode, world_is) = if world_heals {
         w.handover(t0);
-        let [world::Output::Episode(handover)] = &w.take_output()[..] else {
+        let [demand_generator::Output::Episode(handover)] = &w.take_output()[..] else {
             panic!("a handover publishes the episode first");
         };
         assert!(w.is_resuming());
@@ -462,7 +467,7 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
     let mut mm = match_maker("fixed:30");
     let t0 = start_and_join(&setup, &mut w, &mut mm);
     let nonce = w.nonce();
-    let holds = |w: &mut WorldMachine, from, now| {
+    let holds = |w: &mut DemandGenerator, from, now| {
         let t = w.tick();
         w.on_progress(
             Ok((recorder_progress(rm::Progress::HOLDS, nonce, t), from)),
@@ -503,7 +508,7 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
     assert!(!w
         .take_output()
         .iter()
-        .any(|o| matches!(o, world::Output::Snapshot(_))));
+        .any(|o| matches!(o, demand_generator::Output::Snapshot(_))));
     // After the silence it takes over; the snapshot names it, at the tick the world went on from.
     let later = t0 + Duration::from_millis(1600);
     w.on_progress(
@@ -515,7 +520,7 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
     let snapshot = out
         .iter()
         .find_map(|o| match o {
-            world::Output::Snapshot(s) => Some(s.clone()),
+            demand_generator::Output::Snapshot(s) => Some(s.clone()),
             _ => None,
         })
         .expect("a snapshot for the new recorder");
@@ -528,7 +533,7 @@ fn a_restarted_recorder_takes_over_after_the_silence_and_the_world_resumes_where
     );
     let ticks_of_snapshot = out
         .iter()
-        .filter(|o| matches!(o, world::Output::Tick(t) if t.tick == snapshot.tick))
+        .filter(|o| matches!(o, demand_generator::Output::Tick(t) if t.tick == snapshot.tick))
         .count();
     assert!(ticks_of_snapshot <= 1, "no tick again for a recorder");
     // Replay what the world published to the match-maker (it ignores the snapshot: it is synced).
@@ -635,23 +640,39 @@ impl RecorderUnderTest {
     }
 
     /// One world output, as the world sent it (`published` says its sequence number).
-    fn world(&mut self, o: &world::Output, now: Instant) {
+    fn world(&mut self, o: &demand_generator::Output, now: Instant) {
         let seq = published(o, WORLD);
         self.world_from(o, WORLD, now, seq)
     }
 
     /// One world output, as sent by the participant `from` with writer sequence number `seq`.
-    fn world_from(&mut self, o: &world::Output, from: Participant, now: Instant, seq: Option<u64>) {
+    fn world_from(
+        &mut self,
+        o: &demand_generator::Output,
+        from: Participant,
+        now: Instant,
+        seq: Option<u64>,
+    ) {
         let sample = |s| Ok((s, from));
         match o.clone() {
-            world::Output::Episode(e) => self.rec.on_episode(Ok((e, from))).unwrap(),
-            world::Output::Request(r) => self.rec.on_sample(sample(Sample::Requests(r)), seq, 0),
-            world::Output::DriverState(d) => self.rec.on_sample(sample(Sample::Drivers(d)), seq, 0),
-            world::Output::Event(e) => self.rec.on_sample(sample(Sample::Events(e)), seq, 0),
-            world::Output::Tick(t) => self.rec.on_sample(sample(Sample::Tick(t)), None, 0),
-            world::Output::Clock(c) => self.rec.on_sample(sample(Sample::Clock(c)), None, 0),
-            world::Output::Snapshot(s) => self.rec.on_snapshot(Ok((s, from))),
-            world::Output::Counters(_) => return,
+            demand_generator::Output::Episode(e) => self.rec.on_episode(Ok((e, from))).unwrap(),
+            demand_generator::Output::Request(r) => {
+                self.rec.on_sample(sample(Sample::Requests(r)), seq, 0)
+            }
+            demand_generator::Output::DriverState(d) => {
+                self.rec.on_sample(sample(Sample::Drivers(d)), seq, 0)
+            }
+            demand_generator::Output::Event(e) => {
+                self.rec.on_sample(sample(Sample::Events(e)), seq, 0)
+            }
+            demand_generator::Output::Tick(t) => {
+                self.rec.on_sample(sample(Sample::Tick(t)), None, 0)
+            }
+            demand_generator::Output::Clock(c) => {
+                self.rec.on_sample(sample(Sample::Clock(c)), None, 0)
+            }
+            demand_generator::Output::Snapshot(s) => self.rec.on_snapshot(Ok((s, from))),
+            demand_generator::Output::Counters(_) => return,
         }
         self.step(now);
     }
@@ -678,7 +699,7 @@ impl RecorderUnderTest {
     }
 
     /// Its reports reach the world, as sent by `me`.
-    fn report_to(&mut self, w: &mut WorldMachine, me: Participant, now: Instant) {
+    fn report_to(&mut self, w: &mut DemandGenerator, me: Participant, now: Instant) {
         for p in self.reports.drain(..) {
             w.on_progress(Ok((p, me)), now).unwrap();
         }
@@ -694,11 +715,11 @@ thread_local! {
 
 /// The writer sequence number of world output `o` published by `from` (requests, driver
 /// states and events; `None` for the rest). Call once per publication.
-fn published(o: &world::Output, from: Participant) -> Option<u64> {
+fn published(o: &demand_generator::Output, from: Participant) -> Option<u64> {
     let topic = match o {
-        world::Output::Request(_) => "requests",
-        world::Output::DriverState(_) => "driver_states",
-        world::Output::Event(_) => "events",
+        demand_generator::Output::Request(_) => "requests",
+        demand_generator::Output::DriverState(_) => "driver_states",
+        demand_generator::Output::Event(_) => "events",
         _ => return None,
     };
     PUBLISHED.with(|p| {
@@ -710,8 +731,8 @@ fn published(o: &world::Output, from: Participant) -> Option<u64> {
 }
 
 /// What the world's shell adds to a snapshot: the sequence numbers its writers reached.
-fn stamp_snapshot(o: &mut world::Output, from: Participant) {
-    if let world::Output::Snapshot(snap) = o {
+fn stamp_snapshot(o: &mut demand_generator::Output, from: Participant) {
+    if let demand_generator::Output::Snapshot(snap) = o {
         let last = |topic| PUBLISHED.with(|p| p.borrow().get(&(from, topic)).copied().unwrap_or(0));
         snap.requests_seq = last("requests");
         snap.driver_states_seq = last("driver_states");
@@ -729,7 +750,7 @@ fn fresh_participants() {
 /// anything was sent.
 fn round(
     setup: &Setup,
-    w: &mut WorldMachine,
+    w: &mut DemandGenerator,
     mm: &mut MatchMaker,
     recorders: &mut [(&mut RecorderUnderTest, Participant)],
     now: Instant,
@@ -741,7 +762,7 @@ fn round(
 fn round_from(
     world_from: Participant,
     setup: &Setup,
-    w: &mut WorldMachine,
+    w: &mut DemandGenerator,
     mm: &mut MatchMaker,
     recorders: &mut [(&mut RecorderUnderTest, Participant)],
     now: Instant,
@@ -880,12 +901,12 @@ fn restarted_recorder_episode(policy: &str) {
         .into_iter()
         .inspect(|o| {
             first.world(o, t0);
-            if let world::Output::Episode(e) = o {
+            if let demand_generator::Output::Episode(e) = o {
                 mm.on_episode(Ok((e.clone(), WORLD))).unwrap();
             }
         })
         .find_map(|o| match o {
-            world::Output::Episode(e) => Some(e),
+            demand_generator::Output::Episode(e) => Some(e),
             _ => None,
         })
         .unwrap();
@@ -908,7 +929,7 @@ fn restarted_recorder_episode(policy: &str) {
     // The same command again: the episode (transient-local) comes again, the bag is continued.
     let mut second = RecorderUnderTest::new(RESTARTED, &dir);
     let later = t0 + Duration::from_millis(1600);
-    second.world(&world::Output::Episode(episode), later);
+    second.world(&demand_generator::Output::Episode(episode), later);
     assert!(second.rec.resyncing());
     assert_eq!(second.reports.len(), 1, "JOINED");
     // Not taken yet: it says JOINED again each second, and writes nothing meanwhile.
@@ -1059,7 +1080,7 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     let at = w.tick();
     w.handover(now);
     let out = w.take_output();
-    let [world::Output::Episode(handover)] = &out[..] else {
+    let [demand_generator::Output::Episode(handover)] = &out[..] else {
         panic!("a handover publishes the episode alone first: {out:?}");
     };
     assert_eq!(handover.handover, 1);
@@ -1071,7 +1092,12 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     let mut keyless = handover.clone();
     keyless.handover_key = 0;
     for e in [forged, keyless] {
-        r.world_from(&world::Output::Episode(e.clone()), STRANGER, now, None);
+        r.world_from(
+            &demand_generator::Output::Episode(e.clone()),
+            STRANGER,
+            now,
+            None,
+        );
         mm.on_episode(Ok((e, STRANGER))).unwrap();
     }
     assert!(
@@ -1080,7 +1106,7 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     );
     // The world's new participant.
     r.world_from(
-        &world::Output::Episode(handover.clone()),
+        &demand_generator::Output::Episode(handover.clone()),
         NEW_WORLD,
         now,
         None,
@@ -1089,7 +1115,7 @@ fn handed_over_episode(mode: Mode, policy: &str, die_at: u32, lost: Lost) {
     // A stranger's copy of the real handover, now that its key is spent: refused too.
     mm.on_episode(Ok((handover.clone(), STRANGER))).unwrap();
     r.world_from(
-        &world::Output::Episode(handover.clone()),
+        &demand_generator::Output::Episode(handover.clone()),
         STRANGER,
         now,
         None,
@@ -1255,11 +1281,11 @@ fn consumers_of_a_finished_episode_answer_its_handover_with_their_last_word() {
     r.reports.clear();
     // A copy of the episode: nothing.
     mm.on_episode(Ok((episode.clone(), WORLD))).unwrap();
-    r.world(&world::Output::Episode(episode), now);
+    r.world(&demand_generator::Output::Episode(episode), now);
     assert!(mm.take_output().is_empty() && r.reports.is_empty());
     // Its handover: RESUMED and the last word.
     w.handover(now);
-    let [world::Output::Episode(handover)] = &w.take_output()[..] else {
+    let [demand_generator::Output::Episode(handover)] = &w.take_output()[..] else {
         panic!("the handover of a finished episode is its Episode alone");
     };
     mm.on_episode(Ok((handover.clone(), NEW_WORLD))).unwrap();
@@ -1275,7 +1301,7 @@ fn consumers_of_a_finished_episode_answer_its_handover_with_their_last_word() {
         [(rm::Progress::RESUMED, 1), (rm::Progress::DONE, w.tick())]
     );
     r.world_from(
-        &world::Output::Episode(handover.clone()),
+        &demand_generator::Output::Episode(handover.clone()),
         NEW_WORLD,
         now,
         None,

@@ -97,8 +97,8 @@ pub struct DemandGeneratorArgs {
     /// Pacing: `lockstep` (each tick waits for its decision: distributed = in-process), or
     /// `wall[:FACTOR]` (FACTOR simulated seconds per wall second, default 1; the world never
     /// waits: a decision that misses its tick is counted and applied at the next).
-    #[arg(long, default_value = "lockstep", value_parser = ridematch::machine::world::Clock::parse)]
-    pub clock: ridematch::machine::world::Clock,
+    #[arg(long, default_value = "lockstep", value_parser = ridematch::machine::demand_generator::Clock::parse)]
+    pub clock: ridematch::machine::demand_generator::Clock,
     /// Also wait for a recorder (start, and at most a few ticks ahead of it).
     #[arg(long)]
     pub with_recorder: bool,

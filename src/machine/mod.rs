@@ -6,7 +6,7 @@
 //!
 //! | machine | shell (feature `ros`) | job |
 //! |---|---|---|
-//! | [`world::WorldMachine`] | `ros::demand_generator` | one episode of the world: publishes what happens, applies decided batches |
+//! | [`demand_generator::DemandGenerator`] | `ros::demand_generator` | one episode of the world: publishes what happens, applies decided batches |
 //! | [`match_maker::MatchMaker`] | `ros::match_maker` | episode after episode: the pool from the topics, the timing policy each tick |
 //! | [`matcher::solve`] | `ros::matcher` | one `MatchBatch` pool solved, or refused with the reason |
 //! | [`recorder::Recorder`] | `ros::recorder` | episode after episode: what the topics' owners publish, as bag writes; confirms whole ticks |
@@ -14,11 +14,11 @@
 //!
 //! The protocol both speak is docs/ARCHITECTURE.md, "Lockstep protocol".
 
+pub mod demand_generator;
 pub mod lifecycle;
 pub mod match_maker;
 pub mod matcher;
 pub mod recorder;
-pub mod world;
 
 use crate::protocol::msgs::{ridematch_msgs as rm, stamp};
 use crate::protocol::wire::{self, Counters, Participant, Reject};

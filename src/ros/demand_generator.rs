@@ -1,11 +1,11 @@
 //! `demand_generator`: the world as a ROS 2 node, a thin DDS shell over
-//! [`crate::machine::world::WorldMachine`]: runs episode after episode (see [`super`]),
+//! [`crate::machine::demand_generator::DemandGenerator`]: runs episode after episode (see [`super`]),
 //! publishing what happens and applying the assignments it receives, in lockstep or paced by the
 //! wall clock.
 
 use super::{after, publisher, samples, subscription, RosOptions};
-pub use crate::machine::world::{Clock, Outcome};
-use crate::machine::world::{Config, Output, WorldMachine};
+pub use crate::machine::demand_generator::{Clock, Outcome};
+use crate::machine::demand_generator::{Config, DemandGenerator, Output};
 use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs};
 use crate::protocol::topics;
 use crate::sim::scenario::Setup;
@@ -34,7 +34,7 @@ pub struct Options {
 
 /// Runs the episodes back to back; `report` gets each one's outcome as it ends. A participant
 /// that dies is replaced ([`super::healing`]): mid-episode the world hands its episode over to the
-/// new one ([`WorldMachine::handover`]), so the episode, its nonce and its bag go on exactly.
+/// new one ([`DemandGenerator::handover`]), so the episode, its nonce and its bag go on exactly.
 pub fn run(
     ros: &RosOptions,
     setup: &Setup,
@@ -56,7 +56,7 @@ struct Position {
     /// The index of the next episode to start.
     next: usize,
     /// The episode running when the participant was lost (handed over to the next one).
-    running: Option<WorldMachine>,
+    running: Option<DemandGenerator>,
 }
 
 /// One participant's life: the episodes from `at` on, until done, stopped, or the participant is
@@ -210,7 +210,7 @@ fn serve(
                 }
                 let (run_id, seed) = &opts.episodes[at.next];
                 at.next += 1;
-                let mut world = WorldMachine::new(
+                let mut world = DemandGenerator::new(
                     setup,
                     Config {
                         run_id: run_id.clone(),
@@ -227,7 +227,7 @@ fn serve(
         };
         let run_id = world.run_id().to_string();
         // Publishes what the machine produced, in order, and logs its lines.
-        let flush = |world: &mut WorldMachine| -> Result<()> {
+        let flush = |world: &mut DemandGenerator| -> Result<()> {
             for o in world.take_output() {
                 let failed = |topic: &str, e: &dyn std::fmt::Debug| {
                     anyhow::anyhow!("cannot publish on {topic}: {e:?}")

@@ -1,10 +1,11 @@
-//! The world of one episode as a state machine (the `demand_generator` node without DDS).
+//! The `demand_generator` node as a state machine, without DDS: it owns the world of one
+//! episode (the "world" role of the protocol: it publishes what happens, applies decided batches).
 //!
 //! It publishes the [`rm::Episode`], waits until its match_maker (and recorder) joined, then runs
 //! tick after tick as docs/ARCHITECTURE.md ("Lockstep protocol") describes, and finally waits
 //! until the consumers confirm the end. Feed it the `Progress`, `MatchDecision` and
-//! `Assignments` samples with their senders, and [`WorldMachine::on_time`] whenever
-//! [`WorldMachine::wake_at`] has come; take what it publishes with [`WorldMachine::take_output`].
+//! `Assignments` samples with their senders, and [`DemandGenerator::on_time`] whenever
+//! [`DemandGenerator::wake_at`] has come; take what it publishes with [`DemandGenerator::take_output`].
 //!
 //! Two clocks ([`Clock`]): in **lockstep** (the default) tick t+1 starts only once tick t is
 //! decided, so a distributed episode equals the in-process one. With **wall** pacing tick t starts
@@ -134,7 +135,7 @@ enum Phase {
 }
 
 /// One episode of the world (see the module doc).
-pub struct WorldMachine {
+pub struct DemandGenerator {
     cfg: Config,
     net: Arc<RoadNetwork>,
     warmup_policy: crate::policy::baseline::Baseline,
@@ -214,15 +215,15 @@ pub const MAX_REPLAY_LOG: usize = 200_000;
 /// reports every few ticks; a dead one is silent).
 pub const REJOIN_AFTER: Duration = Duration::from_millis(1500);
 
-impl WorldMachine {
-    /// A new episode; nothing is published before [`WorldMachine::start`].
+impl DemandGenerator {
+    /// A new episode; nothing is published before [`DemandGenerator::start`].
     pub fn new(setup: &Setup, cfg: Config) -> Self {
         let scenario = setup.scenario(cfg.seed);
         let requests_by_id = scenario.requests.iter().map(|r| (r.id, *r)).collect();
         let mut world = setup.world(scenario);
         world.record_events(true);
         let nonce = wire::new_nonce();
-        WorldMachine {
+        DemandGenerator {
             net: setup.net.clone(),
             warmup_policy: setup.spec.warmup_policy,
             world,
@@ -475,7 +476,7 @@ impl WorldMachine {
         &mut self.journal
     }
 
-    /// When [`WorldMachine::on_time`] must be called next at the latest (a timeout, or with wall
+    /// When [`DemandGenerator::on_time`] must be called next at the latest (a timeout, or with wall
     /// pacing the next tick's time); `None` once finished.
     pub fn wake_at(&self) -> Option<Instant> {
         if let Some(r) = self.resuming {
