@@ -5,9 +5,11 @@ use anyhow::Result;
 use clap::{Args, Subcommand};
 use ridematch::data::{self, CityData};
 use ridematch::matching::Mode;
+use ridematch::ros;
 use ridematch::ros::{Mapping, RosOptions};
 use ridematch::sim::scenario::{self, SeedPurpose, Setup};
 use std::path::PathBuf;
+use std::time::Duration;
 
 #[derive(Subcommand)]
 pub enum NodeCommand {
@@ -16,63 +18,72 @@ pub enum NodeCommand {
     /// Runs the timing policy every simulated second and calls the matcher.
     MatchMaker(MatchMakerArgs),
     /// Serves the MatchBatch service.
-    Matcher {
-        #[command(flatten)]
-        ros: RosFlags,
-        /// Exit after the episode's last tick instead of serving forever (and fail when its
-        /// world goes silent for --idle-timeout).
-        #[arg(long)]
-        once: bool,
-        /// With --once: give up when the episode's world sends nothing for this many seconds.
-        #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
-        idle_timeout: f64,
-        /// With --once: give up when no episode has started this many seconds after start-up
-        /// (without --once the matcher is a service and waits as long as it takes).
-        #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
-        startup_timeout: f64,
-        /// Print the counters as JSON at exit.
-        #[arg(long)]
-        json: bool,
-        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
-        data: PathBuf,
-    },
+    Matcher(MatcherArgs),
     /// Benchmark: MatchBatch round trips against a running matcher, on real episode pools.
-    BenchMatcher {
-        #[command(flatten)]
-        ros: RosFlags,
-        /// Calls per pool family.
-        #[arg(long, default_value_t = 200)]
-        calls: usize,
-        #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
-        data: PathBuf,
-    },
+    BenchMatcher(BenchMatcherArgs),
     /// Records each episode's topics to bags/<run-id>/ (rosbag2 MCAP), --episodes of them.
-    Recorder {
-        #[command(flatten)]
-        ros: RosFlags,
-        /// Directory that receives one bag directory per run id.
-        #[arg(long, default_value = "bags")]
-        bags_dir: PathBuf,
-        /// Exact bag directory (overrides --bags-dir/<run-id>).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Give up when nothing arrives for this many seconds during an episode (before one
-        /// starts, wait as long as it takes).
-        #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
-        idle_timeout: f64,
-        /// Episodes to record before exiting, one bag each: a number, or `forever` (until
-        /// SIGINT/SIGTERM, which finishes the bag being written).
-        #[arg(long, default_value = "1", value_parser = parse_episode_count)]
-        episodes: EpisodeCount,
-        /// Split each bag into files of this many simulated seconds (`<run>_0.mcap` holds
-        /// [0, s), `<run>_1.mcap` [s, 2s), …; 0 = one file), as `ros2 bag record
-        /// --max-bag-duration` does: a day-long episode with 3600 gives hourly files.
-        #[arg(long, default_value_t = 0)]
-        max_bag_duration: u32,
-        /// Print each bag's outcome (bag, messages per topic, counters, complete) as a JSON line.
-        #[arg(long)]
-        json: bool,
-    },
+    Recorder(RecorderArgs),
+}
+
+#[derive(Args)]
+pub struct MatcherArgs {
+    #[command(flatten)]
+    pub ros: RosFlags,
+    /// Exit after the episode's last tick instead of serving forever (and fail when its
+    /// world goes silent for --idle-timeout).
+    #[arg(long)]
+    pub once: bool,
+    /// With --once: give up when the episode's world sends nothing for this many seconds.
+    #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
+    pub idle_timeout: f64,
+    /// With --once: give up when no episode has started this many seconds after start-up
+    /// (without --once the matcher is a service and waits as long as it takes).
+    #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
+    pub startup_timeout: f64,
+    /// Print the counters as JSON at exit.
+    #[arg(long)]
+    pub json: bool,
+    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
+    pub data: PathBuf,
+}
+
+#[derive(Args)]
+pub struct BenchMatcherArgs {
+    #[command(flatten)]
+    pub ros: RosFlags,
+    /// Calls per pool family.
+    #[arg(long, default_value_t = 200)]
+    pub calls: usize,
+    #[arg(long, env = data::DATA_ENV, default_value = "embedded", value_parser = data::parse_data_arg, help = data::DATA_HELP)]
+    pub data: PathBuf,
+}
+
+#[derive(Args)]
+pub struct RecorderArgs {
+    #[command(flatten)]
+    pub ros: RosFlags,
+    /// Directory that receives one bag directory per run id.
+    #[arg(long, default_value = "bags")]
+    pub bags_dir: PathBuf,
+    /// Exact bag directory (overrides --bags-dir/<run-id>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Give up when nothing arrives for this many seconds during an episode (before one
+    /// starts, wait as long as it takes).
+    #[arg(long, default_value_t = 60.0, value_parser = parse_timeout)]
+    pub idle_timeout: f64,
+    /// Episodes to record before exiting, one bag each: a number, or `forever` (until
+    /// SIGINT/SIGTERM, which finishes the bag being written).
+    #[arg(long, default_value = "1", value_parser = parse_episode_count)]
+    pub episodes: EpisodeCount,
+    /// Split each bag into files of this many simulated seconds (`<run>_0.mcap` holds
+    /// [0, s), `<run>_1.mcap` [s, 2s), …; 0 = one file), as `ros2 bag record
+    /// --max-bag-duration` does: a day-long episode with 3600 gives hourly files.
+    #[arg(long, default_value_t = 0)]
+    pub max_bag_duration: u32,
+    /// Print each bag's outcome (bag, messages per topic, counters, complete) as a JSON line.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args)]
@@ -188,206 +199,230 @@ pub fn parse_run_id(s: &str) -> Result<String, String> {
 }
 
 pub fn node(cmd: NodeCommand) -> Result<()> {
-    use ridematch::ros;
-    use std::time::Duration;
     // Before any thread starts (the data loading's thread pool, the DDS threads): every thread
     // inherits the mask, and only the node's signal thread takes a stop signal.
-    ros::signals::block_in_this_thread();
+    ridematch::ros::signals::block_in_this_thread();
     match cmd {
-        NodeCommand::DemandGenerator(a) => {
-            let setup = a.world.setup()?;
-            let now = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_secs());
-            let mode = setup.world.params.mode.as_str();
-            let episodes: Vec<(String, u64)> = (a.episode..a.episode + a.episodes)
-                .map(|k| {
-                    let run_id = match (&a.run_id, a.episodes) {
-                        (Some(id), 1) => id.clone(),
-                        (Some(id), _) => format!("{id}-e{k}"),
-                        (None, _) => format!("{mode}-s{}-e{k}-{now}", a.seed),
-                    };
-                    (
-                        run_id,
-                        scenario::episode_seed(SeedPurpose::Evaluation, a.seed, k),
-                    )
-                })
-                .collect();
-            for (id, _) in &episodes {
-                parse_run_id(id).map_err(|e| anyhow::anyhow!("--run-id: {e}"))?;
-            }
-            let opts = ros::demand_generator::Options {
-                episodes,
-                with_recorder: a.with_recorder,
-                extra_readers: a.extra_readers,
-                startup_timeout: Duration::from_secs_f64(a.startup_timeout),
-                decision_timeout: Duration::from_secs_f64(a.decision_timeout),
-                clock: a.clock,
+        NodeCommand::DemandGenerator(a) => demand_generator(a),
+        NodeCommand::MatchMaker(a) => match_maker(a),
+        NodeCommand::Matcher(a) => matcher(a),
+        NodeCommand::BenchMatcher(a) => bench_matcher(a),
+        NodeCommand::Recorder(a) => recorder(a),
+    }
+}
+
+/// The world: its episodes, each outcome printed as it ends.
+fn demand_generator(a: DemandGeneratorArgs) -> Result<()> {
+    let setup = a.world.setup()?;
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let mode = setup.world.params.mode.as_str();
+    let episodes: Vec<(String, u64)> = (a.episode..a.episode + a.episodes)
+        .map(|k| {
+            let run_id = match (&a.run_id, a.episodes) {
+                (Some(id), 1) => id.clone(),
+                (Some(id), _) => format!("{id}-e{k}"),
+                (None, _) => format!("{mode}-s{}-e{k}-{now}", a.seed),
             };
-            ros::demand_generator::run(&a.ros.options(), &setup, &opts, |out| {
-                let rss = ros::rss_mb();
-                if a.json {
-                    println!(
-                        "{}",
-                        serde_json::to_string(&serde_json::json!({
-                            "run_id": out.run_id,
-                            "seed": out.seed,
-                            "outcome": out,
-                            "rss_mb": rss,
-                            "heap_mb": ros::heap_in_use_mb(),
-                            "peak_rss_mb": ros::peak_rss_mb(),
-                            "poll_interrupts": ros::poll_guard::interrupts(),
-                        }))?
-                    );
-                } else {
-                    let m = &out.metrics;
-                    println!(
-                        "run {}: {} ticks in {:.2} s wall · served {} · avg total waiting {:.3} s · decisions {} · rejected inputs {} · RSS {:.0} MB",
-                        out.run_id,
-                        m.ticks,
-                        out.wall_s,
-                        m.served,
-                        m.avg_total_waiting_s(),
-                        m.decisions,
-                        out.counters.rejected_total(),
-                        rss.unwrap_or(f64::NAN)
-                    );
-                }
-                Ok(())
-            })?;
-        }
-        NodeCommand::MatchMaker(a) => {
-            let opts = ros::match_maker::Options {
-                policy: a.policy.clone(),
-                sample: a.sample,
-                data_dir: a.data.clone(),
-                episodes: a.episodes.0,
-                idle_timeout: Duration::from_secs_f64(a.idle_timeout),
-                startup_timeout: Duration::from_secs_f64(a.startup_timeout),
-                match_timeout: Duration::from_secs_f64(a.match_timeout),
-            };
-            let out = ros::match_maker::run(&a.ros.options(), &opts, |e| {
-                eprintln!(
-                    "[match_maker] episode {} (seed {}): {} decisions, {} matches, {} ticks skipped, RSS {:.0} MB (heap {:.1} MB)",
-                    e.run_id,
-                    e.seed,
-                    e.decisions,
-                    e.matches,
-                    e.ticks_skipped,
-                    ros::rss_mb().unwrap_or(f64::NAN),
-                    ros::heap_in_use_mb().unwrap_or(f64::NAN)
-                );
-            })?;
-            let peak = ros::peak_rss_mb();
-            if a.json {
-                let mut v = serde_json::to_value(&out)?;
-                v["peak_rss_mb"] = serde_json::json!(peak);
-                v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
-                println!("{}", serde_json::to_string(&v)?);
-            }
-            eprintln!(
-                "[match_maker] {} episodes, {} decisions, {} matches, counters {}, peak RSS {:.0} MB, interrupted DDS waits {}",
-                out.episodes,
-                out.decisions,
-                out.matches,
-                serde_json::to_string(&out.counters)?,
-                peak.unwrap_or(f64::NAN),
-                ros::poll_guard::interrupts()
+            (
+                run_id,
+                scenario::episode_seed(SeedPurpose::Evaluation, a.seed, k),
+            )
+        })
+        .collect();
+    for (id, _) in &episodes {
+        parse_run_id(id).map_err(|e| anyhow::anyhow!("--run-id: {e}"))?;
+    }
+    let opts = ros::demand_generator::Options {
+        episodes,
+        with_recorder: a.with_recorder,
+        extra_readers: a.extra_readers,
+        startup_timeout: Duration::from_secs_f64(a.startup_timeout),
+        decision_timeout: Duration::from_secs_f64(a.decision_timeout),
+        clock: a.clock,
+    };
+    ros::demand_generator::run(&a.ros.options(), &setup, &opts, |out| {
+        let rss = ros::rss_mb();
+        if a.json {
+            println!(
+                "{}",
+                serde_json::to_string(&serde_json::json!({
+                    "run_id": out.run_id,
+                    "seed": out.seed,
+                    "outcome": out,
+                    "rss_mb": rss,
+                    "heap_mb": ros::heap_in_use_mb(),
+                    "peak_rss_mb": ros::peak_rss_mb(),
+                    "poll_interrupts": ros::poll_guard::interrupts(),
+                }))?
+            );
+        } else {
+            let m = &out.metrics;
+            println!(
+                "run {}: {} ticks in {:.2} s wall · served {} · avg total waiting {:.3} s · decisions {} · rejected inputs {} · RSS {:.0} MB",
+                out.run_id,
+                m.ticks,
+                out.wall_s,
+                m.served,
+                m.avg_total_waiting_s(),
+                m.decisions,
+                out.counters.rejected_total(),
+                rss.unwrap_or(f64::NAN)
             );
         }
-        NodeCommand::Matcher {
-            ros: flags,
-            once,
-            idle_timeout,
-            startup_timeout,
-            json,
-            data,
-        } => {
-            let r = flags.options();
-            let net = ridematch::sim::city::RoadNetwork::cached(
-                &data::RoadData::load(&data)?,
-                &data::cache_dir(),
-            )?;
-            let counters = ros::matcher::run(
-                &r,
-                &net,
-                once.then(|| ros::matcher::Once {
-                    startup: Duration::from_secs_f64(startup_timeout),
-                    idle: Duration::from_secs_f64(idle_timeout),
-                }),
-            )?;
-            if json {
-                let mut v = serde_json::to_value(&counters)?;
-                v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
-                println!("{}", serde_json::to_string(&v)?);
-            }
-            eprintln!(
-                "[matcher] counters {}, peak RSS {:.0} MB, interrupted DDS waits {}",
-                serde_json::to_string(&counters)?,
-                ros::peak_rss_mb().unwrap_or(f64::NAN),
-                ros::poll_guard::interrupts()
-            );
-        }
-        NodeCommand::BenchMatcher {
-            ros: flags,
-            calls,
-            data,
-        } => {
-            let r = flags.options();
-            let city = CityData::load(&data)?;
-            let (hailing, pooling) = (
-                Setup::default_for(&city, Mode::Hailing)?,
-                Setup::default_for(&city, Mode::Pooling)?,
-            );
-            ros::matcher::bench_latency(&r, &hailing, &pooling, calls)?;
-        }
-        NodeCommand::Recorder {
-            ros: flags,
+        Ok(())
+    })?;
+
+    Ok(())
+}
+
+/// The match-maker: its episodes' summaries, and the totals at exit.
+fn match_maker(a: MatchMakerArgs) -> Result<()> {
+    let opts = ros::match_maker::Options {
+        policy: a.policy.clone(),
+        sample: a.sample,
+        data_dir: a.data.clone(),
+        episodes: a.episodes.0,
+        idle_timeout: Duration::from_secs_f64(a.idle_timeout),
+        startup_timeout: Duration::from_secs_f64(a.startup_timeout),
+        match_timeout: Duration::from_secs_f64(a.match_timeout),
+    };
+    let out = ros::match_maker::run(&a.ros.options(), &opts, |e| {
+        eprintln!(
+            "[match_maker] episode {} (seed {}): {} decisions, {} matches, {} ticks skipped, RSS {:.0} MB (heap {:.1} MB)",
+            e.run_id,
+            e.seed,
+            e.decisions,
+            e.matches,
+            e.ticks_skipped,
+            ros::rss_mb().unwrap_or(f64::NAN),
+            ros::heap_in_use_mb().unwrap_or(f64::NAN)
+        );
+    })?;
+    let peak = ros::peak_rss_mb();
+    if a.json {
+        let mut v = serde_json::to_value(&out)?;
+        v["peak_rss_mb"] = serde_json::json!(peak);
+        v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
+        println!("{}", serde_json::to_string(&v)?);
+    }
+    eprintln!(
+        "[match_maker] {} episodes, {} decisions, {} matches, counters {}, peak RSS {:.0} MB, interrupted DDS waits {}",
+        out.episodes,
+        out.decisions,
+        out.matches,
+        serde_json::to_string(&out.counters)?,
+        peak.unwrap_or(f64::NAN),
+        ros::poll_guard::interrupts()
+    );
+
+    Ok(())
+}
+
+/// The matcher: its counters at exit.
+fn matcher(a: MatcherArgs) -> Result<()> {
+    let MatcherArgs {
+        ros: flags,
+        once,
+        idle_timeout,
+        startup_timeout,
+        json,
+        data,
+    } = a;
+    let r = flags.options();
+    let net = ridematch::sim::city::RoadNetwork::cached(
+        &data::RoadData::load(&data)?,
+        &data::cache_dir(),
+    )?;
+    let counters = ros::matcher::run(
+        &r,
+        &net,
+        once.then(|| ros::matcher::Once {
+            startup: Duration::from_secs_f64(startup_timeout),
+            idle: Duration::from_secs_f64(idle_timeout),
+        }),
+    )?;
+    if json {
+        let mut v = serde_json::to_value(&counters)?;
+        v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
+        println!("{}", serde_json::to_string(&v)?);
+    }
+    eprintln!(
+        "[matcher] counters {}, peak RSS {:.0} MB, interrupted DDS waits {}",
+        serde_json::to_string(&counters)?,
+        ros::peak_rss_mb().unwrap_or(f64::NAN),
+        ros::poll_guard::interrupts()
+    );
+
+    Ok(())
+}
+
+fn bench_matcher(a: BenchMatcherArgs) -> Result<()> {
+    let BenchMatcherArgs {
+        ros: flags,
+        calls,
+        data,
+    } = a;
+    let r = flags.options();
+    let city = CityData::load(&data)?;
+    let (hailing, pooling) = (
+        Setup::default_for(&city, Mode::Hailing)?,
+        Setup::default_for(&city, Mode::Pooling)?,
+    );
+    ros::matcher::bench_latency(&r, &hailing, &pooling, calls)?;
+
+    Ok(())
+}
+
+/// The recorder: each bag's outcome as it is finished.
+fn recorder(a: RecorderArgs) -> Result<()> {
+    let RecorderArgs {
+        ros: flags,
+        bags_dir,
+        out,
+        idle_timeout,
+        episodes,
+        max_bag_duration,
+        json,
+    } = a;
+    let r = flags.options();
+    ros::recorder::run(
+        &r,
+        &ros::recorder::Options {
             bags_dir,
             out,
-            idle_timeout,
-            episodes,
-            max_bag_duration,
-            json,
-        } => {
-            let r = flags.options();
-            ros::recorder::run(
-                &r,
-                &ros::recorder::Options {
-                    bags_dir,
-                    out,
-                    idle_timeout: Duration::from_secs_f64(idle_timeout),
-                    episodes: episodes.0,
-                    max_bag_duration_s: max_bag_duration,
-                },
-                |o| {
-                    let rss = ros::rss_mb();
-                    if json {
-                        if let Ok(mut v) = serde_json::to_value(o) {
-                            v["rss_mb"] = serde_json::json!(rss);
-                            v["heap_mb"] = serde_json::json!(ros::heap_in_use_mb());
-                            v["peak_rss_mb"] = serde_json::json!(ros::peak_rss_mb());
-                            v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
-                            println!("{v}");
-                        }
-                    }
-                    eprintln!(
-                        "[recorder] wrote {} ({} messages{}), counters {}, RSS {:.0} MB",
-                        o.bag.display(),
-                        o.messages.iter().map(|m| m.1).sum::<u64>(),
-                        if o.complete { "" } else { ", incomplete" },
-                        serde_json::to_string(&o.counters).unwrap_or_default(),
-                        rss.unwrap_or(f64::NAN)
-                    );
-                },
-            )?;
+            idle_timeout: Duration::from_secs_f64(idle_timeout),
+            episodes: episodes.0,
+            max_bag_duration_s: max_bag_duration,
+        },
+        |o| {
+            let rss = ros::rss_mb();
+            if json {
+                if let Ok(mut v) = serde_json::to_value(o) {
+                    v["rss_mb"] = serde_json::json!(rss);
+                    v["heap_mb"] = serde_json::json!(ros::heap_in_use_mb());
+                    v["peak_rss_mb"] = serde_json::json!(ros::peak_rss_mb());
+                    v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
+                    println!("{v}");
+                }
+            }
             eprintln!(
-                "[recorder] peak RSS {:.0} MB, interrupted DDS waits {}",
-                ros::peak_rss_mb().unwrap_or(f64::NAN),
-                ros::poll_guard::interrupts()
+                "[recorder] wrote {} ({} messages{}), counters {}, RSS {:.0} MB",
+                o.bag.display(),
+                o.messages.iter().map(|m| m.1).sum::<u64>(),
+                if o.complete { "" } else { ", incomplete" },
+                serde_json::to_string(&o.counters).unwrap_or_default(),
+                rss.unwrap_or(f64::NAN)
             );
-        }
-    }
+        },
+    )?;
+    eprintln!(
+        "[recorder] peak RSS {:.0} MB, interrupted DDS waits {}",
+        ros::peak_rss_mb().unwrap_or(f64::NAN),
+        ros::poll_guard::interrupts()
+    );
+
     Ok(())
 }
 
