@@ -1,7 +1,8 @@
 //! ridematch: learning *when* to run batched matching for ride-hailing and ride-pooling.
 //!
 //! The offline core (`--no-default-features`) has no ROS, torch, clap, progress-bar or plotting
-//! dependency; features `cli` (the command line), `ros` (the nodes) and `rl` (the trainer) add them:
+//! dependency. Feature `ros` adds the nodes (DDS), `rl` the trainer (libtorch), and `cli` the
+//! binary's command line, progress bars and figures; the library itself never uses clap.
 //!
 //! The modules are folders by concern in layers, each using only its own folder and the layers
 //! below: `data` and `matching` at the bottom, then `policy` (what a timing policy sees and

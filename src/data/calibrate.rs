@@ -300,7 +300,7 @@ pub fn parse_network(json: &[u8]) -> Result<Network> {
     })
 }
 
-/// 2018 trip counts indexed [weekday][bin] → (origin, dest) → trips.
+/// 2018 trip counts indexed \[weekday\]\[bin\] → (origin, dest) → trips.
 pub type TripCounts = Vec<Vec<BTreeMap<(u16, u16), u32>>>;
 
 pub fn parse_trips(csv_bytes: &[u8], zones: &[ZonePolygon]) -> Result<TripCounts> {

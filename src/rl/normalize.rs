@@ -1,7 +1,7 @@
 //! Reward normalisation with the semantics of gym's `NormalizeReward` wrapper (gym 0.23, the
 //! version CleanRL's `ppo_continuous_action.py` wraps its environments with): each environment
 //! keeps its discounted return G ← γ·G + r, a running variance of G over all environments and
-//! steps is updated with every vector step, and the learner sees r / √(Var[G] + ε). Rewards are
+//! steps is updated with every vector step, and the learner sees r / √(Var\[G\] + ε). Rewards are
 //! scaled, never centred, so the sign and the relative size of the costs survive.
 //!
 //! Why: the raw return of one episode is ≈ −10⁵ seconds of waiting. A tanh critic cannot fit

@@ -273,7 +273,7 @@ pub struct TrainOptions {
     /// from the last point where every environment was at an episode start.
     #[serde(skip)]
     pub stop_after_updates: Option<u64>,
-    /// Hide T_t from the policy (see [`super::env::ObsScales::hide_time`]).
+    /// Hide T_t from the policy (see [`crate::policy::features::ObsScales::hide_time`]).
     #[serde(default)]
     pub hide_time: bool,
     /// The observation the policy sees.

@@ -36,7 +36,7 @@ pub struct RosCliArgs {
 }
 
 /// Splits a command line into the application's arguments and the ROS arguments of every
-/// `--ros-args` … [`--`] section (rcl allows several).
+/// `--ros-args` … `--` section (rcl allows several).
 pub fn split_ros_args(argv: impl IntoIterator<Item = OsString>) -> (Vec<OsString>, Vec<String>) {
     let (mut app, mut ros) = (Vec::new(), Vec::new());
     let mut in_ros = false;
