@@ -1403,3 +1403,126 @@ fn a_resuming_recorder_drops_what_the_snapshot_covers_by_sequence_number_not_by_
     );
     assert_eq!(rec.journal().counters.handled["gap_samples_dropped"], 2);
 }
+
+/// The matcher serves the episode a match_maker joined, whichever of the Episode and the JOINED
+/// arrives first; only that episode's world ends it, `--once` at its last tick (or, for a paced
+/// world, at its match_maker's DONE), a service at every episode's end.
+#[test]
+fn the_matcher_serves_the_episode_its_match_maker_joined_and_nothing_else_ends_it() {
+    use ridematch::machine::matcher::{Served, Serving, MAX_CANDIDATE_EPISODES};
+    use ridematch::machine::Journal;
+    let episode = |nonce: u64, paced: bool| rm::Episode {
+        nonce,
+        run_id: format!("run-{nonce}"),
+        clock_factor: if paced { 1.0 } else { 0.0 },
+        ..Default::default()
+    };
+    let progress = |nonce: u64, kind: u8| rm::Progress {
+        role: rm::Progress::ROLE_MATCH_MAKER,
+        kind,
+        episode: nonce,
+        ..Default::default()
+    };
+    let tick = |t: u32, done: bool| rm::WorldTick {
+        tick: t,
+        done,
+        ..Default::default()
+    };
+    let other_world = Participant([3; 12]);
+    let mut j = Journal::default();
+
+    // The Episode first, then the JOINED: served; a second world's episode is a candidate only.
+    let mut s = Serving::default();
+    s.on_episode(Ok((episode(7, false), other_world)), &mut j);
+    s.on_episode(Ok((episode(5, false), WORLD)), &mut j);
+    assert_eq!((s.episode(), s.unjoined()), (None, 2));
+    assert_eq!(
+        s.on_tick(Ok((tick(0, true), WORLD)), true, &mut j),
+        Served::Going,
+        "not served yet"
+    );
+    s.on_progress(
+        Ok((progress(5, rm::Progress::JOINED), MATCH_MAKER)),
+        true,
+        &mut j,
+    );
+    assert_eq!((s.episode(), s.unjoined()), (Some(5), 0));
+    // A stranger's `done` is refused and ends nothing; the world's own ticks count.
+    assert_eq!(
+        s.on_tick(Ok((tick(9, true), STRANGER)), true, &mut j),
+        Served::Going
+    );
+    assert_eq!(j.counters.rejected_total(), 1);
+    assert_eq!(
+        s.on_tick(Ok((tick(3, false), WORLD)), true, &mut j),
+        Served::Going
+    );
+    assert_eq!(s.last_tick(), Some(3));
+    assert_eq!(
+        s.on_tick(Ok((tick(4, true), WORLD)), true, &mut j),
+        Served::Finished
+    );
+
+    // The JOINED first (DDS does not order across writers): served when the Episode comes.
+    let mut s = Serving::default();
+    s.on_progress(
+        Ok((progress(8, rm::Progress::JOINED), MATCH_MAKER)),
+        true,
+        &mut j,
+    );
+    assert_eq!(s.episode(), None);
+    s.on_episode(Ok((episode(8, true), WORLD)), &mut j);
+    assert_eq!(s.episode(), Some(8));
+    // A paced world's last tick does not end `--once`: its match_maker may still call.
+    assert_eq!(
+        s.on_tick(Ok((tick(600, true), WORLD)), true, &mut j),
+        Served::Going
+    );
+    // A DONE from another match_maker ends nothing; the served one's does.
+    assert_eq!(
+        s.on_progress(
+            Ok((progress(8, rm::Progress::DONE), STRANGER)),
+            true,
+            &mut j
+        ),
+        Served::Going
+    );
+    assert_eq!(
+        s.on_progress(
+            Ok((progress(8, rm::Progress::DONE), MATCH_MAKER)),
+            true,
+            &mut j
+        ),
+        Served::Finished
+    );
+
+    // A service serves on: at the episode's end it forgets it and serves the next one joined.
+    let mut s = Serving::default();
+    s.on_episode(Ok((episode(11, false), WORLD)), &mut j);
+    s.on_progress(
+        Ok((progress(11, rm::Progress::JOINED), MATCH_MAKER)),
+        false,
+        &mut j,
+    );
+    assert_eq!(
+        s.on_tick(Ok((tick(599, true), WORLD)), false, &mut j),
+        Served::EpisodeEnded { tick: 599 }
+    );
+    assert_eq!((s.episode(), s.last_tick()), (None, None));
+    s.on_episode(Ok((episode(12, false), WORLD)), &mut j);
+    s.on_progress(
+        Ok((progress(12, rm::Progress::JOINED), MATCH_MAKER)),
+        false,
+        &mut j,
+    );
+    assert_eq!(s.episode(), Some(12));
+
+    // A flood of episodes nobody joins is bounded and counted.
+    let mut s = Serving::default();
+    let mut flood = Journal::default();
+    for n in 0..(MAX_CANDIDATE_EPISODES as u64 + 10) {
+        s.on_episode(Ok((episode(1000 + n, false), STRANGER)), &mut flood);
+    }
+    assert_eq!(s.unjoined(), MAX_CANDIDATE_EPISODES);
+    assert_eq!(flood.counters.rejected_total(), 10);
+}

@@ -2,6 +2,7 @@
 //! ([`crate::matching::solve_batch`]) on the road network's shortest distances, or refused with
 //! the reason. The `matcher` node serves it; the in-memory tests call it directly.
 
+use crate::machine::Journal;
 use crate::matching::{solve_batch, MatchParams, Mode, PickupCost};
 use crate::protocol::msgs::ridematch_msgs as rm;
 use crate::protocol::wire::{self, Reject};
@@ -138,4 +139,169 @@ pub fn bounded_error(mut e: String) -> String {
         e.push_str("...");
     }
     e
+}
+
+/// Episodes remembered while none is joined (a flood of episodes is refused beyond this).
+pub const MAX_CANDIDATE_EPISODES: usize = 64;
+
+/// Which episode a matcher serves: the one a match_maker joined first. Ticks count only from the
+/// participant that published that episode, so a stray `done` or a second world on the domain
+/// ends nothing. DDS does not order samples across writers, so a match_maker's JOINED may come
+/// before or after the episode it joined.
+#[derive(Debug, Default)]
+pub struct Serving {
+    owners: wire::Owners,
+    /// Episodes seen, by nonce, until a match_maker joins one of them.
+    candidates: std::collections::HashMap<u64, (wire::Participant, rm::Episode)>,
+    /// Episodes a match_maker joined before their `Episode` arrived here.
+    joined: std::collections::HashMap<u64, wire::Participant>,
+    /// The match_maker whose episode this matcher serves: its DONE (transient local, so it
+    /// arrives however late this matcher matched the world's ticks) also ends `--once`.
+    served_by: Option<wire::Participant>,
+    last_tick: Option<u32>,
+    /// The served episode's world is paced by the wall clock.
+    paced: bool,
+}
+
+/// What an input means for the matcher's service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Served {
+    /// Nothing changes.
+    Going,
+    /// With `--once`: the served episode is over; the matcher exits.
+    Finished,
+    /// Serving on: the served episode ended at this tick; the next is whichever a match_maker
+    /// joins next.
+    EpisodeEnded { tick: u32 },
+}
+
+type Input<T> = Result<(T, wire::Participant), Reject>;
+
+impl Serving {
+    /// The nonce of the episode served, once a match_maker joined one.
+    pub fn episode(&self) -> Option<u64> {
+        self.owners.nonce()
+    }
+
+    pub fn last_tick(&self) -> Option<u32> {
+        self.last_tick
+    }
+
+    /// Episodes seen that no match_maker joined (yet).
+    pub fn unjoined(&self) -> usize {
+        self.candidates.len()
+    }
+
+    /// Starts serving `e`, published by `world`, for the match_maker `by`.
+    fn serve(
+        &mut self,
+        world: wire::Participant,
+        e: &rm::Episode,
+        by: Option<wire::Participant>,
+        j: &mut Journal,
+    ) {
+        match self.owners.episode(world, e) {
+            Ok(_) => {
+                self.served_by = by;
+                self.paced = e.clock_factor > 0.0;
+                j.info(format!("serving episode {}", e.run_id));
+                self.candidates.clear();
+            }
+            Err(r) => j.reject("episode", r),
+        }
+    }
+
+    pub fn on_episode(&mut self, m: Input<rm::Episode>, j: &mut Journal) {
+        match m {
+            Ok((e, from)) if self.owners.nonce().is_some() => match self.owners.episode(from, &e) {
+                Ok(wire::EpisodeNews::HandedOver) => j.info(format!(
+                    "the world of episode {} moved to participant {from} (handover {})",
+                    e.run_id, e.handover
+                )),
+                Ok(_) => {}
+                Err(r) => j.reject("episode", r),
+            },
+            Ok((e, from)) if self.joined.contains_key(&e.nonce) => {
+                let by = self.joined.get(&e.nonce).copied();
+                self.serve(from, &e, by, j);
+            }
+            Ok((e, from)) => {
+                if self.candidates.len() < MAX_CANDIDATE_EPISODES {
+                    self.candidates.insert(e.nonce, (from, e));
+                } else {
+                    j.reject(
+                        "episode",
+                        Reject::BadField(format!(
+                            "more than {MAX_CANDIDATE_EPISODES} episodes without a match_maker"
+                        )),
+                    );
+                }
+            }
+            Err(r) => j.reject("episode", r),
+        }
+    }
+
+    /// A match_maker's progress: its JOINED picks the episode to serve; with `once`, the DONE of
+    /// the served episode's match_maker ends the service.
+    pub fn on_progress(&mut self, m: Input<rm::Progress>, once: bool, j: &mut Journal) -> Served {
+        let Ok((p, from)) = m else {
+            return Served::Going;
+        };
+        if p.role != rm::Progress::ROLE_MATCH_MAKER {
+            return Served::Going;
+        }
+        if self.owners.nonce().is_none() && p.kind == rm::Progress::JOINED {
+            if let Some((world, e)) = self.candidates.remove(&p.episode) {
+                self.serve(world, &e, Some(from), j);
+            } else if self.joined.len() < MAX_CANDIDATE_EPISODES {
+                self.joined.insert(p.episode, from);
+            }
+        } else if once
+            && p.kind == rm::Progress::DONE
+            && self.owners.nonce() == Some(p.episode)
+            && self.served_by == Some(from)
+        {
+            j.info("the episode's match_maker is done");
+            return Served::Finished;
+        }
+        Served::Going
+    }
+
+    /// A world tick: only the served episode's world counts.
+    pub fn on_tick(&mut self, m: Input<rm::WorldTick>, once: bool, j: &mut Journal) -> Served {
+        match m {
+            Ok((t, from)) if self.owners.world(from) == wire::Ownership::Owner => {
+                self.last_tick = Some(t.tick);
+                // A paced world ends before its match_maker has caught up (its calls may be due
+                // still): then only the match_maker's DONE ends `--once`.
+                if once && t.done && !self.paced {
+                    return Served::Finished;
+                }
+                if t.done && !once {
+                    self.owners = wire::Owners::default();
+                    self.served_by = None;
+                    self.last_tick = None;
+                    self.paced = false;
+                    return Served::EpisodeEnded { tick: t.tick };
+                }
+                Served::Going
+            }
+            // Before this node knows its episode, ticks are not its business yet.
+            Ok((_, from)) if self.owners.world(from) == wire::Ownership::Unknown => Served::Going,
+            Ok(_) => {
+                j.reject(
+                    "tick",
+                    Reject::ForeignParticipant {
+                        what: "tick",
+                        owner: "the world",
+                    },
+                );
+                Served::Going
+            }
+            Err(r) => {
+                j.reject("tick", r);
+                Served::Going
+            }
+        }
+    }
 }

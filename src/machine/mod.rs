@@ -8,7 +8,7 @@
 //! |---|---|---|
 //! | [`demand_generator::DemandGenerator`] | `ros::demand_generator` | one episode of the world: publishes what happens, applies decided batches |
 //! | [`match_maker::MatchMaker`] | `ros::match_maker` | episode after episode: the pool from the topics, the timing policy each tick |
-//! | [`matcher::solve`] | `ros::matcher` | one `MatchBatch` pool solved, or refused with the reason |
+//! | [`matcher::solve`], [`matcher::Serving`] | `ros::matcher` | one `MatchBatch` pool solved, or refused with the reason; which episode is served, and what ends it |
 //! | [`recorder::Recorder`] | `ros::recorder` | episode after episode: what the topics' owners publish, as bag writes; confirms whole ticks |
 //! | [`lifecycle::Lifecycle`] | `ros::lifecycle` | every node's managed-node state (configure, activate, deactivate, shutdown) |
 //!

@@ -1,7 +1,7 @@
 //! `matcher`: the `MatchBatch` service — one exact batched matching ([`crate::matching::solve_batch`])
 //! over the pool it is given, on the road network's shortest distances.
 
-use super::{after, reject, samples, spin, subscription, RosOptions};
+use super::{after, samples, spin, subscription, RosOptions};
 
 use crate::matching::Mode;
 use crate::protocol::msgs::ridematch_msgs as rm;
@@ -16,11 +16,9 @@ use std::time::{Duration, Instant};
 
 pub const NODE: &str = "matcher";
 
-use crate::machine::matcher::bounded_error;
-pub use crate::machine::matcher::{solve, MAX_ERROR_LEN, MAX_POOL};
-
-/// Episodes remembered while none is joined (a flood of episodes is refused beyond this).
-pub const MAX_CANDIDATE_EPISODES: usize = 64;
+use crate::machine::matcher::{bounded_error, Served, Serving};
+pub use crate::machine::matcher::{solve, MAX_CANDIDATE_EPISODES, MAX_ERROR_LEN, MAX_POOL};
+use crate::machine::Journal;
 
 /// The bounds of a matcher that serves one episode (`--once`).
 #[derive(Clone, Copy, Debug)]
@@ -88,146 +86,70 @@ fn serve(
         return Ok(());
     }
     let mut stops = up.stops().fuse();
-    let mut owners = crate::protocol::wire::Owners::default();
-    // Episodes seen, by nonce, until a match_maker joins one of them.
-    let mut candidates: std::collections::HashMap<u64, (wire::Participant, rm::Episode)> =
-        Default::default();
-    // Episodes a match_maker joined before their Episode message arrived here.
-    let mut joined: std::collections::HashMap<u64, wire::Participant> = Default::default();
-    // The match_maker whose episode this matcher serves: its DONE (transient local, so it
-    // arrives however late this matcher matched the world's ticks) also ends `--once`.
-    let mut served_by: Option<wire::Participant> = None;
-    let mut last_tick: Option<u32> = None;
-    // The served episode's world is paced by the wall clock.
-    let mut paced = false;
+    // Which episode is served; its log lines and counts go through `journal`.
+    let mut serving = Serving::default();
+    let mut journal = Journal::default();
+    journal.counters = std::mem::take(counters);
     // Pools and answers larger than one datagram travel in parts.
     let mut parts = BatchServer::new(MAX_POOL, ros.sample_budget());
     let mut requests = server.receive_request_stream().fuse();
     let mut episodes = samples(&sub_episode).fuse();
     let mut ticks = samples(&sub_tick).fuse();
     let mut progress = samples(&sub_progress).fuse();
-    smol::block_on(async {
+    let served = smol::block_on(async {
         loop {
             // Only an episode that started can go silent; until one starts, `--once` waits
             // for it from start-up (whatever else arrives meanwhile).
             let silence = match once {
-                Some(o) if owners.nonce().is_some() => o.idle,
+                Some(o) if serving.episode().is_some() => o.idle,
                 Some(o) => o.startup.saturating_sub(started.elapsed()),
                 None => super::FOREVER,
             };
-            futures::select! {
-                r = requests.next() => match r {
-                    Some(Ok((id, req))) => {
-                        let batch = req.batch;
-                        let resp = match parts.receive(req).and_then(|serve| match serve {
-                            Serve::Reply(resp) => {
-                                counters.handled("batch_parts");
-                                Ok(resp)
+            let served = futures::select! {
+                r = requests.next() => {
+                    match r {
+                        Some(Ok((id, req))) => {
+                            let batch = req.batch;
+                            let resp = match parts.receive(req).and_then(|serve| match serve {
+                                Serve::Reply(resp) => {
+                                    journal.handled("batch_parts");
+                                    Ok(resp)
+                                }
+                                Serve::Solve(pool) => solve(net, &pool).map(|resp| {
+                                    journal.handled("batches");
+                                    parts.answer(batch, resp)
+                                }),
+                            }) {
+                                Ok(resp) => resp,
+                                Err(r) => {
+                                    let refusal = BatchServer::refusal(&r, bounded_error(r.to_string()));
+                                    journal.reject("batch", r);
+                                    refusal
+                                }
+                            };
+                            if let Err(e) = server.async_send_response(id, resp).await {
+                                journal.warn(format!("cannot send a response: {e:?}"));
                             }
-                            Serve::Solve(pool) => solve(net, &pool).map(|resp| {
-                                counters.handled("batches");
-                                parts.answer(batch, resp)
-                            }),
-                        }) {
-                            Ok(resp) => resp,
-                            Err(r) => {
-                                let refusal = BatchServer::refusal(&r, bounded_error(r.to_string()));
-                                reject(counters, log, "batch", r);
-                                refusal
-                            }
-                        };
-                        if let Err(e) = server.async_send_response(id, resp).await {
-                            log.warn(&format!("cannot send a response: {e:?}"));
                         }
+                        Some(Err(e)) => journal.reject("batch", Reject::Undecodable(e.to_string())),
+                        None => anyhow::bail!("service request stream closed"),
                     }
-                    Some(Err(e)) => reject(counters, log, "batch", Reject::Undecodable(e.to_string())),
-                    None => anyhow::bail!("service request stream closed"),
+                    Served::Going
                 },
-                e = episodes.next() => match e {
-                    Some(Ok((e, from))) if owners.nonce().is_some() => {
-                        match owners.episode(from, &e) {
-                            Ok(wire::EpisodeNews::HandedOver) => log.info(&format!(
-                                "the world of episode {} moved to participant {from} (handover {})",
-                                e.run_id, e.handover
-                            )),
-                            Ok(_) => {}
-                            Err(r) => reject(counters, log, "episode", r),
-                        }
+                e = episodes.next() => {
+                    if let Some(e) = e {
+                        serving.on_episode(e, &mut journal);
                     }
-                    Some(Ok((e, from))) if joined.contains_key(&e.nonce) => {
-                        served_by = joined.get(&e.nonce).copied();
-                        paced = e.clock_factor > 0.0;
-                        owners.episode(from, &e).expect("no episode yet");
-                        log.info(&format!("serving episode {}", e.run_id));
-                        candidates.clear();
-                    }
-                    Some(Ok((e, from))) => {
-                        if candidates.len() < MAX_CANDIDATE_EPISODES {
-                            candidates.insert(e.nonce, (from, e));
-                        } else {
-                            reject(counters, log, "episode", Reject::BadField(format!("more than {MAX_CANDIDATE_EPISODES} episodes without a match_maker")));
-                        }
-                    }
-                    Some(Err(r)) => reject(counters, log, "episode", r),
-                    None => {}
+                    Served::Going
                 },
                 // The episode to serve is the one a match_maker joined.
-                p = progress.next() => {
-                    if let Some(Ok((p, from))) = p {
-                        if owners.nonce().is_none() && p.role == rm::Progress::ROLE_MATCH_MAKER && p.kind == rm::Progress::JOINED {
-                            if let Some((world, e)) = candidates.remove(&p.episode) {
-                                owners.episode(world, &e).expect("no episode yet");
-                                served_by = Some(from);
-                                paced = e.clock_factor > 0.0;
-                                log.info(&format!("serving episode {}", e.run_id));
-                                candidates.clear();
-                            } else if joined.len() < MAX_CANDIDATE_EPISODES {
-                                // DDS does not order across writers: the episode may come later.
-                                joined.insert(p.episode, from);
-                            }
-                        } else if once.is_some()
-                            && p.role == rm::Progress::ROLE_MATCH_MAKER
-                            && p.kind == rm::Progress::DONE
-                            && owners.nonce() == Some(p.episode)
-                            && served_by == Some(from)
-                        {
-                            log.info("the episode's match_maker is done");
-                            return Ok(());
-                        }
-                    }
+                p = progress.next() => match p {
+                    Some(p) => serving.on_progress(p, once.is_some(), &mut journal),
+                    None => Served::Going,
                 },
                 t = ticks.next() => match t {
-                    Some(Ok((t, from))) if owners.world(from) == wire::Ownership::Owner => {
-                        last_tick = Some(t.tick);
-                        // A paced world ends before its match_maker has caught up (its calls may be
-                        // due still): then only the match_maker's DONE ends `--once`.
-                        if once.is_some() && t.done && !paced {
-                            return Ok(());
-                        }
-                        // Serving on: the next episode is whichever a match_maker joins next.
-                        if t.done && once.is_none() {
-                            super::return_free_memory();
-                            log.info(&format!(
-                                "the episode ended at tick {}; serving on (RSS {:.0} MB, heap {:.1} MB)",
-                                t.tick,
-                                super::rss_mb().unwrap_or(f64::NAN),
-                                super::heap_in_use_mb().unwrap_or(f64::NAN)
-                            ));
-                            owners = crate::protocol::wire::Owners::default();
-                            served_by = None;
-                            last_tick = None;
-                            paced = false;
-                            if !lifecycle.wait_until_active(log) {
-                                log.info("shut down (lifecycle)");
-                                return Ok(());
-                            }
-                        }
-                    }
-                    // Before this node knows its episode, ticks are not its business yet.
-                    Some(Ok((_, from))) if owners.world(from) == wire::Ownership::Unknown => {}
-                    Some(Ok(_)) => reject(counters, log, "tick", Reject::ForeignParticipant { what: "tick", owner: "the world" }),
-                    Some(Err(r)) => reject(counters, log, "tick", r),
-                    None => {}
+                    Some(t) => serving.on_tick(t, once.is_some(), &mut journal),
+                    None => Served::Going,
                 },
                 // SIGHUP / SIGINT / SIGTERM (or a lifecycle shutdown): stop serving, cleanly; a
                 // participant lost: serve on with a new one.
@@ -237,18 +159,39 @@ fn serve(
                     return Ok(());
                 },
                 _ = after(silence).fuse() => match once {
-                    Some(o) if owners.nonce().is_none() => anyhow::bail!(
+                    Some(o) if serving.episode().is_none() => anyhow::bail!(
                         "no episode started within {:?} ({} seen without a match_maker): is a demand_generator with its match_maker running on this domain and namespace? exiting",
                         o.startup,
-                        candidates.len()
+                        serving.unjoined()
                     ),
                     _ => anyhow::bail!(
-                        "the episode's world sent nothing for {silence:?} (last tick {last_tick:?}): it died or lost contact; exiting"
+                        "the episode's world sent nothing for {silence:?} (last tick {:?}): it died or lost contact; exiting",
+                        serving.last_tick()
                     ),
                 },
+            };
+            log.lines(journal.take_lines());
+            match served {
+                Served::Going => {}
+                Served::Finished => return Ok(()),
+                Served::EpisodeEnded { tick } => {
+                    super::return_free_memory();
+                    log.info(&format!(
+                        "the episode ended at tick {tick}; serving on (RSS {:.0} MB, heap {:.1} MB)",
+                        super::rss_mb().unwrap_or(f64::NAN),
+                        super::heap_in_use_mb().unwrap_or(f64::NAN)
+                    ));
+                    if !lifecycle.wait_until_active(log) {
+                        log.info("shut down (lifecycle)");
+                        return Ok(());
+                    }
+                }
             }
         }
-    })
+    });
+    log.lines(journal.take_lines());
+    *counters = std::mem::take(&mut journal.counters);
+    served
 }
 
 /// Round-trip latency of `MatchBatch` against a running matcher, for the pools a policy really
