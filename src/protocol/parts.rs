@@ -1,5 +1,5 @@
 //! Messages in parts. rustdds 0.15 cannot deliver a sample that needs DATAFRAG fragmentation (see
-//! docs/ROS.md, "Large batches travel in parts"), so every sample a node sends must fit one UDP datagram. A
+//! docs/ROS.md, "Large batches"), so every sample a node sends must fit one UDP datagram. A
 //! `MatchBatch` pool, its answer and a tick's `Assignments` are therefore split into parts below a
 //! byte budget and put together again where they arrive:
 //!
