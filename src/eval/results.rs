@@ -1029,7 +1029,7 @@ fn learning_speed_table(validated: &[(&Run, Vec<Validated>)], screen_factor: f64
     }
     let _ = writeln!(
         s,
-        "\n(Checkpoints are saved after 50, 500, 1,000 and 2,000 training episodes and at the end. \
+        "\n(Each column is a checkpoint the runs saved, named by its training episodes: the paper's 50, 500, 1,000, 2,000 and 4,800, every `--checkpoint-every`, and `final` at the end. \
          \"rejected\": the greedy policy was worse than {screen_factor} × the best fixed interval on one of the first {SCREEN_EPISODES} validation episodes.)"
     );
     s
