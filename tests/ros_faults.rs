@@ -363,12 +363,19 @@ fn restarted_episode<'a>(
     );
     let (ok, _out, err) = in_netns(&script);
     let read = move |f: &str| std::fs::read_to_string(o.join(f)).unwrap_or_default();
+    // Every node's log: a stall shows in the node that stopped confirming, not in the victim.
     assert!(
         ok,
-        "{err}\n{}\n{}\n{}",
+        "{err}\n{}\n{}\n{}\n--- the other nodes ---\n{}\n{}",
         read("world.err"),
         read(&format!("{victim}.err")),
-        read(&format!("{victim}_restarted.err"))
+        read(&format!("{victim}_restarted.err")),
+        read(if victim == "match_maker" {
+            "recorder.err"
+        } else {
+            "match_maker.err"
+        }),
+        read("matcher.err")
     );
     // In lockstep the world's result is the uninterrupted run's, after exactly one takeover.
     let world = json_file(o, "world", &err);
