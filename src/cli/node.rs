@@ -211,6 +211,15 @@ pub fn node(cmd: NodeCommand) -> Result<()> {
     }
 }
 
+/// The process's memory now (`rss`), its heap and peak, and its interrupted DDS waits, added to a
+/// node's JSON report per episode (the long-running and pause tests read them).
+fn add_process_stats(v: &mut serde_json::Value, rss: Option<f64>) {
+    v["rss_mb"] = serde_json::json!(rss);
+    v["heap_mb"] = serde_json::json!(ros::heap_in_use_mb());
+    v["peak_rss_mb"] = serde_json::json!(ros::peak_rss_mb());
+    v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
+}
+
 /// The world: its episodes, each outcome printed as it ends.
 fn demand_generator(a: DemandGeneratorArgs) -> Result<()> {
     let setup = a.world.setup()?;
@@ -245,18 +254,13 @@ fn demand_generator(a: DemandGeneratorArgs) -> Result<()> {
     ros::demand_generator::run(&a.ros.options(), &setup, &opts, |out| {
         let rss = ros::rss_mb();
         if a.json {
-            println!(
-                "{}",
-                serde_json::to_string(&serde_json::json!({
-                    "run_id": out.run_id,
-                    "seed": out.seed,
-                    "outcome": out,
-                    "rss_mb": rss,
-                    "heap_mb": ros::heap_in_use_mb(),
-                    "peak_rss_mb": ros::peak_rss_mb(),
-                    "poll_interrupts": ros::poll_guard::interrupts(),
-                }))?
-            );
+            let mut v = serde_json::json!({
+                "run_id": out.run_id,
+                "seed": out.seed,
+                "outcome": out,
+            });
+            add_process_stats(&mut v, rss);
+            println!("{}", serde_json::to_string(&v)?);
         } else {
             let m = &out.metrics;
             println!(
@@ -400,10 +404,7 @@ fn recorder(a: RecorderArgs) -> Result<()> {
             let rss = ros::rss_mb();
             if json {
                 if let Ok(mut v) = serde_json::to_value(o) {
-                    v["rss_mb"] = serde_json::json!(rss);
-                    v["heap_mb"] = serde_json::json!(ros::heap_in_use_mb());
-                    v["peak_rss_mb"] = serde_json::json!(ros::peak_rss_mb());
-                    v["poll_interrupts"] = serde_json::json!(ros::poll_guard::interrupts());
+                    add_process_stats(&mut v, rss);
                     println!("{v}");
                 }
             }
