@@ -50,6 +50,7 @@ fn match_maker(policy: &str) -> MatchMaker {
             sample: false,
             data_dir: common::data_dir(),
             node: "/match_maker".into(),
+            idle_timeout: Duration::from_secs(30),
         },
         RoadData::load(&common::data_dir()).unwrap(),
     )
@@ -98,7 +99,9 @@ fn deliver(
         demand_generator::Output::Event(e) => mm.on_event(Ok((e, from))).unwrap(),
         demand_generator::Output::Tick(t) => mm.on_tick(Ok((t, from))).unwrap(),
         demand_generator::Output::Snapshot(snap) => mm.on_snapshot(Ok((snap, from)), me).unwrap(),
-        demand_generator::Output::Clock(_) | demand_generator::Output::Counters(_) => {}
+        demand_generator::Output::Clock(_)
+        | demand_generator::Output::Counters(_)
+        | demand_generator::Output::AppliedDecision { .. } => {}
     }
 }
 
@@ -574,6 +577,9 @@ struct RecorderUnderTest {
     reports: Vec<rm::Progress>,
     complete: Option<(rm::Progress, ridematch::protocol::wire::Counters)>,
     gaps: Vec<(u32, u32)>,
+    /// Stepped once a round, after all of the round's samples (as the node's driver takes every
+    /// sample at hand first), instead of after each.
+    batched: bool,
 }
 
 impl RecorderUnderTest {
@@ -582,12 +588,14 @@ impl RecorderUnderTest {
             rec: Recorder::new(recorder::Config {
                 node: "/recorder".into(),
                 participant,
+                idle_timeout: Duration::from_secs(30),
             }),
             dir: dir.to_path_buf(),
             bag: None,
             reports: Vec::new(),
             complete: None,
             gaps: Vec::new(),
+            batched: false,
         }
     }
 
@@ -672,30 +680,45 @@ impl RecorderUnderTest {
                 self.rec.on_sample(sample(Sample::Clock(c)), None, 0)
             }
             demand_generator::Output::Snapshot(s) => self.rec.on_snapshot(Ok((s, from))),
+            demand_generator::Output::AppliedDecision { decision, batch } => {
+                self.rec
+                    .on_sample(sample(Sample::AppliedDecision(decision)), None, 0);
+                for part in batch {
+                    self.rec
+                        .on_sample(sample(Sample::AppliedAssignments(part)), None, 0);
+                }
+            }
             demand_generator::Output::Counters(_) => return,
         }
-        self.step(now);
+        if !self.batched {
+            self.step(now);
+        }
     }
 
     /// One match-maker output, as sent by the match-maker.
     fn match_maker(&mut self, o: &match_maker::Output, now: Instant) {
+        self.match_maker_from(o, MATCH_MAKER, now)
+    }
+
+    /// One match-maker output, as sent by the match-maker of participant `from`.
+    fn match_maker_from(&mut self, o: &match_maker::Output, from: Participant, now: Instant) {
         match o.clone() {
             match_maker::Output::Join { progress, .. }
             | match_maker::Output::Done(progress)
-            | match_maker::Output::Progress(progress) => {
-                self.rec.on_progress(Ok((progress, MATCH_MAKER)))
-            }
+            | match_maker::Output::Progress(progress) => self.rec.on_progress(Ok((progress, from))),
             match_maker::Output::Decision(d) => {
                 self.rec
-                    .on_sample(Ok((Sample::Decisions(d), MATCH_MAKER)), None, 0)
+                    .on_sample(Ok((Sample::Decisions(d), from)), None, 0)
             }
             match_maker::Output::Assignments(a) => {
                 self.rec
-                    .on_sample(Ok((Sample::Assignments(a), MATCH_MAKER)), None, 0)
+                    .on_sample(Ok((Sample::Assignments(a), from)), None, 0)
             }
             _ => return,
         }
-        self.step(now);
+        if !self.batched {
+            self.step(now);
+        }
     }
 
     /// Its reports reach the world, as sent by `me`.
@@ -767,30 +790,187 @@ fn round_from(
     recorders: &mut [(&mut RecorderUnderTest, Participant)],
     now: Instant,
 ) -> bool {
+    let links = Links {
+        world: world_from,
+        match_maker: MATCH_MAKER,
+        match_maker_reaches_recorders: true,
+        worlds_copies: true,
+    };
+    round_over(links, setup, w, mm, recorders, now)
+}
+
+/// Who sends in a [`round_over`], and which of the match-maker's and the world's messages
+/// reach the recorders.
+#[derive(Clone, Copy)]
+struct Links {
+    world: Participant,
+    match_maker: Participant,
+    /// false: the match-maker's samples reach the world only (a reliable reader that missed one
+    /// waits for a resend that a killed writer never sends).
+    match_maker_reaches_recorders: bool,
+    /// false: the world's copies of a replaced match-maker's decisions are lost too.
+    worlds_copies: bool,
+}
+
+/// [`round`] over the given links.
+fn round_over(
+    links: Links,
+    setup: &Setup,
+    w: &mut DemandGenerator,
+    mm: &mut MatchMaker,
+    recorders: &mut [(&mut RecorderUnderTest, Participant)],
+    now: Instant,
+) -> bool {
+    let world_from = links.world;
     let out = w.take_output();
     let mut busy = !out.is_empty();
     for mut o in out {
         let seq = published(&o, world_from);
         stamp_snapshot(&mut o, world_from);
-        for (r, _) in recorders.iter_mut() {
-            r.world_from(&o, world_from, now, seq);
+        let copy = matches!(o, demand_generator::Output::AppliedDecision { .. });
+        if links.worlds_copies || !copy {
+            for (r, _) in recorders.iter_mut() {
+                r.world_from(&o, world_from, now, seq);
+            }
         }
-        deliver(mm, o, world_from, Some(MATCH_MAKER));
+        deliver(mm, o, world_from, Some(links.match_maker));
     }
     mm.step().unwrap();
     let sent = match_maker_output(mm, setup);
     busy |= !sent.is_empty();
-    for o in &sent {
-        for (r, _) in recorders.iter_mut() {
-            r.match_maker(o, now);
+    if links.match_maker_reaches_recorders {
+        for o in &sent {
+            for (r, _) in recorders.iter_mut() {
+                r.match_maker_from(o, links.match_maker, now);
+            }
         }
     }
-    to_world(sent, w, MATCH_MAKER, now);
+    to_world(sent, w, links.match_maker, now);
+    for (r, _) in recorders.iter_mut().filter(|(r, _)| r.batched) {
+        r.step(now);
+    }
     for (r, me) in recorders.iter_mut() {
         busy |= !r.reports.is_empty();
         r.report_to(w, *me, now);
     }
     busy
+}
+
+/// The match-maker's decisions of two ticks reach the world and not the recorder, then the
+/// match-maker is killed (a reliable reader that missed a sample waits for a resend a dead writer
+/// never sends); a new one takes over. With the world's copies of what it applied
+/// (`worlds_copies`), the bag is whole and equals the in-process episode; without them, the
+/// recorder stays one tick short for ever and the world holds for it: the stall seen once in a
+/// multi-process restart test.
+fn replaced_match_maker_with_lost_decisions(policy: &str, worlds_copies: bool) -> Option<u64> {
+    const RECORDER: Participant = Participant([4; 12]);
+    const RESTARTED: Participant = Participant([3; 12]);
+    let setup = setup(Mode::Hailing, 300, 60);
+    fresh_participants();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("bag");
+    let mut w = world_with(&setup, seed(0), Clock::Lockstep, true);
+    let mut mm = match_maker(policy);
+    let mut r = RecorderUnderTest::new(RECORDER, &dir);
+    let t0 = Instant::now();
+    w.start(&setup, t0);
+    let mut episode = None;
+    for o in w.take_output() {
+        r.world(&o, t0);
+        if let demand_generator::Output::Episode(e) = &o {
+            episode = Some(e.clone());
+        }
+        deliver(&mut mm, o, WORLD, Some(MATCH_MAKER));
+    }
+    let episode = episode.expect("the world publishes its episode first");
+    let mut links = Links {
+        world: WORLD,
+        match_maker: MATCH_MAKER,
+        match_maker_reaches_recorders: true,
+        worlds_copies,
+    };
+    let mut rounds = 0;
+    let mut step = |links: Links,
+                    w: &mut DemandGenerator,
+                    mm: &mut MatchMaker,
+                    r: &mut RecorderUnderTest,
+                    now| {
+        round_over(links, &setup, w, mm, &mut [(r, RECORDER)], now);
+        rounds += 1;
+        assert!(rounds < 20_000, "stuck at tick {}", w.tick());
+    };
+    while w.tick() < 150 {
+        step(links, &mut w, &mut mm, &mut r, t0);
+    }
+    links.match_maker_reaches_recorders = false;
+    while w.tick() < 152 {
+        step(links, &mut w, &mut mm, &mut r, t0);
+    }
+    let held = r.rec.confirmed().unwrap();
+    assert!(held < 150, "the recorder lacks decisions: {held}");
+    // kill -9 of the match-maker; the same command again.
+    drop(mm);
+    let mut mm = match_maker(policy);
+    // The episode is latched: the new match-maker gets it at once.
+    mm.on_episode(Ok((episode, WORLD))).unwrap();
+    links.match_maker = RESTARTED;
+    links.match_maker_reaches_recorders = true;
+    let mut now = t0;
+    let mut quiet = 0;
+    while r.complete.is_none() && quiet < 200 {
+        now += Duration::from_millis(250);
+        mm.on_time(now);
+        if let Err(e) = w.on_time(now) {
+            // The world gives up on a recorder that stays behind.
+            assert!(!worlds_copies, "{e}");
+            assert!(
+                e.to_string().contains("the recorder stopped at tick"),
+                "{e}"
+            );
+            return None;
+        }
+        let tick = w.tick();
+        step(links, &mut w, &mut mm, &mut r, now);
+        quiet = if w.tick() == tick { quiet + 1 } else { 0 };
+    }
+    let (_, counters) = r.complete.take()?;
+    assert!(w.is_finished());
+    let expected = in_process(&setup, seed(0), policy);
+    assert_eq!(w.outcome().metrics, expected);
+    let rec = ridematch::eval::replay::Recording::from_bag(&dir).unwrap();
+    assert!(rec.complete() && rec.gaps().is_empty());
+    assert_eq!(rec.metrics().unwrap(), expected, "{policy}: the bag");
+    assert_eq!(
+        rec.decisions.len(),
+        expected.ticks as usize,
+        "every decision, once"
+    );
+    // Refused: only the new match-maker's JOINEDs before the world took it.
+    assert!(
+        counters
+            .rejected
+            .keys()
+            .all(|k| *k == "foreign_participant"),
+        "{counters:?}"
+    );
+    Some(counters.handled["applied_copies_taken"])
+}
+
+#[test]
+fn a_replaced_match_makers_decisions_the_recorder_missed_come_from_the_world_and_the_bag_is_whole()
+{
+    // A batch every tick (decisions and assignments lost), and a decision every tick with a batch
+    // every 30.
+    for policy in ["fixed:1", "fixed:30"] {
+        let taken = replaced_match_maker_with_lost_decisions(policy, true);
+        let taken = taken.expect("the recorder completes the episode");
+        assert!(taken >= 2, "{policy}: {taken} copies taken");
+        assert_eq!(
+            replaced_match_maker_with_lost_decisions(policy, false),
+            None,
+            "{policy}: without the world's copies the recorder never completes"
+        );
+    }
 }
 
 #[test]
@@ -800,10 +980,12 @@ fn a_recorder_in_memory_writes_bags_that_evaluate_to_the_in_process_episodes() {
     let tmp = tempfile::tempdir().unwrap();
     let mut mm = match_maker("fixed:30");
     let mut r = RecorderUnderTest::new(RECORDER, &tmp.path().join("unused"));
-    // Episode after episode, one bag each.
+    // Episode after episode, one bag each; the second stepped once a round, after all of its
+    // samples.
     for k in 0..2 {
         let dir = tmp.path().join(format!("bag-{k}"));
         r.dir = dir.clone();
+        r.batched = k == 1;
         let mut w = world_with(&setup, seed(k), Clock::Lockstep, true);
         let now = Instant::now();
         w.start(&setup, now);
@@ -1330,6 +1512,7 @@ fn a_resuming_recorder_drops_what_the_snapshot_covers_by_sequence_number_not_by_
     let mut rec = Recorder::new(recorder::Config {
         node: "/recorder".into(),
         participant: RECORDER,
+        idle_timeout: Duration::from_secs(30),
     });
     let episode = rm::Episode {
         run_id: "resume".into(),

@@ -94,6 +94,15 @@ pub enum Output {
     /// The state at the tick being decided, for a match-maker that took over (whole: the shell
     /// splits it into parts).
     Snapshot(rm::WorldSnapshot),
+    /// A decision, with its batch's parts as they came, that the world applied from a match-maker
+    /// since replaced, in a tick the recorder has not said it holds: sent again on
+    /// `/ride/applied_decisions` and `/ride/applied_assignments` for the recorder. (A killed
+    /// match-maker's last samples can reach the world and not the recorder, and a dead writer
+    /// never sends them again: the recorder would wait for ever for a tick the world has run.)
+    AppliedDecision {
+        decision: rm::MatchDecision,
+        batch: Vec<rm::Assignments>,
+    },
     /// Time to publish the counters (monitoring), at this tick.
     Counters(u32),
 }
@@ -162,6 +171,14 @@ pub struct DemandGenerator {
     /// Wall: batches of ended ticks, applied at the next chance.
     late: Vec<rm::Assignments>,
     recorder_tick: Option<u32>,
+    /// Lockstep with a recorder: the parts of the current tick's batch, as they came.
+    tick_parts: Vec<rm::Assignments>,
+    /// Lockstep with a recorder: the decisions applied (with their batch's parts) in ticks the
+    /// recorder has not said it holds, sent again when their match-maker is replaced
+    /// ([`Output::AppliedDecision`]). The world runs at most
+    /// [`crate::protocol::topics::RECORDER_MAX_LAG_TICKS`] ahead of the recorder's last `HOLDS`,
+    /// so this stays a few ticks long.
+    unrecorded: BTreeMap<u32, (rm::MatchDecision, Vec<rm::Assignments>)>,
     match_maker_done: bool,
     applied: Vec<(u32, Vec<Assignment>)>,
     final_tick: Option<u32>,
@@ -244,6 +261,8 @@ impl DemandGenerator {
             decided: BTreeSet::new(),
             late: Vec::new(),
             recorder_tick: None,
+            tick_parts: Vec::new(),
+            unrecorded: BTreeMap::new(),
             match_maker_done: false,
             applied: Vec::new(),
             final_tick: None,
@@ -344,7 +363,9 @@ impl DemandGenerator {
         for o in &out {
             let tag = self.log_tag;
             match o {
-                Output::Episode(_) | Output::Counters(_) => continue,
+                Output::Episode(_) | Output::Counters(_) | Output::AppliedDecision { .. } => {
+                    continue
+                }
                 Output::Tick(t) => {
                     self.log.push_back((t.tick, o.clone()));
                     self.log_tag = self.log_tag.max(t.tick + 1);
@@ -615,7 +636,8 @@ impl DemandGenerator {
         }) {
             Ok(p) => match (p.role, p.kind) {
                 (rm::Progress::ROLE_RECORDER, rm::Progress::HOLDS) => {
-                    self.recorder_tick = Some(self.recorder_tick.map_or(p.tick, |r| r.max(p.tick)))
+                    self.recorder_tick = Some(self.recorder_tick.map_or(p.tick, |r| r.max(p.tick)));
+                    self.forget_recorded();
                 }
                 (rm::Progress::ROLE_MATCH_MAKER, rm::Progress::DONE) => {
                     self.match_maker_done = true
@@ -670,6 +692,8 @@ impl DemandGenerator {
         self.resume(now);
         self.owners.take_over_recorder(from);
         self.recorder_heard = Some(now);
+        // The new recorder resumes from the snapshot: the old one's missing decisions are its gap.
+        self.unrecorded.clear();
         self.journal.handled("recorder_rejoined");
         self.journal.info(format!(
             "a new recorder (participant {from}) took over episode {} at tick {}",
@@ -703,6 +727,13 @@ impl DemandGenerator {
         self.pending_batches.clear();
         self.late.clear();
         self.batch_parts = batch_assembler(self.cfg.clock);
+        self.tick_parts.clear();
+        // What the old one decided may not have reached the recorder: the recorder takes these
+        // copies for the ticks it lacks and skips the rest.
+        for (decision, batch) in std::mem::take(&mut self.unrecorded).into_values() {
+            self.journal.handled("applied_decisions_sent_again");
+            self.out.push(Output::AppliedDecision { decision, batch });
+        }
         self.journal.handled("match_maker_rejoined");
         self.journal.info(format!(
             "a new match_maker (participant {from}) took over episode {} at tick {}",
@@ -810,26 +841,35 @@ impl DemandGenerator {
         match a {
             // Parts of this tick's batch (and with wall pacing of ended ticks') are joined
             // first; other ticks are refused.
-            Ok(a) if a.tick == t || self.is_late(a.tick) => match self.batch_parts.push(a) {
-                Ok(Pushed::Complete(a)) if self.is_late(a.tick) => {
-                    self.journal.handled("late_batches");
-                    self.late.push(a);
+            Ok(a) if a.tick == t || self.is_late(a.tick) => {
+                let part = self.keeps_unrecorded().then(|| a.clone());
+                match self.batch_parts.push(a) {
+                    Ok(Pushed::Complete(a)) if self.is_late(a.tick) => {
+                        self.journal.handled("late_batches");
+                        self.late.push(a);
+                    }
+                    Ok(Pushed::Complete(a)) => {
+                        self.tick_parts.extend(part);
+                        buffer_for_tick(
+                            &mut self.pending_batches,
+                            a.tick,
+                            t,
+                            a,
+                            "assignments",
+                            &mut self.journal,
+                        )
+                    }
+                    Ok(Pushed::Stored { .. }) => {
+                        self.tick_parts.extend(part);
+                        self.journal.handled("assignment_parts")
+                    }
+                    Ok(Pushed::Repeat { part }) => self.journal.reject(
+                        "assignments",
+                        Reject::BadParts(format!("part {part} of tick {t} arrived twice")),
+                    ),
+                    Err(r) => self.journal.reject("assignments", r),
                 }
-                Ok(Pushed::Complete(a)) => buffer_for_tick(
-                    &mut self.pending_batches,
-                    a.tick,
-                    t,
-                    a,
-                    "assignments",
-                    &mut self.journal,
-                ),
-                Ok(Pushed::Stored { .. }) => self.journal.handled("assignment_parts"),
-                Ok(Pushed::Repeat { part }) => self.journal.reject(
-                    "assignments",
-                    Reject::BadParts(format!("part {part} of tick {t} arrived twice")),
-                ),
-                Err(r) => self.journal.reject("assignments", r),
-            },
+            }
             Ok(a) => buffer_for_tick(
                 &mut self.pending_batches,
                 a.tick,
@@ -841,6 +881,19 @@ impl DemandGenerator {
             Err(r) => self.journal.reject("assignments", r),
         }
         self.advance(now)
+    }
+
+    /// Whether the world keeps the decisions the recorder may lack ([`Output::AppliedDecision`]):
+    /// in lockstep with a recorder (a paced recorder does not wait for decisions).
+    fn keeps_unrecorded(&self) -> bool {
+        self.cfg.with_recorder && self.cfg.clock == Clock::Lockstep
+    }
+
+    /// Forgets the kept decisions of the ticks the recorder holds.
+    fn forget_recorded(&mut self) {
+        if let Some(r) = self.recorder_tick {
+            self.unrecorded = self.unrecorded.split_off(&(r + 1));
+        }
     }
 
     /// Wall pacing: a message for a tick that ended already (lockstep has none: such a message
@@ -914,6 +967,10 @@ impl DemandGenerator {
                     if d.r#match {
                         let batch = self.pending_batches.remove(&t).expect("checked");
                         self.apply(t, &batch)?;
+                    }
+                    let parts = std::mem::take(&mut self.tick_parts);
+                    if self.keeps_unrecorded() {
+                        self.unrecorded.insert(t, (d, parts));
                     }
                     self.end_tick(now);
                 }
@@ -1187,5 +1244,51 @@ fn buffer_for_tick<T>(
     };
     if let Some(r) = refused {
         journal.reject(what, r);
+    }
+}
+
+/// A sample of a topic the world reads, with its sender.
+type Sample<T> = Result<(T, Participant), Reject>;
+
+/// An input of the world node.
+pub enum Input {
+    Decision(Sample<rm::MatchDecision>),
+    Assignments(Sample<rm::Assignments>),
+    /// The match-maker's or the recorder's progress (each says its role).
+    Progress(Sample<rm::Progress>),
+}
+
+/// One episode of the world as its node runs it: the match-maker's and the recorder's samples,
+/// then the time (deadlines, pacing), until the episode is finished.
+impl super::Machine for DemandGenerator {
+    type Input = Input;
+    type Output = Output;
+
+    fn on_input(&mut self, input: Input, now: Instant) -> Result<()> {
+        match input {
+            Input::Decision(m) => self.on_decision(m, now),
+            Input::Assignments(m) => self.on_assignments(m, now),
+            Input::Progress(m) => self.on_progress(m, now),
+        }
+    }
+
+    fn on_time(&mut self, now: Instant) -> Result<()> {
+        DemandGenerator::on_time(self, now)
+    }
+
+    fn wake_at(&self) -> Option<Instant> {
+        DemandGenerator::wake_at(self)
+    }
+
+    fn take_output(&mut self) -> Vec<Output> {
+        DemandGenerator::take_output(self)
+    }
+
+    fn journal(&mut self) -> &mut Journal {
+        DemandGenerator::journal(self)
+    }
+
+    fn is_finished(&self) -> bool {
+        DemandGenerator::is_finished(self)
     }
 }

@@ -39,6 +39,8 @@ pub struct Config {
     pub data_dir: PathBuf,
     /// This node's name, in its `Progress` messages.
     pub node: String,
+    /// Silence during an episode after which the world counts as dead (the node's loop ends).
+    pub idle_timeout: Duration,
 }
 
 /// Something the match-maker does, in order.
@@ -944,5 +946,69 @@ fn world_sample<'a, T>(
             journal.reject(what, r);
             None
         }
+    }
+}
+
+/// A sample of a topic the match-maker reads, with its sender.
+type Sample<T> = Result<(T, Participant), Reject>;
+
+/// An input of the match-maker node.
+pub enum Input {
+    Episode(Sample<rm::Episode>),
+    Request(Sample<rm::RideRequest>),
+    Driver(Sample<rm::DriverState>),
+    Event(Sample<rm::RideEvent>),
+    Tick(Sample<rm::WorldTick>),
+    /// A snapshot, with this node's own participant (a snapshot for another is not ours).
+    Snapshot(Sample<rm::WorldSnapshot>, Option<Participant>),
+}
+
+/// The match-maker as its node runs it: the samples, then the time (JOINED again while not
+/// synced) and a decision step; silence during an episode for [`Config::idle_timeout`] means the
+/// world died.
+impl super::Machine for MatchMaker {
+    type Input = Input;
+    type Output = Output;
+
+    fn on_input(&mut self, input: Input, _: Instant) -> Result<()> {
+        match input {
+            Input::Episode(m) => self.on_episode(m),
+            Input::Request(m) => self.on_request(m),
+            Input::Driver(m) => self.on_driver(m),
+            Input::Event(m) => self.on_event(m),
+            Input::Tick(m) => self.on_tick(m),
+            Input::Snapshot(m, me) => self.on_snapshot(m, me),
+        }
+    }
+
+    fn on_time(&mut self, now: Instant) -> Result<()> {
+        MatchMaker::on_time(self, now);
+        self.step()
+    }
+
+    /// Not synced: when to say JOINED again.
+    fn wake_at(&self) -> Option<Instant> {
+        let ep = self.episode.as_ref().filter(|e| !e.synced)?;
+        Some(ep.next_join.unwrap_or_else(Instant::now))
+    }
+
+    fn idle_limit(&self) -> Option<Duration> {
+        self.in_episode().then_some(self.cfg.idle_timeout)
+    }
+
+    fn on_silence(&mut self, _: Duration) -> anyhow::Error {
+        anyhow::anyhow!(
+            "nothing arrived for {:?} (waiting for tick {})",
+            self.cfg.idle_timeout,
+            self.next_tick()
+        )
+    }
+
+    fn take_output(&mut self) -> Vec<Output> {
+        MatchMaker::take_output(self)
+    }
+
+    fn journal(&mut self) -> &mut Journal {
+        MatchMaker::journal(self)
     }
 }

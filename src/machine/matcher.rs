@@ -1,14 +1,17 @@
 //! The matcher's work without DDS: one `MatchBatch` pool solved exactly
 //! ([`crate::matching::solve_batch`]) on the road network's shortest distances, or refused with
-//! the reason. The `matcher` node serves it; the in-memory tests call it directly.
+//! the reason ([`solve`]); which episode is served and what ends it ([`Serving`]); and the two as
+//! the matcher node's machine ([`Matcher`]). The `matcher` node runs it; the in-memory tests call
+//! [`solve`] directly.
 
-use crate::machine::Journal;
+use crate::machine::{Journal, Machine};
 use crate::matching::{solve_batch, MatchParams, Mode, PickupCost};
 use crate::protocol::msgs::ridematch_msgs as rm;
+use crate::protocol::parts::{BatchServer, Serve};
 use crate::protocol::wire::{self, Reject};
 use crate::sim::city::RoadNetwork;
 use std::collections::HashSet;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 /// Largest pool side served: bounds the memory one request can make the matcher use (an
 /// assignment of n × m costs n·m·8 bytes; a pooling batch checks n² pairs).
@@ -175,8 +178,6 @@ pub enum Served {
     EpisodeEnded { tick: u32 },
 }
 
-type Input<T> = Result<(T, wire::Participant), Reject>;
-
 impl Serving {
     /// The nonce of the episode served, once a match_maker joined one.
     pub fn episode(&self) -> Option<u64> {
@@ -211,7 +212,7 @@ impl Serving {
         }
     }
 
-    pub fn on_episode(&mut self, m: Input<rm::Episode>, j: &mut Journal) {
+    pub fn on_episode(&mut self, m: Sample<rm::Episode>, j: &mut Journal) {
         match m {
             Ok((e, from)) if self.owners.nonce().is_some() => match self.owners.episode(from, &e) {
                 Ok(wire::EpisodeNews::HandedOver) => j.info(format!(
@@ -243,7 +244,7 @@ impl Serving {
 
     /// A match_maker's progress: its JOINED picks the episode to serve; with `once`, the DONE of
     /// the served episode's match_maker ends the service.
-    pub fn on_progress(&mut self, m: Input<rm::Progress>, once: bool, j: &mut Journal) -> Served {
+    pub fn on_progress(&mut self, m: Sample<rm::Progress>, once: bool, j: &mut Journal) -> Served {
         let Ok((p, from)) = m else {
             return Served::Going;
         };
@@ -268,7 +269,7 @@ impl Serving {
     }
 
     /// A world tick: only the served episode's world counts.
-    pub fn on_tick(&mut self, m: Input<rm::WorldTick>, once: bool, j: &mut Journal) -> Served {
+    pub fn on_tick(&mut self, m: Sample<rm::WorldTick>, once: bool, j: &mut Journal) -> Served {
         match m {
             Ok((t, from)) if self.owners.world(from) == wire::Ownership::Owner => {
                 self.last_tick = Some(t.tick);
@@ -303,5 +304,171 @@ impl Serving {
                 Served::Going
             }
         }
+    }
+}
+
+/// The bounds of a matcher that serves one episode (`--once`).
+#[derive(Clone, Copy, Debug)]
+pub struct Once {
+    /// No episode joined by a match_maker within this: an error.
+    pub startup: Duration,
+    /// The served episode's world silent for this: an error.
+    pub idle: Duration,
+}
+
+/// An input of the matcher node; `Id` names a service call (the shell's request id).
+pub enum Input<Id> {
+    /// A `MatchBatch` call, or one that could not be decoded (it cannot be answered: its id is
+    /// unknown).
+    Call(Result<(Id, rm::MatchBatchRequest), Reject>),
+    /// Boxed: an episode is far larger than the other inputs.
+    Episode(Box<Sample<rm::Episode>>),
+    Progress(Sample<rm::Progress>),
+    Tick(Sample<rm::WorldTick>),
+}
+
+type Sample<T> = Result<(T, wire::Participant), Reject>;
+
+/// What the matcher node does.
+#[derive(Debug)]
+pub enum Output<Id> {
+    /// Answer call `Id`.
+    Reply(Id, rm::MatchBatchResponse),
+    /// Serving on: the served episode ended at this tick (the shell returns free memory and
+    /// waits while deactivated).
+    EpisodeEnded { tick: u32 },
+}
+
+/// The matcher node as a machine: serves `MatchBatch` (pools and answers larger than one sample
+/// in parts) and follows which episode it serves ([`Serving`]); with [`Once`], finished at that
+/// episode's end, an error when none starts in time or its world goes silent.
+pub struct Matcher<'a, Id> {
+    net: &'a RoadNetwork,
+    once: Option<Once>,
+    started: Instant,
+    serving: Serving,
+    parts: BatchServer,
+    journal: Journal,
+    out: Vec<Output<Id>>,
+    finished: bool,
+}
+
+impl<'a, Id> Matcher<'a, Id> {
+    /// A matcher on `net` whose `--once` start-up wait began at `started`; answers are split below
+    /// `sample_budget` bytes.
+    pub fn new(net: &'a RoadNetwork, once: Option<Once>, started: Instant, budget: usize) -> Self {
+        Matcher {
+            net,
+            once,
+            started,
+            serving: Serving::default(),
+            parts: BatchServer::new(MAX_POOL, budget),
+            journal: Journal::default(),
+            out: Vec::new(),
+            finished: false,
+        }
+    }
+
+    /// One call: a part is stored (its answer says so), a whole pool solved, a bad one refused
+    /// with the reason.
+    fn call(&mut self, id: Id, req: rm::MatchBatchRequest) {
+        let j = &mut self.journal;
+        let (net, parts) = (self.net, &mut self.parts);
+        let batch = req.batch;
+        let resp = parts.receive(req).and_then(|serve| match serve {
+            Serve::Reply(resp) => {
+                j.handled("batch_parts");
+                Ok(resp)
+            }
+            Serve::Solve(pool) => solve(net, &pool).map(|resp| {
+                j.handled("batches");
+                parts.answer(batch, resp)
+            }),
+        });
+        let resp = resp.unwrap_or_else(|r| {
+            let refusal = BatchServer::refusal(&r, bounded_error(r.to_string()));
+            j.reject("batch", r);
+            refusal
+        });
+        self.out.push(Output::Reply(id, resp));
+    }
+
+    fn served(&mut self, s: Served) {
+        match s {
+            Served::Going => {}
+            Served::Finished => self.finished = true,
+            Served::EpisodeEnded { tick } => self.out.push(Output::EpisodeEnded { tick }),
+        }
+    }
+}
+
+impl<Id> Machine for Matcher<'_, Id> {
+    type Input = Input<Id>;
+    type Output = Output<Id>;
+
+    fn on_input(&mut self, input: Input<Id>, _: Instant) -> anyhow::Result<()> {
+        let once = self.once.is_some();
+        match input {
+            Input::Call(Ok((id, req))) => self.call(id, req),
+            Input::Call(Err(r)) => self.journal.reject("batch", r),
+            Input::Episode(m) => self.serving.on_episode(*m, &mut self.journal),
+            Input::Progress(m) => {
+                let s = self.serving.on_progress(m, once, &mut self.journal);
+                self.served(s)
+            }
+            Input::Tick(m) => {
+                let s = self.serving.on_tick(m, once, &mut self.journal);
+                self.served(s)
+            }
+        }
+        Ok(())
+    }
+
+    fn on_time(&mut self, now: Instant) -> anyhow::Result<()> {
+        match self.once {
+            Some(o) if self.serving.episode().is_none() && now >= self.started + o.startup => {
+                anyhow::bail!(
+                    "no episode started within {:?} ({} seen without a match_maker): is a demand_generator with its match_maker running on this domain and namespace? exiting",
+                    o.startup,
+                    self.serving.unjoined()
+                )
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// `--once`: the end of the start-up wait, until an episode is served.
+    fn wake_at(&self) -> Option<Instant> {
+        let o = self.once?;
+        self.serving
+            .episode()
+            .is_none()
+            .then(|| self.started + o.startup)
+    }
+
+    /// `--once`: the served episode's world may be silent this long.
+    fn idle_limit(&self) -> Option<Duration> {
+        let o = self.once?;
+        self.serving.episode().map(|_| o.idle)
+    }
+
+    fn on_silence(&mut self, silent: Duration) -> anyhow::Error {
+        let limit = self.once.map_or(silent, |o| o.idle);
+        anyhow::anyhow!(
+            "the episode's world sent nothing for {limit:?} (last tick {:?}): it died or lost contact; exiting",
+            self.serving.last_tick()
+        )
+    }
+
+    fn take_output(&mut self) -> Vec<Output<Id>> {
+        std::mem::take(&mut self.out)
+    }
+
+    fn journal(&mut self) -> &mut Journal {
+        &mut self.journal
+    }
+
+    fn is_finished(&self) -> bool {
+        self.finished
     }
 }

@@ -8,11 +8,12 @@
 //! |---|---|---|
 //! | [`demand_generator::DemandGenerator`] | `ros::demand_generator` | one episode of the world: publishes what happens, applies decided batches |
 //! | [`match_maker::MatchMaker`] | `ros::match_maker` | episode after episode: the pool from the topics, the timing policy each tick |
-//! | [`matcher::solve`], [`matcher::Serving`] | `ros::matcher` | one `MatchBatch` pool solved, or refused with the reason; which episode is served, and what ends it |
+//! | [`matcher::Matcher`] ([`matcher::solve`], [`matcher::Serving`]) | `ros::matcher` | one `MatchBatch` pool solved, or refused with the reason; which episode is served, and what ends it |
 //! | [`recorder::Recorder`] | `ros::recorder` | episode after episode: what the topics' owners publish, as bag writes; confirms whole ticks |
 //! | [`lifecycle::Lifecycle`] | `ros::lifecycle` | every node's managed-node state (configure, activate, deactivate, shutdown) |
 //!
-//! The protocol both speak is docs/ARCHITECTURE.md, "Lockstep protocol".
+//! Each implements [`Machine`], which the one node loop (`ros::driver::drive`) runs. The protocol
+//! they speak is docs/ARCHITECTURE.md, "Lockstep protocol".
 
 pub mod demand_generator;
 pub mod lifecycle;
@@ -23,6 +24,42 @@ pub mod recorder;
 use crate::protocol::msgs::{ridematch_msgs as rm, stamp};
 use crate::protocol::wire::{self, Counters, Participant, Reject};
 use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+/// A node's state machine as the one node driver (`ros::driver::drive`) runs it, sans-IO: inputs
+/// (a decoded sample with its sender, an answer) at a time → state → outputs and log lines. The
+/// driver takes every input at hand (a bounded number), then the time, then carries out the
+/// outputs until none are left; it stops on a signal, a lost participant, an error, or when the
+/// machine is finished.
+pub trait Machine {
+    type Input;
+    type Output;
+    /// One input, at `now`.
+    fn on_input(&mut self, input: Self::Input, now: Instant) -> anyhow::Result<()>;
+    /// Time passed: after every batch of inputs, and at [`Machine::wake_at`].
+    fn on_time(&mut self, now: Instant) -> anyhow::Result<()>;
+    /// When [`Machine::on_time`] must run next although nothing arrives (`None`: only after an
+    /// input).
+    fn wake_at(&self) -> Option<Instant> {
+        None
+    }
+    /// How long it may hear nothing now (`None`: as long as it takes).
+    fn idle_limit(&self) -> Option<Duration> {
+        None
+    }
+    /// It heard nothing for `silent` (at least [`Machine::idle_limit`]): the error that ends its
+    /// node's loop, saying what it waited for.
+    fn on_silence(&mut self, silent: Duration) -> anyhow::Error {
+        anyhow::anyhow!("nothing arrived for {silent:?}")
+    }
+    /// What to do, in order.
+    fn take_output(&mut self) -> Vec<Self::Output>;
+    fn journal(&mut self) -> &mut Journal;
+    /// Its work is done: the loop ends.
+    fn is_finished(&self) -> bool {
+        false
+    }
+}
 
 /// Severity of a [`LogLine`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -53,6 +53,11 @@ pub enum Sample {
     Clock(rosgraph_msgs::Clock),
     Decisions(rm::MatchDecision),
     Assignments(rm::Assignments),
+    /// The world's copy of a decision it applied from a match-maker since replaced
+    /// (`/ride/applied_decisions`): written as the decision when the recorder lacks it.
+    AppliedDecision(rm::MatchDecision),
+    /// The world's copy of a part of such a decision's batch (`/ride/applied_assignments`).
+    AppliedAssignments(rm::Assignments),
 }
 
 impl Sample {
@@ -69,8 +74,8 @@ impl Sample {
             Sample::Events(m) => m.sim_stamp(),
             Sample::Tick(m) => m.sim_stamp(),
             Sample::Clock(m) => m.sim_stamp(),
-            Sample::Decisions(m) => m.sim_stamp(),
-            Sample::Assignments(m) => m.sim_stamp(),
+            Sample::Decisions(m) | Sample::AppliedDecision(m) => m.sim_stamp(),
+            Sample::Assignments(m) | Sample::AppliedAssignments(m) => m.sim_stamp(),
         }
     }
 
@@ -90,12 +95,21 @@ impl Sample {
         }
     }
 
+    /// Whether it is the world's copy of a match-maker's sample.
+    fn is_worlds_copy(&self) -> bool {
+        matches!(
+            self,
+            Sample::AppliedDecision(_) | Sample::AppliedAssignments(_)
+        )
+    }
+
     /// Whether the match_maker (not the world) is the topic's writer.
     fn is_match_makers(&self) -> bool {
         matches!(self, Sample::Decisions(_) | Sample::Assignments(_))
     }
 
-    /// The topic it came on.
+    /// The topic whose bag channel it goes to (the world's copies go where the match-maker's
+    /// samples go).
     fn topic(&self) -> &'static topics::Topic {
         match self {
             Sample::Requests(_) => &topics::REQUESTS,
@@ -103,8 +117,8 @@ impl Sample {
             Sample::Events(_) => &topics::EVENTS,
             Sample::Tick(_) => &topics::TICK,
             Sample::Clock(_) => &topics::CLOCK,
-            Sample::Decisions(_) => &topics::DECISIONS,
-            Sample::Assignments(_) => &topics::ASSIGNMENTS,
+            Sample::Decisions(_) | Sample::AppliedDecision(_) => &topics::DECISIONS,
+            Sample::Assignments(_) | Sample::AppliedAssignments(_) => &topics::ASSIGNMENTS,
         }
     }
 
@@ -115,8 +129,8 @@ impl Sample {
             Sample::Events(m) => cdr_encode(m),
             Sample::Tick(m) => cdr_encode(m),
             Sample::Clock(m) => cdr_encode(m),
-            Sample::Decisions(m) => cdr_encode(m),
-            Sample::Assignments(m) => cdr_encode(m),
+            Sample::Decisions(m) | Sample::AppliedDecision(m) => cdr_encode(m),
+            Sample::Assignments(m) | Sample::AppliedAssignments(m) => cdr_encode(m),
         }
     }
 }
@@ -172,6 +186,8 @@ pub struct Config {
     pub node: String,
     /// This node's participant, as the world names it in a snapshot.
     pub participant: Participant,
+    /// Silence during an episode after which the world counts as dead (the node's loop ends).
+    pub idle_timeout: Duration,
 }
 
 /// A recorder that continues a bag, until the world takes it.
@@ -197,6 +213,9 @@ struct Session {
     pending: Vec<(Sample, Participant, u64, Option<u64>)>,
     /// Only a change of owners can settle the older kept samples.
     owners_changed: bool,
+    /// The first this many of `pending` were looked at and wait for an owner: only a change of
+    /// owners settles them.
+    examined: usize,
     /// JOINED messages that overtook the episode they name.
     early_joins: Vec<(rm::Progress, Participant)>,
     /// Participants that said JOINED as match_maker after the owner did: maybe a match_maker
@@ -248,6 +267,8 @@ pub struct Recorder {
     /// Recently completed episodes, with their final HOLDS.
     ended: super::Ended,
     out: Vec<Output>,
+    /// When the latest sample arrived (wall ns).
+    last_wall_ns: u64,
 }
 
 impl Recorder {
@@ -258,6 +279,7 @@ impl Recorder {
             session: Session::default(),
             ended: super::Ended::default(),
             out: Vec::new(),
+            last_wall_ns: 0,
         }
     }
 
@@ -353,6 +375,12 @@ impl Recorder {
     /// Whether a world sample is a copy that the world's handover sent again and the bag holds
     /// (counted, not written).
     fn sent_again(s: &mut Session, sample: &Sample) -> bool {
+        // A tick's decision and batch parts are written once, whoever sent them again.
+        match sample {
+            Sample::Decisions(d) if s.decided.contains_key(&d.tick) => return true,
+            Sample::Assignments(a) if s.batch_parts.contains(&(a.tick, a.part)) => return true,
+            _ => {}
+        }
         if s.owners.handovers() == 0 {
             return false;
         }
@@ -372,6 +400,23 @@ impl Recorder {
             Sample::Assignments(a) => {
                 older(a.tick, s.confirmed) || s.batch_parts.contains(&(a.tick, a.part))
             }
+            // Taken by `lacked` before.
+            Sample::AppliedDecision(_) | Sample::AppliedAssignments(_) => false,
+        }
+    }
+
+    /// A sample as the bag takes it: the world's copy of a replaced match-maker's decision (or
+    /// batch part) becomes the match-maker's sample when the recorder lacks it (`None`: it holds
+    /// it already, or its tick is confirmed); every other sample is itself.
+    fn lacked(s: &Session, sample: Sample) -> Option<Sample> {
+        let confirmed = |t: u32| s.confirmed.is_some_and(|c| t <= c);
+        match sample {
+            Sample::AppliedDecision(d) => (!confirmed(d.tick) && !s.decided.contains_key(&d.tick))
+                .then_some(Sample::Decisions(d)),
+            Sample::AppliedAssignments(a) => (!confirmed(a.tick)
+                && !s.batch_parts.contains(&(a.tick, a.part)))
+            .then_some(Sample::Assignments(a)),
+            other => Some(other),
         }
     }
 
@@ -567,7 +612,7 @@ impl Recorder {
         let mut i = if std::mem::take(&mut s.owners_changed) {
             0
         } else {
-            s.pending.len().saturating_sub(1)
+            s.examined.min(s.pending.len())
         };
         while i < s.pending.len() {
             let (sample, from, ..) = &s.pending[i];
@@ -595,6 +640,14 @@ impl Recorder {
                         // Of a tick in the gap (the bag resumes after the snapshot).
                         self.journal.handled("gap_samples_dropped");
                         continue;
+                    }
+                    let copy = sample.is_worlds_copy();
+                    let Some(sample) = Self::lacked(s, sample) else {
+                        self.journal.handled("applied_copies_held");
+                        continue;
+                    };
+                    if copy {
+                        self.journal.handled("applied_copies_taken");
                     }
                     if Self::sent_again(s, &sample) {
                         self.journal.handled("replayed_duplicates");
@@ -627,6 +680,8 @@ impl Recorder {
                             s.batches.insert(a.tick);
                             s.batch_parts.insert((a.tick, a.part));
                         }
+                        // Taken by `lacked` before.
+                        Sample::AppliedDecision(_) | Sample::AppliedAssignments(_) => {}
                     }
                     // The bag's timeline is simulated time: the message's own stamp, else the
                     // latest simulated time seen. Wall receive time is kept too.
@@ -642,6 +697,7 @@ impl Recorder {
                 }
             }
         }
+        s.examined = s.pending.len();
         Ok(())
     }
 
@@ -773,5 +829,63 @@ fn progress(me: &str, kind: u8, episode: u64, tick: u32) -> rm::Progress {
         kind,
         episode,
         tick,
+    }
+}
+
+/// An input of the recorder node.
+pub enum Input {
+    Episode(Result<(rm::Episode, Participant), Reject>),
+    /// A recorded topic's sample, with its writer's sequence number (when the transport says
+    /// it) and when it arrived (wall ns).
+    Sample(Result<(Sample, Participant), Reject>, Option<u64>, u64),
+    Progress(Result<(rm::Progress, Participant), Reject>),
+    Snapshot(Result<(rm::WorldSnapshot, Participant), Reject>),
+}
+
+/// The recorder as its node runs it: the samples, then a step (write, confirm; JOINED again while
+/// waiting to be taken); silence during an episode for [`Config::idle_timeout`] means the world
+/// died.
+impl super::Machine for Recorder {
+    type Input = Input;
+    type Output = Output;
+
+    fn on_input(&mut self, input: Input, _: Instant) -> Result<()> {
+        match input {
+            Input::Episode(m) => self.on_episode(m)?,
+            Input::Sample(m, seq, wall_ns) => {
+                self.last_wall_ns = wall_ns;
+                self.on_sample(m, seq, wall_ns)
+            }
+            Input::Progress(m) => self.on_progress(m),
+            Input::Snapshot(m) => self.on_snapshot(m),
+        }
+        Ok(())
+    }
+
+    /// A step, at the wall time of the latest sample (what the map messages it writes say).
+    fn on_time(&mut self, now: Instant) -> Result<()> {
+        self.step(now, self.last_wall_ns)
+    }
+
+    /// While waiting to be taken: the next JOINED, or the end of the wait.
+    fn wake_at(&self) -> Option<Instant> {
+        let r = self.session.resync.as_ref()?;
+        Some((r.last_join + REJOIN_EVERY).min(r.since + REJOIN_WAIT))
+    }
+
+    fn idle_limit(&self) -> Option<Duration> {
+        (self.in_episode() && !self.resyncing()).then_some(self.cfg.idle_timeout)
+    }
+
+    fn on_silence(&mut self, _: Duration) -> anyhow::Error {
+        anyhow::anyhow!("nothing arrived for {:?}", self.cfg.idle_timeout)
+    }
+
+    fn take_output(&mut self) -> Vec<Output> {
+        Recorder::take_output(self)
+    }
+
+    fn journal(&mut self) -> &mut Journal {
+        Recorder::journal(self)
     }
 }

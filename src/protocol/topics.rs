@@ -242,6 +242,30 @@ topic!(
     "the pool and history at the tick being decided, for a match-maker that rejoins a running episode (in parts when large); names the match-maker the world obeys from then on"
 );
 
+// A match-maker killed mid-episode can leave its last decisions with the world and not the
+// recorder (a reliable reader that missed a sample waits for a resend a dead writer never sends):
+// the world sends again, from its own participant, what it applied in the ticks the recorder has
+// not said it holds, and the recorder writes what it lacks into the decisions' and assignments'
+// channels.
+topic!(
+    APPLIED_DECISIONS,
+    "/ride/applied_decisions",
+    rm::MatchDecision,
+    RELIABLE_PER_TICK,
+    "demand_generator",
+    "recorder",
+    "when a match-maker is replaced: the decisions of it that the world applied in ticks the recorder has not said it holds, sent again (the recorder takes those it lacks)"
+);
+topic!(
+    APPLIED_ASSIGNMENTS,
+    "/ride/applied_assignments",
+    rm::Assignments,
+    RELIABLE_PER_TICK,
+    "demand_generator",
+    "recorder",
+    "the batches of those decisions, in the parts they came in"
+);
+
 /// The service of the matcher.
 pub const MATCH_BATCH_SERVICE: &str = "/match/match_batch";
 
@@ -263,7 +287,7 @@ pub fn recorded_channel(topic: &Topic) -> Option<usize> {
 }
 
 /// All topics.
-pub const ALL: [&Topic; 14] = [
+pub const ALL: [&Topic; 16] = [
     &EPISODE,
     &REQUESTS,
     &DRIVER_STATES,
@@ -278,6 +302,8 @@ pub const ALL: [&Topic; 14] = [
     &HEARTBEAT,
     &MAP,
     &SNAPSHOT,
+    &APPLIED_DECISIONS,
+    &APPLIED_ASSIGNMENTS,
 ];
 
 impl Qos {

@@ -3,15 +3,18 @@
 //! publishing what happens and applying the assignments it receives, in lockstep or paced by the
 //! wall clock.
 
-use super::{after, publisher, samples, subscription, RosOptions};
+use super::driver::{drive, input, inputs, Ended, Flow};
+use super::{publisher, put, samples, subscription, RosOptions};
 pub use crate::machine::demand_generator::{Clock, Outcome};
-use crate::machine::demand_generator::{Config, DemandGenerator, Output};
+use crate::machine::demand_generator::{Config, DemandGenerator, Input, Output};
 use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs};
 use crate::protocol::topics;
+use crate::protocol::wire::Counters;
 use crate::sim::scenario::Setup;
-use anyhow::{bail, Context as _, Result};
-use futures::{FutureExt, StreamExt};
-use ros2_client::ParameterValue;
+use anyhow::{bail, Result};
+use futures::StreamExt;
+use ros2_client::{ParameterValue, Publisher};
+use std::cell::Cell;
 use std::time::{Duration, Instant};
 
 pub const NODE: &str = "demand_generator";
@@ -70,99 +73,35 @@ fn serve(
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
 ) -> Result<()> {
     let (ctx, threads) = ros.context(NODE)?;
-    let cfg = setup.world;
-    let first_seed = opts.episodes.first().map_or(0, |e| e.1);
-    let sc = setup.conditions(first_seed);
-    let mut node = ros.node(
-        &ctx,
-        NODE,
-        &[
-            (
-                "run_id",
-                ParameterValue::String(
-                    opts.episodes
-                        .first()
-                        .map(|e| e.0.clone())
-                        .unwrap_or_default(),
-                ),
-            ),
-            (
-                "episodes",
-                ParameterValue::Integer(opts.episodes.len() as i64),
-            ),
-            (
-                "mode",
-                ParameterValue::String(cfg.params.mode.as_str().into()),
-            ),
-            // A string: ROS integers are i64 and the seed is a u64.
-            ("seed", ParameterValue::String(first_seed.to_string())),
-            ("duration_s", ParameterValue::Integer(sc.duration_s as i64)),
-            ("clock_factor", ParameterValue::Double(opts.clock.factor())),
-        ],
-    )?;
-    let pub_episode = publisher::<rm::Episode>(&mut node, &topics::EPISODE)?;
-    let pub_requests = publisher::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
-    let pub_drivers = publisher::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
-    let pub_events = publisher::<rm::RideEvent>(&mut node, &topics::EVENTS)?;
-    let pub_tick = publisher::<rm::WorldTick>(&mut node, &topics::TICK)?;
-    let pub_clock = publisher::<rosgraph_msgs::Clock>(&mut node, &topics::CLOCK)?;
-    let pub_counters = publisher::<rm::NodeCounters>(&mut node, &topics::COUNTERS)?;
-    let pub_snapshot = publisher::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
-    let budget = ros.sample_budget();
+    let mut node = ros.node(&ctx, NODE, &parameters(setup, opts))?;
+    let out = Writers::new(&mut node, ros)?;
     let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
     let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_recorder_progress =
         subscription::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
-    let up = super::start_node(
-        &mut node,
-        ros,
-        NODE,
-        (
-            rm::Progress::ROLE_WORLD,
-            &[
-                rm::Progress::ROLE_MATCH_MAKER,
-                rm::Progress::ROLE_RECORDER,
-                rm::Progress::ROLE_MATCHER,
-            ],
-        ),
-        super::lifecycle::OnShutdown::AtNextEpisode,
-        (threads, keep),
-    )?;
+    let peers = &[
+        rm::Progress::ROLE_MATCH_MAKER,
+        rm::Progress::ROLE_RECORDER,
+        rm::Progress::ROLE_MATCHER,
+    ];
+    let on_shutdown = super::lifecycle::OnShutdown::AtNextEpisode;
+    let roles = (rm::Progress::ROLE_WORLD, &peers[..]);
+    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (threads, keep))?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     // Configured and activated first (a managed world), then it looks for its peers.
     if at.running.is_none() && !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before any episode");
         return Ok(());
     }
-
-    // Wait until every reader of the world's streams and every writer it listens to is matched.
-    let readers = 1 + opts.with_recorder as usize + opts.extra_readers;
-    let deadline = Instant::now() + opts.startup_timeout;
-    loop {
-        let subs = [
-            pub_requests.get_subscription_count(&node),
-            pub_drivers.get_subscription_count(&node),
-            pub_events.get_subscription_count(&node),
-            pub_tick.get_subscription_count(&node),
+    await_peers(opts, || {
+        let listened = [
+            sub_decisions.get_publisher_count(&node),
+            sub_assignments.get_publisher_count(&node),
+            sub_recorder_progress.get_publisher_count(&node),
         ];
-        let ready = subs.iter().all(|&n| n >= readers)
-            && sub_decisions.get_publisher_count(&node) >= 1
-            && sub_assignments.get_publisher_count(&node) >= 1
-            && (!opts.with_recorder || sub_recorder_progress.get_publisher_count(&node) >= 1);
-        if ready {
-            break;
-        }
-        if Instant::now() > deadline {
-            bail!(
-                "no match_maker{} appeared within {:?} (readers per stream topic: {subs:?}, decision writers: {})",
-                if opts.with_recorder { " and recorder" } else { "" },
-                opts.startup_timeout,
-                sub_decisions.get_publisher_count(&node)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+        (out.stream_readers(&node), listened)
+    })?;
     // A reader matched a moment ago may still miss a volatile sample: let the matches settle.
     // Under DDS Security a pair is matched before its crypto tokens have arrived, and a sample
     // sent in between can be lost for good (seen in CI: the recorder never held tick 0), so a
@@ -170,27 +109,16 @@ fn serve(
     let secured = ros.keystore()?.is_some();
     std::thread::sleep(Duration::from_millis(if secured { 2000 } else { 300 }));
 
-    let mut decisions = samples(&sub_decisions).fuse();
-    let mut assignments = samples(&sub_assignments).fuse();
-    // The match-maker's and the recorder's progress, as one stream (each says its role).
-    let mut progress =
-        futures::stream::select(samples(&sub_progress), samples(&sub_recorder_progress)).fuse();
-    let me = node.fully_qualified_name();
+    // The match-maker's and the recorder's progress come as one input (each says its role).
+    let mut inputs = inputs(vec![
+        input(samples(&sub_decisions), Input::Decision),
+        input(samples(&sub_assignments), Input::Assignments),
+        input(samples(&sub_progress), Input::Progress),
+        input(samples(&sub_recorder_progress), Input::Progress),
+    ]);
     // A signal ends the episode with an error naming it; the loss of this participant ends it
     // with ParticipantLost, and the next participant takes the episode over.
     let mut stops = up.stops().fuse();
-    // What this participant's writers published so far: DDS numbers their samples 1, 2, …, and
-    // a snapshot says where it stands (a resuming recorder drops exactly what it covers).
-    let published = std::cell::Cell::new((0u64, 0u64, 0u64));
-    let count = |i: usize| {
-        let mut p = published.get();
-        match i {
-            0 => p.0 += 1,
-            1 => p.1 += 1,
-            _ => p.2 += 1,
-        }
-        published.set(p);
-    };
     while at.running.is_some() || at.next < opts.episodes.len() {
         let mut world = match at.running.take() {
             Some(mut world) => {
@@ -202,117 +130,40 @@ fn serve(
                 world.handover(Instant::now());
                 world
             }
+            // Deactivated: the next episode waits until the world is active again.
+            None if !lifecycle.wait_until_active(log) => {
+                log.info("shut down (lifecycle): no more episodes");
+                break;
+            }
             None => {
-                // Deactivated: the next episode waits until the world is active again.
-                if !lifecycle.wait_until_active(log) {
-                    log.info("shut down (lifecycle): no more episodes");
-                    break;
-                }
-                let (run_id, seed) = &opts.episodes[at.next];
                 at.next += 1;
-                let mut world = DemandGenerator::new(
-                    setup,
-                    Config {
-                        run_id: run_id.clone(),
-                        seed: *seed,
-                        with_recorder: opts.with_recorder,
-                        clock: opts.clock,
-                        join_timeout: opts.startup_timeout,
-                        decision_timeout: opts.decision_timeout,
-                    },
-                );
-                world.start(setup, Instant::now());
-                world
+                new_episode(setup, opts, &opts.episodes[at.next - 1])
             }
         };
         let run_id = world.run_id().to_string();
-        // Publishes what the machine produced, in order, and logs its lines.
-        let flush = |world: &mut DemandGenerator| -> Result<()> {
-            for o in world.take_output() {
-                let failed = |topic: &str, e: &dyn std::fmt::Debug| {
-                    anyhow::anyhow!("cannot publish on {topic}: {e:?}")
-                };
-                match o {
-                    Output::Episode(m) => pub_episode
-                        .publish(m)
-                        .map_err(|e| failed(topics::EPISODE.name, &e))?,
-                    Output::Request(m) => {
-                        pub_requests
-                            .publish(m)
-                            .map_err(|e| failed(topics::REQUESTS.name, &e))?;
-                        count(0);
-                    }
-                    Output::DriverState(m) => {
-                        pub_drivers
-                            .publish(m)
-                            .map_err(|e| failed(topics::DRIVER_STATES.name, &e))?;
-                        count(1);
-                    }
-                    Output::Event(m) => {
-                        pub_events
-                            .publish(m)
-                            .map_err(|e| failed(topics::EVENTS.name, &e))?;
-                        count(2);
-                    }
-                    Output::Tick(m) => pub_tick
-                        .publish(m)
-                        .map_err(|e| failed(topics::TICK.name, &e))?,
-                    Output::Clock(m) => pub_clock
-                        .publish(m)
-                        .map_err(|e| failed(topics::CLOCK.name, &e))?,
-                    Output::Snapshot(mut m) => {
-                        (m.requests_seq, m.driver_states_seq, m.events_seq) = published.get();
-                        let tick = m.tick;
-                        for part in crate::protocol::parts::snapshot_parts(m, budget)
-                            .map_err(|r| anyhow::anyhow!("the snapshot of tick {tick}: {r}"))?
-                        {
-                            pub_snapshot
-                                .publish(part)
-                                .map_err(|e| failed(topics::SNAPSHOT.name, &e))?;
-                        }
-                    }
-                    // Monitoring only: a failure to send is not the episode's.
-                    Output::Counters(t) => {
-                        let _ = pub_counters.publish(world.journal().counters.to_msg(&me, t));
-                    }
-                }
-            }
-            log.lines(world.journal().take_lines());
-            Ok(())
-        };
-        flush(&mut world)?;
-        let ran = smol::block_on(async {
-            while !world.is_finished() {
-                let wait = world.wake_at().map_or(super::FOREVER, |w| {
-                    w.saturating_duration_since(Instant::now())
-                });
-                futures::select! {
-                    d = decisions.next() => world.on_decision(d.context("decision stream closed")?, Instant::now())?,
-                    a = assignments.next() => world.on_assignments(a.context("assignment stream closed")?, Instant::now())?,
-                    p = progress.next() => world.on_progress(p.context("progress stream closed")?, Instant::now())?,
-                    stop = stops.next() => {
-                        let sig = super::signal_or_lost(stop)?;
-                        bail!("stopped by {sig} in episode {run_id}");
-                    },
-                    _ = after(wait).fuse() => {}
-                }
-                // Deadlines and pacing are checked after every input: a busy stream never
-                // starves them.
-                world.on_time(Instant::now())?;
-                flush(&mut world)?;
-            }
-            Ok::<(), anyhow::Error>(())
-        });
-        if let Err(e) = ran {
-            if e.downcast_ref::<super::ParticipantLost>().is_some() {
+        let ran = smol::block_on(drive(
+            &mut world,
+            &mut inputs,
+            &mut stops,
+            &|l| log.lines(l),
+            async |world: &mut DemandGenerator, o| {
+                out.publish(o, &world.journal().counters)?;
+                Ok(Flow::Go)
+            },
+        ));
+        match ran {
+            Ok(Ended::Done) => {}
+            Ok(Ended::Stopped(sig)) => bail!("stopped by {sig} in episode {run_id}"),
+            Err(e) if e.downcast_ref::<super::ParticipantLost>().is_some() => {
                 log.warn(&format!(
                     "{e} in episode {run_id} at tick {}: handing it over to a new participant",
                     world.tick()
                 ));
                 world.journal().handled("participant_restarts");
                 at.running = Some(world);
+                return Err(e);
             }
-            return Err(e);
+            Err(e) => return Err(e),
         }
         super::return_free_memory();
         report(world.outcome())?;
@@ -320,4 +171,173 @@ fn serve(
     // Our writers must outlive the retransmissions of the last samples.
     std::thread::sleep(Duration::from_millis(50));
     Ok(())
+}
+
+/// The world node's parameters (`ros2 param list /demand_generator`): its first episode's.
+fn parameters(setup: &Setup, opts: &Options) -> Vec<(&'static str, ParameterValue)> {
+    let (run_id, first_seed) = opts.episodes.first().cloned().unwrap_or_default();
+    let mode = setup.world.params.mode.as_str().into();
+    vec![
+        ("run_id", ParameterValue::String(run_id)),
+        (
+            "episodes",
+            ParameterValue::Integer(opts.episodes.len() as i64),
+        ),
+        ("mode", ParameterValue::String(mode)),
+        // A string: ROS integers are i64 and the seed is a u64.
+        ("seed", ParameterValue::String(first_seed.to_string())),
+        (
+            "duration_s",
+            ParameterValue::Integer(setup.conditions(first_seed).duration_s as i64),
+        ),
+        ("clock_factor", ParameterValue::Double(opts.clock.factor())),
+    ]
+}
+
+/// The world of episode `(run_id, seed)`, started (its `Episode` is out).
+fn new_episode(setup: &Setup, opts: &Options, (run_id, seed): &(String, u64)) -> DemandGenerator {
+    let mut world = DemandGenerator::new(
+        setup,
+        Config {
+            run_id: run_id.clone(),
+            seed: *seed,
+            with_recorder: opts.with_recorder,
+            clock: opts.clock,
+            join_timeout: opts.startup_timeout,
+            decision_timeout: opts.decision_timeout,
+        },
+    );
+    world.start(setup, Instant::now());
+    world
+}
+
+/// Waits until every reader of the world's streams and every writer it listens to is matched:
+/// `matched` says the readers per stream topic and the writers of decisions, assignments and the
+/// recorder's progress.
+fn await_peers(opts: &Options, matched: impl Fn() -> ([usize; 4], [usize; 3])) -> Result<()> {
+    let readers = 1 + opts.with_recorder as usize + opts.extra_readers;
+    let deadline = Instant::now() + opts.startup_timeout;
+    loop {
+        let (subs, [decisions, assignments, recorder]) = matched();
+        let ready = subs.iter().all(|&n| n >= readers)
+            && decisions >= 1
+            && assignments >= 1
+            && (!opts.with_recorder || recorder >= 1);
+        if ready {
+            return Ok(());
+        }
+        if Instant::now() > deadline {
+            bail!(
+                "no match_maker{} appeared within {:?} (readers per stream topic: {subs:?}, decision writers: {decisions})",
+                if opts.with_recorder { " and recorder" } else { "" },
+                opts.startup_timeout,
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The world's writers, and what they published so far.
+struct Writers {
+    episode: Publisher<rm::Episode>,
+    requests: Publisher<rm::RideRequest>,
+    drivers: Publisher<rm::DriverState>,
+    events: Publisher<rm::RideEvent>,
+    tick: Publisher<rm::WorldTick>,
+    clock: Publisher<rosgraph_msgs::Clock>,
+    counters: Publisher<rm::NodeCounters>,
+    snapshot: Publisher<rm::WorldSnapshot>,
+    applied_decisions: Publisher<rm::MatchDecision>,
+    applied_assignments: Publisher<rm::Assignments>,
+    /// Largest sample: a snapshot travels in parts below it.
+    budget: usize,
+    me: String,
+    /// Requests, driver states and events this participant's writers published so far: DDS
+    /// numbers their samples 1, 2, …, and a snapshot says where it stands (a resuming recorder
+    /// drops exactly what it covers).
+    published: Cell<(u64, u64, u64)>,
+}
+
+impl Writers {
+    fn new(node: &mut ros2_client::Node, ros: &RosOptions) -> Result<Self> {
+        Ok(Writers {
+            episode: publisher(node, &topics::EPISODE)?,
+            requests: publisher(node, &topics::REQUESTS)?,
+            drivers: publisher(node, &topics::DRIVER_STATES)?,
+            events: publisher(node, &topics::EVENTS)?,
+            tick: publisher(node, &topics::TICK)?,
+            clock: publisher(node, &topics::CLOCK)?,
+            counters: publisher(node, &topics::COUNTERS)?,
+            snapshot: publisher(node, &topics::SNAPSHOT)?,
+            applied_decisions: publisher(node, &topics::APPLIED_DECISIONS)?,
+            applied_assignments: publisher(node, &topics::APPLIED_ASSIGNMENTS)?,
+            budget: ros.sample_budget(),
+            me: node.fully_qualified_name(),
+            published: Cell::new((0, 0, 0)),
+        })
+    }
+
+    /// Matched readers of the stream topics (requests, driver states, events, ticks).
+    fn stream_readers(&self, node: &ros2_client::Node) -> [usize; 4] {
+        [
+            self.requests.get_subscription_count(node),
+            self.drivers.get_subscription_count(node),
+            self.events.get_subscription_count(node),
+            self.tick.get_subscription_count(node),
+        ]
+    }
+
+    /// Publishes one output of the world (`counters`: the world's, for [`Output::Counters`]).
+    fn publish(&self, o: Output, counters: &Counters) -> Result<()> {
+        let count = |f: fn(&mut (u64, u64, u64)) -> &mut u64| {
+            let mut p = self.published.get();
+            *f(&mut p) += 1;
+            self.published.set(p);
+        };
+        match o {
+            Output::Episode(m) => put(&self.episode, &topics::EPISODE, m)?,
+            Output::Request(m) => {
+                put(&self.requests, &topics::REQUESTS, m)?;
+                count(|p| &mut p.0);
+            }
+            Output::DriverState(m) => {
+                put(&self.drivers, &topics::DRIVER_STATES, m)?;
+                count(|p| &mut p.1);
+            }
+            Output::Event(m) => {
+                put(&self.events, &topics::EVENTS, m)?;
+                count(|p| &mut p.2);
+            }
+            Output::Tick(m) => put(&self.tick, &topics::TICK, m)?,
+            Output::Clock(m) => put(&self.clock, &topics::CLOCK, m)?,
+            Output::Snapshot(mut m) => {
+                (m.requests_seq, m.driver_states_seq, m.events_seq) = self.published.get();
+                let tick = m.tick;
+                for part in crate::protocol::parts::snapshot_parts(m, self.budget)
+                    .map_err(|r| anyhow::anyhow!("the snapshot of tick {tick}: {r}"))?
+                {
+                    put(&self.snapshot, &topics::SNAPSHOT, part)?;
+                }
+            }
+            Output::AppliedDecision { decision, batch } => {
+                put(
+                    &self.applied_decisions,
+                    &topics::APPLIED_DECISIONS,
+                    decision,
+                )?;
+                for part in batch {
+                    put(
+                        &self.applied_assignments,
+                        &topics::APPLIED_ASSIGNMENTS,
+                        part,
+                    )?;
+                }
+            }
+            // Monitoring only: a failure to send is not the episode's.
+            Output::Counters(t) => {
+                let _ = self.counters.publish(counters.to_msg(&self.me, t));
+            }
+        }
+        Ok(())
+    }
 }

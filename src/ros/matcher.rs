@@ -1,33 +1,24 @@
 //! `matcher`: the `MatchBatch` service — one exact batched matching ([`crate::matching::solve_batch`])
 //! over the pool it is given, on the road network's shortest distances.
 
-use super::{after, samples, spin, subscription, RosOptions};
+use super::driver::{drive, input, inputs, Ended, Flow};
+use super::{samples, spin, subscription, RosOptions};
 
+use crate::machine::matcher::{Input, Matcher, Output};
+use crate::machine::Machine;
 use crate::matching::Mode;
 use crate::protocol::msgs::ridematch_msgs as rm;
-use crate::protocol::parts::{BatchServer, Serve};
 use crate::protocol::topics;
 use crate::protocol::wire::{self, Counters, Reject};
 use crate::sim::city::RoadNetwork;
 use anyhow::Result;
-use futures::{FutureExt, StreamExt};
+use futures::StreamExt;
 use ros2_client::ParameterValue;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 pub const NODE: &str = "matcher";
 
-use crate::machine::matcher::{bounded_error, Served, Serving};
-pub use crate::machine::matcher::{solve, MAX_CANDIDATE_EPISODES, MAX_ERROR_LEN, MAX_POOL};
-use crate::machine::Journal;
-
-/// The bounds of a matcher that serves one episode (`--once`).
-#[derive(Clone, Copy, Debug)]
-pub struct Once {
-    /// No episode joined by a match_maker within this: an error.
-    pub startup: Duration,
-    /// The served episode's world silent for this: an error.
-    pub idle: Duration,
-}
+pub use crate::machine::matcher::{solve, Once, MAX_CANDIDATE_EPISODES, MAX_ERROR_LEN, MAX_POOL};
 
 /// Serves `MatchBatch` forever, or with `once` until the final tick of the episode that a
 /// match_maker joined first (an error when none is joined within `once.startup`, or when that
@@ -57,124 +48,48 @@ fn serve(
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
 ) -> Result<()> {
     let (ctx, threads) = ros.context(NODE)?;
-    let mut node = ros.node(
-        &ctx,
-        NODE,
-        &[(
-            "exit_after_episode",
-            ParameterValue::Boolean(once.is_some()),
-        )],
-    )?;
+    let exit_after_episode = ParameterValue::Boolean(once.is_some());
+    let mut node = ros.node(&ctx, NODE, &[("exit_after_episode", exit_after_episode)])?;
     let server = super::match_batch_server(&mut node, ros)?;
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
-    let up = super::start_node(
-        &mut node,
-        ros,
-        NODE,
-        (
-            rm::Progress::ROLE_MATCHER,
-            &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
-        ),
-        super::lifecycle::OnShutdown::Terminate,
-        (threads, keep),
-    )?;
+    let roles = (
+        rm::Progress::ROLE_MATCHER,
+        &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER][..],
+    );
+    let on_shutdown = super::lifecycle::OnShutdown::Terminate;
+    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (threads, keep))?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     if !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before serving");
         return Ok(());
     }
+    let mut matcher = Matcher::new(net, once, started, ros.sample_budget());
+    matcher.journal().counters = std::mem::take(counters);
+    let calls = server
+        .receive_request_stream()
+        .map(|r| r.map_err(|e| Reject::Undecodable(e.to_string())));
+    let mut inputs = inputs(vec![
+        input(calls, Input::Call),
+        input(samples(&sub_episode), |m| Input::Episode(Box::new(m))),
+        input(samples(&sub_progress), Input::Progress),
+        input(samples(&sub_tick), Input::Tick),
+    ]);
     let mut stops = up.stops().fuse();
-    // Which episode is served; its log lines and counts go through `journal`.
-    let mut serving = Serving::default();
-    let mut journal = Journal::default();
-    journal.counters = std::mem::take(counters);
-    // Pools and answers larger than one datagram travel in parts.
-    let mut parts = BatchServer::new(MAX_POOL, ros.sample_budget());
-    let mut requests = server.receive_request_stream().fuse();
-    let mut episodes = samples(&sub_episode).fuse();
-    let mut ticks = samples(&sub_tick).fuse();
-    let mut progress = samples(&sub_progress).fuse();
-    let served = smol::block_on(async {
-        loop {
-            // Only an episode that started can go silent; until one starts, `--once` waits
-            // for it from start-up (whatever else arrives meanwhile).
-            let silence = match once {
-                Some(o) if serving.episode().is_some() => o.idle,
-                Some(o) => o.startup.saturating_sub(started.elapsed()),
-                None => super::FOREVER,
-            };
-            let served = futures::select! {
-                r = requests.next() => {
-                    match r {
-                        Some(Ok((id, req))) => {
-                            let batch = req.batch;
-                            let resp = match parts.receive(req).and_then(|serve| match serve {
-                                Serve::Reply(resp) => {
-                                    journal.handled("batch_parts");
-                                    Ok(resp)
-                                }
-                                Serve::Solve(pool) => solve(net, &pool).map(|resp| {
-                                    journal.handled("batches");
-                                    parts.answer(batch, resp)
-                                }),
-                            }) {
-                                Ok(resp) => resp,
-                                Err(r) => {
-                                    let refusal = BatchServer::refusal(&r, bounded_error(r.to_string()));
-                                    journal.reject("batch", r);
-                                    refusal
-                                }
-                            };
-                            if let Err(e) = server.async_send_response(id, resp).await {
-                                journal.warn(format!("cannot send a response: {e:?}"));
-                            }
-                        }
-                        Some(Err(e)) => journal.reject("batch", Reject::Undecodable(e.to_string())),
-                        None => anyhow::bail!("service request stream closed"),
+    let served = smol::block_on(drive(
+        &mut matcher,
+        &mut inputs,
+        &mut stops,
+        &|l| log.lines(l),
+        async |m: &mut Matcher<'_, _>, o| {
+            match o {
+                Output::Reply(id, resp) => {
+                    if let Err(e) = server.async_send_response(id, resp).await {
+                        m.journal().warn(format!("cannot send a response: {e:?}"));
                     }
-                    Served::Going
-                },
-                e = episodes.next() => {
-                    if let Some(e) = e {
-                        serving.on_episode(e, &mut journal);
-                    }
-                    Served::Going
-                },
-                // The episode to serve is the one a match_maker joined.
-                p = progress.next() => match p {
-                    Some(p) => serving.on_progress(p, once.is_some(), &mut journal),
-                    None => Served::Going,
-                },
-                t = ticks.next() => match t {
-                    Some(t) => serving.on_tick(t, once.is_some(), &mut journal),
-                    None => Served::Going,
-                },
-                // SIGHUP / SIGINT / SIGTERM (or a lifecycle shutdown): stop serving, cleanly; a
-                // participant lost: serve on with a new one.
-                stop = stops.next() => {
-                    let sig = super::signal_or_lost(stop)?;
-                    log.info(&format!("stopping on {sig}"));
-                    return Ok(());
-                },
-                _ = after(silence).fuse() => match once {
-                    Some(o) if serving.episode().is_none() => anyhow::bail!(
-                        "no episode started within {:?} ({} seen without a match_maker): is a demand_generator with its match_maker running on this domain and namespace? exiting",
-                        o.startup,
-                        serving.unjoined()
-                    ),
-                    _ => anyhow::bail!(
-                        "the episode's world sent nothing for {silence:?} (last tick {:?}): it died or lost contact; exiting",
-                        serving.last_tick()
-                    ),
-                },
-            };
-            log.lines(journal.take_lines());
-            match served {
-                Served::Going => {}
-                Served::Finished => return Ok(()),
-                Served::EpisodeEnded { tick } => {
+                }
+                Output::EpisodeEnded { tick } => {
                     super::return_free_memory();
                     log.info(&format!(
                         "the episode ended at tick {tick}; serving on (RSS {:.0} MB, heap {:.1} MB)",
@@ -183,15 +98,18 @@ fn serve(
                     ));
                     if !lifecycle.wait_until_active(log) {
                         log.info("shut down (lifecycle)");
-                        return Ok(());
+                        return Ok(Flow::Done);
                     }
                 }
             }
-        }
-    });
-    log.lines(journal.take_lines());
-    *counters = std::mem::take(&mut journal.counters);
-    served
+            Ok(Flow::Go)
+        },
+    ));
+    *counters = std::mem::take(&mut matcher.journal().counters);
+    if let Ended::Stopped(sig) = served? {
+        log.info(&format!("stopping on {sig}"));
+    }
+    Ok(())
 }
 
 /// Round-trip latency of `MatchBatch` against a running matcher, for the pools a policy really

@@ -8,6 +8,9 @@
 //! | `matcher` | [`matcher`] | the `MatchBatch` service |
 //! | `recorder` | [`recorder`] | writes every topic of [`crate::protocol::topics::RECORDED`] to a rosbag2-compatible MCAP bag |
 //!
+//! Each runs its [`crate::machine`] state machine under the one node loop, [`driver::drive`]; the
+//! node's module is its topic wiring.
+//!
 //! ## Lockstep protocol (docs/ARCHITECTURE.md, "Lockstep protocol")
 //! For tick t the world publishes the tick's requests, driver-state changes and events, then a
 //! `WorldTick` with running totals per topic, then `/clock` = t. The match-maker decides for t
@@ -25,6 +28,7 @@
 //! `--domain-id`, else `ROS_DOMAIN_ID`, else 0.
 
 pub mod demand_generator;
+pub mod driver;
 pub mod lifecycle;
 pub mod match_maker;
 pub mod matcher;
@@ -307,6 +311,16 @@ pub fn publisher<T: RosMessage + ros2_client::Message>(
     let topic = topic_of::<T>(node, t)?;
     node.create_publisher(&topic, Some(qos(t.qos)))
         .with_context(|| format!("cannot publish {}", t.name))
+}
+
+/// Publishes `m` on `topic` through `p`, naming the topic if it cannot.
+pub fn put<T: ros2_client::Message + std::fmt::Debug>(
+    p: &ros2_client::Publisher<T>,
+    topic: &Topic,
+    m: T,
+) -> Result<()> {
+    p.publish(m)
+        .map_err(|e| anyhow::anyhow!("cannot publish on {}: {e:?}", topic.name))
 }
 
 pub fn subscription<T: RosMessage + ros2_client::Message + 'static>(

@@ -4,17 +4,18 @@
 //! progress (the world never runs far ahead of it) and finishes a bag by itself once it holds the
 //! whole episode; episode after episode.
 
+use super::driver::{drive, input, inputs, Ended, Flow};
 use super::now_ns;
-use super::{after, numbered_samples, publisher, samples, subscription, RosOptions};
+use super::{numbered_samples, publisher, put, samples, subscription, RosOptions};
 use crate::bag::BagWriter;
-use crate::machine::recorder::{Config, Output, Recorder, Sample, REJOIN_EVERY};
+use crate::machine::recorder::{Config, Input, Output, Recorder, Sample};
 use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs};
 use crate::protocol::topics;
 use crate::protocol::wire::{Counters, Participant, Reject};
 use anyhow::{bail, Context as _, Result};
-use futures::{FutureExt, StreamExt};
+use futures::StreamExt;
 use ros2_client::ParameterValue;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 pub const NODE: &str = "recorder";
@@ -76,21 +77,10 @@ fn serve(
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
     report: &mut impl FnMut(&Outcome),
 ) -> Result<()> {
-    let (bags_dir, out, idle_timeout, episodes) = (
-        opts.bags_dir.as_path(),
-        opts.out.as_deref(),
-        opts.idle_timeout,
-        opts.episodes,
-    );
+    let (idle_timeout, episodes) = (opts.idle_timeout, opts.episodes);
     let (ctx, threads) = ros.context(NODE)?;
-    let mut node = ros.node(
-        &ctx,
-        NODE,
-        &[(
-            "bags_dir",
-            ParameterValue::String(bags_dir.display().to_string()),
-        )],
-    )?;
+    let bags_dir = ParameterValue::String(opts.bags_dir.display().to_string());
+    let mut node = ros.node(&ctx, NODE, &[("bags_dir", bags_dir)])?;
     let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
     let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
     let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
@@ -102,44 +92,53 @@ fn serve(
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
     let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
     let sub_snapshot = subscription::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
-    let up = super::start_node(
-        &mut node,
-        ros,
-        NODE,
-        (
-            rm::Progress::ROLE_RECORDER,
-            &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER],
-        ),
-        super::lifecycle::OnShutdown::Terminate,
-        (threads, keep),
-    )?;
+    let sub_applied_decisions =
+        subscription::<rm::MatchDecision>(&mut node, &topics::APPLIED_DECISIONS)?;
+    let sub_applied_assignments =
+        subscription::<rm::Assignments>(&mut node, &topics::APPLIED_ASSIGNMENTS)?;
+    let roles = (
+        rm::Progress::ROLE_RECORDER,
+        &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER][..],
+    );
+    let on_shutdown = super::lifecycle::OnShutdown::Terminate;
+    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (threads, keep))?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     let mut rec = Recorder::new(Config {
         node: node.fully_qualified_name(),
         participant: super::own_participant(&ctx),
+        idle_timeout,
     });
     if restarts > 0 {
         rec.journal().handled("participant_restarts");
     }
 
-    let publish = |p: rm::Progress| {
-        pub_progress
-            .publish(p)
-            .map_err(|e| anyhow::anyhow!("publish progress: {e:?}"))
+    let publish = |p: rm::Progress| put(&pub_progress, &topics::RECORDER_PROGRESS, p);
+    let mut inputs = inputs(vec![
+        input(samples(&sub_episode), Input::Episode),
+        recorded_topic(&sub_requests, Sample::Requests),
+        recorded_topic(&sub_drivers, Sample::Drivers),
+        recorded_topic(&sub_events, Sample::Events),
+        recorded_topic(&sub_tick, Sample::Tick),
+        recorded_topic(&sub_clock, Sample::Clock),
+        recorded_topic(&sub_decisions, Sample::Decisions),
+        recorded_topic(&sub_assignments, Sample::Assignments),
+        recorded_topic(&sub_applied_decisions, Sample::AppliedDecision),
+        recorded_topic(&sub_applied_assignments, Sample::AppliedAssignments),
+        input(samples(&sub_progress), Input::Progress),
+        input(samples(&sub_snapshot), Input::Snapshot),
+    ]);
+    // A JOINED waits until every recorded topic's writer is matched.
+    let heard = || {
+        vec![
+            sub_requests.get_publisher_count(&node),
+            sub_drivers.get_publisher_count(&node),
+            sub_events.get_publisher_count(&node),
+            sub_tick.get_publisher_count(&node),
+            sub_clock.get_publisher_count(&node),
+            sub_decisions.get_publisher_count(&node),
+            sub_assignments.get_publisher_count(&node),
+        ]
     };
-    let closed = |what: &str| anyhow::anyhow!("the {what} stream closed");
-
-    let mut s_episode = samples(&sub_episode).fuse();
-    let mut s_requests = numbered_samples(&sub_requests).fuse();
-    let mut s_drivers = numbered_samples(&sub_drivers).fuse();
-    let mut s_events = numbered_samples(&sub_events).fuse();
-    let mut s_tick = numbered_samples(&sub_tick).fuse();
-    let mut s_clock = numbered_samples(&sub_clock).fuse();
-    let mut s_decisions = numbered_samples(&sub_decisions).fuse();
-    let mut s_assignments = numbered_samples(&sub_assignments).fuse();
-    let mut s_progress = samples(&sub_progress).fuse();
-    let mut s_snapshot = samples(&sub_snapshot).fuse();
-
     let mut stops = up.stops().fuse();
     // One bag per episode; the subscriptions stay.
     loop {
@@ -147,143 +146,52 @@ fn serve(
             log.info("shut down (lifecycle)");
             return Ok(());
         }
-        let mut sink: Option<BagWriter> = None;
-        // Ok(Some(..)): the episode is whole; Ok(None): stopped by a signal.
-        let result: Result<Option<(rm::Progress, Counters)>> = smol::block_on(async {
-            loop {
-                futures::select! {
-                    m = s_episode.next() => rec.on_episode(m.ok_or_else(|| closed("episode"))?)?,
-                    m = s_requests.next() => take(&mut rec, m, Sample::Requests)?,
-                    m = s_drivers.next() => take(&mut rec, m, Sample::Drivers)?,
-                    m = s_events.next() => take(&mut rec, m, Sample::Events)?,
-                    m = s_tick.next() => take(&mut rec, m, Sample::Tick)?,
-                    m = s_clock.next() => take(&mut rec, m, Sample::Clock)?,
-                    m = s_decisions.next() => take(&mut rec, m, Sample::Decisions)?,
-                    m = s_assignments.next() => take(&mut rec, m, Sample::Assignments)?,
-                    m = s_progress.next() => rec.on_progress(m.ok_or_else(|| closed("progress"))?),
-                    m = s_snapshot.next() => rec.on_snapshot(m.ok_or_else(|| closed("snapshot"))?),
-                    // Wait for an episode as long as it takes (like `ros2 bag record`); during
-                    // one, silence means the world died.
-                    _ = after(if rec.resyncing() {
-                        REJOIN_EVERY
-                    } else if rec.in_episode() {
-                        idle_timeout
-                    } else {
-                        super::FOREVER
-                    }).fuse() => {
-                        if !rec.resyncing() {
-                            bail!("nothing arrived for {idle_timeout:?}")
-                        }
-                    },
-                    // SIGHUP / SIGINT / SIGTERM: stop recording and finish the bag (footer,
-                    // summary, metadata). A lost participant: finish it too, then `healing`
-                    // continues it on a new participant.
-                    stop = stops.next() => {
-                        let sig = super::signal_or_lost(stop)?;
-                        log.info(&format!("stopping on {sig}: finishing the bag"));
-                        return Ok(None);
-                    },
-                };
-                rec.step(Instant::now(), now_ns())?;
-                // Carry out what the machine asked for; opening a bag asks for more.
-                loop {
-                    let todo = rec.take_output();
-                    log.lines(rec.journal().take_lines());
-                    if todo.is_empty() {
-                        break;
-                    }
-                    for o in todo {
-                        match o {
-                            Output::Open(e) => {
-                                let dir = out
-                                    .map(Path::to_path_buf)
-                                    .unwrap_or_else(|| bags_dir.join(&e.run_id));
-                                let earlier = crate::eval::replay::continuable_bag(&dir, e.nonce)?;
-                                match earlier {
-                                    Some(last) => log.info(&format!("continuing the bag of episode {} in {} (its files hold ticks up to {last:?}): waiting for the world to take this recorder", e.run_id, dir.display())),
-                                    None => log.info(&format!("recording episode {} to {}", e.run_id, dir.display())),
-                                }
-                                let mut bag = BagWriter::for_recording(&dir, earlier.is_some())?;
-                                bag.split_every(opts.max_bag_duration_s);
-                                sink = Some(bag);
-                                rec.on_bag(earlier, Instant::now(), now_ns())?;
-                            }
-                            Output::Join { progress, run_id } => {
-                                super::await_writers(log, &run_id, || {
-                                    vec![
-                                        sub_requests.get_publisher_count(&node),
-                                        sub_drivers.get_publisher_count(&node),
-                                        sub_events.get_publisher_count(&node),
-                                        sub_tick.get_publisher_count(&node),
-                                        sub_clock.get_publisher_count(&node),
-                                        sub_decisions.get_publisher_count(&node),
-                                        sub_assignments.get_publisher_count(&node),
-                                    ]
-                                });
-                                publish(progress)?;
-                            }
-                            Output::Progress(p) => publish(p)?,
-                            Output::Write {
-                                channel,
-                                sim_ns,
-                                wall_ns,
-                                data,
-                            } => writer(&mut sink)?.write(channel, sim_ns, wall_ns, &data)?,
-                            Output::Flush => writer(&mut sink)?.flush()?,
-                            Output::Gap { first, last } => {
-                                writer(&mut sink)?.record_gap(first, last)?
-                            }
-                            Output::Complete { last, counters } => {
-                                return Ok(Some((last, counters)))
-                            }
-                        }
-                    }
+        let mut bag = Bag::default();
+        // Waits for an episode as long as it takes (like `ros2 bag record`); during one, silence
+        // means the world died. SIGHUP / SIGINT / SIGTERM stop recording and finish the bag
+        // (footer, summary, metadata); a lost participant finishes it too, then `healing`
+        // continues it on a new participant.
+        let ended = smol::block_on(drive(
+            &mut rec,
+            &mut inputs,
+            &mut stops,
+            &|l| log.lines(l),
+            async |rec: &mut Recorder, o| match o {
+                Output::Join { progress, run_id } => {
+                    super::await_writers(log, &run_id, heard);
+                    publish(progress)?;
+                    Ok(Flow::Go)
                 }
+                Output::Progress(p) => {
+                    publish(p)?;
+                    Ok(Flow::Go)
+                }
+                o => bag.carry_out(rec, o, opts, log),
+            },
+        ));
+        // Ok(Some(..)): the episode is whole; Ok(None): stopped by a signal.
+        let result = ended.map(|ended| match ended {
+            Ended::Done => bag.whole.take(),
+            Ended::Stopped(sig) => {
+                log.info(&format!("stopping on {sig}: finishing the bag"));
+                None
             }
         });
-        let Some(writer) = sink else {
+        let Some(writer) = bag.sink else {
             // No bag was opened: only a signal ends the wait for an episode.
             if result?.is_none() {
                 return Ok(());
             }
             bail!("no episode was seen: nothing recorded");
         };
-        let messages = writer.counts();
-        match result {
-            Ok(Some((last, counters))) => {
-                let bag = writer.finish()?;
-                super::return_free_memory();
-                publish(last)?;
-                report(&Outcome {
-                    bag,
-                    messages,
-                    counters,
-                    complete: true,
-                });
-            }
-            Ok(None) => {
-                let counters = rec.abandon();
-                let bag = writer.finish()?;
-                log.info(&format!(
-                    "stopped before the episode's end; {} is finished and holds what arrived",
-                    bag.display()
-                ));
-                report(&Outcome {
-                    bag,
-                    messages,
-                    counters,
-                    complete: false,
-                });
-                return Ok(());
-            }
-            Err(e) => {
-                rec.abandon();
-                let bag = writer.finish()?;
-                return Err(e.context(format!(
-                    "recording stopped early; {} holds what arrived",
-                    bag.display()
-                )));
-            }
+        let outcome = finish_bag(result, writer, &mut rec, log)?;
+        let complete = outcome.complete;
+        if complete {
+            publish(outcome.last.clone())?;
+        }
+        report(&outcome.outcome);
+        if !complete {
+            return Ok(());
         }
         *recorded += 1;
         if episodes.is_some_and(|n| *recorded >= n) {
@@ -294,20 +202,146 @@ fn serve(
     }
 }
 
-/// The bag being written.
-fn writer(sink: &mut Option<BagWriter>) -> Result<&mut BagWriter> {
-    sink.as_mut().context("no bag is open")
+/// Opens the bag of episode `e` (a new one, or the next file of the one its directory holds):
+/// the writer, and the last tick the earlier files hold when it continues one.
+fn open_bag(
+    opts: &Options,
+    e: &rm::Episode,
+    log: &super::NodeLog,
+) -> Result<(BagWriter, Option<Option<u32>>)> {
+    let dir = opts
+        .out
+        .clone()
+        .unwrap_or_else(|| opts.bags_dir.join(&e.run_id));
+    let earlier = crate::eval::replay::continuable_bag(&dir, e.nonce)?;
+    log.info(&match earlier {
+        Some(last) => format!("continuing the bag of episode {} in {} (its files hold ticks up to {last:?}): waiting for the world to take this recorder", e.run_id, dir.display()),
+        None => format!("recording episode {} to {}", e.run_id, dir.display()),
+    });
+    let mut bag = BagWriter::for_recording(&dir, earlier.is_some())?;
+    bag.split_every(opts.max_bag_duration_s);
+    Ok((bag, earlier))
 }
 
-/// A received sample goes to the recorder as a [`Sample`] with its sender and sequence number (a
-/// refused one keeps its reason).
-fn take<T>(
+/// A finished bag's outcome, and the final HOLDS to publish when the episode is whole.
+struct Finished {
+    outcome: Outcome,
+    complete: bool,
+    last: rm::Progress,
+}
+
+/// Finishes the bag of an episode whose recording ended with `result` (`Some`: whole, with its
+/// final HOLDS and counters; `None`: stopped by a signal); an error is returned with where the bag
+/// is.
+fn finish_bag(
+    result: Result<Option<(rm::Progress, Counters)>>,
+    writer: BagWriter,
     rec: &mut Recorder,
-    m: Option<Result<(T, Participant, u64), Reject>>,
+    log: &super::NodeLog,
+) -> Result<Finished> {
+    let messages = writer.counts();
+    match result {
+        Ok(Some((last, counters))) => {
+            let bag = writer.finish()?;
+            super::return_free_memory();
+            Ok(Finished {
+                outcome: Outcome {
+                    bag,
+                    messages,
+                    counters,
+                    complete: true,
+                },
+                complete: true,
+                last,
+            })
+        }
+        Ok(None) => {
+            let counters = rec.abandon();
+            let bag = writer.finish()?;
+            log.info(&format!(
+                "stopped before the episode's end; {} is finished and holds what arrived",
+                bag.display()
+            ));
+            Ok(Finished {
+                outcome: Outcome {
+                    bag,
+                    messages,
+                    counters,
+                    complete: false,
+                },
+                complete: false,
+                last: rm::Progress::default(),
+            })
+        }
+        Err(e) => {
+            rec.abandon();
+            let bag = writer.finish()?;
+            Err(e.context(format!(
+                "recording stopped early; {} holds what arrived",
+                bag.display()
+            )))
+        }
+    }
+}
+
+/// A recorded topic's samples as the recorder's inputs (`wrap` says which topic).
+fn recorded_topic<'a, T: crate::protocol::msgs::RosMessage + 'static>(
+    sub: &'a ros2_client::Subscription<T>,
     wrap: fn(T) -> Sample,
-) -> Result<()> {
-    let m = m.ok_or_else(|| anyhow::anyhow!("a subscription stream closed"))?;
+) -> futures::stream::LocalBoxStream<'a, Option<Input>> {
+    input(numbered_samples(sub), move |m| sample_input(m, wrap))
+}
+
+/// The bag of one episode, as the recorder machine writes it.
+#[derive(Default)]
+struct Bag {
+    sink: Option<BagWriter>,
+    /// The episode is whole: its final HOLDS and counters.
+    whole: Option<(rm::Progress, Counters)>,
+}
+
+impl Bag {
+    /// Carries out one of the recorder's file outputs; the episode's end says [`Flow::Done`].
+    fn carry_out(
+        &mut self,
+        rec: &mut Recorder,
+        o: Output,
+        opts: &Options,
+        log: &super::NodeLog,
+    ) -> Result<Flow> {
+        match o {
+            Output::Open(e) => {
+                let (bag, earlier) = open_bag(opts, &e, log)?;
+                self.sink = Some(bag);
+                rec.on_bag(earlier, Instant::now(), now_ns())?;
+            }
+            Output::Write {
+                channel,
+                sim_ns,
+                wall_ns,
+                data,
+            } => self.writer()?.write(channel, sim_ns, wall_ns, &data)?,
+            Output::Flush => self.writer()?.flush()?,
+            Output::Gap { first, last } => self.writer()?.record_gap(first, last)?,
+            Output::Complete { last, counters } => {
+                self.whole = Some((last, counters));
+                return Ok(Flow::Done);
+            }
+            // The shell publishes these.
+            Output::Join { .. } | Output::Progress(_) => {}
+        }
+        Ok(Flow::Go)
+    }
+
+    /// The bag being written.
+    fn writer(&mut self) -> Result<&mut BagWriter> {
+        self.sink.as_mut().context("no bag is open")
+    }
+}
+
+/// A received sample of a recorded topic as the recorder's input, with its sender, its writer's
+/// sequence number and when it arrived (a refused one keeps its reason).
+fn sample_input<T>(m: Result<(T, Participant, u64), Reject>, wrap: fn(T) -> Sample) -> Input {
     let seq = m.as_ref().ok().map(|(_, _, seq)| *seq);
-    rec.on_sample(m.map(|(msg, from, _)| (wrap(msg), from)), seq, now_ns());
-    Ok(())
+    Input::Sample(m.map(|(msg, from, _)| (wrap(msg), from)), seq, now_ns())
 }
