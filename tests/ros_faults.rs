@@ -709,8 +709,14 @@ fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exa
                 ("recorder", long),
             ],
         );
+        // On a failure every node's log: the cause may lie with another node than the one
+        // that gave up.
+        let logs: String = ends
+            .iter()
+            .map(|(name, end)| format!("== {name} (rc {})\n{}\n", end.rc, end.err))
+            .collect();
         for (name, end) in &ends {
-            assert_eq!(end.rc, "0", "{victim} healed: {name} failed:\n{}", end.err);
+            assert_eq!(end.rc, "0", "{victim} healed: {name} failed:\n{logs}");
         }
         let v = &ends[victim];
         assert!(

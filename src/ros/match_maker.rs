@@ -3,17 +3,17 @@
 //! simulated second, calls the matcher's `MatchBatch` when it matches, and publishes every
 //! decision (with its observation) and batch; episode after episode.
 
-use super::driver::{drive, input, inputs, Ended, Flow};
+use super::driver::{drive, input, inputs, Ended, Flow, Inputs};
 use super::{call_match_batch, publisher, put, samples, subscription, RosOptions};
 use crate::data::RoadData;
 pub use crate::machine::match_maker::EpisodeSummary;
 use crate::machine::match_maker::{Config, Input, MatchMaker, Output};
 use crate::protocol::msgs::ridematch_msgs as rm;
 use crate::protocol::topics;
-use crate::protocol::wire::Counters;
+use crate::protocol::wire::{Counters, Participant};
 use anyhow::Result;
 use futures::StreamExt;
-use ros2_client::{ParameterValue, Publisher};
+use ros2_client::{ParameterValue, Publisher, Subscription};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -117,17 +117,8 @@ fn serve(
     }
     // Only join the episode's topics once the matcher is there: the world starts when it sees us.
     find_matcher(&client, &node, opts, matcher_deadline)?;
-    let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
-    let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
-    let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
-    let sub_events = subscription::<rm::RideEvent>(&mut node, &topics::EVENTS)?;
-    let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
-    let sub_snapshot = subscription::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
-    let pub_decisions = publisher::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
-    let pub_assignments = publisher::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
-    let pub_progress = publisher::<rm::Progress>(&mut node, &topics::PROGRESS)?;
-    let pub_counters = publisher::<rm::NodeCounters>(&mut node, &topics::COUNTERS)?;
-    let me = node.fully_qualified_name();
+    let subs = Readers::new(&mut node)?;
+    let out = Writers::new(&mut node, &client, &call)?;
     // This node's participant, as the world names it in a snapshot.
     let my_participant = super::own_participant(&ctx);
 
@@ -136,42 +127,17 @@ fn serve(
             policy: opts.policy.clone(),
             sample: opts.sample,
             data_dir: opts.data_dir.clone(),
-            node: me.clone(),
+            node: out.me.clone(),
             idle_timeout: opts.idle_timeout,
         },
         data.clone(),
     );
     // The counts go on from the participant before (if any).
     mm.journal().counters = std::mem::take(&mut outcome.counters);
-    let mut inputs = inputs(vec![
-        input(samples(&sub_episode), Input::Episode),
-        input(samples(&sub_requests), Input::Request),
-        input(samples(&sub_drivers), Input::Driver),
-        input(samples(&sub_events), Input::Event),
-        input(samples(&sub_tick), Input::Tick),
-        input(samples(&sub_snapshot), move |m| {
-            Input::Snapshot(m, Some(my_participant))
-        }),
-    ]);
+    let mut inputs = subs.inputs(my_participant);
     let mut stops = up.stops().fuse();
-    let out = Writers {
-        decisions: &pub_decisions,
-        assignments: &pub_assignments,
-        progress: &pub_progress,
-        counters: &pub_counters,
-        me: &me,
-        client: &client,
-        call: &call,
-    };
     // The join waits until every stream topic's writer is matched.
-    let heard = || {
-        vec![
-            sub_requests.get_publisher_count(&node),
-            sub_drivers.get_publisher_count(&node),
-            sub_events.get_publisher_count(&node),
-            sub_tick.get_publisher_count(&node),
-        ]
-    };
+    let heard = || subs.writers_matched(&node);
     let served = smol::block_on(drive(
         &mut mm,
         &mut inputs,
@@ -242,15 +208,81 @@ fn find_matcher(
     Ok(())
 }
 
+/// The match-maker's subscriptions.
+struct Readers {
+    episode: Subscription<rm::Episode>,
+    requests: Subscription<rm::RideRequest>,
+    drivers: Subscription<rm::DriverState>,
+    events: Subscription<rm::RideEvent>,
+    tick: Subscription<rm::WorldTick>,
+    snapshot: Subscription<rm::WorldSnapshot>,
+}
+
+impl Readers {
+    fn new(node: &mut ros2_client::Node) -> Result<Self> {
+        Ok(Readers {
+            episode: subscription(node, &topics::EPISODE)?,
+            requests: subscription(node, &topics::REQUESTS)?,
+            drivers: subscription(node, &topics::DRIVER_STATES)?,
+            events: subscription(node, &topics::EVENTS)?,
+            tick: subscription(node, &topics::TICK)?,
+            snapshot: subscription(node, &topics::SNAPSHOT)?,
+        })
+    }
+
+    /// Every subscription as the match-maker's inputs (`me`: this node's participant, which a
+    /// snapshot for it names).
+    fn inputs(&self, me: Participant) -> Inputs<'_, Input> {
+        inputs(vec![
+            input(samples(&self.episode), Input::Episode),
+            input(samples(&self.requests), Input::Request),
+            input(samples(&self.drivers), Input::Driver),
+            input(samples(&self.events), Input::Event),
+            input(samples(&self.tick), Input::Tick),
+            input(samples(&self.snapshot), move |m| {
+                Input::Snapshot(m, Some(me))
+            }),
+        ])
+    }
+
+    /// Matched writers of the world's stream topics.
+    fn writers_matched(&self, node: &ros2_client::Node) -> Vec<usize> {
+        vec![
+            self.requests.get_publisher_count(node),
+            self.drivers.get_publisher_count(node),
+            self.events.get_publisher_count(node),
+            self.tick.get_publisher_count(node),
+        ]
+    }
+}
+
 /// The match-maker's writers and its client of the matcher.
 struct Writers<'a> {
-    decisions: &'a Publisher<rm::MatchDecision>,
-    assignments: &'a Publisher<rm::Assignments>,
-    progress: &'a Publisher<rm::Progress>,
-    counters: &'a Publisher<rm::NodeCounters>,
-    me: &'a str,
+    decisions: Publisher<rm::MatchDecision>,
+    assignments: Publisher<rm::Assignments>,
+    progress: Publisher<rm::Progress>,
+    counters: Publisher<rm::NodeCounters>,
+    me: String,
     client: &'a super::MatchBatchClient,
     call: &'a super::MatchCall,
+}
+
+impl<'a> Writers<'a> {
+    fn new(
+        node: &mut ros2_client::Node,
+        client: &'a super::MatchBatchClient,
+        call: &'a super::MatchCall,
+    ) -> Result<Self> {
+        Ok(Writers {
+            decisions: publisher(node, &topics::DECISIONS)?,
+            assignments: publisher(node, &topics::ASSIGNMENTS)?,
+            progress: publisher(node, &topics::PROGRESS)?,
+            counters: publisher(node, &topics::COUNTERS)?,
+            me: node.fully_qualified_name(),
+            client,
+            call,
+        })
+    }
 }
 
 impl Writers<'_> {
@@ -266,7 +298,7 @@ impl Writers<'_> {
         match o {
             Output::Join { progress, run_id } => {
                 super::await_writers(log, &run_id, heard);
-                put(self.progress, &topics::PROGRESS, progress)?;
+                put(&self.progress, &topics::PROGRESS, progress)?;
             }
             Output::Call { tick, pool } => {
                 let (what, counters) = (format!("tick {tick}"), &mut mm.journal().counters);
@@ -281,16 +313,16 @@ impl Writers<'_> {
                     crate::protocol::parts::assignments_parts(whole, self.call.sample_budget)
                         .map_err(|r| anyhow::anyhow!("assignments of tick {t}: {r}"))?
                 {
-                    put(self.assignments, &topics::ASSIGNMENTS, part)?;
+                    put(&self.assignments, &topics::ASSIGNMENTS, part)?;
                 }
             }
-            Output::Decision(d) => put(self.decisions, &topics::DECISIONS, d)?,
-            Output::Done(p) | Output::Progress(p) => put(self.progress, &topics::PROGRESS, p)?,
+            Output::Decision(d) => put(&self.decisions, &topics::DECISIONS, d)?,
+            Output::Done(p) | Output::Progress(p) => put(&self.progress, &topics::PROGRESS, p)?,
             // Monitoring only: a failure to send is not the episode's.
             Output::Counters(t) => {
                 let _ = self
                     .counters
-                    .publish(mm.journal().counters.to_msg(self.me, t));
+                    .publish(mm.journal().counters.to_msg(&self.me, t));
             }
             Output::Ended(summary) => return Ok(Some(summary)),
         }

@@ -4,7 +4,7 @@
 //! progress (the world never runs far ahead of it) and finishes a bag by itself once it holds the
 //! whole episode; episode after episode.
 
-use super::driver::{drive, input, inputs, Ended, Flow};
+use super::driver::{drive, input, inputs, Ended, Flow, Inputs};
 use super::now_ns;
 use super::{numbered_samples, publisher, put, samples, subscription, RosOptions};
 use crate::bag::BagWriter;
@@ -14,7 +14,7 @@ use crate::protocol::topics;
 use crate::protocol::wire::{Counters, Participant, Reject};
 use anyhow::{bail, Context as _, Result};
 use futures::StreamExt;
-use ros2_client::ParameterValue;
+use ros2_client::{ParameterValue, Subscription};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -81,21 +81,8 @@ fn serve(
     let (ctx, threads) = ros.context(NODE)?;
     let bags_dir = ParameterValue::String(opts.bags_dir.display().to_string());
     let mut node = ros.node(&ctx, NODE, &[("bags_dir", bags_dir)])?;
-    let sub_episode = subscription::<rm::Episode>(&mut node, &topics::EPISODE)?;
-    let sub_requests = subscription::<rm::RideRequest>(&mut node, &topics::REQUESTS)?;
-    let sub_drivers = subscription::<rm::DriverState>(&mut node, &topics::DRIVER_STATES)?;
-    let sub_events = subscription::<rm::RideEvent>(&mut node, &topics::EVENTS)?;
-    let sub_tick = subscription::<rm::WorldTick>(&mut node, &topics::TICK)?;
-    let sub_clock = subscription::<rosgraph_msgs::Clock>(&mut node, &topics::CLOCK)?;
-    let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
-    let sub_assignments = subscription::<rm::Assignments>(&mut node, &topics::ASSIGNMENTS)?;
+    let subs = Readers::new(&mut node)?;
     let pub_progress = publisher::<rm::Progress>(&mut node, &topics::RECORDER_PROGRESS)?;
-    let sub_progress = subscription::<rm::Progress>(&mut node, &topics::PROGRESS)?;
-    let sub_snapshot = subscription::<rm::WorldSnapshot>(&mut node, &topics::SNAPSHOT)?;
-    let sub_applied_decisions =
-        subscription::<rm::MatchDecision>(&mut node, &topics::APPLIED_DECISIONS)?;
-    let sub_applied_assignments =
-        subscription::<rm::Assignments>(&mut node, &topics::APPLIED_ASSIGNMENTS)?;
     let roles = (
         rm::Progress::ROLE_RECORDER,
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER][..],
@@ -113,32 +100,9 @@ fn serve(
     }
 
     let publish = |p: rm::Progress| put(&pub_progress, &topics::RECORDER_PROGRESS, p);
-    let mut inputs = inputs(vec![
-        input(samples(&sub_episode), Input::Episode),
-        recorded_topic(&sub_requests, Sample::Requests),
-        recorded_topic(&sub_drivers, Sample::Drivers),
-        recorded_topic(&sub_events, Sample::Events),
-        recorded_topic(&sub_tick, Sample::Tick),
-        recorded_topic(&sub_clock, Sample::Clock),
-        recorded_topic(&sub_decisions, Sample::Decisions),
-        recorded_topic(&sub_assignments, Sample::Assignments),
-        recorded_topic(&sub_applied_decisions, Sample::AppliedDecision),
-        recorded_topic(&sub_applied_assignments, Sample::AppliedAssignments),
-        input(samples(&sub_progress), Input::Progress),
-        input(samples(&sub_snapshot), Input::Snapshot),
-    ]);
+    let mut inputs = subs.inputs();
     // A JOINED waits until every recorded topic's writer is matched.
-    let heard = || {
-        vec![
-            sub_requests.get_publisher_count(&node),
-            sub_drivers.get_publisher_count(&node),
-            sub_events.get_publisher_count(&node),
-            sub_tick.get_publisher_count(&node),
-            sub_clock.get_publisher_count(&node),
-            sub_decisions.get_publisher_count(&node),
-            sub_assignments.get_publisher_count(&node),
-        ]
-    };
+    let heard = || subs.writers_matched(&node);
     let mut stops = up.stops().fuse();
     // One bag per episode; the subscriptions stay.
     loop {
@@ -281,6 +245,73 @@ fn finish_bag(
                 bag.display()
             )))
         }
+    }
+}
+
+/// The recorder's subscriptions.
+struct Readers {
+    episode: Subscription<rm::Episode>,
+    requests: Subscription<rm::RideRequest>,
+    drivers: Subscription<rm::DriverState>,
+    events: Subscription<rm::RideEvent>,
+    tick: Subscription<rm::WorldTick>,
+    clock: Subscription<rosgraph_msgs::Clock>,
+    decisions: Subscription<rm::MatchDecision>,
+    assignments: Subscription<rm::Assignments>,
+    applied_decisions: Subscription<rm::MatchDecision>,
+    applied_assignments: Subscription<rm::Assignments>,
+    progress: Subscription<rm::Progress>,
+    snapshot: Subscription<rm::WorldSnapshot>,
+}
+
+impl Readers {
+    fn new(node: &mut ros2_client::Node) -> Result<Self> {
+        Ok(Readers {
+            episode: subscription(node, &topics::EPISODE)?,
+            requests: subscription(node, &topics::REQUESTS)?,
+            drivers: subscription(node, &topics::DRIVER_STATES)?,
+            events: subscription(node, &topics::EVENTS)?,
+            tick: subscription(node, &topics::TICK)?,
+            clock: subscription(node, &topics::CLOCK)?,
+            decisions: subscription(node, &topics::DECISIONS)?,
+            assignments: subscription(node, &topics::ASSIGNMENTS)?,
+            applied_decisions: subscription(node, &topics::APPLIED_DECISIONS)?,
+            applied_assignments: subscription(node, &topics::APPLIED_ASSIGNMENTS)?,
+            progress: subscription(node, &topics::PROGRESS)?,
+            snapshot: subscription(node, &topics::SNAPSHOT)?,
+        })
+    }
+
+    /// Every subscription as the recorder's inputs.
+    fn inputs(&self) -> Inputs<'_, Input> {
+        inputs(vec![
+            input(samples(&self.episode), Input::Episode),
+            recorded_topic(&self.requests, Sample::Requests),
+            recorded_topic(&self.drivers, Sample::Drivers),
+            recorded_topic(&self.events, Sample::Events),
+            recorded_topic(&self.tick, Sample::Tick),
+            recorded_topic(&self.clock, Sample::Clock),
+            recorded_topic(&self.decisions, Sample::Decisions),
+            recorded_topic(&self.assignments, Sample::Assignments),
+            recorded_topic(&self.applied_decisions, Sample::AppliedDecision),
+            recorded_topic(&self.applied_assignments, Sample::AppliedAssignments),
+            input(samples(&self.progress), Input::Progress),
+            input(samples(&self.snapshot), Input::Snapshot),
+        ])
+    }
+
+    /// Matched writers of every recorded topic (the world's copies are sent only at a
+    /// match-maker's take-over, so they are not waited for).
+    fn writers_matched(&self, node: &ros2_client::Node) -> Vec<usize> {
+        vec![
+            self.requests.get_publisher_count(node),
+            self.drivers.get_publisher_count(node),
+            self.events.get_publisher_count(node),
+            self.tick.get_publisher_count(node),
+            self.clock.get_publisher_count(node),
+            self.decisions.get_publisher_count(node),
+            self.assignments.get_publisher_count(node),
+        ]
     }
 }
 
