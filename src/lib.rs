@@ -2,7 +2,8 @@
 //!
 //! The offline core (`--no-default-features`) has no ROS, torch, clap, progress-bar or plotting
 //! dependency. Feature `ros` adds the nodes (DDS), `rl` the trainer (libtorch), and `cli` the
-//! binary's command line, progress bars and figures; the library itself never uses clap.
+//! binary's command line, progress bars and figures; the library itself never uses clap (its
+//! enums that a command line offers list their values in `CHOICES`, see `choices!`).
 //!
 //! The modules are folders by concern in layers, each using only its own folder and the layers
 //! below: `data` and `matching` at the bottom, then `policy` (what a timing policy sees and
@@ -22,6 +23,40 @@
 //! // Optimal: driver at 100 m → request at 0 m, driver at 900 m → request at 1000 m: 200 m in all.
 //! assert!((out.f_pick_s - 200.0 / (40.0 / 3.6)).abs() < 1e-9);
 //! ```
+
+/// Declares a plain enum whose values each have a name (as flags, scenario files and JSON spell
+/// them) and a line of help (the variant's doc comment), and `Self::CHOICES`, every value with its
+/// name and help: what a command line offers as possible values (the binary turns them into
+/// clap's), so the library needs no clap. `default = Variant;` after the enum implements
+/// `Default`. The names must be serde's spelling of the values (a test checks).
+macro_rules! choices {
+    (
+        $(#[$meta:meta])*
+        $vis:vis enum $name:ident {
+            $( $(#[doc = $doc:literal])* $variant:ident = $text:literal ),+ $(,)?
+        }
+        $(default = $default:ident;)?
+    ) => {
+        $(#[$meta])*
+        $vis enum $name {
+            $( $(#[doc = $doc])* $variant ),+
+        }
+
+        impl $name {
+            /// Every value, with its name and its help (its doc comment; empty when it has none).
+            pub const CHOICES: &'static [($name, &'static str, &'static str)] =
+                &[ $( ($name::$variant, $text, concat!($($doc),*)) ),+ ];
+        }
+
+        $(
+            impl Default for $name {
+                fn default() -> Self {
+                    $name::$default
+                }
+            }
+        )?
+    };
+}
 
 pub mod bag;
 pub mod data;

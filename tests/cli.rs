@@ -798,3 +798,31 @@ fn every_option_of_every_command_says_what_it_does() {
     );
     assert!(silent.is_empty(), "options without help: {silent:#?}");
 }
+
+/// The names an enum's `CHOICES` give the command line are serde's spelling of its values (the
+/// scenario files' and the JSON's), and every value is listed once.
+#[test]
+fn every_enum_a_flag_offers_spells_its_values_as_serde_does() {
+    fn check<T: serde::Serialize + PartialEq + std::fmt::Debug>(
+        choices: &[(T, &str, &str)],
+        of: &str,
+    ) {
+        for (i, (value, name, _)) in choices.iter().enumerate() {
+            assert_eq!(serde_json::to_value(value).unwrap(), *name, "{of}");
+            assert!(
+                choices[..i].iter().all(|(v, n, _)| v != value && n != name),
+                "{of}: {name} twice"
+            );
+        }
+    }
+    check(ridematch::matching::Mode::CHOICES, "Mode");
+    check(ridematch::matching::PickupCost::CHOICES, "PickupCost");
+    check(ridematch::policy::features::Features::CHOICES, "Features");
+    check(ridematch::sim::demand::RateShape::CHOICES, "RateShape");
+    check(ridematch::sim::world::Fleet::CHOICES, "Fleet");
+    check(
+        ridematch::sim::scenario::SeedPurpose::CHOICES,
+        "SeedPurpose",
+    );
+    check(ridematch::rl::env::RewardTarget::CHOICES, "RewardTarget");
+}

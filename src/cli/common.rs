@@ -10,6 +10,30 @@ use ridematch::sim::scenario::{self, ScenarioSpec, SeedPurpose, Setup};
 use ridematch::sim::world::Fleet;
 use std::path::PathBuf;
 
+/// A flag's parser for one of the library's enums (its `CHOICES`): the names are the possible
+/// values, each with its help (the value's doc comment, as clap's derive would show it).
+pub fn choice<T: Copy + Send + Sync + 'static>(
+    choices: &'static [(T, &'static str, &'static str)],
+) -> impl clap::builder::TypedValueParser<Value = T> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    let values = choices.iter().map(|&(_, name, help)| {
+        let help = help.trim().trim_end_matches('.');
+        let value = PossibleValue::new(name);
+        if help.is_empty() {
+            value
+        } else {
+            value.help(help)
+        }
+    });
+    PossibleValuesParser::new(values).try_map(move |name: String| {
+        choices
+            .iter()
+            .find(|c| c.1 == name)
+            .map(|c| c.0)
+            .ok_or_else(|| format!("`{name}` is none of the possible values"))
+    })
+}
+
 /// Scenario and world options shared by the commands that simulate. The scenario file gives every
 /// field; an explicit flag overrides it.
 #[derive(Args, Clone)]
@@ -18,7 +42,7 @@ pub struct WorldArgs {
     #[arg(long, default_value = "paper")]
     pub scenario: String,
     /// Service mode [default: the scenario's, else hailing].
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice(Mode::CHOICES))]
     pub mode: Option<Mode>,
     /// Weekday: mon, tue, wed, thu or fri [overrides the scenario's weekdays].
     #[arg(long, value_parser = scenario::parse_weekday)]
@@ -39,7 +63,7 @@ pub struct WorldArgs {
     #[arg(long)]
     pub cancel_penalty: Option<f64>,
     /// Rates: step (constant within each 15-minute bin) or interpolated.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice(RateShape::CHOICES))]
     pub rates: Option<RateShape>,
     /// Multiplies request rates (1 = early-2022 level).
     #[arg(long, allow_hyphen_values = true)]
@@ -48,7 +72,7 @@ pub struct WorldArgs {
     #[arg(long, allow_hyphen_values = true)]
     pub supply_scale: Option<f64>,
     /// What drivers do after the last drop-off.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice(Fleet::CHOICES))]
     pub fleet: Option<Fleet>,
     /// Vehicle speed, km/h.
     #[arg(long)]
@@ -57,7 +81,7 @@ pub struct WorldArgs {
     #[arg(long)]
     pub min_ddr: Option<f64>,
     /// Pooling: per-rider (the paper's f_pick) or per-vehicle (one pickup per vehicle, as before).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice(PickupCost::CHOICES))]
     pub pickup_cost: Option<PickupCost>,
     /// Unmatched requests cancel after this many seconds.
     #[arg(long)]
@@ -118,7 +142,7 @@ pub struct EpisodeFamily {
     pub seed: u64,
     /// Which seed family the episodes come from: evaluation (the reported tables) or validation
     /// (for choosing between trained configurations without touching evaluation episodes).
-    #[arg(long, value_enum, default_value_t = SeedPurpose::Evaluation)]
+    #[arg(long, value_parser = choice(SeedPurpose::CHOICES), default_value = "evaluation")]
     pub split: SeedPurpose,
 }
 

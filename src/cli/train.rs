@@ -1,6 +1,6 @@
 //! `ridematch train`: PPO on libtorch (feature `rl`).
 
-use super::common::WorldArgs;
+use super::common::{choice, WorldArgs};
 use anyhow::Result;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -32,12 +32,12 @@ pub struct TrainArgs {
     /// What the reward counts: `paper` (R^H/R^P over every request in the world) or `scored`
     /// (exactly the headline metric: Σ reward = −Σ drained wait of the scored requests)
     /// [default: scored when the scenario drains, else paper].
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice(ridematch::rl::env::RewardTarget::CHOICES))]
     pub reward_target: Option<ridematch::rl::env::RewardTarget>,
     /// Observation: the paper's six features, or `extended` (adds time of day, recent arrivals,
     /// idle-driver trend, time since the last dispatch and the quality of the batch a match now
     /// would make).
-    #[arg(long, value_enum, default_value = "paper")]
+    #[arg(long, value_parser = choice(ridematch::policy::features::Features::CHOICES), default_value = "paper")]
     pub features: ridematch::policy::features::Features,
     /// Run directory (config, CSV logs, checkpoints; an existing run resumes).
     #[arg(long)]

@@ -17,15 +17,16 @@ pub use assignment::{min_cost_assignment, AssignmentError};
 pub use pairing::{PairPlan, Sequence};
 use serde::{Deserialize, Serialize};
 
-/// Service mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "lowercase")]
-pub enum Mode {
-    /// One request per vehicle.
-    Hailing,
-    /// Up to two requests per vehicle.
-    Pooling,
+choices! {
+    /// Service mode.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Mode {
+        /// One request per vehicle.
+        Hailing = "hailing",
+        /// Up to two requests per vehicle.
+        Pooling = "pooling",
+    }
 }
 
 impl Mode {
@@ -37,19 +38,20 @@ impl Mode {
     }
 }
 
-/// How a pooled pair's wait for pickup enters f_pick (the assignment objective, R_w and the
-/// potential). Hailing is the same either way.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "kebab-case")]
-pub enum PickupCost {
-    /// The paper's f_pick: every matched passenger's wait for pickup; the second rider of a pair
-    /// waits for the drive to the first origin plus the leg between the origins.
-    #[default]
-    PerRider,
-    /// One pickup per vehicle (the drive to the first origin only): what ridematch computed before
-    /// the paper's definition was adopted; kept so earlier pooling numbers can be reproduced.
-    PerVehicle,
+choices! {
+    /// How a pooled pair's wait for pickup enters f_pick (the assignment objective, R_w and the
+    /// potential). Hailing is the same either way.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "kebab-case")]
+    pub enum PickupCost {
+        /// The paper's f_pick: every matched passenger's wait for pickup; the second rider of a pair
+        /// waits for the drive to the first origin plus the leg between the origins.
+        PerRider = "per-rider",
+        /// One pickup per vehicle (the drive to the first origin only): what ridematch computed before
+        /// the paper's definition was adopted; kept so earlier pooling numbers can be reproduced.
+        PerVehicle = "per-vehicle",
+    }
+    default = PerRider;
 }
 
 impl PickupCost {

@@ -5,18 +5,19 @@
 use crate::policy::Observation;
 use serde::{Deserialize, Serialize};
 
-/// Which observation the policy sees.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "lowercase")]
-pub enum Features {
-    /// The paper's six: [T_t, ΔT_t, N_p, W̄_p, W_max, N_d].
-    #[default]
-    Paper,
-    /// The six, then time of day, arrivals of the last minute, idle-driver trend over the last
-    /// minute, time since the last dispatch, and the batch a match now would make: the fraction of
-    /// waiting requests it dispatches, its f_pick and its f_detour per dispatched rider.
-    Extended,
+choices! {
+    /// Which observation the policy sees.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Features {
+        /// The paper's six: [T_t, ΔT_t, N_p, W̄_p, W_max, N_d].
+        Paper = "paper",
+        /// The six, then time of day, arrivals of the last minute, idle-driver trend over the last
+        /// minute, time since the last dispatch, and the batch a match now would make: the fraction of
+        /// waiting requests it dispatches, its f_pick and its f_detour per dispatched rider.
+        Extended = "extended",
+    }
+    default = Paper;
 }
 
 impl Features {

@@ -30,17 +30,18 @@ use anyhow::Result;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
-/// What the reward accounts for (see the module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "lowercase")]
-pub enum RewardTarget {
-    /// The paper's R^H / R^P over every request in the world, f_pick per the world's pickup cost.
-    #[default]
-    Paper,
-    /// The headline metric: scored requests only, pickup per rider, cancellations charged the
-    /// scenario's penalty. Σ R = −(headline numerator) when φ = τ = 1.
-    Scored,
+choices! {
+    /// What the reward accounts for (see the module docs).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum RewardTarget {
+        /// The paper's R^H / R^P over every request in the world, f_pick per the world's pickup cost.
+        Paper = "paper",
+        /// The headline metric: scored requests only, pickup per rider, cancellations charged the
+        /// scenario's penalty. Σ R = −(headline numerator) when φ = τ = 1.
+        Scored = "scored",
+    }
+    default = Paper;
 }
 
 impl RewardTarget {

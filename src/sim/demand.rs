@@ -32,16 +32,17 @@ use std::collections::{BTreeMap, HashMap};
 
 const DAY_S: u32 = 86_400;
 
-/// How request and idle-driver rates vary within an episode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "lowercase")]
-pub enum RateShape {
-    /// The rate of the 15-minute bin that contains the tick (the paper's setting).
-    #[default]
-    Step,
-    /// Linear between the centres of consecutive bins.
-    Interpolated,
+choices! {
+    /// How request and idle-driver rates vary within an episode.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum RateShape {
+        /// The rate of the 15-minute bin that contains the tick (the paper's setting).
+        Step = "step",
+        /// Linear between the centres of consecutive bins.
+        Interpolated = "interpolated",
+    }
+    default = Step;
 }
 
 /// A demand shock: requests from `zones` arrive `multiplier` times as often during

@@ -27,15 +27,16 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// Which family of seeds: training, validation (choosing between trained configurations) and
-/// evaluation (the reported tables) episodes never coincide.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "lowercase")]
-pub enum SeedPurpose {
-    Evaluation,
-    Training,
-    Validation,
+choices! {
+    /// Which family of seeds: training, validation (choosing between trained configurations) and
+    /// evaluation (the reported tables) episodes never coincide.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum SeedPurpose {
+        Evaluation = "evaluation",
+        Training = "training",
+        Validation = "validation",
+    }
 }
 
 impl SeedPurpose {

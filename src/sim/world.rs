@@ -37,16 +37,17 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 use thiserror::Error;
 
-/// What happens to drivers after their last drop-off.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "lowercase")]
-pub enum Fleet {
-    /// Drivers leave after the trip; supply is the exogenous idle-driver stream (paper).
-    #[default]
-    Exogenous,
-    /// Drivers become idle again at the drop-off (needed for long horizons).
-    Persistent,
+choices! {
+    /// What happens to drivers after their last drop-off.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Fleet {
+        /// Drivers leave after the trip; supply is the exogenous idle-driver stream (paper).
+        Exogenous = "exogenous",
+        /// Drivers become idle again at the drop-off (needed for long horizons).
+        Persistent = "persistent",
+    }
+    default = Exogenous;
 }
 
 /// World rules.
