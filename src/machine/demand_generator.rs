@@ -18,7 +18,7 @@ use super::Journal;
 use crate::protocol::msgs::{ridematch_msgs as rm, rosgraph_msgs, stamp};
 use crate::protocol::parts::{Assembler, Order, Pushed};
 use crate::protocol::topics;
-use crate::protocol::wire::{self, Participant, Reject};
+use crate::protocol::wire::{self, Participant, Received, Reject};
 use crate::sim::city::RoadNetwork;
 use crate::sim::demand::RequestSpec;
 use crate::sim::metrics::EpisodeMetrics;
@@ -1247,15 +1247,12 @@ fn buffer_for_tick<T>(
     }
 }
 
-/// A sample of a topic the world reads, with its sender.
-type Sample<T> = Result<(T, Participant), Reject>;
-
 /// An input of the world node.
 pub enum Input {
-    Decision(Sample<rm::MatchDecision>),
-    Assignments(Sample<rm::Assignments>),
+    Decision(Received<rm::MatchDecision>),
+    Assignments(Received<rm::Assignments>),
     /// The match-maker's or the recorder's progress (each says its role).
-    Progress(Sample<rm::Progress>),
+    Progress(Received<rm::Progress>),
 }
 
 /// One episode of the world as its node runs it: the match-maker's and the recorder's samples,

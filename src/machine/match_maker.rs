@@ -23,7 +23,7 @@ use crate::policy::{MatchPreview, Observation};
 use crate::policy::{PolicySpec, TimingPolicy};
 use crate::protocol::msgs::{ridematch_msgs as rm, stamp};
 use crate::protocol::parts::{Assembler, Order, Pushed};
-use crate::protocol::wire::{self, Participant, Reject};
+use crate::protocol::wire::{self, Participant, Received, Reject};
 use crate::sim::demand::RequestSpec;
 use crate::sim::world::RecentActivity;
 use anyhow::{bail, Result};
@@ -949,18 +949,15 @@ fn world_sample<'a, T>(
     }
 }
 
-/// A sample of a topic the match-maker reads, with its sender.
-type Sample<T> = Result<(T, Participant), Reject>;
-
 /// An input of the match-maker node.
 pub enum Input {
-    Episode(Sample<rm::Episode>),
-    Request(Sample<rm::RideRequest>),
-    Driver(Sample<rm::DriverState>),
-    Event(Sample<rm::RideEvent>),
-    Tick(Sample<rm::WorldTick>),
+    Episode(Received<rm::Episode>),
+    Request(Received<rm::RideRequest>),
+    Driver(Received<rm::DriverState>),
+    Event(Received<rm::RideEvent>),
+    Tick(Received<rm::WorldTick>),
     /// A snapshot, with this node's own participant (a snapshot for another is not ours).
-    Snapshot(Sample<rm::WorldSnapshot>, Option<Participant>),
+    Snapshot(Received<rm::WorldSnapshot>, Option<Participant>),
 }
 
 /// The match-maker as its node runs it: the samples, then the time (JOINED again while not

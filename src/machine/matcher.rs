@@ -8,7 +8,7 @@ use crate::machine::{Journal, Machine};
 use crate::matching::{solve_batch, MatchParams, Mode, PickupCost};
 use crate::protocol::msgs::ridematch_msgs as rm;
 use crate::protocol::parts::{BatchServer, Serve};
-use crate::protocol::wire::{self, Reject};
+use crate::protocol::wire::{self, Received, Reject};
 use crate::sim::city::RoadNetwork;
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
@@ -212,7 +212,7 @@ impl Serving {
         }
     }
 
-    pub fn on_episode(&mut self, m: Sample<rm::Episode>, j: &mut Journal) {
+    pub fn on_episode(&mut self, m: Received<rm::Episode>, j: &mut Journal) {
         match m {
             Ok((e, from)) if self.owners.nonce().is_some() => match self.owners.episode(from, &e) {
                 Ok(wire::EpisodeNews::HandedOver) => j.info(format!(
@@ -244,7 +244,12 @@ impl Serving {
 
     /// A match_maker's progress: its JOINED picks the episode to serve; with `once`, the DONE of
     /// the served episode's match_maker ends the service.
-    pub fn on_progress(&mut self, m: Sample<rm::Progress>, once: bool, j: &mut Journal) -> Served {
+    pub fn on_progress(
+        &mut self,
+        m: Received<rm::Progress>,
+        once: bool,
+        j: &mut Journal,
+    ) -> Served {
         let Ok((p, from)) = m else {
             return Served::Going;
         };
@@ -269,7 +274,7 @@ impl Serving {
     }
 
     /// A world tick: only the served episode's world counts.
-    pub fn on_tick(&mut self, m: Sample<rm::WorldTick>, once: bool, j: &mut Journal) -> Served {
+    pub fn on_tick(&mut self, m: Received<rm::WorldTick>, once: bool, j: &mut Journal) -> Served {
         match m {
             Ok((t, from)) if self.owners.world(from) == wire::Ownership::Owner => {
                 self.last_tick = Some(t.tick);
@@ -322,12 +327,10 @@ pub enum Input<Id> {
     /// unknown).
     Call(Result<(Id, rm::MatchBatchRequest), Reject>),
     /// Boxed: an episode is far larger than the other inputs.
-    Episode(Box<Sample<rm::Episode>>),
-    Progress(Sample<rm::Progress>),
-    Tick(Sample<rm::WorldTick>),
+    Episode(Box<Received<rm::Episode>>),
+    Progress(Received<rm::Progress>),
+    Tick(Received<rm::WorldTick>),
 }
-
-type Sample<T> = Result<(T, wire::Participant), Reject>;
 
 /// What the matcher node does.
 #[derive(Debug)]

@@ -400,22 +400,20 @@ impl Recorder {
             Sample::Assignments(a) => {
                 older(a.tick, s.confirmed) || s.batch_parts.contains(&(a.tick, a.part))
             }
-            // Taken by `lacked` before.
+            // Made the match-maker's by `as_recorded` before.
             Sample::AppliedDecision(_) | Sample::AppliedAssignments(_) => false,
         }
     }
 
     /// A sample as the bag takes it: the world's copy of a replaced match-maker's decision (or
-    /// batch part) becomes the match-maker's sample when the recorder lacks it (`None`: it holds
-    /// it already, or its tick is confirmed); every other sample is itself.
-    fn lacked(s: &Session, sample: Sample) -> Option<Sample> {
+    /// batch part) becomes the match-maker's sample, unless its tick is confirmed (the recorder
+    /// held it then); every other sample is itself. Whether it is held already is
+    /// [`Recorder::sent_again`]'s to say.
+    fn as_recorded(s: &Session, sample: Sample) -> Option<Sample> {
         let confirmed = |t: u32| s.confirmed.is_some_and(|c| t <= c);
         match sample {
-            Sample::AppliedDecision(d) => (!confirmed(d.tick) && !s.decided.contains_key(&d.tick))
-                .then_some(Sample::Decisions(d)),
-            Sample::AppliedAssignments(a) => (!confirmed(a.tick)
-                && !s.batch_parts.contains(&(a.tick, a.part)))
-            .then_some(Sample::Assignments(a)),
+            Sample::AppliedDecision(d) => (!confirmed(d.tick)).then_some(Sample::Decisions(d)),
+            Sample::AppliedAssignments(a) => (!confirmed(a.tick)).then_some(Sample::Assignments(a)),
             other => Some(other),
         }
     }
@@ -642,16 +640,17 @@ impl Recorder {
                         continue;
                     }
                     let copy = sample.is_worlds_copy();
-                    let Some(sample) = Self::lacked(s, sample) else {
-                        self.journal.handled("applied_copies_held");
+                    let recorded = Self::as_recorded(s, sample);
+                    let Some(sample) = recorded.filter(|x| !Self::sent_again(s, x)) else {
+                        self.journal.handled(if copy {
+                            "applied_copies_held"
+                        } else {
+                            "replayed_duplicates"
+                        });
                         continue;
                     };
                     if copy {
                         self.journal.handled("applied_copies_taken");
-                    }
-                    if Self::sent_again(s, &sample) {
-                        self.journal.handled("replayed_duplicates");
-                        continue;
                     }
                     match &sample {
                         Sample::Requests(r) => {
@@ -680,7 +679,7 @@ impl Recorder {
                             s.batches.insert(a.tick);
                             s.batch_parts.insert((a.tick, a.part));
                         }
-                        // Taken by `lacked` before.
+                        // Made the match-maker's by `as_recorded` before.
                         Sample::AppliedDecision(_) | Sample::AppliedAssignments(_) => {}
                     }
                     // The bag's timeline is simulated time: the message's own stamp, else the

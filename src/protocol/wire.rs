@@ -17,6 +17,9 @@ use thiserror::Error;
 /// node id is what routes).
 pub const MAX_COORDINATE_OFFSET_M: f64 = 250.0;
 
+/// A received sample with its sender, or why it was refused: what every node's machine takes in.
+pub type Received<T> = Result<(T, Participant), Reject>;
+
 /// Why a message from the network was refused.
 #[derive(Debug, Clone, Error, PartialEq)]
 pub enum Reject {
