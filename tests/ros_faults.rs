@@ -774,6 +774,82 @@ fn a_node_whose_dds_loops_die_replaces_its_participant_and_the_episode_stays_exa
     }
 }
 
+/// A ROS 2 peer that discovered the nodes but never sends them its `ros_discovery_info`, as a
+/// Fast DDS peer behaves that lost a node's first endpoints (docs/ROS.md, the one-peer stalls,
+/// cause 5): each node that sees it replaces its participant after 15 s, at most twice for that
+/// peer, then only says so; the episode run afterwards is exact. (The peer is Cyclone DDS with a
+/// silent `ros_discovery_info` writer; it leaves before the world starts.)
+#[test]
+fn a_peer_that_never_hears_a_node_makes_it_replace_its_participant_twice_then_only_warn() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path();
+    let waits = "--startup-timeout 200 --idle-timeout 200";
+    let nodes = [
+        ("matcher", format!("matcher --once --json {waits}")),
+        (
+            "match_maker",
+            format!("match-maker --policy fixed:10 --json {waits}"),
+        ),
+        ("recorder", "recorder --out $O/bag --json".to_string()),
+    ];
+    let mut script = format!(
+        "O={}
+timeout 120 {} tests/python/dds_peer.py unhearing --seconds 62 > $O/peer.json & PEER=$!
+",
+        o.display(),
+        venv_python().display()
+    );
+    for (i, (name, cmd)) in nodes.iter().enumerate() {
+        script += &format!(
+            "$B node {cmd} > $O/{name}.out 2> $O/{name}.err & P{i}=$!
+"
+        );
+    }
+    // Two heals at ~16 s and ~33 s, the warning at ~50 s; the world once the peer has gone.
+    script += "wait $PEER
+sleep 3
+set +e
+        $B node demand-generator --duration 120 --with-recorder --json > $O/world.out 2> $O/world.err; echo $? > $O/world.rc
+";
+    for (i, (name, _)) in nodes.iter().enumerate() {
+        script += &format!(
+            "wait $P{i}; echo $? > $O/{name}.rc
+"
+        );
+    }
+    let (ok, _out, err) = in_netns(&script);
+    assert!(ok, "{err}");
+    let ends = node_ends(
+        o,
+        ["matcher", "match_maker", "recorder", "world"].into_iter(),
+    );
+    let logs: String = ends
+        .iter()
+        .map(|(name, end)| format!("== {name} (rc {})\n{}\n", end.rc, end.err))
+        .collect();
+    let peer: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(o.join("peer.json")).unwrap()).unwrap();
+    assert!(peer["stayed_s"].as_f64().unwrap() >= 62.0, "{peer}");
+    for (name, _) in &nodes {
+        let log = &ends[*name].err;
+        let heals = log.matches("never sent it its ros_discovery_info (that peer lost this participant's first endpoints): replacing it").count();
+        assert_eq!(
+            heals, 2,
+            "{name} replaced its participant {heals} times:\n{logs}"
+        );
+        assert!(
+            log.contains("has not sent its ros_discovery_info")
+                && log.contains("2 new participants did not change that"),
+            "{name} did not say it keeps its participant:\n{logs}"
+        );
+    }
+    assert!(
+        !ends["world"].err.contains("never sent it its"),
+        "the world never met the peer:\n{logs}"
+    );
+    check_episode_is_exact(o, &ends, 120, "after the heals");
+}
+
 /// The stop signals go to one thread: SIGUSR1 is logged and ignored (the matcher serves on),
 /// SIGHUP stops a serving matcher cleanly (exit 0, as SIGTERM and SIGINT do), and a node still
 /// starting up (a match-maker waiting for its matcher) ends at once on SIGTERM with 128 + 15.

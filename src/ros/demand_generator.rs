@@ -72,7 +72,7 @@ fn serve(
     at: &mut Position,
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
 ) -> Result<()> {
-    let (ctx, threads) = ros.context(NODE)?;
+    let (ctx, watch) = ros.context(NODE)?;
     let mut node = ros.node(&ctx, NODE, &parameters(setup, opts))?;
     let out = Writers::new(&mut node, ros)?;
     let sub_decisions = subscription::<rm::MatchDecision>(&mut node, &topics::DECISIONS)?;
@@ -87,7 +87,7 @@ fn serve(
     ];
     let on_shutdown = super::lifecycle::OnShutdown::AtNextEpisode;
     let roles = (rm::Progress::ROLE_WORLD, &peers[..]);
-    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (threads, keep))?;
+    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (watch, keep))?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     // Configured and activated first (a managed world), then it looks for its peers.
     if at.running.is_none() && !lifecycle.wait_until_active(log) {

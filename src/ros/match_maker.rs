@@ -91,7 +91,7 @@ fn serve(
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
     report: &mut impl FnMut(&EpisodeSummary),
 ) -> Result<()> {
-    let (ctx, threads) = ros.context(NODE)?;
+    let (ctx, watch) = ros.context(NODE)?;
     let episodes = ParameterValue::Integer(opts.episodes.map_or(0, |n| n as i64));
     let params = [
         ("policy", ParameterValue::String(opts.policy.clone())),
@@ -109,7 +109,7 @@ fn serve(
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCHER][..],
     );
     let on_shutdown = super::lifecycle::OnShutdown::Terminate;
-    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (threads, keep))?;
+    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (watch, keep))?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     if !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before any episode");

@@ -47,7 +47,7 @@ fn serve(
     counters: &mut Counters,
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
 ) -> Result<()> {
-    let (ctx, threads) = ros.context(NODE)?;
+    let (ctx, watch) = ros.context(NODE)?;
     let exit_after_episode = ParameterValue::Boolean(once.is_some());
     let mut node = ros.node(&ctx, NODE, &[("exit_after_episode", exit_after_episode)])?;
     let server = super::match_batch_server(&mut node, ros)?;
@@ -59,7 +59,7 @@ fn serve(
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER][..],
     );
     let on_shutdown = super::lifecycle::OnShutdown::Terminate;
-    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (threads, keep))?;
+    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (watch, keep))?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     if !lifecycle.wait_until_active(log) {
         log.info("shut down (lifecycle) before serving");

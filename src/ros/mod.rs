@@ -180,7 +180,7 @@ impl RosOptions {
     /// DDS threads it started (for [`start_node`]'s watch). The threads inherit a mask that
     /// blocks the stop signals ([`signals`]), and an interrupted wait does not end their loops
     /// ([`poll_guard`]).
-    pub fn context(&self, node: &str) -> Result<(Context, watchdog::DdsThreads)> {
+    pub fn context(&self, node: &str) -> Result<(Context, watchdog::Watch)> {
         limit_allocator_arenas();
         show_dds_log();
         signals::block_in_this_thread();
@@ -194,9 +194,16 @@ impl RosOptions {
         }
         let (dp, threads) = watchdog::DdsThreads::started_by(|| builder.build())
             .context("cannot create the DDS participant")?;
+        let participant = dp.clone();
         let ctx =
             Context::from_domain_participant(dp).context("cannot create the ROS 2 context")?;
-        Ok((ctx, threads))
+        Ok((
+            ctx,
+            watchdog::Watch {
+                threads,
+                participant,
+            },
+        ))
     }
 
     /// The keystore: `--keystore`, else (as SROS2 reads them) ROS_SECURITY_KEYSTORE when
@@ -411,6 +418,10 @@ pub enum LostBecause {
     /// exchange that stalls is not repaired (seen: a matcher serving, and a match-maker that
     /// never matched its service), and a new participant starts it afresh.
     NotDiscovered(String),
+    /// A ROS 2 peer discovered this participant but its `ros_discovery_info` never arrived: the
+    /// peer lost this participant's first endpoints ([`watchdog::Unheard`]), so it never lists
+    /// this node nor talks to those endpoints; a new participant is discovered afresh.
+    Unheard { peer: Participant, silent: Duration },
 }
 
 /// How long a node waits for a peer's endpoints on one participant before it tries a new one
@@ -433,6 +444,12 @@ impl std::fmt::Display for LostBecause {
             LostBecause::NotDiscovered(what) => {
                 write!(f, "{what} (its discovery may have stalled)")
             }
+            LostBecause::Unheard { peer, silent } => write!(
+                f,
+                "the ROS 2 participant {peer} discovered it {:.0} s ago but never sent it its {} (that peer lost this participant's first endpoints)",
+                silent.as_secs_f64(),
+                watchdog::ROS_DISCOVERY_TOPIC
+            ),
         }
     }
 }
@@ -452,16 +469,25 @@ pub fn start_node(
     name: &'static str,
     (role, watch): (u8, &'static [u8]),
     on_shutdown: lifecycle::OnShutdown,
-    (threads, keep): (
-        watchdog::DdsThreads,
-        &mut Option<lifecycle::LifecycleHandle>,
-    ),
+    (participant, keep): (watchdog::Watch, &mut Option<lifecycle::LifecycleHandle>),
 ) -> Result<Started> {
     let (stop_tx, stop_rx) = smol::channel::bounded(1);
-    let lost = start_liveliness(node, name, role, watch, threads, stop_rx.clone())?;
-    let lifecycle = lifecycle::serve(node, ros, name, on_shutdown, keep.take(), stop_rx)?;
+    let (lost_tx, lost) = smol::channel::bounded(1);
+    let watchdog::Watch {
+        threads,
+        participant,
+    } = participant;
+    start_liveliness(
+        node,
+        name,
+        (role, watch),
+        threads,
+        (lost_tx.clone(), stop_rx.clone()),
+    )?;
+    let lifecycle = lifecycle::serve(node, ros, name, on_shutdown, keep.take(), stop_rx.clone())?;
     *keep = Some(lifecycle.clone());
     spin(node)?;
+    watch_unheard(node, name, participant, (lost_tx, stop_rx))?;
     let log = NodeLog::new(name, node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
     Ok(Started {
@@ -585,16 +611,17 @@ pub const WATCH_PERIOD: Duration = Duration::from_millis(100);
 fn start_liveliness(
     node: &mut Node,
     name: &'static str,
-    me: u8,
-    watch: &'static [u8],
+    (me, watch): (u8, &'static [u8]),
     threads: watchdog::DdsThreads,
-    stop: smol::channel::Receiver<()>,
-) -> Result<smol::channel::Receiver<ParticipantLost>> {
+    (lost_tx, stop): (
+        smol::channel::Sender<ParticipantLost>,
+        smol::channel::Receiver<()>,
+    ),
+) -> Result<()> {
     let publisher = publisher::<rm::Progress>(node, &crate::protocol::topics::HEARTBEAT)?;
     let subscription = subscription::<rm::Progress>(node, &crate::protocol::topics::HEARTBEAT)?;
     let log = NodeLog::new(name, node);
     let me_name = node.fully_qualified_name();
-    let (lost_tx, lost_rx) = smol::channel::bounded(1);
     if threads.is_empty() {
         log.warn("cannot find this participant's DDS threads (no /proc?): a DDS loop that ends will go unnoticed");
     }
@@ -647,7 +674,107 @@ fn start_liveliness(
             }
         })
         .context("cannot spawn the heartbeat thread")?;
-    Ok(lost_rx)
+    Ok(())
+}
+
+/// How often the ROS 2 participants this one discovered are looked up.
+const UNHEARD_CHECK_PERIOD: Duration = Duration::from_secs(1);
+
+/// Says (on `lost`) that a ROS 2 peer discovered this participant but never sent it its
+/// `ros_discovery_info` within [`watchdog::UNHEARD_LIMIT`] ([`LostBecause::Unheard`]), at most
+/// [`watchdog::MAX_HEALS_PER_UNHEARING_PEER`] times per peer; after that the peer is only logged.
+/// The samples come from the node's own `ros_discovery_info` reader (the context's first
+/// endpoint, the one such a peer lost), through its spinner's status events.
+fn watch_unheard(
+    node: &Node,
+    name: &'static str,
+    participant: rustdds::DomainParticipant,
+    (lost_tx, stop): (
+        smol::channel::Sender<ParticipantLost>,
+        smol::channel::Receiver<()>,
+    ),
+) -> Result<()> {
+    let Some(events) = node.status_receiver() else {
+        anyhow::bail!("the node has no spinner to report discovery events");
+    };
+    let log = NodeLog::new(name, node);
+    // Status events come in bursts while peers start (one per endpoint each creates) into a
+    // channel of 8 that drops what does not fit: a thread of its own takes them as they come.
+    let heard = std::sync::Arc::new(std::sync::Mutex::new(std::collections::HashSet::new()));
+    let heard_by_events = heard.clone();
+    std::thread::Builder::new()
+        .name("discovery-info".into())
+        .spawn(move || {
+            while let Ok(event) = events.recv_blocking() {
+                if let ros2_client::NodeEvent::ParticipantEntities(info) = event {
+                    let mut prefix = [0u8; 12];
+                    prefix.copy_from_slice(&info.gid().as_bytes()[..12]);
+                    heard_by_events
+                        .lock()
+                        .unwrap_or_else(std::sync::PoisonError::into_inner)
+                        .insert(Participant(prefix));
+                }
+            }
+        })
+        .context("cannot spawn the discovery-info thread")?;
+    std::thread::Builder::new()
+        .name("unheard-watch".into())
+        .spawn(move || {
+            let mut unheard = watchdog::Unheard::default();
+            let mut next_check = std::time::Instant::now();
+            while !stop.is_closed() {
+                std::thread::sleep(WATCH_PERIOD);
+                let now = std::time::Instant::now();
+                if now < next_check {
+                    continue;
+                }
+                next_check = now + UNHEARD_CHECK_PERIOD;
+                unheard.present(&ros_peers(&participant), now);
+                for p in heard
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .drain()
+                {
+                    unheard.heard(p);
+                }
+                if let Some((peer, silent)) = unheard.overdue(now, watchdog::UNHEARD_LIMIT) {
+                    if watchdog::blame(peer) {
+                        let lost = ParticipantLost {
+                            why: LostBecause::Unheard { peer, silent },
+                        };
+                        eprintln!("[{name}] {lost}");
+                        let _ = lost_tx.try_send(lost);
+                        return;
+                    }
+                    log.warn(&format!(
+                        "the ROS 2 participant {peer} has not sent its {} for {:.0} s although it was discovered; {} new participants did not change that, so this one stays (is that peer stopped, or not a ROS 2 node?)",
+                        watchdog::ROS_DISCOVERY_TOPIC,
+                        silent.as_secs_f64(),
+                        watchdog::MAX_HEALS_PER_UNHEARING_PEER
+                    ));
+                    unheard.heard(peer);
+                }
+            }
+        })
+        .context("cannot spawn the unheard-watch thread")?;
+    Ok(())
+}
+
+/// The remote participants with a `ros_discovery_info` writer (every ROS 2 participant has one).
+fn ros_peers(dp: &rustdds::DomainParticipant) -> std::collections::HashSet<Participant> {
+    use rustdds::RTPSEntity;
+    let me = dp.guid().prefix;
+    dp.discovered_writers()
+        .into_iter()
+        .filter(|w| w.publication_topic_data.topic_name == watchdog::ROS_DISCOVERY_TOPIC)
+        .map(|w| w.writer_proxy.remote_writer_guid.prefix)
+        .filter(|p| *p != me)
+        .map(|p| {
+            let mut prefix = [0u8; 12];
+            prefix.copy_from_slice(&p.as_ref()[..12]);
+            Participant(prefix)
+        })
+        .collect()
 }
 
 /// The request/reply QoS of `MatchBatch`.

@@ -78,7 +78,7 @@ fn serve(
     report: &mut impl FnMut(&Outcome),
 ) -> Result<()> {
     let (idle_timeout, episodes) = (opts.idle_timeout, opts.episodes);
-    let (ctx, threads) = ros.context(NODE)?;
+    let (ctx, watch) = ros.context(NODE)?;
     let bags_dir = ParameterValue::String(opts.bags_dir.display().to_string());
     let mut node = ros.node(&ctx, NODE, &[("bags_dir", bags_dir)])?;
     let subs = Readers::new(&mut node)?;
@@ -88,7 +88,7 @@ fn serve(
         &[rm::Progress::ROLE_WORLD, rm::Progress::ROLE_MATCH_MAKER][..],
     );
     let on_shutdown = super::lifecycle::OnShutdown::Terminate;
-    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (threads, keep))?;
+    let up = super::start_node(&mut node, ros, NODE, roles, on_shutdown, (watch, keep))?;
     let (lifecycle, log) = (&up.lifecycle, &up.log);
     let mut rec = Recorder::new(Config {
         node: node.fully_qualified_name(),

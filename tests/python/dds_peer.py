@@ -32,6 +32,10 @@ Scenarios (each prints one JSON object on stdout; the Rust test asserts on it):
   flood                a foreign participant that floods a real episode: 100,000 valid-looking
                        requests and 100,000 decisions for far-future ticks before it starts, as
                        many again at tick 100. Prints what it sent.
+  unhearing            a participant that looks like a ROS 2 one (a ros_discovery_info writer
+                       and reader) but never sends its ros_discovery_info, as a Fast DDS peer
+                       that lost a node's first endpoints behaves towards that node; it stays
+                       for --seconds. Prints how long it stayed.
 
 Run inside the test's network namespace; discovery is configured for loopback unicast.
 """
@@ -773,13 +777,29 @@ def outsider(peer, seconds=12.0):
     print(json.dumps({"received": got, "matched_writers": matched, "sent": sent}))
 
 
+def unhearing(peer, seconds):
+    """A ros_discovery_info writer and reader that never write (the type only needs its name:
+    nothing is ever sent), kept for `seconds`."""
+    info = types.new_class("ParticipantEntitiesInfo", (IdlStruct,),
+                           {"typename": "rmw_dds_common::msg::dds_::ParticipantEntitiesInfo_"},
+                           lambda ns: ns.update({"__annotations__": {"gid": T.array[T.uint8, 16]}}))
+    topic = Topic(peer.dp, "ros_discovery_info", info)
+    endpoints = (DataWriter(peer.dp, topic, qos=peer.latched), DataReader(peer.dp, topic, qos=peer.latched))
+    started = time.time()
+    time.sleep(seconds)
+    print(json.dumps({"stayed_s": round(time.time() - started, 1), "endpoints": len(endpoints)}))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("scenario", choices=["crafted-world", "observer", "crafted-match-maker", "intruder", "flood",
-                                         "fuzz-world", "fuzz-match-maker", "big-batch", "outsider"])
+                                         "fuzz-world", "fuzz-match-maker", "big-batch", "outsider", "unhearing"])
     ap.add_argument("--domain", type=int, default=0)
+    ap.add_argument("--seconds", type=float, default=60.0, help="how long `unhearing` stays")
     a = ap.parse_args()
     peer = Peer(a.domain)
+    if a.scenario == "unhearing":
+        return unhearing(peer, a.seconds)
     {"crafted-world": crafted_world, "observer": observer, "crafted-match-maker": crafted_match_maker,
      "intruder": intruder, "flood": flood, "fuzz-world": fuzz_world, "fuzz-match-maker": fuzz_match_maker,
      "big-batch": big_batch, "outsider": outsider}[a.scenario](peer)

@@ -40,7 +40,16 @@ def main():
     node = Node("rclpy_peer", parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)])
     # Before subscribing (the world waits for this peer's readers, so every node is up): the
     # graph, every writer with its node and type hash, and each node's parameters.
-    spin_until(node, lambda: set(NODES) <= {n for n, _ in node.get_node_names_and_namespaces()}, 60)
+    # When each node's name first appeared (seconds from start), for the test's failure message.
+    seen_at = {}
+
+    def all_named():
+        now = round(time.monotonic() - started, 1)
+        for n, _ns in node.get_node_names_and_namespaces():
+            seen_at.setdefault(n, now)
+        return set(NODES) <= set(seen_at)
+
+    spin_until(node, all_named, 60)
     # A writer shows up (DDS discovery) before the node it belongs to is known (ros_discovery_info
     # comes separately): wait until every topic's writers are attributed to a node.
     def attributed(t):
@@ -113,6 +122,7 @@ def main():
     print(json.dumps({
         "before_subscribing_s": round(before_subscribing_s, 1),
         "nodes": names,
+        "nodes_seen_at_s": seen_at,
         "writers": writers,
         "parameters": params,
         "parameter_attempts": param_attempts,
