@@ -232,17 +232,29 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
     let tmp = tempfile::tempdir().unwrap();
     // The peer reads the graph and every node's parameters before it subscribes (each service
     // call bounded at 2 × 10 s, asked up to 3 times): the world waits for its readers longer than
-    // the default 30 s.
+    // the default 30 s. It joins once the three nodes are up and have made their endpoints (2 s
+    // after the last says it is ready): Fast DDS 3.2.3 may never learn endpoints whose discovery
+    // samples reach it behind newer ones of several participants (docs/ROS.md, the one-peer
+    // stalls, cause 5), which happens when it joins while they are still being made.
     let script = format!(
-        "$B node matcher & M=$!\n$B node match-maker --policy fixed:30 & P=$!\n$B node recorder --out {t}/bag & R=$!\n\
+        "$B node matcher 2> {t}/matcher.err & M=$!\n$B node match-maker --policy fixed:30 2> {t}/match_maker.err & P=$!\n\
+         $B node recorder --out {t}/bag 2> {t}/recorder.err & R=$!\n\
+         for i in $(seq 1 300); do [ $(cat {t}/*.err | grep -c 'ready as') -ge 3 ] && break; sleep 0.1; done\nsleep 2\n\
          env -u LD_LIBRARY_PATH {env} {v}/bin/python tests/python/rclpy_peer.py > {t}/peer.json & PEER=$!\n\
-         $B node demand-generator --duration 120 --json --with-recorder --extra-readers 1 --startup-timeout 240 > {t}/world.json\n\
+         $B node demand-generator --duration 120 --json --with-recorder --extra-readers 1 --startup-timeout 240 > {t}/world.json 2> {t}/world.err\n\
          wait $PEER; kill $M; wait $P $R",
         t = tmp.path().display(),
         v = venv.display()
     );
     let (ok, _out, err) = in_netns(&script);
-    assert!(ok, "rclpy episode failed:\n{err}");
+    let logs: String = ["matcher", "match_maker", "recorder", "world"]
+        .iter()
+        .map(|n| {
+            let log = std::fs::read_to_string(tmp.path().join(format!("{n}.err")));
+            format!("== {n}\n{}\n", log.unwrap_or_default())
+        })
+        .collect();
+    assert!(ok, "rclpy episode failed:\n{err}\n{logs}");
     let peer: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tmp.path().join("peer.json")).unwrap())
             .unwrap();
@@ -258,8 +270,9 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
     for n in ["demand_generator", "match_maker", "matcher", "recorder"] {
         assert!(
             peer["nodes"].as_array().unwrap().iter().any(|x| x == n),
-            "{n} not seen: {}",
-            peer["nodes"]
+            "{n} not seen: {} (first seen at, s: {})\n{logs}",
+            peer["nodes"],
+            peer["nodes_seen_at_s"]
         );
     }
     for t in ridematch::protocol::topics::RECORDED {

@@ -195,6 +195,8 @@ impl RosOptions {
         let (dp, threads) = watchdog::DdsThreads::started_by(|| builder.build())
             .context("cannot create the DDS participant")?;
         let participant = dp.clone();
+        let discovery_info = watchdog::discovery_info_reader(&dp)
+            .context("cannot create the ros_discovery_info watch")?;
         let ctx =
             Context::from_domain_participant(dp).context("cannot create the ROS 2 context")?;
         Ok((
@@ -202,6 +204,7 @@ impl RosOptions {
             watchdog::Watch {
                 threads,
                 participant,
+                discovery_info,
             },
         ))
     }
@@ -419,8 +422,8 @@ pub enum LostBecause {
     /// never matched its service), and a new participant starts it afresh.
     NotDiscovered(String),
     /// A ROS 2 peer discovered this participant but its `ros_discovery_info` never arrived: the
-    /// peer lost this participant's first endpoints ([`watchdog::Unheard`]), so it never lists
-    /// this node nor talks to those endpoints; a new participant is discovered afresh.
+    /// peer lost this participant's first subscriptions ([`watchdog::Unheard`]), so it never
+    /// talks to them; a new participant is discovered afresh.
     Unheard { peer: Participant, silent: Duration },
 }
 
@@ -476,6 +479,7 @@ pub fn start_node(
     let watchdog::Watch {
         threads,
         participant,
+        discovery_info,
     } = participant;
     start_liveliness(
         node,
@@ -487,7 +491,12 @@ pub fn start_node(
     let lifecycle = lifecycle::serve(node, ros, name, on_shutdown, keep.take(), stop_rx.clone())?;
     *keep = Some(lifecycle.clone());
     spin(node)?;
-    watch_unheard(node, name, participant, (lost_tx, stop_rx))?;
+    watch_unheard(
+        node,
+        name,
+        (participant, discovery_info),
+        (lost_tx, stop_rx),
+    )?;
     let log = NodeLog::new(name, node);
     log.info(&format!("ready as {}", node.fully_qualified_name()));
     Ok(Started {
@@ -680,43 +689,21 @@ fn start_liveliness(
 /// How often the ROS 2 participants this one discovered are looked up.
 const UNHEARD_CHECK_PERIOD: Duration = Duration::from_secs(1);
 
-/// Says (on `lost`) that a ROS 2 peer discovered this participant but never sent it its
-/// `ros_discovery_info` within [`watchdog::UNHEARD_LIMIT`] ([`LostBecause::Unheard`]), at most
-/// [`watchdog::MAX_HEALS_PER_UNHEARING_PEER`] times per peer; after that the peer is only logged.
-/// The samples come from the node's own `ros_discovery_info` reader (the context's first
-/// endpoint, the one such a peer lost), through its spinner's status events.
+/// Says (on `lost`) that a ROS 2 peer discovered this participant but none of its
+/// `ros_discovery_info` samples reached it within [`watchdog::UNHEARD_LIMIT`]
+/// ([`LostBecause::Unheard`]), at most [`watchdog::MAX_HEALS_PER_UNHEARING_PEER`] times per
+/// peer; after that the peer is only logged. The samples come from the participant's own
+/// [`watchdog::DiscoveryInfoReader`].
 fn watch_unheard(
     node: &Node,
     name: &'static str,
-    participant: rustdds::DomainParticipant,
+    (participant, mut samples): (rustdds::DomainParticipant, watchdog::DiscoveryInfoReader),
     (lost_tx, stop): (
         smol::channel::Sender<ParticipantLost>,
         smol::channel::Receiver<()>,
     ),
 ) -> Result<()> {
-    let Some(events) = node.status_receiver() else {
-        anyhow::bail!("the node has no spinner to report discovery events");
-    };
     let log = NodeLog::new(name, node);
-    // Status events come in bursts while peers start (one per endpoint each creates) into a
-    // channel of 8 that drops what does not fit: a thread of its own takes them as they come.
-    let heard = std::sync::Arc::new(std::sync::Mutex::new(std::collections::HashSet::new()));
-    let heard_by_events = heard.clone();
-    std::thread::Builder::new()
-        .name("discovery-info".into())
-        .spawn(move || {
-            while let Ok(event) = events.recv_blocking() {
-                if let ros2_client::NodeEvent::ParticipantEntities(info) = event {
-                    let mut prefix = [0u8; 12];
-                    prefix.copy_from_slice(&info.gid().as_bytes()[..12]);
-                    heard_by_events
-                        .lock()
-                        .unwrap_or_else(std::sync::PoisonError::into_inner)
-                        .insert(Participant(prefix));
-                }
-            }
-        })
-        .context("cannot spawn the discovery-info thread")?;
     std::thread::Builder::new()
         .name("unheard-watch".into())
         .spawn(move || {
@@ -724,19 +711,18 @@ fn watch_unheard(
             let mut next_check = std::time::Instant::now();
             while !stop.is_closed() {
                 std::thread::sleep(WATCH_PERIOD);
+                // Undecodable samples say nothing about their sender here: skipped.
+                while let Ok(Some(sample)) = samples.take_next_sample() {
+                    let mut prefix = [0u8; 12];
+                    prefix.copy_from_slice(sample.sample_info().writer_guid().prefix.as_ref());
+                    unheard.heard(Participant(prefix));
+                }
                 let now = std::time::Instant::now();
                 if now < next_check {
                     continue;
                 }
                 next_check = now + UNHEARD_CHECK_PERIOD;
                 unheard.present(&ros_peers(&participant), now);
-                for p in heard
-                    .lock()
-                    .unwrap_or_else(std::sync::PoisonError::into_inner)
-                    .drain()
-                {
-                    unheard.heard(p);
-                }
                 if let Some((peer, silent)) = unheard.overdue(now, watchdog::UNHEARD_LIMIT) {
                     if watchdog::blame(peer) {
                         let lost = ParticipantLost {

@@ -84,12 +84,51 @@ impl DdsThreads {
     }
 }
 
-/// What a node watches its participant by: the DDS threads its build started and the
-/// participant itself (a handle; the watch lets it go within a `WATCH_PERIOD` of the node's stop,
-/// so a replaced participant does not linger).
+/// What a node watches its participant by: the DDS threads its build started, the participant
+/// itself (a handle; the watch lets it go within a `WATCH_PERIOD` of the node's stop, so a
+/// replaced participant does not linger) and its [`DiscoveryInfoReader`].
 pub struct Watch {
     pub threads: DdsThreads,
     pub participant: rustdds::DomainParticipant,
+    pub discovery_info: DiscoveryInfoReader,
+}
+
+/// A `ros_discovery_info` sample, of which only its sender matters here: none of its content is
+/// read (so a peer's distribution or a malformed sample makes no difference).
+#[derive(serde::Deserialize)]
+pub struct AnySample {}
+
+/// This participant's own reader of `ros_discovery_info`, created before anything else on it (so
+/// its discovery sample is the first subscription it announces: the one a peer that lost a
+/// block of them always lost) with a history deep enough that no peer's sample is lost in a
+/// burst (ros2-client's own reader keeps the last sample of all writers together).
+pub type DiscoveryInfoReader =
+    rustdds::no_key::DataReader<AnySample, rustdds::CDRDeserializerAdapter<AnySample>>;
+
+/// Creates [`DiscoveryInfoReader`] on a new participant: reliable, transient-local (a peer's
+/// last sample arrives on matching), 64 deep.
+pub fn discovery_info_reader(
+    dp: &rustdds::DomainParticipant,
+) -> Result<DiscoveryInfoReader, rustdds::dds::CreateError> {
+    use rustdds::policy::{Durability, History, Reliability};
+    let qos = rustdds::QosPolicyBuilder::new()
+        .durability(Durability::TransientLocal)
+        .reliability(Reliability::Reliable {
+            max_blocking_time: rustdds::Duration::ZERO,
+        })
+        .history(History::KeepLast { depth: 64 })
+        .build();
+    let topic = dp.create_topic(
+        ROS_DISCOVERY_TOPIC.to_string(),
+        "rmw_dds_common::msg::dds_::ParticipantEntitiesInfo_".to_string(),
+        &qos,
+        rustdds::TopicKind::NoKey,
+    )?;
+    dp.create_subscriber(&qos)?
+        .create_datareader_no_key::<AnySample, rustdds::CDRDeserializerAdapter<AnySample>>(
+            &topic,
+            Some(qos.clone()),
+        )
 }
 
 /// The DDS topic on which every ROS 2 participant says which nodes it holds (`rmw_dds_common`'s
@@ -109,8 +148,7 @@ pub const MAX_HEALS_PER_UNHEARING_PEER: u32 = 2;
 /// The remote ROS 2 participants this participant discovered (they have a
 /// `ros_discovery_info` writer) and whether their `ros_discovery_info` ever reached it.
 ///
-/// Why it matters: a peer's reader that matched this participant's `ros_discovery_info` writer
-/// is the same peer that matched its other early endpoints. Fast DDS 3.2 can lose a block of a
+/// Why it matters: Fast DDS 3.2 can lose a block of a
 /// participant's discovery data for good when it arrives out of order (an endpoint created while
 /// the peer was catching up on the older ones; the older ones then sit unprocessed in its reader
 /// history, acknowledged); the block always holds the context's first endpoints, among them its
