@@ -419,12 +419,16 @@ fn type_hashes_equal_the_rosidl_generators() {
 fn rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes() {
     let (venv, env) = rclpy_env();
     let tmp = tempfile::tempdir().unwrap();
+    // The peer joins once the three nodes are up (see the rclpy test above: a Fast DDS peer that
+    // joins while several nodes are still making endpoints may never learn some of them). A
+    // matcher the peer could not shut down is stopped 30 s after it, and the test says so.
     let script = format!(
         "$B node matcher 2> {t}/m.err & M=$!\n\
          $B node match-maker --policy fixed:30 --episodes forever --lifecycle 2> {t}/mm.err & P=$!\n\
          $B node demand-generator --mode hailing --duration 120 --warmup 0 --drain off --seed 1 --episode 0 --json --lifecycle > {t}/world.json 2> {t}/w.err & W=$!\n\
+         for i in $(seq 1 300); do [ $(cat {t}/*.err | grep -c 'ready as') -ge 3 ] && break; sleep 0.1; done\nsleep 2\n\
          env -u LD_LIBRARY_PATH {env} {v}/bin/python tests/python/lifecycle_peer.py > {t}/peer.json\n\
-         wait $W\nwait $P\nwait $M",
+         wait $W\nwait $P\n(sleep 30; kill $M 2>/dev/null) &\nset +e\nwait $M",
         t = tmp.path().display(),
         v = venv.display()
     );
