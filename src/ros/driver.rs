@@ -63,6 +63,36 @@ pub async fn drive<'a, M: Machine>(
     inputs: &mut Inputs<'a, M::Input>,
     stops: &mut (impl FusedStream<Item = Stop> + Unpin),
     log: &impl Fn(Vec<LogLine>),
+    carry_out: impl AsyncFnMut(&mut M, M::Output) -> Result<Flow>,
+) -> Result<Ended> {
+    match steps(machine, inputs, stops, log, carry_out).await {
+        Err(e) => Err(the_loss_behind(stops, e)),
+        ended => ended,
+    }
+}
+
+/// An error met while the participant was being lost is that loss: a call that timed out because
+/// the participant died meanwhile (the node waits in `carry_out` for a MatchBatch reply, say,
+/// while its watch reports the loss) must heal the node, not end it. The error is kept in the
+/// message.
+fn the_loss_behind(
+    stops: &mut (impl FusedStream<Item = Stop> + Unpin),
+    e: anyhow::Error,
+) -> anyhow::Error {
+    match stops.next().now_or_never() {
+        Some(Some(Stop::ParticipantLost(lost))) => {
+            let why = format!("{lost} (what failed meanwhile: {e:#})");
+            anyhow::Error::new(lost).context(why)
+        }
+        _ => e,
+    }
+}
+
+async fn steps<'a, M: Machine>(
+    machine: &mut M,
+    inputs: &mut Inputs<'a, M::Input>,
+    stops: &mut (impl FusedStream<Item = Stop> + Unpin),
+    log: &impl Fn(Vec<LogLine>),
     mut carry_out: impl AsyncFnMut(&mut M, M::Output) -> Result<Flow>,
 ) -> Result<Ended> {
     let mut last_input = Instant::now();
@@ -248,6 +278,58 @@ mod tests {
         let (ended, _, done, _) = run(Toy::default(), vec![vec![1, 2, 3]], true, vec![], Some(2));
         assert_eq!(ended.unwrap(), Ended::Done);
         assert_eq!(done, vec![1, 2, 3]);
+    }
+
+    /// A carry-out that fails after the participant was reported lost (a service call that timed
+    /// out because the participant died under it) ends the loop with the loss, which heals.
+    #[test]
+    fn a_failure_while_the_participant_was_being_lost_is_the_loss() {
+        let mut toy = Toy::default();
+        let mut subscribed = inputs(vec![input(
+            futures::stream::iter(vec![1]).chain(futures::stream::pending()),
+            |i| i,
+        )]);
+        let (lost_tx, lost_rx) = smol::channel::unbounded();
+        let mut stops = Box::pin(lost_rx).fuse();
+        let ended = smol::block_on(drive(
+            &mut toy,
+            &mut subscribed,
+            &mut stops,
+            &|_| {},
+            async |_: &mut Toy, _| {
+                lost_tx
+                    .try_send(Stop::ParticipantLost(super::super::ParticipantLost {
+                        why: super::super::LostBecause::ThreadsEnded(vec!["RustDDS test".into()]),
+                    }))
+                    .unwrap();
+                anyhow::bail!("no MatchBatch answer")
+            },
+        ));
+        let e = ended.unwrap_err();
+        assert!(
+            e.downcast_ref::<super::super::ParticipantLost>().is_some(),
+            "{e:#}"
+        );
+        assert!(
+            format!("{e}").contains("what failed meanwhile: no MatchBatch answer"),
+            "{e}"
+        );
+        // Without a loss, the failure is the error.
+        let mut toy = Toy::default();
+        let mut subscribed = inputs(vec![input(
+            futures::stream::iter(vec![1]).chain(futures::stream::pending()),
+            |i| i,
+        )]);
+        let mut stops = futures::stream::pending::<Stop>().fuse();
+        let e = smol::block_on(drive(
+            &mut toy,
+            &mut subscribed,
+            &mut stops,
+            &|_| {},
+            async |_: &mut Toy, _| -> Result<Flow> { anyhow::bail!("no MatchBatch answer") },
+        ))
+        .unwrap_err();
+        assert!(e.downcast_ref::<super::super::ParticipantLost>().is_none());
     }
 
     #[test]
