@@ -203,6 +203,17 @@ fn a_cyclone_dds_reader_sees_every_message_and_can_call_match_batch() {
     assert_eq!(peer["service"]["assignments"].as_u64(), Some(20));
 }
 
+/// A script line that waits until three nodes logging to `<dir>/*.err` have said `ready as` (at
+/// most 30 s), then 2 s more: an rclpy peer started then finds their endpoints made (a Fast DDS
+/// peer that joins while several nodes are still making them may never learn some: docs/ROS.md,
+/// the one-peer stalls, cause 5).
+fn three_nodes_up(dir: &std::path::Path) -> String {
+    format!(
+        "for i in $(seq 1 300); do [ $(cat {}/*.err | grep -c 'ready as') -ge 3 ] && break; sleep 0.1; done\nsleep 2\n",
+        dir.display()
+    )
+}
+
 /// The rclpy venv and the environment its peers run in (docs/ROS.md's "rclpy" recipe):
 /// `ridematch_msgs` from build/msg-install, Fast DDS as the RMW. Run it under
 /// `env -u LD_LIBRARY_PATH` so the torch libraries stay out of the peer.
@@ -232,19 +243,17 @@ fn a_genuine_rclpy_node_sees_everything_and_matches_like_the_cli() {
     let tmp = tempfile::tempdir().unwrap();
     // The peer reads the graph and every node's parameters before it subscribes (each service
     // call bounded at 2 × 10 s, asked up to 3 times): the world waits for its readers longer than
-    // the default 30 s. It joins once the three nodes are up and have made their endpoints (2 s
-    // after the last says it is ready): Fast DDS 3.2.3 may never learn endpoints whose discovery
-    // samples reach it behind newer ones of several participants (docs/ROS.md, the one-peer
-    // stalls, cause 5), which happens when it joins while they are still being made.
+    // the default 30 s. It joins once the three nodes are up ([`three_nodes_up`]).
     let script = format!(
         "$B node matcher 2> {t}/matcher.err & M=$!\n$B node match-maker --policy fixed:30 2> {t}/match_maker.err & P=$!\n\
          $B node recorder --out {t}/bag 2> {t}/recorder.err & R=$!\n\
-         for i in $(seq 1 300); do [ $(cat {t}/*.err | grep -c 'ready as') -ge 3 ] && break; sleep 0.1; done\nsleep 2\n\
+         {up}\
          env -u LD_LIBRARY_PATH {env} {v}/bin/python tests/python/rclpy_peer.py > {t}/peer.json & PEER=$!\n\
          $B node demand-generator --duration 120 --json --with-recorder --extra-readers 1 --startup-timeout 240 > {t}/world.json 2> {t}/world.err\n\
          wait $PEER; kill $M; wait $P $R",
         t = tmp.path().display(),
-        v = venv.display()
+        v = venv.display(),
+        up = three_nodes_up(tmp.path())
     );
     let (ok, _out, err) = in_netns(&script);
     let logs: String = ["matcher", "match_maker", "recorder", "world"]
@@ -419,18 +428,18 @@ fn type_hashes_equal_the_rosidl_generators() {
 fn rclpy_lifecycle_clients_configure_activate_and_shut_down_the_nodes() {
     let (venv, env) = rclpy_env();
     let tmp = tempfile::tempdir().unwrap();
-    // The peer joins once the three nodes are up (see the rclpy test above: a Fast DDS peer that
-    // joins while several nodes are still making endpoints may never learn some of them). A
-    // matcher the peer could not shut down is stopped 30 s after it, and the test says so.
+    // The peer joins once the three nodes are up ([`three_nodes_up`]). A matcher the peer could
+    // not shut down is stopped 30 s after it, and the test says so.
     let script = format!(
         "$B node matcher 2> {t}/m.err & M=$!\n\
          $B node match-maker --policy fixed:30 --episodes forever --lifecycle 2> {t}/mm.err & P=$!\n\
          $B node demand-generator --mode hailing --duration 120 --warmup 0 --drain off --seed 1 --episode 0 --json --lifecycle > {t}/world.json 2> {t}/w.err & W=$!\n\
-         for i in $(seq 1 300); do [ $(cat {t}/*.err | grep -c 'ready as') -ge 3 ] && break; sleep 0.1; done\nsleep 2\n\
+         {up}\
          env -u LD_LIBRARY_PATH {env} {v}/bin/python tests/python/lifecycle_peer.py > {t}/peer.json\n\
          wait $W\nwait $P\n(sleep 30; kill $M 2>/dev/null) &\nset +e\nwait $M",
         t = tmp.path().display(),
-        v = venv.display()
+        v = venv.display(),
+        up = three_nodes_up(tmp.path())
     );
     let (ok, _out, err) = in_netns(&script);
     let read = |f: &str| std::fs::read_to_string(tmp.path().join(f)).unwrap_or_default();

@@ -472,7 +472,7 @@ pub fn start_node(
     name: &'static str,
     (role, watch): (u8, &'static [u8]),
     on_shutdown: lifecycle::OnShutdown,
-    (participant, keep): (watchdog::Watch, &mut Option<lifecycle::LifecycleHandle>),
+    (watched, keep): (watchdog::Watch, &mut Option<lifecycle::LifecycleHandle>),
 ) -> Result<Started> {
     let (stop_tx, stop_rx) = smol::channel::bounded(1);
     let (lost_tx, lost) = smol::channel::bounded(1);
@@ -480,7 +480,7 @@ pub fn start_node(
         threads,
         participant,
         discovery_info,
-    } = participant;
+    } = watched;
     start_liveliness(
         node,
         name,
