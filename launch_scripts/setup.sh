@@ -85,13 +85,14 @@ ensure_ros_peer() {
 }
 
 # Two feature sets share one target dir (dependencies are built once for both):
-#   lean  `ros,security`     the nodes (DDS Security available with --keystore), simulation,
-#                            evaluation, learned policies (inference is pure Rust); what the main
-#                            job and most scripts need, no torch anywhere.
-#   full  `rl,ros,security`  adds the PPO trainer on libtorch (PyTorch 2.15.0 from the venv).
+#   lean  `ros,security,live`     the nodes (DDS Security available with --keystore, the
+#                                 recorder's live view with --live), simulation, evaluation,
+#                                 learned policies (inference is pure Rust); what the main job and
+#                                 most scripts need, no torch anywhere.
+#   full  `rl,ros,security,live`  adds the PPO trainer on libtorch (PyTorch 2.15.0 from the venv).
 # Switching between them relinks only ridematch itself.
-LEAN_FEATURES="ros,security"
-FULL_FEATURES="rl,ros,security"
+LEAN_FEATURES="ros,security,live"
+FULL_FEATURES="rl,ros,security,live"
 
 # build_release [lean|full]
 build_release() {

@@ -20,6 +20,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/NodeCounters.msg"
   "msg/Progress.msg"
   "msg/WorldSnapshot.msg"
+  "msg/RideStats.msg"
   "srv/MatchBatch.srv"
   DEPENDENCIES builtin_interfaces
 )

@@ -61,6 +61,7 @@ macro_rules! choices {
 pub mod bag;
 pub mod data;
 pub mod eval;
+pub mod live;
 pub mod machine;
 pub mod matching;
 pub mod policy;

@@ -175,18 +175,16 @@ fn repair(path: &Path, messages: &[BagMessage]) -> Result<()> {
 
 impl BagWriter {
     /// The bag of a recorder: a new one in `dir`, or (`resume`) the next file of the one there,
-    /// with a channel for every topic of [`crate::protocol::topics::RECORDED`] (in its order) and then
-    /// `/ride/map`.
+    /// with a channel for every topic of [`crate::protocol::topics::bag_topics`], in its order.
     pub fn for_recording(dir: &Path, resume: bool) -> Result<Self> {
         let mut writer = if resume {
             BagWriter::resume(dir)?
         } else {
             BagWriter::create(dir)?
         };
-        for t in crate::protocol::topics::RECORDED {
+        for t in crate::protocol::topics::bag_topics() {
             writer.add_topic(t)?;
         }
-        writer.add_topic(&crate::protocol::topics::MAP)?;
         Ok(writer)
     }
 

@@ -84,6 +84,19 @@ pub struct RecorderArgs {
     /// Print each bag's outcome (bag, messages per topic, counters, complete) as a JSON line.
     #[arg(long)]
     pub json: bool,
+    /// Stream everything recorded, live, to Foxglove or Lichtblick over WebSocket (the Foxglove
+    /// WebSocket protocol) on simulated time: PORT (on 127.0.0.1) or ADDR:PORT, e.g. 8765.
+    /// Needs a build with `--features live`.
+    #[arg(long, value_name = "ADDR:PORT", value_parser = ridematch::live::parse_addr)]
+    pub live: Option<std::net::SocketAddr>,
+    /// Per viewer, hold at most this many messages for a viewer that reads slower than the
+    /// episode runs; beyond it the oldest are dropped (and counted).
+    #[arg(long, default_value_t = ridematch::live::Limits::default().messages as u64, value_parser = clap::value_parser!(u64).range(1..))]
+    pub live_queue: u64,
+    /// With --keystore, let --live listen beyond loopback (its WebSocket is neither
+    /// authenticated nor encrypted).
+    #[arg(long, requires = "live")]
+    pub live_allow_remote: bool,
 }
 
 #[derive(Args)]
@@ -389,8 +402,19 @@ fn recorder(a: RecorderArgs) -> Result<()> {
         episodes,
         max_bag_duration,
         json,
+        live,
+        live_queue,
+        live_allow_remote,
     } = a;
     let r = flags.options();
+    let live = live.map(|addr| ridematch::live::LiveOptions {
+        addr,
+        limits: ridematch::live::Limits {
+            messages: live_queue as usize,
+            ..Default::default()
+        },
+        allow_remote: live_allow_remote,
+    });
     ros::recorder::run(
         &r,
         &ros::recorder::Options {
@@ -399,6 +423,7 @@ fn recorder(a: RecorderArgs) -> Result<()> {
             idle_timeout: Duration::from_secs_f64(idle_timeout),
             episodes: episodes.0,
             max_bag_duration_s: max_bag_duration,
+            live,
         },
         |o| {
             let rss = ros::rss_mb();

@@ -142,6 +142,8 @@ fn channel(t: &topics::Topic) -> usize {
 
 /// The channel of `/ride/map`, after the recorded topics.
 pub const MAP_CHANNEL: usize = topics::RECORDED.len();
+/// The channel of `/ride/stats`, after the map.
+pub const STATS_CHANNEL: usize = MAP_CHANNEL + 1;
 
 /// Nanoseconds of a stamp (negative stamps, refused elsewhere, count as 0).
 fn stamp_ns(t: &crate::protocol::msgs::builtin_interfaces::Time) -> u64 {
@@ -744,11 +746,18 @@ impl Recorder {
                         let msg = foxglove_msgs::GeoJSON {
                             geojson: snap.geojson(),
                         };
+                        let sim_ns = t as u64 * 1_000_000_000;
                         self.out.push(Output::Write {
                             channel: MAP_CHANNEL,
-                            sim_ns: t as u64 * 1_000_000_000,
+                            sim_ns,
                             wall_ns,
                             data: cdr_encode(&msg)?,
+                        });
+                        self.out.push(Output::Write {
+                            channel: STATS_CHANNEL,
+                            sim_ns,
+                            wall_ns,
+                            data: cdr_encode(&snap.stats())?,
                         });
                     }
                 }

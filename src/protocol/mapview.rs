@@ -52,6 +52,19 @@ pub struct Snapshot {
     pub layers: [Vec<LonLat>; 4],
     /// (driver, passenger origin) of the tick's matches.
     pub matches: Vec<(LonLat, LonLat)>,
+    /// Passengers' counts since the episode's start.
+    pub tally: Tally,
+}
+
+/// What happened to passengers since the episode's start (the numbers of `/ride/stats`).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Tally {
+    pub requests: u64,
+    pub matched: u64,
+    pub served: u64,
+    pub cancelled: u64,
+    /// Summed wait from request to pickup of the served, seconds.
+    pub wait_sum_s: f64,
 }
 
 /// The state the map is drawn from, advanced tick by tick.
@@ -63,6 +76,9 @@ pub struct MapView {
     /// Every driver seen and not gone offline: id → (status, lon, lat).
     drivers: BTreeMap<u64, (u8, f64, f64)>,
     origins: HashMap<u64, (f64, f64)>,
+    /// Requests not picked up or cancelled yet: id → when made (s).
+    made_at: HashMap<u64, f64>,
+    tally: Tally,
     next_tick: u32,
 }
 
@@ -125,12 +141,15 @@ impl MapView {
             tick,
             layers,
             matches,
+            tally: self.tally,
         })
     }
 
     fn apply(&mut self, input: Input, matches: Option<&mut Vec<(LonLat, LonLat)>>) {
         match input {
             Input::Request(r) => {
+                self.tally.requests += 1;
+                self.made_at.insert(r.id, seconds(&r.stamp));
                 let at = (r.origin_lon, r.origin_lat);
                 if at.0.is_finite() && at.1.is_finite() {
                     self.origins.insert(r.id, at);
@@ -148,6 +167,7 @@ impl MapView {
                 }
             }
             Input::Event(e) => {
+                self.count(&e);
                 if matches!(e.kind, rm::RideEvent::MATCHED | rm::RideEvent::CANCELLED) {
                     self.waiting.remove(&e.request);
                 }
@@ -172,12 +192,60 @@ impl MapView {
     }
 }
 
+impl MapView {
+    /// Counts a passenger's event in the tally.
+    fn count(&mut self, e: &rm::RideEvent) {
+        let t = &mut self.tally;
+        match e.kind {
+            rm::RideEvent::MATCHED => t.matched += 1,
+            rm::RideEvent::PICKED_UP => {
+                t.served += 1;
+                if let Some(made) = self.made_at.remove(&e.request) {
+                    t.wait_sum_s += (seconds(&e.stamp) - made).max(0.0);
+                }
+            }
+            rm::RideEvent::CANCELLED => {
+                t.cancelled += 1;
+                self.made_at.remove(&e.request);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// A stamp in seconds.
+fn seconds(t: &crate::protocol::msgs::builtin_interfaces::Time) -> f64 {
+    t.sec as f64 + t.nanosec as f64 * 1e-9
+}
+
 /// Rounds to 1e-5 degrees (≈ 1 m): GeoJSON stays small and the map loses nothing visible.
 fn round(v: f64) -> f64 {
     (v * 1e5).round() / 1e5
 }
 
 impl Snapshot {
+    /// The snapshot in numbers, as `/ride/stats` carries them.
+    pub fn stats(&self) -> rm::RideStats {
+        let t = &self.tally;
+        rm::RideStats {
+            stamp: crate::protocol::msgs::stamp(self.tick),
+            tick: self.tick,
+            waiting_riders: self.layers[3].len() as u32,
+            idle_drivers: self.layers[2].len() as u32,
+            en_route_drivers: self.layers[0].len() as u32,
+            on_trip_drivers: self.layers[1].len() as u32,
+            requests: t.requests,
+            matched: t.matched,
+            served: t.served,
+            cancelled: t.cancelled,
+            mean_wait_s: if t.served > 0 {
+                t.wait_sum_s / t.served as f64
+            } else {
+                0.0
+            },
+        }
+    }
+
     /// The snapshot as a GeoJSON FeatureCollection: one MultiPoint per layer and one
     /// MultiLineString of matches, each with a `name` and a Leaflet `style` (what Foxglove's Map
     /// panel reads from feature properties).
@@ -238,5 +306,42 @@ mod tests {
         // Back again: drawn again.
         view.driver(&driver(2, 1, rm::DriverState::IDLE));
         assert_eq!(view.render(2).unwrap().layers[2].len(), 2);
+    }
+
+    fn event(t: u32, kind: u8, request: u64) -> rm::RideEvent {
+        rm::RideEvent {
+            stamp: crate::protocol::msgs::stamp(t),
+            kind,
+            request,
+            driver: 1,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_stats_count_passengers_and_their_wait_to_pickup() {
+        let mut view = MapView::new();
+        for id in [1, 2] {
+            view.request(&rm::RideRequest {
+                stamp: crate::protocol::msgs::stamp(0),
+                id,
+                origin_lon: -73.98,
+                origin_lat: 40.75,
+                ..Default::default()
+            });
+        }
+        view.driver(&driver(0, 1, rm::DriverState::IDLE));
+        let s = view.render(0).unwrap().stats();
+        assert_eq!((s.requests, s.waiting_riders, s.idle_drivers), (2, 2, 1));
+        assert_eq!(s.mean_wait_s, 0.0, "nobody served yet");
+        view.event(&event(2, rm::RideEvent::MATCHED, 1));
+        view.driver(&driver(2, 1, rm::DriverState::EN_ROUTE));
+        view.event(&event(5, rm::RideEvent::PICKED_UP, 1));
+        view.event(&event(7, rm::RideEvent::CANCELLED, 2));
+        let s = view.render(7).unwrap().stats();
+        assert_eq!(s.tick, 7);
+        assert_eq!((s.matched, s.served, s.cancelled), (1, 1, 1));
+        assert_eq!((s.waiting_riders, s.en_route_drivers), (0, 1));
+        assert_eq!(s.mean_wait_s, 5.0);
     }
 }

@@ -233,6 +233,16 @@ topic!(
 );
 
 topic!(
+    STATS,
+    "/ride/stats",
+    rm::RideStats,
+    RELIABLE_PER_TICK,
+    "recorder (into the bag, from the world's topics)",
+    "Foxglove's Plot panel",
+    "per tick: waiting riders, idle / en-route / on-trip drivers, requests, matched, served, cancelled, mean wait to pickup so far"
+);
+
+topic!(
     SNAPSHOT,
     "/ride/snapshot",
     rm::WorldSnapshot,
@@ -281,13 +291,19 @@ pub const RECORDED: [&Topic; 8] = [
     &ASSIGNMENTS,
 ];
 
+/// Every channel of a recorder's bag, in channel order: the [`RECORDED`] topics, then what the
+/// recorder draws from them (`/ride/map`, `/ride/stats`). The live view streams the same.
+pub fn bag_topics() -> impl Iterator<Item = &'static Topic> {
+    RECORDED.into_iter().chain([&MAP, &STATS])
+}
+
 /// Channel index of a recorded topic (its position in [`RECORDED`]).
 pub fn recorded_channel(topic: &Topic) -> Option<usize> {
     RECORDED.iter().position(|t| t.name == topic.name)
 }
 
 /// All topics.
-pub const ALL: [&Topic; 16] = [
+pub const ALL: [&Topic; 17] = [
     &EPISODE,
     &REQUESTS,
     &DRIVER_STATES,
@@ -301,6 +317,7 @@ pub const ALL: [&Topic; 16] = [
     &RECORDER_PROGRESS,
     &HEARTBEAT,
     &MAP,
+    &STATS,
     &SNAPSHOT,
     &APPLIED_DECISIONS,
     &APPLIED_ASSIGNMENTS,

@@ -26,6 +26,9 @@ pub struct Outcome {
     pub messages: Vec<(String, u64)>,
     pub counters: Counters,
     pub complete: bool,
+    /// The live view's totals so far (with `--live`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub live: Option<crate::live::LiveStats>,
 }
 
 /// Where and how the recorder writes.
@@ -41,6 +44,47 @@ pub struct Options {
     pub episodes: Option<u64>,
     /// A new file every this many simulated seconds (0: one file per bag).
     pub max_bag_duration_s: u32,
+    /// Stream what is recorded to viewers over WebSocket (feature `live`).
+    pub live: Option<crate::live::LiveOptions>,
+}
+
+/// The live view's server while the recorder runs (`None`: no `--live`).
+#[cfg(feature = "live")]
+type Live = Option<crate::live::LiveServer>;
+#[cfg(not(feature = "live"))]
+type Live = Option<std::convert::Infallible>;
+
+/// Starts the live view if asked for.
+fn start_live(ros: &RosOptions, opts: &Options) -> Result<Live> {
+    let Some(live) = opts.live else {
+        return Ok(None);
+    };
+    live.check(ros.keystore.is_some())
+        .map_err(anyhow::Error::msg)?;
+    #[cfg(feature = "live")]
+    {
+        let server = crate::live::LiveServer::start(
+            live.addr,
+            crate::live::recording_channels(),
+            live.limits,
+            |line| eprintln!("[{NODE}] {line}"),
+        )?;
+        eprintln!(
+            "[{NODE}] live view on ws://{} (Foxglove: open a connection, Foxglove WebSocket, this URL)",
+            server.local_addr()
+        );
+        Ok(Some(server))
+    }
+    #[cfg(not(feature = "live"))]
+    bail!("this build has no live view: build with `--features live` (launch_scripts/demo.sh does)")
+}
+
+/// The live view's totals so far.
+fn live_stats(live: &Live) -> Option<crate::live::LiveStats> {
+    #[cfg(feature = "live")]
+    return live.as_ref().map(|l| l.stats());
+    #[cfg(not(feature = "live"))]
+    live.map(|never| match never {})
 }
 
 /// Records episode after episode, each into `<bags_dir>/<run_id>/` (or exactly `out` when
@@ -54,18 +98,30 @@ pub fn run(ros: &RosOptions, opts: &Options, mut report: impl FnMut(&Outcome)) -
         opts.out.is_none() || opts.episodes == Some(1),
         "--out names one bag: record one episode (--episodes 1), or use --bags-dir"
     );
+    // The live view outlives a participant that is replaced: viewers stay connected.
+    let live = start_live(ros, opts)?;
     let mut recorded = 0u64;
     let mut lifecycle = None;
-    super::healing(NODE, |restarts| {
+    let ended = super::healing(NODE, |restarts| {
         serve(
             ros,
             opts,
             restarts,
             &mut recorded,
             &mut lifecycle,
+            &live,
             &mut report,
         )
-    })
+    });
+    #[cfg(feature = "live")]
+    if let Some(server) = live {
+        let s = server.close();
+        eprintln!(
+            "[{NODE}] live view closed: {} viewers, {} messages sent, {} dropped",
+            s.viewers, s.sent, s.dropped
+        );
+    }
+    ended
 }
 
 /// One participant's life: bags until done, stopped, or the participant is lost.
@@ -75,6 +131,7 @@ fn serve(
     restarts: u32,
     recorded: &mut u64,
     keep: &mut Option<super::lifecycle::LifecycleHandle>,
+    live: &Live,
     report: &mut impl FnMut(&Outcome),
 ) -> Result<()> {
     let (idle_timeout, episodes) = (opts.idle_timeout, opts.episodes);
@@ -130,7 +187,7 @@ fn serve(
                     publish(p)?;
                     Ok(Flow::Go)
                 }
-                o => bag.carry_out(rec, o, opts, log),
+                o => bag.carry_out(rec, o, opts, live, log),
             },
         ));
         // Ok(Some(..)): the episode is whole; Ok(None): stopped by a signal.
@@ -148,7 +205,8 @@ fn serve(
             }
             bail!("no episode was seen: nothing recorded");
         };
-        let outcome = finish_bag(result, writer, &mut rec, log)?;
+        let mut outcome = finish_bag(result, writer, &mut rec, log)?;
+        outcome.outcome.live = live_stats(live);
         let complete = outcome.complete;
         if complete {
             publish(outcome.last.clone())?;
@@ -214,6 +272,7 @@ fn finish_bag(
                     messages,
                     counters,
                     complete: true,
+                    live: None,
                 },
                 complete: true,
                 last,
@@ -232,6 +291,7 @@ fn finish_bag(
                     messages,
                     counters,
                     complete: false,
+                    live: None,
                 },
                 complete: false,
                 last: rm::Progress::default(),
@@ -338,6 +398,7 @@ impl Bag {
         rec: &mut Recorder,
         o: Output,
         opts: &Options,
+        live: &Live,
         log: &super::NodeLog,
     ) -> Result<Flow> {
         match o {
@@ -351,7 +412,13 @@ impl Bag {
                 sim_ns,
                 wall_ns,
                 data,
-            } => self.writer()?.write(channel, sim_ns, wall_ns, &data)?,
+            } => {
+                self.writer()?.write(channel, sim_ns, wall_ns, &data)?;
+                #[cfg(feature = "live")]
+                if let Some(server) = live {
+                    server.log(channel as u32, sim_ns, &data);
+                }
+            }
             Output::Flush => self.writer()?.flush()?,
             Output::Gap { first, last } => self.writer()?.record_gap(first, last)?,
             Output::Complete { last, counters } => {

@@ -90,6 +90,8 @@ pub struct Link {
     /// Commands started in the background before the nodes (peers next to the episode); the
     /// script waits for them too.
     pub beside: String,
+    /// Flags of the recorder alone (e.g. `--live 8765`).
+    pub recorder_flags: String,
 }
 
 /// One distributed episode: matcher, match_maker, recorder, demand_generator.
@@ -101,11 +103,12 @@ pub fn distributed_episode(
 ) -> serde_json::Value {
     let script = format!(
         "{mtu}F='{flags}'\n{beside}\n\
-         $B node matcher --once $F & M=$!\n$B node match-maker --policy {policy} $F & P=$!\n$B node recorder --out {bag} $F & R=$!\n\
+         $B node matcher --once $F & M=$!\n$B node match-maker --policy {policy} $F & P=$!\n$B node recorder --out {bag} $F {recorder} & R=$!\n\
          $B node demand-generator {world_flags} $F --seed 1 --episode 0 --run-id test --with-recorder --json\nwait $M $P $R\nwait",
         bag = bag.display(),
         flags = link.node_flags,
         beside = link.beside,
+        recorder = link.recorder_flags,
         mtu = link.mtu.map_or(String::new(), |m| format!("ip link set lo mtu {m}\n"))
     );
     let (ok, out, err) = in_netns(&script);
@@ -316,11 +319,12 @@ pub fn check_distributed_equals_in_process_over(
     let topics = jazzy["topics"].as_object().unwrap();
     assert_eq!(
         topics.len(),
-        ridematch::protocol::topics::RECORDED.len() + 1
+        ridematch::protocol::topics::RECORDED.len() + 2
     );
-    for t in ridematch::protocol::topics::RECORDED
-        .iter()
-        .chain([&&ridematch::protocol::topics::MAP])
+    for t in ridematch::protocol::topics::RECORDED.iter().chain([
+        &&ridematch::protocol::topics::MAP,
+        &&ridematch::protocol::topics::STATS,
+    ])
     {
         let seen = &topics[t.name];
         for key in ["metadata_hash", "channel_hash", "rosbags_hash"] {

@@ -1,0 +1,592 @@
+//! The WebSocket server of the live view (feature `live`): one thread accepts, one thread per
+//! viewer writes its outbox to its socket and takes its requests (see [`super`]).
+
+use super::protocol::{self, Answer, Channel, Level, Subscriptions};
+use super::{Limits, LiveStats};
+use anyhow::{Context as _, Result};
+use std::collections::VecDeque;
+use std::io::ErrorKind;
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use tungstenite::handshake::server::{Request, Response};
+use tungstenite::{Message, WebSocket};
+
+/// One frame waiting for a viewer.
+enum Frame {
+    Text(String),
+    Binary(Vec<u8>),
+}
+
+impl Frame {
+    fn len(&self) -> usize {
+        match self {
+            Frame::Text(t) => t.len(),
+            Frame::Binary(b) => b.len(),
+        }
+    }
+
+    fn message(self) -> Message {
+        match self {
+            Frame::Text(t) => Message::text(t),
+            Frame::Binary(b) => Message::binary(b),
+        }
+    }
+}
+
+/// A viewer's queue and subscriptions, shared by the recorder's thread and the viewer's.
+#[derive(Default)]
+struct Outbox {
+    frames: VecDeque<Frame>,
+    bytes: usize,
+    subscriptions: Subscriptions,
+    sent: u64,
+    dropped: u64,
+    /// Drops the viewer has not been told of yet.
+    untold: u64,
+}
+
+struct Viewer {
+    outbox: Mutex<Outbox>,
+    wake: Condvar,
+}
+
+impl Viewer {
+    fn lock(&self) -> MutexGuard<'_, Outbox> {
+        self.outbox.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+impl Outbox {
+    /// Queues `frame`, dropping the oldest frames to stay within `limits`.
+    fn push(&mut self, frame: Frame, limits: Limits) {
+        self.bytes += frame.len();
+        self.frames.push_back(frame);
+        while self.frames.len() > limits.messages
+            || (self.bytes > limits.bytes && self.frames.len() > 1)
+        {
+            let old = self.frames.pop_front().expect("not empty");
+            self.bytes -= old.len();
+            self.dropped += 1;
+            self.untold += 1;
+        }
+    }
+
+    fn pop(&mut self) -> Option<Frame> {
+        let f = self.frames.pop_front()?;
+        self.bytes -= f.len();
+        Some(f)
+    }
+}
+
+/// What every thread of the server shares.
+struct Hub {
+    channels: Vec<Channel>,
+    limits: Limits,
+    log: Box<dyn Fn(&str) + Send + Sync>,
+    state: Mutex<HubState>,
+    closing: AtomicBool,
+}
+
+#[derive(Default)]
+struct HubState {
+    viewers: Vec<Arc<Viewer>>,
+    /// The last message of each latched channel: (log time, payload).
+    latched: Vec<Option<(u64, Vec<u8>)>>,
+    /// The server's clock (the latest log time streamed).
+    time_ns: Option<u64>,
+    /// Counts of viewers that left.
+    gone: LiveStats,
+    threads: Vec<JoinHandle<()>>,
+}
+
+impl Hub {
+    fn lock(&self) -> MutexGuard<'_, HubState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// The WebSocket server of the live view (see the module doc).
+pub struct LiveServer {
+    hub: Arc<Hub>,
+    local: SocketAddr,
+    accept: Option<JoinHandle<()>>,
+}
+
+/// How often a viewer's thread looks at its socket for requests when it has nothing to send.
+const POLL: Duration = Duration::from_millis(20);
+/// Longest a handshake may take (a client that connects and says nothing is let go).
+const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
+
+impl LiveServer {
+    /// Listens on `addr` and advertises `channels` to every viewer; `log` gets a line for every
+    /// viewer that comes and goes.
+    pub fn start(
+        addr: SocketAddr,
+        channels: Vec<Channel>,
+        limits: Limits,
+        log: impl Fn(&str) + Send + Sync + 'static,
+    ) -> Result<Self> {
+        let listener = TcpListener::bind(addr)
+            .with_context(|| format!("the live view cannot listen on {addr}"))?;
+        let local = listener.local_addr()?;
+        listener.set_nonblocking(true)?;
+        let latched = vec![None; channels.iter().map(|c| c.id as usize + 1).max().unwrap_or(0)];
+        let hub = Arc::new(Hub {
+            channels,
+            limits,
+            log: Box::new(log),
+            state: Mutex::new(HubState {
+                latched,
+                ..HubState::default()
+            }),
+            closing: AtomicBool::new(false),
+        });
+        let accept = {
+            let hub = hub.clone();
+            std::thread::Builder::new()
+                .name("live-accept".into())
+                .spawn(move || accept_viewers(&hub, &listener))?
+        };
+        Ok(LiveServer {
+            hub,
+            local,
+            accept: Some(accept),
+        })
+    }
+
+    /// Where it listens (the port chosen, for port 0).
+    pub fn local_addr(&self) -> SocketAddr {
+        self.local
+    }
+
+    /// Streams one message of channel `channel` at `log_time_ns` (simulated time) to every viewer
+    /// subscribed to it; the server's clock follows the latest log time. Never blocks on a viewer.
+    pub fn log(&self, channel: u32, log_time_ns: u64, payload: &[u8]) {
+        let limits = self.hub.limits;
+        let mut state = self.hub.lock();
+        let tick = state.time_ns.is_none_or(|t| log_time_ns > t);
+        if tick {
+            state.time_ns = Some(log_time_ns);
+        }
+        if let Some(slot) = state.latched.get_mut(channel as usize) {
+            if self.hub.channels.iter().any(|c| c.id == channel && c.latched) {
+                *slot = Some((log_time_ns, payload.to_vec()));
+            }
+        }
+        for v in &state.viewers {
+            let mut out = v.lock();
+            let mut woke = false;
+            if tick {
+                out.push(Frame::Binary(protocol::time(log_time_ns)), limits);
+                woke = true;
+            }
+            if let Some(sub) = out.subscriptions.of_channel(channel) {
+                let frame = protocol::message_data(sub, log_time_ns, payload);
+                out.push(Frame::Binary(frame), limits);
+                woke = true;
+            }
+            drop(out);
+            if woke {
+                v.wake.notify_one();
+            }
+        }
+    }
+
+    /// Totals so far (viewers still connected included).
+    pub fn stats(&self) -> LiveStats {
+        let state = self.hub.lock();
+        let mut s = state.gone;
+        for v in &state.viewers {
+            let out = v.lock();
+            s.sent += out.sent;
+            s.dropped += out.dropped;
+        }
+        s
+    }
+
+    /// Stops accepting, lets every viewer's outbox drain for up to [`CLOSE_GRACE`], closes every
+    /// connection and returns the totals.
+    pub fn close(mut self) -> LiveStats {
+        self.shut()
+    }
+
+    fn shut(&mut self) -> LiveStats {
+        self.hub.closing.store(true, Ordering::SeqCst);
+        if let Some(a) = self.accept.take() {
+            let _ = a.join();
+        }
+        let threads = {
+            let mut state = self.hub.lock();
+            for v in &state.viewers {
+                v.wake.notify_one();
+            }
+            std::mem::take(&mut state.threads)
+        };
+        // Each viewer's thread ends within CLOSE_GRACE (plus a handshake under way).
+        for t in threads {
+            let _ = t.join();
+        }
+        self.stats()
+    }
+}
+
+impl Drop for LiveServer {
+    fn drop(&mut self) {
+        if self.accept.is_some() {
+            self.shut();
+        }
+    }
+}
+
+/// Accepts viewers until the server closes: one thread each.
+fn accept_viewers(hub: &Arc<Hub>, listener: &TcpListener) {
+    while !hub.closing.load(Ordering::SeqCst) {
+        match listener.accept() {
+            Ok((stream, peer)) => {
+                let viewer_hub = hub.clone();
+                let spawned = std::thread::Builder::new()
+                    .name("live-viewer".into())
+                    .spawn(move || serve_viewer(&viewer_hub, stream, peer));
+                match spawned {
+                    Ok(t) => {
+                        let mut state = hub.lock();
+                        state.threads.retain(|t| !t.is_finished());
+                        state.threads.push(t);
+                    }
+                    Err(e) => (hub.log)(&format!("live: cannot serve viewer {peer}: {e}")),
+                }
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock => std::thread::sleep(POLL),
+            Err(e) => {
+                (hub.log)(&format!("live: accept failed ({e}); still listening"));
+                std::thread::sleep(POLL);
+            }
+        }
+    }
+}
+
+/// One viewer's connection: the handshake, then its outbox to its socket and its requests in.
+fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
+    let mut ws = match handshake(stream) {
+        Ok(ws) => ws,
+        Err(e) => {
+            (hub.log)(&format!("live: refused {peer}: {e:#}"));
+            return;
+        }
+    };
+    let viewer = Arc::new(Viewer {
+        outbox: Mutex::new(Outbox::default()),
+        wake: Condvar::new(),
+    });
+    {
+        let session = format!("{}", std::process::id());
+        let mut out = viewer.lock();
+        // First, whatever the limits: a viewer knows nothing without these two.
+        out.frames.extend([
+            Frame::Text(protocol::server_info("ridematch recorder", &session)),
+            Frame::Text(protocol::advertise(&hub.channels)),
+        ]);
+        out.bytes = out.frames.iter().map(Frame::len).sum();
+        let mut state = hub.lock();
+        if let Some(t) = state.time_ns {
+            out.push(Frame::Binary(protocol::time(t)), hub.limits);
+        }
+        state.viewers.push(viewer.clone());
+    }
+    (hub.log)(&format!("live: viewer {peer} connected"));
+    let why = pump(hub, &viewer, &mut ws);
+    let mut state = hub.lock();
+    state.viewers.retain(|v| !Arc::ptr_eq(v, &viewer));
+    let out = viewer.lock();
+    state.gone.viewers += 1;
+    state.gone.sent += out.sent;
+    state.gone.dropped += out.dropped;
+    (hub.log)(&format!(
+        "live: viewer {peer} left ({why}): {} messages sent, {} dropped",
+        out.sent, out.dropped
+    ));
+}
+
+/// The WebSocket handshake, offering one of [`protocol::SUBPROTOCOLS`] (a client offering none
+/// of them is refused with HTTP 400, as the Foxglove SDK does).
+fn handshake(stream: TcpStream) -> Result<WebSocket<TcpStream>> {
+    stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT))?;
+    stream.set_write_timeout(Some(HANDSHAKE_TIMEOUT))?;
+    stream.set_nodelay(true)?;
+    let choose = |req: &Request, mut resp: Response| {
+        let offered = req
+            .headers()
+            .get_all("Sec-WebSocket-Protocol")
+            .iter()
+            .filter_map(|v| v.to_str().ok())
+            .collect::<Vec<_>>()
+            .join(",");
+        match protocol::choose_subprotocol(&offered) {
+            Some(p) => {
+                resp.headers_mut()
+                    .insert("Sec-WebSocket-Protocol", p.parse().expect("a valid header"));
+                Ok(resp)
+            }
+            None => {
+                let mut refusal = tungstenite::handshake::server::ErrorResponse::new(Some(
+                    format!(
+                        "offer one of the subprotocols {}",
+                        protocol::SUBPROTOCOLS.join(", ")
+                    ),
+                ));
+                *refusal.status_mut() = tungstenite::http::StatusCode::BAD_REQUEST;
+                Err(refusal)
+            }
+        }
+    };
+    let ws = tungstenite::accept_hdr(stream, choose).map_err(|e| anyhow::anyhow!("{e}"))?;
+    ws.get_ref().set_nonblocking(true)?;
+    Ok(ws)
+}
+
+/// Moves frames from the viewer's outbox to its socket and takes its requests, until it leaves
+/// or the server closes (then the outbox drains for a moment first); says why it ended.
+fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
+    // A frame handed to tungstenite that the socket did not take yet: nothing more is handed
+    // over until it went out, so the outbox (bounded) is where a slow viewer's frames wait.
+    let mut backed_up = false;
+    let mut last_told = Instant::now() - Duration::from_secs(1);
+    let mut closing_since: Option<Instant> = None;
+    loop {
+        if hub.closing.load(Ordering::SeqCst) {
+            let since = *closing_since.get_or_insert_with(Instant::now);
+            let empty = viewer.lock().frames.is_empty() && !backed_up;
+            if empty || since.elapsed() > CLOSE_GRACE {
+                let _ = ws.close(None);
+                let _ = ws.flush();
+                return "the recorder stopped".into();
+            }
+        }
+        // Requests in.
+        match ws.read() {
+            Ok(Message::Text(text)) => {
+                let mut out = viewer.lock();
+                let answers = {
+                    let o = &mut *out;
+                    o.subscriptions.on_text(text.as_str(), &hub.channels)
+                };
+                for a in answers {
+                    match a {
+                        Answer::Subscribed {
+                            channel,
+                            subscription,
+                        } => {
+                            let last = hub
+                                .lock()
+                                .latched
+                                .get(channel as usize)
+                                .cloned()
+                                .flatten();
+                            if let Some((t, payload)) = last {
+                                let f = protocol::message_data(subscription, t, &payload);
+                                out.push(Frame::Binary(f), hub.limits);
+                            }
+                        }
+                        Answer::Refused(why) => out.push(
+                            Frame::Text(protocol::status(Level::Warning, &why, "request")),
+                            hub.limits,
+                        ),
+                    }
+                }
+            }
+            Ok(Message::Close(_)) => return "it closed the connection".into(),
+            Ok(_) => {}
+            Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {}
+            Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => {
+                return "connection closed".into()
+            }
+            Err(e) => return format!("{e}"),
+        }
+        // Frames out.
+        let mut wrote = false;
+        if backed_up {
+            match ws.flush() {
+                Ok(()) => backed_up = false,
+                Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {}
+                Err(e) => return format!("{e}"),
+            }
+        }
+        while !backed_up {
+            let frame = {
+                let mut out = viewer.lock();
+                if out.untold > 0 && last_told.elapsed() >= Duration::from_secs(1) {
+                    let msg = format!(
+                        "{} messages dropped so far: this viewer reads slower than the episode runs (the oldest are dropped)",
+                        out.dropped
+                    );
+                    out.untold = 0;
+                    last_told = Instant::now();
+                    Some(Frame::Text(protocol::status(Level::Warning, &msg, "dropped")))
+                } else {
+                    out.pop()
+                }
+            };
+            let Some(frame) = frame else { break };
+            match ws.write(frame.message()) {
+                Ok(()) => {}
+                Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {
+                    backed_up = true;
+                }
+                Err(e) => return format!("{e}"),
+            }
+            viewer.lock().sent += 1;
+            wrote = true;
+        }
+        if wrote && !backed_up {
+            match ws.flush() {
+                Ok(()) => {}
+                Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {
+                    backed_up = true;
+                }
+                Err(e) => return format!("{e}"),
+            }
+        }
+        if !wrote {
+            let out = viewer.lock();
+            if out.frames.is_empty() || backed_up {
+                let _ = viewer.wake.wait_timeout(out, POLL);
+            }
+        }
+    }
+}
+
+/// How long a closing server lets a viewer's outbox drain.
+pub const CLOSE_GRACE: Duration = Duration::from_secs(2);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::protocol::topics;
+
+    fn server(limits: Limits) -> LiveServer {
+        let channels = vec![
+            Channel::of(0, &topics::EPISODE),
+            Channel::of(8, &topics::MAP),
+        ];
+        LiveServer::start("127.0.0.1:0".parse().unwrap(), channels, limits, |_| {}).unwrap()
+    }
+
+    fn connect(s: &LiveServer, subprotocol: &str) -> tungstenite::Result<WebSocket<TcpStream>> {
+        use tungstenite::client::IntoClientRequest;
+        let mut req = format!("ws://{}/", s.local_addr())
+            .into_client_request()
+            .unwrap();
+        req.headers_mut()
+            .insert("Sec-WebSocket-Protocol", subprotocol.parse().unwrap());
+        let stream = TcpStream::connect(s.local_addr()).unwrap();
+        tungstenite::client(req, stream)
+            .map(|(ws, _)| ws)
+            .map_err(|e| match e {
+                tungstenite::HandshakeError::Failure(e) => e,
+                tungstenite::HandshakeError::Interrupted(_) => unreachable!("blocking"),
+            })
+    }
+
+    fn json(ws: &mut WebSocket<TcpStream>) -> serde_json::Value {
+        match ws.read().unwrap() {
+            Message::Text(t) => serde_json::from_str(t.as_str()).unwrap(),
+            m => panic!("expected text, got {m:?}"),
+        }
+    }
+
+    fn binary(ws: &mut WebSocket<TcpStream>) -> Vec<u8> {
+        match ws.read().unwrap() {
+            Message::Binary(b) => b.to_vec(),
+            m => panic!("expected binary, got {m:?}"),
+        }
+    }
+
+    #[test]
+    fn a_viewer_gets_info_channels_the_latched_episode_and_what_it_subscribed_on_sim_time() {
+        let s = server(Limits::default());
+        // Logged before anyone watches: the episode is latched, the map is not.
+        s.log(0, 0, b"episode");
+        s.log(8, 1_000_000_000, b"map 1");
+        let mut ws = connect(&s, "foxglove.sdk.v1").unwrap();
+        let info = json(&mut ws);
+        assert_eq!(info["op"], "serverInfo");
+        assert_eq!(info["capabilities"], serde_json::json!(["time"]));
+        let ad = json(&mut ws);
+        assert_eq!(ad["channels"].as_array().unwrap().len(), 2);
+        assert_eq!(binary(&mut ws), protocol::time(1_000_000_000));
+        ws.send(Message::text(
+            r#"{"op":"subscribe","subscriptions":[{"id":1,"channelId":0},{"id":2,"channelId":8}]}"#,
+        ))
+        .unwrap();
+        assert_eq!(binary(&mut ws), protocol::message_data(1, 0, b"episode"));
+        // Wait until the subscription is in place, then log.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while s.hub.lock().viewers[0].lock().subscriptions.of_channel(8).is_none() {
+            assert!(Instant::now() < deadline, "never subscribed");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        s.log(8, 2_000_000_000, b"map 2");
+        assert_eq!(binary(&mut ws), protocol::time(2_000_000_000));
+        assert_eq!(
+            binary(&mut ws),
+            protocol::message_data(2, 2_000_000_000, b"map 2")
+        );
+        // A request it does not offer: a warning, and the connection stays.
+        ws.send(Message::text(r#"{"op":"getParameters","parameterNames":[]}"#))
+            .unwrap();
+        let warn = json(&mut ws);
+        assert_eq!((warn["op"].as_str(), warn["level"].as_u64()), (Some("status"), Some(1)));
+        let stats = s.close();
+        assert_eq!(stats.viewers, 1);
+        assert_eq!(stats.dropped, 0);
+        assert!(stats.sent >= 6, "{stats:?}");
+    }
+
+    #[test]
+    fn a_client_without_a_foxglove_subprotocol_is_refused() {
+        let s = server(Limits::default());
+        match connect(&s, "chat") {
+            Err(tungstenite::Error::Http(r)) => assert_eq!(r.status(), 400),
+            other => panic!("expected HTTP 400, got {:?}", other.map(|_| ())),
+        }
+        assert!(connect(&s, "foxglove.websocket.v1").is_ok());
+    }
+
+    #[test]
+    fn a_viewer_that_stops_reading_loses_the_oldest_frames_counted_and_never_blocks_the_log() {
+        let s = server(Limits {
+            messages: 64,
+            bytes: 1 << 20,
+        });
+        let mut ws = connect(&s, "foxglove.sdk.v1").unwrap();
+        json(&mut ws);
+        json(&mut ws);
+        ws.send(Message::text(
+            r#"{"op":"subscribe","subscriptions":[{"id":2,"channelId":8}]}"#,
+        ))
+        .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while s.hub.lock().viewers[0].lock().subscriptions.of_channel(8).is_none() {
+            assert!(Instant::now() < deadline, "never subscribed");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        // 400 MB offered to a viewer that reads nothing: far beyond any socket buffer.
+        let payload = vec![7u8; 1 << 20];
+        let started = Instant::now();
+        for t in 0..400u64 {
+            s.log(8, t * 1_000_000_000, &payload);
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "logging must not wait for the viewer"
+        );
+        let stats = s.stats();
+        assert!(stats.dropped > 300, "{stats:?}");
+        drop(ws);
+        let stats = s.close();
+        assert!(stats.dropped + stats.sent >= 400, "{stats:?}");
+    }
+}

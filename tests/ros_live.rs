@@ -1,0 +1,84 @@
+//! The recorder's live view (feature `live`), tested with a viewer of the Foxglove WebSocket
+//! protocol (`tests/python/test_live.py`, pytest + `websockets`) in private network namespaces:
+//! a viewer that watches a whole episode gets exactly the bag's messages on simulated time, and
+//! a viewer that stops reading changes nothing in the episode and has its drops counted.
+#![cfg(all(feature = "ros", feature = "live"))]
+
+mod common;
+mod ros_support;
+
+use ridematch::matching::Mode;
+use ros_support::*;
+
+#[test]
+fn a_viewer_connected_for_the_whole_episode_gets_every_bag_message_on_simulated_time() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path().display();
+    let py = venv_python();
+    let script = format!(
+        "T={t}\n\
+         $B node matcher --once & M=$!\n\
+         $B node match-maker --policy fixed:20 & P=$!\n\
+         $B node recorder --out $T/bag --live 127.0.0.1:8765 & R=$!\n\
+         LIVE_URL=ws://127.0.0.1:8765 LIVE_BAG=$T/bag LIVE_READY=$T/ready {py} -m pytest -q -p no:cacheprovider tests/python/test_live.py >$T/pytest.log 2>&1 & V=$!\n\
+         for i in $(seq 300); do [ -f $T/ready ] && break; kill -0 $V 2>/dev/null || break; sleep 0.1; done\n\
+         [ -f $T/ready ] || {{ echo 'the viewer never subscribed'; cat $T/pytest.log; exit 1; }} >&2\n\
+         $B node demand-generator --mode hailing --duration 300 --warmup 0 --drain off --seed 1 --episode 0 --run-id live --with-recorder --json >$T/world.json\n\
+         wait $M $P $R\n\
+         wait $V || {{ echo 'the viewer failed:'; cat $T/pytest.log; exit 1; }} >&2\n\
+         cat $T/pytest.log",
+        py = py.display()
+    );
+    let (ok, out, err) = in_netns(&script);
+    assert!(ok, "live episode failed:\n{out}\n{err}");
+    assert!(out.contains("1 passed"), "the viewer's test did not run:\n{out}");
+    assert!(
+        err.contains("live view closed: 1 viewers") && err.contains(", 0 dropped"),
+        "the recorder's totals:\n{err}"
+    );
+}
+
+#[test]
+fn a_viewer_that_stops_reading_changes_nothing_in_the_episode_and_its_drops_are_counted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = tmp.path().join("recorder.log");
+    let viewer = tmp.path().join("viewer.json");
+    check_distributed_equals_in_process_over(
+        Mode::Hailing,
+        600,
+        0,
+        false,
+        "fixed:30",
+        Link {
+            beside: format!(
+                "LIVE_URL=ws://127.0.0.1:8765 {} tests/python/test_live.py --stall >{} &",
+                venv_python().display(),
+                viewer.display()
+            ),
+            recorder_flags: format!(
+                "--live 8765 --live-queue 64 2> >(tee {} >&2)",
+                log.display()
+            ),
+            ..Link::default()
+        },
+    );
+    let log = std::fs::read_to_string(&log).unwrap();
+    let viewer = std::fs::read_to_string(&viewer).unwrap();
+    assert!(viewer.contains("\"subscribed\": true"), "the viewer: {viewer}\n{log}");
+    let totals = log
+        .lines()
+        .find_map(|l| l.split_once("live view closed: ").map(|(_, t)| t.to_string()))
+        .unwrap_or_else(|| panic!("no totals in the recorder's log:\n{log}"));
+    let dropped: u64 = totals
+        .trim_end_matches(" dropped")
+        .rsplit(' ')
+        .next()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("totals: {totals}"));
+    assert!(totals.starts_with("1 viewers"), "{totals}");
+    assert!(dropped > 1000, "a viewer that reads nothing must lose most: {totals}");
+    // The recorder did not wait for it: its bag was finished before the viewer was let go.
+    let wrote = log.find("] wrote ").expect("the bag was written");
+    let left = log.find(" left (").expect("the viewer was let go");
+    assert!(wrote < left, "{log}");
+}
