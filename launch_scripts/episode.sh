@@ -4,16 +4,20 @@
 #
 #   launch_scripts/episode.sh [--mode hailing|pooling] [--policy SPEC] [--seed N] [--episode I]
 #                             [--run-id ID] [--bags-dir DIR] [--replay-policy SPEC]... [--isolated]
-#                             [--check-in-process]
+#                             [--check-in-process] [--live ADDR:PORT]
 #
 # --isolated runs the four nodes in a private network namespace (needs root or user namespaces):
 #   nothing outside can see or disturb them. Without it they still bind to loopback only.
 # --check-in-process also runs `ridematch simulate` on the same seed and fails unless the
 #   distributed run's metrics are exactly equal.
+# --live ADDR:PORT (or PORT, on 127.0.0.1) streams the episode to Foxglove / Lichtblick while it
+#   runs (the recorder's live view, docs/ROS.md "Foxglove"); the episode is then paced at
+#   RIDEMATCH_LIVE_SPEED× real time (default 10) so that there is something to watch. Not with
+#   --isolated: a viewer outside the private namespace could not reach it.
 # Extra node options go in RIDEMATCH_NODE_ARGS (e.g. "--domain-id 7 --service-mapping cyclone").
 source "$(dirname "$0")/setup.sh"
 
-MODE=hailing POLICY=ppo SEED=1 EPISODE=0 RUN_ID="" BAGS_DIR="$RIDEMATCH_ROOT/bags" ISOLATED=0 CHECK=0
+MODE=hailing POLICY=ppo SEED=1 EPISODE=0 RUN_ID="" BAGS_DIR="$RIDEMATCH_ROOT/bags" ISOLATED=0 CHECK=0 LIVE=""
 REPLAY=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -26,10 +30,15 @@ while [ $# -gt 0 ]; do
     --replay-policy) REPLAY+=(--replay-policy "$2"); shift 2 ;;
     --isolated) ISOLATED=1; shift ;;
     --check-in-process) CHECK=1; shift ;;
+    --live) LIVE="$2"; shift 2 ;;
     --in-namespace) IN_NS=1; shift ;;
     *) echo "episode.sh: unknown option $1 (see the header of this script)" >&2; exit 2 ;;
   esac
 done
+if [ -n "$LIVE" ] && [ "$ISOLATED" = 1 ]; then
+  echo "episode.sh: --live with --isolated: no viewer outside the private namespace could reach the live view; drop --isolated (the nodes still bind loopback only)" >&2
+  exit 2
+fi
 [ -n "$RUN_ID" ] || RUN_ID="$MODE-$(date -u +%Y%m%dT%H%M%SZ)-s$SEED-e$EPISODE"
 
 if [ "$ISOLATED" = 1 ] && [ "${IN_NS:-0}" != 1 ]; then
@@ -54,16 +63,23 @@ fi
 LOGS="$BAGS_DIR/$RUN_ID.logs"
 mkdir -p "$LOGS"
 NODE_ARGS=(${RIDEMATCH_NODE_ARGS:-})
+RECORDER_ARGS=() WORLD_ARGS=()
+if [ -n "$LIVE" ]; then
+  RECORDER_ARGS=(--live "$LIVE")
+  WORLD_ARGS=(--clock "wall:${RIDEMATCH_LIVE_SPEED:-10}")
+  url="$LIVE"; [[ "$LIVE" =~ ^[0-9]+$ ]] && url="127.0.0.1:$LIVE"
+  log "live view on ws://$url — in Foxglove or Lichtblick: Open connection → Foxglove WebSocket → that URL (layout: docs/foxglove/ridematch-layout.json)"
+fi
 log "episode $RUN_ID: ride-$MODE, policy $POLICY, seed $SEED episode $EPISODE (logs in $LOGS)"
 pids=()
 "$RIDEMATCH_BIN" node matcher --once "${NODE_ARGS[@]}" >"$LOGS/matcher.log" 2>&1 & pids+=($!)
 "$RIDEMATCH_BIN" node match-maker --policy "$POLICY" "${NODE_ARGS[@]}" >"$LOGS/match_maker.log" 2>&1 & pids+=($!)
-"$RIDEMATCH_BIN" node recorder --out "$BAGS_DIR/$RUN_ID" "${NODE_ARGS[@]}" >"$LOGS/recorder.log" 2>&1 & pids+=($!)
+"$RIDEMATCH_BIN" node recorder --out "$BAGS_DIR/$RUN_ID" "${RECORDER_ARGS[@]}" "${NODE_ARGS[@]}" >"$LOGS/recorder.log" 2>&1 & pids+=($!)
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
 trap cleanup EXIT
 status=0
 "$RIDEMATCH_BIN" node demand-generator --mode "$MODE" --seed "$SEED" --episode "$EPISODE" --run-id "$RUN_ID" \
-  --with-recorder --json "${NODE_ARGS[@]}" >"$LOGS/demand_generator.json" 2>"$LOGS/demand_generator.log" || status=$?
+  --with-recorder --json "${WORLD_ARGS[@]}" "${NODE_ARGS[@]}" >"$LOGS/demand_generator.json" 2>"$LOGS/demand_generator.log" || status=$?
 for p in "${pids[@]}"; do wait "$p" || status=$?; done
 trap - EXIT
 if [ "$status" -ne 0 ]; then

@@ -135,22 +135,29 @@ fn the_foxglove_layout_names_real_topics_and_fields() {
     let text = std::fs::read_to_string(root().join("docs/foxglove/ridematch-layout.json")).unwrap();
     let layout: serde_json::Value = serde_json::from_str(&text).unwrap();
     let mut paths = 0;
+    let topic = |id: &str, topic: &str| {
+        ridematch::protocol::topics::ALL
+            .iter()
+            .find(|t| t.name == topic)
+            .unwrap_or_else(|| panic!("{id}: unknown topic {topic}"))
+    };
     for (id, panel) in layout["configById"].as_object().unwrap() {
         for p in panel["paths"].as_array().into_iter().flatten() {
             let value = p["value"].as_str().unwrap();
-            let (topic, field) = value.split_once('.').unwrap();
-            let t = ridematch::protocol::topics::ALL
-                .iter()
-                .find(|t| t.name == topic)
-                .unwrap_or_else(|| panic!("{id}: unknown topic {topic}"));
+            let (name, field) = value.split_once('.').unwrap();
             assert!(
-                t.fields.contains(&field),
-                "{id}: {topic} has no field {field}"
+                topic(id, name).fields.contains(&field),
+                "{id}: {name} has no field {field}"
             );
             paths += 1;
         }
+        // A Raw Messages panel names a whole topic.
+        if let Some(name) = panel["topicPath"].as_str() {
+            topic(id, name);
+        }
     }
-    assert!(paths >= 4);
+    assert!(paths >= 8);
+    assert!(layout["configById"]["RawMessages!stats"].is_object());
     assert!(layout["configById"]["map!ridematch"].is_object());
     let map = &ridematch::protocol::topics::MAP;
     assert_eq!((map.ros_type)(), "foxglove_msgs/msg/GeoJSON");
