@@ -65,10 +65,10 @@ mkdir -p "$LOGS"
 NODE_ARGS=(${RIDEMATCH_NODE_ARGS:-})
 RECORDER_ARGS=() WORLD_ARGS=()
 if [ -n "$LIVE" ]; then
-  RECORDER_ARGS=(--live "$LIVE")
+  RECORDER_ARGS=(--live "$LIVE" --live-page)
   WORLD_ARGS=(--clock "wall:${RIDEMATCH_LIVE_SPEED:-10}")
   url="$LIVE"; [[ "$LIVE" =~ ^[0-9]+$ ]] && url="127.0.0.1:$LIVE"
-  log "live view on ws://$url — in Foxglove or Lichtblick: Open connection → Foxglove WebSocket → that URL (layout: docs/foxglove/ridematch-layout.json)"
+  log "live view on ws://$url — in Foxglove or Lichtblick: Open connection → Foxglove WebSocket → that URL (layout: docs/foxglove/ridematch-layout.json); in a browser: http://$url/"
 fi
 log "episode $RUN_ID: ride-$MODE, policy $POLICY, seed $SEED episode $EPISODE (logs in $LOGS)"
 pids=()

@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# The whole test suite, from a fresh machine: installs what the tests need (Debian packages, the
+# The whole test suite, from a fresh machine: installs what the tests need (Debian packages, with
+# Chromium for the live page's screenshot test, the
 # torch venv for the trainer's tests, the Python peers, rclpy with msg/ built by rosidl), then `cargo test` with every feature,
 # formatting and lints, and the lean install (no torch) checked from another directory.
 # Arguments go to `cargo test` (e.g. `--test ros_faults`) and skip the format, lint and install checks.
 source "$(dirname "$0")/setup.sh"
-ensure_apt build-essential pkg-config python3-venv util-linux iproute2
+ensure_apt build-essential pkg-config python3-venv util-linux iproute2 chromium
 build_release full
 ensure_venv "$RIDEMATCH_ROOT/tests/python/requirements-ros.txt"
 ensure_ros_peer

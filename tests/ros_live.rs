@@ -31,7 +31,10 @@ fn a_viewer_connected_for_the_whole_episode_gets_every_bag_message_on_simulated_
     );
     let (ok, out, err) = in_netns(&script);
     assert!(ok, "live episode failed:\n{out}\n{err}");
-    assert!(out.contains("1 passed"), "the viewer's test did not run:\n{out}");
+    assert!(
+        out.contains("1 passed"),
+        "the viewer's test did not run:\n{out}"
+    );
     assert!(
         err.contains("live view closed: 1 viewers") && err.contains(", 0 dropped"),
         "the recorder's totals:\n{err}"
@@ -64,10 +67,16 @@ fn a_viewer_that_stops_reading_changes_nothing_in_the_episode_and_its_drops_are_
     );
     let log = std::fs::read_to_string(&log).unwrap();
     let viewer = std::fs::read_to_string(&viewer).unwrap();
-    assert!(viewer.contains("\"subscribed\": true"), "the viewer: {viewer}\n{log}");
+    assert!(
+        viewer.contains("\"subscribed\": true"),
+        "the viewer: {viewer}\n{log}"
+    );
     let totals = log
         .lines()
-        .find_map(|l| l.split_once("live view closed: ").map(|(_, t)| t.to_string()))
+        .find_map(|l| {
+            l.split_once("live view closed: ")
+                .map(|(_, t)| t.to_string())
+        })
         .unwrap_or_else(|| panic!("no totals in the recorder's log:\n{log}"));
     let dropped: u64 = totals
         .trim_end_matches(" dropped")
@@ -76,9 +85,67 @@ fn a_viewer_that_stops_reading_changes_nothing_in_the_episode_and_its_drops_are_
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("totals: {totals}"));
     assert!(totals.starts_with("1 viewers"), "{totals}");
-    assert!(dropped > 1000, "a viewer that reads nothing must lose most: {totals}");
+    assert!(
+        dropped > 1000,
+        "a viewer that reads nothing must lose most: {totals}"
+    );
     // The recorder did not wait for it: its bag was finished before the viewer was let go.
     let wrote = log.find("] wrote ").expect("the bag was written");
     let left = log.find(" left (").expect("the viewer was let go");
     assert!(wrote < left, "{log}");
+}
+
+/// The live page (`--live-page`) in headless Chromium, driven over the DevTools protocol, while
+/// a paced episode runs: it draws the map of a later tick with its points and legend and shows
+/// the numbers of `/ride/stats`; the screenshot is a PNG.
+#[test]
+fn the_live_page_draws_the_running_episode_in_headless_chromium() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path().display();
+    let script = format!(
+        "T={t}\n\
+         $B node matcher --once & M=$!\n\
+         $B node match-maker --policy fixed:20 & P=$!\n\
+         $B node recorder --out $T/bag --live 8765 --live-page & R=$!\n\
+         $B node demand-generator --mode hailing --duration 600 --seed 1 --episode 0 --run-id page --with-recorder --clock wall:20 --json >$T/world.json & W=$!\n\
+         {py} tests/python/screenshot_live.py http://127.0.0.1:8765/ $T/live.png --until-tick 120 >$T/page.json\n\
+         wait $W $M $P $R\n\
+         cat $T/page.json",
+        py = venv_python().display()
+    );
+    let (ok, out, err) = in_netns(&script);
+    assert!(ok, "live page episode failed:\n{out}\n{err}");
+    let page: serde_json::Value =
+        serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
+    let seen = &page["ridematch"];
+    assert!(seen["mapTick"].as_i64().unwrap() >= 120, "{page}");
+    assert!(
+        seen["points"].as_u64().unwrap() > 100,
+        "the map drew {page}"
+    );
+    let stats = page["stats"].as_str().unwrap();
+    for row in [
+        "waiting passengers",
+        "served (picked up)",
+        "mean wait to pickup",
+    ] {
+        assert!(stats.contains(row), "{row} missing: {stats}");
+    }
+    assert!(
+        page["legend"].as_str().unwrap().contains("idle driver"),
+        "{page}"
+    );
+    let png = std::fs::read(tmp.path().join("live.png")).unwrap();
+    assert!(
+        png.starts_with(b"\x89PNG\r\n\x1a\n") && png.len() > 20_000,
+        "{} bytes",
+        png.len()
+    );
+    if let Ok(dir) = std::env::var("RIDEMATCH_FIGURES_OUT") {
+        std::fs::copy(
+            tmp.path().join("live.png"),
+            std::path::Path::new(&dir).join("live-page.png"),
+        )
+        .unwrap();
+    }
 }

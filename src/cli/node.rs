@@ -97,6 +97,10 @@ pub struct RecorderArgs {
     /// authenticated nor encrypted).
     #[arg(long, requires = "live")]
     pub live_allow_remote: bool,
+    /// With --live, also serve a page at http://ADDR:PORT/ that draws the map and the numbers
+    /// of the running episode (for a browser without Foxglove).
+    #[arg(long, requires = "live")]
+    pub live_page: bool,
 }
 
 #[derive(Args)]
@@ -405,6 +409,7 @@ fn recorder(a: RecorderArgs) -> Result<()> {
         live,
         live_queue,
         live_allow_remote,
+        live_page,
     } = a;
     let r = flags.options();
     let live = live.map(|addr| ridematch::live::LiveOptions {
@@ -414,6 +419,7 @@ fn recorder(a: RecorderArgs) -> Result<()> {
             ..Default::default()
         },
         allow_remote: live_allow_remote,
+        page: live_page,
     });
     ros::recorder::run(
         &r,

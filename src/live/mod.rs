@@ -19,7 +19,7 @@ pub mod protocol;
 #[cfg(feature = "live")]
 mod server;
 #[cfg(feature = "live")]
-pub use server::{LiveServer, CLOSE_GRACE};
+pub use server::{LiveServer, CLOSE_GRACE, PAGE};
 
 /// Where the live view listens and how much it holds per viewer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -29,6 +29,8 @@ pub struct LiveOptions {
     /// Listen beyond loopback although the nodes run DDS Security (the live view has no
     /// authentication or encryption of its own).
     pub allow_remote: bool,
+    /// Also serve the live page to a browser at `http://ADDR:PORT/`.
+    pub page: bool,
 }
 
 /// The default port (Foxglove's own default for a WebSocket connection).
@@ -95,7 +97,6 @@ pub struct LiveStats {
     pub dropped: u64,
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -103,7 +104,10 @@ mod tests {
     #[test]
     fn a_port_alone_is_loopback_and_bad_addresses_are_explained() {
         assert_eq!(parse_addr("8765").unwrap().to_string(), "127.0.0.1:8765");
-        assert_eq!(parse_addr("0.0.0.0:9000").unwrap().to_string(), "0.0.0.0:9000");
+        assert_eq!(
+            parse_addr("0.0.0.0:9000").unwrap().to_string(),
+            "0.0.0.0:9000"
+        );
         assert_eq!(parse_addr("[::1]:9000").unwrap().to_string(), "[::1]:9000");
         for bad in ["", "localhost", "host:port", "70000", "1.2.3.4"] {
             assert!(parse_addr(bad).unwrap_err().contains("PORT"), "{bad}");
@@ -116,11 +120,18 @@ mod tests {
             addr: parse_addr(a).unwrap(),
             limits: Limits::default(),
             allow_remote,
+            page: false,
         };
         assert!(at("127.0.0.1:1", false).check(true).is_ok());
         assert!(at("[::1]:1", false).check(true).is_ok());
-        assert!(at("0.0.0.0:1", false).check(false).is_ok(), "no security: told is told");
-        assert!(at("0.0.0.0:1", false).check(true).unwrap_err().contains("--live-allow-remote"));
+        assert!(
+            at("0.0.0.0:1", false).check(false).is_ok(),
+            "no security: told is told"
+        );
+        assert!(at("0.0.0.0:1", false)
+            .check(true)
+            .unwrap_err()
+            .contains("--live-allow-remote"));
         assert!(at("0.0.0.0:1", true).check(true).is_ok());
     }
 

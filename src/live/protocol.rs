@@ -12,7 +12,7 @@
 use crate::protocol::topics::Topic;
 use serde::Deserialize;
 use serde_json::json;
-use std::collections::HashMap;
+use std::collections::hash_map::{Entry, HashMap};
 
 /// The subprotocols this server speaks, preferred first: the Foxglove SDK's and the older
 /// `ws-protocol` name, which Foxglove and Lichtblick releases before 2026 offer. Both carry the
@@ -123,7 +123,9 @@ pub fn time(ns: u64) -> Vec<u8> {
 #[derive(Deserialize)]
 #[serde(tag = "op", rename_all = "camelCase")]
 enum Request {
-    Subscribe { subscriptions: Vec<Subscribe> },
+    Subscribe {
+        subscriptions: Vec<Subscribe>,
+    },
     Unsubscribe {
         #[serde(rename = "subscriptionIds")]
         subscription_ids: Vec<u32>,
@@ -159,6 +161,28 @@ impl Subscriptions {
         self.by_channel.get(&channel).copied()
     }
 
+    /// One subscription of a `subscribe` request.
+    fn subscribe(&mut self, s: Subscribe, channels: &[Channel]) -> Answer {
+        if !channels.iter().any(|c| c.id == s.channel_id) {
+            return Answer::Refused(format!("no channel {} is advertised", s.channel_id));
+        }
+        if self.by_channel.values().any(|&id| id == s.id) {
+            return Answer::Refused(format!("subscription id {} is in use", s.id));
+        }
+        match self.by_channel.entry(s.channel_id) {
+            Entry::Occupied(_) => {
+                Answer::Refused(format!("channel {} is subscribed already", s.channel_id))
+            }
+            Entry::Vacant(e) => {
+                e.insert(s.id);
+                Answer::Subscribed {
+                    channel: s.channel_id,
+                    subscription: s.id,
+                }
+            }
+        }
+    }
+
     /// Takes a viewer's text message; `channels` are the advertised ones. A bad request changes
     /// nothing and is answered, never fatal.
     pub fn on_text(&mut self, text: &str, channels: &[Channel]) -> Vec<Answer> {
@@ -180,28 +204,7 @@ impl Subscriptions {
         match request {
             Request::Subscribe { subscriptions } => {
                 for s in subscriptions {
-                    if !channels.iter().any(|c| c.id == s.channel_id) {
-                        out.push(Answer::Refused(format!(
-                            "no channel {} is advertised",
-                            s.channel_id
-                        )));
-                    } else if self.by_channel.values().any(|&id| id == s.id) {
-                        out.push(Answer::Refused(format!(
-                            "subscription id {} is in use",
-                            s.id
-                        )));
-                    } else if self.by_channel.contains_key(&s.channel_id) {
-                        out.push(Answer::Refused(format!(
-                            "channel {} is subscribed already",
-                            s.channel_id
-                        )));
-                    } else {
-                        self.by_channel.insert(s.channel_id, s.id);
-                        out.push(Answer::Subscribed {
-                            channel: s.channel_id,
-                            subscription: s.id,
-                        });
-                    }
+                    out.push(self.subscribe(s, channels));
                 }
             }
             Request::Unsubscribe { subscription_ids } => {
@@ -292,8 +295,10 @@ mod tests {
             let a = s.on_text(bad, &c);
             assert!(matches!(&a[..], [Answer::Refused(_)]), "{bad}: {a:?}");
         }
-        assert!(matches!(&s.on_text(r#"{"op":"getParameters","parameterNames":[]}"#, &c)[0],
-            Answer::Refused(m) if m.contains("not offered")));
+        assert!(
+            matches!(&s.on_text(r#"{"op":"getParameters","parameterNames":[]}"#, &c)[0],
+            Answer::Refused(m) if m.contains("not offered"))
+        );
         assert_eq!(s.of_channel(8), Some(3));
         assert!(s
             .on_text(r#"{"op":"unsubscribe","subscriptionIds":[3]}"#, &c)

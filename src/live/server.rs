@@ -81,9 +81,14 @@ impl Outbox {
     }
 }
 
+/// The live page (`--live-page`): the map and the numbers in a browser, over this same server.
+pub const PAGE: &str = include_str!("page.html");
+
 /// What every thread of the server shares.
 struct Hub {
     channels: Vec<Channel>,
+    /// Serve [`PAGE`] to a plain HTTP `GET /`.
+    page: bool,
     limits: Limits,
     log: Box<dyn Fn(&str) + Send + Sync>,
     state: Mutex<HubState>,
@@ -121,21 +126,31 @@ const POLL: Duration = Duration::from_millis(20);
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
 
 impl LiveServer {
-    /// Listens on `addr` and advertises `channels` to every viewer; `log` gets a line for every
-    /// viewer that comes and goes.
+    /// Listens on `addr` and advertises `channels` to every viewer (and, with `page`, serves the
+    /// live page to a browser's plain `GET /`); `log` gets a line for every viewer that comes and
+    /// goes.
     pub fn start(
         addr: SocketAddr,
         channels: Vec<Channel>,
         limits: Limits,
+        page: bool,
         log: impl Fn(&str) + Send + Sync + 'static,
     ) -> Result<Self> {
         let listener = TcpListener::bind(addr)
             .with_context(|| format!("the live view cannot listen on {addr}"))?;
         let local = listener.local_addr()?;
         listener.set_nonblocking(true)?;
-        let latched = vec![None; channels.iter().map(|c| c.id as usize + 1).max().unwrap_or(0)];
+        let latched = vec![
+            None;
+            channels
+                .iter()
+                .map(|c| c.id as usize + 1)
+                .max()
+                .unwrap_or(0)
+        ];
         let hub = Arc::new(Hub {
             channels,
+            page,
             limits,
             log: Box::new(log),
             state: Mutex::new(HubState {
@@ -172,7 +187,12 @@ impl LiveServer {
             state.time_ns = Some(log_time_ns);
         }
         if let Some(slot) = state.latched.get_mut(channel as usize) {
-            if self.hub.channels.iter().any(|c| c.id == channel && c.latched) {
+            if self
+                .hub
+                .channels
+                .iter()
+                .any(|c| c.id == channel && c.latched)
+            {
                 *slot = Some((log_time_ns, payload.to_vec()));
             }
         }
@@ -270,6 +290,19 @@ fn accept_viewers(hub: &Arc<Hub>, listener: &TcpListener) {
 
 /// One viewer's connection: the handshake, then its outbox to its socket and its requests in.
 fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
+    match wants_websocket(&stream) {
+        Ok(true) => {}
+        Ok(false) => {
+            if let Err(e) = answer_http(stream, hub.page) {
+                (hub.log)(&format!("live: could not answer {peer}: {e:#}"));
+            }
+            return;
+        }
+        Err(e) => {
+            (hub.log)(&format!("live: refused {peer}: {e:#}"));
+            return;
+        }
+    }
     let mut ws = match handshake(stream) {
         Ok(ws) => ws,
         Err(e) => {
@@ -310,6 +343,64 @@ fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
     ));
 }
 
+/// Whether the request waiting on `stream` asks for a WebSocket (else it is plain HTTP): its
+/// head is peeked at, not taken, so the handshake reads it whole.
+fn wants_websocket(stream: &TcpStream) -> Result<bool> {
+    stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT))?;
+    let started = Instant::now();
+    let mut buf = [0u8; 8192];
+    loop {
+        let n = stream.peek(&mut buf)?;
+        anyhow::ensure!(n > 0, "it closed the connection before asking anything");
+        let head = String::from_utf8_lossy(&buf[..n]).to_ascii_lowercase();
+        if head.contains("\r\n\r\n") || n == buf.len() {
+            return Ok(head
+                .lines()
+                .any(|l| l.starts_with("upgrade:") && l.contains("websocket")));
+        }
+        anyhow::ensure!(
+            started.elapsed() < HANDSHAKE_TIMEOUT,
+            "no whole request within {HANDSHAKE_TIMEOUT:?}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Answers a plain HTTP request: the live page for `GET /` when it is served, else a 404 that
+/// says what this server is.
+fn answer_http(mut stream: TcpStream, page: bool) -> Result<()> {
+    use std::io::{BufRead, BufReader, Write};
+    stream.set_write_timeout(Some(HANDSHAKE_TIMEOUT))?;
+    let mut reader = BufReader::new(stream.try_clone()?);
+    let mut line = String::new();
+    reader.read_line(&mut line)?;
+    let target = line.split_whitespace().nth(1).unwrap_or("");
+    // The rest of the head, so that closing does not reset the connection under the answer.
+    let mut rest = String::new();
+    while reader.read_line(&mut rest)? > 2 {
+        rest.clear();
+    }
+    let (status, kind, body) = match (line.starts_with("GET "), target, page) {
+        (true, "/" | "/index.html", true) => ("200 OK", "text/html; charset=utf-8", PAGE.to_string()),
+        _ => (
+            "404 Not Found",
+            "text/plain; charset=utf-8",
+            format!(
+                "This is ridematch's live view, a Foxglove WebSocket server: connect Foxglove or Lichtblick to ws://<this address>/ (subprotocol {}).{}\n",
+                protocol::SUBPROTOCOLS.join(" or "),
+                if page { " The live page is at /." } else { " The recorder serves a page at / with --live-page." }
+            ),
+        ),
+    };
+    write!(
+        stream,
+        "HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\nCache-Control: no-store\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    )?;
+    stream.flush()?;
+    Ok(())
+}
+
 /// The WebSocket handshake, offering one of [`protocol::SUBPROTOCOLS`] (a client offering none
 /// of them is refused with HTTP 400, as the Foxglove SDK does).
 fn handshake(stream: TcpStream) -> Result<WebSocket<TcpStream>> {
@@ -331,12 +422,11 @@ fn handshake(stream: TcpStream) -> Result<WebSocket<TcpStream>> {
                 Ok(resp)
             }
             None => {
-                let mut refusal = tungstenite::handshake::server::ErrorResponse::new(Some(
-                    format!(
+                let mut refusal =
+                    tungstenite::handshake::server::ErrorResponse::new(Some(format!(
                         "offer one of the subprotocols {}",
                         protocol::SUBPROTOCOLS.join(", ")
-                    ),
-                ));
+                    )));
                 *refusal.status_mut() = tungstenite::http::StatusCode::BAD_REQUEST;
                 Err(refusal)
             }
@@ -379,12 +469,7 @@ fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
                             channel,
                             subscription,
                         } => {
-                            let last = hub
-                                .lock()
-                                .latched
-                                .get(channel as usize)
-                                .cloned()
-                                .flatten();
+                            let last = hub.lock().latched.get(channel as usize).cloned().flatten();
                             if let Some((t, payload)) = last {
                                 let f = protocol::message_data(subscription, t, &payload);
                                 out.push(Frame::Binary(f), hub.limits);
@@ -424,7 +509,11 @@ fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
                     );
                     out.untold = 0;
                     last_told = Instant::now();
-                    Some(Frame::Text(protocol::status(Level::Warning, &msg, "dropped")))
+                    Some(Frame::Text(protocol::status(
+                        Level::Warning,
+                        &msg,
+                        "dropped",
+                    )))
                 } else {
                     out.pop()
                 }
@@ -471,7 +560,14 @@ mod tests {
             Channel::of(0, &topics::EPISODE),
             Channel::of(8, &topics::MAP),
         ];
-        LiveServer::start("127.0.0.1:0".parse().unwrap(), channels, limits, |_| {}).unwrap()
+        LiveServer::start(
+            "127.0.0.1:0".parse().unwrap(),
+            channels,
+            limits,
+            true,
+            |_| {},
+        )
+        .unwrap()
     }
 
     fn connect(s: &LiveServer, subprotocol: &str) -> tungstenite::Result<WebSocket<TcpStream>> {
@@ -524,7 +620,12 @@ mod tests {
         assert_eq!(binary(&mut ws), protocol::message_data(1, 0, b"episode"));
         // Wait until the subscription is in place, then log.
         let deadline = Instant::now() + Duration::from_secs(5);
-        while s.hub.lock().viewers[0].lock().subscriptions.of_channel(8).is_none() {
+        while s.hub.lock().viewers[0]
+            .lock()
+            .subscriptions
+            .of_channel(8)
+            .is_none()
+        {
             assert!(Instant::now() < deadline, "never subscribed");
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -535,10 +636,15 @@ mod tests {
             protocol::message_data(2, 2_000_000_000, b"map 2")
         );
         // A request it does not offer: a warning, and the connection stays.
-        ws.send(Message::text(r#"{"op":"getParameters","parameterNames":[]}"#))
-            .unwrap();
+        ws.send(Message::text(
+            r#"{"op":"getParameters","parameterNames":[]}"#,
+        ))
+        .unwrap();
         let warn = json(&mut ws);
-        assert_eq!((warn["op"].as_str(), warn["level"].as_u64()), (Some("status"), Some(1)));
+        assert_eq!(
+            (warn["op"].as_str(), warn["level"].as_u64()),
+            (Some("status"), Some(1))
+        );
         let stats = s.close();
         assert_eq!(stats.viewers, 1);
         assert_eq!(stats.dropped, 0);
@@ -569,7 +675,12 @@ mod tests {
         ))
         .unwrap();
         let deadline = Instant::now() + Duration::from_secs(5);
-        while s.hub.lock().viewers[0].lock().subscriptions.of_channel(8).is_none() {
+        while s.hub.lock().viewers[0]
+            .lock()
+            .subscriptions
+            .of_channel(8)
+            .is_none()
+        {
             assert!(Instant::now() < deadline, "never subscribed");
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -585,8 +696,45 @@ mod tests {
         );
         let stats = s.stats();
         assert!(stats.dropped > 300, "{stats:?}");
+        // Reading again, it is told what it lost.
+        let told = (0..1_000).find_map(|_| match ws.read().unwrap() {
+            Message::Text(t) => {
+                Some(serde_json::from_str::<serde_json::Value>(t.as_str()).unwrap())
+            }
+            _ => None,
+        });
+        let told = told.expect("a status about the drops");
+        assert_eq!(
+            (told["op"].as_str(), told["id"].as_str()),
+            (Some("status"), Some("dropped"))
+        );
+        assert!(told["message"]
+            .as_str()
+            .unwrap()
+            .contains("messages dropped"));
         drop(ws);
         let stats = s.close();
         assert!(stats.dropped + stats.sent >= 400, "{stats:?}");
+    }
+
+    #[test]
+    fn a_browser_gets_the_page_at_the_root_and_a_404_that_says_what_this_is_elsewhere() {
+        use std::io::{Read, Write};
+        let s = server(Limits::default());
+        let get = |path: &str| {
+            let mut c = TcpStream::connect(s.local_addr()).unwrap();
+            write!(c, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            let mut answer = String::new();
+            c.read_to_string(&mut answer).unwrap();
+            answer
+        };
+        let root = get("/");
+        assert!(root.starts_with("HTTP/1.1 200 OK"), "{root}");
+        assert!(root.contains("foxglove.sdk.v1") && root.ends_with("</html>\n"));
+        let other = get("/favicon.ico");
+        assert!(other.starts_with("HTTP/1.1 404"), "{other}");
+        assert!(other.contains("Foxglove WebSocket server"));
+        // The WebSocket still works beside it.
+        assert!(connect(&s, "foxglove.sdk.v1").is_ok());
     }
 }

@@ -67,16 +67,37 @@ fn start_live(ros: &RosOptions, opts: &Options) -> Result<Live> {
             live.addr,
             crate::live::recording_channels(),
             live.limits,
+            live.page,
             |line| eprintln!("[{NODE}] {line}"),
         )?;
         eprintln!(
-            "[{NODE}] live view on ws://{} (Foxglove: open a connection, Foxglove WebSocket, this URL)",
-            server.local_addr()
+            "[{NODE}] live view on ws://{} (Foxglove: open a connection, Foxglove WebSocket, this URL){}",
+            server.local_addr(),
+            if live.page {
+                format!("; the live page: http://{}/", server.local_addr())
+            } else {
+                String::new()
+            }
         );
         Ok(Some(server))
     }
     #[cfg(not(feature = "live"))]
     bail!("this build has no live view: build with `--features live` (launch_scripts/demo.sh does)")
+}
+
+/// Streams one message written into the bag to the live view's viewers.
+fn stream_live(live: &Live, channel: usize, sim_ns: u64, data: &[u8]) {
+    #[cfg(feature = "live")]
+    if let Some(server) = live {
+        server.log(channel as u32, sim_ns, data);
+    }
+    #[cfg(not(feature = "live"))]
+    {
+        let _ = (channel, sim_ns, data);
+        if let Some(never) = live {
+            match *never {}
+        }
+    }
 }
 
 /// The live view's totals so far.
@@ -414,10 +435,7 @@ impl Bag {
                 data,
             } => {
                 self.writer()?.write(channel, sim_ns, wall_ns, &data)?;
-                #[cfg(feature = "live")]
-                if let Some(server) = live {
-                    server.log(channel as u32, sim_ns, &data);
-                }
+                stream_live(live, channel, sim_ns, &data);
             }
             Output::Flush => self.writer()?.flush()?,
             Output::Gap { first, last } => self.writer()?.record_gap(first, last)?,

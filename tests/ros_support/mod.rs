@@ -324,8 +324,7 @@ pub fn check_distributed_equals_in_process_over(
     for t in ridematch::protocol::topics::RECORDED.iter().chain([
         &&ridematch::protocol::topics::MAP,
         &&ridematch::protocol::topics::STATS,
-    ])
-    {
+    ]) {
         let seen = &topics[t.name];
         for key in ["metadata_hash", "channel_hash", "rosbags_hash"] {
             assert_eq!(seen[key], t.type_hash, "{}: {key}", t.name);
