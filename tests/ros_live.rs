@@ -149,3 +149,35 @@ fn the_live_page_draws_the_running_episode_in_headless_chromium() {
         .unwrap();
     }
 }
+
+/// Bad live-view flags fail before the recorder joins anything, with a clear message.
+#[test]
+fn bad_live_flags_fail_with_a_clear_message() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let taken = taken.local_addr().unwrap().to_string();
+    let keystore = tempfile::tempdir().unwrap();
+    let keystore = keystore.path().to_str().unwrap();
+    for (args, message) in [
+        (vec!["--live", "nonsense"], "is not PORT or ADDR:PORT"),
+        (vec!["--live-page"], "--live <ADDR:PORT>"),
+        (vec!["--live-allow-remote"], "--live <ADDR:PORT>"),
+        (vec!["--live", "8765", "--live-queue", "0"], "--live-queue"),
+        (vec!["--live", &taken], "the live view cannot listen on"),
+        (
+            vec!["--keystore", keystore, "--live", "0.0.0.0:8765"],
+            "pass --live-allow-remote",
+        ),
+    ] {
+        let o = std::process::Command::new(common::ridematch_bin())
+            .args(["node", "recorder"])
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(
+            err.contains(message),
+            "{args:?}: stderr lacks `{message}`:\n{err}"
+        );
+    }
+}

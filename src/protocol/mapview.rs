@@ -5,8 +5,9 @@
 //! [`MapView`] is fed the world's messages (requests, driver states, ride events) in any order
 //! across topics and renders tick `t` once everything stamped up to `t` has been fed: within a
 //! tick it applies requests, then driver states, then events, the order the world produces them.
-//! The recorder feeds it live and writes `/ride/map` into the bag; `ridematch map` feeds it a
-//! recording after the fact.
+//! The recorder feeds it live and writes `/ride/map` into the bag, and beside it `/ride/stats`
+//! ([`Snapshot::stats`]: the same tick in numbers, with the passengers' [`Tally`]); `ridematch map`
+//! feeds it a recording after the fact.
 
 use crate::protocol::msgs::{ridematch_msgs as rm, tick_of};
 use serde_json::{json, Value};
