@@ -122,6 +122,11 @@ pub struct LiveServer {
 
 /// How often a viewer's thread looks at its socket for requests when it has nothing to send.
 const POLL: Duration = Duration::from_millis(20);
+/// Largest request a viewer may send.
+const MAX_REQUEST_BYTES: usize = 1 << 20;
+/// Viewers served at once (each has a thread and an outbox of up to [`Limits::bytes`]); more are
+/// answered 503.
+pub const MAX_VIEWERS: usize = 16;
 /// Longest a handshake may take (a client that connects and says nothing is let go).
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
 
@@ -266,6 +271,18 @@ fn accept_viewers(hub: &Arc<Hub>, listener: &TcpListener) {
     while !hub.closing.load(Ordering::SeqCst) {
         match listener.accept() {
             Ok((stream, peer)) => {
+                let busy = {
+                    let mut state = hub.lock();
+                    state.threads.retain(|t| !t.is_finished());
+                    state.threads.len() >= MAX_VIEWERS
+                };
+                if busy {
+                    refuse_busy(stream);
+                    (hub.log)(&format!(
+                        "live: refused {peer}: {MAX_VIEWERS} viewers are connected already"
+                    ));
+                    continue;
+                }
                 let viewer_hub = hub.clone();
                 let spawned = std::thread::Builder::new()
                     .name("live-viewer".into())
@@ -341,6 +358,19 @@ fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
         "live: viewer {peer} left ({why}): {} messages sent, {} dropped",
         out.sent, out.dropped
     ));
+}
+
+/// Answers a connection beyond [`MAX_VIEWERS`] with 503 and closes it.
+fn refuse_busy(mut stream: TcpStream) {
+    use std::io::Write;
+    let _ = stream.set_nonblocking(false);
+    let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
+    let body = format!("ridematch's live view serves at most {MAX_VIEWERS} viewers at once\n");
+    let _ = write!(
+        stream,
+        "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
 }
 
 /// Whether the request waiting on `stream` asks for a WebSocket (else it is plain HTTP): its
@@ -432,7 +462,14 @@ fn handshake(stream: TcpStream) -> Result<WebSocket<TcpStream>> {
             }
         }
     };
-    let ws = tungstenite::accept_hdr(stream, choose).map_err(|e| anyhow::anyhow!("{e}"))?;
+    // A viewer's requests are a few hundred bytes of JSON: 1 MiB is plenty, and bounds what one
+    // can make the recorder hold.
+    let config = tungstenite::protocol::WebSocketConfig::default()
+        .max_message_size(Some(MAX_REQUEST_BYTES))
+        .max_frame_size(Some(MAX_REQUEST_BYTES))
+        .read_buffer_size(16 << 10);
+    let ws = tungstenite::accept_hdr_with_config(stream, choose, Some(config))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     ws.get_ref().set_nonblocking(true)?;
     Ok(ws)
 }
@@ -736,5 +773,34 @@ mod tests {
         assert!(other.contains("Foxglove WebSocket server"));
         // The WebSocket still works beside it.
         assert!(connect(&s, "foxglove.sdk.v1").is_ok());
+    }
+
+    #[test]
+    fn viewers_beyond_the_limit_are_answered_busy_and_a_huge_request_ends_only_its_sender() {
+        use std::io::Read;
+        let s = server(Limits::default());
+        let mut viewers: Vec<_> = (0..MAX_VIEWERS)
+            .map(|_| connect(&s, "foxglove.sdk.v1").unwrap())
+            .collect();
+        let mut extra = TcpStream::connect(s.local_addr()).unwrap();
+        let mut answer = String::new();
+        extra.read_to_string(&mut answer).unwrap();
+        assert!(answer.starts_with("HTTP/1.1 503"), "{answer}");
+        // One viewer sends 2 MiB: it is disconnected, the others stay.
+        let huge = Message::text("x".repeat(2 << 20));
+        let _ = viewers[0].send(huge);
+        let mut gone = false;
+        for _ in 0..10 {
+            match viewers[0].read() {
+                Ok(Message::Close(_)) | Err(_) => {
+                    gone = true;
+                    break;
+                }
+                Ok(_) => {}
+            }
+        }
+        assert!(gone, "the sender of a huge request stays connected");
+        json(&mut viewers[1]);
+        assert_eq!(json(&mut viewers[1])["op"], "advertise");
     }
 }
