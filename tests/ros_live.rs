@@ -8,6 +8,7 @@ mod common;
 mod ros_support;
 
 use ridematch::matching::Mode;
+use ridematch::protocol::msgs::{cdr_decode, ridematch_msgs::RideStats};
 use ros_support::*;
 
 #[test]
@@ -19,14 +20,15 @@ fn a_viewer_connected_for_the_whole_episode_gets_every_bag_message_on_simulated_
         "T={t}\n\
          $B node matcher --once & M=$!\n\
          $B node match-maker --policy fixed:20 & P=$!\n\
-         $B node recorder --out $T/bag --live 127.0.0.1:8765 & R=$!\n\
+         $B node recorder --out $T/bag --live 127.0.0.1:8765 --live-queue 1000000 --json >$T/recorder.json & R=$!\n\
          LIVE_URL=ws://127.0.0.1:8765 LIVE_BAG=$T/bag LIVE_READY=$T/ready {py} -m pytest -q -p no:cacheprovider tests/python/test_live.py >$T/pytest.log 2>&1 & V=$!\n\
          for i in $(seq 300); do [ -f $T/ready ] && break; kill -0 $V 2>/dev/null || break; sleep 0.1; done\n\
          [ -f $T/ready ] || {{ echo 'the viewer never subscribed'; cat $T/pytest.log; exit 1; }} >&2\n\
-         $B node demand-generator --mode hailing --duration 300 --warmup 0 --drain off --seed 1 --episode 0 --run-id live --with-recorder --json >$T/world.json\n\
+         $B node demand-generator --mode hailing --duration 300 --warmup 0 --drain off --seed 1 --episode 0 --run-id live --with-recorder --clock wall:100 --json >$T/world.json\n\
          wait $M $P $R\n\
          wait $V || {{ echo 'the viewer failed:'; cat $T/pytest.log; exit 1; }} >&2\n\
-         cat $T/pytest.log",
+         cat $T/pytest.log\n\
+         cat $T/recorder.json",
         py = py.display()
     );
     let (ok, out, err) = in_netns(&script);
@@ -38,6 +40,18 @@ fn a_viewer_connected_for_the_whole_episode_gets_every_bag_message_on_simulated_
     assert!(
         err.contains("live view closed: 1 viewers") && err.contains(", 0 dropped"),
         "the recorder's totals:\n{err}"
+    );
+    // The bag's outcome (`--json`) carries the live view's totals while the viewer watches.
+    let outcome: serde_json::Value = out
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .find(|v: &serde_json::Value| v.get("bag").is_some())
+        .unwrap_or_else(|| panic!("no outcome line:\n{out}"));
+    assert_eq!(outcome["live"]["viewers"], 1, "{outcome}");
+    assert_eq!(outcome["live"]["dropped"], 0, "{outcome}");
+    assert!(
+        outcome["live"]["sent"].as_u64().unwrap() > 1000,
+        "{outcome}"
     );
 }
 
@@ -61,6 +75,11 @@ fn a_viewer_that_stops_reading_changes_nothing_in_the_episode_and_its_drops_are_
             recorder_flags: format!(
                 "--live 8765 --live-queue 64 2> >(tee {} >&2)",
                 log.display()
+            ),
+            // The episode starts once the viewer has subscribed (and stopped reading).
+            before_world: format!(
+                "for i in $(seq 300); do grep -q subscribed {0} 2>/dev/null && break; sleep 0.1; done; grep -q subscribed {0}; sleep 0.5",
+                viewer.display()
             ),
             ..Link::default()
         },
@@ -107,7 +126,7 @@ fn the_live_page_draws_the_running_episode_in_headless_chromium() {
          $B node matcher --once & M=$!\n\
          $B node match-maker --policy fixed:20 & P=$!\n\
          $B node recorder --out $T/bag --live 8765 --live-page & R=$!\n\
-         $B node demand-generator --mode hailing --duration 600 --seed 1 --episode 0 --run-id page --with-recorder --clock wall:20 --json >$T/world.json & W=$!\n\
+         $B node demand-generator --mode hailing --duration 300 --seed 1 --episode 0 --run-id page --with-recorder --clock wall:20 --json >$T/world.json & W=$!\n\
          {py} tests/python/screenshot_live.py http://127.0.0.1:8765/ $T/live.png --until-tick 120 >$T/page.json\n\
          wait $W $M $P $R\n\
          cat $T/page.json",
@@ -134,6 +153,39 @@ fn the_live_page_draws_the_running_episode_in_headless_chromium() {
     assert!(
         page["legend"].as_str().unwrap().contains("idle driver"),
         "{page}"
+    );
+    // What the page decoded is the bag's /ride/stats of that tick, field by field.
+    let shown = &seen["stats"];
+    let tick = shown["tick"].as_u64().unwrap() as u32;
+    let bag = ridematch::bag::read_bag(&tmp.path().join("bag")).unwrap();
+    let stats = bag
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/ride/stats")
+        .map(|m| cdr_decode::<RideStats>(&m.data).unwrap())
+        .find(|s| s.tick == tick)
+        .unwrap_or_else(|| panic!("the bag has no stats of tick {tick}"));
+    let expected = serde_json::to_value(&stats).unwrap();
+    for field in [
+        "tick",
+        "waiting_riders",
+        "idle_drivers",
+        "en_route_drivers",
+        "on_trip_drivers",
+        "requests",
+        "matched",
+        "served",
+        "cancelled",
+    ] {
+        assert_eq!(
+            shown[field], expected[field],
+            "{field}: page {shown}, bag {expected}"
+        );
+    }
+    let (a, b) = (shown["mean_wait_s"].as_f64().unwrap(), stats.mean_wait_s);
+    assert!(
+        (a - b).abs() < 1e-9 && b > 0.0,
+        "mean wait: page {a}, bag {b}"
     );
     let png = std::fs::read(tmp.path().join("live.png")).unwrap();
     assert!(

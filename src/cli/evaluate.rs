@@ -3,8 +3,6 @@
 use anyhow::{Context, Result};
 use clap::Args;
 use ridematch::data::{self};
-use ridematch::eval::experiment;
-use ridematch::policy::PolicySpec;
 use ridematch::sim::metrics::Yardstick;
 use std::path::PathBuf;
 
@@ -35,12 +33,10 @@ pub struct EvaluateArgs {
 }
 
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {
-    use ridematch::eval::replay::{replay, request_rows, Recording};
-    let contents = ridematch::bag::read_bag(&args.bag)?;
-    let mut problems = ridematch::bag::metadata_problems(&args.bag, &contents);
-    let rec = Recording::from_contents(contents);
+    use ridematch::eval::replay::{request_rows, BagEvaluation};
+    let mut evaluation = BagEvaluation::open(&args.bag)?;
     if let Some(path) = &args.requests_csv {
-        let rows = request_rows(&rec)?;
+        let rows = request_rows(&evaluation.recording)?;
         let mut w = csv::Writer::from_path(path)
             .with_context(|| format!("cannot write {}", path.display()))?;
         for row in &rows {
@@ -49,89 +45,33 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         w.flush()?;
         eprintln!("wrote {} requests to {}", rows.len(), path.display());
     }
-    if let Some(why) = &rec.truncated {
-        problems.push(format!("the bag is cut short ({why})"));
+    evaluation.check(args.allow_partial)?;
+    for p in &evaluation.problems {
+        eprintln!("warning: {p}; evaluating what the bag holds");
     }
-    if rec.undecodable > 0 {
-        problems.push(format!(
-            "{} messages did not decode (first: {})",
-            rec.undecodable,
-            rec.first_decode_error.as_deref().unwrap_or("?")
-        ));
-    }
-    if rec.episode.is_some() && !rec.complete() {
-        problems.push("the recording ends before the episode's last tick".into());
-    }
-    for (first, last) in rec.gaps() {
-        problems.push(format!(
-            "ticks {first}–{last} are missing ({} ticks: the recorder was away and rejoined)",
-            last - first + 1
-        ));
-    }
-    if !problems.is_empty() {
-        if !args.allow_partial {
-            anyhow::bail!(
-                "{} is not a complete, intact bag:\n  {}\n(--allow-partial evaluates what it holds)",
-                args.bag.display(),
-                problems.join("\n  ")
-            );
-        }
-        for p in &problems {
-            eprintln!("warning: {p}; evaluating what the bag holds");
-        }
-    }
-    let mode = rec.mode()?;
-    let recorded = rec.metrics()?;
-    let name = format!("{} (recorded)", rec.policy().unwrap_or("unknown policy"));
-    let mut results = vec![experiment::PolicyResult {
-        policy: name,
-        summary: ridematch::sim::metrics::Summary::of(std::slice::from_ref(&recorded)),
-        episodes: vec![recorded.clone()],
-    }];
-    let specs: Vec<PolicySpec> = args
-        .replay_policies
-        .iter()
-        .map(|p| PolicySpec::parse(p, mode, &args.data).map(|s| s.sampling(args.sample)))
-        .collect::<Result<_>>()?;
-    if !specs.is_empty() {
-        results.extend(replay(&rec, &args.data, &specs)?);
-    }
-    let e = rec.episode()?;
+    evaluation.evaluate(&args.replay_policies, args.sample, &args.data)?;
     if args.json {
-        let rows: Vec<_> = results
-            .iter()
-            .map(|r| serde_json::json!({ "policy": r.policy, "metrics": r.episodes[0] }))
-            .collect();
-        let out = serde_json::json!({
-            "bag": args.bag,
-            "run_id": e.run_id,
-            "mode": e.mode,
-            "seed": e.seed,
-            "complete": rec.complete(),
-            "truncated": rec.truncated,
-            "gaps": rec.gaps(),
-            "undecodable": rec.undecodable,
-            "results": rows,
-        });
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    } else {
-        println!(
-            "{} · run {} · ride-{} · seed {} · {} ticks{}",
-            args.bag.display(),
-            e.run_id,
-            e.mode,
-            e.seed,
-            rec.end_tick()?,
-            if rec.complete() { "" } else { " (incomplete)" }
-        );
-        print!(
-            "{}",
-            ridematch::eval::report::paper_table(
-                mode,
-                &results,
-                Yardstick::for_drain(rec.episode()?.drain)
-            )
-        );
+        println!("{}", serde_json::to_string_pretty(&evaluation.to_json()?)?);
+        return Ok(());
     }
+    let rec = &evaluation.recording;
+    let e = rec.episode()?;
+    println!(
+        "{} · run {} · ride-{} · seed {} · {} ticks{}",
+        args.bag.display(),
+        e.run_id,
+        e.mode,
+        e.seed,
+        rec.end_tick()?,
+        if rec.complete() { "" } else { " (incomplete)" }
+    );
+    print!(
+        "{}",
+        ridematch::eval::report::paper_table(
+            rec.mode()?,
+            &evaluation.results,
+            Yardstick::for_drain(e.drain)
+        )
+    );
     Ok(())
 }

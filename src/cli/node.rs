@@ -89,9 +89,10 @@ pub struct RecorderArgs {
     /// Needs a build with `--features live`.
     #[arg(long, value_name = "ADDR:PORT", value_parser = ridematch::live::parse_addr)]
     pub live: Option<std::net::SocketAddr>,
-    /// Per viewer, hold at most this many messages for a viewer that reads slower than the
-    /// episode runs; beyond it the oldest are dropped (and counted).
-    #[arg(long, default_value_t = ridematch::live::Limits::default().messages as u64, value_parser = clap::value_parser!(u64).range(1..))]
+    /// Per viewer, hold at most this many frames (messages, clock updates, statuses) for a
+    /// viewer that reads slower than the episode runs; beyond it the oldest are dropped (and
+    /// counted).
+    #[arg(long, requires = "live", default_value_t = ridematch::live::Limits::default().messages as u64, value_parser = clap::value_parser!(u64).range(16..))]
     pub live_queue: u64,
     /// With --keystore, let --live listen beyond loopback (its WebSocket is neither
     /// authenticated nor encrypted).

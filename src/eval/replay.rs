@@ -417,6 +417,128 @@ pub fn replay(
         .collect()
 }
 
+/// A bag's evaluation, as `ridematch evaluate` reports it (the table, or `--json`): the
+/// recording, what is wrong with it, and the metrics of its recorded policy and of each replay.
+pub struct BagEvaluation {
+    pub bag: std::path::PathBuf,
+    pub recording: Recording,
+    /// What is wrong with the bag (empty: a complete, intact recording of a whole episode).
+    pub problems: Vec<String>,
+    /// The recorded policy (from the bag alone) first, then each replay policy on the recorded
+    /// demand; empty until [`BagEvaluation::evaluate`].
+    pub results: Vec<PolicyResult>,
+}
+
+impl BagEvaluation {
+    /// Reads `bag` and lists its problems: metadata that disagrees, a cut-off file, messages
+    /// that do not decode, an episode without its end, ticks missing.
+    pub fn open(bag: &Path) -> Result<Self> {
+        let contents = read_bag(bag)?;
+        let mut problems = crate::bag::metadata_problems(bag, &contents);
+        let rec = Recording::from_contents(contents);
+        if let Some(why) = &rec.truncated {
+            problems.push(format!("the bag is cut short ({why})"));
+        }
+        if rec.undecodable > 0 {
+            problems.push(format!(
+                "{} messages did not decode (first: {})",
+                rec.undecodable,
+                rec.first_decode_error.as_deref().unwrap_or("?")
+            ));
+        }
+        if rec.episode.is_some() && !rec.complete() {
+            problems.push("the recording ends before the episode's last tick".into());
+        }
+        for (first, last) in rec.gaps() {
+            problems.push(format!(
+                "ticks {first}–{last} are missing ({} ticks: the recorder was away and rejoined)",
+                last - first + 1
+            ));
+        }
+        Ok(BagEvaluation {
+            bag: bag.to_path_buf(),
+            recording: rec,
+            problems,
+            results: Vec::new(),
+        })
+    }
+
+    /// Refuses a bag with problems, unless `allow_partial` (then what it holds is evaluated).
+    pub fn check(&self, allow_partial: bool) -> Result<()> {
+        if !self.problems.is_empty() && !allow_partial {
+            bail!(
+                "{} is not a complete, intact bag:\n  {}\n(--allow-partial evaluates what it holds)",
+                self.bag.display(),
+                self.problems.join("\n  ")
+            );
+        }
+        Ok(())
+    }
+
+    /// The recorded policy's metrics, then those of each of `replay_policies` (specs such as
+    /// `fixed:30`, learned ones sampling their actions when `sample`) on the recorded demand.
+    pub fn evaluate(
+        &mut self,
+        replay_policies: &[String],
+        sample: bool,
+        data_dir: &Path,
+    ) -> Result<()> {
+        let rec = &self.recording;
+        let mode = rec.mode()?;
+        let recorded = rec.metrics()?;
+        let mut results = vec![PolicyResult {
+            policy: format!("{} (recorded)", rec.policy().unwrap_or("unknown policy")),
+            summary: Summary::of(std::slice::from_ref(&recorded)),
+            episodes: vec![recorded],
+        }];
+        let specs: Vec<PolicySpec> = replay_policies
+            .iter()
+            .map(|p| PolicySpec::parse(p, mode, data_dir).map(|s| s.sampling(sample)))
+            .collect::<Result<_>>()?;
+        if !specs.is_empty() {
+            results.extend(replay(rec, data_dir, &specs)?);
+        }
+        self.results = results;
+        Ok(())
+    }
+
+    /// What `ridematch evaluate --json` prints.
+    pub fn to_json(&self) -> Result<serde_json::Value> {
+        let rec = &self.recording;
+        let e = rec.episode()?;
+        let rows: Vec<_> = self
+            .results
+            .iter()
+            .map(|r| serde_json::json!({ "policy": r.policy, "metrics": r.episodes[0] }))
+            .collect();
+        Ok(serde_json::json!({
+            "bag": self.bag,
+            "run_id": e.run_id,
+            "mode": e.mode,
+            "seed": e.seed,
+            "complete": rec.complete(),
+            "truncated": rec.truncated,
+            "gaps": rec.gaps(),
+            "undecodable": rec.undecodable,
+            "results": rows,
+        }))
+    }
+}
+
+/// Opens, checks and evaluates `bag` (see [`BagEvaluation`]): `ridematch evaluate --bag BAG
+/// --replay-policy P… [--allow-partial]`.
+pub fn evaluate_bag(
+    bag: &Path,
+    replay_policies: &[String],
+    data_dir: &Path,
+    allow_partial: bool,
+) -> Result<BagEvaluation> {
+    let mut e = BagEvaluation::open(bag)?;
+    e.check(allow_partial)?;
+    e.evaluate(replay_policies, false, data_dir)?;
+    Ok(e)
+}
+
 /// One passenger's story in a recording, as `evaluate --requests-csv` writes it. Times are
 /// simulated seconds since the start of the recording (tick numbers); a missing time is `None`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]

@@ -9,9 +9,10 @@
 //! current), counted, and the viewer is told by a `status` warning. The counts are in
 //! [`LiveStats`].
 //!
-//! Why not the Foxglove SDK's server (crate `foxglove`): it drops a slow client's messages in the
-//! same way but keeps no count of them, and the recorder must say what each viewer lost. The
-//! protocol subset is small ([`protocol`]); `tungstenite` does the WebSocket.
+//! Why not the Foxglove SDK's server (crate `foxglove` 0.30): it drops a slow client's messages in
+//! the same way, but the count stays inside it (the result of its lossy send is ignored), and the
+//! recorder must say what each viewer lost. The protocol subset is small ([`protocol`]);
+//! `tungstenite` does the WebSocket.
 
 use std::net::SocketAddr;
 

@@ -12,7 +12,7 @@
 use crate::protocol::topics::Topic;
 use serde::Deserialize;
 use serde_json::json;
-use std::collections::hash_map::{Entry, HashMap};
+use std::collections::HashMap;
 
 /// The subprotocols this server speaks, preferred first: the Foxglove SDK's and the older
 /// `ws-protocol` name, which Foxglove and Lichtblick releases before 2026 offer. Both carry the
@@ -145,6 +145,8 @@ pub enum Answer {
     /// Channel `channel` now goes to the viewer as subscription `subscription` (a latched
     /// channel's last message is due now).
     Subscribed { channel: u32, subscription: u32 },
+    /// These subscriptions ended: frames of theirs still waiting are not sent.
+    Unsubscribed(Vec<u32>),
     /// A request that was refused or not understood: tell the viewer (a warning status).
     Refused(String),
 }
@@ -166,20 +168,19 @@ impl Subscriptions {
         if !channels.iter().any(|c| c.id == s.channel_id) {
             return Answer::Refused(format!("no channel {} is advertised", s.channel_id));
         }
-        if self.by_channel.values().any(|&id| id == s.id) {
+        if self
+            .by_channel
+            .iter()
+            .any(|(&channel, &id)| id == s.id && channel != s.channel_id)
+        {
             return Answer::Refused(format!("subscription id {} is in use", s.id));
         }
-        match self.by_channel.entry(s.channel_id) {
-            Entry::Occupied(_) => {
-                Answer::Refused(format!("channel {} is subscribed already", s.channel_id))
-            }
-            Entry::Vacant(e) => {
-                e.insert(s.id);
-                Answer::Subscribed {
-                    channel: s.channel_id,
-                    subscription: s.id,
-                }
-            }
+        // Subscribing again to a channel (as a client does after a new `serverInfo`) moves it
+        // to the new id.
+        self.by_channel.insert(s.channel_id, s.id);
+        Answer::Subscribed {
+            channel: s.channel_id,
+            subscription: s.id,
         }
     }
 
@@ -208,8 +209,12 @@ impl Subscriptions {
                 }
             }
             Request::Unsubscribe { subscription_ids } => {
+                let before = self.by_channel.len();
                 self.by_channel
                     .retain(|_, id| !subscription_ids.contains(id));
+                if self.by_channel.len() < before {
+                    out.push(Answer::Unsubscribed(subscription_ids));
+                }
             }
         }
         out
@@ -281,12 +286,21 @@ mod tests {
         );
         assert!(matches!(&a[1], Answer::Refused(m) if m.contains("99")));
         assert_eq!(s.of_channel(8), Some(3));
-        // The same id again, the same channel again: refused.
+        // The same id for another channel: refused; the same channel under a new id: moved.
         let a = s.on_text(
             r#"{"op":"subscribe","subscriptions":[{"id":3,"channelId":0}]}"#,
             &c,
         );
         assert!(matches!(&a[0], Answer::Refused(m) if m.contains("in use")));
+        s.on_text(
+            r#"{"op":"subscribe","subscriptions":[{"id":5,"channelId":8}]}"#,
+            &c,
+        );
+        assert_eq!(s.of_channel(8), Some(5));
+        s.on_text(
+            r#"{"op":"subscribe","subscriptions":[{"id":3,"channelId":8}]}"#,
+            &c,
+        );
         for bad in [
             "not json",
             r#"{"op":"advertise","channels":[]}"#,
@@ -300,9 +314,10 @@ mod tests {
             Answer::Refused(m) if m.contains("not offered"))
         );
         assert_eq!(s.of_channel(8), Some(3));
-        assert!(s
-            .on_text(r#"{"op":"unsubscribe","subscriptionIds":[3]}"#, &c)
-            .is_empty());
+        assert_eq!(
+            s.on_text(r#"{"op":"unsubscribe","subscriptionIds":[3]}"#, &c),
+            [Answer::Unsubscribed(vec![3])]
+        );
         assert_eq!(s.of_channel(8), None);
     }
 }

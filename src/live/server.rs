@@ -1,12 +1,15 @@
 //! The WebSocket server of the live view (feature `live`): one thread accepts, one thread per
 //! viewer writes its outbox to its socket and takes its requests (see [`super`]).
+//!
+//! Locks: the hub's state, then a viewer's outbox, never the other way round (a thread that
+//! holds an outbox never waits for the hub).
 
 use super::protocol::{self, Answer, Channel, Level, Subscriptions};
 use super::{Limits, LiveStats};
 use anyhow::{Context as _, Result};
 use std::collections::VecDeque;
-use std::io::ErrorKind;
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::io::{ErrorKind, Read, Write};
+use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
@@ -25,6 +28,16 @@ impl Frame {
         match self {
             Frame::Text(t) => t.len(),
             Frame::Binary(b) => b.len(),
+        }
+    }
+
+    /// The subscription a message-data frame belongs to.
+    fn subscription(&self) -> Option<u32> {
+        match self {
+            Frame::Binary(b) if b.first() == Some(&1) && b.len() >= 5 => {
+                Some(u32::from_le_bytes([b[1], b[2], b[3], b[4]]))
+            }
+            _ => None,
         }
     }
 
@@ -64,10 +77,12 @@ impl Outbox {
     fn push(&mut self, frame: Frame, limits: Limits) {
         self.bytes += frame.len();
         self.frames.push_back(frame);
-        while self.frames.len() > limits.messages
+        while self.frames.len() > limits.messages.max(1)
             || (self.bytes > limits.bytes && self.frames.len() > 1)
         {
-            let old = self.frames.pop_front().expect("not empty");
+            let Some(old) = self.frames.pop_front() else {
+                break;
+            };
             self.bytes -= old.len();
             self.dropped += 1;
             self.untold += 1;
@@ -78,6 +93,13 @@ impl Outbox {
         let f = self.frames.pop_front()?;
         self.bytes -= f.len();
         Some(f)
+    }
+
+    /// Forgets the waiting frames of subscriptions that ended.
+    fn forget(&mut self, subscriptions: &[u32]) {
+        self.frames
+            .retain(|f| f.subscription().is_none_or(|s| !subscriptions.contains(&s)));
+        self.bytes = self.frames.iter().map(Frame::len).sum();
     }
 }
 
@@ -100,16 +122,27 @@ struct HubState {
     viewers: Vec<Arc<Viewer>>,
     /// The last message of each latched channel: (log time, payload).
     latched: Vec<Option<(u64, Vec<u8>)>>,
-    /// The server's clock (the latest log time streamed).
+    /// The server's clock (the latest log time streamed in this episode).
     time_ns: Option<u64>,
+    /// Names this run of the server to viewers; a new episode gets a new one.
+    session: String,
     /// Counts of viewers that left.
     gone: LiveStats,
+    /// One per connection being served (viewers, page requests, handshakes under way).
     threads: Vec<JoinHandle<()>>,
 }
 
 impl Hub {
     fn lock(&self) -> MutexGuard<'_, HubState> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// `serverInfo` then `advertise`, the first two frames every viewer needs.
+    fn greeting(&self, session: &str) -> [Frame; 2] {
+        [
+            Frame::Text(protocol::server_info("ridematch recorder", session)),
+            Frame::Text(protocol::advertise(&self.channels)),
+        ]
     }
 }
 
@@ -124,11 +157,17 @@ pub struct LiveServer {
 const POLL: Duration = Duration::from_millis(20);
 /// Largest request a viewer may send.
 const MAX_REQUEST_BYTES: usize = 1 << 20;
-/// Viewers served at once (each has a thread and an outbox of up to [`Limits::bytes`]); more are
-/// answered 503.
-pub const MAX_VIEWERS: usize = 16;
-/// Longest a handshake may take (a client that connects and says nothing is let go).
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
+/// Largest plain HTTP request head read.
+const MAX_HTTP_HEAD: u64 = 16 << 10;
+/// Connections served at once (viewers, page requests, handshakes; each has a thread and a
+/// viewer an outbox of up to [`Limits::bytes`]); more are answered 503.
+pub const MAX_CONNECTIONS: usize = 16;
+/// Longest a handshake or a page request may take (a client that connects and says nothing, or
+/// says it slowly, is let go).
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
+/// A viewer is pinged this often; one silent for [`SILENCE_LIMIT`] (no pong, nothing) is let go.
+const PING_EVERY: Duration = Duration::from_secs(10);
+const SILENCE_LIMIT: Duration = Duration::from_secs(30);
 
 impl LiveServer {
     /// Listens on `addr` and advertises `channels` to every viewer (and, with `page`, serves the
@@ -160,6 +199,7 @@ impl LiveServer {
             log: Box::new(log),
             state: Mutex::new(HubState {
                 latched,
+                session: format!("ridematch-{}", std::process::id()),
                 ..HubState::default()
             }),
             closing: AtomicBool::new(false),
@@ -182,6 +222,24 @@ impl LiveServer {
         self.local
     }
 
+    /// A new episode begins (its simulated time starts again from 0): the clock and the latched
+    /// messages start over, and every viewer gets a new `serverInfo` (session `session`) and the
+    /// channels again, so that it starts its timeline over; its subscriptions stay.
+    pub fn new_episode(&self, session: &str) {
+        let mut state = self.hub.lock();
+        state.time_ns = None;
+        state.latched.iter_mut().for_each(|l| *l = None);
+        state.session = session.to_string();
+        for v in &state.viewers {
+            let mut out = v.lock();
+            for f in self.hub.greeting(session) {
+                out.push(f, self.hub.limits);
+            }
+            drop(out);
+            v.wake.notify_one();
+        }
+    }
+
     /// Streams one message of channel `channel` at `log_time_ns` (simulated time) to every viewer
     /// subscribed to it; the server's clock follows the latest log time. Never blocks on a viewer.
     pub fn log(&self, channel: u32, log_time_ns: u64, payload: &[u8]) {
@@ -191,15 +249,13 @@ impl LiveServer {
         if tick {
             state.time_ns = Some(log_time_ns);
         }
-        if let Some(slot) = state.latched.get_mut(channel as usize) {
-            if self
-                .hub
-                .channels
-                .iter()
-                .any(|c| c.id == channel && c.latched)
-            {
-                *slot = Some((log_time_ns, payload.to_vec()));
-            }
+        let latched = self
+            .hub
+            .channels
+            .iter()
+            .any(|c| c.id == channel && c.latched);
+        if let Some(slot) = state.latched.get_mut(channel as usize).filter(|_| latched) {
+            *slot = Some((log_time_ns, payload.to_vec()));
         }
         for v in &state.viewers {
             let mut out = v.lock();
@@ -224,6 +280,7 @@ impl LiveServer {
     pub fn stats(&self) -> LiveStats {
         let state = self.hub.lock();
         let mut s = state.gone;
+        s.viewers += state.viewers.len() as u64;
         for v in &state.viewers {
             let out = v.lock();
             s.sent += out.sent;
@@ -233,7 +290,7 @@ impl LiveServer {
     }
 
     /// Stops accepting, lets every viewer's outbox drain for up to [`CLOSE_GRACE`], closes every
-    /// connection and returns the totals.
+    /// connection and returns the totals (what was still waiting counts as dropped).
     pub fn close(mut self) -> LiveStats {
         self.shut()
     }
@@ -250,8 +307,13 @@ impl LiveServer {
             }
             std::mem::take(&mut state.threads)
         };
-        // Each viewer's thread ends within CLOSE_GRACE (plus a handshake under way).
-        for t in threads {
+        // Every thread ends within CLOSE_GRACE (a viewer) or REQUEST_TIMEOUT (a request being
+        // read); one that does not by then is left behind rather than waited for.
+        let deadline = Instant::now() + CLOSE_GRACE.max(REQUEST_TIMEOUT) + Duration::from_secs(1);
+        while threads.iter().any(|t| !t.is_finished()) && Instant::now() < deadline {
+            std::thread::sleep(POLL);
+        }
+        for t in threads.into_iter().filter(|t| t.is_finished()) {
             let _ = t.join();
         }
         self.stats()
@@ -266,7 +328,7 @@ impl Drop for LiveServer {
     }
 }
 
-/// Accepts viewers until the server closes: one thread each.
+/// Accepts connections until the server closes: one thread each.
 fn accept_viewers(hub: &Arc<Hub>, listener: &TcpListener) {
     while !hub.closing.load(Ordering::SeqCst) {
         match listener.accept() {
@@ -274,26 +336,22 @@ fn accept_viewers(hub: &Arc<Hub>, listener: &TcpListener) {
                 let busy = {
                     let mut state = hub.lock();
                     state.threads.retain(|t| !t.is_finished());
-                    state.threads.len() >= MAX_VIEWERS
+                    state.threads.len() >= MAX_CONNECTIONS
                 };
                 if busy {
                     refuse_busy(stream);
                     (hub.log)(&format!(
-                        "live: refused {peer}: {MAX_VIEWERS} viewers are connected already"
+                        "live: refused {peer}: {MAX_CONNECTIONS} connections are served already"
                     ));
                     continue;
                 }
                 let viewer_hub = hub.clone();
                 let spawned = std::thread::Builder::new()
                     .name("live-viewer".into())
-                    .spawn(move || serve_viewer(&viewer_hub, stream, peer));
+                    .spawn(move || serve_connection(&viewer_hub, stream, peer));
                 match spawned {
-                    Ok(t) => {
-                        let mut state = hub.lock();
-                        state.threads.retain(|t| !t.is_finished());
-                        state.threads.push(t);
-                    }
-                    Err(e) => (hub.log)(&format!("live: cannot serve viewer {peer}: {e}")),
+                    Ok(t) => hub.lock().threads.push(t),
+                    Err(e) => (hub.log)(&format!("live: cannot serve {peer}: {e}")),
                 }
             }
             Err(e) if e.kind() == ErrorKind::WouldBlock => std::thread::sleep(POLL),
@@ -305,8 +363,26 @@ fn accept_viewers(hub: &Arc<Hub>, listener: &TcpListener) {
     }
 }
 
-/// One viewer's connection: the handshake, then its outbox to its socket and its requests in.
-fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
+/// Answers a connection beyond [`MAX_CONNECTIONS`] with 503: it reads what the client sent
+/// first (briefly), so that closing does not reset the connection under the answer.
+fn refuse_busy(mut stream: TcpStream) {
+    let _ = stream.set_nonblocking(false);
+    let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
+    let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
+    let mut head = [0u8; 8192];
+    let _ = stream.read(&mut head);
+    let body =
+        format!("ridematch's live view serves at most {MAX_CONNECTIONS} connections at once\n");
+    let _ = write!(
+        stream,
+        "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    let _ = stream.shutdown(Shutdown::Write);
+}
+
+/// One connection: a viewer (WebSocket) or a page request (plain HTTP).
+fn serve_connection(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
     match wants_websocket(&stream) {
         Ok(true) => {}
         Ok(false) => {
@@ -320,7 +396,8 @@ fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
             return;
         }
     }
-    let mut ws = match handshake(stream) {
+    let session = hub.lock().session.clone();
+    let mut ws = match handshake(stream, hub.greeting(&session)) {
         Ok(ws) => ws,
         Err(e) => {
             (hub.log)(&format!("live: refused {peer}: {e:#}"));
@@ -328,21 +405,19 @@ fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
         }
     };
     let viewer = Arc::new(Viewer {
-        outbox: Mutex::new(Outbox::default()),
+        outbox: Mutex::new(Outbox {
+            // serverInfo and advertise went out in the handshake.
+            sent: 2,
+            ..Outbox::default()
+        }),
         wake: Condvar::new(),
     });
     {
-        let session = format!("{}", std::process::id());
-        let mut out = viewer.lock();
-        // First, whatever the limits: a viewer knows nothing without these two.
-        out.frames.extend([
-            Frame::Text(protocol::server_info("ridematch recorder", &session)),
-            Frame::Text(protocol::advertise(&hub.channels)),
-        ]);
-        out.bytes = out.frames.iter().map(Frame::len).sum();
         let mut state = hub.lock();
         if let Some(t) = state.time_ns {
-            out.push(Frame::Binary(protocol::time(t)), hub.limits);
+            viewer
+                .lock()
+                .push(Frame::Binary(protocol::time(t)), hub.limits);
         }
         state.viewers.push(viewer.clone());
     }
@@ -350,7 +425,9 @@ fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
     let why = pump(hub, &viewer, &mut ws);
     let mut state = hub.lock();
     state.viewers.retain(|v| !Arc::ptr_eq(v, &viewer));
-    let out = viewer.lock();
+    let mut out = viewer.lock();
+    // What never went out is lost to this viewer.
+    out.dropped += out.frames.len() as u64;
     state.gone.viewers += 1;
     state.gone.sent += out.sent;
     state.gone.dropped += out.dropped;
@@ -360,23 +437,10 @@ fn serve_viewer(hub: &Arc<Hub>, stream: TcpStream, peer: SocketAddr) {
     ));
 }
 
-/// Answers a connection beyond [`MAX_VIEWERS`] with 503 and closes it.
-fn refuse_busy(mut stream: TcpStream) {
-    use std::io::Write;
-    let _ = stream.set_nonblocking(false);
-    let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
-    let body = format!("ridematch's live view serves at most {MAX_VIEWERS} viewers at once\n");
-    let _ = write!(
-        stream,
-        "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    );
-}
-
 /// Whether the request waiting on `stream` asks for a WebSocket (else it is plain HTTP): its
 /// head is peeked at, not taken, so the handshake reads it whole.
 fn wants_websocket(stream: &TcpStream) -> Result<bool> {
-    stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT))?;
+    stream.set_read_timeout(Some(REQUEST_TIMEOUT))?;
     let started = Instant::now();
     let mut buf = [0u8; 8192];
     loop {
@@ -389,29 +453,33 @@ fn wants_websocket(stream: &TcpStream) -> Result<bool> {
                 .any(|l| l.starts_with("upgrade:") && l.contains("websocket")));
         }
         anyhow::ensure!(
-            started.elapsed() < HANDSHAKE_TIMEOUT,
-            "no whole request within {HANDSHAKE_TIMEOUT:?}"
+            started.elapsed() < REQUEST_TIMEOUT,
+            "no whole request within {REQUEST_TIMEOUT:?}"
         );
         std::thread::sleep(Duration::from_millis(5));
     }
 }
 
 /// Answers a plain HTTP request: the live page for `GET /` when it is served, else a 404 that
-/// says what this server is.
+/// says what this server is. Reads at most [`MAX_HTTP_HEAD`] bytes for at most
+/// [`REQUEST_TIMEOUT`].
 fn answer_http(mut stream: TcpStream, page: bool) -> Result<()> {
-    use std::io::{BufRead, BufReader, Write};
-    stream.set_write_timeout(Some(HANDSHAKE_TIMEOUT))?;
-    let mut reader = BufReader::new(stream.try_clone()?);
+    use std::io::{BufRead, BufReader};
+    let started = Instant::now();
+    stream.set_write_timeout(Some(REQUEST_TIMEOUT))?;
+    let mut reader = BufReader::new(stream.try_clone()?.take(MAX_HTTP_HEAD));
     let mut line = String::new();
     reader.read_line(&mut line)?;
-    let target = line.split_whitespace().nth(1).unwrap_or("");
+    let target = line.split_whitespace().nth(1).unwrap_or("").to_string();
     // The rest of the head, so that closing does not reset the connection under the answer.
     let mut rest = String::new();
-    while reader.read_line(&mut rest)? > 2 {
+    while reader.read_line(&mut rest)? > 2 && started.elapsed() < REQUEST_TIMEOUT {
         rest.clear();
     }
-    let (status, kind, body) = match (line.starts_with("GET "), target, page) {
-        (true, "/" | "/index.html", true) => ("200 OK", "text/html; charset=utf-8", PAGE.to_string()),
+    let (status, kind, body) = match (line.starts_with("GET "), target.as_str(), page) {
+        (true, "/" | "/index.html", true) => {
+            ("200 OK", "text/html; charset=utf-8", PAGE.to_string())
+        }
         _ => (
             "404 Not Found",
             "text/plain; charset=utf-8",
@@ -428,14 +496,16 @@ fn answer_http(mut stream: TcpStream, page: bool) -> Result<()> {
         body.len()
     )?;
     stream.flush()?;
+    let _ = stream.shutdown(Shutdown::Write);
     Ok(())
 }
 
 /// The WebSocket handshake, offering one of [`protocol::SUBPROTOCOLS`] (a client offering none
-/// of them is refused with HTTP 400, as the Foxglove SDK does).
-fn handshake(stream: TcpStream) -> Result<WebSocket<TcpStream>> {
-    stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT))?;
-    stream.set_write_timeout(Some(HANDSHAKE_TIMEOUT))?;
+/// of them is refused with HTTP 400, as the Foxglove SDK does), then `greeting` (serverInfo and
+/// advertise), written before anything else can be queued or dropped.
+fn handshake(stream: TcpStream, greeting: [Frame; 2]) -> Result<WebSocket<TcpStream>> {
+    stream.set_read_timeout(Some(REQUEST_TIMEOUT))?;
+    stream.set_write_timeout(Some(REQUEST_TIMEOUT))?;
     stream.set_nodelay(true)?;
     let choose = |req: &Request, mut resp: Response| {
         let offered = req
@@ -447,8 +517,10 @@ fn handshake(stream: TcpStream) -> Result<WebSocket<TcpStream>> {
             .join(",");
         match protocol::choose_subprotocol(&offered) {
             Some(p) => {
-                resp.headers_mut()
-                    .insert("Sec-WebSocket-Protocol", p.parse().expect("a valid header"));
+                resp.headers_mut().insert(
+                    "Sec-WebSocket-Protocol",
+                    tungstenite::http::HeaderValue::from_static(p),
+                );
                 Ok(resp)
             }
             None => {
@@ -468,10 +540,45 @@ fn handshake(stream: TcpStream) -> Result<WebSocket<TcpStream>> {
         .max_message_size(Some(MAX_REQUEST_BYTES))
         .max_frame_size(Some(MAX_REQUEST_BYTES))
         .read_buffer_size(16 << 10);
-    let ws = tungstenite::accept_hdr_with_config(stream, choose, Some(config))
+    let mut ws = tungstenite::accept_hdr_with_config(stream, choose, Some(config))
         .map_err(|e| anyhow::anyhow!("{e}"))?;
+    for f in greeting {
+        ws.write(f.message())?;
+    }
+    ws.flush()?;
     ws.get_ref().set_nonblocking(true)?;
     Ok(ws)
+}
+
+/// Whether a tungstenite error only says the socket would block.
+fn would_block(e: &tungstenite::Error) -> bool {
+    matches!(e, tungstenite::Error::Io(e) if e.kind() == ErrorKind::WouldBlock)
+}
+
+/// Takes one text request of the viewer: its subscriptions change, a latched channel's last
+/// message is queued, a refusal is answered.
+fn on_request(hub: &Hub, viewer: &Viewer, text: &str) {
+    let state = hub.lock();
+    let mut out = viewer.lock();
+    for a in out.subscriptions.on_text(text, &hub.channels) {
+        match a {
+            Answer::Subscribed {
+                channel,
+                subscription,
+            } => {
+                let last = state.latched.get(channel as usize).and_then(Option::as_ref);
+                if let Some((t, payload)) = last {
+                    let f = protocol::message_data(subscription, *t, payload);
+                    out.push(Frame::Binary(f), hub.limits);
+                }
+            }
+            Answer::Unsubscribed(ids) => out.forget(&ids),
+            Answer::Refused(why) => out.push(
+                Frame::Text(protocol::status(Level::Warning, &why, "request")),
+                hub.limits,
+            ),
+        }
+    }
 }
 
 /// Moves frames from the viewer's outbox to its socket and takes its requests, until it leaves
@@ -480,8 +587,9 @@ fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
     // A frame handed to tungstenite that the socket did not take yet: nothing more is handed
     // over until it went out, so the outbox (bounded) is where a slow viewer's frames wait.
     let mut backed_up = false;
-    let mut last_told = Instant::now() - Duration::from_secs(1);
+    let mut last_told: Option<Instant> = None;
     let mut closing_since: Option<Instant> = None;
+    let (mut last_heard, mut last_ping) = (Instant::now(), Instant::now());
     loop {
         if hub.closing.load(Ordering::SeqCst) {
             let since = *closing_since.get_or_insert_with(Instant::now);
@@ -492,36 +600,22 @@ fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
                 return "the recorder stopped".into();
             }
         }
+        if last_heard.elapsed() > SILENCE_LIMIT {
+            return format!("silent for {} s", SILENCE_LIMIT.as_secs());
+        }
         // Requests in.
         match ws.read() {
             Ok(Message::Text(text)) => {
-                let mut out = viewer.lock();
-                let answers = {
-                    let o = &mut *out;
-                    o.subscriptions.on_text(text.as_str(), &hub.channels)
-                };
-                for a in answers {
-                    match a {
-                        Answer::Subscribed {
-                            channel,
-                            subscription,
-                        } => {
-                            let last = hub.lock().latched.get(channel as usize).cloned().flatten();
-                            if let Some((t, payload)) = last {
-                                let f = protocol::message_data(subscription, t, &payload);
-                                out.push(Frame::Binary(f), hub.limits);
-                            }
-                        }
-                        Answer::Refused(why) => out.push(
-                            Frame::Text(protocol::status(Level::Warning, &why, "request")),
-                            hub.limits,
-                        ),
-                    }
-                }
+                last_heard = Instant::now();
+                on_request(hub, viewer, text.as_str());
             }
-            Ok(Message::Close(_)) => return "it closed the connection".into(),
-            Ok(_) => {}
-            Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {}
+            Ok(Message::Close(_)) => {
+                // Sends tungstenite's reply to the close.
+                let _ = ws.flush();
+                return "it closed the connection".into();
+            }
+            Ok(_) => last_heard = Instant::now(),
+            Err(e) if would_block(&e) => {}
             Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => {
                 return "connection closed".into()
             }
@@ -532,20 +626,30 @@ fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
         if backed_up {
             match ws.flush() {
                 Ok(()) => backed_up = false,
-                Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {}
+                Err(e) if would_block(&e) => {}
+                Err(e) => return format!("{e}"),
+            }
+        }
+        if !backed_up && last_ping.elapsed() >= PING_EVERY {
+            last_ping = Instant::now();
+            match ws.write(Message::Ping(Vec::new().into())) {
+                Ok(()) => wrote = true,
+                Err(e) if would_block(&e) => backed_up = true,
                 Err(e) => return format!("{e}"),
             }
         }
         while !backed_up {
             let frame = {
                 let mut out = viewer.lock();
-                if out.untold > 0 && last_told.elapsed() >= Duration::from_secs(1) {
+                let tell = out.untold > 0
+                    && last_told.is_none_or(|t| t.elapsed() >= Duration::from_secs(1));
+                if tell {
                     let msg = format!(
                         "{} messages dropped so far: this viewer reads slower than the episode runs (the oldest are dropped)",
                         out.dropped
                     );
                     out.untold = 0;
-                    last_told = Instant::now();
+                    last_told = Some(Instant::now());
                     Some(Frame::Text(protocol::status(
                         Level::Warning,
                         &msg,
@@ -558,9 +662,8 @@ fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
             let Some(frame) = frame else { break };
             match ws.write(frame.message()) {
                 Ok(()) => {}
-                Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {
-                    backed_up = true;
-                }
+                // The frame is in tungstenite's buffer: it goes out with the next flush.
+                Err(e) if would_block(&e) => backed_up = true,
                 Err(e) => return format!("{e}"),
             }
             viewer.lock().sent += 1;
@@ -569,9 +672,7 @@ fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
         if wrote && !backed_up {
             match ws.flush() {
                 Ok(()) => {}
-                Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {
-                    backed_up = true;
-                }
+                Err(e) if would_block(&e) => backed_up = true,
                 Err(e) => return format!("{e}"),
             }
         }
@@ -586,7 +687,6 @@ fn pump(hub: &Hub, viewer: &Viewer, ws: &mut WebSocket<TcpStream>) -> String {
 
 /// How long a closing server lets a viewer's outbox drain.
 pub const CLOSE_GRACE: Duration = Duration::from_secs(2);
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -779,7 +879,7 @@ mod tests {
     fn viewers_beyond_the_limit_are_answered_busy_and_a_huge_request_ends_only_its_sender() {
         use std::io::Read;
         let s = server(Limits::default());
-        let mut viewers: Vec<_> = (0..MAX_VIEWERS)
+        let mut viewers: Vec<_> = (0..MAX_CONNECTIONS)
             .map(|_| connect(&s, "foxglove.sdk.v1").unwrap())
             .collect();
         let mut extra = TcpStream::connect(s.local_addr()).unwrap();
@@ -802,5 +902,80 @@ mod tests {
         assert!(gone, "the sender of a huge request stays connected");
         json(&mut viewers[1]);
         assert_eq!(json(&mut viewers[1])["op"], "advertise");
+    }
+
+    #[test]
+    fn logging_while_viewers_subscribe_and_unsubscribe_never_deadlocks() {
+        // The whole exchange runs on a thread of its own: a deadlock fails the test in 30 s
+        // instead of hanging it.
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let s = Arc::new(server(Limits::default()));
+            let mut viewers: Vec<_> = (0..3)
+                .map(|_| connect(&s, "foxglove.sdk.v1").unwrap())
+                .collect();
+            let done = Arc::new(AtomicBool::new(false));
+            let logger = {
+                let (s, done) = (s.clone(), done.clone());
+                std::thread::spawn(move || {
+                    let mut t = 0;
+                    while !done.load(Ordering::SeqCst) {
+                        s.log(0, t, b"episode");
+                        s.log(8, t, b"map");
+                        t += 1;
+                    }
+                    t
+                })
+            };
+            for round in 0..200u32 {
+                for ws in &mut viewers {
+                    let op = if round % 2 == 0 {
+                        r#"{"op":"subscribe","subscriptions":[{"id":1,"channelId":0},{"id":2,"channelId":8}]}"#
+                    } else {
+                        r#"{"op":"unsubscribe","subscriptionIds":[1,2]}"#
+                    };
+                    ws.send(Message::text(op)).unwrap();
+                }
+                let _ = s.stats();
+            }
+            // The viewers' threads still move frames, and the logger still logs.
+            while s.stats().sent < 100 {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            done.store(true, Ordering::SeqCst);
+            let logged = logger.join().unwrap();
+            drop(viewers);
+            tx.send(logged).unwrap();
+        });
+        let logged = rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("deadlocked: logging, subscribing and counting did not finish within 30 s");
+        assert!(logged > 0);
+    }
+
+    #[test]
+    fn a_new_episode_starts_the_clock_over_and_greets_every_viewer_again() {
+        let s = server(Limits::default());
+        let mut ws = connect(&s, "foxglove.sdk.v1").unwrap();
+        assert_eq!(
+            json(&mut ws)["sessionId"]
+                .as_str()
+                .map(|id| id.starts_with("ridematch-")),
+            Some(true)
+        );
+        json(&mut ws);
+        s.log(8, 600_000_000_000, b"end of episode 1");
+        assert_eq!(binary(&mut ws), protocol::time(600_000_000_000));
+        s.new_episode("run-2");
+        let info = json(&mut ws);
+        assert_eq!(
+            (info["op"].as_str(), info["sessionId"].as_str()),
+            (Some("serverInfo"), Some("run-2"))
+        );
+        assert_eq!(json(&mut ws)["op"], "advertise");
+        s.log(8, 0, b"start of episode 2");
+        assert_eq!(binary(&mut ws), protocol::time(0), "the clock starts over");
+        let stats = s.stats();
+        assert_eq!(stats.viewers, 1, "a connected viewer counts");
     }
 }

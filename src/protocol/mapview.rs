@@ -64,8 +64,10 @@ pub struct Tally {
     pub matched: u64,
     pub served: u64,
     pub cancelled: u64,
-    /// Summed wait from request to pickup of the served, seconds.
+    /// Summed wait from request to pickup of the served whose request was seen, seconds, and how
+    /// many they are (a recorder that joined late saw not every request).
     pub wait_sum_s: f64,
+    pub waits: u64,
 }
 
 /// The state the map is drawn from, advanced tick by tick.
@@ -203,6 +205,7 @@ impl MapView {
                 t.served += 1;
                 if let Some(made) = self.made_at.remove(&e.request) {
                     t.wait_sum_s += (seconds(&e.stamp) - made).max(0.0);
+                    t.waits += 1;
                 }
             }
             rm::RideEvent::CANCELLED => {
@@ -239,8 +242,8 @@ impl Snapshot {
             matched: t.matched,
             served: t.served,
             cancelled: t.cancelled,
-            mean_wait_s: if t.served > 0 {
-                t.wait_sum_s / t.served as f64
+            mean_wait_s: if t.waits > 0 {
+                t.wait_sum_s / t.waits as f64
             } else {
                 0.0
             },

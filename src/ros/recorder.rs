@@ -100,6 +100,21 @@ fn stream_live(live: &Live, channel: usize, sim_ns: u64, data: &[u8]) {
     }
 }
 
+/// A new episode's bag is opened: the live view's clock starts over.
+fn new_live_episode(live: &Live, session: &str) {
+    #[cfg(feature = "live")]
+    if let Some(server) = live {
+        server.new_episode(session);
+    }
+    #[cfg(not(feature = "live"))]
+    {
+        let _ = session;
+        if let Some(never) = live {
+            match *never {}
+        }
+    }
+}
+
 /// The live view's totals so far.
 fn live_stats(live: &Live) -> Option<crate::live::LiveStats> {
     #[cfg(feature = "live")]
@@ -425,6 +440,9 @@ impl Bag {
         match o {
             Output::Open(e) => {
                 let (bag, earlier) = open_bag(opts, &e, log)?;
+                if earlier.is_none() {
+                    new_live_episode(live, &format!("{}-{}", e.run_id, e.nonce));
+                }
                 self.sink = Some(bag);
                 rec.on_bag(earlier, Instant::now(), now_ns())?;
             }

@@ -11,7 +11,9 @@ what the page exposes in `window.ridematch`, and the stats table's text.
 import argparse
 import base64
 import json
+import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -72,11 +74,12 @@ def main():
     if not chromium:
         raise SystemExit("no chromium (Debian's package `chromium`; launch_scripts/test.sh installs it)")
     deadline = time.monotonic() + args.timeout
-    with tempfile.TemporaryDirectory() as profile:
+    # Chromium's helper processes may still write into the profile as it goes: ignore that.
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
         port = 9222
         proc = subprocess.Popen(
             [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--remote-debugging-port={port}", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         try:
             cdp = Cdp(page_target(port, deadline))
             cdp.call("Page.enable")
@@ -97,7 +100,11 @@ def main():
                 f.write(base64.b64decode(shot["data"]))
             print(json.dumps({"ridematch": seen, "stats": table, "legend": legend}))
         finally:
-            proc.kill()
+            # Chromium and every helper process it started (its own session).
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
             proc.wait()
 
 

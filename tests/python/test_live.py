@@ -80,14 +80,22 @@ def test_a_viewer_connected_for_the_whole_episode_gets_every_bag_message_on_simu
         time.sleep(0.5)  # the server takes the subscription within its 20-ms poll
         Path(os.environ["LIVE_READY"]).touch()
 
-        received, clock, statuses, behind_clock = {}, None, [], 0
+        received, clock, statuses, sessions, behind_clock = {}, None, [], [], 0
         while True:
             try:
                 frame = ws.recv(timeout=120)
             except ConnectionClosed:
                 break  # the recorder finished its bag and stopped listening
             if isinstance(frame, str):
-                statuses.append(json.loads(frame))
+                m = json.loads(frame)
+                if m["op"] == "serverInfo":
+                    # The episode's bag opened: a new session, its clock starts over.
+                    sessions.append(m["sessionId"])
+                    clock = None
+                elif m["op"] == "advertise":
+                    assert {c["id"]: c for c in m["channels"]} == channels, "the channels changed"
+                else:
+                    statuses.append(m)
                 continue
             op = frame[0]
             if op == 2:  # time
@@ -103,6 +111,7 @@ def test_a_viewer_connected_for_the_whole_episode_gets_every_bag_message_on_simu
                 pytest.fail(f"unknown binary opcode {op}")
 
     assert not statuses, f"the server warned: {statuses}"
+    assert len(sessions) == 1 and sessions[0].startswith("live-"), f"one episode, one new session: {sessions}"
     bag, schemas = bag_messages(os.environ["LIVE_BAG"])
     # Every bag topic is advertised with the bag's schema, as CDR with a ros2msg schema.
     assert {c["topic"] for c in channels.values()} == set(schemas)

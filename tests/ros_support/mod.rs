@@ -92,6 +92,9 @@ pub struct Link {
     pub beside: String,
     /// Flags of the recorder alone (e.g. `--live 8765`).
     pub recorder_flags: String,
+    /// Commands run after the other nodes started and before the world starts the episode
+    /// (e.g. waiting for a peer to be ready).
+    pub before_world: String,
 }
 
 /// One distributed episode: matcher, match_maker, recorder, demand_generator.
@@ -103,12 +106,13 @@ pub fn distributed_episode(
 ) -> serde_json::Value {
     let script = format!(
         "{mtu}F='{flags}'\n{beside}\n\
-         $B node matcher --once $F & M=$!\n$B node match-maker --policy {policy} $F & P=$!\n$B node recorder --out {bag} $F {recorder} & R=$!\n\
+         $B node matcher --once $F & M=$!\n$B node match-maker --policy {policy} $F & P=$!\n$B node recorder --out {bag} $F {recorder} & R=$!\n{before_world}\n\
          $B node demand-generator {world_flags} $F --seed 1 --episode 0 --run-id test --with-recorder --json\nwait $M $P $R\nwait",
         bag = bag.display(),
         flags = link.node_flags,
         beside = link.beside,
         recorder = link.recorder_flags,
+        before_world = link.before_world,
         mtu = link.mtu.map_or(String::new(), |m| format!("ip link set lo mtu {m}\n"))
     );
     let (ok, out, err) = in_netns(&script);
