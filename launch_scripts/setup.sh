@@ -84,6 +84,25 @@ ensure_ros_peer() {
   fi
 }
 
+# The Python package (python/, maturin + PyO3) as a user installs it: `pip install ./python` into
+# a fresh virtualenv build/py-venv (made new when python/ or the core's sources change), with
+# pytest for its tests. Its Rust extension builds into python/target.
+PY_VENV="$RIDEMATCH_ROOT/build/py-venv"
+ensure_python_package() {
+  local sum
+  sum=$(cd "$RIDEMATCH_ROOT" && find python src msg build.rs Cargo.toml Cargo.lock data -type f \
+    -not -path 'python/target/*' -not -name '*.pyc' | sort | xargs sha256sum | sha256sum | cut -d' ' -f1)
+  if [ -x "$PY_VENV/bin/python" ] && [ "$(cat "$PY_VENV/.source-sha256" 2>/dev/null)" = "$sum" ]; then
+    return 0
+  fi
+  log "installing the Python package into a fresh $PY_VENV (pip install ./python)"
+  rm -rf "$PY_VENV"
+  python3 -m venv "$PY_VENV"
+  (cd "$RIDEMATCH_ROOT" && CARGO_TARGET_DIR="$RIDEMATCH_ROOT/python/target" \
+    "$PY_VENV/bin/pip" install -q --disable-pip-version-check ./python pytest==9.2.0)
+  echo "$sum" > "$PY_VENV/.source-sha256"
+}
+
 # Two feature sets share one target dir (dependencies are built once for both):
 #   lean  `ros,security,live`     the nodes (DDS Security available with --keystore, the
 #                                 recorder's live view with --live), simulation, evaluation,

@@ -99,6 +99,33 @@ pub fn sim_ticks_per_s(
     })
 }
 
+/// Environment steps per second of [`crate::rl::vec_env::VecEnv`] (`num_envs` environments
+/// stepped in parallel, as `train` steps them) under uniformly random actions, over `vec_steps`
+/// vector steps: the yardstick of the Python package's vector environment, which steps the same
+/// MDP.
+pub fn vec_env_steps_per_s(
+    setup: std::sync::Arc<Setup>,
+    num_envs: usize,
+    vec_steps: u64,
+    seed: u64,
+) -> Result<f64> {
+    use crate::rl::env::{RewardConfig, RewardTarget};
+    ensure!(num_envs > 0 && vec_steps > 0, "nothing to measure");
+    let reward = RewardConfig {
+        target: RewardTarget::for_drain(setup.spec.drain),
+        ..RewardConfig::default()
+    };
+    let scales = setup.obs_scales();
+    let mut envs = crate::rl::vec_env::VecEnv::new(setup, reward, scales, num_envs, seed)?;
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    let start = Instant::now();
+    for _ in 0..vec_steps {
+        let actions: Vec<bool> = (0..num_envs).map(|_| rng.random_bool(0.5)).collect();
+        envs.step(&actions)?;
+    }
+    Ok((vec_steps * num_envs as u64) as f64 / start.elapsed().as_secs_f64())
+}
+
 /// Random road nodes (deterministic).
 fn random_nodes(rng: &mut Xoshiro256PlusPlus, net: &RoadNetwork, n: usize) -> Vec<NodeId> {
     (0..n)

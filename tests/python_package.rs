@@ -1,0 +1,64 @@
+//! The Python package (`python/`, installed by launch_scripts/test.sh with `pip install ./python`
+//! into the fresh venv build/py-venv): the README's one-liner, and its pytest suite
+//! (`python/tests/test_gym.py`) against this build's binary and a bag recorded over DDS in a
+//! private network namespace.
+#![cfg(feature = "ros")]
+
+mod common;
+mod ros_support;
+
+use ros_support::*;
+use std::process::Command;
+
+fn package_python() -> std::path::PathBuf {
+    let python = root().join("build/py-venv/bin/python");
+    assert!(
+        python.is_file(),
+        "{} is missing: launch_scripts/test.sh installs the Python package there (pip install ./python)",
+        python.display()
+    );
+    python
+}
+
+#[test]
+fn the_readme_one_liner_makes_a_vector_env() {
+    let out = Command::new(package_python())
+        .args([
+            "-c",
+            "import ridematch, gymnasium; e = gymnasium.make_vec('ridematch/MatchTiming-v0', num_envs=4, mode='hailing', scenario='day'); print(e.num_envs, e.single_observation_space.shape)",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "4 (6,)");
+}
+
+#[test]
+fn the_python_package_matches_the_command_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bag = tmp.path().join("bag");
+    distributed_episode(
+        &bag,
+        "--mode hailing --duration 300 --warmup 0 --drain off",
+        "fixed:20",
+        Link::default(),
+    );
+    let out = Command::new(package_python())
+        .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
+        .arg(root().join("python/tests"))
+        .env("RIDEMATCH_BIN", common::ridematch_bin())
+        .env("RIDEMATCH_TEST_BAG", &bag)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "pytest failed:\n{text}");
+    assert!(text.contains("passed") && !text.contains("skipped"), "{text}");
+}
