@@ -60,5 +60,8 @@ fn the_python_package_matches_the_command_line() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(out.status.success(), "pytest failed:\n{text}");
-    assert!(text.contains("passed") && !text.contains("skipped"), "{text}");
+    assert!(
+        text.contains("passed") && !text.contains("skipped"),
+        "{text}"
+    );
 }
