@@ -723,6 +723,20 @@ mod tests {
             })
     }
 
+    /// Waits until the first viewer's subscription to `channel` is in place.
+    fn subscribed(s: &LiveServer, channel: u32) {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while s.hub.lock().viewers[0]
+            .lock()
+            .subscriptions
+            .of_channel(channel)
+            .is_none()
+        {
+            assert!(Instant::now() < deadline, "never subscribed");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
     fn json(ws: &mut WebSocket<TcpStream>) -> serde_json::Value {
         match ws.read().unwrap() {
             Message::Text(t) => serde_json::from_str(t.as_str()).unwrap(),
@@ -756,16 +770,7 @@ mod tests {
         .unwrap();
         assert_eq!(binary(&mut ws), protocol::message_data(1, 0, b"episode"));
         // Wait until the subscription is in place, then log.
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while s.hub.lock().viewers[0]
-            .lock()
-            .subscriptions
-            .of_channel(8)
-            .is_none()
-        {
-            assert!(Instant::now() < deadline, "never subscribed");
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        subscribed(&s, 8);
         s.log(8, 2_000_000_000, b"map 2");
         assert_eq!(binary(&mut ws), protocol::time(2_000_000_000));
         assert_eq!(
@@ -811,16 +816,7 @@ mod tests {
             r#"{"op":"subscribe","subscriptions":[{"id":2,"channelId":8}]}"#,
         ))
         .unwrap();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while s.hub.lock().viewers[0]
-            .lock()
-            .subscriptions
-            .of_channel(8)
-            .is_none()
-        {
-            assert!(Instant::now() < deadline, "never subscribed");
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        subscribed(&s, 8);
         // 400 MB offered to a viewer that reads nothing: far beyond any socket buffer.
         let payload = vec![7u8; 1 << 20];
         let started = Instant::now();
