@@ -86,21 +86,27 @@ ensure_ros_peer() {
 
 # The Python package (python/, maturin + PyO3) as a user installs it: `pip install ./python` into
 # a fresh virtualenv build/py-venv (made new when python/ or the core's sources change), with
-# pytest for its tests. Its Rust extension builds into python/target.
+# pytest for its tests; and into the torch venv .venv beside Stable-Baselines3 (ensure_torch first),
+# for the SB3 tests. Its Rust extension builds into python/target (once: the second install reuses it).
 PY_VENV="$RIDEMATCH_ROOT/build/py-venv"
 ensure_python_package() {
   local sum
   sum=$(cd "$RIDEMATCH_ROOT" && find python src msg build.rs Cargo.toml Cargo.lock data -type f \
     -not -path 'python/target/*' -not -name '*.pyc' | sort | xargs sha256sum | sha256sum | cut -d' ' -f1)
-  if [ -x "$PY_VENV/bin/python" ] && [ "$(cat "$PY_VENV/.source-sha256" 2>/dev/null)" = "$sum" ]; then
-    return 0
+  if [ ! -x "$PY_VENV/bin/python" ] || [ "$(cat "$PY_VENV/.source-sha256" 2>/dev/null)" != "$sum" ]; then
+    log "installing the Python package into a fresh $PY_VENV (pip install ./python)"
+    rm -rf "$PY_VENV"
+    python3 -m venv "$PY_VENV"
+    (cd "$RIDEMATCH_ROOT" && CARGO_TARGET_DIR="$RIDEMATCH_ROOT/python/target" \
+      "$PY_VENV/bin/pip" install -q --disable-pip-version-check ./python pytest==9.2.0)
+    echo "$sum" > "$PY_VENV/.source-sha256"
   fi
-  log "installing the Python package into a fresh $PY_VENV (pip install ./python)"
-  rm -rf "$PY_VENV"
-  python3 -m venv "$PY_VENV"
-  (cd "$RIDEMATCH_ROOT" && CARGO_TARGET_DIR="$RIDEMATCH_ROOT/python/target" \
-    "$PY_VENV/bin/pip" install -q --disable-pip-version-check ./python pytest==9.2.0)
-  echo "$sum" > "$PY_VENV/.source-sha256"
+  if [ "$(cat "$VENV/.ridematch-source-sha256" 2>/dev/null)" != "$sum" ]; then
+    log "installing the Python package into $VENV (beside PyTorch and Stable-Baselines3)"
+    (cd "$RIDEMATCH_ROOT" && CARGO_TARGET_DIR="$RIDEMATCH_ROOT/python/target" \
+      "$VENV/bin/pip" install -q --disable-pip-version-check --force-reinstall --no-deps ./python)
+    echo "$sum" > "$VENV/.ridematch-source-sha256"
+  fi
 }
 
 # Two feature sets share one target dir (dependencies are built once for both):

@@ -25,6 +25,16 @@ def evaluate_bag(
 ) -> str:
     """What `ridematch evaluate --json` prints for the bag, as a JSON string."""
 
+def save_actor(
+    path: str | PathLike[str],
+    layers: list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]],
+    meta: str,
+) -> None:
+    """Writes an actor as a ridematch checkpoint (see `ridematch.policy.save_actor`)."""
+
+def actor_logits(path: str | PathLike[str], obs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """ridematch's logits [wait, match now] of a checkpoint for each observation row."""
+
 class VecEnv:
     def __init__(
         self,
@@ -52,6 +62,10 @@ class VecEnv:
     def duration_s(self) -> int: ...
     @property
     def raw_fields(self) -> list[str]: ...
+    @property
+    def obs_scales_json(self) -> str: ...
+    @property
+    def pbrs(self) -> bool: ...
     def episode_seed(self, env: int, episode: int) -> int: ...
     def reset(
         self, seed: int | None = None, mask: list[bool] | None = None

@@ -8,7 +8,7 @@
 //! conditions, so metrics from Python and from the CLI compare one to one.
 
 use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use rayon::prelude::*;
@@ -119,6 +119,7 @@ struct VecEnv {
     split: SeedPurpose,
     base_seed: u64,
     autoreset: Autoreset,
+    pbrs: bool,
 }
 
 impl VecEnv {
@@ -248,6 +249,7 @@ impl VecEnv {
             split,
             base_seed: 0,
             autoreset,
+            pbrs,
         })
     }
 
@@ -278,6 +280,19 @@ impl VecEnv {
     #[getter]
     fn duration_s(&self) -> u32 {
         self.setup.spec.duration_s
+    }
+
+    /// The observation scales of these environments (JSON): what a policy trained on them needs
+    /// beside its weights to be loaded as `ppo:<file>`.
+    #[getter]
+    fn obs_scales_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.scales).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// Whether the reward is potential-shaped.
+    #[getter]
+    fn pbrs(&self) -> bool {
+        self.pbrs
     }
 
     /// Names of the raw observation fields in `reset`'s and `step`'s raw arrays.
@@ -470,6 +485,64 @@ fn rust_vec_env_steps_per_s(
     .map_err(err)
 }
 
+/// Writes an actor (hidden layers with tanh after each, then two logits [wait, match now]) as a
+/// checkpoint that `ridematch simulate --policy ppo:<path>` and the nodes load: `path`
+/// (`.safetensors`) and its `.json`. `layers` are (weight `out × in`, bias `out`) float32 arrays;
+/// `meta` is the checkpoint description (JSON: mode, scales, hidden, layers, pbrs, seed, episodes,
+/// global_step). The file is loaded back and checked before this returns.
+#[pyfunction]
+fn save_actor(
+    path: PathBuf,
+    layers: Vec<(PyReadonlyArray2<'_, f32>, PyReadonlyArray1<'_, f32>)>,
+    meta: &str,
+) -> PyResult<()> {
+    use ridematch::policy::learned::{write_actor, CheckpointMeta, DenseLayer};
+    let meta: CheckpointMeta = serde_json::from_str(meta)
+        .map_err(|e| PyValueError::new_err(format!("not a checkpoint description: {e}")))?;
+    let layers = layers
+        .iter()
+        .map(|(w, b)| {
+            let w = w.as_array();
+            let (outputs, inputs) = w.dim();
+            DenseLayer {
+                outputs,
+                inputs,
+                weight: w.iter().copied().collect(),
+                bias: b.as_array().iter().copied().collect(),
+            }
+        })
+        .collect::<Vec<_>>();
+    write_actor(&path, &layers, &meta).map_err(err)?;
+    Ok(())
+}
+
+/// The logits [wait, match now] a ridematch checkpoint (`ppo:<path>`) gives for each row of
+/// `obs` (normalised observations, as the environments return them): ridematch's own forward
+/// pass, the one `simulate` and the nodes decide with.
+#[pyfunction]
+fn actor_logits<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+    obs: PyReadonlyArray2<'py, f32>,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let net = ridematch::policy::learned::ActorNet::load(&path).map_err(err)?;
+    let obs = obs.as_array();
+    let dim = net.meta.scales.dim();
+    if obs.ncols() != dim {
+        return Err(PyValueError::new_err(format!(
+            "observations of {} features for a policy of {dim}",
+            obs.ncols()
+        )));
+    }
+    let mut out = Vec::with_capacity(obs.nrows() * 2);
+    for row in obs.rows() {
+        out.extend(net.logits(&row.to_vec()));
+    }
+    Array2::from_shape_vec((obs.nrows(), 2), out)
+        .map(|a| a.into_pyarray(py))
+        .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+}
+
 /// The version of this package (and of the ridematch core it was built with).
 #[pyfunction]
 fn core_version() -> &'static str {
@@ -482,6 +555,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(evaluate_bag, m)?)?;
     m.add_function(wrap_pyfunction!(core_version, m)?)?;
     m.add_function(wrap_pyfunction!(rust_vec_env_steps_per_s, m)?)?;
+    m.add_function(wrap_pyfunction!(save_actor, m)?)?;
+    m.add_function(wrap_pyfunction!(actor_logits, m)?)?;
     m.add("RAW_FIELDS", RAW_FIELDS.to_vec())?;
     Ok(())
 }

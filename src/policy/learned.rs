@@ -131,6 +131,72 @@ impl ActorNet {
     }
 }
 
+/// One dense layer of an actor to write: row-major `out × in` weights and `out` biases.
+pub struct DenseLayer {
+    pub outputs: usize,
+    pub inputs: usize,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+/// Writes an actor trained elsewhere (e.g. by Stable-Baselines3 from Python) as a checkpoint that
+/// `ppo:<path>` loads: `path` (`.safetensors`, tensors `actor.0`, `actor.2`, … as
+/// [`ActorNet::load`] reads them) and its `.json` `meta`. `layers` are the hidden layers (tanh
+/// after each) and the output layer of two logits [skip, match]. The written checkpoint is loaded
+/// back and checked before this returns.
+pub fn write_actor(path: &Path, layers: &[DenseLayer], meta: &CheckpointMeta) -> Result<ActorNet> {
+    ensure!(
+        layers.len() == meta.layers + 1,
+        "{} layers for an actor of {} hidden layers and an output layer",
+        layers.len(),
+        meta.layers
+    );
+    for (k, l) in layers.iter().enumerate() {
+        ensure!(
+            l.weight.len() == l.outputs * l.inputs && l.bias.len() == l.outputs,
+            "layer {k}: {} weights and {} biases for {} × {}",
+            l.weight.len(),
+            l.bias.len(),
+            l.outputs,
+            l.inputs
+        );
+    }
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = layers
+        .iter()
+        .enumerate()
+        .flat_map(|(k, l)| {
+            let le = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+            [
+                (
+                    format!("actor.{}.weight", 2 * k),
+                    vec![l.outputs, l.inputs],
+                    le(&l.weight),
+                ),
+                (
+                    format!("actor.{}.bias", 2 * k),
+                    vec![l.outputs],
+                    le(&l.bias),
+                ),
+            ]
+        })
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(name, shape, data)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), data)
+                .map(|v| (name.clone(), v))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    safetensors::serialize_to_file(views, None, path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(meta_path(path), serde_json::to_string_pretty(meta)? + "\n")
+        .with_context(|| format!("cannot write {}", meta_path(path).display()))?;
+    ActorNet::load(path).context("the written checkpoint does not load back")
+}
+
 /// `ppo:<checkpoint>` as a timing policy: greedy (argmax) unless sampling.
 pub struct LearnedPolicy {
     pub net: Arc<ActorNet>,
@@ -185,4 +251,64 @@ pub fn ensure_mode(net: &ActorNet, mode: Mode, path: &Path) -> Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::features::Features;
+
+    fn meta(layers: usize) -> CheckpointMeta {
+        CheckpointMeta {
+            mode: Mode::Hailing,
+            scales: ObsScales {
+                hide_time: false,
+                features: Features::Paper,
+                duration_s: 600.0,
+                interval_s: 60.0,
+                count: 10.0,
+                wait_s: 300.0,
+            },
+            hidden: 2,
+            layers,
+            pbrs: true,
+            seed: 0,
+            episodes: 0,
+            global_step: 0,
+        }
+    }
+
+    #[test]
+    fn an_actor_written_from_elsewhere_loads_and_computes_what_it_was_given() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub/actor.safetensors");
+        // 6 inputs → 2 hidden (tanh) → 2 logits; the match logit is the sum of both hidden units.
+        let hidden = DenseLayer {
+            outputs: 2,
+            inputs: 6,
+            weight: vec![1., 0., 0., 0., 0., 0., 0., 1., 0., 0., 0., 0.],
+            bias: vec![0., 0.],
+        };
+        let out = DenseLayer {
+            outputs: 2,
+            inputs: 2,
+            weight: vec![0., 0., 1., 1.],
+            bias: vec![0.1, 0.],
+        };
+        let net = write_actor(&path, &[hidden, out], &meta(1)).unwrap();
+        let x = [0.5f32, 0.25, 0., 0., 0., 0.];
+        let [skip, go] = net.logits(&x);
+        assert_eq!(skip, 0.1);
+        assert!((go - (0.5f32.tanh() + 0.25f32.tanh())).abs() < 1e-6);
+        assert_eq!(ActorNet::load(&path).unwrap().meta, meta(1));
+        // A layer that does not fit is refused before anything is written.
+        let bad = DenseLayer {
+            outputs: 2,
+            inputs: 6,
+            weight: vec![0.; 5],
+            bias: vec![0.; 2],
+        };
+        let err = write_actor(&dir.path().join("bad.safetensors"), &[bad], &meta(0)).unwrap_err();
+        assert!(format!("{err:#}").contains("5 weights"), "{err:#}");
+    }
 }
