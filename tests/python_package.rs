@@ -1,8 +1,8 @@
 //! The Python package (`python/`, installed by launch_scripts/test.sh with `pip install ./python`
 //! into the fresh venv build/py-venv, and into the torch venv beside Stable-Baselines3): the
 //! README's one-liner, its pytest suite (`python/tests/test_gym.py`) against this build's binary
-//! and a bag recorded over DDS in a private network namespace, and the SB3 export
-//! (`python/tests/test_sb3.py`).
+//! and a bag recorded over DDS in a private network namespace, and training from Python (SB3 and
+//! the CleanRL-style example, `python/tests/test_training.py`).
 #![cfg(feature = "ros")]
 
 mod common;
@@ -53,7 +53,7 @@ fn the_python_package_matches_the_command_line() {
         .arg(root().join("python/tests"))
         // Stable-Baselines3 (and torch) live in the torch venv: the next test.
         .arg("--ignore")
-        .arg(root().join("python/tests/test_sb3.py"))
+        .arg(root().join("python/tests/test_training.py"))
         .env("RIDEMATCH_BIN", common::ridematch_bin())
         .env("RIDEMATCH_TEST_BAG", &bag)
         .output()
@@ -70,14 +70,15 @@ fn the_python_package_matches_the_command_line() {
     );
 }
 
-/// Stable-Baselines3's PPO on the package's VecEnv adapter, exported as a ridematch checkpoint and
-/// run by `simulate`, in the torch venv (.venv) where test.sh installs the package beside SB3.
+/// Stable-Baselines3's PPO on the package's VecEnv adapter and the CleanRL-style example, saved
+/// as ridematch checkpoints and run by `simulate`, in the torch venv (.venv) where test.sh installs
+/// the package beside SB3.
 #[test]
-fn an_sb3_policy_trained_from_python_runs_in_ridematch() {
+fn policies_trained_from_python_with_sb3_and_cleanrl_style_ppo_run_in_ridematch() {
     let python = root().join(".venv/bin/python");
     let out = Command::new(&python)
         .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
-        .arg(root().join("python/tests/test_sb3.py"))
+        .arg(root().join("python/tests/test_training.py"))
         .env("RIDEMATCH_BIN", common::ridematch_bin())
         .env_remove("LD_LIBRARY_PATH")
         .output()
@@ -89,7 +90,7 @@ fn an_sb3_policy_trained_from_python_runs_in_ridematch() {
     );
     assert!(out.status.success(), "pytest failed:\n{text}");
     assert!(
-        text.contains("3 passed") && !text.contains("skipped"),
+        text.contains("4 passed") && !text.contains("skipped"),
         "{text}"
     );
 }

@@ -1,6 +1,7 @@
-"""Stable-Baselines3 on ridematch (needs stable-baselines3 and PyTorch, so it runs in the torch venv
-through tests/python_package.rs): SB3's PPO learns on `RidematchVecEnv`, `export` writes its actor
-as a ridematch checkpoint, ridematch's forward pass gives SB3's logits, and `simulate` runs it.
+"""Training from Python (needs PyTorch and stable-baselines3, so it runs in the torch venv through
+tests/python_package.rs): SB3's PPO learns on `RidematchVecEnv`, `export` writes its actor as a
+ridematch checkpoint, ridematch's forward pass gives SB3's logits, and `simulate` runs it; the
+CleanRL-style example trains and saves a checkpoint `simulate` runs.
 """
 
 import json
@@ -74,3 +75,17 @@ def test_the_adapter_reports_episodes_as_sb3_expects():
     assert infos[0]["episode"]["l"] == 600 and "terminal_observation" in infos[0]
     assert infos[1]["episode_metrics"]["ticks"] == 600
     assert obs.shape == (2, 6), "auto-reset: the next episode's first observation"
+
+
+def test_the_cleanrl_style_example_trains_and_saves_a_checkpoint_ridematch_runs(tmp_path):
+    example = os.path.join(os.path.dirname(__file__), "..", "examples", "cleanrl_ppo.py")
+    out = tmp_path / "run"
+    subprocess.run([os.sys.executable, example, "--num-envs", "2", "--total-timesteps", "1280", "--out", str(out)],
+                   check=True, capture_output=True, text=True)
+    meta = json.loads((out / "actor.json").read_text())
+    assert (meta["mode"], meta["hidden"], meta["layers"], meta["global_step"]) == ("hailing", 64, 2, 1280)
+    result = subprocess.run(
+        [binary(), "simulate", "--scenario", "paper", "--mode", "hailing", "--policy", f"ppo:{out / 'actor.safetensors'}",
+         "--episodes", "1", "--json", "--per-episode"],
+        check=True, capture_output=True, text=True).stdout
+    assert json.loads(result)["results"][0]["episode_metrics"][0]["ticks"] == 600
