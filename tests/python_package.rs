@@ -38,48 +38,19 @@ fn the_readme_one_liner_makes_a_vector_env() {
     assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "4 (6,)");
 }
 
-#[test]
-fn the_python_package_matches_the_command_line() {
-    let tmp = tempfile::tempdir().unwrap();
-    let bag = tmp.path().join("bag");
-    distributed_episode(
-        &bag,
-        "--mode hailing --duration 300 --warmup 0 --drain off",
-        "fixed:20",
-        Link::default(),
-    );
-    let out = Command::new(package_python())
+/// Runs pytest with `python` on `args` (with `RIDEMATCH_BIN` set) and checks that it passed
+/// `expect_passed` (e.g. "passed", "4 passed") and skipped nothing.
+fn pytest(
+    python: &std::path::Path,
+    args: &[&std::ffi::OsStr],
+    env: &[(&str, &std::ffi::OsStr)],
+    expect_passed: &str,
+) {
+    let out = Command::new(python)
         .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
-        .arg(root().join("python/tests"))
-        // Stable-Baselines3 (and torch) live in the torch venv: the next test.
-        .arg("--ignore")
-        .arg(root().join("python/tests/test_training.py"))
+        .args(args)
         .env("RIDEMATCH_BIN", common::ridematch_bin())
-        .env("RIDEMATCH_TEST_BAG", &bag)
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(out.status.success(), "pytest failed:\n{text}");
-    assert!(
-        text.contains("passed") && !text.contains("skipped"),
-        "{text}"
-    );
-}
-
-/// Stable-Baselines3's PPO on the package's VecEnv adapter and the CleanRL-style example, saved
-/// as ridematch checkpoints and run by `simulate`, in the torch venv (.venv) where test.sh installs
-/// the package beside SB3.
-#[test]
-fn policies_trained_from_python_with_sb3_and_cleanrl_style_ppo_run_in_ridematch() {
-    let python = root().join(".venv/bin/python");
-    let out = Command::new(&python)
-        .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
-        .arg(root().join("python/tests/test_training.py"))
-        .env("RIDEMATCH_BIN", common::ridematch_bin())
+        .envs(env.iter().copied())
         .env_remove("LD_LIBRARY_PATH")
         .output()
         .unwrap_or_else(|e| panic!("{}: {e}", python.display()));
@@ -90,7 +61,44 @@ fn policies_trained_from_python_with_sb3_and_cleanrl_style_ppo_run_in_ridematch(
     );
     assert!(out.status.success(), "pytest failed:\n{text}");
     assert!(
-        text.contains("4 passed") && !text.contains("skipped"),
+        text.contains(expect_passed) && !text.contains("skipped"),
         "{text}"
+    );
+}
+
+#[test]
+fn the_python_package_matches_the_command_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bag = tmp.path().join("bag");
+    distributed_episode(
+        &bag,
+        "--mode hailing --duration 300 --warmup 0 --drain off",
+        "fixed:20",
+        Link::default(),
+    );
+    let (tests, training) = (
+        root().join("python/tests"),
+        root().join("python/tests/test_training.py"),
+    );
+    // Stable-Baselines3 (and torch) live in the torch venv: the next test.
+    pytest(
+        &package_python(),
+        &[tests.as_os_str(), "--ignore".as_ref(), training.as_os_str()],
+        &[("RIDEMATCH_TEST_BAG", bag.as_os_str())],
+        "passed",
+    );
+}
+
+/// Stable-Baselines3's PPO on the package's VecEnv adapter and the CleanRL-style example, saved
+/// as ridematch checkpoints and run by `simulate`, in the torch venv (.venv) where test.sh installs
+/// the package beside SB3.
+#[test]
+fn policies_trained_from_python_with_sb3_and_cleanrl_style_ppo_run_in_ridematch() {
+    let training = root().join("python/tests/test_training.py");
+    pytest(
+        &root().join(".venv/bin/python"),
+        &[training.as_os_str()],
+        &[],
+        "4 passed",
     );
 }
