@@ -58,6 +58,11 @@ def _autoreset_mode(mode) -> AutoresetMode:
     raise ValueError(f"autoreset_mode {mode!r} is none of {[m.value for m in AutoresetMode]}")
 
 
+def _refuse_render(render_mode) -> None:
+    if render_mode is not None:
+        raise ValueError("ridematch environments do not render (record a bag and open it in Foxglove)")
+
+
 def _seed(seed) -> int | None:
     if seed is None:
         return None
@@ -108,8 +113,7 @@ class MatchTimingVectorEnv(VectorEnv):
         data: str | None = None,
         render_mode: str | None = None,
     ):
-        if render_mode is not None:
-            raise ValueError("ridematch environments do not render (record a bag and open it in Foxglove)")
+        _refuse_render(render_mode)
         mode_ = _autoreset_mode(autoreset_mode)
         self._native = _native.VecEnv(
             int(num_envs),
@@ -192,8 +196,7 @@ class MatchTimingEnv(gymnasium.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, render_mode: str | None = None, **kwargs):
-        if render_mode is not None:
-            raise ValueError("ridematch environments do not render (record a bag and open it in Foxglove)")
+        _refuse_render(render_mode)
         self._vec = MatchTimingVectorEnv(1, autoreset_mode=AutoresetMode.DISABLED, **kwargs)
         self.observation_space = self._vec.single_observation_space
         self.action_space = self._vec.single_action_space

@@ -96,11 +96,13 @@ def test_make_vec_in_both_modes_and_both_observations():
 def test_the_single_environment_passes_gymnasiums_checker_and_is_deterministic():
     env = gymnasium.make(ridematch.ENV_ID, mode="pooling", scenario=SCENARIO)
     check_env(env.unwrapped, skip_render_check=True)
+    seed_of = env.unwrapped._vec.episode_seed
     a, _ = env.reset(seed=11)
+    world_11 = seed_of(0, 0)
     b, _ = env.reset(seed=11)
-    c, _ = env.reset(seed=12)
-    assert (a == b).all()
-    assert not (a == c).all() or env.unwrapped._vec.episode_seed(0, 0) is not None
+    assert (a == b).all() and seed_of(0, 0) == world_11
+    env.reset(seed=12)
+    assert seed_of(0, 0) != world_11, "another seed, another episode"
     # One episode through, with the metrics on its last step.
     env.reset(seed=11)
     steps, done, info = 0, False, {}

@@ -22,6 +22,41 @@ mod server;
 #[cfg(feature = "live")]
 pub use server::{LiveServer, CLOSE_GRACE, PAGE};
 
+/// Without the `live` feature there is no server: starting one says so, and the type has no
+/// values, so the recorder's code is the same in both builds.
+#[cfg(not(feature = "live"))]
+pub enum LiveServer {}
+
+#[cfg(not(feature = "live"))]
+impl LiveServer {
+    pub fn start(
+        _addr: SocketAddr,
+        _channels: Vec<protocol::Channel>,
+        _limits: Limits,
+        _page: bool,
+        _log: impl Fn(&str) + Send + Sync + 'static,
+    ) -> anyhow::Result<Self> {
+        anyhow::bail!(
+            "this build has no live view: build with `--features live` (launch_scripts/demo.sh does)"
+        )
+    }
+    pub fn local_addr(&self) -> SocketAddr {
+        match *self {}
+    }
+    pub fn new_episode(&self, _session: &str) {
+        match *self {}
+    }
+    pub fn log(&self, _channel: u32, _log_time_ns: u64, _payload: &[u8]) {
+        match *self {}
+    }
+    pub fn stats(&self) -> LiveStats {
+        match *self {}
+    }
+    pub fn close(self) -> LiveStats {
+        match self {}
+    }
+}
+
 /// Where the live view listens and how much it holds per viewer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LiveOptions {

@@ -21,30 +21,32 @@ use tungstenite::{Message, WebSocket};
 enum Frame {
     Text(String),
     Binary(Vec<u8>),
+    /// Message data of a subscription (kept apart so that an unsubscribe can forget it).
+    Data {
+        subscription: u32,
+        bytes: Vec<u8>,
+    },
 }
 
 impl Frame {
-    fn len(&self) -> usize {
-        match self {
-            Frame::Text(t) => t.len(),
-            Frame::Binary(b) => b.len(),
+    fn data(subscription: u32, log_time_ns: u64, payload: &[u8]) -> Self {
+        Frame::Data {
+            subscription,
+            bytes: protocol::message_data(subscription, log_time_ns, payload),
         }
     }
 
-    /// The subscription a message-data frame belongs to.
-    fn subscription(&self) -> Option<u32> {
+    fn len(&self) -> usize {
         match self {
-            Frame::Binary(b) if b.first() == Some(&1) && b.len() >= 5 => {
-                Some(u32::from_le_bytes([b[1], b[2], b[3], b[4]]))
-            }
-            _ => None,
+            Frame::Text(t) => t.len(),
+            Frame::Binary(b) | Frame::Data { bytes: b, .. } => b.len(),
         }
     }
 
     fn message(self) -> Message {
         match self {
             Frame::Text(t) => Message::text(t),
-            Frame::Binary(b) => Message::binary(b),
+            Frame::Binary(b) | Frame::Data { bytes: b, .. } => Message::binary(b),
         }
     }
 }
@@ -97,8 +99,9 @@ impl Outbox {
 
     /// Forgets the waiting frames of subscriptions that ended.
     fn forget(&mut self, subscriptions: &[u32]) {
-        self.frames
-            .retain(|f| f.subscription().is_none_or(|s| !subscriptions.contains(&s)));
+        self.frames.retain(|f| {
+            !matches!(f, Frame::Data { subscription, .. } if subscriptions.contains(subscription))
+        });
         self.bytes = self.frames.iter().map(Frame::len).sum();
     }
 }
@@ -109,6 +112,8 @@ pub const PAGE: &str = include_str!("page.html");
 /// What every thread of the server shares.
 struct Hub {
     channels: Vec<Channel>,
+    /// The ids of the latched channels (a late viewer gets their last message).
+    latched_channels: Vec<u32>,
     /// Serve [`PAGE`] to a plain HTTP `GET /`.
     page: bool,
     limits: Limits,
@@ -192,7 +197,13 @@ impl LiveServer {
                 .max()
                 .unwrap_or(0)
         ];
+        let latched_channels = channels
+            .iter()
+            .filter(|c| c.latched)
+            .map(|c| c.id)
+            .collect();
         let hub = Arc::new(Hub {
+            latched_channels,
             channels,
             page,
             limits,
@@ -249,13 +260,10 @@ impl LiveServer {
         if tick {
             state.time_ns = Some(log_time_ns);
         }
-        let latched = self
-            .hub
-            .channels
-            .iter()
-            .any(|c| c.id == channel && c.latched);
-        if let Some(slot) = state.latched.get_mut(channel as usize).filter(|_| latched) {
-            *slot = Some((log_time_ns, payload.to_vec()));
+        if self.hub.latched_channels.contains(&channel) {
+            if let Some(slot) = state.latched.get_mut(channel as usize) {
+                *slot = Some((log_time_ns, payload.to_vec()));
+            }
         }
         for v in &state.viewers {
             let mut out = v.lock();
@@ -265,8 +273,7 @@ impl LiveServer {
                 woke = true;
             }
             if let Some(sub) = out.subscriptions.of_channel(channel) {
-                let frame = protocol::message_data(sub, log_time_ns, payload);
-                out.push(Frame::Binary(frame), limits);
+                out.push(Frame::data(sub, log_time_ns, payload), limits);
                 woke = true;
             }
             drop(out);
@@ -568,8 +575,7 @@ fn on_request(hub: &Hub, viewer: &Viewer, text: &str) {
             } => {
                 let last = state.latched.get(channel as usize).and_then(Option::as_ref);
                 if let Some((t, payload)) = last {
-                    let f = protocol::message_data(subscription, *t, payload);
-                    out.push(Frame::Binary(f), hub.limits);
+                    out.push(Frame::data(subscription, *t, payload), hub.limits);
                 }
             }
             Answer::Unsubscribed(ids) => out.forget(&ids),

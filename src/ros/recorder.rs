@@ -49,10 +49,7 @@ pub struct Options {
 }
 
 /// The live view's server while the recorder runs (`None`: no `--live`).
-#[cfg(feature = "live")]
 type Live = Option<crate::live::LiveServer>;
-#[cfg(not(feature = "live"))]
-type Live = Option<std::convert::Infallible>;
 
 /// Starts the live view if asked for.
 fn start_live(ros: &RosOptions, opts: &Options) -> Result<Live> {
@@ -61,66 +58,23 @@ fn start_live(ros: &RosOptions, opts: &Options) -> Result<Live> {
     };
     live.check(ros.keystore.is_some())
         .map_err(anyhow::Error::msg)?;
-    #[cfg(feature = "live")]
-    {
-        let server = crate::live::LiveServer::start(
-            live.addr,
-            crate::live::recording_channels(),
-            live.limits,
-            live.page,
-            |line| eprintln!("[{NODE}] {line}"),
-        )?;
-        eprintln!(
-            "[{NODE}] live view on ws://{} (Foxglove: open a connection, Foxglove WebSocket, this URL){}",
-            server.local_addr(),
-            if live.page {
-                format!("; the live page: http://{}/", server.local_addr())
-            } else {
-                String::new()
-            }
-        );
-        Ok(Some(server))
-    }
-    #[cfg(not(feature = "live"))]
-    bail!("this build has no live view: build with `--features live` (launch_scripts/demo.sh does)")
-}
-
-/// Streams one message written into the bag to the live view's viewers.
-fn stream_live(live: &Live, channel: usize, sim_ns: u64, data: &[u8]) {
-    #[cfg(feature = "live")]
-    if let Some(server) = live {
-        server.log(channel as u32, sim_ns, data);
-    }
-    #[cfg(not(feature = "live"))]
-    {
-        let _ = (channel, sim_ns, data);
-        if let Some(never) = live {
-            match *never {}
+    let server = crate::live::LiveServer::start(
+        live.addr,
+        crate::live::recording_channels(),
+        live.limits,
+        live.page,
+        |line| eprintln!("[{NODE}] {line}"),
+    )?;
+    eprintln!(
+        "[{NODE}] live view on ws://{} (Foxglove: open a connection, Foxglove WebSocket, this URL){}",
+        server.local_addr(),
+        if live.page {
+            format!("; the live page: http://{}/", server.local_addr())
+        } else {
+            String::new()
         }
-    }
-}
-
-/// A new episode's bag is opened: the live view's clock starts over.
-fn new_live_episode(live: &Live, session: &str) {
-    #[cfg(feature = "live")]
-    if let Some(server) = live {
-        server.new_episode(session);
-    }
-    #[cfg(not(feature = "live"))]
-    {
-        let _ = session;
-        if let Some(never) = live {
-            match *never {}
-        }
-    }
-}
-
-/// The live view's totals so far.
-fn live_stats(live: &Live) -> Option<crate::live::LiveStats> {
-    #[cfg(feature = "live")]
-    return live.as_ref().map(|l| l.stats());
-    #[cfg(not(feature = "live"))]
-    live.map(|never| match never {})
+    );
+    Ok(Some(server))
 }
 
 /// Records episode after episode, each into `<bags_dir>/<run_id>/` (or exactly `out` when
@@ -149,7 +103,6 @@ pub fn run(ros: &RosOptions, opts: &Options, mut report: impl FnMut(&Outcome)) -
             &mut report,
         )
     });
-    #[cfg(feature = "live")]
     if let Some(server) = live {
         let s = server.close();
         eprintln!(
@@ -242,7 +195,7 @@ fn serve(
             bail!("no episode was seen: nothing recorded");
         };
         let mut outcome = finish_bag(result, writer, &mut rec, log)?;
-        outcome.outcome.live = live_stats(live);
+        outcome.outcome.live = live.as_ref().map(|l| l.stats());
         let complete = outcome.complete;
         if complete {
             publish(outcome.last.clone())?;
@@ -440,8 +393,8 @@ impl Bag {
         match o {
             Output::Open(e) => {
                 let (bag, earlier) = open_bag(opts, &e, log)?;
-                if earlier.is_none() {
-                    new_live_episode(live, &format!("{}-{}", e.run_id, e.nonce));
+                if let Some(server) = live.as_ref().filter(|_| earlier.is_none()) {
+                    server.new_episode(&format!("{}-{}", e.run_id, e.nonce));
                 }
                 self.sink = Some(bag);
                 rec.on_bag(earlier, Instant::now(), now_ns())?;
@@ -453,7 +406,9 @@ impl Bag {
                 data,
             } => {
                 self.writer()?.write(channel, sim_ns, wall_ns, &data)?;
-                stream_live(live, channel, sim_ns, &data);
+                if let Some(server) = live {
+                    server.log(channel as u32, sim_ns, &data);
+                }
             }
             Output::Flush => self.writer()?.flush()?,
             Output::Gap { first, last } => self.writer()?.record_gap(first, last)?,
